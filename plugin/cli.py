@@ -1,0 +1,77 @@
+"""Command line: ``python3 -m plugin.cli <command> ...`` from the project root.
+
+Each sub-command is defined in ``plugin/commands/<name>.py``; every one also takes
+``--config FILE`` (JSON, the same set-up the GUI saves) whose values the options override.
+Exit status: 0 success, 1 data inconsistent (check), 2 a StripCal error with its message,
+130 cancelled.
+"""
+
+import argparse
+import os
+import sys
+
+from . import pipeline
+from .core.errors import StripCalError
+from .core.progress import PrintProgress
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="python3 -m plugin.cli",
+        description="StripCal: calibrate airborne laser scanners from overlapping strips.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in pipeline.COMMANDS:
+        mod = pipeline.command_module(name)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        p.add_argument("--config", help="JSON set-up file; options given here override it")
+        p.add_argument("--quiet", action="store_true", help="no progress lines")
+        mod.add_arguments(p)
+    return parser
+
+
+def _reexec_in_venv():
+    """``python3 -m plugin.cli`` from the project root works with any python3: when the
+    scientific stack is missing (pyenv's python3), re-run under the project's .venv."""
+    try:
+        import laspy  # noqa: F401
+        import numpy  # noqa: F401
+        from osgeo import gdal  # noqa: F401
+    except ImportError as exc:
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        venv_py = os.path.join(root, ".venv", "bin", "python")
+        if os.path.exists(venv_py) and os.path.realpath(sys.prefix) != os.path.realpath(os.path.join(root, ".venv")):
+            os.execv(venv_py, [venv_py, "-m", "plugin.cli"] + sys.argv[1:])
+        sys.stderr.write(f"stripcal: {exc}; run `bash scripts/setup.sh` first (installs QGIS, GDAL, laspy)\n")
+        sys.exit(2)
+
+
+def main(argv=None):
+    os.environ.setdefault("PROJ_DATA", "/usr/share/proj")
+    if argv is None:
+        _reexec_in_venv()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    mod = pipeline.command_module(args.command)
+    progress = None if args.quiet else PrintProgress()
+    try:
+        from .core.config import load_config
+
+        overrides = mod.config_from_args(args)
+        overrides["command"] = args.command
+        cfg = load_config(args.config, **overrides)
+        result = mod.run(cfg, progress or PrintProgress(open(os.devnull, "w")))
+    except StripCalError as exc:
+        sys.stderr.write(f"stripcal {args.command}: error: {exc}\n")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        sys.stderr.write(f"stripcal {args.command}: interrupted\n")
+        return 130
+    text = mod.summary(result)
+    if text:
+        sys.stdout.write(text.rstrip("\n") + "\n")
+    return int(result.get("exit_code", 0)) if isinstance(result, dict) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

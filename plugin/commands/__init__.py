@@ -1,0 +1,1 @@
+"""One module per CLI/pipeline command; each has NAME, HELP, add_arguments, run, summary."""

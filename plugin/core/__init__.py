@@ -1,0 +1,1 @@
+"""Pure numerical core of StripCal: numpy, scipy and GDAL only, never qgis or Qt."""

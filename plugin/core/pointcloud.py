@@ -1,0 +1,91 @@
+"""The one internal point model, at the loader boundary.
+
+PDAL names dimensions X/Y/Z/GpsTime/ScanAngleRank, laspy x/y/z/gps_time/scan_angle; both
+loaders fill this model and nothing downstream sees either library's names.
+"""
+
+from dataclasses import dataclass, field, fields
+from typing import Optional
+
+import numpy as np
+
+
+@dataclass
+class LasInfo:
+    """Header facts of one LAS/LAZ file."""
+
+    path: str
+    version: str = "1.2"
+    point_format: int = 1
+    point_count: int = 0
+    scales: tuple = (0.001, 0.001, 0.001)
+    offsets: tuple = (0.0, 0.0, 0.0)
+    mins: tuple = (0.0, 0.0, 0.0)
+    maxs: tuple = (0.0, 0.0, 0.0)
+    global_encoding: int = 0
+    creation_year: int = 0
+    creation_doy: int = 0
+    system_identifier: str = ""
+    generating_software: str = ""
+    crs_wkt: Optional[str] = None
+    compressed: bool = False
+
+    @property
+    def adjusted_standard_time(self):
+        """Global encoding bit 0: GPS time is adjusted standard GPS time."""
+        return bool(self.global_encoding & 1)
+
+    @property
+    def has_gps_time(self):
+        return self.point_format not in (0, 2)
+
+
+ARRAY_FIELDS = (
+    "x", "y", "z", "gps_time", "scan_angle_deg", "intensity", "return_number",
+    "number_of_returns", "classification", "point_source", "index",
+)
+
+
+@dataclass
+class Strip:
+    """One calibration strip: a file, or the points of one point_source_id in a file."""
+
+    name: str
+    path: str
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    gps_time: np.ndarray
+    index: np.ndarray
+    info: LasInfo
+    crs_wkt: Optional[str] = None
+    point_source_id: Optional[int] = None
+    scan_angle_deg: Optional[np.ndarray] = None
+    intensity: Optional[np.ndarray] = None
+    return_number: Optional[np.ndarray] = None
+    number_of_returns: Optional[np.ndarray] = None
+    classification: Optional[np.ndarray] = None
+    point_source: Optional[np.ndarray] = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n(self):
+        return int(self.x.shape[0])
+
+    def xyz(self):
+        return np.column_stack([self.x, self.y, self.z])
+
+    def subset(self, mask):
+        """A new Strip with only the points selected by a boolean mask or index array."""
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ARRAY_FIELDS and v is not None:
+                v = v[mask]
+            kw[f.name] = v
+        return Strip(**kw)
+
+    def bounds(self):
+        if self.n == 0:
+            return (np.nan,) * 4
+        return (float(self.x.min()), float(self.y.min()), float(self.x.max()), float(self.y.max()))

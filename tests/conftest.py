@@ -1,0 +1,36 @@
+"""Shared fixtures. pytest-qgis starts one session-wide QGIS application (headless: see
+pytest.ini's qgis_gui_enabled = false and QT_QPA_PLATFORM=offscreen from scripts/env.sh)."""
+
+import os
+import sys
+
+import pytest
+
+os.environ.setdefault("PROJ_DATA", "/usr/share/proj")
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+
+@pytest.fixture(scope="session")
+def sim_small(tmp_path_factory):
+    """The simulator's small calibration flight, made once per test session (read-only!).
+
+    Returns the SimResult (paths of strips, SBET, truth, config)."""
+    from plugin.core.simulator import simulate
+
+    out = tmp_path_factory.mktemp("sim_small")
+    return simulate(str(out), preset="small", seed=1)
+
+
+def sha256(path):
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
