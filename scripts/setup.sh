@@ -5,6 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export DEBIAN_FRONTEND=noninteractive
+source scripts/env.sh
 
 APT_PACKAGES=(python3 python3-venv python3-pip python3-qgis qgis python3-gdal gdal-bin
   python3-numpy python3-scipy python3-matplotlib xvfb xauth poppler-utils ca-certificates)

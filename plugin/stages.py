@@ -1,0 +1,294 @@
+"""The pipeline's stages, in the order data flows: load, reconstruct, find planes, adjust.
+
+Each stage is a plain function of the validated config (``core/config.py``) and the
+previous stage's result; the commands in ``plugin/commands/`` chain them. No qgis here.
+"""
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core import georeferencing as geo
+from .core.errors import ConfigError, GeometryError
+from .core.progress import ensure
+
+
+# --- configuration -> core objects -------------------------------------------------
+def sensor_from_config(cfg):
+    """The a priori sensor model (core units)."""
+    return geo.SensorModel.from_degrees(
+        lever_arm=cfg["lever_arm"],
+        mounting_deg=cfg["mounting_deg"],
+        boresight_deg=cfg["boresight_deg"],
+        range_bias=cfg["range_bias_m"],
+        range_scale=cfg["range_scale"],
+        scan_angle_bias_deg=cfg["scan_angle_bias_deg"],
+    )
+
+
+#: config parameter name -> (unit conversion factor user->core)
+_USER_UNIT = {
+    "boresight_roll": np.pi / 180, "boresight_pitch": np.pi / 180, "boresight_heading": np.pi / 180,
+    "scan_angle_bias": np.pi / 180, "range_bias": 1.0, "lever_x": 1.0, "lever_y": 1.0, "lever_z": 1.0,
+    "range_scale": 1.0,
+}
+
+
+def param_specs(cfg):
+    """config['estimate'] -> {name: adjustment.ParamSpec} in core units."""
+    from .core.adjustment import ParamSpec
+
+    out = {}
+    for name, mode in cfg["estimate"].items():
+        f = _USER_UNIT[name]
+        if isinstance(mode, dict):
+            value = None if mode.get("prior") is None else mode["prior"] * f
+            out[name] = ParamSpec(mode="prior", value=value, sigma=mode["sigma"] * f)
+        else:
+            out[name] = ParamSpec(mode=mode)
+    return out
+
+
+def sigmas_from_config(cfg):
+    s = cfg["sigmas"]
+    d2r = np.pi / 180
+    return {
+        "position_h": s["position_m"],
+        "position_v": s["position_vertical_m"] if s["position_vertical_m"] is not None else s["position_m"],
+        "roll_pitch": s["attitude_deg"] * d2r,
+        "heading": (s["heading_deg"] if s["heading_deg"] is not None else s["attitude_deg"]) * d2r,
+        "range": s["range_m"],
+        "scan_angle": s["scan_angle_deg"] * d2r,
+    }
+
+
+def require(cfg, *keys):
+    for k in keys:
+        v = cfg.get(k)
+        if v is None or v == [] or v == "":
+            flag = {"strips": "--strips", "trajectory": "--trajectory", "out": "--out",
+                    "calibration": "--calibration"}.get(k, k)
+            raise ConfigError(k, f"missing: give {flag} (or '{k}' in the --config file)")
+
+
+def sha256(path, limit=None):
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --- load ----------------------------------------------------------------------------
+@dataclass
+class Inputs:
+    strips: list
+    trajectory: object
+    crs: object           # CrsTransformer
+    sensor: object        # a priori SensorModel
+    files: list = field(default_factory=list)   # [{"path", "sha256", "size"}]
+    warnings: list = field(default_factory=list)
+
+
+def input_files(cfg):
+    files = list(dict.fromkeys(cfg["strips"]))
+    for extra in (cfg.get("trajectory"), cfg["planes"].get("regions"), cfg["planes"].get("control"),
+                  cfg.get("calibration")):
+        if extra:
+            files.append(extra)
+    return files
+
+
+def describe_inputs(paths):
+    out = []
+    for p in paths:
+        if os.path.isfile(p):
+            out.append({"path": os.path.abspath(p), "size": os.path.getsize(p), "sha256": sha256(p)})
+    return out
+
+
+def load_inputs(cfg, progress=None, need_trajectory=True):
+    from .core import lasio
+    from .core.trajectory import read_trajectory
+
+    progress = ensure(progress)
+    require(cfg, "strips")
+    strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                               crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    crs_wkt = lasio.require_crs(strips, cfg["crs"])
+    crs = geo.CrsTransformer(crs_wkt)
+    traj = None
+    if need_trajectory:
+        require(cfg, "trajectory")
+        progress.update(0.85, "reading the trajectory")
+        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
+    progress.update(1.0, f"read {len(strips)} strips, {sum(s.n for s in strips):,} points")
+    warnings = [crs.warning] if crs.warning else []
+    return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
+                  files=describe_inputs(input_files(cfg)), warnings=warnings)
+
+
+# --- reconstruct -------------------------------------------------------------------
+def reconstruct_all(cfg, inputs, progress=None):
+    from .core.reconstruction import reconstruct
+
+    progress = ensure(progress)
+    obs = []
+    n = len(inputs.strips)
+    for k, strip in enumerate(inputs.strips):
+        progress.check()
+        o = reconstruct(strip, inputs.trajectory, inputs.sensor, inputs.crs,
+                        time_system=cfg["time_system"], gps_week=cfg["gps_week"],
+                        time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"],
+                        progress=progress.sub(k / n, (k + 1) / n))
+        obs.append(o)
+        progress.update((k + 1) / n, f"reconstructed {strip.name}")
+    return obs
+
+
+def block_frame(obs_list):
+    """Local ENU frame at the centre of all valid points."""
+    centres = [o.point_ecef[o.valid].mean(axis=0) for o in obs_list if np.any(o.valid)]
+    if not centres:
+        raise GeometryError("no point lies inside the trajectory's time span")
+    lat, lon, h = geo.ecef_to_geodetic(np.mean(centres, axis=0)[None])
+    return geo.LocalFrame(float(lat[0]), float(lon[0]), float(h[0]))
+
+
+def point_sigmas(o, frame, sig):
+    """Per-point standard deviations (E, N, U) in frame L by propagating the observation
+    accuracies through the geo-referencing (the planes' acceptance threshold, seed 3.3)."""
+    rho = o.rho
+    h = sig["position_h"]
+    v = sig["position_v"]
+    # angular errors act across the beam with lever rho; range along the beam (near vertical)
+    ang = np.hypot(sig["roll_pitch"], sig["heading"] * np.sin(np.abs(o.theta)))
+    horiz = np.sqrt(h ** 2 + (rho * ang) ** 2 + (sig["range"] * np.sin(np.abs(o.theta))) ** 2)
+    vert = np.sqrt(v ** 2 + (sig["range"] * np.cos(o.theta)) ** 2 + (rho * sig["roll_pitch"] * np.sin(np.abs(o.theta))) ** 2)
+    return np.column_stack([horiz / np.sqrt(2), horiz / np.sqrt(2), vert])
+
+
+# --- planes ------------------------------------------------------------------------
+def plane_params(cfg):
+    from .core.planes import PlaneParams
+
+    p = cfg["planes"]
+    return PlaneParams(max_sigma_m=p["max_sigma_m"], min_points=p["min_points"],
+                       min_extent_m=p["min_extent_m"],
+                       max_points_per_plane_strip=p["max_points_per_plane_strip"])
+
+
+def local_points(obs_list, frame):
+    """Each strip's points in frame L (NaN rows for points outside the trajectory)."""
+    return [frame.from_ecef(o.point_ecef) for o in obs_list]
+
+
+def find_planes(cfg, inputs, obs_list, frame, progress=None):
+    """Tie planes from the configured source(s) plus control planes; raises GeometryError
+    when none are found."""
+    from .core import planes as pl
+
+    progress = ensure(progress)
+    params = plane_params(cfg)
+    src = cfg["planes"]["source"]
+    xyz = local_points(obs_list, frame)
+    sig = sigmas_from_config(cfg)
+    found = []
+    if src in ("auto", "both"):
+        valid = [o.valid for o in obs_list]
+        xyz_v = [x[v] for x, v in zip(xyz, valid)]
+        sigma_v = [point_sigmas(o.subset(o.valid), frame, sig) for o in obs_list]
+        auto = pl.extract_planes(xyz_v, sigma_v, params, progress=progress.sub(0.0, 0.9))
+        # member indices refer to the valid subset: map back to strip indices
+        idx = [np.flatnonzero(v) for v in valid]
+        for p in auto:
+            p.members = {k: idx[k][m] for k, m in p.members.items()}
+        found += auto
+    if src in ("regions", "both"):
+        xy_crs = [np.column_stack([s.x, s.y]) for s in inputs.strips]
+        found += pl.planes_from_regions(cfg["planes"]["regions"], xyz, xy_crs, inputs.crs.wkt,
+                                        height_range=cfg["planes"]["height_range"], params=params,
+                                        z_crs=[s.z for s in inputs.strips])
+    if cfg["planes"]["control"]:
+        control = pl.read_control_planes(cfg["planes"]["control"], frame, inputs.crs.wkt)
+        if cfg["planes"]["control_mode"] == "fixed":
+            for c in control:
+                c.control["fixed"] = True
+        found += attach_control_points(control, xyz, params)
+    for i, p in enumerate(found):
+        p.plane_id = i + 1
+    progress.update(1.0, f"{len(found)} planes")
+    if not found:
+        raise GeometryError(
+            "no tie planes found in the strip overlaps: the strips may not overlap, or the scene has no planar "
+            f"surfaces within planes.max_sigma_m = {cfg['planes']['max_sigma_m']} m; draw regions or relax it")
+    return found
+
+
+def attach_control_points(control, xyz, params):
+    """Give each control plane the points of every strip lying near it and inside its footprint."""
+    from matplotlib.path import Path
+
+    out = []
+    for c in control:
+        members = {}
+        poly = Path(c.footprint) if c.footprint is not None and len(c.footprint) >= 3 else None
+        for k, x in enumerate(xyz):
+            ok = np.isfinite(x[:, 0])
+            dist = np.abs(x @ c.normal + c.d)
+            sel = ok & (dist < 1.5)
+            if poly is not None:
+                sel &= poly.contains_points(x[:, :2])
+            if sel.sum() >= params.min_points:
+                members[k] = np.flatnonzero(sel)
+        if members:
+            c.members = members
+            out.append(c)
+    return out
+
+
+# --- adjustment problem ----------------------------------------------------------------
+def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
+    """The AdjustmentProblem: a spatially spread sample of each plane's points per strip."""
+    from .core.adjustment import AdjustmentProblem, PlaneInit
+
+    rng = np.random.default_rng(seed)
+    maxp = cfg["planes"]["max_points_per_plane_strip"]
+    cols = {k: [] for k in ("strip", "plane", "idx")}
+    inits = []
+    for j, p in enumerate(planes):
+        inits.append(PlaneInit(normal=np.asarray(p.normal, float), d=float(p.d), control=p.control,
+                               plane_id=p.plane_id))
+        for k in sorted(p.members):
+            sel = p.sample(k, maxp, rng)
+            cols["strip"].append(np.full(sel.size, k))
+            cols["plane"].append(np.full(sel.size, j))
+            cols["idx"].append(sel)
+    strip = np.concatenate(cols["strip"]).astype(np.int64)
+    plane = np.concatenate(cols["plane"]).astype(np.int64)
+    idx = np.concatenate(cols["idx"]).astype(np.int64)
+    gather = {name: [] for name in ("pos", "lat", "lon", "roll", "pitch", "heading", "rho", "theta", "pid")}
+    for k, o in enumerate(obs_list):
+        m = strip == k
+        i = idx[m]
+        gather["pos"].append(o.pos_ecef[i])
+        for name in ("lat", "lon", "roll", "pitch", "heading", "rho", "theta"):
+            gather[name].append(getattr(o, name)[i])
+        gather["pid"].append(o.index[i] + k * 10 ** 10)
+    order = np.concatenate([np.flatnonzero(strip == k) for k in range(len(obs_list))])
+    # arrays gathered strip by strip: reorder strip/plane to the same order
+    strip, plane, idx = strip[order], plane[order], idx[order]
+    cat = {k: np.concatenate(v) for k, v in gather.items()}
+    return AdjustmentProblem(
+        sensor=inputs.sensor,
+        pos=frame.from_ecef(cat["pos"]),
+        r_nl=frame.r_n2l(cat["lat"], cat["lon"]),
+        roll=cat["roll"], pitch=cat["pitch"], heading=cat["heading"],
+        rho=cat["rho"], theta=cat["theta"],
+        strip=strip, plane=plane, planes=inits,
+        sigmas=sigmas_from_config(cfg), params=param_specs(cfg),
+        strip_offsets=cfg["strip_offsets"], n_strips=len(obs_list),
+        point_id=cat["pid"], strip_names=[s.name for s in inputs.strips],
+    ), idx
