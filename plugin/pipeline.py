@@ -25,3 +25,10 @@ def run(config, progress=None):
     """Validate ``config`` (dict or JSON path) and run its command; returns the result dict."""
     cfg = load_config(config)
     return command_module(cfg["command"]).run(cfg, ensure(progress))
+
+
+def preview(config, progress=None):
+    """Footprints and flight lines of the configured strips (for the map, before any run)."""
+    from .stages import preview as _preview
+
+    return _preview(load_config(config), ensure(progress))

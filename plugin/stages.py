@@ -158,16 +158,19 @@ def block_frame(obs_list):
 
 
 def point_sigmas(o, frame, sig):
-    """Per-point standard deviations (E, N, U) in frame L by propagating the observation
-    accuracies through the geo-referencing (the planes' acceptance threshold, seed 3.3)."""
-    rho = o.rho
-    h = sig["position_h"]
-    v = sig["position_v"]
-    # angular errors act across the beam with lever rho; range along the beam (near vertical)
-    ang = np.hypot(sig["roll_pitch"], sig["heading"] * np.sin(np.abs(o.theta)))
-    horiz = np.sqrt(h ** 2 + (rho * ang) ** 2 + (sig["range"] * np.sin(np.abs(o.theta))) ** 2)
-    vert = np.sqrt(v ** 2 + (sig["range"] * np.cos(o.theta)) ** 2 + (rho * sig["roll_pitch"] * np.sin(np.abs(o.theta))) ** 2)
-    return np.column_stack([horiz / np.sqrt(2), horiz / np.sqrt(2), vert])
+    """Per-point *random* standard deviations (E, N, U) in frame L, by propagating the range
+    and scan-angle noise through the geo-referencing: the scatter a plane fit sees (seed 3.3).
+
+    The trajectory's errors are left out on purpose: over the second or so in which a strip
+    scans one surface they are nearly constant, so they shift a plane rather than scatter it
+    (the adjustment models them separately). Including them would let curved terrain pass
+    as planar."""
+    st = np.abs(np.sin(o.theta))
+    ct = np.abs(np.cos(o.theta))
+    across = o.rho * sig["scan_angle"]                 # across the beam, in the scan plane
+    horiz = np.hypot(sig["range"] * st, across * ct)
+    vert = np.hypot(sig["range"] * ct, across * st)
+    return np.column_stack([horiz, horiz, vert])
 
 
 # --- planes ------------------------------------------------------------------------
@@ -292,3 +295,65 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
         strip_offsets=cfg["strip_offsets"], n_strips=len(obs_list),
         point_id=cat["pid"], strip_names=[s.name for s in inputs.strips],
     ), idx
+
+
+def time_converter(strip, traj, cfg):
+    """gps_time (as stored in the strip's file) -> GPS week seconds, decided as reconstruct does."""
+    from .core.reconstruction import time_conversion
+
+    conv, off = time_conversion(strip, traj, cfg["time_system"], cfg["gps_week"], cfg["time_offset_s"])
+
+    def convert(t):
+        return conv.apply(np.asarray(t, dtype=float) + off)
+
+    return convert
+
+
+def footprint(x, y, max_points=20000):
+    """Convex hull of a strip's points (subsampled), closed ring [[x, y], ...]."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    n = x.size
+    if n < 3:
+        return []
+    step = max(1, n // max_points)
+    pts = np.column_stack([x[::step], y[::step]])
+    try:
+        hull = ConvexHull(pts)
+    except QhullError:
+        return []
+    ring = pts[hull.vertices]
+    return np.vstack([ring, ring[:1]]).tolist()
+
+
+def preview(cfg, progress=None):
+    """Strip footprints and, with a trajectory, the flight line of each strip, in the strip CRS."""
+    from .core import lasio
+
+    progress = ensure(progress)
+    strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                               crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
+    out = {"crs_wkt": crs_wkt, "footprints": [], "flight_lines": [], "warnings": []}
+    for s in strips:
+        out["footprints"].append({"name": s.name, "polygon": footprint(s.x, s.y), "n_points": s.n})
+    if cfg.get("trajectory") and crs_wkt:
+        from .core.trajectory import read_trajectory
+
+        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
+        crs = geo.CrsTransformer(crs_wkt)
+        for s in strips:
+            try:
+                conv = time_converter(s, traj, cfg)
+            except Exception as exc:  # shown, not fatal, in a preview
+                out["warnings"].append(f"{s.name}: {exc}")
+                continue
+            t = conv(np.array([s.gps_time.min(), s.gps_time.max()]))
+            m = (traj.time >= t[0]) & (traj.time <= t[1])
+            idx = np.flatnonzero(m)[:: max(1, int(m.sum() // 200))]
+            if idx.size < 2:
+                continue
+            e, n = crs.from_geodetic(traj.lat[idx], traj.lon[idx])
+            out["flight_lines"].append({"name": s.name, "line": np.column_stack([e, n]).tolist()})
+    progress.update(1.0, "preview ready")
+    return out

@@ -62,7 +62,7 @@ def run(cfg, progress):
 
 def correct_all(cfg, inputs, sensor_estimated_json, st, progress):
     """Correct every input file once (all its strips) into st's corrected/ folder."""
-    from ..core import correction, timesystem
+    from ..core import correction
     from .calibrate import sensor_from_json
 
     new = sensor_from_json(sensor_estimated_json)
@@ -71,7 +71,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress):
     for k, path in enumerate(files):
         progress.check()
         strip = next(s for s in inputs.strips if s.path == path)
-        conv = timesystem.converter(strip.info, cfg["time_system"], cfg["gps_week"], cfg["time_offset_s"])
+        conv = stages.time_converter(strip, inputs.trajectory, cfg)
         name = os.path.basename(path)
         laz = cfg["output"]["laz"]
         if laz is True and not name.lower().endswith(".laz"):

@@ -2,6 +2,8 @@
 
 import os
 
+import numpy as np
+
 from .. import stages
 from ..core.outputs import OutputStaging
 from ._common import add_out_arg, add_strip_args, common_config
@@ -52,9 +54,10 @@ def qc_pairs(cfg, strips, corrected, st, progress):
     """Height differences for every overlapping pair; ``corrected`` (same order) adds 'after'."""
     from ..core import qc
 
-    xy = [(s.x, s.y) for s in strips]
     names = [s.name for s in strips]
-    pairs = qc.overlap_pairs(xy, names)
+    step = [max(1, s.n // 200000) for s in strips]
+    xy = [np.column_stack([s.x[::k], s.y[::k]]) for s, k in zip(strips, step)]
+    pairs = [(p.i, p.j) for p in qc.overlap_pairs(xy, names)]
     crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
     cell = cfg["qc"]["cell_size_m"]
     out = []
