@@ -61,6 +61,8 @@ def sigmas_from_config(cfg):
         "heading": (s["heading_deg"] if s["heading_deg"] is not None else s["attitude_deg"]) * d2r,
         "range": s["range_m"],
         "scan_angle": s["scan_angle_deg"] * d2r,
+        "position_noise": s["position_noise_m"],
+        "attitude_noise": s["attitude_noise_deg"] * d2r,
     }
 
 

@@ -38,7 +38,8 @@ def add_arguments(p):
     p.add_argument("--planes", choices=["auto", "regions", "both"], help="plane source (default auto)")
     p.add_argument("--regions", metavar="FILE", help="polygons (GeoPackage/shapefile/GeoJSON) of candidate planes")
     p.add_argument("--control", metavar="FILE", help="control planes file (JSON/CSV)")
-    p.add_argument("--strip-offsets", choices=["none", "z", "xyz"], help="per-strip trajectory nuisance offsets")
+    p.add_argument("--strip-offsets", choices=["none", "z", "xyz", "full"],
+                   help="per-strip trajectory errors as nuisance parameters (full: position and attitude; default)")
     p.add_argument("--laz", action="store_true", default=None, help="write corrected strips as LAZ")
 
 

@@ -52,14 +52,23 @@ DEFAULTS = {
     "scan_angle_bias_deg": 0.0,            # a priori
     "range_scale": 0.0,                    # a priori
     "estimate": dict(DEFAULT_ESTIMATE),
-    "strip_offsets": "z",                  # none | z | xyz  (per-strip trajectory nuisance offsets)
+    # per-strip trajectory errors as nuisance parameters: none | z | xyz | full (xyz + attitude);
+    # weighted by the trajectory accuracies below (sigmas.position_m, attitude_deg, ...) unless
+    # strip_offsets_free is true
+    "strip_offsets": "full",
+    "strip_offsets_free": False,
     "sigmas": {
+        # trajectory accuracy (GNSS/INS, e.g. POSPAC): errors that stay nearly constant over a
+        # strip; priors of the per-strip offsets
         "position_m": 0.05,
         "position_vertical_m": None,       # None: same as position_m
         "attitude_deg": 0.005,
         "heading_deg": None,               # None: same as attitude_deg
+        # per-pulse random errors (white noise)
         "range_m": 0.025,
         "scan_angle_deg": 0.00067,
+        "position_noise_m": 0.005,         # high-frequency trajectory noise
+        "attitude_noise_deg": 0.0005,
     },
     "planes": {
         "source": "auto",                  # auto | regions | both
@@ -191,15 +200,17 @@ def validate(cfg):
     c["scan_angle_bias_deg"] = _check_number("scan_angle_bias_deg", c["scan_angle_bias_deg"], -5, 5, unit=" deg")
     c["range_scale"] = _check_number("range_scale", c["range_scale"], -0.01, 0.01)
     c["estimate"] = _check_estimate(c["estimate"])
-    _check_choice("strip_offsets", c["strip_offsets"], ("none", "z", "xyz"))
+    _check_choice("strip_offsets", c["strip_offsets"], ("none", "z", "xyz", "full"))
+    if not isinstance(c["strip_offsets_free"], bool):
+        raise ConfigError("strip_offsets_free", f"expected true or false, got {c['strip_offsets_free']!r}")
     s = c["sigmas"]
-    for k in ("position_m", "attitude_deg", "range_m", "scan_angle_deg"):
+    for k in ("position_m", "attitude_deg", "range_m", "scan_angle_deg", "position_noise_m", "attitude_noise_deg"):
         s[k] = _check_number(f"sigmas.{k}", s[k], 0.0, 100.0)
         if s[k] <= 0:
             raise ConfigError(f"sigmas.{k}", f"must be > 0, got {s[k]}")
     for k in ("position_vertical_m", "heading_deg"):
         s[k] = _check_number(f"sigmas.{k}", s[k], 0.0, 100.0, allow_none=True)
-    if s["attitude_deg"] > 1.0:
+    if s["attitude_deg"] > 1.0 or s["attitude_noise_deg"] > 1.0:
         raise ConfigError("sigmas.attitude_deg", f"{s['attitude_deg']} deg is implausible for an attitude accuracy: the unit is degrees, not arc-seconds or radians*1000")
     p = c["planes"]
     _check_choice("planes.source", p["source"], ("auto", "regions", "both", "none"))

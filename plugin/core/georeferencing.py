@@ -57,9 +57,14 @@ def rot_z(a):
     return _stack(((c, -s, z), (s, c, z), (z, z, o)), a.shape)
 
 
+def matmul(a, b):
+    """Batched a @ b for (..., 3, 3) stacks, bit-reproducible (einsum, not BLAS)."""
+    return np.einsum("...ij,...jk->...ik", a, b)
+
+
 def rpy_matrix(roll, pitch, heading):
     """R = R_z(heading) R_y(pitch) R_x(roll): R_b^n, R_s^b and R_bore all use it."""
-    return rot_z(heading) @ rot_y(pitch) @ rot_x(roll)
+    return matmul(matmul(rot_z(heading), rot_y(pitch)), rot_x(roll))
 
 
 def r_b2n(roll, pitch, heading):
@@ -239,7 +244,7 @@ class LocalFrame:
 
     def r_n2l(self, lat, lon):
         """Rotation from each point's NED frame into this frame, (N, 3, 3)."""
-        return self.r_l2e.T @ r_n2e(lat, lon)
+        return matmul(self.r_l2e.T, r_n2e(lat, lon))
 
 
 # --- sensor model ------------------------------------------------------------------
