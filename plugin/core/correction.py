@@ -13,6 +13,7 @@ renamed when complete; on any error or cancel the partial file is removed.
 """
 
 import copy
+import io
 import os
 
 import numpy as np
@@ -24,7 +25,7 @@ from .progress import ensure
 
 INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 #: room kept in the integer range for the correction's shifts when checking the offsets
-#: up front (CRS units: metres, or degrees for a geographic CRS)
+#: up front (CRS units: metres, or degrees horizontally for a geographic CRS)
 MARGIN_PROJECTED = 1000.0
 MARGIN_GEOGRAPHIC = 0.01
 
@@ -35,6 +36,31 @@ class _Overflow(Exception):
     def __init__(self, axis, value):
         super().__init__(axis, value)
         self.axis, self.value = axis, value
+
+
+class _RecordingFile(io.FileIO):
+    """The output file; remembers the first OSError of a write (lazrs reports a failed write
+    as "Failed to call seek", without the errno that says the disk is full)."""
+
+    error = None
+
+    def write(self, b):
+        try:
+            return super().write(b)
+        except OSError as exc:
+            if self.error is None:
+                self.error = exc
+            raise
+
+
+def _write_error(exc, raw, out_path):
+    """The OutputError for a failure while writing: from the recorded OSError when there is one."""
+    if isinstance(exc, OutputError):
+        return exc
+    err = raw.error if raw.error is not None else (exc if isinstance(exc, OSError) else None)
+    if err is not None:
+        return wrap_os_error(err, out_path)
+    return OutputError(f"writing {out_path} failed ({exc}); nothing partial was kept")
 
 
 def partial_path(out_path):
@@ -91,7 +117,7 @@ def _offsets_ecef(offset_l, psid, lat, lon, frame):
 
 def _check_offsets(header, crs):
     """Offsets that leave room for the correction: the input's, or the bounds' centre."""
-    margin = MARGIN_GEOGRAPHIC if crs.is_geographic else MARGIN_PROJECTED
+    margin = np.array([MARGIN_GEOGRAPHIC if crs.is_geographic else MARGIN_PROJECTED] * 2 + [MARGIN_PROJECTED])
     scales = np.asarray(header.scales, dtype=float)
     offsets = np.asarray(header.offsets, dtype=float)
     if header.point_count == 0:
@@ -173,6 +199,17 @@ def _correct_chunk(chunk, groups, interpolate, to_week_seconds, offset_l, frame,
     return n_sel, n_chg, (np.concatenate(shifts) if shifts else np.empty(0))
 
 
+def _keep_extra_bytes_vlr(hout, hin):
+    """Put the input's extra-bytes VLR back: those dimensions are copied, so are their statistics
+    (laspy 2.7 recomputes them per chunk, wrongly for one-element dimensions)."""
+    for i, v in enumerate(hout.vlrs):
+        if type(v).__name__ == "ExtraBytesVlr":
+            original = [w for w in hin.vlrs if type(w).__name__ == "ExtraBytesVlr"]
+            if original:
+                hout.vlrs[i] = copy.deepcopy(original[0])
+            return
+
+
 def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_apriori, sensor_new, crs, *,
                   point_source_id=None, offset_l=None, frame=None, chunk_size=1_000_000, laz=None,
                   progress=None):
@@ -194,6 +231,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     range; then the offsets move by whole scale steps to the centre of the bounds
     (``offset_changed``; unchanged points keep their exact coordinates).
 
+    An existing ``out_path`` is replaced (the caller decides whether that is allowed).
     Returns {"n_points", "n_selected", "n_changed", "n_outside", "shift_rms_m",
     "shift_max_m", "offset_changed", "offsets", "compressed", "out"}."""
     import laspy
@@ -215,7 +253,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
             raise LasError(f"{in_path}: point format {header.point_format.id} has no GPS time; "
                            "the points cannot be matched to the trajectory")
         out_off, changed = _check_offsets(header, crs)
-    for attempt in range(2):
+    for _ in range(2):
         try:
             result = _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs,
                             chunk_size, laz, out_off, progress)
@@ -243,7 +281,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
 
     tmp = partial_path(out_path)
     name = os.path.basename(in_path)
-    writer = None
+    writer = raw = None
     try:
         with laspy.open(in_path) as reader:
             hin = reader.header
@@ -255,9 +293,13 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
             evlrs = hin.evlrs
             compress = bool(hin.are_points_compressed) if laz is None else bool(laz)
             try:
-                writer = laspy.open(tmp, mode="w", header=hout, do_compress=compress)
+                raw = _RecordingFile(tmp, "w+")
             except OSError as exc:
                 raise wrap_os_error(exc, os.path.dirname(os.path.abspath(out_path))) from exc
+            try:
+                writer = laspy.open(io.BufferedRandom(raw), mode="w", header=hout, do_compress=compress)
+            except Exception as exc:  # noqa: BLE001 - any failure of the writer is an output failure
+                raise _write_error(exc, raw, out_path) from exc
             done = n_sel = n_chg = 0
             sum2, smax = 0.0, 0.0
             it = iter(reader.chunk_iterator(chunk_size))
@@ -280,8 +322,8 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
                     smax = max(smax, float(sh.max()))
                 try:
                     writer.write_points(chunk)
-                except OSError as exc:
-                    raise wrap_os_error(exc, out_path) from exc
+                except Exception as exc:  # noqa: BLE001
+                    raise _write_error(exc, raw, out_path) from exc
                 done += len(chunk)
                 progress.update(done / max(total, 1), f"correcting {name}: {done:,} of {total:,} points written")
             if done < total:
@@ -290,20 +332,23 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
             if n_sel and not n_chg:
                 raise TrajectoryError(f"{in_path}: none of its {n_sel} points lies inside the trajectory "
                                       "coverage (check the trajectory file and the time system)")
+            _keep_extra_bytes_vlr(writer.header, hin)
             try:
                 if evlrs is not None and len(evlrs) > 0:
                     writer.write_evlrs(evlrs)
                 writer.close()
                 writer = None
                 os.replace(tmp, out_path)
-            except OSError as exc:
-                raise wrap_os_error(exc, out_path) from exc
+            except Exception as exc:  # noqa: BLE001
+                raise _write_error(exc, raw, out_path) from exc
     except BaseException as exc:
-        if writer is not None:
-            try:
-                writer.close()
-            except Exception:  # noqa: BLE001 - the original error is the one to report
-                pass
+        for f in (writer, raw):  # the writer closes the file; without a writer close it directly
+            if f is not None:
+                try:
+                    f.close()
+                except Exception:  # noqa: BLE001 - the original error is the one to report
+                    pass
+                break
         try:
             os.remove(tmp)
         except OSError:

@@ -1,0 +1,392 @@
+"""correct_strip: round trip against known true points, everything but X/Y/Z kept, safe writing."""
+
+import datetime
+import errno
+import os
+from types import SimpleNamespace
+from uuid import UUID
+
+import laspy
+import numpy as np
+import pytest
+
+from plugin.core import georeferencing as g
+from plugin.core.correction import correct_strip, partial_path
+from plugin.core.errors import Cancelled, OutputError, TrajectoryError
+from plugin.core.progress import Progress
+from tests.conftest import sha256
+
+LAT0, LON0 = np.radians(47.2), np.radians(8.4)
+FRAME = g.LocalFrame(LAT0, LON0, 0.0)
+CRS = g.CrsTransformer("EPSG:32632")
+GPS_WEEK = 2250
+APRIORI = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0.0, 0.0, 0.0))
+TRUE = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), boresight_deg=(0.05, -0.03, 0.1),
+                                  range_bias=0.08, scan_angle_bias_deg=0.0)
+TRUE2 = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), boresight_deg=(-0.04, 0.02, -0.06),
+                                   range_bias=-0.05)
+
+
+class Line:
+    """Analytic trajectory: straight flight at 60 m/s, 1000 m up, wobbling attitude, covering [t0, t1]."""
+
+    def __init__(self, heading, t0, t1, start=(-300.0, -300.0)):
+        self.h0, self.t0, self.t1, self.start = heading, t0, t1, start
+
+    def interpolate(self, t):
+        t = np.asarray(t, dtype=float)
+        s = 60.0 * (t - self.t0)
+        loc = np.column_stack([self.start[0] + s * np.sin(self.h0), self.start[1] + s * np.cos(self.h0),
+                               np.full(t.shape, 1000.0)])
+        pos = FRAME.to_ecef(loc)
+        lat, lon, h = g.ecef_to_geodetic(pos)
+        return SimpleNamespace(
+            lat=lat, lon=lon, h=h, pos_ecef=pos,
+            roll=0.02 * np.sin(0.5 * t), pitch=0.01 * np.cos(0.3 * t) + 0.005,
+            heading=self.h0 + 0.004 * np.sin(0.2 * t),
+            valid=(t >= self.t0) & (t <= self.t1))
+
+
+def observe(traj, t, rng):
+    """Measured range/angle of each pulse and the state, for times t."""
+    theta = np.radians(20.0) * (2.0 * ((t * 37.0) % 1.0) - 1.0)
+    rho = 1000.0 / np.cos(theta) + rng.normal(0.0, 3.0, t.size)
+    return rho, theta, traj.interpolate(t)
+
+
+def georef(st, rho, theta, sensor):
+    p = g.forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, sensor)
+    return np.column_stack(CRS.from_ecef(p))
+
+
+def make_las(path, xyz, gps_time, rng, version="1.2", fmt=1, compress=False, psid=None, offsets=None,
+             adjusted=False):
+    header = laspy.LasHeader(point_format=fmt, version=version)
+    header.add_extra_dim(laspy.ExtraBytesParams(name="reflectance", type=np.float32))
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.round(xyz.min(axis=0)) if offsets is None else np.asarray(offsets)
+    header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(CRS.wkt))
+    header.vlrs.append(laspy.VLR(user_id="StripCalTest", record_id=7, description="kept", record_data=b"hello vlr"))
+    header.system_identifier = "TEST SCANNER 1"
+    header.generating_software = "test_correction"
+    header.creation_date = datetime.date(2023, 2, 14)
+    header.file_source_id = 42
+    header.uuid = UUID("12345678-1234-5678-1234-567812345678")
+    if version == "1.4":
+        header.global_encoding.wkt = True
+    if adjusted:
+        header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
+    las = laspy.LasData(header)
+    n = xyz.shape[0]
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.gps_time = gps_time
+    las.intensity = rng.integers(0, 65535, n)
+    nret = rng.integers(1, 4, n)
+    las.number_of_returns = nret
+    las.return_number = rng.integers(1, 4, n) % nret + 1
+    las.classification = rng.integers(1, 7, n)
+    las.user_data = rng.integers(0, 255, n)
+    las.point_source_id = np.full(n, 3) if psid is None else psid
+    las.reflectance = rng.normal(0, 1, n).astype(np.float32)
+    if fmt >= 6:
+        las.scan_angle = rng.integers(-3000, 3000, n)
+    else:
+        las.scan_angle_rank = rng.integers(-20, 20, n)
+    if fmt in (3, 7, 8):
+        las.red, las.green, las.blue = (rng.integers(0, 65535, n) for _ in range(3))
+    if version == "1.4":
+        las.evlrs = laspy.vlrs.vlrlist.VLRList([laspy.VLR(user_id="StripCalTest", record_id=99,
+                                                          description="an evlr", record_data=b"evlr payload" * 10)])
+    las.write(path, do_compress=compress)
+
+
+def flight(rng, n=6000, heading=np.radians(30.0)):
+    traj = Line(heading, 1000.0, 1000.0 + 20.0)
+    t = np.sort(rng.uniform(traj.t0, traj.t1, n))
+    rho, theta, st = observe(traj, t, rng)
+    return traj, t, georef(st, rho, theta, TRUE), georef(st, rho, theta, APRIORI)
+
+
+def week_seconds(t):
+    return t
+
+
+def vlr_key(v):
+    data = v.record_data_bytes() if hasattr(v, "record_data_bytes") else bytes(v.record_data)
+    return (v.user_id, v.record_id, v.description, data)
+
+
+def assert_same_except_xyz(a_path, b_path):
+    a, b = laspy.read(a_path), laspy.read(b_path)
+    assert a.header.point_count == b.header.point_count
+    assert a.point_format.id == b.point_format.id
+    assert list(a.point_format.dimension_names) == list(b.point_format.dimension_names)
+    for name in a.point_format.dimension_names:
+        if name not in ("X", "Y", "Z"):
+            assert np.array_equal(np.asarray(a[name]), np.asarray(b[name])), name
+    ha, hb = a.header, b.header
+    for attr in ("version", "system_identifier", "generating_software", "creation_date", "file_source_id",
+                 "uuid", "point_count"):
+        assert getattr(ha, attr) == getattr(hb, attr), attr
+    assert ha.global_encoding.value == hb.global_encoding.value
+    assert np.array_equal(ha.scales, hb.scales)
+    assert np.array_equal(ha.number_of_points_by_return, hb.number_of_points_by_return)
+    keep = [v for v in ha.vlrs if v.user_id != "laszip encoded"]
+    assert [vlr_key(v) for v in keep] == [vlr_key(v) for v in hb.vlrs if v.user_id != "laszip encoded"]
+    assert [vlr_key(v) for v in (ha.evlrs or [])] == [vlr_key(v) for v in (hb.evlrs or [])]
+    assert [v.string for v in hb.vlrs if isinstance(v, laspy.vlrs.known.WktCoordinateSystemVlr)] == [CRS.wkt]
+    return a, b
+
+
+def check_bounds(las):
+    xyz = np.column_stack([las.x, las.y, las.z])
+    assert np.allclose(las.header.mins, xyz.min(axis=0), atol=1e-9)
+    assert np.allclose(las.header.maxs, xyz.max(axis=0), atol=1e-9)
+
+
+@pytest.mark.parametrize("version,fmt,compress,adjusted", [
+    ("1.2", 1, False, False), ("1.2", 3, False, True), ("1.4", 6, False, True), ("1.4", 6, True, False),
+    ("1.2", 1, True, False)])
+def test_round_trip_recovers_the_true_points(tmp_path, version, fmt, compress, adjusted):
+    rng = np.random.default_rng(fmt + 10 * compress)
+    traj, t, truth, las_xyz = flight(rng)
+    gps = t - 1e9 + 604800 * GPS_WEEK if adjusted else t
+    ext = ".laz" if compress else ".las"
+    src = tmp_path / f"in{ext}"
+    make_las(src, las_xyz, gps, rng, version, fmt, compress, adjusted=adjusted)
+    before = sha256(src)
+    out = tmp_path / "out" / f"in{ext}"
+    out.parent.mkdir()
+    to_week = (lambda x: x + 1e9 - 604800 * GPS_WEEK) if adjusted else week_seconds
+    res = correct_strip(src, out, traj.interpolate, to_week, APRIORI, TRUE, CRS)
+    assert sha256(src) == before
+    assert res["n_points"] == res["n_changed"] == t.size and res["n_outside"] == 0
+    assert not res["offset_changed"] and res["compressed"] == compress
+    inp, cor = assert_same_except_xyz(src, out)
+    assert cor.header.are_points_compressed == compress
+    xyz_in = np.column_stack([inp.x, inp.y, inp.z])
+    xyz = np.column_stack([cor.x, cor.y, cor.z])
+    err_in = np.abs(xyz_in - truth)
+    err = np.abs(xyz - truth)
+    # the inputs are decimetres off; the corrected points carry only the two quantisations
+    # (input and output, half a 1 mm step each, the first slightly rotated by the correction)
+    assert np.sqrt(np.mean(err_in ** 2)) > 0.3
+    assert err.max() <= 1.0e-3 + 1e-5
+    assert np.sqrt(np.mean(err ** 2)) < 0.5e-3
+    shift = np.linalg.norm(xyz - xyz_in, axis=1)
+    assert abs(res["shift_rms_m"] - np.sqrt(np.mean(shift ** 2))) < 2e-3
+    assert abs(res["shift_max_m"] - shift.max()) < 2e-3
+    check_bounds(cor)
+    assert np.array_equal(cor.header.offsets, inp.header.offsets)
+    assert not os.path.exists(partial_path(out))
+
+
+def test_same_sensor_leaves_every_integer_unchanged(tmp_path):
+    rng = np.random.default_rng(5)
+    traj, t, _truth, las_xyz = flight(rng, n=3000)
+    src, out = tmp_path / "a.las", tmp_path / "b.las"
+    make_las(src, las_xyz, t, rng)
+    res = correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, APRIORI, CRS)
+    a, b = laspy.read(src), laspy.read(out)
+    for ax in "XYZ":
+        assert np.array_equal(np.asarray(a[ax]), np.asarray(b[ax]))
+    assert res["shift_max_m"] < 1e-6 and res["n_changed"] == 3000
+
+
+def test_small_chunks_give_the_same_file(tmp_path):
+    rng = np.random.default_rng(6)
+    traj, t, _truth, las_xyz = flight(rng, n=5000)
+    src = tmp_path / "in.las"
+    make_las(src, las_xyz, t, rng, "1.4", 6)
+    one, many = tmp_path / "one.las", tmp_path / "many.las"
+    correct_strip(src, one, traj.interpolate, week_seconds, APRIORI, TRUE, CRS)
+    correct_strip(src, many, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=777)
+    assert sha256(one) == sha256(many)
+    zin, zout = tmp_path / "in.laz", tmp_path / "out.laz"
+    make_las(zin, las_xyz, t, rng, "1.4", 6, compress=True)
+    correct_strip(zin, zout, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=999)
+    a, b = laspy.read(one), laspy.read(zout)
+    for ax in "XYZ":
+        assert np.array_equal(np.asarray(a[ax]), np.asarray(b[ax]))
+
+
+def test_laz_to_las_on_request_and_points_outside_the_trajectory(tmp_path):
+    rng = np.random.default_rng(7)
+    traj, t, truth, las_xyz = flight(rng, n=4000)
+    short = Line(traj.h0, traj.t0, traj.t0 + 12.0)  # covers 60 % of the strip
+    src = tmp_path / "in.laz"
+    make_las(src, las_xyz, t, rng, compress=True)
+    out = tmp_path / "out.las"
+    res = correct_strip(src, out, short.interpolate, week_seconds, APRIORI, TRUE, CRS, laz=False)
+    inside = t <= short.t1
+    assert res["n_outside"] == int((~inside).sum()) and res["n_changed"] == int(inside.sum())
+    a, b = laspy.read(src), laspy.read(out)
+    assert not b.header.are_points_compressed
+    for ax in "XYZ":
+        assert np.array_equal(np.asarray(a[ax])[~inside], np.asarray(b[ax])[~inside])
+    xyz = np.column_stack([b.x, b.y, b.z])[inside]
+    assert np.abs(xyz - truth[inside]).max() <= 1.0e-3 + 1e-5
+    never = Line(traj.h0, 0.0, 10.0)
+    with pytest.raises(TrajectoryError, match="none of its 4000 points"):
+        correct_strip(src, tmp_path / "never.laz", never.interpolate, week_seconds, APRIORI, TRUE, CRS)
+    assert not os.path.exists(tmp_path / "never.laz") and not os.path.exists(partial_path(tmp_path / "never.laz"))
+
+
+def test_point_source_subsets_and_per_source_models(tmp_path):
+    rng = np.random.default_rng(8)
+    traj1, t1, truth1, las1 = flight(rng, n=2000, heading=np.radians(30.0))
+    traj2 = Line(np.radians(210.0), 2000.0, 2020.0, start=(300.0, 300.0))
+    t2 = np.sort(rng.uniform(traj2.t0, traj2.t1, 2000))
+    rho, theta, st = observe(traj2, t2, rng)
+    truth2, las2 = georef(st, rho, theta, TRUE2), georef(st, rho, theta, APRIORI)
+
+    def interpolate(t):  # one trajectory file holding both lines
+        a, b = traj1.interpolate(t), traj2.interpolate(t)
+        use_b = t >= 1500.0
+        return SimpleNamespace(**{k: np.where(use_b if np.ndim(getattr(a, k)) == 1 else use_b[:, None],
+                                              getattr(b, k), getattr(a, k))
+                                  for k in ("lat", "lon", "h", "pos_ecef", "roll", "pitch", "heading", "valid")})
+
+    t = np.concatenate([t1, t2])
+    psid = np.repeat([1, 2], 2000)
+    src = tmp_path / "both.las"
+    make_las(src, np.vstack([las1, las2]), t, rng, psid=psid)
+    only1 = tmp_path / "only1.las"
+    res = correct_strip(src, only1, interpolate, week_seconds, APRIORI, TRUE, CRS, point_source_id=1)
+    assert res["n_selected"] == res["n_changed"] == 2000
+    a, b = laspy.read(src), laspy.read(only1)
+    for ax in "XYZ":
+        assert np.array_equal(np.asarray(a[ax])[2000:], np.asarray(b[ax])[2000:])
+    assert np.abs(np.column_stack([b.x, b.y, b.z])[:2000] - truth1).max() <= 1.0e-3 + 1e-5
+    both = tmp_path / "both_out.las"
+    offset = np.array([0.0, 0.0, 0.25])
+    res = correct_strip(src, both, interpolate, week_seconds, APRIORI, {1: TRUE, 2: TRUE2}, CRS,
+                        offset_l={2: offset}, frame=FRAME)
+    assert res["n_changed"] == 4000
+    c = laspy.read(both)
+    xyz = np.column_stack([c.x, c.y, c.z])
+    assert np.abs(xyz[:2000] - truth1).max() <= 1.0e-3 + 1e-5
+    # the 25 cm up in frame L is 25 cm of ellipsoidal height here (the block is 1 km across)
+    d = xyz[2000:] - truth2
+    assert np.abs(d[:, 2] - 0.25).max() < 1.5e-3 and np.abs(d[:, :2]).max() < 1.5e-3
+
+
+def test_offsets_move_when_the_corrected_coordinates_do_not_fit(tmp_path):
+    rng = np.random.default_rng(9)
+    traj, t, truth, las_xyz = flight(rng, n=2000)
+    # integers within 20 cm of the int32 limit: the ~1 m correction would overflow
+    off = las_xyz.max(axis=0) - (2 ** 31 - 1 - 200) * 0.001
+    src, out = tmp_path / "edge.las", tmp_path / "out.las"
+    make_las(src, las_xyz, t, rng, offsets=off)
+    assert np.asarray(laspy.read(src).X).max() > 2 ** 31 - 300
+    res = correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS)
+    assert res["offset_changed"]
+    b = laspy.read(out)
+    assert not np.array_equal(b.header.offsets, off)
+    steps = (b.header.offsets - off) / 0.001
+    assert np.allclose(steps, np.round(steps), atol=1e-3)  # moved by whole scale steps
+    assert np.abs(np.column_stack([b.x, b.y, b.z]) - truth).max() <= 1.0e-3 + 1e-5
+    assert_same_except_xyz(src, out)
+
+
+class CancelAfterFirst(Progress):
+    def __init__(self):
+        super().__init__()
+        self.updates = 0
+
+    def report(self, fraction, message):
+        self.updates += 1
+
+    def is_canceled(self):
+        return self.updates >= 1
+
+
+def test_cancel_in_the_middle_leaves_nothing(tmp_path):
+    rng = np.random.default_rng(10)
+    traj, t, _truth, las_xyz = flight(rng, n=5000)
+    src = tmp_path / "in.laz"
+    make_las(src, las_xyz, t, rng, "1.4", 6, compress=True)
+    before = sha256(src)
+    out = tmp_path / "out" / "in.laz"
+    out.parent.mkdir()
+    prog = CancelAfterFirst()
+    with pytest.raises(Cancelled, match="partial in.laz was removed"):
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000,
+                      progress=prog)
+    assert prog.updates == 1
+    assert os.listdir(out.parent) == []
+    assert sha256(src) == before
+
+
+def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
+    rng = np.random.default_rng(11)
+    traj, t, _truth, las_xyz = flight(rng, n=3000)
+    src = tmp_path / "in.las"
+    make_las(src, las_xyz, t, rng)
+    before = sha256(src)
+    out = tmp_path / "out" / "in.las"
+    out.parent.mkdir()
+    calls = {"n": 0}
+    real = laspy.LasWriter.write_points
+
+    def full(self, points):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, points)
+
+    monkeypatch.setattr(laspy.LasWriter, "write_points", full)
+    with pytest.raises(OutputError, match="disk full"):
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
+    assert os.listdir(out.parent) == []
+    assert sha256(src) == before
+
+
+def test_a_really_full_disk(tmp_path):
+    rng = np.random.default_rng(14)
+    traj, t, _truth, las_xyz = flight(rng, n=3000)
+    src = tmp_path / "in.laz"
+    make_las(src, las_xyz, t, rng, "1.4", 6, compress=True)
+    before = sha256(src)
+    out = tmp_path / "out" / "in.laz"
+    out.parent.mkdir()
+    os.symlink("/dev/full", partial_path(out))  # every write fails with ENOSPC
+    with pytest.raises(OutputError, match="disk full"):
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
+    assert os.listdir(out.parent) == []
+    assert sha256(src) == before
+
+
+def test_refuses_to_write_into_the_input(tmp_path):
+    rng = np.random.default_rng(12)
+    traj, t, _truth, las_xyz = flight(rng, n=500)
+    src = tmp_path / "in.las"
+    make_las(src, las_xyz, t, rng)
+    before = sha256(src)
+    with pytest.raises(OutputError, match="is the input file itself"):
+        correct_strip(src, tmp_path / "." / "in.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS)
+    os.link(src, tmp_path / "hard.las")
+    with pytest.raises(OutputError, match="is the input file itself"):
+        correct_strip(src, tmp_path / "hard.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS)
+    assert sha256(src) == before
+
+
+def test_unwritable_folder_is_an_output_error(tmp_path):
+    rng = np.random.default_rng(13)
+    traj, t, _truth, las_xyz = flight(rng, n=500)
+    src = tmp_path / "in.las"
+    make_las(src, las_xyz, t, rng)
+    # /sys refuses new files even to root; a folder without write permission does for others
+    with pytest.raises(OutputError, match="not allowed to write"):
+        correct_strip(src, "/sys/in.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS)
+    assert not os.path.exists("/sys/in.las")
+    if os.geteuid() != 0:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        try:
+            with pytest.raises(OutputError, match="not allowed to write"):
+                correct_strip(src, ro / "in.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS)
+        finally:
+            ro.chmod(0o755)
+        assert os.listdir(ro) == []
