@@ -14,8 +14,9 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError, TimeSystemError, TrajectoryError
+from .errors import InputError, TimeSystemError
 from .georeferencing import CrsTransformer, inverse_ecef, rpy_from_matrix, rpy_matrix, true_range_angle
+from .lasio import SCAN_ANGLE_UNIT_DEG
 from .progress import ensure
 
 #: Consistency limit on RMS(along / rho), degrees. The along-track residual of a consistent
@@ -43,11 +44,12 @@ _ARRAYS = ("time", "pos_ecef", "lat", "lon", "h", "roll", "pitch", "heading", "r
 class Observations:
     """Per-point observations of one strip, core units (radians, metres, GPS week seconds).
 
-    Points outside the trajectory coverage (``valid`` False) keep ``time`` and ``index`` and
-    hold NaN in every other field (``point_ecef`` included, so no consumer uses them by mistake). ``rho``/``theta`` are the measured
-    values (the sensor's a priori range/scan-angle errors removed); ``along`` is ``u_x`` (m).
-    ``scan_angle_las`` is the file's scan-angle field (radians) or None, ``scan_angle_step`` its
-    quantum (radians)."""
+    Points outside the trajectory coverage (``valid`` False) keep ``time``, ``index`` and
+    ``scan_angle_las`` and hold NaN in every other field (``point_ecef`` too, so that no consumer
+    uses them by mistake). ``rho``/``theta`` are the measured values (the sensor's a priori
+    range/scan-angle errors removed); ``along`` is ``u_x`` (m). ``scan_angle_las`` is the file's
+    scan-angle field (radians) or None, ``scan_angle_step`` its quantum (radians); ``time_info``
+    says how the time system was decided, ``coverage`` is the trajectory's coverage report."""
 
     strip: object
     time: np.ndarray
@@ -101,13 +103,48 @@ def _transformer(crs, strip):
     return CrsTransformer(crs if crs is not None else strip.crs_wkt)
 
 
-def strip_week_seconds(strip, traj, time_system="auto", gps_week=None, time_offset_s=0.0):
-    """LAS GPS time of ``strip`` as GPS week seconds (+ ``time_offset_s``) and how the time
-    system was decided (dict: ``system``, ``reason``, ``gps_week``, ranges)."""
-    from . import timesystem
+def time_conversion(strip, traj, time_system="auto", gps_week=None, time_offset_s=0.0):
+    """How the strip's LAS GPS time meets the trajectory: ``(conv, offset)`` with
+    ``t_week = conv.apply(gps_time + offset)`` (a :class:`.timesystem.TimeConversion`).
 
-    t, info = timesystem.reconcile(strip, traj, time_system=time_system, gps_week=gps_week,
-                                   time_offset_s=time_offset_s)
+    'auto' reads the header's global-encoding bit 0, cross-checked against the values
+    (:func:`.timesystem.detect_system`; its remarks go first into ``conv.notes``). No overlap
+    with the trajectory raises :class:`TimeSystemError` with both ranges and the likely cause.
+    Correction applies the same rule chunk by chunk."""
+    from . import timesystem as ts
+
+    off = float(time_offset_s or 0.0)
+    raw = np.asarray(strip.gps_time, dtype=float) + off
+    notes = []
+    system = ts.detect_system(strip.info, (raw.min(), raw.max()), notes) if time_system == "auto" else time_system
+    conv = ts.reconcile(raw, traj.time_range(), system, gps_week, name=f"{strip.path} ({strip.name})")
+    conv.notes = notes + [n for n in conv.notes if n not in notes]
+    return conv, off
+
+
+def strip_week_seconds(strip, traj, time_system="auto", gps_week=None, time_offset_s=0.0):
+    """LAS GPS time of ``strip`` as GPS seconds of week (``time_offset_s`` added) and how the
+    time system was decided (JSON-able dict: system, reason, gps_week, notes, ranges)."""
+    from . import timesystem as ts
+
+    conv, off = time_conversion(strip, traj, time_system, gps_week, time_offset_s)
+    t = conv.apply(np.asarray(strip.gps_time, dtype=float) + off)
+    bit = strip.info.adjusted_standard_time
+    bit_text = f"global-encoding bit 0 {'set' if bit else 'clear'}"
+    if time_system != "auto":
+        reason = f"given as {time_system} ({bit_text})"
+    elif conv.system == ("adjusted_standard" if bit else "week_seconds"):
+        reason = bit_text
+    else:
+        reason = conv.notes[0] if conv.notes else f"from the values ({bit_text})"
+    info = {"system": conv.system, "reason": reason, "gps_week": conv.gps_week, "notes": list(conv.notes),
+            "file_range_s": [float(strip.gps_time.min()), float(strip.gps_time.max())],
+            "week_seconds_range_s": [float(t.min()), float(t.max())], "time_offset_s": off}
+    if strip.info.creation_year:
+        try:
+            info["header_date_week"] = ts.gps_week_from_date(strip.info.creation_year, strip.info.creation_doy)
+        except TimeSystemError:
+            info["header_date_week"] = None
     return t, info
 
 
@@ -117,21 +154,18 @@ def reconstruct(strip, traj, sensor, crs=None, time_system="auto", gps_week=None
 
     ``crs``: a :class:`CrsTransformer`, a CRS string (WKT, EPSG:XXXX) or None (the strip's).
     Points outside the trajectory coverage (beyond its ends or in gaps longer than ``max_gap_s``)
-    are counted (``n_outside``); none inside raises :class:`TimeSystemError` (times in another
-    system) or :class:`TrajectoryError` (the trajectory does not cover the strip)."""
+    are counted (``n_outside``, ``coverage`` report); no time overlap raises
+    :class:`TimeSystemError` (both ranges and the likely cause), no point inside
+    :class:`TrajectoryError`."""
     progress = ensure(progress)
-    tr = _transformer(crs, strip)
     name = strip.name
+    if strip.n == 0:
+        raise InputError(f"{strip.path}: strip {name} has no points to reconstruct")
+    tr = _transformer(crs, strip)
     t, tinfo = strip_week_seconds(strip, traj, time_system, gps_week, time_offset_s)
-    inside, cov = traj.coverage(t, max_gap_s)
+    inside, cov = traj.coverage(t, max_gap_s, name=f"{strip.path} ({name})")
     inside = np.asarray(inside, dtype=bool)
     n = strip.n
-    if n and not inside.any():
-        raise TrajectoryError(
-            f"{strip.path}: no point of strip {name} lies inside the trajectory {traj.source or ''} "
-            f"(strip {t.min():.3f}..{t.max():.3f} s of week as {tinfo.get('system')}, trajectory "
-            f"{traj.time[0]:.3f}..{traj.time[-1]:.3f} s; gaps > {max_gap_s} s count as outside): "
-            "give the trajectory of this flight, or check --time-system / --gps-week")
 
     nan3 = np.full((n, 3), np.nan)
     obs = Observations(
@@ -142,7 +176,7 @@ def reconstruct(strip, traj, sensor, crs=None, time_system="auto", gps_week=None
         index=np.asarray(strip.index), time_info=tinfo, coverage=cov, crs_wkt=tr.wkt)
     if strip.scan_angle_deg is not None:
         obs.scan_angle_las = np.radians(np.asarray(strip.scan_angle_deg, dtype=float))
-        obs.scan_angle_step = np.radians(0.006 if strip.info.point_format >= 6 else 1.0)
+        obs.scan_angle_step = np.radians(SCAN_ANGLE_UNIT_DEG if strip.info.point_format >= 6 else 1.0)
 
     for s in range(0, n, chunk):
         progress.check()
@@ -151,7 +185,7 @@ def reconstruct(strip, traj, sensor, crs=None, time_system="auto", gps_week=None
         m = np.flatnonzero(inside[sl]) + s
         if m.size:
             st = traj.interpolate(t[m])
-            ok = np.asarray(getattr(st, "valid", np.ones(m.size, bool)), dtype=bool)
+            ok = np.asarray(st.valid, dtype=bool)
             obs.valid[m[~ok]] = False
             m, sel = m[ok], np.flatnonzero(ok)
             obs.point_ecef[m] = tr.to_ecef(strip.x[m], strip.y[m], strip.z[m])
@@ -183,17 +217,20 @@ def _along_angle(u):
     return np.arctan2(u[:, 0], np.hypot(u[:, 1], u[:, 2]))
 
 
-def _scan_field_rms(obs, m):
-    """RMS difference (radians) between reconstructed theta and the LAS scan-angle field, the
-    better of 'without' and 'with the aircraft roll' (vendors differ); None when no usable field."""
+def _field_diff(theta, field, roll):
+    """theta minus the LAS scan-angle field, wrapped: the better of 'field without' and 'field
+    with the aircraft roll' (vendors differ)."""
+    d0 = _wrap(theta - field)
+    d1 = _wrap(theta + roll - field)
+    return d0 if np.mean(np.abs(d0)) <= np.mean(np.abs(d1)) else d1
+
+
+def _usable_field(obs, m):
+    """The LAS scan-angle field (radians) at m, or None when absent or constant (not filled)."""
     if obs.scan_angle_las is None:
         return None
     f = obs.scan_angle_las[m]
-    if not f.size or np.ptp(f) == 0:
-        return None
-    d0 = _wrap(obs.theta[m] - f)
-    d1 = _wrap(obs.theta[m] + obs.roll[m] - f)
-    return min(_rms(d0), _rms(d1))
+    return f if f.size and np.ptp(f) > 0 else None
 
 
 def _wrap(a):
@@ -230,8 +267,9 @@ def consistency(obs, max_along_deg=DEFAULT_MAX_ALONG_DEG, max_scan_field_deg=DEF
                          "n": int(s.sum()), "along_rms_m": _rms(along[s]),
                          "angle_rms_deg": float(np.degrees(_rms(ang[s])))})
     out["bins"] = bins
-    field_rms = _scan_field_rms(obs, m)
-    out["scan_field_rms_deg"] = None if field_rms is None else float(np.degrees(field_rms))
+    field = _usable_field(obs, m)
+    out["scan_field_rms_deg"] = (None if field is None else
+                                 float(np.degrees(_rms(_field_diff(theta, field, obs.roll[m])))))
     out["max_scan_field_deg"] = float(max_scan_field_deg)
     problems = []
     if not along.size:
@@ -291,30 +329,31 @@ def _mounting_cost(u, field, roll):
     along = _rms(_along_angle(u))
     theta = np.arctan2(u[:, 1], u[:, 2])
     if field is not None:
-        pen = min(np.mean(np.abs(_wrap(theta - field))), np.mean(np.abs(_wrap(theta + roll - field))))
+        pen = np.mean(np.abs(_field_diff(theta, field, roll)))
     else:
         pen = np.mean(u[:, 2] < 0) + abs(np.median(theta)) / np.pi
     return along + pen
 
 
-def suggest_mounting(obs, sensor, n_sample=20000, max_along_deg=DEFAULT_MAX_ALONG_DEG, seed=0):
+def suggest_mounting(obs, sensor, n_sample=20000, max_along_deg=DEFAULT_MAX_ALONG_DEG,
+                     max_scan_field_deg=DEFAULT_MAX_SCAN_FIELD_DEG, seed=0):
     """The scanner mounting R_s^b that removes the along-track residual (JSON-able dict).
 
     Tries the current mounting turned by the 24 multiples of 90 deg about the axes (a mounting
     given 90 or 180 deg wrong), keeps the best, then refines it with scipy's least_squares.
     The along-track residual fixes the scan plane's normal (a scan plane turned in heading by
-    kappa gives ``along = -rho sin(kappa) sin(theta)``, a pitch phi ``rho sin(phi) cos(theta)``);
-    the rotation about the normal (mounting roll, or a 180 deg flip of the scan direction) comes
-    from the LAS scan-angle field when there is one, else from the pulses looking downwards."""
+    kappa against the assumed mounting gives ``along = -rho sin(kappa) sin(theta)``, a pitch phi
+    ``rho sin(phi) cos(theta)``); the rotation about the normal (mounting roll, or a 180 deg flip
+    of the scan direction) comes from the LAS scan-angle field when there is one, else from the
+    pulses looking downwards. A roll correction below a tenth of the field's quantum (or three
+    standard errors) is not applied: the bore-sight roll takes it up in the calibration."""
     from scipy.optimize import least_squares
 
     idx = _sample(obs, n_sample, seed)
     if not idx.size:
         raise InputError(f"strip {obs.name}: no point inside the trajectory to fit a mounting to")
     q = scanner_body_vectors(obs, sensor, idx)
-    field = None
-    if obs.scan_angle_las is not None and np.ptp(obs.scan_angle_las[idx]) > 0:
-        field = obs.scan_angle_las[idx]
+    field = _usable_field(obs, idx)
     roll_ac = obs.roll[idx]
     m0 = sensor.r_sb()
     cands = [m0 @ c for c in AXIS_ROTATIONS]
@@ -326,40 +365,51 @@ def suggest_mounting(obs, sensor, n_sample=20000, max_along_deg=DEFAULT_MAX_ALON
     c = cands[best]
 
     def resid(x):  # pitch and heading of a small correction; roll does not change u_x
-        u = q @ (c @ rpy_matrix(0.0, x[0], x[1]))
-        return _along_angle(u)
+        return _along_angle(q @ (c @ rpy_matrix(0.0, x[0], x[1])))
 
     fit = least_squares(resid, np.zeros(2), method="lm", x_scale=1e-3)
     rot = c @ rpy_matrix(0.0, fit.x[0], fit.x[1])
     u = q @ rot
-    theta = np.arctan2(u[:, 1], u[:, 2])
-    roll_note = "roll kept: no scan-angle field, the along-track residual does not determine it"
-    if field is not None:
-        d0, d1 = _wrap(theta - field), _wrap(theta + roll_ac - field)
-        d = d0 if np.mean(np.abs(d0)) <= np.mean(np.abs(d1)) else d1
+    if field is None:
+        roll_note = "roll kept: no scan-angle field, and the along-track residual does not determine it"
+    else:
+        d = _field_diff(np.arctan2(u[:, 1], u[:, 2]), field, roll_ac)
         d = d[np.abs(d - np.median(d)) <= 2 * max(obs.scan_angle_step, 1e-4)]
-        rot = rot @ rpy_matrix(-float(np.mean(d)), 0.0, 0.0)  # theta' = theta + roll_correction
-        u = q @ rot
-        roll_note = (f"roll from the LAS scan-angle field (quantum {np.degrees(obs.scan_angle_step):g} deg): "
-                     "refine it by the calibration's bore-sight roll")
-    r, p, h = (float(a) for a in rpy_from_matrix(rot))
-    ang = _along_angle(u)
-    ang0 = _along_angle(q @ m0)
+        droll = -float(np.mean(d))            # rot @ R_x(droll) turns theta into theta + droll
+        limit = max(obs.scan_angle_step / 10, 3 * float(np.std(d)) / np.sqrt(max(d.size, 1)))
+        step = np.degrees(obs.scan_angle_step)
+        if abs(droll) > limit:
+            rot = rot @ rpy_matrix(droll, 0.0, 0.0)
+            u = q @ rot
+            roll_note = (f"roll from the LAS scan-angle field (quantum {step:g} deg): the calibration's "
+                         "bore-sight roll refines it")
+        else:
+            roll_note = (f"roll kept: the LAS scan-angle field (quantum {step:g} deg) agrees to "
+                         f"{np.degrees(droll):.3f} deg, which the bore-sight roll takes up")
+    r, p, h = (float(np.degrees(a)) for a in rpy_from_matrix(rot))
+    ang, ang0 = _along_angle(u), _along_angle(q @ m0)
     theta = np.arctan2(u[:, 1], u[:, 2])
-    mounting_deg = [float(np.degrees(a)) for a in (r, p, h)]
-    changed = float(np.degrees(_angle(m0.T @ rot)))
-    return {
-        "mounting_deg": [round(a, 4) + 0.0 for a in mounting_deg],
-        "rotation_from_current_deg": changed,
+    out = {
+        "mounting_deg": [round(a, 4) + 0.0 for a in (r, p, h)],
+        "rotation_from_current_deg": float(np.degrees(_angle(m0.T @ rot))),
         "right_angle_candidate": bool(best != 0),
         "angle_rms_before_deg": float(np.degrees(_rms(ang0))),
         "angle_rms_after_deg": float(np.degrees(_rms(ang))),
         "along_rms_after_m": _rms(u[:, 0]),
         "scan_angle_after_deg": _stats(theta, np.degrees(1.0)),
-        "explains": bool(np.degrees(_rms(ang)) < max_along_deg),
+        "scan_field_rms_before_deg": None, "scan_field_rms_after_deg": None,
         "roll_note": roll_note,
         "n_sample": int(idx.size),
     }
+    explains = out["angle_rms_after_deg"] < max_along_deg
+    if field is not None:
+        u0 = q @ m0
+        out["scan_field_rms_before_deg"] = float(np.degrees(_rms(_field_diff(np.arctan2(u0[:, 1], u0[:, 2]),
+                                                                             field, roll_ac))))
+        out["scan_field_rms_after_deg"] = float(np.degrees(_rms(_field_diff(theta, field, roll_ac))))
+        explains = explains and out["scan_field_rms_after_deg"] <= max_scan_field_deg
+    out["explains"] = bool(explains)
+    return out
 
 
 # --- time offset -------------------------------------------------------------------------------------
@@ -380,7 +430,7 @@ def time_offset_estimate(obs, traj, sensor, n_sample=20000, iterations=4, step_s
     def along_at(dt):
         st = traj.interpolate(t + dt)
         rho, _, along = inverse_ecef(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, sensor)
-        ok = np.asarray(getattr(st, "valid", np.ones(t.size, bool)), dtype=bool) & np.isfinite(along)
+        ok = np.asarray(st.valid, dtype=bool) & np.isfinite(along)
         return along, rho, ok
 
     a0 = obs.along[idx]
