@@ -1,0 +1,377 @@
+"""LAS/LAZ loader boundary: round trips checked against laspy's own reading, files made
+directly with laspy (independently of write_las), and every refusal."""
+
+import shutil
+import struct
+
+import laspy
+import numpy as np
+import pytest
+from osgeo import osr
+
+from plugin.core.errors import Cancelled, CrsError, LasError
+from plugin.core.lasio import read_info, read_strips, require_crs, same_crs, write_las
+from plugin.core.progress import Progress
+
+N = 2000
+
+
+def points(seed=0, n=N):
+    rng = np.random.default_rng(seed)
+    return {
+        "x": 500000.0 + rng.uniform(0, 300, n),
+        "y": 5540000.0 + rng.uniform(0, 300, n),
+        "z": rng.uniform(100, 180, n),
+        "gps_time": 400000.0 + np.sort(rng.uniform(0, 20, n)),
+        "scan_angle_deg": rng.uniform(-20, 20, n),
+        "extra": {"intensity": rng.integers(0, 4000, n), "return_number": rng.integers(1, 3, n),
+                  "number_of_returns": np.full(n, 2), "classification": rng.integers(1, 7, n),
+                  "point_source_id": np.where(np.arange(n) < n // 3, 11, 12)},
+    }
+
+
+def write(path, seed=0, **kw):
+    p = points(seed)
+    args = dict(crs_wkt="EPSG:32632", creation=(2024, 123))
+    args.update(kw)
+    write_las(path, p["x"], p["y"], p["z"], p["gps_time"], p["scan_angle_deg"], extra=p["extra"], **args)
+    return p
+
+
+def epsg(wkt):
+    s = osr.SpatialReference()
+    s.SetFromUserInput(wkt)
+    return s.GetAuthorityCode(None)
+
+
+@pytest.mark.parametrize("name,version,fmt", [("a.las", "1.2", 1), ("b.las", "1.2", 3),
+                                              ("c.las", "1.4", 6), ("d.laz", "1.4", 6),
+                                              ("e.laz", "1.2", 1)])
+def test_round_trip(tmp_path, name, version, fmt):
+    path = tmp_path / name
+    p = write(path, version=version, point_format=fmt, global_encoding=1)
+    # the file as laspy itself reads it
+    las = laspy.read(path)
+    assert str(las.header.version) == version and las.header.point_format.id == fmt
+    assert las.header.are_points_compressed == name.endswith(".laz")
+    np.testing.assert_array_equal(las.gps_time, p["gps_time"])
+    np.testing.assert_allclose(las.x, p["x"], atol=0.0005 + 1e-9)
+    # and as StripCal reads it
+    info = read_info(path)
+    assert (info.version, info.point_format, info.point_count) == (version, fmt, N)
+    assert info.compressed == name.endswith(".laz")
+    assert info.adjusted_standard_time and (info.creation_year, info.creation_doy) == (2024, 123)
+    assert info.generating_software == "StripCal"
+    assert epsg(info.crs_wkt) == "32632"
+    assert bool(info.global_encoding & 0x10) == (version == "1.4")  # WKT bit only in 1.4
+    assert info.scales == (0.001, 0.001, 0.001) and info.offsets[0] == 500000.0
+    (s,) = read_strips([path])
+    assert s.name == path.stem and s.n == N and s.point_source_id is None
+    assert epsg(s.crs_wkt) == "32632"
+    for k in ("x", "y", "z"):
+        np.testing.assert_allclose(getattr(s, k), p[k], rtol=0, atol=0.0005 + 1e-9)
+        np.testing.assert_array_equal(getattr(s, k), np.asarray(getattr(las, k)))
+    np.testing.assert_array_equal(s.gps_time, p["gps_time"])
+    np.testing.assert_array_equal(s.index, np.arange(N))
+    step = 0.006 if fmt >= 6 else 1.0
+    assert np.abs(s.scan_angle_deg - p["scan_angle_deg"]).max() <= step / 2 + 1e-6
+    assert s.scan_angle_deg.dtype == np.float32
+    for k in ("intensity", "return_number", "number_of_returns", "classification"):
+        np.testing.assert_array_equal(getattr(s, k), p["extra"][k])
+    np.testing.assert_array_equal(s.point_source, p["extra"]["point_source_id"])
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_crs_from_geotiff_keys(tmp_path):
+    """A LAS 1.2 file with only GeoTIFF keys, made with laspy directly."""
+    from laspy.vlrs.known import GeoKeyDirectoryVlr, GeoKeyEntryStruct
+
+    h = laspy.LasHeader(version="1.2", point_format=1)
+    g = GeoKeyDirectoryVlr()
+    g.geo_keys = [GeoKeyEntryStruct(1024, 0, 1, 1), GeoKeyEntryStruct(3072, 0, 1, 25833)]
+    g.geo_keys_header.number_of_keys = 2
+    h.vlrs.append(g)
+    las = laspy.LasData(h)
+    las.x, las.y, las.z = np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([5.0, 6.0])
+    las.gps_time = np.array([1.0, 2.0])
+    path = tmp_path / "geokeys.las"
+    las.write(path)
+    info = read_info(path)
+    assert epsg(info.crs_wkt) == "25833"
+    g.geo_keys = [GeoKeyEntryStruct(1024, 0, 1, 2), GeoKeyEntryStruct(2048, 0, 1, 4326)]
+    las.write(path)
+    assert epsg(read_info(path).crs_wkt) == "4326"
+    g.geo_keys = [GeoKeyEntryStruct(1024, 0, 1, 1), GeoKeyEntryStruct(3072, 0, 1, 1999)]
+    las.write(path)
+    with pytest.raises(CrsError) as e:
+        read_info(path)
+    assert str(path) in str(e.value) and "ProjectedCSTypeGeoKey = 1999" in str(e.value)
+    assert "--crs EPSG:XXXX" in str(e.value)
+    (s,) = read_strips([path], crs="EPSG:25832")  # an override makes the bad key harmless
+    assert epsg(s.crs_wkt) == "25832"
+
+
+def test_unusable_wkt_vlr(tmp_path):
+    p = tmp_path / "w.las"
+    write(p, crs_wkt=None)
+    with laspy.open(p) as r:
+        las = r.read()
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+
+    las.header.vlrs.append(WktCoordinateSystemVlr("PROJCS[garbage"))
+    las.write(p)
+    with pytest.raises(CrsError) as e:
+        read_strips([p])
+    assert str(p) in str(e.value) and "WKT VLR" in str(e.value) and "--crs" in str(e.value)
+    assert read_strips([p], crs="EPSG:32632")[0].n == N
+
+
+def test_not_a_las_file(tmp_path):
+    p = tmp_path / "notes.las"
+    p.write_text("time lat lon\n")
+    with pytest.raises(LasError) as e:
+        read_info(p)
+    assert str(p) in str(e.value) and "not a LAS/LAZ file" in str(e.value) and "b'time'" in str(e.value)
+    with pytest.raises(LasError, match="no such file"):
+        read_strips([tmp_path / "missing.las"])
+
+
+def test_truncated_las(tmp_path):
+    p = tmp_path / "cut.las"
+    write(p)
+    data = p.read_bytes()
+    p.write_bytes(data[:-100])
+    with pytest.raises(LasError) as e:
+        read_info(p)
+    msg = str(e.value)
+    assert str(p) in msg and "truncated" in msg and f"claims {N} points" in msg
+    assert f"{len(data) - 100} bytes" in msg and f"room for {N - 4} points" in msg  # 28-byte records
+    p.write_bytes(data[:150])  # the header itself is cut
+    with pytest.raises(LasError, match="150 bytes, shorter than a LAS header"):
+        read_info(p)
+
+
+def patched(src, dst, offset, fmt, value):
+    data = bytearray(src.read_bytes())
+    struct.pack_into(fmt, data, offset, value)
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+def test_corrupt_headers_refused_not_hung(tmp_path):
+    """Counts that laspy/lazrs would loop over or allocate for are checked first."""
+    a, z = tmp_path / "a.las", tmp_path / "z.laz"
+    write(a)
+    write(z)
+    # number of VLRs (uint32 at byte 100)
+    with pytest.raises(LasError, match="4278190081 VLRs cannot fit"):
+        read_info(patched(a, tmp_path / "v.las", 100, "<I", 0xFF000001))
+    # laszip VLR item sizes not matching the point record
+    with laspy.open(z) as r:
+        laszip = next(v for v in r.header.vlrs if v.record_id == 22204).record_data_bytes()
+        start = r.header.offset_to_point_data
+    off = z.read_bytes().index(laszip)
+    with pytest.raises(LasError, match="its items make"):
+        read_info(patched(z, tmp_path / "i.laz", off + 36, "<H", 99))
+    # LAZ chunk table: number of chunks (second uint32 of the table)
+    table = struct.unpack_from("<q", z.read_bytes(), start)[0]
+    with pytest.raises(LasError, match="chunks of 50000 points do not match"):
+        read_info(patched(z, tmp_path / "c.laz", table + 4, "<I", 0xF0000000))
+    with pytest.raises(LasError, match="chunk table offset"):
+        read_info(patched(z, tmp_path / "o.laz", start, "<q", 10 ** 12))
+
+
+def test_truncated_laz(tmp_path):
+    p = tmp_path / "cut.laz"
+    write(p, version="1.4", point_format=6)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(LasError) as e:
+        read_strips([p])
+    assert str(p) in str(e.value) and "truncated or corrupt" in str(e.value)
+
+
+def test_point_format_0_refused(tmp_path):
+    p = tmp_path / "f0.las"
+    write_las(p, [1.0, 2.0], [1.0, 2.0], [1.0, 2.0], None, point_format=0)
+    assert read_info(p).point_format == 0
+    with pytest.raises(LasError) as e:
+        read_strips([p])
+    assert str(p) in str(e.value)
+    assert "point format 0 has no GPS time; calibration needs each pulse's time" in str(e.value)
+    with pytest.raises(LasError, match="point format 2 has no GPS time"):
+        write_las(tmp_path / "f2.las", [1.0], [1.0], [1.0], [5.0], point_format=2)
+
+
+def test_empty_strip(tmp_path):
+    p = tmp_path / "empty.las"
+    write_las(p, [], [], [], [], crs_wkt="EPSG:32632")
+    assert read_info(p).point_count == 0
+    with pytest.raises(LasError, match="holds no points"):
+        read_strips([p])
+
+
+def test_duplicate_strips(tmp_path):
+    a = tmp_path / "a.las"
+    write(a)
+    with pytest.raises(LasError, match="the same file is given twice"):
+        read_strips([a, tmp_path / "." / "a.las"])
+    b = tmp_path / "copy_of_a.las"
+    shutil.copy(a, b)
+    with pytest.raises(LasError) as e:
+        read_strips([a, b])
+    assert "same content" in str(e.value) and str(b) in str(e.value) and str(a) in str(e.value)
+    c = tmp_path / "c.las"
+    write(c, seed=1)
+    assert [s.name for s in read_strips([a, c])] == ["a", "c"]
+
+
+def test_mixed_crs(tmp_path):
+    a, b = tmp_path / "a.las", tmp_path / "b.las"
+    write(a, crs_wkt="EPSG:32632")
+    write(b, seed=1, crs_wkt="EPSG:25832")
+    with pytest.raises(CrsError) as e:
+        read_strips([a, b])
+    msg = str(e.value)
+    assert "different CRSs" in msg and "32632" in msg and "25832" in msg and "--crs" in msg
+    strips = read_strips([a, b], crs="EPSG:25832")
+    assert [epsg(s.crs_wkt) for s in strips] == ["25832", "25832"]
+    # the same CRS written as different WKT texts is one CRS
+    s = osr.SpatialReference()
+    s.ImportFromEPSG(32632)
+    write(b, seed=1, crs_wkt=s.ExportToPrettyWkt())
+    assert len(read_strips([a, b])) == 2
+    c = tmp_path / "c.las"
+    write(c, seed=2, crs_wkt=None)
+    with pytest.raises(CrsError, match="has no CRS while"):
+        read_strips([a, c])
+
+
+def test_no_crs(tmp_path):
+    a = tmp_path / "a.las"
+    write(a, crs_wkt=None)
+    (s,) = read_strips([a])
+    assert s.crs_wkt is None
+    with pytest.raises(CrsError) as e:
+        require_crs([s])
+    assert "no CRS" in str(e.value) and "--crs EPSG:XXXX" in str(e.value) and "a" in str(e.value)
+    assert same_crs(require_crs([s], "EPSG:32632"), "EPSG:32632")
+    with pytest.raises(CrsError, match="cannot understand the CRS"):
+        read_strips([a], crs="EPSG:not-a-code")
+
+
+def test_split_by_point_source(tmp_path):
+    a = tmp_path / "flight.laz"
+    p = write(a, version="1.4", point_format=6)
+    strips = read_strips([a], split_by_point_source=True)
+    assert [s.name for s in strips] == ["flight#11", "flight#12"]
+    assert [s.point_source_id for s in strips] == [11, 12]
+    assert [s.n for s in strips] == [N // 3, N - N // 3]
+    for s in strips:
+        np.testing.assert_array_equal(s.point_source, s.point_source_id)
+        np.testing.assert_array_equal(s.x, np.round(p["x"][s.index] - 500000.0, 3) + 500000.0)
+        np.testing.assert_array_equal(s.gps_time, p["gps_time"][s.index])
+    np.testing.assert_array_equal(np.concatenate([s.index for s in strips]), np.arange(N))
+
+
+def test_same_stem_names(tmp_path):
+    (tmp_path / "d1").mkdir()
+    (tmp_path / "d2").mkdir()
+    write(tmp_path / "d1" / "s.las")
+    write(tmp_path / "d2" / "s.las", seed=1)
+    write(tmp_path / "d2" / "s.laz", seed=2)
+    names = [s.name for s in read_strips([tmp_path / "d1" / "s.las", tmp_path / "d2" / "s.las",
+                                          tmp_path / "d2" / "s.laz"])]
+    assert names == ["d1/s.las", "d2/s.las", "s.laz"]
+
+
+def test_progress_and_cancel(tmp_path):
+    a = tmp_path / "a.las"
+    write(a)
+    seen = []
+
+    class Rec(Progress):
+        def report(self, fraction, message):
+            seen.append(fraction)
+
+    read_strips([a], progress=Rec(), chunk_size=500)
+    assert len(seen) == 4 and seen[-1] == pytest.approx(1.0) and seen == sorted(seen)
+
+    class Stop(Progress):
+        def is_canceled(self):
+            return True
+
+    with pytest.raises(Cancelled):
+        read_strips([a], progress=Stop(), chunk_size=500)
+
+
+def test_write_las_overflow_and_bad_dims(tmp_path):
+    p = tmp_path / "o.las"
+    with pytest.raises(LasError) as e:
+        write_las(p, [1.0, 3e6], [0.0, 0.0], [0.0, 0.0], [1.0, 2.0], offsets=(0.0, 0.0, 0.0))
+    assert "overflows" in str(e.value) and "3000000.0" in str(e.value) and "offset" in str(e.value)
+    with pytest.raises(LasError, match="cannot write dimension 'red'"):
+        write_las(p, [1.0], [1.0], [1.0], [1.0], extra={"red": [1]})
+    assert not p.exists() and not list(tmp_path.iterdir())
+
+
+def test_pdal_backend_missing(tmp_path):
+    try:
+        import pdal  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("pdal is installed")
+    p = tmp_path / "a.las"
+    write(p)
+    with pytest.raises(LasError, match="pdal Python module does not import"):
+        read_strips([p], backend="pdal")
+    (s,) = read_strips([p], backend="auto")  # auto falls back to laspy
+    assert s.n == N
+    with pytest.raises(LasError, match="not one of auto, pdal, laspy"):
+        read_strips([p], backend="gdal")
+
+
+def test_pdal_backend_matches_laspy(tmp_path):
+    pytest.importorskip("pdal")
+    for name, version, fmt in (("a.las", "1.2", 1), ("b.laz", "1.4", 6)):
+        p = tmp_path / name
+        write(p, version=version, point_format=fmt)
+        (a,) = read_strips([p], backend="pdal")
+        (b,) = read_strips([p], backend="laspy")
+        for k in ("x", "y", "z", "gps_time", "intensity", "return_number", "classification", "point_source"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        np.testing.assert_allclose(a.scan_angle_deg, b.scan_angle_deg, atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pristine")
+    out = {}
+    for name, kw in (("a.las", {}), ("b.laz", {}), ("c.laz", dict(version="1.4", point_format=6))):
+        write(d / name, **kw)
+        out[name] = (d / name).read_bytes()
+    return out
+
+
+@pytest.mark.parametrize("name", ["a.las", "b.laz", "c.laz"])
+def test_mutated_files_give_clear_errors(tmp_path, pristine, name):
+    """Bytes overwritten in the header, VLRs, points or chunk table, or the file cut: the
+    reader succeeds or raises LasError/CrsError, never anything else (nor hangs/aborts)."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    src = pristine[name]
+    path = tmp_path / name
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(st.integers(0, len(src) - 1), st.binary(min_size=1, max_size=8), st.booleans())
+    def check(pos, chunk, cut):
+        data = src[:pos] if cut else src[:pos] + chunk + src[pos + len(chunk):]
+        path.write_bytes(data[: len(src)])
+        try:
+            read_strips([path])
+        except (LasError, CrsError):
+            pass
+
+    check()
