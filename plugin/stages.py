@@ -294,7 +294,7 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
         rho=cat["rho"], theta=cat["theta"],
         strip=strip, plane=plane, planes=inits,
         sigmas=sigmas_from_config(cfg), params=param_specs(cfg),
-        strip_offsets=cfg["strip_offsets"], n_strips=len(obs_list),
+        strip_offsets=cfg["strip_offsets"], strip_offsets_free=cfg["strip_offsets_free"], n_strips=len(obs_list),
         point_id=cat["pid"], strip_names=[s.name for s in inputs.strips],
     ), idx
 

@@ -225,13 +225,19 @@ def strip_json(s, o):
             "time_range": [float(np.min(s.gps_time)), float(np.max(s.gps_time))] if s.n else None}
 
 
-def corrected_local(problem, sensor, offsets=None):
-    """The adjustment sample's points in frame L under a sensor model."""
+def corrected_local(problem, sensor, offsets=None, attitude_offsets=None):
+    """The adjustment sample's points in frame L under a sensor model, optionally with the
+    per-strip position offsets (frame L, m) and attitude offsets (added to roll, pitch,
+    heading, rad) that the adjustment estimated."""
+    roll, pitch, heading = problem.roll, problem.pitch, problem.heading
+    if attitude_offsets is not None:
+        att = np.asarray(attitude_offsets, float)[problem.strip]
+        roll, pitch, heading = roll + att[:, 0], pitch + att[:, 1], heading + att[:, 2]
     rb = geo.body_vector(problem.rho, problem.theta, sensor)
-    rn = np.einsum("nij,nj->ni", geo.r_b2n(problem.roll, problem.pitch, problem.heading), rb)
+    rn = np.einsum("nij,nj->ni", geo.r_b2n(roll, pitch, heading), rb)
     p = problem.pos + np.einsum("nij,nj->ni", problem.r_nl, rn)
     if offsets is not None:
-        p = p + offsets[problem.strip]
+        p = p + np.asarray(offsets, float)[problem.strip]
     return p
 
 
@@ -244,7 +250,8 @@ def plane_residuals(problem, result, frame):
     before = np.einsum("ij,ij->i", p_before, n0[problem.plane]) + d0[problem.plane]
     n1 = np.asarray(result.plane_normals)
     d1 = np.asarray(result.plane_d)
-    p_after = corrected_local(problem, result.sensor, np.asarray(result.strip_offsets))
+    p_after = corrected_local(problem, result.sensor, result.strip_offsets,
+                              getattr(result, "strip_attitude_offsets", None))
     after = np.einsum("ij,ij->i", p_after, n1[problem.plane]) + d1[problem.plane]
     return before, after
 
