@@ -14,7 +14,10 @@ def add_trajectory_args(p):
     p.add_argument("--trajectory-format", choices=["auto", "sbet", "ascii"], default=None)
     p.add_argument("--time-system", choices=["auto", "week_seconds", "adjusted_standard"], default=None,
                    help="time system of the LAS GPS time (auto: header global-encoding bit 0)")
-    p.add_argument("--gps-week", type=int, default=None, help="GPS week (else from the LAS header date)")
+    p.add_argument("--gps-week", type=int, default=None,
+                   help="GPS week of week-second LAS times when it matters (adjusted standard times carry their own)")
+    p.add_argument("--time-offset", type=float, dest="time_offset_s", default=None,
+                   help="seconds added to the LAS times before they meet the trajectory (default 0)")
     p.add_argument("--max-gap", type=float, default=None, dest="max_gap_s",
                    help="longest trajectory gap inside a strip, seconds (default 1)")
 
@@ -46,6 +49,7 @@ def common_config(args):
         "time_system": g("time_system"),
         "gps_week": g("gps_week"),
         "max_gap_s": g("max_gap_s"),
+        "time_offset_s": g("time_offset_s"),
         "lever_arm": g("lever_arm"),
         "mounting_deg": g("mounting"),
         "boresight_deg": g("boresight"),

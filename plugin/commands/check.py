@@ -25,15 +25,10 @@ def add_arguments(p):
     add_strip_args(p)
     add_trajectory_args(p)
     add_sensor_args(p)
-    p.add_argument("--time-offset", type=float, dest="time_offset_s", default=None,
-                   help="seconds added to the LAS times before they meet the trajectory (default 0)")
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if getattr(args, "time_offset_s", None) is not None:
-        cfg["time_offset_s"] = args.time_offset_s
-    return cfg
+    return common_config(args)
 
 
 # --- pieces of the report --------------------------------------------------------------------------
