@@ -3,6 +3,8 @@
 import json
 import os
 
+import numpy as np
+
 from .. import stages
 from ..core.errors import ConfigError, InputError
 from ..core.outputs import OutputStaging
@@ -60,8 +62,23 @@ def run(cfg, progress):
     return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}}
 
 
-def correct_all(cfg, inputs, sensor_estimated_json, st, progress):
-    """Correct every input file once (all its strips) into st's corrected/ folder."""
+def strip_sensor(sensor, attitude_offset):
+    """The sensor model one strip needs to also take out its estimated attitude offset.
+
+    R_b^n(r + dr, p + dp, h + dh) = R_b^n(r, p, h) R(dr, dp, dh) up to second order in the
+    aircraft's roll/pitch, so a strip's attitude offset composes with the bore-sight
+    (its rotation of the lever arm, micrometres, is neglected)."""
+    from ..core import georeferencing as geo
+
+    r = geo.rpy_matrix(*np.asarray(attitude_offset, float)) @ sensor.r_bore()
+    return sensor.replace(boresight=np.array(geo.rpy_from_matrix(r), dtype=float))
+
+
+def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=None, frame=None):
+    """Correct every input file once (all its strips) into st's corrected/ folder.
+
+    strip_offsets: optional [(position (3,) in frame L, attitude (3,) rad)] per strip of
+    ``inputs.strips`` (the calibration flight's own trajectory errors, as estimated)."""
     from ..core import correction
     from .calibrate import sensor_from_json
 
@@ -70,15 +87,28 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress):
     out = []
     for k, path in enumerate(files):
         progress.check()
-        strip = next(s for s in inputs.strips if s.path == path)
+        in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]
+        strip = in_file[0][1]
         conv = stages.time_converter(strip, inputs.trajectory, cfg)
+        sensor_new, offset = new, None
+        if strip_offsets is not None:
+            per = {s.point_source_id: strip_offsets[i] for i, s in in_file}
+            if strip.point_source_id is None:
+                pos, att = per[None]
+                sensor_new, offset = strip_sensor(new, att), np.asarray(pos, float)
+            else:
+                sensor_new = {psid: strip_sensor(new, att) for psid, (_pos, att) in per.items()}
+                offset = {psid: np.asarray(pos, float) for psid, (pos, _att) in per.items()}
         name = os.path.basename(path)
         laz = cfg["output"]["laz"]
         if laz is True and not name.lower().endswith(".laz"):
             name = os.path.splitext(name)[0] + ".laz"
         dst = st.path(os.path.join("corrected", name))
-        correction.correct_strip(path, dst, inputs.trajectory.interpolate, conv, inputs.sensor, new, inputs.crs,
-                                 chunk_size=cfg["output"]["chunk_size"], laz=laz,
+        apriori = inputs.sensor
+        if isinstance(sensor_new, dict):
+            apriori = {psid: inputs.sensor for psid in sensor_new}
+        correction.correct_strip(path, dst, inputs.trajectory.interpolate, conv, apriori, sensor_new, inputs.crs,
+                                 offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
                                  progress=progress.sub(k / len(files), (k + 1) / len(files)))
         out.append(dst)
     return out

@@ -264,8 +264,16 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     t = time.time()
     from . import apply as apply_cmd
 
+    offsets = None
+    res = cal["result"]
+    if cfg["output"]["apply_strip_offsets"] and cfg["strip_offsets"] != "none":
+        att = getattr(res, "strip_attitude_offsets", None)
+        if att is None:
+            att = np.zeros((len(inputs.strips), 3))
+        offsets = [(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
     outputs["corrected"] = apply_cmd.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
-                                                 progress.sub(0.0, 0.5))
+                                                 progress.sub(0.0, 0.5), strip_offsets=offsets,
+                                                 frame=cal["frame"])
     timings["correct_s"] = time.time() - t
     pl.write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
                          [s.name for s in inputs.strips])

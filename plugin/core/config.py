@@ -89,7 +89,9 @@ DEFAULTS = {
         "max_rejection_rounds": 10,
     },
     "qc": {"cell_size_m": 2.0},
-    "output": {"laz": None, "chunk_size": 1_000_000, "apply_strip_offsets": False},
+    # apply_strip_offsets: the calibration flight's corrected strips also take out each strip's
+    # estimated trajectory offsets (apply, on other flights, uses the sensor parameters only)
+    "output": {"laz": None, "chunk_size": 1_000_000, "apply_strip_offsets": True},
     "calibration": None,                   # apply: path of calibration.json
     "out": None,
     "overwrite": False,
@@ -237,6 +239,8 @@ def validate(cfg):
         raise ConfigError("output.laz", f"expected true, false or null (keep each input's), got {o['laz']!r}")
     if not isinstance(o["chunk_size"], int) or o["chunk_size"] < 1000:
         raise ConfigError("output.chunk_size", f"expected an integer >= 1000, got {o['chunk_size']!r}")
+    if not isinstance(o["apply_strip_offsets"], bool):
+        raise ConfigError("output.apply_strip_offsets", f"expected true or false, got {o['apply_strip_offsets']!r}")
     if not isinstance(c["overwrite"], bool):
         raise ConfigError("overwrite", f"expected true or false, got {c['overwrite']!r}")
     if not isinstance(c["seed"], int):
