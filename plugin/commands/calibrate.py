@@ -110,6 +110,7 @@ def run(cfg, progress):
     with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
         progress.update(0.0, "reading strips and trajectory")
         inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.15))
+        stages.require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
@@ -161,7 +162,10 @@ def calibrate_inputs(cfg, inputs, progress, timings):
             warnings.append(f"{s.name}: along-track residual {c.get('angle_rms_deg', float('nan')):.4f} deg RMS: "
                             "the data are not consistent with the trajectory/mounting; run `check`")
         if getattr(o, "n_outside", 0):
-            warnings.append(f"{s.name}: {o.n_outside:,} points outside the trajectory were left unchanged")
+            warnings.append(f"{s.name}: {o.n_outside:,} of {o.n:,} points lie outside the trajectory (beyond its "
+                            f"ends or in gaps longer than {cfg['max_gap_s']:g} s): left out of the calibration "
+                            "and copied unchanged")
+        warnings += [n for n in o.time_info.get("notes", []) if n not in warnings]
     frame = stages.block_frame(obs)
     t = time.time()
     planes = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.3, 0.6))
@@ -271,9 +275,13 @@ def write_products(cfg, inputs, cal, st, progress, timings):
         if att is None:
             att = np.zeros((len(inputs.strips), 3))
         offsets = [(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
+    reports = []
     outputs["corrected"] = apply_cmd.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
                                                  progress.sub(0.0, 0.5), strip_offsets=offsets,
-                                                 frame=cal["frame"])
+                                                 frame=cal["frame"], reports=reports)
+    for r in reports:  # points outside and the time systems are already said by the reconstruction
+        cal["json"]["warnings"] += [w for w in apply_cmd.correction_warnings(r, cfg, outside=False)
+                                    if w not in cal["json"]["warnings"]]
     timings["correct_s"] = time.time() - t
     pl.write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
                          [s.name for s in inputs.strips])
@@ -305,7 +313,15 @@ def summary(result):
             lines.append(f"{name:24s} {p['value']:+12.6f}   {p['sigma']:.6f}")
     lines.append(f"sigma0 {cal['sigma0']:.3f}, {cal['n_planes']} planes, {cal['n_points']} points, "
                  f"converged: {cal['converged']}")
-    for w in result.get("warnings", []):
+    warnings = result.get("warnings", [])
+    plane_w = [w for w in warnings if w.startswith("plane ")]
+    for w in warnings:
+        if not w.startswith("plane "):
+            lines.append(f"warning: {w}")
+    for w in plane_w[:3]:
         lines.append(f"warning: {w}")
+    if len(plane_w) > 3:
+        lines.append(f"warning: ... and {len(plane_w) - 3} more planes flagged by the plane tests "
+                     "(all in calibration.json and the report)")
     lines.append(f"report: {result['outputs']['report']}")
     return "\n".join(lines)
