@@ -420,6 +420,59 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     return strips
 
 
+def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000):
+    """Strips that hold only their header facts and GPS-time range, streamed in chunks.
+
+    For the production step (`apply`), which needs each strip's time system and CRS but not
+    its points in memory: each Strip's gps_time is [min, max] and its x/y/z/index are empty.
+    The same header checks as :func:`read_strips` run first."""
+    progress = ensure(progress)
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    paths = [os.fspath(p) for p in paths]
+    if not paths:
+        raise LasError("no strips given")
+    crs_wkt = crs_to_wkt(crs) if crs else None
+    infos = [_info(p, need_crs=crs_wkt is None) for p in paths]
+    for info in infos:
+        _usable(info)
+    _check_duplicates(paths)
+    if crs_wkt is None:
+        _check_same_crs(infos)
+    out = []
+    empty = np.empty(0)
+    for k, (info, name) in enumerate(zip(infos, _names(paths))):
+        ranges = {}
+        pos = 0
+        try:
+            with _open(info.path) as reader:
+                for chunk in reader.chunk_iterator(chunk_size):
+                    if len(chunk) == 0:
+                        break
+                    t = np.asarray(chunk.gps_time)
+                    keys = np.asarray(chunk.point_source_id) if split_by_point_source else np.zeros(1, int)
+                    for key in np.unique(keys):
+                        tk = t[keys == key] if split_by_point_source else t
+                        lo, hi = ranges.get(int(key), (np.inf, -np.inf))
+                        ranges[int(key)] = (min(lo, float(tk.min())), max(hi, float(tk.max())))
+                    pos += len(chunk)
+                    progress.update((k + pos / max(info.point_count, 1)) / len(infos),
+                                    f"scanning {os.path.basename(info.path)}")
+                    progress.check()
+        except BaseException as exc:
+            if _fatal(exc):
+                raise
+            raise LasError(f"{info.path}: cannot read the points after point {pos} of {info.point_count} "
+                           f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
+        for key, (lo, hi) in sorted(ranges.items()):
+            psid = key if split_by_point_source else None
+            out.append(Strip(name=f"{name}#{key}" if split_by_point_source else name, path=info.path,
+                             x=empty, y=empty, z=empty, gps_time=np.array([lo, hi]),
+                             index=np.empty(0, np.int64), info=info, crs_wkt=crs_wkt or info.crs_wkt,
+                             point_source_id=psid))
+    return out
+
+
 def _names(paths):
     """File stems; the file name, then folder/name, where stems collide."""
     stems = [os.path.splitext(os.path.basename(p))[0] for p in paths]
