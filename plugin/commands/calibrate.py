@@ -131,7 +131,8 @@ def _final_paths(st, v):
     if isinstance(v, list):
         return [_final_paths(st, x) for x in v]
     if isinstance(v, dict):
-        return {k: _final_paths(st, x) if k in ("before", "after", "path") else x for k, x in v.items()}
+        return {k: _final_paths(st, x) if k in ("before", "after", "path", "stats_before", "stats_after") else x
+                for k, x in v.items()}
     return v
 
 
@@ -291,7 +292,8 @@ def write_products(cfg, inputs, cal, st, progress, timings):
 
     corrected_strips = qc_cmd.read_for_qc(outputs["corrected"], cfg, inputs)
     outputs["qc"] = qc_cmd.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.8))
-    cal["json"]["qc"] = [{k: v for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
+    cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
+                          for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t
     t = time.time()
     from .. import reporting

@@ -38,8 +38,8 @@ def run(cfg, progress):
                             "rasters written without a CRS")
         pairs = qc_pairs(cfg, strips, None, st, progress.sub(0.3, 1.0))
     for q in pairs:
-        for k in ("before",):
-            q[k] = st.final(os.path.relpath(q[k], st.staging))
+        q["before"] = st.final(os.path.relpath(q["before"], st.staging))
+        q["stats_before"]["path"] = q["before"]
     return {"command": NAME, "out": st.out_dir, "outputs": {"qc": pairs}, "warnings": warnings}
 
 

@@ -1,0 +1,1 @@
+"""Processing provider "stripcal": the pipeline's commands as Processing algorithms."""

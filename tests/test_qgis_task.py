@@ -1,0 +1,197 @@
+"""The background task: progress and cancel forwarding, errors on the main thread, the
+calibration of the simulator's small flight from the dock, and a cancel that leaves nothing."""
+
+import json
+import os
+import time
+
+import pytest
+from qgis.core import Qgis, QgsGraduatedSymbolRenderer, QgsSettings, QgsSingleBandPseudoColorRenderer
+from qgis.PyQt.QtCore import QCoreApplication, QEventLoop
+
+from plugin.core.config import load_config
+from plugin.core.errors import Cancelled
+
+pytestmark = pytest.mark.qgis
+
+
+def wait_until(condition, limit_s=300):
+    """Run the event loop until condition() (a guard against hanging, not a timing test)."""
+    end = time.monotonic() + limit_s
+    while not condition():
+        assert time.monotonic() < end, "the task did not finish"
+        QCoreApplication.processEvents(QEventLoop.AllEvents, 50)
+        time.sleep(0.005)
+    QCoreApplication.processEvents()
+
+
+@pytest.fixture
+def dock(qgis_iface, qgis_new_project, tmp_path):
+    from plugin.gui.dock import StripCalDock
+
+    QgsSettings().remove("StripCal")
+    QgsSettings().setValue("StripCal/regions_dir", str(tmp_path / "regions"))
+    qgis_iface.messageBar().clear_messages()
+    d = StripCalDock(qgis_iface)
+    yield d
+    d.cleanup()
+    d.deleteLater()
+    QgsSettings().remove("StripCal")
+
+
+def sim_setup(sim, out):
+    cfg = load_config(sim.config)
+    cfg["out"] = str(out)
+    return cfg
+
+
+def all_files(folder):
+    return sorted(os.path.relpath(os.path.join(r, f), folder) for r, _d, fs in os.walk(folder) for f in fs)
+
+
+def test_progress_and_cancel_are_forwarded_to_the_task():
+    from plugin.gui.task import StripCalTask, TaskProgress
+
+    task = StripCalTask({"command": "check"})
+    progress = TaskProgress(task)
+    messages, lines = [], []
+    task.status.connect(messages.append)
+    task.logged.connect(lines.append)
+    sub = progress.sub(0.5, 1.0)
+    sub.update(0.5, "reading strips")
+    assert task.progress() == pytest.approx(75.0)
+    sub.update(0.6, "reading strips")  # same message: not repeated
+    sub.info("strip_01: 1,000 points")
+    assert messages == ["reading strips"] and lines == ["strip_01: 1,000 points"]
+    sub.check()
+    task.cancel()
+    assert task.isCanceled() and progress.canceled()
+    with pytest.raises(Cancelled):
+        sub.check()
+
+
+def test_an_exception_in_the_worker_reaches_the_message_bar_and_the_log(dock, qgis_iface):
+    from plugin.gui.task import RUNNING, StripCalTask, start
+
+    def boom(cfg, progress):
+        progress.update(0.3, "about to fail")
+        return 1 / 0
+
+    task = start(StripCalTask({"command": "calibrate"}, dock._task_finished, job=boom))
+    dock._task = task
+    assert task in RUNNING
+    wait_until(lambda: dock._task is None)
+    assert task not in RUNNING
+    critical = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    assert len(critical) == 1 and "ZeroDivisionError" in critical[0]
+    log = dock.logText.toPlainText()
+    assert "Traceback" in log and "1 / 0" in log and "ZeroDivisionError" in log
+    assert dock.runButton.isEnabled() and not dock.cancelButton.isEnabled()
+
+
+def test_a_bad_input_file_gives_its_name_and_no_output(dock, qgis_iface, tmp_path):
+    bad = tmp_path / "inputs" / "broken.las"
+    bad.parent.mkdir()
+    bad.write_bytes(b"this is not a LAS file" * 10)
+    traj = tmp_path / "inputs" / "t.out"
+    traj.write_bytes(b"\0" * 136)
+    out = tmp_path / "out"
+    dock.set_config({"strips": [str(bad)], "trajectory": str(traj), "out": str(out)})
+    assert dock.run_calibration() is not None
+    wait_until(lambda: dock._task is None)
+    critical = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    assert len(critical) == 1 and "broken.las" in critical[0]
+    assert "broken.las" in dock.logText.toPlainText()
+    assert "failed" in dock.statusLabel.text()
+    assert not out.exists()
+
+
+def test_missing_inputs_are_named_before_anything_starts(dock, qgis_iface):
+    assert dock.run_calibration() is None
+    (msg,) = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    assert "strips" in msg and "Data tab" in msg
+
+
+def test_choosing_strips_draws_footprints_and_flight_lines(dock, sim_small, tmp_path):
+    import laspy
+    import numpy as np
+    from matplotlib.path import Path
+
+    from plugin.gui import layers
+
+    dock.show()
+    dock.set_config(sim_setup(sim_small, tmp_path / "out"))
+    wait_until(lambda: layers.layers_with_role("footprints") and dock._preview_task is None)
+    (fp,) = layers.layers_with_role("footprints")
+    (fl,) = layers.layers_with_role("flight_lines")
+    names = sorted(os.path.splitext(os.path.basename(p))[0] for p in sim_small.strips)
+    assert sorted(f["name"] for f in fp.getFeatures()) == names
+    assert sorted(f["name"] for f in fl.getFeatures()) == names
+    for f in fp.getFeatures():  # each footprint (hull of a subsample) holds its strip's points
+        las = laspy.read(next(p for p in sim_small.strips if f["name"] in p))
+        ring = Path([(v.x(), v.y()) for v in f.geometry().asPolygon()[0]])
+        inside = ring.contains_points(np.column_stack([las.x, las.y])[::7], radius=1e-6)
+        assert inside.mean() > 0.99
+    for f in fl.getFeatures():  # each flight line runs over its own strip
+        footprint = next(g.geometry() for g in fp.getFeatures() if g["name"] == f["name"])
+        line = f.geometry()
+        assert line.length() > 50
+        assert footprint.intersection(line).length() > 0.6 * line.length()
+
+
+@pytest.mark.slow
+def test_the_task_calibrates_the_small_flight_and_shows_the_results(dock, sim_small, tmp_path):
+    out = tmp_path / "calibration"
+    dock.set_config(sim_setup(sim_small, out))
+    task = dock.run_calibration()
+    assert task is not None and not dock.runButton.isEnabled() and dock.cancelButton.isEnabled()
+    seen = []
+    task.progressChanged.connect(seen.append)
+    wait_until(lambda: dock._task is None)
+    assert dock.statusLabel.text() == "calibrate finished", dock.logText.toPlainText()
+    assert dock.progressBar.value() == 100 and seen and max(seen) >= 90
+    files = all_files(out)
+    assert "calibration.json" in files and "report.pdf" in files and "planes.gpkg" in files
+    assert sorted(f for f in files if f.startswith("corrected")) == sorted(
+        os.path.join("corrected", os.path.basename(s)) for s in sim_small.strips)
+    assert any(f.startswith("qc") and f.endswith(".tif") for f in files)
+    assert not any(".stripcal-partial" in f for f in files)
+    with open(out / "calibration.json", encoding="utf-8") as fh:
+        cal = json.load(fh)
+    # the table shows what calibration.json holds
+    t = dock.resultsTable
+    assert t.rowCount() == len(cal["parameters"])
+    roll = cal["parameters"]["boresight_roll_deg"]
+    row = next(r for r in range(t.rowCount()) if t.item(r, 0).text() == "Bore-sight roll")
+    assert t.item(row, 1).text() == f"{roll['value']:+.5f} °"
+    assert f"{cal['n_planes']} planes" in dock.summaryLabel.text()
+    # the result layers
+    rasters = dock.load_qc_layers()
+    assert rasters and all(isinstance(r.renderer(), QgsSingleBandPseudoColorRenderer) for r in rasters)
+    lims = {(r.renderer().classificationMin(), r.renderer().classificationMax()) for r in rasters}
+    assert len(lims) == 1 and sum(next(iter(lims))) == 0.0  # one symmetric ramp for before and after
+    planes = dock.load_planes_layer()
+    assert isinstance(planes.renderer(), QgsGraduatedSymbolRenderer)
+    assert planes.featureCount() == cal["n_planes"]
+
+
+@pytest.mark.slow
+def test_cancel_stops_the_run_and_leaves_no_partial_output(dock, sim_small, tmp_path, qgis_iface):
+    out = tmp_path / "cancelled"
+    dock.set_config(sim_setup(sim_small, out))
+    task = dock.run_calibration()
+    stages = []
+
+    def cancel_in_correction(value):  # once the corrected strips are being written
+        stages.append(value)
+        if value >= 56 and dock._task is not None and not task.isCanceled():
+            dock.cancel()
+
+    task.progressChanged.connect(cancel_in_correction)
+    wait_until(lambda: dock._task is None)
+    assert dock.statusLabel.text() == "calibrate cancelled"
+    assert max(stages) < 100
+    warnings = qgis_iface.messageBar().get_messages(Qgis.Warning)
+    assert any("cancelled" in w for w in warnings)
+    assert not out.exists() or all_files(out) == []
+    assert dock.runButton.isEnabled() and dock.progressBar.value() == 0
