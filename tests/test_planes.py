@@ -288,10 +288,13 @@ def test_bad_input_is_named():
 
 # --- simulator data -------------------------------------------------------------------------------
 def test_simulator_planes_match_the_true_faces(sim_small):
-    """On the simulator's small flight (4 strips, all uncorrected), the planes found are the true
-    roof faces and terrain facets in the overlaps: the members' true coordinates give the truth's
-    plane (normal within 0.5 deg, offset within 5 cm), each strip's own fit of its (distorted)
-    points is within 0.5 deg, no plane spans two faces, and most faces seen by 2+ strips are found."""
+    """On the simulator's small flight (4 strips, all uncorrected; point accuracy given as the
+    simulated noise, as the pipeline propagates it), the planes found are the true roof faces and
+    terrain facets in the overlaps: the members' true coordinates give the truth's plane (normal
+    within 0.5 deg, offset within 5 cm), each strip's own fit of its (distorted) points is within
+    0.5 deg, no plane spans two faces, planes on the smooth terrain are planar about as well as
+    the noise (at 30-100 points a curvature of ~1 sigma cannot be told from noise), and the faces
+    seen by 2+ strips are found."""
     from plugin.core import lasio
 
     truth = sim_small.truth_data
@@ -303,16 +306,17 @@ def test_simulator_planes_match_the_true_faces(sim_small):
     true_xyz = [frame.from_ecef(crs.to_ecef(tp[f"{s.name}_x"], tp[f"{s.name}_y"], tp[f"{s.name}_z"])) for s in strips]
     pid = [tp[f"{s.name}_plane_id"] for s in strips]
     faces = {p["id"]: p for p in truth["planes"]}
-    planes = pl.extract_planes(xyz)
-    matched = set()
+    noise = truth["noise"]["range_m"]
+    planes = pl.extract_planes(xyz, [np.tile([0.01, 0.01, noise], (len(x), 1)) for x in xyz])
+    matched, smooth_rms = set(), []
     for p in planes:
         ids = np.concatenate([pid[k][m] for k, m in p.members.items()])
         pts = np.concatenate([true_xyz[k][m] for k, m in p.members.items()])
         on_face = ids[ids >= 0]
         if on_face.size < 0.5 * ids.size:
-            # smooth (not exactly planar) terrain: allowed only when planar within the noise (2.5 cm)
+            # smooth (not exactly planar) terrain: allowed only when planar about as the noise
             n, d, _, _ = pl.fit_plane(pts)
-            assert np.sqrt(np.mean((pts @ n + d) ** 2)) < 0.03
+            smooth_rms.append(np.sqrt(np.mean((pts @ n + d) ** 2)))
             continue
         vals, cnt = np.unique(on_face, return_counts=True)
         face = faces[int(vals[np.argmax(cnt)])]
@@ -328,6 +332,7 @@ def test_simulator_planes_match_the_true_faces(sim_small):
         other = (ids >= 0) & (ids != face["id"])
         assert other.mean() < 0.03
         assert np.abs(pts[ids >= 0] @ n_true + d_true).max() < 0.15     # none spans two faces
+    assert max(smooth_rms) < 1.6 * noise and np.median(smooth_rms) < noise
     seen = {}
     for k, f in enumerate(pid):
         vals, cnt = np.unique(f[f >= 0], return_counts=True)
@@ -336,7 +341,7 @@ def test_simulator_planes_match_the_true_faces(sim_small):
                 seen[int(v)] = seen.get(int(v), 0) + 1
     candidates = {v for v, n in seen.items() if n >= 2}
     assert len(candidates) >= 20
-    assert len(candidates & matched) >= 0.9 * len(candidates)
+    assert len(candidates & matched) >= 0.95 * len(candidates)
 
 
 # --- geometry check -------------------------------------------------------------------------------

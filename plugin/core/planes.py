@@ -1109,7 +1109,7 @@ def extract_planes(xyz, sigma=None, params=None, progress=None):
               zip(labels, order, segs)]
     planes = []
     for grp in groups:
-        members, moments = _shared_members(grp, xyz, segs, order, starts, cell, grid, params)
+        members, moments = _shared_members(grp, xyz, segs, order, starts, cell, params)
         if len(members) >= 2:
             planes.append(make_plane(0, "auto", xyz, members, moments=moments))
     planes.sort(key=lambda p: -p.n_points)
@@ -1119,31 +1119,39 @@ def extract_planes(xyz, sigma=None, params=None, progress=None):
     return planes
 
 
-def _shared_members(grp, xyz, segs, order, starts, cell, grid, params):
+def _shared_members(grp, xyz, segs, order, starts, cell, params):
     """A tie group's points per strip, only in the footprint cells that every strip of the
-    group covers (grown by one cell when that leaves a strip too few points): there all strips
-    see the same surface, so their planes agree even on smooth, not exactly planar, terrain.
-    While a strip is left with fewer than min_points
-    the least covering strip drops out. Returns (members, moments), moments only for strips
-    that kept all their points."""
-    members, keys = {}, {}
+    group covers: there all strips see the same surface, so their planes agree even on
+    smooth, not exactly planar, terrain. When that leaves a strip too few points (a small face
+    and the strips' offsets), half-size cells grown by one are used instead, if every strip
+    then keeps 70 % of its points (all strips see the face). While a strip is still left with
+    fewer than min_points the least covering strip drops out. Returns
+    (members, moments), moments only for strips that kept all their points."""
+    members = {}
     for k, lst in grp.items():
-        idx = np.sort(np.concatenate([order[k][starts[k][i]:starts[k][i + 1]] for i in lst]))
-        ij = np.floor((xyz[k][idx, :2] - grid[:2]) / cell).astype(np.int64)
-        members[k], keys[k] = idx, ij[:, 0] * grid[2] + ij[:, 1]
+        members[k] = np.sort(np.concatenate([order[k][starts[k][i]:starts[k][i + 1]] for i in lst]))
+    allxy = np.concatenate([xyz[k][m, :2] for k, m in members.items()])
+    lo = allxy.min(axis=0) - cell
+    grids = []
+    for c, grow in ((cell, False), (0.5 * cell, True)):
+        rows = int((allxy[:, 1].max() - lo[1]) / c) + 3
+        keys = {}
+        for k, m in members.items():
+            ij = np.floor((xyz[k][m, :2] - lo) / c).astype(np.int64)
+            keys[k] = ij[:, 0] * rows + ij[:, 1]
+        ring = np.array([dx * rows + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)]) if grow else np.zeros(1, int)
+        grids.append((keys, ring))
     strips = list(grp)
-    ring = np.array([dx * grid[2] + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
     while len(strips) >= 2:
-        u, c = np.unique(np.concatenate([np.unique(keys[k]) for k in strips]), return_counts=True)
-        common = u[c == len(strips)]
-        for grown in (False, True):
-            if grown:   # small faces: the strips' offsets leave too little; grow the cells by one
-                common = np.unique((common[:, None] + ring[None, :]).ravel())
+        for (keys, ring), least in zip(grids, (0.0, 0.7)):
+            u, c = np.unique(np.concatenate([np.unique(keys[k]) for k in strips]), return_counts=True)
+            common = np.unique((u[c == len(strips)][:, None] + ring[None, :]).ravel())
             keep = {k: np.isin(keys[k], common) for k in strips}
             worst = min(strips, key=lambda k: keep[k].sum())
-            if keep[worst].sum() >= params.min_points:
+            ok = keep[worst].sum() >= params.min_points and min(keep[k].mean() for k in strips) >= least
+            if ok:
                 break
-        if keep[worst].sum() >= params.min_points:
+        if ok:
             break
         strips.remove(worst)
     if len(strips) < 2:

@@ -5,8 +5,9 @@ A region is a polygon in any OGR vector file (GeoPackage, shapefile, GeoJSON...)
 within a height range, strip-CRS heights) get a robust plane fit: RANSAC on a subset, then
 least squares re-fits that drop points beyond ``grow_k`` times max(sigma_D, robust scale of
 the residuals), so chimneys, dormers and vegetation leave. Each strip is fitted on its own
-(uncorrected strips are offset by up to ~1 m); strips whose plane disagrees with the best
-strip's beyond the match tolerances are left out. One tie plane per polygon.
+(uncorrected strips are offset by up to ~1 m); a strip whose plane differs from the
+best-supported strip's by more than 3 * match_angle_deg or match_distance_m is left out
+(said via progress). One tie plane per polygon.
 
 The core's planes module imports this one, so the imports of ``planes`` here are local.
 """
@@ -180,7 +181,8 @@ def robust_plane_fit(pts, params=None, rng=None, sig2=None):
 
 
 def _consistent(fits, params):
-    """Keep the strips whose plane agrees with the best-supported strip's (match tolerances)."""
+    """Keep the strips whose plane agrees with the best-supported strip's (normals within
+    3 * match_angle_deg, each within match_distance_m of the other's centroid)."""
     ref = max(fits, key=lambda k: fits[k]["idx"].size)
     nr, dr, mr = fits[ref]["normal"], fits[ref]["d"], fits[ref]["mu"]
     keep, dropped = {}, []
