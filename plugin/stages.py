@@ -111,14 +111,17 @@ def describe_inputs(paths):
     return out
 
 
-def load_inputs(cfg, progress=None, need_trajectory=True):
+def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
+    """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
+    header and time range (the streaming production step needs no points in memory)."""
     from .core import lasio
     from .core.trajectory import read_trajectory
 
     progress = ensure(progress)
     require(cfg, "strips")
-    strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                               crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    read = lasio.read_strips if points else lasio.read_time_ranges
+    strips = read(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                  crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
     crs_wkt = lasio.require_crs(strips, cfg["crs"])
     crs = geo.CrsTransformer(crs_wkt)
     traj = None
@@ -126,7 +129,7 @@ def load_inputs(cfg, progress=None, need_trajectory=True):
         require(cfg, "trajectory")
         progress.update(0.85, "reading the trajectory")
         traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
-    progress.update(1.0, f"read {len(strips)} strips, {sum(s.n for s in strips):,} points")
+    progress.update(1.0, f"read {len(strips)} strips")
     warnings = [crs.warning] if crs.warning else []
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
                   files=describe_inputs(input_files(cfg)), warnings=warnings)
@@ -179,10 +182,7 @@ def point_sigmas(o, frame, sig):
 def plane_params(cfg):
     from .core.planes import PlaneParams
 
-    p = cfg["planes"]
-    return PlaneParams(max_sigma_m=p["max_sigma_m"], min_points=p["min_points"],
-                       min_extent_m=p["min_extent_m"],
-                       max_points_per_plane_strip=p["max_points_per_plane_strip"])
+    return PlaneParams.from_config(cfg["planes"])
 
 
 def local_points(obs_list, frame):
@@ -191,16 +191,19 @@ def local_points(obs_list, frame):
 
 
 def find_planes(cfg, inputs, obs_list, frame, progress=None):
-    """Tie planes from the configured source(s) plus control planes; raises GeometryError
-    when none are found."""
+    """Tie planes from the configured source(s) plus control planes, joined with priority
+    control > regions > auto (no point in two planes); GeometryError when none is found."""
     from .core import planes as pl
+    from .core import regions
 
     progress = ensure(progress)
     params = plane_params(cfg)
     src = cfg["planes"]["source"]
     xyz = local_points(obs_list, frame)
     sig = sigmas_from_config(cfg)
-    found = []
+    names = [s.name for s in inputs.strips]
+    xy_crs = [np.column_stack([s.x, s.y]) for s in inputs.strips]
+    auto, drawn, control = [], [], []
     if src in ("auto", "both"):
         valid = [o.valid for o in obs_list]
         xyz_v = [x[v] for x, v in zip(xyz, valid)]
@@ -210,48 +213,22 @@ def find_planes(cfg, inputs, obs_list, frame, progress=None):
         idx = [np.flatnonzero(v) for v in valid]
         for p in auto:
             p.members = {k: idx[k][m] for k, m in p.members.items()}
-        found += auto
     if src in ("regions", "both"):
-        xy_crs = [np.column_stack([s.x, s.y]) for s in inputs.strips]
-        found += pl.planes_from_regions(cfg["planes"]["regions"], xyz, xy_crs, inputs.crs.wkt,
-                                        height_range=cfg["planes"]["height_range"], params=params,
-                                        z_crs=[s.z for s in inputs.strips])
+        drawn = pl.planes_from_regions(cfg["planes"]["regions"], xyz, xy_crs, inputs.crs.wkt,
+                                       height_range=cfg["planes"]["height_range"], params=params,
+                                       z_crs=[s.z for s in inputs.strips], strip_names=names)
     if cfg["planes"]["control"]:
-        control = pl.read_control_planes(cfg["planes"]["control"], frame, inputs.crs.wkt)
-        if cfg["planes"]["control_mode"] == "fixed":
-            for c in control:
-                c.control["fixed"] = True
-        found += attach_control_points(control, xyz, params)
-    for i, p in enumerate(found):
-        p.plane_id = i + 1
+        known = pl.read_control_planes(cfg["planes"]["control"], frame, inputs.crs.wkt,
+                                       fixed=cfg["planes"]["control_mode"] == "fixed")
+        control = regions.attach_control(known, xyz, params, xy_crs=xy_crs, strip_names=names,
+                                         progress=progress)
+    found = pl.combine_planes(xyz, control, drawn, auto)
     progress.update(1.0, f"{len(found)} planes")
     if not found:
         raise GeometryError(
             "no tie planes found in the strip overlaps: the strips may not overlap, or the scene has no planar "
             f"surfaces within planes.max_sigma_m = {cfg['planes']['max_sigma_m']} m; draw regions or relax it")
     return found
-
-
-def attach_control_points(control, xyz, params):
-    """Give each control plane the points of every strip lying near it and inside its footprint."""
-    from matplotlib.path import Path
-
-    out = []
-    for c in control:
-        members = {}
-        poly = Path(c.footprint) if c.footprint is not None and len(c.footprint) >= 3 else None
-        for k, x in enumerate(xyz):
-            ok = np.isfinite(x[:, 0])
-            dist = np.abs(x @ c.normal + c.d)
-            sel = ok & (dist < 1.5)
-            if poly is not None:
-                sel &= poly.contains_points(x[:, :2])
-            if sel.sum() >= params.min_points:
-                members[k] = np.flatnonzero(sel)
-        if members:
-            c.members = members
-            out.append(c)
-    return out
 
 
 # --- adjustment problem ----------------------------------------------------------------
@@ -300,7 +277,8 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
 
 
 def time_converter(strip, traj, cfg):
-    """gps_time (as stored in the strip's file) -> GPS week seconds, decided as reconstruct does."""
+    """gps_time (as stored in the strip's file) -> GPS week seconds, decided as reconstruct does;
+    the function's ``notes`` say how the time system was decided when it was not plain."""
     from .core.reconstruction import time_conversion
 
     conv, off = time_conversion(strip, traj, cfg["time_system"], cfg["gps_week"], cfg["time_offset_s"])
@@ -308,7 +286,43 @@ def time_converter(strip, traj, cfg):
     def convert(t):
         return conv.apply(np.asarray(t, dtype=float) + off)
 
+    convert.notes = list(conv.notes)
     return convert
+
+
+def covered_interpolator(traj, max_gap_s):
+    """``traj.interpolate`` whose ``valid`` is also False inside gaps between records longer than
+    ``max_gap_s`` (the rule of :meth:`Trajectory.coverage`): correction then leaves unchanged
+    exactly the points that reconstruction left out, instead of bridging the gap."""
+    long_gap = np.diff(traj.time) > max_gap_s
+
+    def interpolate(t):
+        st = traj.interpolate(t)
+        if long_gap.any():
+            t = np.asarray(t, dtype=float).ravel()
+            i = np.clip(np.searchsorted(traj.time, t, side="right") - 1, 0, traj.n - 2)
+            st.valid = st.valid & ~long_gap[i]
+        return st
+
+    return interpolate
+
+
+def require_overlap(strips, cell_m=10.0, max_points=200_000):
+    """GeometryError, before any heavy work, when calibration cannot have a tie plane: a single
+    strip, or no two strips whose points share ground (coarse occupancy grid of the strip CRS)."""
+    from .core.qc import overlap_pairs
+
+    if len(strips) < 2:
+        what = f"a single strip ({strips[0].name})" if strips else "no strip"
+        raise GeometryError(f"{what}: calibration needs at least two overlapping strips (tie planes are "
+                            "surfaces seen by two or more strips); give the other strips of the flight")
+    xy = [np.column_stack([s.x[::max(1, s.n // max_points)], s.y[::max(1, s.n // max_points)]]) for s in strips]
+    if overlap_pairs(xy, [s.name for s in strips], cell_size=cell_m, min_overlap_m2=cell_m * cell_m):
+        return
+    extents = "; ".join(f"{s.name} x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}"
+                        for s in strips for b in [s.bounds()])
+    raise GeometryError(f"the strips do not overlap ({extents} in their CRS): no surface is seen by two "
+                        "strips, so there can be no tie plane; give strips of the same area")
 
 
 def footprint(x, y, max_points=20000):
