@@ -1,0 +1,1 @@
+"""StripCal benchmarks (not tests): ``python -m bench.run [--quick]``; see bench/run.py."""

@@ -1,0 +1,89 @@
+"""Benchmark 1: correction throughput against the I/O floor (a plain laspy chunked copy).
+
+Reference: the same file read and written chunk by chunk with laspy, same chunk size and
+compression. Ratio = floor time / correction time (target >= 0.7).
+"""
+
+import copy
+import os
+
+import numpy as np
+
+from plugin.core import georeferencing as geo
+from plugin.core.correction import correct_strip
+
+from . import synth
+from .common import best_time
+
+TARGET_RATIO = 0.7
+
+
+def laspy_copy(src, dst, chunk_size, compress=None):
+    """The I/O floor: read ``src`` and write ``dst`` chunk by chunk, nothing else."""
+    import laspy
+
+    with laspy.open(src) as reader:
+        header = copy.deepcopy(reader.header)
+        comp = reader.header.are_points_compressed if compress is None else compress
+        with laspy.open(dst, mode="w", header=header, do_compress=comp) as writer:
+            for chunk in reader.chunk_iterator(chunk_size):
+                writer.write_points(chunk)
+    return dst
+
+
+def strips(work, n_points):
+    """A LAS strip of n_points, its LAZ twin and the trajectory (made once per size)."""
+    las = os.path.join(work, f"strip_{n_points}.las")
+    laz = os.path.join(work, f"strip_{n_points}.laz")
+    _, traj = synth.write_strip(las, n_points)
+    laspy_copy(las, laz, 1_000_000, compress=True)
+    return {"las": las, "laz": laz}, traj
+
+
+def profile(path, traj, crs, top=8):
+    """Where a correction's time goes: correct_strip on one thread under cProfile, the
+    functions with the most own time, in seconds per million points (profiler overhead
+    included; "total" is the whole call)."""
+    import cProfile
+    import pstats
+
+    dst = path + ".profiled" + os.path.splitext(path)[1]
+    prof = cProfile.Profile()
+    prof.enable()
+    res = correct_strip(path, dst, traj.interpolate, np.asarray, synth.SENSOR_APRIORI, synth.SENSOR_NEW, crs,
+                        threads=1)
+    prof.disable()
+    os.remove(dst)
+    stats = pstats.Stats(prof).stats
+    per_m = 1e6 / res["n_points"]
+    rows = sorted(((v[2], f"{os.path.basename(k[0])}:{k[2]}") for k, v in stats.items()), reverse=True)[:top]
+    out = {name: t * per_m for t, name in rows}
+    out["total"] = max(v[3] for v in stats.values()) * per_m
+    return out
+
+
+def run(work, n_points, chunk_size=1_000_000, repeats=1, progress=print):
+    """Floor and correction times for LAS and LAZ; returns the benchmark's dict."""
+    files, traj = strips(work, n_points)
+    crs = geo.CrsTransformer(synth.CRS)
+    rows = []
+    for fmt, src in files.items():
+        floor_s, _ = best_time(lambda: laspy_copy(src, os.path.join(work, f"copy.{fmt}"), chunk_size), repeats)
+        dst = os.path.join(work, f"corrected.{fmt}")
+        corr_s, res = best_time(lambda: correct_strip(src, dst, traj.interpolate, np.asarray, synth.SENSOR_APRIORI,
+                                                      synth.SENSOR_NEW, crs, chunk_size=chunk_size), repeats)
+        if res["n_changed"] != n_points:
+            raise RuntimeError(f"correct_strip changed {res['n_changed']} of {n_points} points")
+        rows.append({"format": fmt.upper(), "n_points": n_points, "chunk_size": chunk_size,
+                     "file_mb": os.path.getsize(src) / 1e6, "floor_s": floor_s, "correction_s": corr_s,
+                     "ratio": floor_s / corr_s, "floor_points_per_s": n_points / floor_s,
+                     "correction_points_per_s": n_points / corr_s, "shift_rms_m": res["shift_rms_m"]})
+        progress(f"  correction {fmt.upper()} {n_points:,} points: floor {floor_s:.2f} s, correction "
+                 f"{corr_s:.2f} s, ratio {floor_s / corr_s:.3f}")
+        for p in (dst, os.path.join(work, f"copy.{fmt}")):
+            os.remove(p)
+    return {"reference": "laspy chunked read+write copy of the same file (I/O floor)",
+            "ratio_definition": "floor time / correction time", "target": f"ratio >= {TARGET_RATIO}",
+            "rows": rows, "crs_backend": getattr(crs, "backend", None),
+            "profile_one_thread_s_per_million": profile(files["las"], traj, crs),
+            "meets_target": all(r["ratio"] >= TARGET_RATIO for r in rows)}

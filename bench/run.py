@@ -1,0 +1,303 @@
+"""Run every benchmark in one process and write bench/results.json and bench/results.md.
+
+    python -m bench.run [--quick] [--out bench/results.json] [--only correction,planes] [--keep DIR]
+
+Each figure is a ratio against a reference measured in the same run (laspy copy, Open3D,
+linear extrapolation from the smallest size, the memory limit) plus the absolute numbers,
+the machine, the date and the command. Work files go to a temporary folder (--keep: a
+folder that is kept). Peak RSS is measured in fresh child processes (bench.child).
+"""
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+
+from .common import ROOT, error_summary, git_commit, machine, now_iso
+
+BENCHMARKS = ("correction", "adjustment", "planes", "end_to_end")
+
+SIZES = {
+    "quick": {"correction_points": 300_000, "adjust_obs": [10_000, 100_000], "plane_points": [250_000],
+              "rss_points": [1_000_000], "rss_apply": False, "demo_preset": "small", "repeats": 1,
+              "chunk_size": 1_000_000},
+    "full": {"correction_points": 3_000_000, "adjust_obs": [10_000, 100_000, 1_000_000],
+             "plane_points": [1_000_000], "rss_points": [1_000_000, 10_000_000], "rss_apply": True,
+             "demo_preset": "medium", "repeats": 2, "chunk_size": 1_000_000},
+}
+REQUIREMENTS = os.path.join(ROOT, "bench", "requirements.txt")
+
+
+def ensure_requirements(progress=print):
+    """pip-install bench/requirements.txt into this interpreter when open3d or threadpoolctl is
+    missing; on failure the benchmarks run without them (reported as unavailable)."""
+    missing = []
+    for mod in ("open3d", "threadpoolctl"):
+        try:
+            __import__(mod)
+        except ImportError:
+            missing.append(mod)
+    if not missing:
+        return None
+    progress(f"bench: {', '.join(missing)} missing: installing the benchmark-only extras "
+             f"(pip install -r bench/requirements.txt into {sys.prefix}; open3d is ~400 MB)")
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "-r", REQUIREMENTS],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        msg = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["unknown error"]
+        progress(f"bench: could not install {', '.join(missing)} ({msg[0]}); continuing without")
+        return f"pip install failed: {msg[0]}"
+    import importlib
+
+    importlib.invalidate_caches()
+    return None
+
+
+def _guarded(name, fn, progress):
+    """Run one benchmark; an exception becomes {"status": "error", ...} and the run goes on."""
+    progress(f"[{name}]")
+    load = os.getloadavg()[0]
+    t = time.perf_counter()
+    try:
+        out = fn()
+        out["status"] = "ok"
+    except ImportError as exc:
+        out = {"status": f"unavailable: {exc}"}
+    except Exception as exc:  # noqa: BLE001 - one failing benchmark must not lose the others
+        out = {"status": f"error: {type(exc).__name__}: {error_summary(exc)}",
+               "traceback": traceback.format_exc()}
+        progress(f"  {name} failed: {out['status']}")
+    out["seconds"] = time.perf_counter() - t
+    out["loadavg_1min_start"] = load
+    return out
+
+
+def run_all(sizes, work, only=None, progress=print):
+    """The results dict for ``sizes`` (a SIZES entry or the like); work files in ``work``."""
+    only = tuple(only or BENCHMARKS)
+    res = {}
+
+    def correction():
+        from . import correction as b
+
+        return b.run(work, sizes["correction_points"], sizes["chunk_size"], sizes["repeats"], progress)
+
+    def adjustment():
+        from . import adjustment as b
+
+        return b.run(sizes["adjust_obs"], sizes["repeats"], progress)
+
+    def planes():
+        from . import planes as b
+
+        return b.run(sizes["plane_points"], progress, sizes.get("plane_scene_scale", 1.0))
+
+    def end_to_end():
+        from . import end_to_end as b
+
+        out = {"rss": b.rss(work, sizes["rss_points"], sizes["chunk_size"], sizes["rss_apply"], progress)}
+        if sizes.get("demo_preset"):
+            try:
+                out["demo"] = b.demo(work, sizes["demo_preset"])
+                progress(f"  demo ({sizes['demo_preset']}): {out['demo']['total_s']:.1f} s")
+            except Exception as exc:  # noqa: BLE001 - keep the RSS figures
+                out["demo"] = {"status": f"error: {error_summary(exc)}",
+                               "traceback": traceback.format_exc()}
+                progress(f"  demo failed: {out['demo']['status']}")
+        out["meets_target"] = out["rss"]["meets_target"]
+        return out
+
+    funcs = {"correction": correction, "adjustment": adjustment, "planes": planes, "end_to_end": end_to_end}
+    for name in BENCHMARKS:
+        if name in only:
+            res[name] = _guarded(name, funcs[name], progress)
+    return res
+
+
+# --- Markdown ----------------------------------------------------------------------------
+def _n(v):
+    """Point/observation counts, short: 1 M, 250 k, 667 k."""
+    if v >= 1_000_000:
+        return f"{v / 1e6:.3g} M"
+    if v >= 1000:
+        return f"{v / 1e3:.3g} k"
+    return str(v)
+
+
+def _f(v, digits=3):
+    if v is None:
+        return "-"
+    a = abs(v)
+    if a == 0:
+        return "0"
+    if a >= 1000:
+        return f"{v:,.0f}"
+    if a < 1e-3:
+        return f"{v:.1e}"
+    return f"{v:.{digits}g}"
+
+
+def _met(ok):
+    return "-" if ok is None else ("yes" if ok else "**no**")
+
+
+def _rows(results):
+    out = []
+    b = results.get("correction", {})
+    if b.get("status") == "ok":
+        for r in b["rows"]:
+            out.append([f"Correction {r['format']}", f"{_n(r['n_points'])} points",
+                        f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s)",
+                        f"laspy copy {_f(r['floor_s'])} s ({_f(r['floor_points_per_s'] / 1e6)} M pts/s)",
+                        _f(r["ratio"]), ">= 0.7", _met(r["ratio"] >= 0.7)])
+    elif b:
+        out.append(["Correction", "", b.get("status"), "", "", "", ""])
+    b = results.get("adjustment", {})
+    if b.get("status") == "ok":
+        for r in b["rows"]:
+            big = r["n_obs"] == 1_000_000
+            out.append(["Adjustment, 1 iteration", f"{_n(r['n_obs'])} obs",
+                        f"{_f(r['iteration_s'])} s ({_f(r['us_per_obs_iteration'])} us/obs); whole 1-iteration "
+                        f"adjust() {_f(r['one_iteration_call_s'])} s, {_f(r['peak_mb_one_iteration'])} MB",
+                        "linear from smallest", _f(r["ratio_iteration"]), "< 1 s at 1 M" if big else "",
+                        _met(r["iteration_s"] < 1.0) if big else "-"])
+        for r in b["rows"]:
+            out.append(["Adjustment, whole solve", f"{_n(r['n_obs'])} obs",
+                        f"{_f(r['solve_s'])} s, {r['iterations']} it., {r['rounds']} snooping rounds, "
+                        f"{_f(r['peak_mb_solve'])} MB", "linear from smallest", _f(r["ratio_solve"]), "", "-"])
+        exps = [b.get("exponent_iteration"), b.get("exponent_solve"), b.get("exponent_memory")]
+        out.append(["Adjustment growth", "exponent of N", f"1 it. {_f(exps[0])}, solve {_f(exps[1])}, "
+                    f"memory {_f(exps[2])}", "1 = linear", "", "<= 1.1",
+                    _met(all(e is not None and e <= 1.1 for e in exps)) if all(e is not None for e in exps) else "-"])
+    elif b:
+        out.append(["Adjustment", "", b.get("status"), "", "", "", ""])
+    b = results.get("planes", {})
+    if b.get("status") == "ok":
+        for r in b["rows"]:
+            s, o = r["stripcal"], r["open3d"]
+
+            def desc(q):
+                return (f"{_f(q['seconds'])} s ({_f(q['s_per_million'])} s/M), {q['n_planes']} planes, "
+                        f"{q['true_planes_recovered']}/{q['true_planes']} true, RMS {_f(q['rms_m'])} m, "
+                        f"{_f(100 * q['assigned_share'], 2)} % assigned, purity {_f(q['purity'])}")
+            ref = desc(o) if "seconds" in o else o.get("status")
+            ok = s["s_per_million"] <= 10.0 and r.get("quality_no_worse", True)
+            out.append(["Plane extraction", f"{_n(r['n_points'])} points", desc(s), f"Open3D {ref}",
+                        _f(r.get("ratio_time")), "<= 10 s/M, quality >= Open3D", _met(ok)])
+    elif b:
+        out.append(["Plane extraction", "", b.get("status"), "", "", "", ""])
+    b = results.get("end_to_end", {})
+    if b.get("status") == "ok":
+        d = b.get("demo")
+        if d and "total_s" in d:
+            stages = ", ".join(f"{k[:-2]} {_f(v)}" for k, v in d["stages_s"].items())
+            out.append([f"Demo ({d['preset']})", f"{d['n_strips']} strips, {_n(d['n_points'])} points",
+                        f"{_f(d['total_s'])} s: {stages}; peak {_f(d['peak_rss_mb'])} MB", "-", "", "", "-"])
+        elif d:
+            out.append(["Demo", "", d.get("status"), "", "", "", ""])
+        g = b["rss"].get("growth")
+        for r in b["rss"]["rows"]:
+            if "error" in r:
+                out.append([f"Peak RSS, {r['what']}", f"{_n(r['n_points'])} points",
+                            f"error: {r['error']}", "", "", "", ""])
+                continue
+            out.append([f"Peak RSS, {r['what']}", f"{_n(r['n_points'])} points",
+                        f"{_f(r['peak_rss_mb'])} MB ({_f(r['work_rss_mb'])} MB above import baseline, "
+                        f"{_f(r['bytes_per_point'])} B/point), {_f(r['seconds'])} s",
+                        "limit 1500 MB", _f(r["ratio"]), "< 1500 MB", _met(r["below_limit"])])
+        for what, gr in (g or {}).items():
+            out.append([f"RSS growth, {what}", f"{_f(gr['size_ratio'])}x points",
+                        f"work RSS x{_f(gr['work_rss_ratio'])}", f"bounded ~x1, linear x{_f(gr['size_ratio'])}",
+                        "", "< x2", _met(gr["work_rss_ratio"] < 2.0)])
+    elif b:
+        out.append(["End to end", "", b.get("status"), "", "", "", ""])
+    return out
+
+
+def _busy_note(doc):
+    """A warning line when other work shared the machine (absolute times then run long)."""
+    meta = doc["meta"]
+    cores = meta["machine"]["cores"] or 1
+    load = max([meta["loadavg_start"][0], meta["loadavg_end"][0]]
+               + [r.get("loadavg_1min_start", 0.0) for r in doc["results"].values()])
+    if load <= 0.5 * cores:
+        return []
+    return [f"**The machine was busy** (load average up to {_f(load)} on {cores} cores): absolute times are "
+            "inflated and vary between runs; the ratios against references measured in the same run hold "
+            "better.", ""]
+
+
+def markdown(doc):
+    m = doc["meta"]
+    mc = m["machine"]
+    blas = ", ".join(f"{b.get('internal_api')} {b.get('version') or ''} ({b.get('num_threads')} threads)".strip()
+                     for b in mc["blas"]) or "unknown"
+    lines = [f"Measured {m['date']} with `{m['command']}` ({'quick' if m['quick'] else 'full'} run, "
+             f"{_f(m['duration_s'])} s, commit {m['commit'] or '?'}) on {mc['cores']} cores "
+             f"{mc['cpu']}, {mc['memory_gb']} GB, numpy {mc['versions']['numpy']} ({blas}), "
+             f"open3d {mc['versions'].get('open3d') or 'unavailable'}; load average "
+             f"{_f(m['loadavg_start'][0])} at the start, {_f(m['loadavg_end'][0])} at the end.", "",
+             *_busy_note(doc),
+             "| Benchmark | Size | StripCal | Reference | Ratio | Target | Met |",
+             "|---|---|---|---|---|---|---|"]
+    for r in _rows(doc["results"]):
+        lines.append("| " + " | ".join(str(c).replace("|", "/") for c in r) + " |")
+    lines += ["", "Ratios: correction = copy time / correction time; adjustment = time linearly extrapolated "
+              "from the smallest size / measured; planes = Open3D time / StripCal time; RSS = limit / peak."]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(doc, out_json):
+    import json
+
+    md_path = os.path.splitext(out_json)[0] + ".md"
+    os.makedirs(os.path.dirname(os.path.abspath(out_json)), exist_ok=True)
+    text = markdown(doc)
+    with open(out_json, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=2, default=float)
+    with open(md_path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    return md_path, text
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")
+    p.add_argument("--out", default=os.path.join(ROOT, "bench", "results.json"),
+                   help="results JSON (the Markdown table goes beside it, .md)")
+    p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
+    p.add_argument("--keep", metavar="DIR", help="keep the work files in DIR")
+    p.add_argument("--no-install", action="store_true", help="do not pip-install bench/requirements.txt")
+    args = p.parse_args(argv)
+    only = [s.strip() for s in args.only.split(",")] if args.only else None
+    unknown = set(only or ()) - set(BENCHMARKS)
+    if unknown:
+        p.error(f"unknown benchmark(s) {sorted(unknown)}; choose from {', '.join(BENCHMARKS)}")
+    install = None if args.no_install else ensure_requirements()
+    sizes = SIZES["quick" if args.quick else "full"]
+    t0 = time.perf_counter()
+    date = now_iso()
+    load0 = os.getloadavg()
+    if args.keep:
+        os.makedirs(args.keep, exist_ok=True)
+        results = run_all(sizes, args.keep, only)
+    else:
+        with tempfile.TemporaryDirectory(prefix="stripcal_bench_") as work:
+            results = run_all(sizes, work, only)
+    doc = {"meta": {"date": date, "command": "python -m bench.run" + ("".join(f" {a}" for a in (argv or sys.argv[1:]))),
+                    "quick": bool(args.quick), "sizes": sizes, "duration_s": time.perf_counter() - t0,
+                    "commit": git_commit(), "machine": machine(), "requirements_install": install,
+                    "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+           "results": results}
+    md_path, text = write_results(doc, args.out)
+    print()
+    print(text)
+    print(f"written: {args.out}, {md_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
