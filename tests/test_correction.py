@@ -60,12 +60,12 @@ def georef(st, rho, theta, sensor):
 
 
 def make_las(path, xyz, gps_time, rng, version="1.2", fmt=1, compress=False, psid=None, offsets=None,
-             adjusted=False):
+             adjusted=False, scales=(0.001, 0.001, 0.001), crs_wkt=None):
     header = laspy.LasHeader(point_format=fmt, version=version)
     header.add_extra_dim(laspy.ExtraBytesParams(name="reflectance", type=np.float32))
-    header.scales = np.array([0.001, 0.001, 0.001])
+    header.scales = np.array(scales, dtype=float)
     header.offsets = np.round(xyz.min(axis=0)) if offsets is None else np.asarray(offsets)
-    header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(CRS.wkt))
+    header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(crs_wkt or CRS.wkt))
     header.vlrs.append(laspy.VLR(user_id="StripCalTest", record_id=7, description="kept", record_data=b"hello vlr"))
     header.system_identifier = "TEST SCANNER 1"
     header.generating_software = "test_correction"
@@ -390,3 +390,100 @@ def test_unwritable_folder_is_an_output_error(tmp_path):
         finally:
             ro.chmod(0o755)
         assert os.listdir(ro) == []
+
+
+# --- the fast path against the reference model -----------------------------------------------
+# an a priori model that does not fit the data (along-track residuals of decimetres) and a new
+# one changing every parameter: the fast path must still follow the reference path exactly
+APRIORI_X = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0.2, -0.1, 0.3),
+                                       boresight_deg=(0.01, 0.02, -0.03), range_bias=0.02, range_scale=1e-5,
+                                       scan_angle_bias_deg=0.01)
+NEW_X = g.SensorModel.from_degrees(lever_arm=(0.15, -0.1, 0.25), mounting_deg=(0.2, -0.1, 0.3),
+                                   boresight_deg=(0.3, -0.2, 0.5), range_bias=-0.07, range_scale=-2e-5,
+                                   scan_angle_bias_deg=-0.05)
+
+
+def reference_path(xyz, st, apriori, new, crs):
+    """The reference: exact PROJ to ECEF, inverse_ecef, forward_ecef with the along-track residual
+    along the new scanner x axis, exact PROJ back. (N, 3) CRS coordinates and the ECEF shifts."""
+    p = crs.to_ecef(xyz[:, 0], xyz[:, 1], xyz[:, 2])
+    att = (st.roll, st.pitch, st.heading)
+    rho, theta, along = g.inverse_ecef(p, st.pos_ecef, st.lat, st.lon, *att, apriori)
+    q = g.forward_ecef(st.pos_ecef, st.lat, st.lon, *att, rho, theta, new)
+    vb = along[:, None] * new.r_scanner_to_body()[:, 0]
+    q += np.einsum("nij,nj->ni", g.r_n2e(st.lat, st.lon), np.einsum("nij,nj->ni", g.r_b2n(*att), vb))
+    return np.column_stack(crs.from_ecef(q)), q - p
+
+
+def test_reapply_shift_is_the_reference_model():
+    rng = np.random.default_rng(20)
+    traj, t, _truth, las_xyz = flight(rng, n=4000)
+    st = traj.interpolate(t)
+    p = CRS.to_ecef(las_xyz[:, 0], las_xyz[:, 1], las_xyz[:, 2])
+    _, ref = reference_path(las_xyz, st, APRIORI_X, NEW_X, CRS)
+    along = g.inverse_ecef(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, APRIORI_X)[2]
+    assert np.abs(along).max() > 0.1   # the a priori model does not fit: residuals are carried over
+    for apriori, new in ((APRIORI_X, NEW_X), (APRIORI, TRUE), (NEW_X, APRIORI)):
+        _, ref = reference_path(las_xyz, st, apriori, new, CRS)
+        shift = g.reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, apriori, new)
+        assert np.linalg.norm(ref, axis=1).min() > 0.01
+        assert np.abs(shift - ref).max() < 1e-8
+    same = g.reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, APRIORI_X, APRIORI_X)
+    assert np.abs(same).max() < 1e-11
+
+
+@pytest.mark.parametrize("crs_def,scales", [("EPSG:32632", (0.001, 0.001, 0.001)), ("EPSG:4326", (1e-8, 1e-8, 0.001))])
+def test_fast_path_agrees_with_the_reference_path(tmp_path, crs_def, scales):
+    from plugin.core.correction import _shifted
+
+    rng = np.random.default_rng(21)
+    traj, t, _truth, las_xyz = flight(rng, n=5000)
+    crs = g.CrsTransformer(crs_def)
+    xyz = np.column_stack(crs.from_ecef(CRS.to_ecef(*las_xyz.T)))
+    st = traj.interpolate(t)
+    ref, ref_shift = reference_path(xyz, st, APRIORI_X, NEW_X, crs)
+    x, y, z, length = _shifted(xyz[:, 0], xyz[:, 1], xyz[:, 2], st, APRIORI_X, NEW_X, None, crs)
+    assert np.abs(length - np.linalg.norm(ref_shift, axis=1)).max() < 1e-8
+    # far below the 0.1 mm asked for (metres; a geographic CRS's x, y are degrees)
+    assert np.hypot(x - ref[:, 0], y - ref[:, 1]).max() * crs.unit_m < 1e-7
+    assert np.abs(z - ref[:, 2]).max() < 1e-7
+    # in the file every coordinate is the reference's, rounded (but within 1e-7 m of a tie)
+    src, out = tmp_path / "in.las", tmp_path / "out.las"
+    make_las(src, xyz, t, rng, scales=scales, crs_wkt=crs.wkt, offsets=np.floor(xyz.min(axis=0)))
+    inp = laspy.read(src)
+    ref, _ = reference_path(np.column_stack([inp.x, inp.y, inp.z]), st, APRIORI_X, NEW_X, crs)
+    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs)
+    cor = laspy.read(out)
+    steps = (ref - cor.header.offsets) / cor.header.scales
+    got = np.column_stack([np.asarray(cor.X), np.asarray(cor.Y), np.asarray(cor.Z)])
+    tie = np.array([1e-7 / crs.unit_m, 1e-7 / crs.unit_m, 1e-7]) / cor.header.scales
+    assert np.all(np.abs(got - steps) <= 0.5 + tie)
+    assert np.mean(got == np.round(steps)) > 0.999
+
+
+def test_the_output_depends_on_nothing_but_the_points(tmp_path, monkeypatch):
+    """Threads, chunks and the CRS backend change no byte; other tiles no more than a rare tie."""
+    from plugin.core import correction
+
+    rng = np.random.default_rng(22)
+    traj, t, _truth, las_xyz = flight(rng, n=6000)
+    src, ref = tmp_path / "in.las", tmp_path / "ref.las"
+    make_las(src, las_xyz, t, rng, "1.4", 6)
+    correct_strip(src, ref, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=1)
+    osr = g.CrsTransformer(CRS.wkt, backend="osr")
+    for k, (crs, kw) in enumerate([(CRS, dict(threads=2)), (CRS, dict(threads=3, chunk_size=1001)),
+                                   (osr, dict(threads=2, chunk_size=2500))]):
+        out = tmp_path / f"out{k}.las"
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs, **kw)
+        assert sha256(out) == sha256(ref), (crs.backend, kw)
+    # blocks of 64 points on 250 m tiles: most blocks fall on two tiles or more
+    monkeypatch.setattr(correction, "BLOCK", 64)
+    monkeypatch.setattr(g, "TILE_M", 250.0)
+    small = g.CrsTransformer(CRS.wkt)
+    out = tmp_path / "small_tiles.las"
+    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, small, threads=2, chunk_size=999)
+    assert len(small._tiles) > 12 and all(m is not None for m in small._tiles.values())
+    a, b = laspy.read(ref), laspy.read(out)
+    for ax in "XYZ":
+        assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
+        assert np.mean(np.asarray(a[ax]) != np.asarray(b[ax])) < 1e-3

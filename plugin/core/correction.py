@@ -1,11 +1,18 @@
 """Re-georeference a LAS/LAZ strip with new sensor parameters, chunk by chunk.
 
-Per point: LAS coordinates -> ECEF (through the strip CRS), inverted with the a priori
-sensor model into the measured range/scan angle (:func:`~.georeferencing.inverse_ecef`),
-forward again with the new model (:func:`~.georeferencing.forward_ecef`), an optional
-per-strip offset, ECEF -> CRS. The along-track residual of the inversion (zero for
-consistent data) is kept along the new scanner x axis, so correcting with the a priori
-model returns every point unchanged.
+Per point: latitude/longitude of its LAS coordinates from the strip CRS's tile models
+(:meth:`~.georeferencing.CrsTransformer.local`, PROJ to 5e-8 m), ECEF; the shift of
+re-georeferencing it (:func:`~.georeferencing.reapply_shift`: inverted with the a priori
+sensor model into the measured range/scan angle and the along-track residual, forward with
+the new model, the residual kept along the new scanner x axis, so that correcting with the
+a priori model returns every point unchanged); an optional per-strip offset; back to the
+CRS. This follows the reference chain (PROJ, inverse_ecef, forward_ecef, PROJ) to 1e-8 m
+(tests/test_correction.py).
+
+laspy reads and writes chunks of ``chunk_size`` points; each chunk is computed in blocks of
+BLOCK points (their arrays stay in the CPU caches) on a pool of threads while the previous
+chunk is written and the next one read. The output does not depend on the chunk size, the
+block size or the number of threads.
 
 Only X/Y/Z and the header bounds change; every other dimension, the VLRs, EVLRs, CRS and
 header fields are copied. The output is written to a hidden ``.NAME.partial`` beside it and
@@ -15,11 +22,13 @@ renamed when complete; on any error or cancel the partial file is removed.
 import copy
 import io
 import os
+from concurrent.futures import ThreadPoolExecutor
+from types import SimpleNamespace
 
 import numpy as np
 
 from .errors import Cancelled, LasError, OutputError, TrajectoryError
-from .georeferencing import forward_ecef, inverse_ecef, r_b2n, r_enu2e, r_n2e
+from .georeferencing import ecef_to_geodetic, geodetic_to_ecef, r_enu2e, reapply_shift
 from .outputs import wrap_os_error
 from .progress import ensure
 
@@ -28,6 +37,10 @@ INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 #: up front (CRS units: metres, or degrees horizontally for a geographic CRS)
 MARGIN_PROJECTED = 1000.0
 MARGIN_GEOGRAPHIC = 0.01
+#: points computed at once: a block's arrays stay in the CPU caches
+BLOCK = 1 << 15
+#: default number of threads computing blocks (at most the number of cores)
+MAX_THREADS = 4
 
 
 class _Overflow(Exception):
@@ -138,65 +151,111 @@ def _centred_offsets(header):
     return offsets + steps * scales
 
 
-def _scaled(ints, idx, scale, offset):
-    """Scaled coordinates of the points ``idx`` from an integer field."""
-    return ints[idx].astype(np.float64) * scale + offset
+def _shifted(x, y, z, st, sensor_apriori, sensor_new, offset_ecef, crs):
+    """Corrected CRS coordinates of points (x, y, z) and the lengths of their shifts (metres).
+
+    The points' latitude/longitude come from the CRS's tile models (PROJ to 5e-8 m), the
+    shift from :func:`~.georeferencing.reapply_shift` (plus the offset), the corrected
+    points' CRS coordinates from ecef_to_geodetic and the same tiles' models back."""
+    loc = crs.local(x, y)
+    p = geodetic_to_ecef(loc.lat, loc.lon, z)
+    shift = reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, sensor_apriori, sensor_new)
+    if offset_ecef is not None:
+        shift += offset_ecef
+    lat, lon, h = ecef_to_geodetic(p + shift)
+    xn, yn = loc.from_geodetic(lat, lon)
+    return xn, yn, h, np.sqrt(np.einsum("ij,ij->i", shift, shift))
 
 
-def _correct_chunk(chunk, groups, interpolate, to_week_seconds, offset_l, frame, crs, in_off, out_off, scales):
-    """Correct one chunk in place (integer X/Y/Z). Returns (n_selected, n_changed, shifts)."""
+def _correct_block(sel, arr, apri, new, ctx):
+    """Correct the points ``sel`` (a slice or indices) of the chunk record ``arr`` in place;
+    returns (n corrected, sum of squared shifts, largest shift). _Overflow when a corrected
+    coordinate leaves int32."""
+    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
+    st = ctx.interpolate(t)
+    pos = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)
+    ok = np.isfinite(pos).all(axis=1)
+    valid = getattr(st, "valid", None)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool).reshape(-1)
+    if not ok.all():
+        if not ok.any():
+            return 0, 0.0, 0.0
+        sel = (np.arange(len(arr))[sel] if isinstance(sel, slice) else sel)[ok]
+        st = _Subset(st, ok)
+    # the record's integers are relative to the output offsets already (_correct_chunk)
+    xyz = [arr[ax][sel].astype(np.float64) * ctx.scales[i] + ctx.out_off[i] for i, ax in enumerate("XYZ")]
+    off = None
+    if ctx.offset_l is not None:
+        psid = np.asarray(arr["point_source_id"][sel]).astype(np.int64)
+        off = _offsets_ecef(ctx.offset_l, psid, np.asarray(st.lat, dtype=float), np.asarray(st.lon, dtype=float),
+                            ctx.frame)
+    new_xyz = _shifted(*xyz, st, apri, new, off, ctx.crs)
+    ints = []
+    for i in range(3):
+        v = np.round((new_xyz[i] - ctx.out_off[i]) / ctx.scales[i])
+        lo, hi = v.min(), v.max()
+        if not (lo >= INT32_MIN and hi <= INT32_MAX):  # also NaN
+            bad = lo if not lo >= INT32_MIN else hi
+            raise _Overflow("XYZ"[i], float(bad) * ctx.scales[i] + ctx.out_off[i])
+        ints.append(v.astype(np.int32))
+    for ax, v in zip("XYZ", ints):
+        arr[ax][sel] = v
+    sh = new_xyz[3]
+    return sh.size, float(np.dot(sh, sh)), float(sh.max())
+
+
+class _Subset:
+    """The trajectory state of the points ``ok`` of a block."""
+
+    def __init__(self, st, ok):
+        for name in ("lat", "lon", "roll", "pitch", "heading"):
+            setattr(self, name, np.asarray(getattr(st, name)).reshape(-1)[ok])
+        self.pos_ecef = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)[ok]
+
+
+def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
+    """Start correcting one chunk in place: its integers move to the output offsets, then its
+    blocks of BLOCK points are computed on ``pool``'s threads (without a pool: here, now;
+    ``inline_first``: the first block here, so that lazily built interpolants are built
+    once). Returns finish() -> (n_selected, n_changed, sum of squared shifts, largest
+    shift), which waits for the blocks."""
     arr = chunk.array
     n = len(chunk)
-    ints = {}
-    steps = np.round((in_off - out_off) / scales).astype(np.int64)
+    steps = np.round((ctx.in_off - ctx.out_off) / ctx.scales).astype(np.int64)
     for i, ax in enumerate("XYZ"):
-        ints[ax] = arr[ax].astype(np.int64) + steps[i]
-    psid = np.asarray(arr["point_source_id"]).astype(np.int64)
-    n_sel = n_chg = 0
-    shifts = []
+        if steps[i]:
+            v = arr[ax].astype(np.int64) + steps[i]
+            if v.size and (v.min() < INT32_MIN or v.max() > INT32_MAX):
+                raise _Overflow(ax, float(v[np.argmax(np.abs(v))]) * ctx.scales[i] + ctx.out_off[i])
+            arr[ax] = v.astype(np.int32)
+    chunk.offsets = np.array(ctx.out_off, dtype=float)
+    psid = None if groups[0][0] is None else np.asarray(arr["point_source_id"]).astype(np.int64)
+    n_sel = 0
+    jobs = []
     for key, apri, new in groups:
-        idx = np.arange(n) if key is None else np.flatnonzero(psid == key)
-        if idx.size == 0:
-            continue
-        n_sel += idx.size
-        t = to_week_seconds(np.asarray(arr["gps_time"], dtype=float)[idx])
-        st = interpolate(np.asarray(t, dtype=float))
-        pos = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)
-        ok = np.isfinite(pos).all(axis=1)
-        valid = getattr(st, "valid", None)
-        if valid is not None:
-            ok &= np.asarray(valid, dtype=bool).reshape(-1)
-        if not ok.any():
-            continue
-        idx = idx[ok]
-        pos = pos[ok]
-        lat, lon = np.asarray(st.lat)[ok], np.asarray(st.lon)[ok]
-        att = (np.asarray(st.roll)[ok], np.asarray(st.pitch)[ok], np.asarray(st.heading)[ok])
-        x = _scaled(arr["X"], idx, scales[0], in_off[0])
-        y = _scaled(arr["Y"], idx, scales[1], in_off[1])
-        z = _scaled(arr["Z"], idx, scales[2], in_off[2])
-        p_old = crs.to_ecef(x, y, z)
-        rho, theta, along = inverse_ecef(p_old, pos, lat, lon, *att, apri)
-        p_new = forward_ecef(pos, lat, lon, *att, rho, theta, new)
-        # keep the along-track residual along the new scanner x axis
-        vb = along[:, None] * new.r_scanner_to_body()[:, 0]
-        vn = np.einsum("nij,nj->ni", r_b2n(*att), vb)
-        p_new += np.einsum("nij,nj->ni", r_n2e(lat, lon), vn)
-        off = _offsets_ecef(offset_l, psid[idx], lat, lon, frame)
-        if off is not None:
-            p_new += off
-        e, nn, h = crs.from_ecef(p_new)
-        for i, (ax, v) in enumerate(zip("XYZ", (e, nn, h))):
-            ints[ax][idx] = np.clip(np.round((v - out_off[i]) / scales[i]), -2.0 ** 62, 2.0 ** 62)
-        shifts.append(np.linalg.norm(p_new - p_old, axis=1))
-        n_chg += idx.size
-    for i, ax in enumerate("XYZ"):
-        v = ints[ax]
-        if v.size and (v.min() < INT32_MIN or v.max() > INT32_MAX):
-            raise _Overflow(ax, float(v[np.argmax(np.abs(v))]) * scales[i] + out_off[i])
-        arr[ax] = v.astype(np.int32)
-    chunk.offsets = np.array(out_off, dtype=float)
-    return n_sel, n_chg, (np.concatenate(shifts) if shifts else np.empty(0))
+        if key is None:
+            n_sel += n
+            sels = [slice(a, min(a + BLOCK, n)) for a in range(0, n, BLOCK)]
+        else:
+            idx = np.flatnonzero(psid == key)
+            n_sel += idx.size
+            sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
+        jobs += [(sel, apri, new) for sel in sels]
+
+    def run(job):
+        return _correct_block(job[0], arr, job[1], job[2], ctx)
+
+    k = len(jobs) if pool is None else int(inline_first)
+    done = [run(j) for j in jobs[:k]]
+    futures = [pool.submit(run, j) for j in jobs[k:]]
+
+    def finish():
+        results = done + [f.result() for f in futures]
+        return (n_sel, sum(r[0] for r in results), sum(r[1] for r in results),
+                max((r[2] for r in results), default=0.0))
+
+    return finish
 
 
 def _keep_extra_bytes_vlr(hout, hin):
@@ -212,7 +271,7 @@ def _keep_extra_bytes_vlr(hout, hin):
 
 def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_apriori, sensor_new, crs, *,
                   point_source_id=None, offset_l=None, frame=None, chunk_size=1_000_000, laz=None,
-                  progress=None):
+                  progress=None, threads=None):
     """Write ``out_path``: ``in_path`` re-georeferenced from ``sensor_apriori`` to ``sensor_new``.
 
     interpolate(t_week) -> state with lat, lon, h, pos_ecef (N, 3), roll, pitch, heading and
@@ -225,7 +284,10 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     with its own model. offset_l: (3,) metres added to every corrected point in frame L
     (east, north, up of ``frame``, a LocalFrame; without a frame the local east-north-up at
     each trajectory position), or a dict {psid: (3,)}. laz: None keeps the input's
-    compression.
+    compression. threads: how many threads compute the blocks of a chunk (default: the
+    cores, at most MAX_THREADS); with more than one, chunk k is computed while chunk k - 1
+    is written and k + 1 read. The output does not depend on chunk_size or threads.
+    interpolate and to_week_seconds are then called from several threads at once.
 
     Scale and offset are kept unless the corrected coordinates would not fit the int32
     range; then the offsets move by whole scale steps to the centre of the bounds
@@ -242,6 +304,9 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
         raise OutputError(f"{out_path}: the output is the input file itself; StripCal never writes into an input")
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    threads = min(os.cpu_count() or 1, MAX_THREADS) if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     groups = _groups(point_source_id, sensor_apriori, sensor_new)
     try:
         reader = laspy.open(in_path)
@@ -256,7 +321,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     for _ in range(2):
         try:
             result = _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs,
-                            chunk_size, laz, out_off, progress)
+                            chunk_size, laz, out_off, progress, threads)
         except _Overflow as ov:
             if not changed:
                 with laspy.open(in_path) as r:
@@ -276,7 +341,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
 
 
 def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs, chunk_size, laz,
-           out_off, progress):
+           out_off, progress, threads):
     import laspy
 
     tmp = partial_path(out_path)
@@ -302,30 +367,43 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
                 raise _write_error(exc, raw, out_path) from exc
             done = n_sel = n_chg = 0
             sum2, smax = 0.0, 0.0
+            ctx = SimpleNamespace(interpolate=interpolate, to_week_seconds=to_week_seconds, offset_l=offset_l,
+                                  frame=frame, crs=crs, in_off=in_off, out_off=np.asarray(out_off, dtype=float),
+                                  scales=scales)
             it = iter(reader.chunk_iterator(chunk_size))
-            while True:
-                progress.check()
-                try:
-                    chunk = next(it)
-                except StopIteration:
-                    break
-                except (laspy.errors.LaspyException, OSError, ValueError) as exc:
-                    raise LasError(f"{in_path}: cannot read the points after {done} of {total} ({exc})") from exc
-                if len(chunk) == 0:
-                    break
-                s, c, sh = _correct_chunk(chunk, groups, interpolate, to_week_seconds, offset_l, frame, crs,
-                                          in_off, out_off, scales)
-                n_sel += s
-                n_chg += c
-                if sh.size:
-                    sum2 += float(np.sum(sh * sh))
-                    smax = max(smax, float(sh.max()))
-                try:
-                    writer.write_points(chunk)
-                except Exception as exc:  # noqa: BLE001
-                    raise _write_error(exc, raw, out_path) from exc
-                done += len(chunk)
-                progress.update(done / max(total, 1), f"correcting {name}: {done:,} of {total:,} points written")
+            pool = ThreadPoolExecutor(threads) if threads > 1 else None
+            pending = None
+            try:
+                # chunk k is computed on the pool while chunk k - 1 is written and k + 1 read
+                while True:
+                    progress.check()
+                    try:
+                        chunk = next(it)
+                    except StopIteration:
+                        chunk = None
+                    except (laspy.errors.LaspyException, OSError, ValueError) as exc:
+                        raise LasError(f"{in_path}: cannot read the points after {done} of {total} "
+                                       f"({exc})") from exc
+                    started = None
+                    if chunk is not None and len(chunk):
+                        started = (chunk, _correct_chunk(chunk, groups, ctx, pool,
+                                                         inline_first=pending is None and done == 0))
+                    if pending is not None:
+                        s, c, s2, sm = pending[1]()
+                        n_sel, n_chg, sum2, smax = n_sel + s, n_chg + c, sum2 + s2, max(smax, sm)
+                        try:
+                            writer.write_points(pending[0])
+                        except Exception as exc:  # noqa: BLE001
+                            raise _write_error(exc, raw, out_path) from exc
+                        done += len(pending[0])
+                        progress.update(done / max(total, 1),
+                                        f"correcting {name}: {done:,} of {total:,} points written")
+                    if started is None:
+                        break
+                    pending = started
+            finally:
+                if pool is not None:
+                    pool.shutdown(wait=True, cancel_futures=True)
             if done < total:
                 raise LasError(f"{in_path}: truncated: the header claims {total} points but only {done} could be "
                                "read; re-export the file")

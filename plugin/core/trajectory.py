@@ -194,22 +194,25 @@ class Trajectory:
         return self._uses_velocities
 
     def interpolate(self, t):
-        """State at times ``t`` (GPS s of week); valid=False and NaN outside [t0, t1]."""
+        """State at times ``t`` (GPS s of week); valid=False and NaN outside [t0, t1].
+
+        Evaluated into one (6, N) array: pos_ecef (its transposed first rows), roll, pitch
+        and heading are views of it, each ECEF column contiguous."""
         pp = self._interpolant()
         t = np.asarray(t, dtype=float).ravel()
         n = t.size
-        out = TrajectoryState(lat=np.empty(n), lon=np.empty(n), h=np.empty(n),
-                              pos_ecef=np.empty((n, 3)), roll=np.empty(n), pitch=np.empty(n),
-                              heading=np.empty(n), valid=(t >= self.time[0]) & (t <= self.time[-1]))
+        v = np.empty((6, n))
+        lat, lon, h = np.empty(n), np.empty(n), np.empty(n)
         for a in range(0, n, _EVAL_CHUNK):
             s = slice(a, min(a + _EVAL_CHUNK, n))
-            v = pp(t[s])
-            out.pos_ecef[s] = v[:, :3]
-            out.lat[s], out.lon[s], out.h[s] = ecef_to_geodetic(v[:, :3])
-            out.roll[s] = v[:, 3]
-            out.pitch[s] = v[:, 4]
-            out.heading[s] = np.mod(v[:, 5] + np.pi, 2 * np.pi) - np.pi
-        return out
+            v[:, s] = pp(t[s]).T
+            lat[s], lon[s], h[s] = ecef_to_geodetic(v[:3, s].T)
+        heading = v[5]
+        heading += np.pi
+        np.mod(heading, 2 * np.pi, out=heading)
+        heading -= np.pi
+        return TrajectoryState(lat=lat, lon=lon, h=h, pos_ecef=v[:3].T, roll=v[3], pitch=v[4], heading=heading,
+                               valid=(t >= self.time[0]) & (t <= self.time[-1]))
 
     def velocity_ned(self):
         """The NED velocities: the stored ones, else the position spline's derivative."""
