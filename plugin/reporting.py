@@ -127,8 +127,17 @@ def blunders(cal, inputs, limit=200):
     return rows
 
 
+def _g(v):
+    """Short display of a number or a list of numbers (4 significant digits)."""
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_g(x) for x in v) + "]"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
 def settings_rows(cfg):
-    s = cfg["sigmas"]
+    s = {k: _g(v) if v is not None else None for k, v in cfg["sigmas"].items()}
+    cfg = dict(cfg, **{k: _g(cfg[k]) for k in ("lever_arm", "mounting_deg", "boresight_deg", "range_bias_m",
+                                                "scan_angle_bias_deg")})
     rows = [
         ("lever arm (x fwd, y right, z down)", f"{cfg['lever_arm']} m"),
         ("mounting roll/pitch/heading", f"{cfg['mounting_deg']} deg"),
