@@ -65,7 +65,7 @@ def main(argv=None):
         sys.stderr.write(f"stripcal {args.command}: error: {exc}\n")
         return exc.exit_code
     except KeyboardInterrupt:
-        sys.stderr.write(f"stripcal {args.command}: interrupted\n")
+        sys.stderr.write(f"stripcal {args.command}: interrupted; partial outputs were removed\n")
         return 130
     text = mod.summary(result)
     if text:

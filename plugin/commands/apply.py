@@ -55,11 +55,32 @@ def run(cfg, progress):
     from .calibrate import sensor_from_json
 
     with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.2))
+        inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
         inputs.sensor = sensor_from_json(apriori)
-        paths = correct_all(cfg, inputs, doc["sensor_estimated"], st, progress.sub(0.2, 1.0))
+        reports = []
+        paths = correct_all(cfg, inputs, doc["sensor_estimated"], st, progress.sub(0.2, 1.0), reports=reports)
     final = [st.final(os.path.relpath(p, st.staging)) for p in paths]
-    return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}}
+    warnings = list(inputs.warnings)
+    for r in reports:
+        warnings += correction_warnings(r, cfg)
+    return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,
+            "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets")}
+                      for r in reports]}
+
+
+def correction_warnings(report, cfg, outside=True):
+    """What a correction did beyond the plain (time system decided from the values, points left
+    out, new LAS offsets), as sentences naming the file."""
+    name = report["name"]
+    out = list(report["time_notes"])
+    if outside and report["n_outside"]:
+        out.append(f"{name}: {report['n_outside']:,} of {report['n_points']:,} points lie outside the trajectory "
+                   f"(beyond its ends or in gaps longer than {cfg['max_gap_s']:g} s) and were copied unchanged")
+    if report["offset_changed"]:
+        out.append(f"{name}: the corrected coordinates do not fit the LAS integer range of the input offsets "
+                   f"{list(report['input_offsets'])}: written with the offsets {report['offsets']} (same scale, "
+                   "same coordinates)")
+    return out
 
 
 def strip_sensor(sensor, attitude_offset):
@@ -74,11 +95,14 @@ def strip_sensor(sensor, attitude_offset):
     return sensor.replace(boresight=np.array(geo.rpy_from_matrix(r), dtype=float))
 
 
-def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=None, frame=None):
+def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=None, frame=None, reports=None):
     """Correct every input file once (all its strips) into st's corrected/ folder.
 
     strip_offsets: optional [(position (3,) in frame L, attitude (3,) rad)] per strip of
-    ``inputs.strips`` (the calibration flight's own trajectory errors, as estimated)."""
+    ``inputs.strips`` (the calibration flight's own trajectory errors, as estimated). Points
+    outside the trajectory (beyond its ends or in gaps longer than max_gap_s) are copied
+    unchanged. ``reports`` (a list) receives per file correct_strip's result with "name",
+    "input_offsets" and "time_notes" (see :func:`correction_warnings`)."""
     from ..core import correction
     from .calibrate import sensor_from_json
 
@@ -107,12 +131,17 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
         apriori = inputs.sensor
         if isinstance(sensor_new, dict):
             apriori = {psid: inputs.sensor for psid in sensor_new}
-        correction.correct_strip(path, dst, inputs.trajectory.interpolate, conv, apriori, sensor_new, inputs.crs,
-                                 offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
-                                 progress=progress.sub(k / len(files), (k + 1) / len(files)))
+        interpolate = stages.covered_interpolator(inputs.trajectory, cfg["max_gap_s"])
+        res = correction.correct_strip(path, dst, interpolate, conv, apriori, sensor_new, inputs.crs,
+                                       offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
+                                       progress=progress.sub(k / len(files), (k + 1) / len(files)))
+        if reports is not None:
+            reports.append(dict(res, name=os.path.basename(path), input_offsets=list(strip.info.offsets),
+                                time_notes=list(conv.notes)))
         out.append(dst)
     return out
 
 
 def summary(result):
-    return "corrected:\n" + "\n".join("  " + p for p in result["outputs"]["corrected"])
+    lines = ["corrected:"] + ["  " + p for p in result["outputs"]["corrected"]]
+    return "\n".join(lines + [f"warning: {w}" for w in result.get("warnings", [])])

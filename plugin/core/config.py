@@ -106,6 +106,10 @@ def _is_number(v):
     return isinstance(v, _NUMBER) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _is_int(v):
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def _check_vec3(key, v):
     if not isinstance(v, (list, tuple)) or len(v) != 3 or not all(_is_number(a) for a in v):
         raise ConfigError(key, f"expected three finite numbers, got {v!r}")
@@ -136,7 +140,7 @@ def _merge(key_prefix, defaults, given):
     for k, v in given.items():
         full = f"{key_prefix}{k}"
         if k not in defaults:
-            close = difflib.get_close_matches(k, list(defaults), n=1, cutoff=0.6)
+            close = difflib.get_close_matches(str(k), list(defaults), n=1, cutoff=0.6)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ConfigError(full, f"unknown key{hint}; known keys: {', '.join(sorted(defaults))}")
         if isinstance(defaults[k], dict) and k not in ("estimate", "trajectory_ascii"):
@@ -172,16 +176,58 @@ def _check_estimate(est):
     return out
 
 
+#: options of an ASCII trajectory (trajectory.read_ascii's keywords) and their JSON types
+ASCII_OPTIONS = {"columns": (dict,), "angle_units": (str,), "position": (str,), "crs": (str, type(None)),
+                 "delimiter": (str, type(None)), "skip_rows": (int,), "heading_is": (str,)}
+
+
+def _check_ascii(opts):
+    """trajectory_ascii: known keys of the right JSON types (values are checked by the reader)."""
+    if opts is None:
+        return {}
+    if not isinstance(opts, dict):
+        raise ConfigError("trajectory_ascii", f"expected an object of ASCII trajectory options, got {opts!r}")
+    for k, v in opts.items():
+        key = f"trajectory_ascii.{k}"
+        if k not in ASCII_OPTIONS:
+            close = difflib.get_close_matches(str(k), list(ASCII_OPTIONS), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(key, f"unknown key{hint}; known keys: {', '.join(sorted(ASCII_OPTIONS))}")
+        types = ASCII_OPTIONS[k]
+        if not isinstance(v, types) or isinstance(v, bool):
+            names = " or ".join("null" if t is type(None) else {dict: "an object", str: "a string",
+                                                                int: "an integer"}[t] for t in types)
+            raise ConfigError(key, f"expected {names}, got {v!r}")
+    if "skip_rows" in opts and opts["skip_rows"] < 0:
+        raise ConfigError("trajectory_ascii.skip_rows", f"expected an integer >= 0, got {opts['skip_rows']!r}")
+    if opts.get("delimiter") == "":
+        raise ConfigError("trajectory_ascii.delimiter", "an empty delimiter: use null to detect it")
+    for field_name, col in (opts.get("columns") or {}).items():
+        if not isinstance(col, (int, str)) or isinstance(col, bool):
+            raise ConfigError(f"trajectory_ascii.columns.{field_name}",
+                              f"expected a column index (0-based) or a header name, got {col!r}")
+    return dict(opts)
+
+
 def validate(cfg):
     """Check types, units and ranges of a merged config; returns a normalised copy."""
     c = copy.deepcopy(cfg)
+    if not isinstance(c["command"], str):
+        raise ConfigError("command", f"expected the name of a command, got {c['command']!r}")
     if not isinstance(c["strips"], (list, tuple)) or not all(isinstance(s, str) for s in c["strips"]):
         raise ConfigError("strips", f"expected a list of file paths, got {c['strips']!r}")
     c["strips"] = [os.fspath(s) for s in c["strips"]]
     for k in ("trajectory", "crs", "out", "calibration"):
         if c[k] is not None and not isinstance(c[k], str):
             raise ConfigError(k, f"expected a string, got {c[k]!r}")
+    for k in ("regions", "control"):
+        if c["planes"][k] is not None and not isinstance(c["planes"][k], str):
+            raise ConfigError(f"planes.{k}", f"expected a file path (a string), got {c['planes'][k]!r}")
+    for k in ("split_by_point_source", "overwrite", "strip_offsets_free"):
+        if not isinstance(c[k], bool):
+            raise ConfigError(k, f"expected true or false, got {c[k]!r}")
     _check_choice("trajectory_format", c["trajectory_format"], ("auto", "sbet", "ascii"))
+    c["trajectory_ascii"] = _check_ascii(c["trajectory_ascii"])
     _check_choice("time_system", c["time_system"], ("auto", "week_seconds", "adjusted_standard"))
     if c["gps_week"] is not None:
         if not isinstance(c["gps_week"], int) or isinstance(c["gps_week"], bool) or not 0 < c["gps_week"] < 10000:
@@ -203,8 +249,6 @@ def validate(cfg):
     c["range_scale"] = _check_number("range_scale", c["range_scale"], -0.01, 0.01)
     c["estimate"] = _check_estimate(c["estimate"])
     _check_choice("strip_offsets", c["strip_offsets"], ("none", "z", "xyz", "full"))
-    if not isinstance(c["strip_offsets_free"], bool):
-        raise ConfigError("strip_offsets_free", f"expected true or false, got {c['strip_offsets_free']!r}")
     s = c["sigmas"]
     for k in ("position_m", "attitude_deg", "range_m", "scan_angle_deg", "position_noise_m", "attitude_noise_deg"):
         s[k] = _check_number(f"sigmas.{k}", s[k], 0.0, 100.0)
@@ -229,22 +273,25 @@ def validate(cfg):
         if not isinstance(hr, (list, tuple)) or len(hr) != 2 or not all(_is_number(v) for v in hr) or hr[0] >= hr[1]:
             raise ConfigError("planes.height_range", f"expected [zmin, zmax] with zmin < zmax, got {hr!r}")
     a = c["adjustment"]
-    if not isinstance(a["max_iterations"], int) or not 1 <= a["max_iterations"] <= 1000:
-        raise ConfigError("adjustment.max_iterations", f"expected an integer 1..1000, got {a['max_iterations']!r}")
+    for k, lo, hi in (("max_iterations", 1, 1000), ("max_rejection_rounds", 0, 1000)):
+        if not _is_int(a[k]) or not lo <= a[k] <= hi:
+            raise ConfigError(f"adjustment.{k}", f"expected an integer {lo}..{hi}, got {a[k]!r}")
+    if not isinstance(a["snooping"], bool):
+        raise ConfigError("adjustment.snooping", f"expected true or false, got {a['snooping']!r}")
     a["alpha"] = _check_number("adjustment.alpha", a["alpha"], 1e-9, 0.5)
     a["tolerance"] = _check_number("adjustment.tolerance", a["tolerance"], 0.0, 1.0)
     c["qc"]["cell_size_m"] = _check_number("qc.cell_size_m", c["qc"]["cell_size_m"], 0.05, 1000.0, unit=" m")
     o = c["output"]
-    if o["laz"] not in (None, True, False):
+    if o["laz"] is not None and not isinstance(o["laz"], bool):
         raise ConfigError("output.laz", f"expected true, false or null (keep each input's), got {o['laz']!r}")
-    if not isinstance(o["chunk_size"], int) or o["chunk_size"] < 1000:
+    if not _is_int(o["chunk_size"]) or o["chunk_size"] < 1000:
         raise ConfigError("output.chunk_size", f"expected an integer >= 1000, got {o['chunk_size']!r}")
     if not isinstance(o["apply_strip_offsets"], bool):
         raise ConfigError("output.apply_strip_offsets", f"expected true or false, got {o['apply_strip_offsets']!r}")
-    if not isinstance(c["overwrite"], bool):
-        raise ConfigError("overwrite", f"expected true or false, got {c['overwrite']!r}")
-    if not isinstance(c["seed"], int):
+    if not _is_int(c["seed"]):
         raise ConfigError("seed", f"expected an integer, got {c['seed']!r}")
+    if not isinstance(c["preset"], str):
+        raise ConfigError("preset", f"expected the name of a simulator preset, got {c['preset']!r}")
     return c
 
 
@@ -272,17 +319,20 @@ def load_config(source=None, **overrides):
     elif source is not None:
         raise ConfigError("config", f"expected a dict or a JSON file path, got {type(source).__name__}")
     merged = _merge("", DEFAULTS, given)
-    merged = _merge("", merged, {k: v for k, v in overrides.items() if v is not None})
-    if base_dir:
+    if base_dir:  # the file's own paths; those given as overrides stay as given (working folder)
         _resolve_paths(merged, base_dir)
+    merged = _merge("", merged, {k: v for k, v in overrides.items() if v is not None})
     return validate(merged)
 
 
 def _resolve_paths(c, base):
+    """Relative paths of a set-up file against its folder (values of other types are left for
+    :func:`validate` to refuse)."""
     def res(p):
-        return p if p is None or os.path.isabs(p) else os.path.normpath(os.path.join(base, p))
+        return p if not isinstance(p, str) or os.path.isabs(p) else os.path.normpath(os.path.join(base, p))
 
-    c["strips"] = [res(s) for s in c["strips"]]
+    if isinstance(c["strips"], list):
+        c["strips"] = [res(s) for s in c["strips"]]
     for k in ("trajectory", "calibration", "out"):
         c[k] = res(c[k])
     for k in ("regions", "control"):

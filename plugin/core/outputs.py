@@ -52,19 +52,25 @@ class OutputStaging:
         self.overwrite = bool(overwrite)
         self.staging = os.path.join(self.out_dir, f".stripcal-partial-{os.getpid()}")
         self._committed = False
+        self._created = False
 
     def __enter__(self):
+        fix = "choose another folder or fix its permissions"
+        self._created = not os.path.isdir(self.out_dir)
         try:
             os.makedirs(self.out_dir, exist_ok=True)
         except OSError as exc:
-            raise OutputError(f"cannot create the output folder {self.out_dir}: {exc.strerror}") from exc
+            self._created = False
+            raise OutputError(f"cannot create the output folder {self.out_dir}: {exc.strerror}; {fix}") from exc
         if not os.access(self.out_dir, os.W_OK | os.X_OK):
-            raise OutputError(f"output folder {self.out_dir} is not writable: choose another or fix its permissions")
+            self.abort()
+            raise OutputError(f"output folder {self.out_dir} is not writable: {fix}")
         shutil.rmtree(self.staging, ignore_errors=True)
         try:
             os.makedirs(self.staging)
         except OSError as exc:
-            raise OutputError(f"cannot write in the output folder {self.out_dir}: {exc.strerror}") from exc
+            self.abort()
+            raise OutputError(f"cannot write in the output folder {self.out_dir}: {exc.strerror}; {fix}") from exc
         return self
 
     def path(self, rel):
@@ -99,10 +105,11 @@ class OutputStaging:
 
     def abort(self):
         shutil.rmtree(self.staging, ignore_errors=True)
-        try:  # leave no empty output folder we created
-            os.rmdir(self.out_dir)
-        except OSError:
-            pass
+        if self._created:  # leave no empty output folder we created (a user's own stays)
+            try:
+                os.rmdir(self.out_dir)
+            except OSError:
+                pass
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
