@@ -15,10 +15,10 @@ import hashlib
 import json
 import os
 import struct
-import tempfile
 
 import numpy as np
 
+from .outputs import atomic_write
 from .errors import Cancelled, CrsError, LasError
 from .pointcloud import LasInfo, Strip
 from .progress import ensure
@@ -377,14 +377,8 @@ def _backend(backend):
     return backend
 
 
-def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
-                chunk_size=1_000_000):
-    """Read LAS/LAZ files into Strips (one per file, or per point_source_id).
-
-    ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
-    CRSs are refused (CrsError) and strips without a CRS keep ``crs_wkt=None`` (see
-    :func:`require_crs`). Every check runs on the headers before the points are read."""
-    progress = ensure(progress)
+def _checked(paths, crs):
+    """The header checks every reader runs before touching points: (paths, crs_wkt, infos)."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     paths = [os.fspath(p) for p in paths]
@@ -397,7 +391,19 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     _check_duplicates(paths)
     if crs_wkt is None:
         _check_same_crs(infos)
-    else:
+    return paths, crs_wkt, infos
+
+
+def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
+                chunk_size=1_000_000):
+    """Read LAS/LAZ files into Strips (one per file, or per point_source_id).
+
+    ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
+    CRSs are refused (CrsError) and strips without a CRS keep ``crs_wkt=None`` (see
+    :func:`require_crs`). Every check runs on the headers before the points are read."""
+    progress = ensure(progress)
+    paths, crs_wkt, infos = _checked(paths, crs)
+    if crs_wkt is not None:
         for info in infos:
             if info.crs_wkt and not same_crs(info.crs_wkt, crs_wkt):
                 progress.info(f"{info.path}: its CRS {crs_name(info.crs_wkt)} is overridden by "
@@ -427,18 +433,7 @@ def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None
     its points in memory: each Strip's gps_time is [min, max] and its x/y/z/index are empty.
     The same header checks as :func:`read_strips` run first."""
     progress = ensure(progress)
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    paths = [os.fspath(p) for p in paths]
-    if not paths:
-        raise LasError("no strips given")
-    crs_wkt = crs_to_wkt(crs) if crs else None
-    infos = [_info(p, need_crs=crs_wkt is None) for p in paths]
-    for info in infos:
-        _usable(info)
-    _check_duplicates(paths)
-    if crs_wkt is None:
-        _check_same_crs(infos)
+    paths, crs_wkt, infos = _checked(paths, crs)
     out = []
     empty = np.empty(0)
     for k, (info, name) in enumerate(zip(infos, _names(paths))):
@@ -599,15 +594,4 @@ def write_las(path, x, y, z, gps_time, scan_angle_deg=None, *, version="1.2", po
         if name not in EXTRA_DIMS or name not in header.point_format.dimension_names:
             raise LasError(f"{path}: cannot write dimension {name!r} (allowed: {', '.join(EXTRA_DIMS)})")
         las[name] = np.asarray(values).ravel()
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            las.write(fh, do_compress=path.lower().endswith(".laz"))
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda fh: las.write(fh, do_compress=path.lower().endswith(".laz")))

@@ -14,6 +14,7 @@ complete new results or what it held before.
 import errno
 import os
 import shutil
+import tempfile
 
 from .errors import OutputError
 
@@ -135,3 +136,21 @@ def wrap_os_error(exc, where):
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return OutputError(f"not allowed to write in {where}: {exc.strerror}")
     return OutputError(f"writing in {where} failed: {exc}; nothing partial was kept")
+
+
+def atomic_write(path, write):
+    """Write one file through ``write(binary_file)`` under a hidden temporary name beside it,
+    then rename it into place; on any error the temporary file is removed. Returns path."""
+    path = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part",
+                               dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

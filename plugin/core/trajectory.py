@@ -21,6 +21,7 @@ from typing import Optional
 
 import numpy as np
 
+from .outputs import atomic_write
 from .errors import TrajectoryError
 from .georeferencing import CrsTransformer, ecef_to_geodetic, geodetic_to_ecef, r_n2e
 
@@ -298,25 +299,12 @@ def read_sbet(path):
 
 def write_sbet(path, traj):
     """Write an SBET (wander angle 0, accelerations and angular rates 0), atomically."""
-    import tempfile
-
     path = os.fspath(path)
     rec = np.zeros((traj.n, 17), dtype="<f8")
     rec[:, 0], rec[:, 1], rec[:, 2], rec[:, 3] = traj.time, traj.lat, traj.lon, traj.h
     rec[:, 4:7] = traj.velocity_ned()
     rec[:, 7], rec[:, 8], rec[:, 9] = traj.roll, traj.pitch, traj.heading
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part",
-                               dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(rec.tobytes())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda fh: fh.write(rec.tobytes()))
 
 
 # --- ASCII ---------------------------------------------------------------------------
