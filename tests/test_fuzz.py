@@ -219,8 +219,6 @@ def test_mutated_las_and_laz_give_strips_or_a_clear_error_without_abort_or_hang(
     assert answer == "ok" or answer.startswith("clear "), answer
 
 
-@pytest.mark.xfail(strict=True, reason="wanted change in plugin/core/lasio.py: _check_raw_header does not bound "
-                                       "the VLR count by the file size (see vlr_count_beyond_the_file)")
 def test_vlr_count_beyond_the_file_is_refused_at_once(tmp_path, base_files, worker):
     data = mutate(base_files["c.laz"], [("insert", 0.25, b"\0\0\0")], 2.0)     # the fuzz's find
     assert vlr_count_beyond_the_file(data)
@@ -342,11 +340,11 @@ def _leaf_paths(d, prefix=()):
 
 LEAVES = sorted(_leaf_paths(DEFAULTS)) + [("estimate", p) for p in PARAMETERS] + \
     [("trajectory_ascii", k) for k in ASCII_OPTIONS]
-_json_leaf = (st.none() | st.booleans() | st.integers(-10 ** 12, 10 ** 12) | st.floats(allow_nan=True, allow_infinity=True)
-              | st.text(max_size=10) | st.sampled_from(["free", "fixed", "auto", "EPSG:32632", "a.las", "", "deg"]))
-json_value = st.recursive(_json_leaf, lambda c: st.lists(c, max_size=4) |
-                          st.dictionaries(st.sampled_from(["prior", "sigma", "x", "regions", "time"]) | st.text(max_size=8),
-                                          c, max_size=4), max_leaves=10)
+_json_leaf = (st.none() | st.booleans() | st.integers(-10 ** 12, 10 ** 12)
+              | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=10) | st.sampled_from(["free", "fixed", "auto", "EPSG:32632", "a.las", "", "deg"]))
+_json_key = st.sampled_from(["prior", "sigma", "x", "regions", "time"]) | st.text(max_size=8)
+json_value = st.recursive(_json_leaf, lambda c: st.lists(c, max_size=4) | st.dictionaries(_json_key, c, max_size=4),
+                          max_leaves=10)
 plausible = st.one_of(st.sampled_from([0, 1, 2, 3, 1000, 2300, -1, 0.5, 1e-12, 50.5, 361, True, False, None, [],
                                        [0, 0, 0], [1, 2], [0.1, "a", 3], {"prior": 0.0, "sigma": 0.001},
                                        {"sigma": 0.0}, {"prior": None, "sigma": 1}, {"time": 0, "lat": "x"}]

@@ -158,9 +158,11 @@ def _check_raw_header(path):
     if len(head) < 227:
         raise LasError(f"{path}: truncated: {size} bytes, shorter than a LAS header (227 bytes)")
     header_size, point_offset, n_vlrs = struct.unpack_from("<HII", head, 94)
-    if n_vlrs * 54 > point_offset - header_size:
-        raise LasError(f"{path}: corrupt header: {n_vlrs} VLRs cannot fit between the header "
-                       f"({header_size} bytes) and the points at byte {point_offset}")
+    room = min(point_offset, size) - header_size
+    if n_vlrs * 54 > room:
+        raise LasError(f"{path}: corrupt header: {n_vlrs} VLRs cannot fit (54 bytes each at least) between "
+                       f"the header ({header_size} bytes) and byte {min(point_offset, size)} "
+                       f"(the {'points' if point_offset <= size else 'end of the file'})")
     if head[25] >= 4 and header_size >= 247 and len(head) >= 247:
         first_evlr, n_evlrs = struct.unpack_from("<QI", head, 235)
         if n_evlrs and (first_evlr > size or n_evlrs * 60 > size - first_evlr):
