@@ -3,7 +3,7 @@
 Each sub-command is defined in ``plugin/commands/<name>.py``; every one also takes
 ``--config FILE`` (JSON, the same set-up the GUI saves) whose values the options override.
 Exit status: 0 success, 1 data inconsistent (check), 2 a StripCal error with its message,
-130 cancelled.
+3 an internal error (a bug: the traceback is printed), 130 cancelled.
 """
 
 import argparse
@@ -67,6 +67,12 @@ def main(argv=None):
     except KeyboardInterrupt:
         sys.stderr.write(f"stripcal {args.command}: interrupted; partial outputs were removed\n")
         return 130
+    except Exception:  # a bug, not the user's input: say so, with the traceback to report
+        import traceback
+
+        sys.stderr.write(f"stripcal {args.command}: internal error (partial outputs were removed); "
+                         "please report it with this traceback:\n" + traceback.format_exc())
+        return 3
     text = mod.summary(result)
     if text:
         sys.stdout.write(text.rstrip("\n") + "\n")

@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from plugin.core import lasio
@@ -124,11 +124,9 @@ def base_files(tmp_path_factory):
 
 
 def vlr_count_beyond_the_file(data):
-    """The one known hang (found by this fuzz): a header claiming more VLRs than the file can
-    hold, while the (absurd) point-data offset leaves room for them, passes lasio's raw header
-    check and laspy reads millions of empty VLRs. Wanted in plugin/core/lasio.py
-    (_check_raw_header): bound the VLR count by min(point offset, file size) - header size.
-    Excluded from the random cases; test_vlr_count_beyond_the_file_is_refused_at_once keeps it."""
+    """The hang this fuzz found (fixed in lasio._check_raw_header): a header claiming more VLRs
+    than the file can hold, with an (absurd) point-data offset leaving room for them, made laspy
+    read millions of empty VLRs."""
     if len(data) < 104 or data[:4] != lasio.LAS_SIGNATURE:
         return False
     header_size, point_offset, n_vlrs = struct.unpack_from("<HII", data, 94)
@@ -211,7 +209,6 @@ def worker():
 def test_mutated_las_and_laz_give_strips_or_a_clear_error_without_abort_or_hang(tmp_path, base_files, worker, name,
                                                                                 mutations, bias):
     data = mutate(base_files[name], mutations, bias)
-    assume(not vlr_count_beyond_the_file(data))
     path = str(tmp_path / name)
     with open(path, "wb") as fh:
         fh.write(data)

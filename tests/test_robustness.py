@@ -181,7 +181,8 @@ def test_truncated_las(tiny, tmp_path, indir, capsys, unchanged):
     out = tmp_path / "out"
     code, err, _ = run(capsys, *calibrate(tiny, out, "--strips", tiny.strips[0], cut))
     assert code == 2
-    words_in(err, str(cut), "truncated", f"header claims {n} points", f"{len(data) - 1000} bytes", "copy the file again")
+    words_in(err, str(cut), "truncated", f"header claims {n} points", f"{len(data) - 1000} bytes",
+             "copy the file again")
     assert sha256(cut) == before
     assert_no_output(out, tmp_path)
 
@@ -644,7 +645,8 @@ def test_cancel_in_the_middle_of_the_correction(tiny, tmp_path, unchanged):
     cfg = dict(tiny.cfg, command="calibrate", out=str(tmp_path / "out"), output={"chunk_size": 1000},
                strips=tiny.strips, trajectory=tiny.trajectory)
     prog = CancelWhileCorrecting()
-    with pytest.raises(Cancelled, match="cancelled while correcting strip_02.las: the partial strip_02.las was removed"):
+    with pytest.raises(Cancelled, match="cancelled while correcting strip_02.las: the partial strip_02.las "
+                                        "was removed"):
         pipeline.run(cfg, prog)
     assert any(m.startswith("correcting strip_01.las") for m in prog.messages)     # one file was done
     assert not any(m.startswith("correcting strip_03") for m in prog.messages)
@@ -777,3 +779,18 @@ def test_broken_config_file(tmp_path, capsys):
     assert code == 2
     words_in(err, "nope.json: no such file")
     assert os.listdir(tmp_path) == ["setup.json"]
+
+
+def test_an_internal_error_has_its_own_exit_status(monkeypatch, capsys, tmp_path):
+    """A bug (not a bad input) exits 3 with a traceback, never 1 (check's 'inconsistent')."""
+    from plugin import cli
+    from plugin.commands import qc
+
+    def broken(cfg, progress):
+        raise ZeroDivisionError("boom")
+
+    monkeypatch.setattr(qc, "run", broken)
+    code = cli.main(["qc", "--quiet", "--strips", str(tmp_path / "a.las"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "internal error" in err and "ZeroDivisionError: boom" in err
