@@ -34,3 +34,22 @@ def sha256(path):
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def recording_progress(stop_after=None):
+    """A Progress that records the fractions it is given and asks to cancel after
+    ``stop_after`` of them (never when None)."""
+    from plugin.core.progress import Progress
+
+    class RecordingProgress(Progress):
+        def __init__(self):
+            super().__init__()
+            self.fractions = []
+
+        def report(self, fraction, message):
+            self.fractions.append(fraction)
+
+        def is_canceled(self):
+            return stop_after is not None and len(self.fractions) >= stop_after
+
+    return RecordingProgress()

@@ -257,20 +257,10 @@ def test_sample_is_spread_and_a_subset(scene):
 
 def test_progress_and_cancel(scene):
     from plugin.core.errors import Cancelled
-    from plugin.core.progress import Progress
 
     xyz = scene[0]
 
-    class Rec(Progress):
-        def __init__(self, stop_after=None):
-            super().__init__()
-            self.fractions, self.stop_after = [], stop_after
-
-        def report(self, fraction, message):
-            self.fractions.append(fraction)
-
-        def is_canceled(self):
-            return self.stop_after is not None and len(self.fractions) >= self.stop_after
+    from tests.conftest import recording_progress as Rec
 
     rec = Rec()
     pl.extract_planes(xyz, progress=rec)

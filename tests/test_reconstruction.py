@@ -173,18 +173,8 @@ def test_reconstruct_recovers_range_and_angle_from_a_trajectory_and_chunks_alike
 
 def test_reconstruct_reports_progress_and_can_be_cancelled():
     from plugin.core.errors import Cancelled
-    from plugin.core.progress import Progress
 
-    class Recorder(Progress):
-        def __init__(self, stop_after=None):
-            super().__init__()
-            self.fractions, self.stop_after = [], stop_after
-
-        def report(self, fraction, message):
-            self.fractions.append(fraction)
-
-        def is_canceled(self):
-            return self.stop_after is not None and len(self.fractions) >= self.stop_after
+    from tests.conftest import recording_progress as Recorder
 
     traj = _flight()
     s = _sensor([0, 0, 0])
