@@ -265,8 +265,10 @@ def test_progress_and_cancel(scene):
     rec = Rec()
     pl.extract_planes(xyz, progress=rec)
     assert rec.fractions[-1] == 1.0 and np.all(np.diff(rec.fractions) >= -1e-12)
+    # cancel at the first report: the threaded path reports every 0.25 s, so a later one may
+    # never come on a fast machine; the first always does, and is always checked
     with pytest.raises(Cancelled):
-        pl.extract_planes(xyz, progress=Rec(stop_after=3))
+        pl.extract_planes(xyz, progress=Rec(stop_after=1))
 
 
 def test_bad_input_is_named():
