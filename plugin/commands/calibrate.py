@@ -2,12 +2,11 @@
 
 import json
 import os
-import platform
 import time
 
 import numpy as np
 
-from .. import __version__, stages
+from .. import stages
 from ..core import georeferencing as geo
 from ..core.outputs import OutputStaging
 from ._common import add_out_arg, add_sensor_args, add_strip_args, add_trajectory_args, common_config
@@ -86,16 +85,12 @@ def config_from_args(args):
 
 
 def versions():
-    import laspy
-    import matplotlib
-    import scipy
-    from osgeo import gdal
+    """Software versions for calibration.json: the report's table, lower-case keys, plus PDAL."""
+    from ..core.report import library_versions
 
-    v = {"stripcal": __version__, "python": platform.python_version(), "numpy": np.__version__,
-         "scipy": scipy.__version__, "gdal": gdal.__version__, "laspy": laspy.__version__,
-         "matplotlib": matplotlib.__version__}
+    v = {k.lower(): val for k, val in library_versions().items()}
     try:
-        import pdal  # noqa: F401
+        import pdal
 
         v["pdal"] = getattr(pdal, "__version__", "yes")
     except ImportError:

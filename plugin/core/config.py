@@ -134,15 +134,20 @@ def _check_choice(key, v, choices):
     return v
 
 
+def unknown_key(full, key, known):
+    """The ConfigError for an unknown key: the closest known one, and all of them."""
+    close = difflib.get_close_matches(str(key), list(known), n=1, cutoff=0.6)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ConfigError(full, f"unknown key{hint}; known keys: {', '.join(sorted(known))}")
+
+
 def _merge(key_prefix, defaults, given):
     """Recursive merge that refuses unknown keys."""
     out = copy.deepcopy(defaults)
     for k, v in given.items():
         full = f"{key_prefix}{k}"
         if k not in defaults:
-            close = difflib.get_close_matches(str(k), list(defaults), n=1, cutoff=0.6)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(full, f"unknown key{hint}; known keys: {', '.join(sorted(defaults))}")
+            raise unknown_key(full, k, defaults)
         if isinstance(defaults[k], dict) and k not in ("estimate", "trajectory_ascii"):
             if not isinstance(v, dict):
                 raise ConfigError(full, f"expected an object, got {type(v).__name__}")
@@ -190,9 +195,7 @@ def _check_ascii(opts):
     for k, v in opts.items():
         key = f"trajectory_ascii.{k}"
         if k not in ASCII_OPTIONS:
-            close = difflib.get_close_matches(str(k), list(ASCII_OPTIONS), n=1, cutoff=0.6)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(key, f"unknown key{hint}; known keys: {', '.join(sorted(ASCII_OPTIONS))}")
+            raise unknown_key(key, k, ASCII_OPTIONS)
         types = ASCII_OPTIONS[k]
         if not isinstance(v, types) or isinstance(v, bool):
             names = " or ".join("null" if t is type(None) else {dict: "an object", str: "a string",
