@@ -8,9 +8,10 @@ problem carries the a priori sensor (zero errors), as the pipeline gives it.
 Reference: linear extrapolation from the smallest size (ratio = extrapolated / measured,
 1 = linear, < 1 super-linear), the fitted exponent of time vs N, and the target of one
 iteration with 10^6 observations under 1 s. "Iteration" is one call of the module's
-iteration step (adjustment._iterate, timed by wrapping it); the 1-iteration adjust() call
-adds validation, the estimability check and the statistics. Peak memory by tracemalloc
-(numpy's allocations included) in separate, untimed runs.
+iteration step as the adjustment itself times it (result.history[i]["seconds"]: linearise,
+reduce, solve, update); the 1-iteration adjust() call adds validation, the estimability check
+and the statistics. Peak memory by tracemalloc (numpy's allocations included) in separate,
+untimed runs.
 """
 
 import time
@@ -104,39 +105,19 @@ def make_problem(n_obs, seed=0):
     return problem
 
 
-class IterationTimer:
-    """Times every call of the adjustment's iteration step (``adjustment._iterate``: linearise,
-    reduce, solve, update), the figure the one-iteration target is about."""
-
-    def __enter__(self):
-        self.times = []
-        self._orig = adj._iterate
-
-        def timed(*args, **kw):
-            t = time.perf_counter()
-            out = self._orig(*args, **kw)
-            self.times.append(time.perf_counter() - t)
-            return out
-
-        adj._iterate = timed
-        return self
-
-    def __exit__(self, *exc):
-        adj._iterate = self._orig
-
-
 def _timed_adjust(problem, repeats=1, **options):
-    """adjust() ``repeats`` times: (best wall time, shortest first iteration, iterations of the
-    best call, its result)."""
+    """adjust() ``repeats`` times: (best wall time, shortest first iteration, iteration times of
+    the best call, its result). The iteration times are the adjustment's own (result.history's
+    "seconds": linearise, reduce, solve, update)."""
     best, first = None, float("inf")
     for _ in range(max(int(repeats), 1)):
-        with IterationTimer() as it:
-            t = time.perf_counter()
-            res = adj.adjust(problem, adj.AdjustOptions(**options))
-            t = time.perf_counter() - t
-        first = min(first, it.times[0])
+        t = time.perf_counter()
+        res = adj.adjust(problem, adj.AdjustOptions(**options))
+        t = time.perf_counter() - t
+        times = [h["seconds"] for h in res.history]
+        first = min(first, times[0])
         if best is None or t < best[0]:
-            best = (t, it.times, res)
+            best = (t, times, res)
     return best[0], first, best[1], best[2]
 
 

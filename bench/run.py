@@ -29,31 +29,87 @@ SIZES = {
              "demo_preset": "medium", "repeats": 2, "chunk_size": 1_000_000},
 }
 REQUIREMENTS = os.path.join(ROOT, "bench", "requirements.txt")
+#: Debian 12 packages of the shared libraries open3d 0.20's wheel links to but does not ship
+#: (readelf NEEDED of open3d/pybind*.so and libOpen3D.so.0.20: libusb-1.0.so.0, libudev.so.1,
+#: libGL.so.1, libEGL.so.1, libX11.so.6, libidn2.so.0; its libtbb is in the wheel). QGIS
+#: (scripts/setup.sh) brings the GL/X11 ones; a fresh machine lacks libusb-1.0-0.
+OPEN3D_APT_PACKAGES = ("libusb-1.0-0", "libudev1", "libgl1", "libegl1", "libx11-6", "libidn2-0")
+
+
+def _import_error(mod):
+    """None when ``mod`` imports in a fresh interpreter (a failed extension import is not
+    retried cleanly in-process), else the error's last line."""
+    proc = subprocess.run([sys.executable, "-c", f"import {mod}"], capture_output=True, text=True)
+    if proc.returncode == 0:
+        return None
+    return ((proc.stderr or proc.stdout).strip().splitlines() or ["unknown error"])[-1]
+
+
+def _apt_missing(packages):
+    """The Debian packages of ``packages`` that dpkg does not have installed."""
+    out = []
+    for pkg in packages:
+        proc = subprocess.run(["dpkg-query", "-W", "-f=${Status}", pkg], capture_output=True, text=True)
+        if proc.returncode != 0 or not proc.stdout.strip().endswith(" installed"):
+            out.append(pkg)
+    return out
+
+
+def ensure_open3d_libraries(progress=print):
+    """apt-install the missing OPEN3D_APT_PACKAGES (sudo when not root, as scripts/setup.sh)
+    when open3d is installed but fails to load a shared library. None when open3d imports
+    (now), else why not."""
+    err = _import_error("open3d")
+    if err is None or "No module named" in err:
+        return err
+    if "cannot open shared object file" not in err:
+        return f"open3d does not import: {err}"
+    import shutil
+
+    if not (shutil.which("dpkg-query") and shutil.which("apt-get")):
+        return f"open3d does not import ({err}) and this is not a Debian system: install the library by hand"
+    missing = _apt_missing(OPEN3D_APT_PACKAGES)
+    if not missing:
+        return f"open3d does not import ({err}) though {', '.join(OPEN3D_APT_PACKAGES)} are installed"
+    sudo = [] if os.geteuid() == 0 else ["sudo"]
+    if sudo and not shutil.which("sudo"):
+        return f"open3d needs apt packages {', '.join(missing)} ({err}): not root and no sudo"
+    progress(f"bench: open3d cannot load a shared library ({err}): apt-installing {', '.join(missing)}")
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    for cmd in (["apt-get", "update", "-qq"],
+                ["apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing]):
+        proc = subprocess.run(sudo + cmd, capture_output=True, text=True, env=env)
+        if proc.returncode != 0:
+            msg = ((proc.stderr or proc.stdout).strip().splitlines() or ["unknown error"])[-1]
+            progress(f"bench: {' '.join(cmd[:2])} failed ({msg}); the plane benchmark runs without Open3D")
+            return f"apt-get install {' '.join(missing)} failed: {msg}"
+    err = _import_error("open3d")
+    if err:
+        progress(f"bench: open3d still does not import ({err}); the plane benchmark runs without Open3D")
+        return f"open3d does not import after installing {', '.join(missing)}: {err}"
+    return None
 
 
 def ensure_requirements(progress=print):
     """pip-install bench/requirements.txt into this interpreter when open3d or threadpoolctl is
-    missing; on failure the benchmarks run without them (reported as unavailable)."""
-    missing = []
-    for mod in ("open3d", "threadpoolctl"):
-        try:
-            __import__(mod)
-        except ImportError:
-            missing.append(mod)
-    if not missing:
-        return None
-    progress(f"bench: {', '.join(missing)} missing: installing the benchmark-only extras "
-             f"(pip install -r bench/requirements.txt into {sys.prefix}; open3d is ~400 MB)")
-    proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "-r", REQUIREMENTS],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        msg = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["unknown error"]
-        progress(f"bench: could not install {', '.join(missing)} ({msg[0]}); continuing without")
-        return f"pip install failed: {msg[0]}"
-    import importlib
+    missing, then the apt packages of the shared libraries open3d links to when it cannot load
+    one (ensure_open3d_libraries); on failure the benchmarks run without them (reported as
+    unavailable). None when all is there, else what failed."""
+    missing = [mod for mod in ("open3d", "threadpoolctl")
+               if (_import_error(mod) or "").startswith("ModuleNotFoundError")]
+    if missing:
+        progress(f"bench: {', '.join(missing)} missing: installing the benchmark-only extras "
+                 f"(pip install -r bench/requirements.txt into {sys.prefix}; open3d is ~400 MB)")
+        proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "-r", REQUIREMENTS],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            msg = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["unknown error"]
+            progress(f"bench: could not install {', '.join(missing)} ({msg[0]}); continuing without")
+            return f"pip install failed: {msg[0]}"
+        import importlib
 
-    importlib.invalidate_caches()
-    return None
+        importlib.invalidate_caches()
+    return ensure_open3d_libraries(progress)
 
 
 def _guarded(name, fn, progress):
@@ -270,7 +326,8 @@ def main(argv=None):
                    help="results JSON (the Markdown table goes beside it, .md)")
     p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
     p.add_argument("--keep", metavar="DIR", help="keep the work files in DIR")
-    p.add_argument("--no-install", action="store_true", help="do not pip-install bench/requirements.txt")
+    p.add_argument("--no-install", action="store_true",
+                   help="do not pip-install bench/requirements.txt nor apt-install the libraries open3d needs")
     args = p.parse_args(argv)
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     unknown = set(only or ()) - set(BENCHMARKS)

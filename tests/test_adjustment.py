@@ -347,6 +347,25 @@ def test_data_snooping_rejects_gross_range_errors():
     assert raw.sigma0 > 3 and not raw.chi2["passed"] and raw.n_rejected == 0
 
 
+def test_history_records_every_iteration_with_its_wall_time():
+    """One history entry per iteration over all snooping rounds, each with its own wall time."""
+    problem, _ = simulate(21, n_per_group=70, blunders=0.01)
+    res = adj.adjust(problem)
+    assert res.rounds >= 1
+    assert [h["round"] for h in res.history] == sorted(h["round"] for h in res.history)
+    assert {h["round"] for h in res.history} == set(range(res.rounds + 1))
+    for rnd in range(res.rounds + 1):
+        its = [h["iteration"] for h in res.history if h["round"] == rnd]
+        assert its == list(range(1, len(its) + 1))
+    for h in res.history:
+        assert isinstance(h["seconds"], float) and math.isfinite(h["seconds"]) and h["seconds"] >= 0
+    one = adj.adjust(problem, adj.AdjustOptions(max_iterations=1, snooping=False))
+    assert len(one.history) == 1 and math.isfinite(one.history[0]["seconds"]) and one.history[0]["seconds"] >= 0
+    # the JSON summary carries the times
+    import json
+    doc = json.loads(json.dumps(res.to_dict()))
+    assert [h["seconds"] for h in doc["history"]] == [h["seconds"] for h in res.history]
+
 def test_a_plane_that_does_not_match_across_strips_is_flagged():
     problem, _ = simulate(13, n_per_group=70, shift=(3, 1, 0.20))
     res = adj.adjust(problem)

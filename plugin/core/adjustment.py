@@ -72,6 +72,7 @@ chi-square test compares v^T P v / c with c = E[w^2 | |w| < k] / (1 - alpha).
 """
 
 import math
+import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -232,6 +233,10 @@ class AdjustmentResult:
     residual: condition residual e_i = -A_i v_i (m; for rejected points the misclosure with their
     own observations); w: normalised residual; redundancy: r_i (NaN for rejected points);
     rejection_round: 0 = kept, k = rejected in round k; rejection_reason: REJECTION_REASONS code.
+    history: one dict per iteration, in order over all snooping rounds: round (0 = before any
+    rejection), iteration (from 1 in each round), max_correction_sigma (largest |correction| /
+    its sigma), sigma0 and vtpv after the iteration, seconds (wall time of the iteration's
+    linearisation, reduction, solve and update; the statistics after it are not included).
     """
 
     names: list
@@ -1218,11 +1223,14 @@ def _run(D, st, cal, Ts, options, progress, history, rnd, frac):
     for i in range(1, options.max_iterations + 1):
         progress.check()
         it = None                      # free the previous iteration's arrays first
+        t0 = time.perf_counter()
         it = _iterate(D, st, cal, Ts)
+        seconds = time.perf_counter() - t0
         om = _omega(D, st, cal)
         dof = _dof(D, st, cal, Ts)
         history.append({"round": rnd, "iteration": i, "max_correction_sigma": it.rel,
-                        "sigma0": math.sqrt(om / dof) if dof > 0 else float("nan"), "vtpv": om})
+                        "sigma0": math.sqrt(om / dof) if dof > 0 else float("nan"), "vtpv": om,
+                        "seconds": seconds})
         progress.update(frac(i), f"adjustment round {rnd}, iteration {i}: sigma0 {history[-1]['sigma0']:.4f}")
         if om_prev is not None and it.rel <= math.sqrt(tol) and abs(om - om_prev) <= tol * max(om, 1.0):
             return it, i, True
