@@ -326,16 +326,18 @@ def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
     before = sha256(src)
     out = tmp_path / "out" / "in.las"
     out.parent.mkdir()
+    from plugin.core import correction
+
     calls = {"n": 0}
-    real = laspy.LasWriter.write_points
+    real = correction._RecordingFile.write
 
-    def full(self, points):
+    def full(self, b):  # the file system refuses the second chunk (header, chunk 1, chunk 2)
         calls["n"] += 1
-        if calls["n"] == 2:
+        if calls["n"] == 3:
             raise OSError(errno.ENOSPC, "No space left on device")
-        return real(self, points)
+        return real(self, b)
 
-    monkeypatch.setattr(laspy.LasWriter, "write_points", full)
+    monkeypatch.setattr(correction._RecordingFile, "write", full)
     with pytest.raises(OutputError, match="disk full"):
         correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
     assert os.listdir(out.parent) == []
@@ -452,36 +454,44 @@ def test_fast_path_agrees_with_the_reference_path(tmp_path, crs_def, scales):
     make_las(src, xyz, t, rng, scales=scales, crs_wkt=crs.wkt, offsets=np.floor(xyz.min(axis=0)))
     inp = laspy.read(src)
     ref, _ = reference_path(np.column_stack([inp.x, inp.y, inp.z]), st, APRIORI_X, NEW_X, crs)
-    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs)
-    cor = laspy.read(out)
-    steps = (ref - cor.header.offsets) / cor.header.scales
-    got = np.column_stack([np.asarray(cor.X), np.asarray(cor.Y), np.asarray(cor.Z)])
-    tie = np.array([1e-7 / crs.unit_m, 1e-7 / crs.unit_m, 1e-7]) / cor.header.scales
-    assert np.all(np.abs(got - steps) <= 0.5 + tie)
-    assert np.mean(got == np.round(steps)) > 0.999
+    for method, tol_m, share in (("exact", 1e-7, 0.999), ("fast", 1e-5, 0.99)):
+        res = correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs, method=method)
+        assert res["method"] == method
+        cor = laspy.read(out)
+        steps = (ref - cor.header.offsets) / cor.header.scales
+        got = np.column_stack([np.asarray(cor.X), np.asarray(cor.Y), np.asarray(cor.Z)])
+        # exact: every coordinate is the reference's, rounded (but within 1e-7 m of a tie);
+        # fast (the shift model): within 10 micrometres of the reference before rounding
+        tie = np.array([tol_m / crs.unit_m, tol_m / crs.unit_m, tol_m]) / cor.header.scales
+        assert np.all(np.abs(got - steps) <= 0.5 + tie), method
+        assert np.mean(got == np.round(steps)) > share, method
 
 
 def test_the_output_depends_on_nothing_but_the_points(tmp_path, monkeypatch):
-    """Threads, chunks and the CRS backend change no byte; other tiles no more than a rare tie."""
+    """Exact chain: threads, chunks and the CRS backend change no byte; other tiles no more
+    than a rare tie."""
+    from functools import partial
+
     from plugin.core import correction
 
+    correct = partial(correct_strip, method="exact")
     rng = np.random.default_rng(22)
     traj, t, _truth, las_xyz = flight(rng, n=6000)
     src, ref = tmp_path / "in.las", tmp_path / "ref.las"
     make_las(src, las_xyz, t, rng, "1.4", 6)
-    correct_strip(src, ref, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=1)
+    correct(src, ref, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=1)
     osr = g.CrsTransformer(CRS.wkt, backend="osr")
     for k, (crs, kw) in enumerate([(CRS, dict(threads=2)), (CRS, dict(threads=3, chunk_size=1001)),
                                    (osr, dict(threads=2, chunk_size=2500))]):
         out = tmp_path / f"out{k}.las"
-        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs, **kw)
+        correct(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs, **kw)
         assert sha256(out) == sha256(ref), (crs.backend, kw)
     # blocks of 64 points on 250 m tiles: most blocks fall on two tiles or more
     monkeypatch.setattr(correction, "BLOCK", 64)
     monkeypatch.setattr(g, "TILE_M", 250.0)
     small = g.CrsTransformer(CRS.wkt)
     out = tmp_path / "small_tiles.las"
-    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, small, threads=2, chunk_size=999)
+    correct(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, small, threads=2, chunk_size=999)
     assert len(small._tiles) > 12 and all(m is not None for m in small._tiles.values())
     a, b = laspy.read(ref), laspy.read(out)
     for ax in "XYZ":

@@ -590,8 +590,10 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
     assert run(capsys, *args)[0] == 0
     previous = listing(out)
     assert sorted(previous) == [f"corrected/strip_0{k}.las" for k in (1, 2, 3)]
+    from plugin.core import correction
+
     calls = {"n": 0}
-    real = laspy.LasWriter.write_points
+    real = correction._RawLas.write_points   # LAS to LAS: the points are copied as records
 
     def full(self, points):
         calls["n"] += 1
@@ -599,7 +601,7 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(self, points)
 
-    monkeypatch.setattr(laspy.LasWriter, "write_points", full)
+    monkeypatch.setattr(correction._RawLas, "write_points", full)
     code, err, _ = run(capsys, *args, "--overwrite")
     assert calls["n"] == 12 and code == 2
     words_in(err, "disk full while writing", "nothing was kept", "free space and run again")

@@ -1,18 +1,26 @@
 """Re-georeference a LAS/LAZ strip with new sensor parameters, chunk by chunk.
 
-Per point: latitude/longitude of its LAS coordinates from the strip CRS's tile models
-(:meth:`~.georeferencing.CrsTransformer.local`, PROJ to 5e-8 m), ECEF; the shift of
-re-georeferencing it (:func:`~.georeferencing.reapply_shift`: inverted with the a priori
-sensor model into the measured range/scan angle and the along-track residual, forward with
-the new model, the residual kept along the new scanner x axis, so that correcting with the
-a priori model returns every point unchanged); an optional per-strip offset; back to the
-CRS. This follows the reference chain (PROJ, inverse_ecef, forward_ecef, PROJ) to 1e-8 m
-(tests/test_correction.py).
+Two methods give the same points (within 10 micrometres, tests/test_shiftmodel.py):
 
-laspy reads and writes chunks of ``chunk_size`` points; each chunk is computed in blocks of
-BLOCK points (their arrays stay in the CPU caches) on a pool of threads while the previous
-chunk is written and the next one read. The output does not depend on the chunk size, the
-block size or the number of threads.
+- "fast" (the default): the shift model of :mod:`~.shiftmodel`. The re-georeferencing
+  shift is evaluated exactly at the nodes of short segments of the flight and, per point,
+  from a field quadratic in time and in the point's position around the aircraft (float32,
+  one small matrix product per block). Points of segments the model cannot serve (at the
+  ends of the trajectory and of its gaps) go through the exact chain.
+- "exact": per point, latitude/longitude of its LAS coordinates from the strip CRS's tile
+  models (:meth:`~.georeferencing.CrsTransformer.local`, PROJ to 5e-8 m), ECEF; the shift of
+  re-georeferencing it (:func:`~.georeferencing.reapply_shift`: inverted with the a priori
+  sensor model into the measured range/scan angle and the along-track residual, forward with
+  the new model, the residual kept along the new scanner x axis); an optional per-strip
+  offset; back to the CRS. This follows the reference chain (PROJ, inverse_ecef,
+  forward_ecef, PROJ) to 1e-8 m (tests/test_correction.py).
+
+Correcting with the a priori model returns every point unchanged with either.
+
+Uncompressed LAS to LAS is copied record by record without decoding (:class:`_RawLas`);
+LAZ goes through laspy/lazrs. Each chunk of ``chunk_size`` points is computed in blocks of
+BLOCK points on a pool of threads while the previous chunk is written and the next one
+read. The output does not depend on the chunk size or the number of threads.
 
 Only X/Y/Z and the header bounds change; every other dimension, the VLRs, EVLRs, CRS and
 header fields are copied. The output is written to a hidden ``.NAME.partial`` beside it and
@@ -22,6 +30,7 @@ renamed when complete; on any error or cancel the partial file is removed.
 import copy
 import io
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 
@@ -31,6 +40,7 @@ from .errors import Cancelled, LasError, OutputError, TrajectoryError
 from .georeferencing import ecef_to_geodetic, geodetic_to_ecef, r_enu2e, reapply_shift
 from .outputs import wrap_os_error
 from .progress import ensure
+from .shiftmodel import ShiftModel, StepOverflow, shift_run
 
 INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 #: room kept in the integer range for the correction's shifts when checking the offsets
@@ -38,7 +48,7 @@ INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 MARGIN_PROJECTED = 1000.0
 MARGIN_GEOGRAPHIC = 0.01
 #: points computed at once: a block's arrays stay in the CPU caches
-BLOCK = 1 << 15
+BLOCK = 1 << 16
 #: default number of threads computing blocks (at most the number of cores)
 MAX_THREADS = 4
 
@@ -128,9 +138,15 @@ def _offsets_ecef(offset_l, psid, lat, lon, frame):
     return np.einsum("nij,nj->ni", r_enu2e(lat, lon), off)
 
 
+def _margin(crs):
+    """How far (CRS units per axis) the correction may move points when the offsets passed
+    :func:`_check_offsets`."""
+    return np.array([MARGIN_GEOGRAPHIC if crs.is_geographic else MARGIN_PROJECTED] * 2 + [MARGIN_PROJECTED])
+
+
 def _check_offsets(header, crs):
     """Offsets that leave room for the correction: the input's, or the bounds' centre."""
-    margin = np.array([MARGIN_GEOGRAPHIC if crs.is_geographic else MARGIN_PROJECTED] * 2 + [MARGIN_PROJECTED])
+    margin = _margin(crs)
     scales = np.asarray(header.scales, dtype=float)
     offsets = np.asarray(header.offsets, dtype=float)
     if header.point_count == 0:
@@ -205,6 +221,78 @@ def _correct_block(sel, arr, apri, new, ctx):
     return sh.size, float(np.dot(sh, sh)), float(sh.max())
 
 
+def _exact_steps(t, ints, apri, new, offset, ctx):
+    """The exact chain for a few points (valid ones only): (integer steps (3, m) int64, n, sum of
+    squared shifts, largest shift); the points of ``t`` the trajectory does not cover get 0."""
+    st = ctx.interpolate(t)
+    pos = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)
+    ok = np.isfinite(pos).all(axis=1)
+    valid = getattr(st, "valid", None)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool).reshape(-1)
+    steps = np.zeros((3, t.size), dtype=np.int64)
+    if not ok.any():
+        return steps, 0, 0.0, 0.0
+    st = _Subset(st, ok)
+    xyz = [ints[i][ok].astype(np.float64) * ctx.scales[i] + ctx.out_off[i] for i in range(3)]
+    off = None if offset is None else _offsets_ecef(offset, np.zeros(xyz[0].size, dtype=np.int64),
+                                                    np.asarray(st.lat, dtype=float),
+                                                    np.asarray(st.lon, dtype=float), ctx.frame)
+    new_xyz = _shifted(*xyz, st, apri, new, off, ctx.crs)
+    for i in range(3):
+        steps[i, ok] = np.round((new_xyz[i] - ctx.out_off[i]) / ctx.scales[i]).astype(np.int64) - ints[i][ok]
+    sh = new_xyz[3]
+    return steps, sh.size, float(np.dot(sh, sh)), float(sh.max())
+
+
+def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
+    """_correct_block through the shift model (plugin.core.shiftmodel): the points sorted by
+    time (when they are not), runs of servable segments shifted by the model in place, the
+    others (trajectory ends and gaps) through the exact chain."""
+    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
+    n = t.size
+    if n == 0:
+        return 0, 0.0, 0.0
+    order = None
+    if not (n < 2 or bool(np.all(t[1:] >= t[:-1]))):
+        order = np.argsort(t, kind="stable")     # NaN last
+        t = t[order]
+    n_fin = n if np.isfinite(t[-1]) else int(np.count_nonzero(np.isfinite(t)))
+    model.prepare(t[:n_fin], is_sorted=True)
+    ints = [arr[ax][sel] for ax in "XYZ"]       # views of the record when sel is a slice
+    copied = order is not None or not isinstance(sel, slice)
+    if order is not None:
+        ints = [v[order] for v in ints]
+    served, other = model.runs(t[:n_fin])
+    n_chg, sum2, smax = 0, 0.0, 0.0
+    for seg, a, e in served:
+        try:
+            s2, mx = shift_run(seg, model.beta, model.kappa0, t[a:e], [v[a:e] for v in ints], ctx.scales,
+                               ctx.out_off, ctx.margin)
+        except StepOverflow as ov:
+            raise _Overflow("XYZ"[ov.axis], float(ov.value) * ctx.scales[ov.axis] + ctx.out_off[ov.axis]) from None
+        n_chg, sum2, smax = n_chg + (e - a), sum2 + s2, max(smax, mx)
+    for a, e in other:
+        ok = model.valid(t[a:e])
+        if ok.any():
+            idx = np.flatnonzero(ok) + a
+            steps, c, s2, mx = _exact_steps(t[idx], [v[idx] for v in ints], apri, new, offset, ctx)
+            for i, ax in enumerate("XYZ"):
+                v = ints[i][idx].astype(np.int64) + steps[i]
+                if v.min() < INT32_MIN or v.max() > INT32_MAX:
+                    bad = v.min() if v.min() < INT32_MIN else v.max()
+                    raise _Overflow(ax, float(bad) * ctx.scales[i] + ctx.out_off[i])
+                ints[i][idx] = v
+            n_chg, sum2, smax = n_chg + c, sum2 + s2, max(smax, mx)
+    if copied:
+        pos = (np.arange(len(arr))[sel] if isinstance(sel, slice) else np.asarray(sel))
+        if order is not None:
+            pos = pos[order]
+        for i, ax in enumerate("XYZ"):
+            arr[ax][pos] = ints[i]
+    return n_chg, sum2, smax
+
+
 class _Subset:
     """The trajectory state of the points ``ok`` of a block."""
 
@@ -241,10 +329,14 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
             idx = np.flatnonzero(psid == key)
             n_sel += idx.size
             sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
-        jobs += [(sel, apri, new) for sel in sels]
+        jobs += [(sel, apri, new, key) for sel in sels]
 
     def run(job):
-        return _correct_block(job[0], arr, job[1], job[2], ctx)
+        sel, apri, new, key = job
+        if ctx.models is not None:
+            model, offset = ctx.models[key]
+            return _correct_block_fast(sel, arr, model, apri, new, offset, ctx)
+        return _correct_block(sel, arr, apri, new, ctx)
 
     k = len(jobs) if pool is None else int(inline_first)
     done = [run(j) for j in jobs[:k]]
@@ -256,6 +348,99 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
                 max((r[2] for r in results), default=0.0))
 
     return finish
+
+
+class _RawChunk:
+    """A chunk of LAS point records read as bytes (the laspy chunk's interface used here)."""
+
+    def __init__(self, buf, dtype):
+        self.buf = buf
+        self.array = buf.view(dtype)
+        self.offsets = None
+
+    def __len__(self):
+        return len(self.array)
+
+
+class _RawLas:
+    """Uncompressed LAS to uncompressed LAS without decoding: the header, VLRs, point records
+    and whatever follows them (EVLRs, waveform packets) are copied byte for byte; the point
+    records are read chunk by chunk into numpy (laspy's record dtype), X/Y/Z changed in
+    place, written back, and the header's offsets and bounds patched at the end.
+
+    About four times cheaper than laspy's decode and encode (which also recounts the returns)."""
+
+    #: byte positions in the LAS 1.0-1.4 public header block
+    OFFSETS_AT, BOUNDS_AT = 155, 179
+
+    def __init__(self, in_path, header, raw):
+        self.header = header
+        self.dtype = header.point_format.dtype()
+        self.rec = int(self.dtype.itemsize)
+        self.start = int(header.offset_to_point_data)
+        self.total = int(header.point_count)
+        self.src = open(in_path, "rb")
+        self.size = os.fstat(self.src.fileno()).st_size
+        self.out = raw
+        self.mins = np.full(3, np.iinfo(np.int64).max)
+        self.maxs = np.full(3, np.iinfo(np.int64).min)
+        self.offsets = None
+
+    def _put(self, b):
+        view = memoryview(b).cast("B")
+        while len(view):
+            n = self.out.write(view)
+            view = view[n:]
+
+    def begin(self):
+        self.src.seek(0)
+        self._put(self.src.read(self.start))
+
+    def chunk_iterator(self, n):
+        self.src.seek(self.start)
+        left = self.total
+        while left > 0:
+            k = min(int(n), left)
+            buf = np.empty(k * self.rec, dtype=np.uint8)
+            got = self.src.readinto(memoryview(buf))
+            if got < buf.size:
+                k = got // self.rec
+                if k:
+                    yield _RawChunk(buf[:k * self.rec], self.dtype)
+                return
+            left -= k
+            yield _RawChunk(buf, self.dtype)
+
+    def write_points(self, chunk):
+        a = chunk.array
+        for i, ax in enumerate("XYZ"):
+            v = a[ax]
+            self.mins[i] = min(self.mins[i], int(v.min()))
+            self.maxs[i] = max(self.maxs[i], int(v.max()))
+        if chunk.offsets is not None:
+            self.offsets = np.asarray(chunk.offsets, dtype=float)
+        self._put(chunk.buf)
+
+    def close(self, scales, offsets):
+        """Copy what follows the point records and patch the header."""
+        self.src.seek(self.start + self.total * self.rec)
+        while True:
+            b = self.src.read(1 << 24)
+            if not b:
+                break
+            self._put(b)
+        offsets = np.asarray(offsets, dtype=float)
+        self.out.seek(self.OFFSETS_AT)
+        self._put(offsets.astype("<f8").tobytes())
+        if self.total:
+            lo = self.mins * scales + offsets
+            hi = self.maxs * scales + offsets
+            self.out.seek(self.BOUNDS_AT)
+            self._put(np.array([hi[0], lo[0], hi[1], lo[1], hi[2], lo[2]], dtype="<f8").tobytes())
+        self.src.close()
+
+    def abort(self):
+        self.src.close()
 
 
 def _keep_extra_bytes_vlr(hout, hin):
@@ -271,7 +456,7 @@ def _keep_extra_bytes_vlr(hout, hin):
 
 def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_apriori, sensor_new, crs, *,
                   point_source_id=None, offset_l=None, frame=None, chunk_size=1_000_000, laz=None,
-                  progress=None, threads=None):
+                  progress=None, threads=None, method="fast"):
     """Write ``out_path``: ``in_path`` re-georeferenced from ``sensor_apriori`` to ``sensor_new``.
 
     interpolate(t_week) -> state with lat, lon, h, pos_ecef (N, 3), roll, pitch, heading and
@@ -288,6 +473,11 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     cores, at most MAX_THREADS); with more than one, chunk k is computed while chunk k - 1
     is written and k + 1 read. The output does not depend on chunk_size or threads.
     interpolate and to_week_seconds are then called from several threads at once.
+
+    method: "fast" (the default) computes the shifts from the shift model of
+    :mod:`~.shiftmodel` (within 5 micrometres of the exact chain, several times faster),
+    "exact" evaluates the exact chain per point; with a dict ``offset_l`` and no per-source
+    sensor models the exact chain is used.
 
     Scale and offset are kept unless the corrected coordinates would not fit the int32
     range; then the offsets move by whole scale steps to the centre of the bounds
@@ -308,6 +498,14 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
     groups = _groups(point_source_id, sensor_apriori, sensor_new)
+    if method not in ("fast", "exact"):
+        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
+    models = None
+    if method == "fast" and not (isinstance(offset_l, dict) and groups[0][0] is None):
+        models = {}
+        for key, apri, new in groups:
+            off = offset_l.get(key) if isinstance(offset_l, dict) else offset_l
+            models[key] = (ShiftModel(interpolate, crs, apri, new, off, frame), off)
     try:
         reader = laspy.open(in_path)
     except (laspy.errors.LaspyException, OSError, ValueError) as exc:
@@ -321,7 +519,8 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     for _ in range(2):
         try:
             result = _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs,
-                            chunk_size, laz, out_off, progress, threads)
+                            chunk_size, laz, out_off, progress, threads, models,
+                            None if changed else _margin(crs))
         except _Overflow as ov:
             if not changed:
                 with laspy.open(in_path) as r:
@@ -341,7 +540,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
 
 
 def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs, chunk_size, laz,
-           out_off, progress, threads):
+           out_off, progress, threads, models=None, margin=None):
     import laspy
 
     tmp = partial_path(out_path)
@@ -361,16 +560,21 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
                 raw = _RecordingFile(tmp, "w+")
             except OSError as exc:
                 raise wrap_os_error(exc, os.path.dirname(os.path.abspath(out_path))) from exc
+            use_raw = not hin.are_points_compressed and not compress
             try:
-                writer = laspy.open(io.BufferedRandom(raw), mode="w", header=hout, do_compress=compress)
+                if use_raw:
+                    writer = _RawLas(in_path, hin, raw)
+                    writer.begin()
+                else:
+                    writer = laspy.open(io.BufferedRandom(raw), mode="w", header=hout, do_compress=compress)
             except Exception as exc:  # noqa: BLE001 - any failure of the writer is an output failure
                 raise _write_error(exc, raw, out_path) from exc
             done = n_sel = n_chg = 0
             sum2, smax = 0.0, 0.0
             ctx = SimpleNamespace(interpolate=interpolate, to_week_seconds=to_week_seconds, offset_l=offset_l,
                                   frame=frame, crs=crs, in_off=in_off, out_off=np.asarray(out_off, dtype=float),
-                                  scales=scales)
-            it = iter(reader.chunk_iterator(chunk_size))
+                                  scales=scales, models=models, margin=margin)
+            it = iter((writer if use_raw else reader).chunk_iterator(chunk_size))
             pool = ThreadPoolExecutor(threads) if threads > 1 else None
             pending = None
             try:
@@ -410,16 +614,24 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
             if n_sel and not n_chg:
                 raise TrajectoryError(f"{in_path}: none of its {n_sel} points lies inside the trajectory "
                                       "coverage (check the trajectory file and the time system)")
-            _keep_extra_bytes_vlr(writer.header, hin)
             try:
-                if evlrs is not None and len(evlrs) > 0:
-                    writer.write_evlrs(evlrs)
-                writer.close()
-                writer = None
+                if use_raw:
+                    writer.close(scales, out_off)
+                    writer = None
+                    raw.close()
+                else:
+                    _keep_extra_bytes_vlr(writer.header, hin)
+                    if evlrs is not None and len(evlrs) > 0:
+                        writer.write_evlrs(evlrs)
+                    writer.close()
+                    writer = None
                 os.replace(tmp, out_path)
             except Exception as exc:  # noqa: BLE001
                 raise _write_error(exc, raw, out_path) from exc
     except BaseException as exc:
+        if isinstance(writer, _RawLas):
+            writer.abort()
+            writer = None
         for f in (writer, raw):  # the writer closes the file; without a writer close it directly
             if f is not None:
                 try:
@@ -445,4 +657,5 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
         "offsets": [float(v) for v in out_off],
         "compressed": compress,
         "out": out_path,
+        "method": "exact" if models is None else "fast",
     }
