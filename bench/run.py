@@ -206,6 +206,9 @@ def _rows(results):
     if b.get("status") == "ok":
         for r in b["rows"]:
             out.append([f"Correction {r['format']}", f"{_n(r['n_points'])} points",
+                        f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s, "
+                        f"shift model); exact chain {_f(r['exact_s'])} s (ratio {_f(r['exact_ratio'])})"
+                        if "exact_s" in r else
                         f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s)",
                         f"laspy copy {_f(r['floor_s'])} s ({_f(r['floor_points_per_s'] / 1e6)} M pts/s)",
                         _f(r["ratio"]), ">= 0.7", _met(r["ratio"] >= 0.7)])
