@@ -249,7 +249,8 @@ def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
     """_correct_block through the shift model (plugin.core.shiftmodel): the points sorted by
     time (when they are not), runs of servable segments shifted by the model in place, the
     others (trajectory ends and gaps) through the exact chain."""
-    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
+    t = np.ascontiguousarray(ctx.to_week_seconds(np.ascontiguousarray(arr["gps_time"][sel], dtype=float)),
+                             dtype=float)
     n = t.size
     if n == 0:
         return 0, 0.0, 0.0
@@ -265,13 +266,19 @@ def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
         ints = [v[order] for v in ints]
     served, other = model.runs(t[:n_fin])
     n_chg, sum2, smax = 0, 0.0, 0.0
+    lo = np.full(3, INT32_MAX, dtype=np.int64)
+    hi = np.full(3, INT32_MIN, dtype=np.int64)
+    covered = 0
     for seg, a, e in served:
         try:
-            s2, mx = shift_run(seg, model.beta, model.kappa0, t[a:e], [v[a:e] for v in ints], ctx.scales,
-                               ctx.out_off, ctx.margin)
+            s2, mx, (blo, bhi) = shift_run(seg, model.beta, model.kappa0, t[a:e], [v[a:e] for v in ints],
+                                           ctx.scales, ctx.out_off, ctx.margin)
         except StepOverflow as ov:
             raise _Overflow("XYZ"[ov.axis], float(ov.value) * ctx.scales[ov.axis] + ctx.out_off[ov.axis]) from None
         n_chg, sum2, smax = n_chg + (e - a), sum2 + s2, max(smax, mx)
+        np.minimum(lo, blo, out=lo)
+        np.maximum(hi, bhi, out=hi)
+        covered += e - a
     for a, e in other:
         ok = model.valid(t[a:e])
         if ok.any():
@@ -284,13 +291,20 @@ def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
                     raise _Overflow(ax, float(bad) * ctx.scales[i] + ctx.out_off[i])
                 ints[i][idx] = v
             n_chg, sum2, smax = n_chg + c, sum2 + s2, max(smax, mx)
+    if covered < n:   # the bounds of the points the runs did not hold
+        rest = np.ones(n, dtype=bool)
+        for _seg, a, e in served:
+            rest[a:e] = False
+        for i in range(3):
+            v = ints[i][rest]
+            lo[i], hi[i] = min(lo[i], int(v.min())), max(hi[i], int(v.max()))
     if copied:
         pos = (np.arange(len(arr))[sel] if isinstance(sel, slice) else np.asarray(sel))
         if order is not None:
             pos = pos[order]
         for i, ax in enumerate("XYZ"):
             arr[ax][pos] = ints[i]
-    return n_chg, sum2, smax
+    return n_chg, sum2, smax, (lo, hi)
 
 
 class _Subset:
@@ -318,6 +332,12 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
                 raise _Overflow(ax, float(v[np.argmax(np.abs(v))]) * ctx.scales[i] + ctx.out_off[i])
             arr[ax] = v.astype(np.int32)
     chunk.offsets = np.array(ctx.out_off, dtype=float)
+    if ctx.models is not None and n:
+        # the shift models' segments for the whole chunk at once (one vectorised build) from
+        # every 64th point; a segment holding none of those is built by its block
+        t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][::64], dtype=float)), dtype=float)
+        for model, _off in ctx.models.values():
+            model.prepare(t)
     psid = None if groups[0][0] is None else np.asarray(arr["point_source_id"]).astype(np.int64)
     n_sel = 0
     jobs = []
@@ -344,6 +364,9 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
 
     def finish():
         results = done + [f.result() for f in futures]
+        # the chunk's integer bounds when the blocks hold all its points and report theirs
+        if isinstance(chunk, _RawChunk) and n_sel == n and results and all(len(r) > 3 for r in results):
+            chunk.bounds = (np.min([r[3][0] for r in results], axis=0), np.max([r[3][1] for r in results], axis=0))
         return (n_sel, sum(r[0] for r in results), sum(r[1] for r in results),
                 max((r[2] for r in results), default=0.0))
 
@@ -357,6 +380,7 @@ class _RawChunk:
         self.buf = buf
         self.array = buf.view(dtype)
         self.offsets = None
+        self.bounds = None
 
     def __len__(self):
         return len(self.array)
@@ -413,10 +437,14 @@ class _RawLas:
 
     def write_points(self, chunk):
         a = chunk.array
-        for i, ax in enumerate("XYZ"):
-            v = a[ax]
-            self.mins[i] = min(self.mins[i], int(v.min()))
-            self.maxs[i] = max(self.maxs[i], int(v.max()))
+        if chunk.bounds is not None:   # reported by the blocks that shifted the points
+            np.minimum(self.mins, chunk.bounds[0], out=self.mins)
+            np.maximum(self.maxs, chunk.bounds[1], out=self.maxs)
+        else:
+            for i, ax in enumerate("XYZ"):
+                v = np.ascontiguousarray(a[ax])   # reductions over the strided field are several times slower
+                self.mins[i] = min(self.mins[i], int(v.min()))
+                self.maxs[i] = max(self.maxs[i], int(v.max()))
         if chunk.offsets is not None:
             self.offsets = np.asarray(chunk.offsets, dtype=float)
         self._put(chunk.buf)

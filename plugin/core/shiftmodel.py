@@ -232,7 +232,7 @@ class ShiftModel:
             g = gi[b]
             a = np.einsum("ij,njk->nik", jc[g], r_eb[b])          # body -> CRS at the fine nodes
             a_inv = np.einsum("nji,jk->nik", r_eb[b], jinv[g])    # CRS -> body
-            f = np.einsum("nij,jk,nkl->nil", a, self.mm, a_inv)
+            f = np.matmul(np.matmul(a, self.mm), a_inv)
             h1 = a @ (self.dl - self.mm @ self.lo)
             if self.offset is not None:
                 if self.frame is not None:
@@ -410,22 +410,21 @@ def shift_run(seg, beta, kappa0, t, ints, scales, offsets, margin=None):
     arrays (views into the LAS record, or copies) of coordinates relative to ``offsets`` with
     ``scales`` (CRS units). m <= RUN. ``margin``: (3,) CRS units every coordinate can move
     without leaving int32 (None: each run is checked). Returns (sum of squared shift lengths,
-    largest shift length), metres; StepOverflow when a coordinate would leave int32."""
+    largest shift length (metres), (mins, maxs) of the shifted integers); StepOverflow when a
+    coordinate would leave int32."""
     ws = _WS
     m = t.size
     tmp, kap, i32, f64 = ws.tmp[:m], ws.kap[:m], ws.i32[:m], ws.f64[:m]
     p, d, y = ws.p[:, :m], ws.d[:, :m], ws.y[:, :m]
     w = d[16]
     np.subtract(t, seg.t_a, out=f64)
-    f64 *= seg.inv_h
-    w[...] = f64
+    np.multiply(f64, seg.inv_h, out=w, casting="same_kind")
     for i in range(3):
         # p' = X s + off - O  =  (X - X_o) s + r,  X_o the integer step nearest O
         xo = min(max(round((float(seg.origin[i]) - float(offsets[i])) / float(scales[i])), -2 ** 31), 2 ** 31 - 1)
         r = xo * float(scales[i]) + float(offsets[i]) - float(seg.origin[i])
         np.subtract(ints[i], np.int32(xo), out=i32)
-        p[i] = i32
-        p[i] *= _F32(scales[i])
+        np.multiply(i32, _F32(scales[i]), out=p[i], dtype=_F32)
         p[i] += _F32(r)
         # d = p' - x_P(w), then w d and w^2 d
         np.multiply(w, seg.x_p[2][i], out=tmp)
@@ -469,20 +468,21 @@ def shift_run(seg, beta, kappa0, t, ints, scales, offsets, margin=None):
     per_unit = np.sqrt(seg.g.astype(float))              # metres per CRS unit, per axis
     f32_ok = big < _F32_STEPS * float(np.min(np.asarray(scales, dtype=float) * per_unit))
     check = margin is None or not big < 0.5 * float(np.min(np.asarray(margin, dtype=float) * per_unit))
+    bounds = (np.empty(3, dtype=np.int64), np.empty(3, dtype=np.int64))
     for i in range(3):
-        if f32_ok:
+        if f32_ok and not check:
             delta[i] *= _F32(1.0 / scales[i])
-            np.rint(delta[i], out=delta[i])
-            i32[...] = delta[i]
+            np.rint(delta[i], out=i32, casting="unsafe")
         else:
-            f64[...] = delta[i]
-            f64 *= 1.0 / scales[i]
+            np.multiply(delta[i], 1.0 / scales[i], out=f64)
             np.rint(f64, out=f64)
+            if check:
+                v = ints[i] + f64          # float64: exact for these integers
+                lo, hi = float(v.min()), float(v.max())
+                if not (lo >= -2 ** 31 and hi <= 2 ** 31 - 1):
+                    raise StepOverflow(i, lo if not lo >= -2 ** 31 else hi)
             i32[...] = f64
-        if check:
-            v = ints[i].astype(np.int64) + i32 if f32_ok else ints[i].astype(np.int64) + f64.astype(np.int64)
-            lo, hi = int(v.min()), int(v.max())
-            if lo < -2 ** 31 or hi > 2 ** 31 - 1:
-                raise StepOverflow(i, lo if lo < -2 ** 31 else hi)
-        np.add(ints[i], i32, out=ints[i])
-    return total, big
+        np.add(ints[i], i32, out=i32)
+        bounds[0][i], bounds[1][i] = i32.min(), i32.max()   # contiguous: cheap here
+        ints[i][...] = i32
+    return total, big, bounds
