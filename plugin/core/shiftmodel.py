@@ -221,6 +221,28 @@ class ShiftModel:
         origin[good] = p_crs[np.flatnonzero(good), first[good]]
         jinv, jc, kk = self._jacobians(origin[good]) if good.any() else (None, None, None)
         gi = np.cumsum(good) - 1
+        # everything at the fine nodes of all good bases at once: (nb_good, _FINE + 1, ...)
+        idx = np.flatnonzero(good)
+        if idx.size:
+            reb = r_eb[idx]
+            a_all = np.matmul(jc[:, None], reb)                            # body -> CRS
+            ainv_all = np.matmul(np.swapaxes(reb, -1, -2), jinv[:, None])  # CRS -> body
+            f_all = np.matmul(np.matmul(a_all, self.mm), ainv_all)
+            h1_all = a_all @ (self.dl - self.mm @ self.lo)
+            if self.offset is not None:
+                if self.frame is not None:
+                    h1_all += (jc @ (self.frame.r_l2e @ self.offset))[:, None, :]
+                else:
+                    enu = r_enu2e(safe(lat.reshape(nb, -1)[idx]), safe(lon.reshape(nb, -1)[idx]))
+                    h1_all += np.einsum("gij,gnjk,k->gni", jc, enu, self.offset)
+            h2_all = a_all @ (self.m1 @ self.lo)
+            c_all = np.einsum("gnji,j->gni", ainv_all, self.ex_o)           # v_x = c_o . (A u)
+            an_all = a_all @ self.ex_n
+            xp_all = p_crs[idx] - origin[idx][:, None, :]
+            sc = np.sqrt((jinv * jinv).sum(axis=1))                         # metres per CRS unit
+            whole = ok[idx].all(axis=1) & valid[idx].all(axis=1)
+            levels = self._levels(whole, f_all * sc[:, None, :, None] / sc[:, None, None, :],
+                                  xp_all * sc[:, None, :], h1_all * sc[:, None, :])
         for b in range(nb):
             base = _Base()
             base.valid = valid[b]
@@ -230,52 +252,44 @@ class ShiftModel:
                 bases.append(base)
                 continue
             g = gi[b]
-            a = np.einsum("ij,njk->nik", jc[g], r_eb[b])          # body -> CRS at the fine nodes
-            a_inv = np.einsum("nji,jk->nik", r_eb[b], jinv[g])    # CRS -> body
-            f = np.matmul(np.matmul(a, self.mm), a_inv)
-            h1 = a @ (self.dl - self.mm @ self.lo)
-            if self.offset is not None:
-                if self.frame is not None:
-                    h1 += jc[g] @ (self.frame.r_l2e @ self.offset)
-                else:
-                    enu = r_enu2e(safe(lat.reshape(nb, -1)[b]), safe(lon.reshape(nb, -1)[b]))
-                    h1 += np.einsum("ij,njk,k->ni", jc[g], enu, self.offset)
-            h2 = a @ (self.m1 @ self.lo)
-            c_o = np.einsum("nji,j->ni", a_inv, self.ex_o)       # v_x = c_o . (A u)
-            a_n = a @ self.ex_n
-            x_p = p_crs[b] - origin[b]
-            sc = np.sqrt((jinv[g] * jinv[g]).sum(axis=0))      # metres per CRS unit, per axis
-            base.level = self._level(ok[b], valid[b], sc[:, None] * f / sc[None, :], x_p * sc, h1 * sc)
-            base.segments = self._segments(ks[b], base.level, ok[b], valid[b], origin[b], f, x_p, h1, h2,
-                                           c_o, a_n, jinv[g], kk[g])
+            base.level = int(levels[g])
+            base.segments = self._segments(ks[b], base.level, ok[b], valid[b], origin[b], f_all[g], xp_all[g],
+                                           h1_all[g], h2_all[g], c_all[g], an_all[g], jinv[g], kk[g])
             bases.append(base)
         return bases
 
-    def _level(self, ok, valid, f, x_p, h1):
-        """The coarsest level whose quadratic time interpolation meets TIME_TOLERANCE_M on
-        every servable segment; MAX_LEVEL where nodes are invalid (to serve as much as possible).
-        f, x_p, h1 in metres (scaled from the CRS's units)."""
-        if not ok.all() or not valid.all():
-            return MAX_LEVEL
-        fnorm = np.abs(f).sum(axis=2).max()
+    @staticmethod
+    def _levels(whole, f, x_p, h1):
+        """Per base (axis 0): the coarsest level whose quadratic time interpolation meets
+        TIME_TOLERANCE_M (f, x_p, h1 in metres, scaled from the CRS's units); MAX_LEVEL where
+        a node or validity sample is invalid (``whole`` False: to serve as much as possible)."""
+        nb = f.shape[0]
+        out = np.full(nb, MAX_LEVEL)
+        todo = whole.copy()
+        fnorm = np.abs(f).sum(axis=3).max(axis=(1, 2))
         for level in range(MAX_LEVEL):
+            if not todo.any():
+                break
             n = 2 ** level
             span = _FINE // n
-            idx = np.arange(n) * span
+            i0 = np.arange(n) * span
             q = span // 4
-            err = 0.0
+            err = np.zeros(nb)
             for w, off in ((0.25, q), (0.75, 3 * q)):
                 for vals, scale in ((f, REFERENCE_RANGE_M), (x_p, fnorm), (h1, 1.0)):
-                    c0, c1, c2 = _quadratic(vals[idx], vals[idx + span // 2], vals[idx + span])
-                    approx = c0 + w * c1 + w * w * c2
+                    v0, vh, v1, vq = vals[:, i0], vals[:, i0 + span // 2], vals[:, i0 + span], vals[:, i0 + off]
                     if vals is h1:   # h1 is interpolated linearly
-                        approx = vals[idx] + w * (vals[idx + span] - vals[idx])
-                    dev = np.abs(approx - vals[idx + off])
-                    dev = dev.sum(axis=-1).max(axis=-1) if dev.ndim == 3 else dev.max(axis=-1)
-                    err += float(dev.max()) * scale
-            if err <= TIME_TOLERANCE_M:
-                return level
-        return MAX_LEVEL
+                        approx = v0 + w * (v1 - v0)
+                    else:
+                        c0, c1, c2 = _quadratic(v0, vh, v1)
+                        approx = c0 + w * c1 + w * w * c2
+                    dev = np.abs(approx - vq)
+                    dev = dev.sum(axis=-1).max(axis=-1) if dev.ndim == 4 else dev.max(axis=-1)
+                    err += dev.max(axis=1) * scale
+            meets = todo & (err <= TIME_TOLERANCE_M)
+            out[meets] = level
+            todo &= ~meets
+        return out
 
     def _segments(self, kb, level, ok, valid, origin, f, x_p, h1, h2, c_o, a_n, jinv, kk):
         n = 2 ** level
