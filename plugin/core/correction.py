@@ -1,6 +1,6 @@
 """Re-georeference a LAS/LAZ strip with new sensor parameters, chunk by chunk.
 
-Two methods give the same points (within 10 micrometres, tests/test_shiftmodel.py):
+Two methods give the same points (within 15 micrometres, tests/test_shiftmodel.py):
 
 - "fast" (the default): the shift model of :mod:`~.shiftmodel`. The re-georeferencing
   shift is evaluated exactly at the nodes of short segments of the flight and, per point,
@@ -20,7 +20,8 @@ Correcting with the a priori model returns every point unchanged with either.
 Uncompressed LAS to LAS is copied record by record without decoding (:class:`_RawLas`);
 LAZ goes through laspy/lazrs. Each chunk of ``chunk_size`` points is computed in blocks of
 BLOCK points on a pool of threads while the previous chunk is written and the next one
-read. The output does not depend on the chunk size or the number of threads.
+read. The output does not depend on the number of threads; with the exact method not on the
+chunk size either (with the fast one a float32 rounding tie may, rarely, differ by a step).
 
 Only X/Y/Z and the header bounds change; every other dimension, the VLRs, EVLRs, CRS and
 header fields are copied. The output is written to a hidden ``.NAME.partial`` beside it and
@@ -503,7 +504,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     interpolate and to_week_seconds are then called from several threads at once.
 
     method: "fast" (the default) computes the shifts from the shift model of
-    :mod:`~.shiftmodel` (within 5 micrometres of the exact chain, several times faster),
+    :mod:`~.shiftmodel` (within 15 micrometres of the exact chain, several times faster),
     "exact" evaluates the exact chain per point; with a dict ``offset_l`` and no per-source
     sensor models the exact chain is used.
 

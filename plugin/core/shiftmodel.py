@@ -33,9 +33,11 @@ checked per base interval against the exact values at quarter nodes and the inte
 halved (down to BASE_S / 2^MAX_LEVEL) until it is below TIME_TOLERANCE_M at
 REFERENCE_RANGE_M; the rest is third order (|p'|^3 / R_earth^2 |M1 - I| and
 |p'| / R_earth |x_P| |M1 - I|: micrometres). tests/test_shiftmodel.py holds it to the exact
-chain within 5 micrometres for bore-sight changes up to 0.5 deg, range changes of 10 cm and
-1.4 km ranges; a point's result depends only on its own time and coordinates (segments are
-anchored at multiples of BASE_S), not on the chunk or block it is computed in.
+chain within 4 micrometres for 0.1 deg bore-sight and 8 cm range changes, and within 15
+micrometres for changes of every parameter up to 0.5 deg under an a priori model with metre
+along-track residuals (UTM and geographic CRS). A point's result depends only on its own time and coordinates (segments are
+anchored at multiples of BASE_S), not on the thread it is computed on; another chunk size
+can change the float32 sums of the matrix product (BLAS) and so, rarely, a rounding tie.
 
 The per-point work is about 200 float32 operations on blocks of up to RUN points, with one
 small matrix product; points of blocks not sorted by time are sorted first. Validity:
