@@ -276,10 +276,39 @@ def _rows(results):
     return out
 
 
+def _cpu_seconds():
+    """(CPU seconds all processes spent busy, CPU seconds this process and its children spent),
+    or None without /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    hz = os.sysconf("SC_CLK_TCK")
+    busy = (sum(v[:8]) - v[3] - (v[4] if len(v) > 4 else 0)) / hz    # all but idle and iowait
+    t = os.times()
+    return busy, t.user + t.system + t.children_user + t.children_system
+
+
+def _other_cores(cpu0, wall):
+    """How many cores other processes kept busy on average during the run (None if unknown)."""
+    cpu1 = _cpu_seconds()
+    if cpu0 is None or cpu1 is None or wall <= 0:
+        return None
+    return max(0.0, ((cpu1[0] - cpu0[0]) - (cpu1[1] - cpu0[1])) / wall)
+
+
 def _busy_note(doc):
     """A warning line when other work shared the machine (absolute times then run long)."""
     meta = doc["meta"]
     cores = meta["machine"]["cores"] or 1
+    other = meta.get("other_cores")
+    if other is not None:   # what other processes used, not the load this run causes itself
+        if other <= 0.25:
+            return []
+        return [f"**The machine was busy**: other processes kept {_f(other)} of the {cores} cores busy on "
+                "average; absolute times are inflated and vary between runs; the ratios against references "
+                "measured in the same run hold better.", ""]
     load = max([meta["loadavg_start"][0], meta["loadavg_end"][0]]
                + [r.get("loadavg_1min_start", 0.0) for r in doc["results"].values()])
     if load <= 0.5 * cores:
@@ -298,7 +327,9 @@ def markdown(doc):
              f"{_f(m['duration_s'])} s, commit {m['commit'] or '?'}) on {mc['cores']} cores "
              f"{mc['cpu']}, {mc['memory_gb']} GB, numpy {mc['versions']['numpy']} ({blas}), "
              f"open3d {mc['versions'].get('open3d') or 'unavailable'}; load average "
-             f"{_f(m['loadavg_start'][0])} at the start, {_f(m['loadavg_end'][0])} at the end.", "",
+             f"{_f(m['loadavg_start'][0])} at the start, {_f(m['loadavg_end'][0])} at the end"
+             + (f"; other processes used {_f(m['other_cores'])} cores on average." if m.get("other_cores") is not None
+                else "."), "",
              *_busy_note(doc),
              "| Benchmark | Size | StripCal | Reference | Ratio | Target | Met |",
              "|---|---|---|---|---|---|---|"]
@@ -341,6 +372,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     date = now_iso()
     load0 = os.getloadavg()
+    cpu0 = _cpu_seconds()
     if args.keep:
         os.makedirs(args.keep, exist_ok=True)
         results = run_all(sizes, args.keep, only)
@@ -350,7 +382,8 @@ def main(argv=None):
     doc = {"meta": {"date": date, "command": "python -m bench.run" + ("".join(f" {a}" for a in (argv or sys.argv[1:]))),
                     "quick": bool(args.quick), "sizes": sizes, "duration_s": time.perf_counter() - t0,
                     "commit": git_commit(), "machine": machine(), "requirements_install": install,
-                    "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+                    "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                    "other_cores": _other_cores(cpu0, time.perf_counter() - t0)},
            "results": results}
     md_path, text = write_results(doc, args.out)
     print()
