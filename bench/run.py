@@ -26,7 +26,7 @@ SIZES = {
               "chunk_size": 1_000_000},
     "full": {"correction_points": 3_000_000, "adjust_obs": [10_000, 100_000, 1_000_000],
              "plane_points": [1_000_000], "rss_points": [1_000_000, 10_000_000], "rss_apply": True,
-             "demo_preset": "medium", "repeats": 2, "chunk_size": 1_000_000},
+             "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000},
 }
 REQUIREMENTS = os.path.join(ROOT, "bench", "requirements.txt")
 #: Debian 12 packages of the shared libraries open3d 0.20's wheel links to but does not ship

@@ -49,7 +49,7 @@ INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 MARGIN_PROJECTED = 1000.0
 MARGIN_GEOGRAPHIC = 0.01
 #: points computed at once: a block's arrays stay in the CPU caches
-BLOCK = 1 << 16
+BLOCK = 1 << 17
 #: default number of threads computing blocks (at most the number of cores)
 MAX_THREADS = 4
 

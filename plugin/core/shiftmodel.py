@@ -65,7 +65,7 @@ VALID_STEP_S = BASE_S / _N_VALID
 #: step of the finite differences giving the CRS's Jacobian and curvature, metres
 STENCIL_M = 100.0
 #: points computed in one pass (the arrays stay in the CPU caches)
-RUN = 65536
+RUN = 1 << 17
 
 _FINE = 2 ** (MAX_LEVEL + 1)          # fine nodes per base interval (quarter nodes down to MAX_LEVEL - 1)
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
