@@ -152,6 +152,8 @@ def settings_rows(cfg):
                          f"min {cfg['planes']['min_points']} points)"),
         ("time system / GPS week", f"{cfg['time_system']} / {cfg['gps_week'] or 'from the LAS header'}"),
         ("data snooping", f"{'on' if cfg['adjustment']['snooping'] else 'off'}, alpha {cfg['adjustment']['alpha']}"),
+        ("point correction", "shift model (within 15 micrometres of the exact chain)"
+         if cfg["output"].get("correction_method", "fast") == "fast" else "exact chain, point by point"),
     ]
     return rows
 

@@ -59,3 +59,14 @@ def test_broken_json_names_the_file(tmp_path):
         load_config(str(p))
     with pytest.raises(ConfigError, match="no such file"):
         load_config(str(tmp_path / "missing.json"))
+
+
+def test_correction_method_is_fast_or_exact():
+    from plugin.core.config import load_config
+    from plugin.core.errors import ConfigError
+
+    assert load_config({"command": "apply"})["output"]["correction_method"] == "fast"
+    assert load_config({"command": "apply", "output": {"correction_method": "exact"}})["output"][
+        "correction_method"] == "exact"
+    with pytest.raises(ConfigError, match="output.correction_method.*fast.*exact.*'quick'"):
+        load_config({"command": "apply", "output": {"correction_method": "quick"}})

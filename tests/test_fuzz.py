@@ -374,6 +374,7 @@ TYPES = {
     "adjustment.max_iterations": int, "adjustment.tolerance": NUMBER, "adjustment.snooping": bool,
     "adjustment.alpha": NUMBER, "adjustment.max_rejection_rounds": int, "qc.cell_size_m": NUMBER,
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,
+    "output.correction_method": str,
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
 }
 

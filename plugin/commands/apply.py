@@ -134,6 +134,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
         interpolate = stages.covered_interpolator(inputs.trajectory, cfg["max_gap_s"])
         res = correction.correct_strip(path, dst, interpolate, conv, apriori, sensor_new, inputs.crs,
                                        offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
+                                       method=cfg["output"]["correction_method"],
                                        progress=progress.sub(k / len(files), (k + 1) / len(files)))
         if reports is not None:
             reports.append(dict(res, name=os.path.basename(path), input_offsets=list(strip.info.offsets),

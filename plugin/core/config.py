@@ -91,7 +91,8 @@ DEFAULTS = {
     "qc": {"cell_size_m": 2.0},
     # apply_strip_offsets: the calibration flight's corrected strips also take out each strip's
     # estimated trajectory offsets (apply, on other flights, uses the sensor parameters only)
-    "output": {"laz": None, "chunk_size": 1_000_000, "apply_strip_offsets": True},
+    "output": {"laz": None, "chunk_size": 1_000_000, "apply_strip_offsets": True,
+               "correction_method": "fast"},  # "fast": the shift model; "exact": the exact chain per point
     "calibration": None,                   # apply: path of calibration.json
     "out": None,
     "overwrite": False,
@@ -291,6 +292,10 @@ def validate(cfg):
         raise ConfigError("output.chunk_size", f"expected an integer >= 1000, got {o['chunk_size']!r}")
     if not isinstance(o["apply_strip_offsets"], bool):
         raise ConfigError("output.apply_strip_offsets", f"expected true or false, got {o['apply_strip_offsets']!r}")
+    if o["correction_method"] not in ("fast", "exact"):
+        raise ConfigError("output.correction_method",
+                          f"expected \"fast\" (the shift model, within 15 micrometres of the exact chain) or "
+                          f"\"exact\", got {o['correction_method']!r}")
     if not _is_int(c["seed"]):
         raise ConfigError("seed", f"expected an integer, got {c['seed']!r}")
     if not isinstance(c["preset"], str):
