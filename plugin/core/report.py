@@ -605,6 +605,11 @@ def _title_page(doc, ctx):
                       size=SIZE_SMALL, color="0.3")
 
 
+def _t_value(t):
+    """t to one decimal, whole numbers from 100 on (the column stays one line)."""
+    return f"{t:.0f}" if abs(t) >= 100 else f"{t:.1f}"
+
+
 def _parameters(doc, ctx):
     doc.start_section("Calibration parameters")
     doc.paragraph("Estimate: the value to use (a priori value plus the estimated correction; for a fixed "
@@ -614,13 +619,14 @@ def _parameters(doc, ctx):
     doc.gap(0.06)
     rows = []
     for p in ctx.parameters:
-        status = f"fixed: {p.reason}" if p.fixed and p.reason else ("fixed" if p.fixed else "estimated")
+        status = ((p.reason if p.reason.lower().startswith("fixed") else f"fixed: {p.reason}")
+                  if p.fixed and p.reason else ("fixed" if p.fixed else "estimated"))
         sig = "–" if p.significant is None or p.fixed else ("yes" if p.significant else "no")
         rows.append((p.name, p.unit, _num(p.apriori, p.unit), _num(p.estimate, p.unit),
                      "–" if p.fixed else _num(p.sigma, p.unit),
-                     "–" if p.fixed or p.t_statistic is None else f"{p.t_statistic:.1f}", sig, status))
-    doc.table([_Col("Parameter", 0.2), _Col("Unit", 0.07), _Col("A priori", 0.11, "right"),
-               _Col("Estimate", 0.12, "right"), _Col("σ", 0.1, "right"), _Col("t", 0.07, "right"),
+                     "–" if p.fixed or p.t_statistic is None else _t_value(p.t_statistic), sig, status))
+    doc.table([_Col("Parameter", 0.19), _Col("Unit", 0.06), _Col("A priori", 0.11, "right"),
+               _Col("Estimate", 0.12, "right"), _Col("σ", 0.1, "right"), _Col("t", 0.09, "right"),
                _Col("Signif.", 0.08, "center"), _Col("Status", 0.25)], rows)
     if ctx.settings:
         doc.gap(0.2)
