@@ -177,3 +177,36 @@ def test_second_run_needs_overwrite(calibrated, capsys):
     code = cli.main(["qc", "--quiet", "--strips", *sim.strips[:2], "--out", str(calibrated["out"])])
     assert code == 2
     assert "already holds" in capsys.readouterr().err
+
+
+def test_existing_results_are_refused_before_the_work(calibrated, capsys, monkeypatch):
+    """calibrate and apply into a folder that holds their results: refused before any strip is read."""
+    from plugin import stages
+
+    def never(*a, **k):
+        raise AssertionError("the strips were read before the output folder was checked")
+
+    sim = calibrated["sim"]
+    out = str(calibrated["out"])
+    monkeypatch.setattr(stages, "load_inputs", never)
+    code = cli.main(["calibrate", "--quiet", "--strips", *sim.strips, "--trajectory", sim.trajectory, "--out", out])
+    assert code == 2
+    assert "already holds calibration.json" in capsys.readouterr().err
+
+
+def test_apply_refuses_existing_corrected_files_before_correcting(calibrated, capsys, monkeypatch, tmp_path):
+    import shutil
+
+    from plugin.core import correction
+
+    def never(*a, **k):
+        raise AssertionError("a strip was corrected before the output folder was checked")
+
+    sim = calibrated["sim"]
+    monkeypatch.setattr(correction, "correct_strip", never)
+    cal = shutil.copy(calibrated["out"] / "calibration.json", tmp_path / "calibration.json")
+    code = cli.main(["apply", "--quiet", "--calibration", str(cal),
+                     "--strips", *sim.strips, "--trajectory", sim.trajectory, "--out", str(calibrated["out"])])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "already holds corrected/" in err and "--overwrite" in err

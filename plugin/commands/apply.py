@@ -57,6 +57,8 @@ def run(cfg, progress):
     with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
         inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
         inputs.sensor = sensor_from_json(apriori)
+        st.refuse_existing([os.path.join("corrected", corrected_name(p, cfg))
+                            for p in dict.fromkeys(s.path for s in inputs.strips)])   # before the work
         reports = []
         paths = correct_all(cfg, inputs, doc["sensor_estimated"], st, progress.sub(0.2, 1.0), reports=reports)
     final = [st.final(os.path.relpath(p, st.staging)) for p in paths]
@@ -123,11 +125,8 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
             else:
                 sensor_new = {psid: strip_sensor(new, att) for psid, (_pos, att) in per.items()}
                 offset = {psid: np.asarray(pos, float) for psid, (pos, _att) in per.items()}
-        name = os.path.basename(path)
         laz = cfg["output"]["laz"]
-        if laz is True and not name.lower().endswith(".laz"):
-            name = os.path.splitext(name)[0] + ".laz"
-        dst = st.path(os.path.join("corrected", name))
+        dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
         apriori = inputs.sensor
         if isinstance(sensor_new, dict):
             apriori = {psid: inputs.sensor for psid in sensor_new}
@@ -141,6 +140,14 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
                                 time_notes=list(conv.notes)))
         out.append(dst)
     return out
+
+
+def corrected_name(path, cfg):
+    """The name of a strip's corrected file (.laz when the set-up asks for LAZ)."""
+    name = os.path.basename(path)
+    if cfg["output"]["laz"] is True and not name.lower().endswith(".laz"):
+        name = os.path.splitext(name)[0] + ".laz"
+    return name
 
 
 def summary(result):

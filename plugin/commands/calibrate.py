@@ -103,6 +103,7 @@ def run(cfg, progress):
     t0 = time.time()
     timings = {}
     with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
+        st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
         inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.15))
         stages.require_overlap(inputs.strips)

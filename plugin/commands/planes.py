@@ -99,6 +99,7 @@ def run(cfg, progress):
 
     stages.require(cfg, "strips", "out")
     with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
+        st.refuse_existing(["planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips")
         inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.2), need_trajectory=bool(cfg["trajectory"]))
         if cfg["trajectory"]:

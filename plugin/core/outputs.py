@@ -87,16 +87,21 @@ class OutputStaging:
     def existing(self, rels):
         return [r for r in rels if os.path.exists(self.final(r))]
 
-    def commit(self):
-        rels = []
-        for root, _dirs, files in os.walk(self.staging):
-            for f in files:
-                rels.append(os.path.relpath(os.path.join(root, f), self.staging))
+    def refuse_existing(self, rels):
+        """OutputError now, before the work, when outputs named ``rels`` exist already and may
+        not be overwritten (commit() checks every output again at the end)."""
         clash = self.existing(rels)
         if clash and not self.overwrite:
             raise OutputError(
                 f"output folder {self.out_dir} already holds {', '.join(sorted(clash)[:3])}"
                 f"{' and more' if len(clash) > 3 else ''}: use --overwrite (overwrite: true) or another folder")
+
+    def commit(self):
+        rels = []
+        for root, _dirs, files in os.walk(self.staging):
+            for f in files:
+                rels.append(os.path.relpath(os.path.join(root, f), self.staging))
+        self.refuse_existing(rels)
         for rel in sorted(rels):
             dst = self.final(rel)
             os.makedirs(os.path.dirname(dst), exist_ok=True)
