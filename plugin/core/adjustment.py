@@ -81,6 +81,7 @@ import numpy as np
 from .config import DEFAULT_ESTIMATE, PARAMETERS
 from .errors import AdjustmentError, ConfigError
 from .georeferencing import SensorModel, r_bore, rpy_matrix
+from .planes import FLAT_SLOPE_DEG   # one limit for "flat" in the geometry check and here
 from .progress import ensure
 
 #: the eight observations of a point, in the columns of A
@@ -182,7 +183,7 @@ class AdjustOptions:
     alpha_group: float = 1e-5
     rejection_ratio: float = 0.5
     max_sigma_m: float = 0.1
-    flat_slope_limit: float = math.radians(3.0)
+    flat_slope_limit: float = math.radians(FLAT_SLOPE_DEG)
     min_plane_points: int = 4
     min_planes: int = 3
 
