@@ -902,9 +902,12 @@ def _planes_map(doc, ctx):
         doc.paragraph("No tie planes to show.")
         return
     by_sigma = ctx.plane_colour == "sigma0"
+    n_flag = sum(1 for p in ctx.planes if p.flagged)
     doc.paragraph(f"{len(ctx.planes)} tie planes (footprints coloured by "
-                  f"{'the σ0 of their points (cm)' if by_sigma else 'slope (deg)'}; red outline: flagged) and the "
+                  f"{'the σ0 of their points before calibration (cm)' if by_sigma else 'slope (deg)'}) and the "
                   "flight lines (arrow: flight direction)."
+                  + (f" Outlined in red: the {n_flag} plane{'s' if n_flag != 1 else ''} with a diagnostic flag "
+                     "(see 'Plane flags' at the end)." if n_flag else "")
                   + (f" Coordinates: {ctx.crs_name}." if ctx.crs_name else ""))
     xy = [np.asarray(p.polygon, dtype=float).reshape(-1, 2) for p in ctx.planes]
     xy += [np.asarray(f.xy, dtype=float).reshape(-1, 2) for f in ctx.flight_lines]
@@ -957,7 +960,8 @@ def _planes_map(doc, ctx):
         mid = int(np.sum((slopes >= 5) & (slopes < 30)))
         doc.paragraph(f"Slopes: {int(np.sum(slopes < 5))} planes below 5°, {mid} "
                       f"between 5° and 30°, {int(np.sum(slopes >= 30))} at 30° or more. "
-                      f"Median plane σ0 {np.median([p.sigma0_m for p in ctx.planes]) * 100:.1f} cm.", size=SIZE_SMALL)
+                      f"Median plane σ0 {np.median([p.sigma0_m for p in ctx.planes]) * 100:.1f} cm (the RMS distance of all "
+                      "strips' points to the plane, before calibration).", size=SIZE_SMALL)
 
 
 def _blunders(doc, ctx):
@@ -980,6 +984,10 @@ def _blunders(doc, ctx):
     doc.gap()
     doc.subheading("Plane flags")
     if ctx.plane_flags:
+        doc.paragraph("Diagnostics, not errors of the calibration: a plane seen differently by one strip "
+                      "(vegetation, a moving or non-planar surface, a local trajectory error) or fitting worse than "
+                      "the a priori sigmas. Such a plane keeps its place in the adjustment unless its flag says "
+                      "'excluded'; its residuals are in the statistics above.", size=SIZE_SMALL)
         doc.table([_Col("Plane", 0.14, "right"), _Col("Flag", 0.86)], [(str(a), str(b)) for a, b in ctx.plane_flags])
     else:
         doc.paragraph("No plane was flagged.")
