@@ -356,8 +356,9 @@ def write_results(doc, out_json):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")
-    p.add_argument("--out", default=os.path.join(ROOT, "bench", "results.json"),
-                   help="results JSON (the Markdown table goes beside it, .md)")
+    p.add_argument("--out", default=None,
+                   help="results JSON (the Markdown table goes beside it, .md); default bench/results.json, "
+                        "bench/results-quick.json with --quick (the full run's table is the README's)")
     p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
     p.add_argument("--keep", metavar="DIR", help="keep the work files in DIR")
     p.add_argument("--no-install", action="store_true",
@@ -385,6 +386,8 @@ def main(argv=None):
                     "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                     "other_cores": _other_cores(cpu0, time.perf_counter() - t0)},
            "results": results}
+    if args.out is None:
+        args.out = os.path.join(ROOT, "bench", "results-quick.json" if args.quick else "results.json")
     md_path, text = write_results(doc, args.out)
     print()
     print(text)

@@ -64,7 +64,8 @@ _N_VALID = 512
 VALID_STEP_S = BASE_S / _N_VALID
 #: step of the finite differences giving the CRS's Jacobian and curvature, metres
 STENCIL_M = 100.0
-#: points computed in one pass (the arrays stay in the CPU caches)
+#: points computed in one pass: few numpy calls per point (the arrays, about 17 MB per thread,
+#: stay in the last-level cache)
 RUN = 1 << 17
 
 _FINE = 2 ** (MAX_LEVEL + 1)          # fine nodes per base interval (quarter nodes down to MAX_LEVEL - 1)
@@ -123,8 +124,6 @@ class ShiftModel:
         self.dl = np.asarray(sensor_new.lever_arm, dtype=float) - self.lo
         self.offset = None if offset_l is None else np.asarray(offset_l, dtype=float).reshape(3)
         self.frame = frame
-        self.identity = (not self.mm.any() and self.kappa0 == 0.0 and self.beta == 0.0 and not self.dl.any()
-                         and (self.offset is None or not self.offset.any()))
         self._bases = {}
         self._lock = threading.Lock()
         self.levels = {}   # level -> number of base intervals built at it (for reports)
@@ -294,6 +293,8 @@ class ShiftModel:
         return out
 
     def _segments(self, kb, level, ok, valid, origin, f, x_p, h1, h2, c_o, a_n, jinv, kk):
+        """The 2^level _Segment of base ``kb`` (None where a node or validity sample is invalid),
+        from the fine-node values of one base (see the module docstring for the symbols)."""
         n = 2 ** level
         span = _FINE // n
         vspan = _N_VALID // n
