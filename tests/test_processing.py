@@ -117,6 +117,9 @@ def test_parameters_override_the_setup_file(provider, tmp_path):
     expected.update({"boresight_roll": "free", "boresight_pitch": "free", "range_bias": "free",
                      "scan_angle_bias": {"prior": 0.0, "sigma": 0.001}})
     assert cfg["estimate"] == expected
+    assert cfg["output"]["correction_method"] == "fast"
+    cfg = alg.build_config(dict(params, CORRECTION_METHOD=1, LAZ=2), ctx, fb)
+    assert cfg["output"]["correction_method"] == "exact" and cfg["output"]["laz"] is True
     # nothing given: the set-up (or the defaults) throughout
     cfg = alg.build_config({"CONFIG": path, "OUTPUT": str(tmp_path / "out")}, ctx, fb)
     assert cfg == load_config(path, out=str(tmp_path / "out"))

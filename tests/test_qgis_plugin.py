@@ -104,7 +104,7 @@ def sample_setup(tmp_path):
                    "max_points_per_plane_strip": 250},
         "adjustment": {"max_iterations": 12, "alpha": 0.01, "snooping": False, "tolerance": 1e-9},
         "qc": {"cell_size_m": 1.5},
-        "output": {"laz": True, "chunk_size": 50000},
+        "output": {"laz": True, "chunk_size": 50000, "correction_method": "exact"},
         "out": str(tmp_path / "out"),
         "overwrite": True,
     }

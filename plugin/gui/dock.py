@@ -177,6 +177,7 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
             (self.timeSystemCombo, (("From the LAS header", "auto"), ("GPS seconds of week", "week_seconds"),
                                     ("Adjusted standard GPS time", "adjusted_standard"))),
             (self.lazCombo, (("as each input", None), ("LAS", False), ("LAZ", True))),
+            (self.methodCombo, (("shift model (fast)", "fast"), ("exact chain", "exact"))),
             (self.stripOffsetsCombo, (("none", "none"), ("height (z)", "z"), ("x, y, z", "xyz"),
                                       ("x, y, z and attitude", "full"))),
             (self.controlModeCombo, (("weighted", "weighted"), ("fixed", "fixed"))),
@@ -476,6 +477,7 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
         c["out"] = self.outFolder.filePath() or None
         c["overwrite"] = self.overwriteCheck.isChecked()
         c["output"]["laz"] = self.lazCombo.currentData()
+        c["output"]["correction_method"] = self.methodCombo.currentData()
         c["qc"]["cell_size_m"] = self._num(self.qcCellSpin, b["qc"]["cell_size_m"])
         return c
 
@@ -576,6 +578,7 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
             self.outFolder.setFilePath(cfg["out"] or "")
             self.overwriteCheck.setChecked(cfg["overwrite"])
             self._set_combo(self.lazCombo, cfg["output"]["laz"])
+            self._set_combo(self.methodCombo, cfg["output"]["correction_method"])
             self.qcCellSpin.setValue(cfg["qc"]["cell_size_m"])
         finally:
             self._filling = False

@@ -132,6 +132,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
     MIN_POINTS = "MIN_POINTS"
     CELL_SIZE = "CELL_SIZE"
     LAZ = "LAZ"
+    CORRECTION_METHOD = "CORRECTION_METHOD"
     OUTPUT = "OUTPUT"
     OVERWRITE = "OVERWRITE"
 
@@ -141,6 +142,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
     CONTROL_MODES = ("weighted", "fixed")
     OFFSET_MODES = ("none", "z", "xyz", "full")
     LAZ_MODES = (None, False, True)
+    CORRECTION_METHODS = ("fast", "exact")
 
     # -- identity --------------------------------------------------------------------
     def tr(self, text):
@@ -239,6 +241,8 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             self._number(self.CELL_SIZE, "QC raster cell size (m)", 0.05, 1000)
         if "laz" in self.GROUPS:
             self._enum(self.LAZ, "Write corrected strips as", ("as each input", "LAS", "LAZ"), advanced=True)
+            self._enum(self.CORRECTION_METHOD, "Point correction",
+                       ("shift model (fast; within 15 micrometres of the exact chain)", "exact chain"), advanced=True)
         self._add(QgsProcessingParameterBoolean(self.OVERWRITE, self.tr("Replace earlier results in the folder"),
                                                 optional=True))
         self._add(QgsProcessingParameterFolderDestination(self.OUTPUT, self.tr("Output folder")))
@@ -328,7 +332,10 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             if cell is not None:
                 o["qc"] = {"cell_size_m": cell}
         if "laz" in g and self._given(parameters, self.LAZ):
-            o["output"] = {"laz": self.LAZ_MODES[self.parameterAsEnum(parameters, self.LAZ, context)]}
+            o.setdefault("output", {})["laz"] = self.LAZ_MODES[self.parameterAsEnum(parameters, self.LAZ, context)]
+        if "laz" in g and self._given(parameters, self.CORRECTION_METHOD):
+            o.setdefault("output", {})["correction_method"] = self.CORRECTION_METHODS[
+                self.parameterAsEnum(parameters, self.CORRECTION_METHOD, context)]
         return o
 
     def _regions_file(self, parameters, context, crs_text, strips):
