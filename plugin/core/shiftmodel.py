@@ -68,6 +68,9 @@ STENCIL_M = 100.0
 #: stay in the last-level cache)
 RUN = 1 << 17
 
+#: columns per matrix product: 10 x 17 x 1536 stays under OpenBLAS's threshold for threads, whose
+#: helpers would otherwise spin after each product against the correction's own threads
+_GEMM_COLUMNS = 1536
 _FINE = 2 ** (MAX_LEVEL + 1)          # fine nodes per base interval (quarter nodes down to MAX_LEVEL - 1)
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 _F32 = np.float32
@@ -453,7 +456,9 @@ def shift_run(seg, beta, kappa0, t, ints, scales, offsets, margin=None):
         np.multiply(d[3 + i], w, out=d[6 + i])
     for k, (i, j) in enumerate(_PAIRS):
         np.multiply(p[i], p[j], out=d[9 + k])
-    np.matmul(seg.w, d, out=y)
+    for a in range(0, m, _GEMM_COLUMNS):   # below OpenBLAS's threading threshold: no spinning helpers
+        e = min(m, a + _GEMM_COLUMNS)
+        np.matmul(seg.w, d[:, a:e], out=y[:, a:e])
     # kappa = kappa0 + beta / rho, rho^2 = |Jinv L3|^2 - v_x^2
     l3, vx = y[6:9], y[9]
     l3 *= l3
