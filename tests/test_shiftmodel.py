@@ -118,5 +118,5 @@ def test_trajectory_ends_and_gaps_go_to_the_exact_chain(tmp_path):
     for ax in "XYZ":
         assert np.array_equal(np.asarray(b[ax])[outside], np.asarray(i[ax])[outside])
         assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
-    # a statistic for the report: lengths from the CRS metric at the segment origin
-    assert np.abs(rf["shift_rms_m"] - re["shift_rms_m"]) < 1e-3 * re["shift_rms_m"]
+    # the report's shift statistics: lengths with the CRS metric at the points' height
+    assert np.abs(rf["shift_rms_m"] - re["shift_rms_m"]) < 2e-5 * re["shift_rms_m"]

@@ -73,6 +73,7 @@ RUN = 1 << 17
 _GEMM_COLUMNS = 1536
 _FINE = 2 ** (MAX_LEVEL + 1)          # fine nodes per base interval (quarter nodes down to MAX_LEVEL - 1)
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_PER_EARTH_RADIUS = 1.0 / 6371000.0
 _F32 = np.float32
 
 
@@ -479,10 +480,14 @@ def shift_run(seg, beta, kappa0, t, ints, scales, offsets, margin=None):
     delta *= kap
     delta += y[0:3]
     sq = y[6:9]
+    # lengths with the CRS metric at the points' height, not the aircraft's (horizontal units
+    # grow with (R + h) / R: 1.6e-4 per km)
+    lift = (1.0 + float(d[2].mean()) * _PER_EARTH_RADIUS) ** 2
+    gl = (_F32(seg.g[0] * lift), _F32(seg.g[1] * lift), seg.g[2])
     np.multiply(delta, delta, out=sq)
-    np.multiply(sq[0], seg.g[0], out=kap)
+    np.multiply(sq[0], gl[0], out=kap)
     for i in (1, 2):
-        sq[i] *= seg.g[i]
+        sq[i] *= gl[i]
         kap += sq[i]
     big = float(np.sqrt(kap.max()))
     total = float(kap.sum(dtype=np.float64))
