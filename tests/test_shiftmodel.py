@@ -120,3 +120,22 @@ def test_trajectory_ends_and_gaps_go_to_the_exact_chain(tmp_path):
         assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
     # the report's shift statistics: lengths with the CRS metric at the points' height
     assert np.abs(rf["shift_rms_m"] - re["shift_rms_m"]) < 2e-5 * re["shift_rms_m"]
+
+
+def test_a_lively_attitude_gets_short_segments_or_the_exact_chain():
+    """Attitude wobbling at 2 and 12 Hz: the model halves its segments, and where even the
+    shortest would not be accurate the points go to the exact chain; within 4 um throughout."""
+    rng = np.random.default_rng(34)
+    traj, t, _truth, xyz = flight(rng, n=6000)
+
+    class Lively:
+        def interpolate(self, tt):
+            st = traj.interpolate(tt)
+            tt = np.asarray(tt, dtype=float)
+            st.roll = st.roll + 0.02 * np.sin(2 * np.pi * 2.0 * tt) + 0.01 * np.sin(2 * np.pi * 12.0 * tt)
+            st.pitch = st.pitch + 0.01 * np.cos(2 * np.pi * 3.0 * tt)
+            return st
+
+    err, model = errors_um(Lively(), t, xyz, CRS, APRIORI, TRUE)
+    assert err < 4.0
+    assert max(model.levels) >= 3 or -1 in model.levels

@@ -257,6 +257,10 @@ class ShiftModel:
                 bases.append(base)
                 continue
             g = gi[b]
+            if levels[g] < 0:   # attitude too lively for the model: the exact chain (level -1)
+                base.level, base.segments = -1, [None] * (2 ** MAX_LEVEL)
+                bases.append(base)
+                continue
             base.level = int(levels[g])
             base.segments = self._segments(ks[b], base.level, ok[b], valid[b], origin[b], f_all[g], xp_all[g],
                                            h1_all[g], h2_all[g], c_all[g], an_all[g], jinv[g], kk[g])
@@ -267,7 +271,8 @@ class ShiftModel:
     def _levels(whole, f, x_p, h1):
         """Per base (axis 0): the coarsest level whose quadratic time interpolation meets
         TIME_TOLERANCE_M (f, x_p, h1 in metres, scaled from the CRS's units); MAX_LEVEL where
-        a node or validity sample is invalid (``whole`` False: to serve as much as possible)."""
+        a node or validity sample is invalid (``whole`` False: to serve as much as possible);
+        -1 where even MAX_LEVEL would miss it (those bases go to the exact chain)."""
         nb = f.shape[0]
         out = np.full(nb, MAX_LEVEL)
         todo = whole.copy()
@@ -294,6 +299,10 @@ class ShiftModel:
             meets = todo & (err <= TIME_TOLERANCE_M)
             out[meets] = level
             todo &= ~meets
+        # the finest level has no quarter nodes to check: its error is about 1/8 of the level
+        # above's (cubic convergence); where even that misses the tolerance, the exact chain
+        if todo.any():
+            out[todo & (err / 8.0 > TIME_TOLERANCE_M)] = -1
         return out
 
     def _segments(self, kb, level, ok, valid, origin, f, x_p, h1, h2, c_o, a_n, jinv, kk):
