@@ -290,8 +290,9 @@ def read_sbet(path):
         col = {name: np.array(mm[:, k], dtype=float) for k, name in enumerate(SBET_FIELDS[:11])}
     finally:
         del mm
-    ca, sa = np.cos(col["wander"]), np.sin(col["wander"])
-    vel = np.column_stack([col["vx"] * ca + col["vy"] * sa, -col["vx"] * sa + col["vy"] * ca, col["vz"]])
+    with np.errstate(invalid="ignore", over="ignore"):   # non-finite records: Trajectory says which
+        ca, sa = np.cos(col["wander"]), np.sin(col["wander"])
+        vel = np.column_stack([col["vx"] * ca + col["vy"] * sa, -col["vx"] * sa + col["vy"] * ca, col["vz"]])
     return Trajectory(time=col["time"], lat=col["lat"], lon=col["lon"], h=col["h"], roll=col["roll"],
                       pitch=col["pitch"], heading=col["platform_heading"] - col["wander"],
                       vel_ned=vel, source=path)
