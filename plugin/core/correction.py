@@ -41,7 +41,7 @@ from .errors import Cancelled, LasError, OutputError, TrajectoryError
 from .georeferencing import ecef_to_geodetic, geodetic_to_ecef, r_enu2e, reapply_shift
 from .outputs import wrap_os_error
 from .progress import ensure
-from .shiftmodel import ShiftModel, StepOverflow, shift_run
+from .shiftmodel import ShiftModel, StepOverflow, covered_state, shift_run
 
 INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 #: room kept in the integer range for the correction's shifts when checking the offsets
@@ -123,9 +123,11 @@ def _groups(point_source_id, sensor_apriori, sensor_new):
 
 
 def _offsets_ecef(offset_l, psid, lat, lon, frame):
-    """Per-point offset (N, 3) in ECEF from an offset in frame L (or per-psid dict), or None."""
+    """Per-point offset (N, 3) in ECEF from an offset in frame L (or per-psid dict: then
+    ``psid`` gives each point's source), or None."""
     if offset_l is None:
         return None
+    n = np.asarray(lat).size
     if isinstance(offset_l, dict):
         off = np.zeros((psid.size, 3))
         for k, v in offset_l.items():
@@ -133,7 +135,7 @@ def _offsets_ecef(offset_l, psid, lat, lon, frame):
         if not off.any():
             return None
     else:
-        off = np.broadcast_to(np.asarray(offset_l, dtype=float).reshape(3), (psid.size, 3))
+        off = np.broadcast_to(np.asarray(offset_l, dtype=float).reshape(3), (n, 3))
     if frame is not None:
         return off @ frame.r_l2e.T
     return np.einsum("nij,nj->ni", r_enu2e(lat, lon), off)
@@ -184,66 +186,47 @@ def _shifted(x, y, z, st, sensor_apriori, sensor_new, offset_ecef, crs):
     return xn, yn, h, np.sqrt(np.einsum("ij,ij->i", shift, shift))
 
 
-def _correct_block(sel, arr, apri, new, ctx):
-    """Correct the points ``sel`` (a slice or indices) of the chunk record ``arr`` in place;
-    returns (n corrected, sum of squared shifts, largest shift). _Overflow when a corrected
-    coordinate leaves int32."""
-    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
-    st = ctx.interpolate(t)
-    pos = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)
-    ok = np.isfinite(pos).all(axis=1)
-    valid = getattr(st, "valid", None)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool).reshape(-1)
+def _exact_ints(t, ints, apri, new, offset, psid, ctx):
+    """The exact chain for points at times ``t`` with integer coordinates ``ints`` (relative to
+    the output offsets): (mask of the points the trajectory covers, their new integers (3, m)
+    int64, their shift lengths). ``offset`` a vector or a per-psid dict (``psid`` per point).
+    _Overflow when a corrected coordinate leaves int32."""
+    st, ok = covered_state(ctx.interpolate, t)
+    if not ok.any():
+        return ok, np.zeros((3, 0), dtype=np.int64), np.zeros(0)
     if not ok.all():
-        if not ok.any():
-            return 0, 0.0, 0.0
-        sel = (np.arange(len(arr))[sel] if isinstance(sel, slice) else sel)[ok]
         st = _Subset(st, ok)
-    # the record's integers are relative to the output offsets already (_correct_chunk)
-    xyz = [arr[ax][sel].astype(np.float64) * ctx.scales[i] + ctx.out_off[i] for i, ax in enumerate("XYZ")]
-    off = None
-    if ctx.offset_l is not None:
-        psid = np.asarray(arr["point_source_id"][sel]).astype(np.int64)
-        off = _offsets_ecef(ctx.offset_l, psid, np.asarray(st.lat, dtype=float), np.asarray(st.lon, dtype=float),
-                            ctx.frame)
+    xyz = [np.asarray(ints[i])[ok].astype(np.float64) * ctx.scales[i] + ctx.out_off[i] for i in range(3)]
+    off = _offsets_ecef(offset, None if psid is None else psid[ok], np.asarray(st.lat, dtype=float),
+                        np.asarray(st.lon, dtype=float), ctx.frame)
     new_xyz = _shifted(*xyz, st, apri, new, off, ctx.crs)
-    ints = []
+    out = np.empty((3, xyz[0].size), dtype=np.int64)
     for i in range(3):
         v = np.round((new_xyz[i] - ctx.out_off[i]) / ctx.scales[i])
         lo, hi = v.min(), v.max()
         if not (lo >= INT32_MIN and hi <= INT32_MAX):  # also NaN
             bad = lo if not lo >= INT32_MIN else hi
             raise _Overflow("XYZ"[i], float(bad) * ctx.scales[i] + ctx.out_off[i])
-        ints.append(v.astype(np.int32))
-    for ax, v in zip("XYZ", ints):
-        arr[ax][sel] = v
-    sh = new_xyz[3]
+        out[i] = v
+    return ok, out, new_xyz[3]
+
+
+def _correct_block(sel, arr, apri, new, ctx):
+    """Correct the points ``sel`` (a slice or indices) of the chunk record ``arr`` in place by
+    the exact chain; returns (n corrected, sum of squared shifts, largest shift). _Overflow
+    when a corrected coordinate leaves int32."""
+    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
+    # the record's integers are relative to the output offsets already (_correct_chunk)
+    ints = [arr[ax][sel] for ax in "XYZ"]
+    psid = (np.asarray(arr["point_source_id"][sel]).astype(np.int64)
+            if isinstance(ctx.offset_l, dict) else None)
+    ok, new_ints, sh = _exact_ints(t, ints, apri, new, ctx.offset_l, psid, ctx)
+    if not sh.size:
+        return 0, 0.0, 0.0
+    sel = (np.arange(len(arr))[sel] if isinstance(sel, slice) else np.asarray(sel))[ok]
+    for i, ax in enumerate("XYZ"):
+        arr[ax][sel] = new_ints[i]
     return sh.size, float(np.dot(sh, sh)), float(sh.max())
-
-
-def _exact_steps(t, ints, apri, new, offset, ctx):
-    """The exact chain for a few points (valid ones only): (integer steps (3, m) int64, n, sum of
-    squared shifts, largest shift); the points of ``t`` the trajectory does not cover get 0."""
-    st = ctx.interpolate(t)
-    pos = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)
-    ok = np.isfinite(pos).all(axis=1)
-    valid = getattr(st, "valid", None)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool).reshape(-1)
-    steps = np.zeros((3, t.size), dtype=np.int64)
-    if not ok.any():
-        return steps, 0, 0.0, 0.0
-    st = _Subset(st, ok)
-    xyz = [ints[i][ok].astype(np.float64) * ctx.scales[i] + ctx.out_off[i] for i in range(3)]
-    off = None if offset is None else _offsets_ecef(offset, np.zeros(xyz[0].size, dtype=np.int64),
-                                                    np.asarray(st.lat, dtype=float),
-                                                    np.asarray(st.lon, dtype=float), ctx.frame)
-    new_xyz = _shifted(*xyz, st, apri, new, off, ctx.crs)
-    for i in range(3):
-        steps[i, ok] = np.round((new_xyz[i] - ctx.out_off[i]) / ctx.scales[i]).astype(np.int64) - ints[i][ok]
-    sh = new_xyz[3]
-    return steps, sh.size, float(np.dot(sh, sh)), float(sh.max())
 
 
 def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
@@ -284,14 +267,12 @@ def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
         ok = model.valid(t[a:e])
         if ok.any():
             idx = np.flatnonzero(ok) + a
-            steps, c, s2, mx = _exact_steps(t[idx], [v[idx] for v in ints], apri, new, offset, ctx)
-            for i, ax in enumerate("XYZ"):
-                v = ints[i][idx].astype(np.int64) + steps[i]
-                if v.min() < INT32_MIN or v.max() > INT32_MAX:
-                    bad = v.min() if v.min() < INT32_MIN else v.max()
-                    raise _Overflow(ax, float(bad) * ctx.scales[i] + ctx.out_off[i])
-                ints[i][idx] = v
-            n_chg, sum2, smax = n_chg + c, sum2 + s2, max(smax, mx)
+            covers, new_ints, sh = _exact_ints(t[idx], [v[idx] for v in ints], apri, new, offset, None, ctx)
+            idx = idx[covers]
+            for i in range(3):
+                ints[i][idx] = new_ints[i]
+            if sh.size:
+                n_chg, sum2, smax = n_chg + sh.size, sum2 + float(np.dot(sh, sh)), max(smax, float(sh.max()))
     if covered < n:   # the bounds of the points the runs did not hold
         rest = np.ones(n, dtype=bool)
         for _seg, a, e in served:

@@ -90,6 +90,17 @@ def _sym_coefficients(t3):
     return out
 
 
+def covered_state(interpolate, t):
+    """(interpolate(t), mask of the times it covers: a finite position and ``valid`` when the
+    state has it)."""
+    st = interpolate(t)
+    ok = np.isfinite(np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)).all(axis=1)
+    valid = getattr(st, "valid", None)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool).reshape(-1)
+    return st, ok
+
+
 class _Segment:
     """One segment's float32 coefficients (see the module docstring)."""
 
@@ -155,13 +166,7 @@ class ShiftModel:
                     self.levels[base.level] = self.levels.get(base.level, 0) + 1
 
     def _state(self, t):
-        st = self.interpolate(t)
-        pos = np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)
-        ok = np.isfinite(pos).all(axis=1)
-        valid = getattr(st, "valid", None)
-        if valid is not None:
-            ok &= np.asarray(valid, dtype=bool).reshape(-1)
-        return st, ok
+        return covered_state(self.interpolate, t)
 
     def _jacobians(self, origin):
         """Jinv (n, 3, 3) and K (n, 3, 3, 3) of the CRS at the CRS points ``origin`` (n, 3)."""
@@ -312,6 +317,7 @@ class ShiftModel:
         span = _FINE // n
         vspan = _N_VALID // n
         gdiag = (jinv * jinv).sum(axis=0)             # |Jinv e_j|^2: metres^2 per CRS unit^2
+        ssym = _sym_coefficients(0.5 * kk)            # S = K(p', p') / 2: one per base
         out = []
         for j in range(n):
             a, m, e = j * span, j * span + span // 2, (j + 1) * span
@@ -329,7 +335,7 @@ class ShiftModel:
             f1 = f1 + lin(fm @ p1)
             # Y = W D with D = [d, w d, w^2 d, products of p', 1, w]:
             #   L1 = F(w) d + T + h1(w),  L2 = F(w) d + d - S - h2,  L3 = d + S - h2
-            tsym, ssym = _sym_coefficients(t3), _sym_coefficients(0.5 * kk)
+            tsym = _sym_coefficients(t3)
             w = np.zeros((10, 17))
             for r in (0, 3):
                 w[r:r + 3, 0:3], w[r:r + 3, 3:6], w[r:r + 3, 6:9] = f0, f1, f2
