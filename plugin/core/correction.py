@@ -380,17 +380,14 @@ class _RawLas:
     OFFSETS_AT, BOUNDS_AT = 155, 179
 
     def __init__(self, in_path, header, raw):
-        self.header = header
         self.dtype = header.point_format.dtype()
         self.rec = int(self.dtype.itemsize)
         self.start = int(header.offset_to_point_data)
         self.total = int(header.point_count)
         self.src = open(in_path, "rb")
-        self.size = os.fstat(self.src.fileno()).st_size
         self.out = raw
         self.mins = np.full(3, np.iinfo(np.int64).max)
         self.maxs = np.full(3, np.iinfo(np.int64).min)
-        self.offsets = None
 
     def _put(self, b):
         view = memoryview(b).cast("B")
@@ -427,12 +424,11 @@ class _RawLas:
                 v = np.ascontiguousarray(a[ax])   # reductions over the strided field are several times slower
                 self.mins[i] = min(self.mins[i], int(v.min()))
                 self.maxs[i] = max(self.maxs[i], int(v.max()))
-        if chunk.offsets is not None:
-            self.offsets = np.asarray(chunk.offsets, dtype=float)
         self._put(chunk.buf)
 
     def close(self, scales, offsets):
-        """Copy what follows the point records and patch the header."""
+        """Copy what follows the point records and patch the header's offsets (the chunks'
+        integers are relative to ``offsets``) and bounds."""
         self.src.seek(self.start + self.total * self.rec)
         while True:
             b = self.src.read(1 << 24)

@@ -72,6 +72,7 @@ RUN = 1 << 17
 #: helpers would otherwise spin after each product against the correction's own threads
 _GEMM_COLUMNS = 1536
 _FINE = 2 ** (MAX_LEVEL + 1)          # fine nodes per base interval (quarter nodes down to MAX_LEVEL - 1)
+_STRIDE = _N_VALID // _FINE           # validity samples per fine-node step
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 _PER_EARTH_RADIUS = 1.0 / 6371000.0
 _F32 = np.float32
@@ -110,7 +111,7 @@ class _Segment:
 class _Base:
     """Base interval k: its level, segments (None where not servable) and validity samples."""
 
-    __slots__ = ("level", "segments", "valid", "all_valid")
+    __slots__ = ("level", "segments", "valid")
 
 
 class ShiftModel:
@@ -141,7 +142,7 @@ class ShiftModel:
         self.frame = frame
         self._bases = {}
         self._lock = threading.Lock()
-        self.levels = {}   # level -> number of base intervals built at it (for reports)
+        self.levels = {}   # level -> number of base intervals built at it (-1: the exact chain)
 
     # -- building -----------------------------------------------------------------------
     def prepare(self, t, is_sorted=False):
@@ -205,15 +206,18 @@ class ShiftModel:
     def _build(self, ks):
         """The _Base of every base index in ``ks``."""
         nb = ks.size
-        tf = (ks[:, None] * BASE_S + np.arange(_FINE + 1)[None] * (BASE_S / _FINE)).ravel()
-        st, ok = self._state(tf)
-        ok = ok.reshape(nb, _FINE + 1)
-        # validity samples (the fine nodes are a subset when VALID_STEP_S divides them)
+        # the trajectory at the validity samples; the fine nodes are every _STRIDE-th of them
         tv = (ks[:, None] * BASE_S + np.arange(_N_VALID + 1)[None] * VALID_STEP_S).ravel()
-        valid = self._state(tv)[1].reshape(nb, _N_VALID + 1)
-        lat = np.where(ok.ravel(), np.asarray(st.lat, dtype=float).ravel(), np.nan)
-        lon = np.where(ok.ravel(), np.asarray(st.lon, dtype=float).ravel(), np.nan)
-        h = np.asarray(st.h, dtype=float).ravel()
+        st_v, valid = self._state(tv)
+        valid = valid.reshape(nb, _N_VALID + 1)
+        ok = valid[:, ::_STRIDE]
+
+        def fine(name):
+            return np.asarray(getattr(st_v, name), dtype=float).reshape(nb, _N_VALID + 1)[:, ::_STRIDE].ravel()
+
+        lat = np.where(ok.ravel(), fine("lat"), np.nan)
+        lon = np.where(ok.ravel(), fine("lon"), np.nan)
+        h = fine("h")
         bases = []
         first = np.where(ok.any(axis=1), np.argmax(ok, axis=1), -1)
         good = first >= 0
@@ -225,8 +229,7 @@ class ShiftModel:
         p_crs = p_crs.reshape(nb, _FINE + 1, 3)
         safe = lambda a: np.where(np.isfinite(a), a, 0.0)  # noqa: E731 - invalid nodes are never used
         r_eb = matmul(r_n2e(safe(lat), safe(lon)),
-                      r_b2n(*(safe(np.asarray(getattr(st, a), dtype=float).ravel())
-                              for a in ("roll", "pitch", "heading")))).reshape(nb, _FINE + 1, 3, 3)
+                      r_b2n(*(safe(fine(a)) for a in ("roll", "pitch", "heading")))).reshape(nb, _FINE + 1, 3, 3)
         origin = np.zeros((nb, 3))
         origin[good] = p_crs[np.flatnonzero(good), first[good]]
         jinv, jc, kk = self._jacobians(origin[good]) if good.any() else (None, None, None)
@@ -256,7 +259,6 @@ class ShiftModel:
         for b in range(nb):
             base = _Base()
             base.valid = valid[b]
-            base.all_valid = bool(valid[b].all())
             if not good[b]:
                 base.level, base.segments = MAX_LEVEL, [None] * (2 ** MAX_LEVEL)
                 bases.append(base)
