@@ -19,17 +19,19 @@ import tracemalloc
 
 import numpy as np
 
-from plugin.core import adjustment as adj
-from plugin.core import georeferencing as geo
+from plugin.core.adjustment.problem import AdjustOptions, AdjustmentProblem, PlaneInit, plane_basis
+from plugin.core.adjustment.solve import adjust
+from plugin.core.geo.ellipsoid import ecef_to_geodetic
+from plugin.core.geo.sensor import SensorModel, inverse_ecef
 
 from . import synth
 from .common import fit_exponent
 
 TARGET_ITERATION_S = 1.0
 TARGET_N = 1_000_000
-TRUE_SENSOR = geo.SensorModel.from_degrees(lever_arm=(0.2, 0.0, -0.3), boresight_deg=(0.05, -0.08, 0.12),
+TRUE_SENSOR = SensorModel.from_degrees(lever_arm=(0.2, 0.0, -0.3), boresight_deg=(0.05, -0.08, 0.12),
                                            range_bias=0.06)
-APRIORI_SENSOR = geo.SensorModel.from_degrees(lever_arm=(0.2, 0.0, -0.3))
+APRIORI_SENSOR = SensorModel.from_degrees(lever_arm=(0.2, 0.0, -0.3))
 SIGMAS = {"position_h": 0.05, "position_v": 0.05, "roll_pitch": np.radians(0.005), "heading": np.radians(0.005),
           "range": 0.025, "scan_angle": np.radians(0.001)}
 # (heading of the line in degrees, start point east, north in frame L)
@@ -62,7 +64,7 @@ def make_problem(n_obs, seed=0):
     centres = np.column_stack([rng.uniform(-250, 250, (n_planes, 2)), rng.uniform(0, 15, n_planes)])
     plane = rng.integers(0, n_planes, n_obs)
     strip = rng.integers(0, len(LINES), n_obs)
-    e1, e2 = adj.plane_basis(normals)
+    e1, e2 = plane_basis(normals)
     ab = rng.uniform(-PLANE_RADIUS, PLANE_RADIUS, (n_obs, 2))
     target = centres[plane] + ab[:, :1] * e1[plane] + ab[:, 1:] * e2[plane]
     target_ecef = frame.to_ecef(target)
@@ -81,8 +83,8 @@ def make_problem(n_obs, seed=0):
             pos[m] = p
             att[:, m] = a
         pe = frame.to_ecef(pos)
-        lat, lon, _ = geo.ecef_to_geodetic(pe)
-        rho, theta, along = geo.inverse_ecef(target_ecef, pe, lat, lon, *att, TRUE_SENSOR)
+        lat, lon, _ = ecef_to_geodetic(pe)
+        rho, theta, along = inverse_ecef(target_ecef, pe, lat, lon, *att, TRUE_SENSOR)
         s += along
     # observation noise at the a priori sigmas: position (NED), attitude, range, scan angle
     r_nl = frame.r_n2l(lat, lon)
@@ -97,8 +99,8 @@ def make_problem(n_obs, seed=0):
     for j in range(n_planes):   # start planes as the a priori data would give them
         nj = normals[j] + rng.normal(0.0, 0.002, 3)
         nj /= np.linalg.norm(nj)
-        inits.append(adj.PlaneInit(normal=nj, d=float(d[j] + rng.normal(0.0, 0.2)), plane_id=j + 1))
-    problem = adj.AdjustmentProblem(
+        inits.append(PlaneInit(normal=nj, d=float(d[j] + rng.normal(0.0, 0.2)), plane_id=j + 1))
+    problem = AdjustmentProblem(
         sensor=APRIORI_SENSOR, pos=pos_l, r_nl=r_nl, roll=att[0], pitch=att[1],
         heading=att[2], rho=rho, theta=theta, strip=strip, plane=plane, planes=inits, sigmas=dict(SIGMAS),
         params={}, strip_offsets="z", n_strips=len(LINES), point_id=np.arange(n_obs))
@@ -112,7 +114,7 @@ def _timed_adjust(problem, repeats=1, **options):
     best, first = None, float("inf")
     for _ in range(max(int(repeats), 1)):
         t = time.perf_counter()
-        res = adj.adjust(problem, adj.AdjustOptions(**options))
+        res = adjust(problem, AdjustOptions(**options))
         t = time.perf_counter() - t
         times = [h["seconds"] for h in res.history]
         first = min(first, times[0])
@@ -131,7 +133,7 @@ def _peak_mb(problem, **options):
     try:
         tracemalloc.reset_peak()
         base = tracemalloc.get_traced_memory()[0]
-        adj.adjust(problem, adj.AdjustOptions(**options))
+        adjust(problem, AdjustOptions(**options))
         return (tracemalloc.get_traced_memory()[1] - base) / 2 ** 20
     finally:
         tracemalloc.stop()
@@ -149,7 +151,7 @@ def _errors(res):
 
 def run(sizes, repeats=1, progress=print):
     rows = []
-    adj.adjust(make_problem(2000, seed=1))   # warm-up: lazy imports (scipy.stats) out of the timings
+    adjust(make_problem(2000, seed=1))   # warm-up: lazy imports (scipy.stats) out of the timings
     for n in sizes:
         t = time.perf_counter()
         problem = make_problem(n)

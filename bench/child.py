@@ -20,15 +20,15 @@ def _preload():
     import scipy.interpolate  # noqa: F401
     from osgeo import osr  # noqa: F401
 
-    from plugin.core import correction, trajectory  # noqa: F401
+    from plugin.core.io import trajectory  # noqa: F401
 
 
 def correct(src, dst, sbet, chunk):
     import numpy as np
 
-    from plugin.core.correction import correct_strip
-    from plugin.core.georeferencing import CrsTransformer
-    from plugin.core.trajectory import read_sbet
+    from plugin.core.correction.engine import correct_strip
+    from plugin.core.geo.crs import CrsTransformer
+    from plugin.core.io.trajectory import read_sbet
 
     from . import synth
 

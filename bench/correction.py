@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from plugin.core import georeferencing as geo
-from plugin.core.correction import correct_strip
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.correction.engine import correct_strip
 
 from . import synth
 
@@ -78,7 +78,7 @@ def _fresh(fn, path):
 def run(work, n_points, chunk_size=1_000_000, repeats=1, progress=print):
     """Floor and correction times for LAS and LAZ; returns the benchmark's dict."""
     files, traj = strips(work, n_points)
-    crs = geo.CrsTransformer(synth.CRS)
+    crs = CrsTransformer(synth.CRS)
     rows = []
     for fmt, src in files.items():
         copy_path, dst = os.path.join(work, f"copy.{fmt}"), os.path.join(work, f"corrected.{fmt}")

@@ -7,7 +7,7 @@ import json
 import os
 import shutil
 
-from plugin.core.trajectory import write_sbet
+from plugin.core.io.trajectory import write_sbet
 
 from . import synth
 from .common import error_summary, run_child
@@ -35,7 +35,7 @@ def demo(work, preset):
 
 
 def _calibration_json(path):
-    from plugin.commands.calibrate import sensor_json
+    from plugin.workflow.commands.calibrate import sensor_json
 
     with open(path, "w", encoding="utf-8") as fh:
         json.dump({"sensor_apriori": sensor_json(synth.SENSOR_APRIORI),

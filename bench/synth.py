@@ -10,9 +10,13 @@ import os
 
 import numpy as np
 
-from plugin.core import georeferencing as geo
-from plugin.core.lasio import crs_to_wkt
-from plugin.core.trajectory import Trajectory
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.ellipsoid import ecef_to_geodetic
+from plugin.core.geo.frames import LocalFrame
+from plugin.core.geo.rotations import r_n2e
+from plugin.core.geo.sensor import SensorModel, forward_ecef
+from plugin.core.io.las import crs_to_wkt
+from plugin.core.io.trajectory import Trajectory
 
 CRS = "EPSG:32632"           # UTM 32N; the origin lies on its central meridian
 LAT0, LON0 = np.radians(48.0), np.radians(9.0)
@@ -25,13 +29,13 @@ LINE_RATE = 100.0            # scan lines per second (zig-zag)
 FOV = np.radians(30.0)       # half field of view
 TRAJ_RATE = 200.0            # trajectory records per second
 
-SENSOR_APRIORI = geo.SensorModel.from_degrees(lever_arm=(0.12, -0.05, 0.25))
-SENSOR_NEW = geo.SensorModel.from_degrees(lever_arm=(0.12, -0.05, 0.25), boresight_deg=(0.01, -0.02, 0.015),
+SENSOR_APRIORI = SensorModel.from_degrees(lever_arm=(0.12, -0.05, 0.25))
+SENSOR_NEW = SensorModel.from_degrees(lever_arm=(0.12, -0.05, 0.25), boresight_deg=(0.01, -0.02, 0.015),
                                           range_bias=0.05)
 
 
 def frame():
-    return geo.LocalFrame(LAT0, LON0, 0.0)
+    return LocalFrame(LAT0, LON0, 0.0)
 
 
 def flight_trajectory(duration_s):
@@ -44,8 +48,8 @@ def flight_trajectory(duration_s):
                              HEIGHT + 2.0 * np.sin(0.5 * w * s)])
     vel_l = np.column_stack([np.full_like(s, SPEED), 3.0 * w * np.cos(w * s), 1.0 * w * np.cos(0.5 * w * s)])
     fr = frame()
-    lat, lon, h = geo.ecef_to_geodetic(fr.to_ecef(pos_l))
-    vel_ned = np.einsum("nji,nj->ni", geo.r_n2e(lat, lon), vel_l @ fr.r_l2e.T)
+    lat, lon, h = ecef_to_geodetic(fr.to_ecef(pos_l))
+    vel_ned = np.einsum("nji,nj->ni", r_n2e(lat, lon), vel_l @ fr.r_l2e.T)
     heading = np.arctan2(vel_ned[:, 1], vel_ned[:, 0]) + np.radians(1.5) * np.sin(0.7 * w * s)
     return Trajectory(time=t, lat=lat, lon=lon, h=h, roll=np.radians(2.0) * np.sin(w * s),
                       pitch=np.radians(1.0) + np.radians(0.5) * np.cos(0.8 * w * s), heading=heading,
@@ -61,7 +65,7 @@ def _points(traj, crs, i0, i1, rng):
     st = traj.interpolate(t)
     agl = HEIGHT - GROUND - 5.0 * np.sin(t * 0.9) + rng.normal(0.0, 0.03, t.size)
     rho = agl / (np.cos(theta + st.roll) * np.cos(st.pitch))
-    p = geo.forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, SENSOR_APRIORI)
+    p = forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, SENSOR_APRIORI)
     e, n, h = crs.from_ecef(p)
     return t, e, n, h, np.degrees(theta)
 
@@ -74,7 +78,7 @@ def write_strip(path, n_points, chunk=1_000_000, seed=0):
 
     duration = n_points / PRF
     traj = flight_trajectory(duration)
-    crs = geo.CrsTransformer(CRS)
+    crs = CrsTransformer(CRS)
     rng = np.random.default_rng(seed)
     e0, n0 = crs.from_geodetic(np.array([LAT0]), np.array([LON0]))
     header = laspy.LasHeader(version="1.2", point_format=1)

@@ -10,7 +10,7 @@ import argparse
 import os
 import sys
 
-from . import pipeline
+from .workflow import pipeline
 from .core.errors import StripCalError
 from .core.progress import PrintProgress
 

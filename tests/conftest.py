@@ -20,7 +20,7 @@ def sim_small(tmp_path_factory):
     """The simulator's small calibration flight, made once per test session (read-only!).
 
     Returns the SimResult (paths of strips, SBET, truth, config)."""
-    from plugin.core.simulator import simulate
+    from plugin.core.sim.simulator import simulate
 
     out = tmp_path_factory.mktemp("sim_small")
     return simulate(str(out), preset="small", seed=1)

@@ -7,16 +7,24 @@ import math
 import numpy as np
 import pytest
 
-from plugin.core import adjustment as adj
-from plugin.core import georeferencing as geo
+from plugin.core.adjustment.estimability import estimability
+from plugin.core.adjustment.linearize import condition
+from plugin.core.adjustment.problem import (AdjustOptions, AdjustmentProblem, OBSERVATIONS, ParamSpec,
+    PlaneInit, _OFFSET_COMPONENTS, _OFFSET_NAMES, _sensor_vector, _vector_sensor, plane_basis)
+from plugin.core.adjustment.solve import adjust
+from plugin.core.config import PARAMETERS
+from plugin.core.geo.ellipsoid import ecef_to_geodetic
+from plugin.core.geo.frames import LocalFrame
+from plugin.core.geo.rotations import r_b2n
+from plugin.core.geo.sensor import SensorModel, body_vector
 from plugin.core.errors import AdjustmentError, ConfigError
 
-FRAME = geo.LocalFrame(math.radians(47.0), math.radians(8.0), 400.0)
+FRAME = LocalFrame(math.radians(47.0), math.radians(8.0), 400.0)
 SIGMAS = {"position_h": 0.01, "position_v": 0.01, "roll_pitch": math.radians(0.0007),
           "heading": math.radians(0.0015), "range": 0.01, "scan_angle": math.radians(0.0005)}
-TRUE = geo.SensorModel.from_degrees(lever_arm=(0.1, 0.0, -0.2), boresight_deg=(0.05, -0.04, 0.08),
+TRUE = SensorModel.from_degrees(lever_arm=(0.1, 0.0, -0.2), boresight_deg=(0.05, -0.04, 0.08),
                                     range_bias=0.05, scan_angle_bias_deg=0.01)
-APRIORI = geo.SensorModel(lever_arm=np.array([0.1, 0.0, -0.2]))
+APRIORI = SensorModel(lever_arm=np.array([0.1, 0.0, -0.2]))
 #: (east, north, half size, slope deg, aspect deg) of the plane patches in frame L
 ROOFS = [(-250, 350, 15, 35, 90), (-100, 350, 15, 30, 0), (100, 350, 15, 40, 270), (250, 350, 15, 30, 180),
          (-250, 120, 15, 40, 270), (-100, 120, 15, 30, 45), (100, 120, 15, 35, 90), (250, 120, 15, 25, 315),
@@ -48,7 +56,7 @@ def trajectory(spec, t, phase, wiggle=1.0):
 
 
 def r_nl_at(pos_l):
-    lat, lon, _ = geo.ecef_to_geodetic(FRAME.to_ecef(pos_l))
+    lat, lon, _ = ecef_to_geodetic(FRAME.to_ecef(pos_l))
     return FRAME.r_n2l(lat, lon)
 
 
@@ -56,7 +64,7 @@ def look(x, spec, t, phase, sensor, wiggle):
     """Scanner-frame vector u of targets x (N, 3) seen at times t."""
     pos, roll, pitch, heading = trajectory(spec, t, phase, wiggle)
     rnl = r_nl_at(pos)
-    m = rnl @ geo.r_b2n(roll, pitch, heading)
+    m = rnl @ r_b2n(roll, pitch, heading)
     rb = np.einsum("nji,nj->ni", m, x - pos)
     return (rb - sensor.lever_arm) @ sensor.r_scanner_to_body(), pos, roll, pitch, heading, rnl
 
@@ -119,7 +127,7 @@ def simulate(seed, n_per_group=50, planes=ROOFS, strips=STRIPS, true=TRUE, aprio
     if blunders:
         bad[rng.choice(n, int(round(blunders * n)), replace=False)] = True
         a["rho"][bad] += rng.choice([-1, 1], bad.sum()) * rng.uniform(0.5, 2.0, bad.sum())
-    problem = adj.AdjustmentProblem(
+    problem = AdjustmentProblem(
         sensor=apriori, pos=a["pos"], r_nl=a["rnl"], roll=a["roll"], pitch=a["pitch"], heading=a["heading"],
         rho=a["rho"], theta=a["theta"], strip=a["strip"], plane=a["plane"], planes=[],
         sigmas=dict(sigmas), params=params if params is not None else default_params(),
@@ -129,17 +137,17 @@ def simulate(seed, n_per_group=50, planes=ROOFS, strips=STRIPS, true=TRUE, aprio
 
 
 def default_params(**kw):
-    p = {n: adj.ParamSpec("fixed") for n in adj.PARAMETERS}
+    p = {n: ParamSpec("fixed") for n in PARAMETERS}
     for n in ("boresight_roll", "boresight_pitch", "boresight_heading", "range_bias", "scan_angle_bias"):
-        p[n] = adj.ParamSpec("free")
+        p[n] = ParamSpec("free")
     p.update(kw)
     return p
 
 
 def fit_planes(problem, n_planes):
     """Start planes: least-squares fits of the points georeferenced with the a priori sensor."""
-    rb = geo.body_vector(problem.rho, problem.theta, problem.sensor)
-    rn = np.einsum("nij,nj->ni", geo.r_b2n(problem.roll, problem.pitch, problem.heading), rb)
+    rb = body_vector(problem.rho, problem.theta, problem.sensor)
+    rn = np.einsum("nij,nj->ni", r_b2n(problem.roll, problem.pitch, problem.heading), rb)
     p = problem.pos + np.einsum("nij,nj->ni", problem.r_nl, rn)
     out = []
     for j in range(n_planes):
@@ -147,7 +155,7 @@ def fit_planes(problem, n_planes):
         c = q.mean(axis=0)
         nv = np.linalg.svd(q - c, full_matrices=False)[2][-1]
         nv = nv if nv[2] >= 0 else -nv
-        out.append(adj.PlaneInit(normal=nv, d=float(-nv @ c), plane_id=100 + j))
+        out.append(PlaneInit(normal=nv, d=float(-nv @ c), plane_id=100 + j))
     return out
 
 
@@ -183,7 +191,7 @@ def flight():
 
 # --- the model's partial derivatives ---------------------------------------------------------
 def test_partials_match_central_differences():
-    sensor = geo.SensorModel.from_degrees(lever_arm=(0.3, -0.2, -0.5), mounting_deg=(0.4, -0.3, 1.5),
+    sensor = SensorModel.from_degrees(lever_arm=(0.3, -0.2, -0.5), mounting_deg=(0.4, -0.3, 1.5),
                                           boresight_deg=(0.2, -0.1, 0.3), range_bias=0.1, range_scale=2e-4,
                                           scan_angle_bias_deg=0.02)
     problem, _ = simulate(2, n_per_group=3, strips=STRIPS[:2], apriori=sensor, strip_offsets="xyz",
@@ -194,54 +202,54 @@ def test_partials_match_central_differences():
     offs = rng.normal(0, 0.05, (2, 3))
     normals = np.array([p.normal for p in problem.planes])
     ds = np.array([p.d for p in problem.planes])
-    _, A, B = adj.condition(problem, corr, sensor, offs, normals, ds)
+    _, A, B = condition(problem, corr, sensor, offs, normals, ds)
     assert A.shape == (n, 8) and B.shape == (n, 15)
     for k, h in enumerate([1e-4, 1e-4, 1e-4, 1e-7, 1e-7, 1e-7, 1e-4, 1e-7]):
         dc = np.zeros((n, 8))
         dc[:, k] = h
-        num = (adj.condition(problem, corr + dc, sensor, offs, normals, ds)[0]
-               - adj.condition(problem, corr - dc, sensor, offs, normals, ds)[0]) / (2 * h)
-        np.testing.assert_allclose(A[:, k], num, rtol=1e-6, atol=1e-6 * np.abs(num).max(), err_msg=adj.OBSERVATIONS[k])
-    x0 = adj._sensor_vector(sensor)
-    for k, name in enumerate(adj.PARAMETERS):
+        num = (condition(problem, corr + dc, sensor, offs, normals, ds)[0]
+               - condition(problem, corr - dc, sensor, offs, normals, ds)[0]) / (2 * h)
+        np.testing.assert_allclose(A[:, k], num, rtol=1e-6, atol=1e-6 * np.abs(num).max(), err_msg=OBSERVATIONS[k])
+    x0 = _sensor_vector(sensor)
+    for k, name in enumerate(PARAMETERS):
         h = 1e-4 if name in ("range_bias", "lever_x", "lever_y", "lever_z") else 1e-7
         x1, x2 = x0.copy(), x0.copy()
         x1[k] += h
         x2[k] -= h
-        num = (adj.condition(problem, corr, adj._vector_sensor(x1, sensor.mounting), offs, normals, ds)[0]
-               - adj.condition(problem, corr, adj._vector_sensor(x2, sensor.mounting), offs, normals, ds)[0]) / (2 * h)
+        num = (condition(problem, corr, _vector_sensor(x1, sensor.mounting), offs, normals, ds)[0]
+               - condition(problem, corr, _vector_sensor(x2, sensor.mounting), offs, normals, ds)[0]) / (2 * h)
         np.testing.assert_allclose(B[:, k], num, rtol=1e-6, atol=1e-6 * np.abs(num).max(), err_msg=name)
     for a in range(3):
         o1, o2 = offs.copy(), offs.copy()
         o1[:, a] += 1e-3
         o2[:, a] -= 1e-3
-        num = (adj.condition(problem, corr, sensor, o1, normals, ds)[0]
-               - adj.condition(problem, corr, sensor, o2, normals, ds)[0]) / 2e-3
+        num = (condition(problem, corr, sensor, o1, normals, ds)[0]
+               - condition(problem, corr, sensor, o2, normals, ds)[0]) / 2e-3
         np.testing.assert_allclose(B[:, 9 + a], num, rtol=1e-8, atol=1e-10)
     # strip attitude offsets ("full"): their columns are A's attitude columns
     for a in range(3):
         o1, o2 = np.hstack([offs, np.zeros((2, 3))]), np.hstack([offs, np.zeros((2, 3))])
         o1[:, 3 + a] += 1e-7
         o2[:, 3 + a] -= 1e-7
-        num = (adj.condition(problem, corr, sensor, o1, normals, ds)[0]
-               - adj.condition(problem, corr, sensor, o2, normals, ds)[0]) / 2e-7
+        num = (condition(problem, corr, sensor, o1, normals, ds)[0]
+               - condition(problem, corr, sensor, o2, normals, ds)[0]) / 2e-7
         np.testing.assert_allclose(A[:, 3 + a], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
-    e1, e2 = adj.plane_basis(normals)
+    e1, e2 = plane_basis(normals)
     for col, e in ((12, e1), (13, e2)):
         h = 1e-7
         n1 = normals + h * e
         n2 = normals - h * e
         n1 /= np.linalg.norm(n1, axis=1)[:, None]
         n2 /= np.linalg.norm(n2, axis=1)[:, None]
-        num = (adj.condition(problem, corr, sensor, offs, n1, ds)[0]
-               - adj.condition(problem, corr, sensor, offs, n2, ds)[0]) / (2 * h)
+        num = (condition(problem, corr, sensor, offs, n1, ds)[0]
+               - condition(problem, corr, sensor, offs, n2, ds)[0]) / (2 * h)
         np.testing.assert_allclose(B[:, col], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
-    num = (adj.condition(problem, corr, sensor, offs, normals, ds + 1e-3)[0]
-           - adj.condition(problem, corr, sensor, offs, normals, ds - 1e-3)[0]) / 2e-3
+    num = (condition(problem, corr, sensor, offs, normals, ds + 1e-3)[0]
+           - condition(problem, corr, sensor, offs, normals, ds - 1e-3)[0]) / 2e-3
     np.testing.assert_allclose(B[:, 14], num, rtol=1e-9)
     # the degeneracy of the model: roll and scan-angle offset columns are proportional only for R_s^b = I
     flat_mount = sensor.replace(mounting=np.zeros(3))
-    _, _, B0 = adj.condition(_replace(problem, sensor=flat_mount), corr, None, offs, normals, ds)
+    _, _, B0 = condition(_replace(problem, sensor=flat_mount), corr, None, offs, normals, ds)
     np.testing.assert_allclose(B0[:, 0], -B0[:, 4], rtol=1e-9, atol=1e-9 * np.abs(B0[:, 4]).max())
     assert np.abs(B[:, 0] + B[:, 4]).max() > 1e-4 * np.abs(B[:, 4]).max()
 
@@ -249,7 +257,7 @@ def test_partials_match_central_differences():
 # --- recovery, statistics, degeneracy ----------------------------------------------------------
 def test_recovers_the_determinable_parameters(flight):
     problem, truth = flight
-    res = adj.adjust(problem)
+    res = adjust(problem)
     assert res.converged and 3 <= res.iterations <= 30
     assert_recovered(res)
     # sigma0 consistent with the noise; the chi-square test passes
@@ -286,8 +294,8 @@ def test_recovers_the_determinable_parameters(flight):
 def test_prior_on_scan_angle_offset_estimates_both(flight):
     problem, _ = flight
     prior = math.radians(0.004)
-    problem = _replace(problem, params=default_params(scan_angle_bias=adj.ParamSpec("prior", 0.0, prior)))
-    res = adj.adjust(problem, adj.AdjustOptions(snooping=False))
+    problem = _replace(problem, params=default_params(scan_angle_bias=ParamSpec("prior", 0.0, prior)))
+    res = adjust(problem, AdjustOptions(snooping=False))
     assert "boresight_roll" in res.names and "scan_angle_bias" in res.names
     assert "both estimated" in res.estimability.degeneracy["resolution"]
     # the separation rests on the prior: the offset's sigma is the prior's, roll and offset correlate
@@ -304,7 +312,7 @@ def test_weighted_trajectory_offsets_per_strip():
     strip, weighted by the trajectory accuracy; the bore-sight rests on their priors."""
     errs = trajectory_errors(np.random.default_rng(31), 4)
     problem, _ = simulate(31, n_per_group=50, strip_offsets="full", sigmas=NOISY, errors=errs)
-    res = adj.adjust(problem)
+    res = adjust(problem)
     assert res.strip_offsets_weighted and res.converged and res.chi2["passed"]
     err, sig = errors(res)
     for name in err:
@@ -317,7 +325,7 @@ def test_weighted_trajectory_offsets_per_strip():
     assert np.all(np.abs(got - errs) < 4 * sd)
     assert not any("zero sum" in n for n in res.notes)
     # free roll offsets absorb the bore-sight roll (R_b^n R_x(d) = body-frame roll): reported, not a number
-    free = adj.estimability(_replace(problem, strip_offsets_free=True))
+    free = estimability(_replace(problem, strip_offsets_free=True))
     assert "boresight_roll" in free.not_determinable and "boresight_roll" not in free.estimable
 
 
@@ -329,7 +337,7 @@ def _replace(problem, **kw):
 # --- blunders and mismatching planes ----------------------------------------------------------
 def test_data_snooping_rejects_gross_range_errors():
     problem, truth = simulate(21, n_per_group=70, blunders=0.01)
-    res = adj.adjust(problem)
+    res = adjust(problem)
     bad, rej = truth["bad"], res.rejected
     precision = (rej & bad).sum() / rej.sum()
     recall = (rej & bad).sum() / bad.sum()
@@ -343,14 +351,14 @@ def test_data_snooping_rejects_gross_range_errors():
     assert all(abs(p["w"]) > 3.29 for p in listed)
     assert sum(p["n_rejected_w"] for p in res.plane_tests) == int((res.rejection_reason == 1).sum())
     # without snooping the blunders inflate sigma0
-    raw = adj.adjust(problem, adj.AdjustOptions(snooping=False))
+    raw = adjust(problem, AdjustOptions(snooping=False))
     assert raw.sigma0 > 3 and not raw.chi2["passed"] and raw.n_rejected == 0
 
 
 def test_history_records_every_iteration_with_its_wall_time():
     """One history entry per iteration over all snooping rounds, each with its own wall time."""
     problem, _ = simulate(21, n_per_group=70, blunders=0.01)
-    res = adj.adjust(problem)
+    res = adjust(problem)
     assert res.rounds >= 1
     assert [h["round"] for h in res.history] == sorted(h["round"] for h in res.history)
     assert {h["round"] for h in res.history} == set(range(res.rounds + 1))
@@ -359,7 +367,7 @@ def test_history_records_every_iteration_with_its_wall_time():
         assert its == list(range(1, len(its) + 1))
     for h in res.history:
         assert isinstance(h["seconds"], float) and math.isfinite(h["seconds"]) and h["seconds"] >= 0
-    one = adj.adjust(problem, adj.AdjustOptions(max_iterations=1, snooping=False))
+    one = adjust(problem, AdjustOptions(max_iterations=1, snooping=False))
     assert len(one.history) == 1 and math.isfinite(one.history[0]["seconds"]) and one.history[0]["seconds"] >= 0
     # the JSON summary carries the times
     import json
@@ -368,7 +376,7 @@ def test_history_records_every_iteration_with_its_wall_time():
 
 def test_a_plane_that_does_not_match_across_strips_is_flagged():
     problem, _ = simulate(13, n_per_group=70, shift=(3, 1, 0.20))
-    res = adj.adjust(problem)
+    res = adjust(problem)
     flagged = [p for p in res.plane_tests if p["flagged"]]
     assert [p["plane_id"] for p in flagged] == [103]
     assert "strip 1" in flagged[0]["flag_reason"]
@@ -376,7 +384,7 @@ def test_a_plane_that_does_not_match_across_strips_is_flagged():
     assert g["flagged"] and g["excluded"] and abs(g["shift_m"] - 0.20) < 0.02
     assert_recovered(res)
     # also without snooping the per-plane test shows it, as the largest group statistic
-    raw = adj.adjust(problem, adj.AdjustOptions(snooping=False))
+    raw = adjust(problem, AdjustOptions(snooping=False))
     worst = max(raw.group_tests, key=lambda g: abs(g["w"] or 0))
     assert (worst["plane_id"], worst["strip"]) == (103, 1) and worst["w"] > 20
     assert [p for p in raw.plane_tests if p["plane_id"] == 103][0]["flagged"]
@@ -385,12 +393,12 @@ def test_a_plane_that_does_not_match_across_strips_is_flagged():
 # --- estimability ---------------------------------------------------------------------------
 def test_flat_terrain_cannot_determine_pitch_and_heading():
     problem, _ = simulate(14, n_per_group=30, planes=FLAT)
-    est = adj.estimability(problem)
+    est = estimability(problem)
     assert est.flat_terrain
     for name in ("boresight_pitch", "boresight_heading"):
         assert "flat terrain" in est.not_determinable[name]
     assert "boresight_roll" in est.estimable and "range_bias" in est.estimable
-    res = adj.adjust(problem)
+    res = adjust(problem)
     pj = res.parameters_json()
     for key in ("boresight_pitch_deg", "boresight_heading_deg"):
         assert pj[key]["fixed"] and pj[key]["sigma"] is None and "flat terrain" in pj[key]["reason"]
@@ -402,8 +410,8 @@ def test_undeterminable_parameters_are_fixed_with_a_reason():
     # steady flight over flat terrain: a horizontal lever-arm error moves the points along the
     # surface (and, through the constant pitch, shifts each strip vertically as its offset does)
     problem, _ = simulate(15, n_per_group=20, planes=FLAT, wiggle=0.0)
-    p = default_params(lever_x=adj.ParamSpec("free"), lever_y=adj.ParamSpec("free"))
-    res = adj.adjust(_replace(problem, params=p), adj.AdjustOptions(snooping=False))
+    p = default_params(lever_x=ParamSpec("free"), lever_y=ParamSpec("free"))
+    res = adjust(_replace(problem, params=p), AdjustOptions(snooping=False))
     est = res.estimability
     for name in ("lever_x", "lever_y"):
         assert est.not_determinable[name].startswith("not determinable: ")
@@ -427,11 +435,11 @@ def direct_solution(problem, res):
     pulse = (np.array([sig["position_noise"]] * 3 + [sig["attitude_noise"]] * 3) if "position_noise" in sig
              else trajectory)
     s7 = np.append(pulse, sig["scan_angle"])
-    x0 = adj._sensor_vector(problem.sensor)
-    cal = [adj.PARAMETERS.index(k) for k in res.names if k in adj.PARAMETERS]
-    priors = [(c, problem.params[adj.PARAMETERS[i]]) for c, i in enumerate(cal)
-              if problem.params[adj.PARAMETERS[i]].mode == "prior"]
-    comps = list(adj._OFFSET_COMPONENTS[problem.strip_offsets])
+    x0 = _sensor_vector(problem.sensor)
+    cal = [PARAMETERS.index(k) for k in res.names if k in PARAMETERS]
+    priors = [(c, problem.params[PARAMETERS[i]]) for c, i in enumerate(cal)
+              if problem.params[PARAMETERS[i]].mode == "prior"]
+    comps = list(_OFFSET_COMPONENTS[problem.strip_offsets])
     if res.strip_offsets_weighted:          # every strip offset, with its prior
         n_off = S * len(comps)
     else:                                   # free height offsets with the zero-sum datum, or none
@@ -440,7 +448,7 @@ def direct_solution(problem, res):
     kinds = [0 if p.control is None else (2 if p.control.get("fixed") else 1) for p in problem.planes]
     est_planes = [j for j, k in enumerate(kinds) if k != 2]
     n0 = np.array([p.normal for p in problem.planes])
-    e1, e2 = adj.plane_basis(n0)
+    e1, e2 = plane_basis(n0)
     nx = len(cal) + n_off + 3 * len(est_planes)
 
     def unpack(z):
@@ -462,11 +470,11 @@ def direct_solution(problem, res):
 
     def residuals(z):
         x, off, normals, ds, v = unpack(z)
-        sensor = adj._vector_sensor(x, problem.sensor.mounting)
+        sensor = _vector_sensor(x, problem.sensor.mounting)
         nrm = normals[problem.plane]
         o = off[problem.strip]
         pos = problem.pos + np.einsum("nij,nj->ni", problem.r_nl, v[:, :3]) + o[:, :3]
-        m = problem.r_nl @ geo.r_b2n(problem.roll + v[:, 3] + o[:, 3], problem.pitch + v[:, 4] + o[:, 4],
+        m = problem.r_nl @ r_b2n(problem.roll + v[:, 3] + o[:, 3], problem.pitch + v[:, 4] + o[:, 4],
                                      problem.heading + v[:, 5] + o[:, 5])
         th = problem.theta + v[:, 6] + sensor.scan_angle_bias
         u = np.column_stack([np.zeros(n), np.sin(th), np.cos(th)]) @ sensor.r_scanner_to_body().T
@@ -490,7 +498,7 @@ def direct_solution(problem, res):
     groups += [list(len(cal) + n_off + 3 * np.arange(len(est_planes)) + a) for a in range(3)]
     groups += [list(nx + 7 * np.arange(n) + a) for a in range(7)]
     off_steps = np.tile([1e-4 if c < 3 else 1e-7 for c in comps], S) if res.strip_offsets_weighted else np.full(n_off, 1e-4)
-    steps = np.concatenate([[1e-4 if adj.PARAMETERS[i] == "range_bias" else 1e-8 for i in cal], off_steps,
+    steps = np.concatenate([[1e-4 if PARAMETERS[i] == "range_bias" else 1e-8 for i in cal], off_steps,
                             np.tile([1e-7, 1e-7, 1e-4], len(est_planes)), np.tile(1e-4 * s7, n)])
 
     def jac(z):
@@ -547,22 +555,22 @@ def test_same_estimates_as_a_direct_least_squares_solution(case):
                               sigmas=NOISY, errors=trajectory_errors(np.random.default_rng(3), 3))
     elif case.startswith("tie"):
         problem, _ = simulate(16, n_per_group=3, planes=ROOFS[:6], strips=STRIPS[:3],
-                              params=default_params(scan_angle_bias=adj.ParamSpec("prior", 0.0, math.radians(0.005))))
+                              params=default_params(scan_angle_bias=ParamSpec("prior", 0.0, math.radians(0.005))))
     else:
         problem, _ = simulate(17, n_per_group=3, planes=ROOFS[:6], strips=STRIPS[:3], strip_offsets="none",
-                              errors=np.zeros((3, 6)), params=default_params(range_scale=adj.ParamSpec("prior", 0.0, 1e-4)))
-        problem.planes[0] = adj.PlaneInit(plane_normal(35, 90), float(-plane_normal(35, 90) @ [-250, 350, 0]),
+                              errors=np.zeros((3, 6)), params=default_params(range_scale=ParamSpec("prior", 0.0, 1e-4)))
+        problem.planes[0] = PlaneInit(plane_normal(35, 90), float(-plane_normal(35, 90) @ [-250, 350, 0]),
                                           {"fixed": True}, 100)
-        problem.planes[5] = adj.PlaneInit(plane_normal(30, 45), float(-plane_normal(30, 45) @ [-100, 120, 0]),
+        problem.planes[5] = PlaneInit(plane_normal(30, 45), float(-plane_normal(30, 45) @ [-100, 120, 0]),
                                           {"fixed": False, "sigma_angle": math.radians(0.05), "sigma_d": 0.01}, 105)
-    res = adj.adjust(problem, adj.AdjustOptions(snooping=False, tolerance=1e-14, max_iterations=12))
+    res = adjust(problem, AdjustOptions(snooping=False, tolerance=1e-14, max_iterations=12))
     (x, off, normals, ds, _), vtpv = direct_solution(problem, res)
     for name in res.names:
-        if name in adj.PARAMETERS:
-            got, want = res.values[name], x[adj.PARAMETERS.index(name)]
+        if name in PARAMETERS:
+            got, want = res.values[name], x[PARAMETERS.index(name)]
         else:
             kind, k = name[:-1].split("[")
-            got, want = res.values[name], off[int(k), adj._OFFSET_NAMES.index(kind)]
+            got, want = res.values[name], off[int(k), _OFFSET_NAMES.index(kind)]
         assert abs(got - want) < 1e-6 * res.sigmas[name], (name, got, want, res.sigmas[name])
     tilt = np.linalg.norm(res.plane_normals - normals, axis=1)
     live = res.plane_sigma_angle > 0
@@ -594,12 +602,12 @@ def test_progress_is_reported_and_cancel_stops_the_adjustment(flight):
 
     problem, _ = flight
     rec = Recorder(stop_after=10 ** 6)
-    res = adj.adjust(problem, progress=rec)
+    res = adjust(problem, progress=rec)
     fractions = [f for f, _ in rec.seen]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
     assert sum("iteration" in m for _, m in rec.seen) == res.iterations
     with pytest.raises(Cancelled):
-        adj.adjust(problem, progress=Recorder(stop_after=2))
+        adjust(problem, progress=Recorder(stop_after=2))
 
 
 # --- validation -----------------------------------------------------------------------------
@@ -607,8 +615,8 @@ def test_progress_is_reported_and_cancel_stops_the_adjustment(flight):
     (dict(pos=np.zeros((5, 2))), AdjustmentError, "pos: shape"),
     (dict(rho="nan"), AdjustmentError, "rho: non-finite value at point 7"),
     (dict(strip="big"), AdjustmentError, "strip[0] = 9 is outside 0..3"),
-    (dict(params={"boresight_yaw": adj.ParamSpec()}), ConfigError, "estimate.boresight_yaw"),
-    (dict(params={"range_bias": adj.ParamSpec("prior", 0.0, -1.0)}), ConfigError, "sigma > 0"),
+    (dict(params={"boresight_yaw": ParamSpec()}), ConfigError, "estimate.boresight_yaw"),
+    (dict(params={"range_bias": ParamSpec("prior", 0.0, -1.0)}), ConfigError, "sigma > 0"),
     (dict(sigmas={**SIGMAS, "range": 0.0}), AdjustmentError, "sigmas['range'] = 0.0"),
     (dict(strip_offsets="zz"), ConfigError, "strip_offsets"),
     (dict(planes="two"), AdjustmentError, "2 planes"),
@@ -633,5 +641,5 @@ def test_invalid_input_is_refused_before_iterating(flight, change, error, words)
         pl[:2] = 1
         kw["plane"] = pl
     with pytest.raises(error) as exc:
-        adj.adjust(_replace(problem, **kw))
+        adjust(_replace(problem, **kw))
     assert words in str(exc.value)

@@ -6,8 +6,9 @@ import os
 import numpy as np
 import pytest
 
-from plugin import cli, pipeline
-from plugin.commands import check
+from plugin import cli
+from plugin.workflow import pipeline
+from plugin.workflow.commands import check
 from tests.conftest import sha256
 
 SBET_FIELDS = 17
@@ -221,7 +222,7 @@ def test_no_overlap_at_all_is_a_time_system_problem_with_both_ranges(sim_small, 
 
 
 def test_footprint_overlap_on_a_coarse_grid():
-    from plugin.core.pointcloud import LasInfo, Strip
+    from plugin.core.io.pointcloud import LasInfo, Strip
 
     rng = np.random.default_rng(0)
 

@@ -20,9 +20,9 @@ for mod in list(sys.modules):
         del sys.modules[mod]
 import plugin.core as core
 names = []
-for info in pkgutil.iter_modules(core.__path__):
-    importlib.import_module("plugin.core." + info.name)
-    names.append(info.name)
+for info in pkgutil.walk_packages(core.__path__, "plugin.core."):
+    importlib.import_module(info.name)
+    names.append(info.name[len("plugin.core."):])
 leaked = [m for m in sys.modules if m.split(".")[0] in BLOCKED]
 assert not leaked, leaked
 print(" ".join(sorted(names)))
@@ -34,14 +34,14 @@ def test_core_imports_without_qgis_and_qt():
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     modules = proc.stdout.split()
-    for expected in ("georeferencing", "config", "errors", "progress", "pointcloud"):
+    for expected in ("geo.sensor", "config", "errors", "progress", "io.pointcloud", "adjustment.solve"):
         assert expected in modules
 
 
 def test_core_sources_do_not_mention_qt_imports():
     core = os.path.join(ROOT, "plugin", "core")
-    for name in os.listdir(core):
-        if name.endswith(".py"):
-            text = open(os.path.join(core, name), encoding="utf-8").read()
+    for folder, _dirs, files in os.walk(core):
+        for name in (f for f in files if f.endswith(".py")):
+            text = open(os.path.join(folder, name), encoding="utf-8").read()
             for bad in ("import qgis", "from qgis", "PyQt5", "qgis.PyQt"):
                 assert bad not in text, f"{name} mentions {bad}"

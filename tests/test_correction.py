@@ -10,20 +10,24 @@ import laspy
 import numpy as np
 import pytest
 
-from plugin.core import georeferencing as g
-from plugin.core.correction import correct_strip, partial_path
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.ellipsoid import ecef_to_geodetic
+from plugin.core.geo.frames import LocalFrame
+from plugin.core.geo.rotations import r_b2n, r_n2e
+from plugin.core.geo.sensor import SensorModel, forward_ecef, inverse_ecef, reapply_shift
+from plugin.core.correction.engine import correct_strip, partial_path
 from plugin.core.errors import Cancelled, OutputError, TrajectoryError
 from plugin.core.progress import Progress
 from tests.conftest import sha256
 
 LAT0, LON0 = np.radians(47.2), np.radians(8.4)
-FRAME = g.LocalFrame(LAT0, LON0, 0.0)
-CRS = g.CrsTransformer("EPSG:32632")
+FRAME = LocalFrame(LAT0, LON0, 0.0)
+CRS = CrsTransformer("EPSG:32632")
 GPS_WEEK = 2250
-APRIORI = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0.0, 0.0, 0.0))
-TRUE = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), boresight_deg=(0.05, -0.03, 0.1),
+APRIORI = SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0.0, 0.0, 0.0))
+TRUE = SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), boresight_deg=(0.05, -0.03, 0.1),
                                   range_bias=0.08, scan_angle_bias_deg=0.0)
-TRUE2 = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), boresight_deg=(-0.04, 0.02, -0.06),
+TRUE2 = SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), boresight_deg=(-0.04, 0.02, -0.06),
                                    range_bias=-0.05)
 
 
@@ -39,7 +43,7 @@ class Line:
         loc = np.column_stack([self.start[0] + s * np.sin(self.h0), self.start[1] + s * np.cos(self.h0),
                                np.full(t.shape, 1000.0)])
         pos = FRAME.to_ecef(loc)
-        lat, lon, h = g.ecef_to_geodetic(pos)
+        lat, lon, h = ecef_to_geodetic(pos)
         return SimpleNamespace(
             lat=lat, lon=lon, h=h, pos_ecef=pos,
             roll=0.02 * np.sin(0.5 * t), pitch=0.01 * np.cos(0.3 * t) + 0.005,
@@ -55,7 +59,7 @@ def observe(traj, t, rng):
 
 
 def georef(st, rho, theta, sensor):
-    p = g.forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, sensor)
+    p = forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, sensor)
     return np.column_stack(CRS.from_ecef(p))
 
 
@@ -326,10 +330,10 @@ def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
     before = sha256(src)
     out = tmp_path / "out" / "in.las"
     out.parent.mkdir()
-    from plugin.core import correction
+    from plugin.core.correction.rawlas import _RecordingFile
 
     calls = {"n": 0}
-    real = correction._RecordingFile.write
+    real = _RecordingFile.write
 
     def full(self, b):  # the file system refuses the second chunk (header, chunk 1, chunk 2)
         calls["n"] += 1
@@ -337,7 +341,7 @@ def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(self, b)
 
-    monkeypatch.setattr(correction._RecordingFile, "write", full)
+    monkeypatch.setattr(_RecordingFile, "write", full)
     with pytest.raises(OutputError, match="disk full"):
         correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
     assert os.listdir(out.parent) == []
@@ -397,10 +401,10 @@ def test_unwritable_folder_is_an_output_error(tmp_path):
 # --- the fast path against the reference model -----------------------------------------------
 # an a priori model that does not fit the data (along-track residuals of decimetres) and a new
 # one changing every parameter: the fast path must still follow the reference path exactly
-APRIORI_X = g.SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0.2, -0.1, 0.3),
+APRIORI_X = SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0.2, -0.1, 0.3),
                                        boresight_deg=(0.01, 0.02, -0.03), range_bias=0.02, range_scale=1e-5,
                                        scan_angle_bias_deg=0.01)
-NEW_X = g.SensorModel.from_degrees(lever_arm=(0.15, -0.1, 0.25), mounting_deg=(0.2, -0.1, 0.3),
+NEW_X = SensorModel.from_degrees(lever_arm=(0.15, -0.1, 0.25), mounting_deg=(0.2, -0.1, 0.3),
                                    boresight_deg=(0.3, -0.2, 0.5), range_bias=-0.07, range_scale=-2e-5,
                                    scan_angle_bias_deg=-0.05)
 
@@ -410,10 +414,10 @@ def reference_path(xyz, st, apriori, new, crs):
     along the new scanner x axis, exact PROJ back. (N, 3) CRS coordinates and the ECEF shifts."""
     p = crs.to_ecef(xyz[:, 0], xyz[:, 1], xyz[:, 2])
     att = (st.roll, st.pitch, st.heading)
-    rho, theta, along = g.inverse_ecef(p, st.pos_ecef, st.lat, st.lon, *att, apriori)
-    q = g.forward_ecef(st.pos_ecef, st.lat, st.lon, *att, rho, theta, new)
+    rho, theta, along = inverse_ecef(p, st.pos_ecef, st.lat, st.lon, *att, apriori)
+    q = forward_ecef(st.pos_ecef, st.lat, st.lon, *att, rho, theta, new)
     vb = along[:, None] * new.r_scanner_to_body()[:, 0]
-    q += np.einsum("nij,nj->ni", g.r_n2e(st.lat, st.lon), np.einsum("nij,nj->ni", g.r_b2n(*att), vb))
+    q += np.einsum("nij,nj->ni", r_n2e(st.lat, st.lon), np.einsum("nij,nj->ni", r_b2n(*att), vb))
     return np.column_stack(crs.from_ecef(q)), q - p
 
 
@@ -423,24 +427,24 @@ def test_reapply_shift_is_the_reference_model():
     st = traj.interpolate(t)
     p = CRS.to_ecef(las_xyz[:, 0], las_xyz[:, 1], las_xyz[:, 2])
     _, ref = reference_path(las_xyz, st, APRIORI_X, NEW_X, CRS)
-    along = g.inverse_ecef(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, APRIORI_X)[2]
+    along = inverse_ecef(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, APRIORI_X)[2]
     assert np.abs(along).max() > 0.1   # the a priori model does not fit: residuals are carried over
     for apriori, new in ((APRIORI_X, NEW_X), (APRIORI, TRUE), (NEW_X, APRIORI)):
         _, ref = reference_path(las_xyz, st, apriori, new, CRS)
-        shift = g.reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, apriori, new)
+        shift = reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, apriori, new)
         assert np.linalg.norm(ref, axis=1).min() > 0.01
         assert np.abs(shift - ref).max() < 1e-8
-    same = g.reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, APRIORI_X, APRIORI_X)
+    same = reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, APRIORI_X, APRIORI_X)
     assert np.abs(same).max() < 1e-11
 
 
 @pytest.mark.parametrize("crs_def,scales", [("EPSG:32632", (0.001, 0.001, 0.001)), ("EPSG:4326", (1e-8, 1e-8, 0.001))])
 def test_fast_path_agrees_with_the_reference_path(tmp_path, crs_def, scales):
-    from plugin.core.correction import _shifted
+    from plugin.core.correction.exact import _shifted
 
     rng = np.random.default_rng(21)
     traj, t, _truth, las_xyz = flight(rng, n=5000)
-    crs = g.CrsTransformer(crs_def)
+    crs = CrsTransformer(crs_def)
     xyz = np.column_stack(crs.from_ecef(CRS.to_ecef(*las_xyz.T)))
     st = traj.interpolate(t)
     ref, ref_shift = reference_path(xyz, st, APRIORI_X, NEW_X, crs)
@@ -472,7 +476,8 @@ def test_the_output_depends_on_nothing_but_the_points(tmp_path, monkeypatch):
     than a rare tie."""
     from functools import partial
 
-    from plugin.core import correction
+    from plugin.core.correction import engine
+    from plugin.core.geo import crs as crs_module
 
     correct = partial(correct_strip, method="exact")
     rng = np.random.default_rng(22)
@@ -480,16 +485,16 @@ def test_the_output_depends_on_nothing_but_the_points(tmp_path, monkeypatch):
     src, ref = tmp_path / "in.las", tmp_path / "ref.las"
     make_las(src, las_xyz, t, rng, "1.4", 6)
     correct(src, ref, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=1)
-    osr = g.CrsTransformer(CRS.wkt, backend="osr")
+    osr = CrsTransformer(CRS.wkt, backend="osr")
     for k, (crs, kw) in enumerate([(CRS, dict(threads=2)), (CRS, dict(threads=3, chunk_size=1001)),
                                    (osr, dict(threads=2, chunk_size=2500))]):
         out = tmp_path / f"out{k}.las"
         correct(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs, **kw)
         assert sha256(out) == sha256(ref), (crs.backend, kw)
     # blocks of 64 points on 250 m tiles: most blocks fall on two tiles or more
-    monkeypatch.setattr(correction, "BLOCK", 64)
-    monkeypatch.setattr(g, "TILE_M", 250.0)
-    small = g.CrsTransformer(CRS.wkt)
+    monkeypatch.setattr(engine, "BLOCK", 64)
+    monkeypatch.setattr(crs_module, "TILE_M", 250.0)
+    small = CrsTransformer(CRS.wkt)
     out = tmp_path / "small_tiles.las"
     correct(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, small, threads=2, chunk_size=999)
     assert len(small._tiles) > 12 and all(m is not None for m in small._tiles.values())

@@ -4,7 +4,8 @@ one-iteration ecef_to_geodetic against an exact inversion."""
 import numpy as np
 import pytest
 
-from plugin.core import georeferencing as g
+from plugin.core.geo.crs import CrsTransformer, TILE_TOLERANCE_M, _TILE_SCAN_MAX, _wrap
+from plugin.core.geo.ellipsoid import WGS84_A, ecef_to_geodetic, geodetic_to_ecef
 
 # (CRS, lon, lat in degrees of the area tested): UTM, a Lambert conformal conic on another
 # datum, a geographic CRS (degrees as coordinates) and a compound CRS (vertical part stripped)
@@ -14,22 +15,22 @@ CASES = [("EPSG:32632", 9.5, 47.2), ("EPSG:2154", 2.5, 46.5), ("EPSG:4258", 10.0
 
 def _area(crs_def, lon0, lat0, n, rng, half_m=3000.0):
     """Points (x, y) of the CRS within half_m metres of (lon0, lat0), and their lat/lon."""
-    lat = np.radians(lat0) + rng.uniform(-1, 1, n) * half_m / g.WGS84_A
-    lon = np.radians(lon0) + rng.uniform(-1, 1, n) * half_m / (g.WGS84_A * np.cos(np.radians(lat0)))
-    x, y = g.CrsTransformer(crs_def, backend="osr").from_geodetic(lat, lon)
+    lat = np.radians(lat0) + rng.uniform(-1, 1, n) * half_m / WGS84_A
+    lon = np.radians(lon0) + rng.uniform(-1, 1, n) * half_m / (WGS84_A * np.cos(np.radians(lat0)))
+    x, y = CrsTransformer(crs_def, backend="osr").from_geodetic(lat, lon)
     return x, y, lat, lon
 
 
 def _metres(crs, dlat, dlon, lat):
     """Horizontal distance (m) of latitude/longitude differences (radians)."""
-    return np.hypot(dlat, dlon * np.cos(lat)) * g.WGS84_A
+    return np.hypot(dlat, dlon * np.cos(lat)) * WGS84_A
 
 
 @pytest.mark.parametrize("crs_def,lon0,lat0", CASES)
 def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, lat0):
     pytest.importorskip("pyproj")
     rng = np.random.default_rng(1)
-    fast, slow = g.CrsTransformer(crs_def), g.CrsTransformer(crs_def, backend="osr")
+    fast, slow = CrsTransformer(crs_def), CrsTransformer(crs_def, backend="osr")
     assert fast.backend == "pyproj" and slow.backend == "osr"
     assert fast.wkt == slow.wkt and fast.warning == slow.warning
     x, y, lat, lon = _area(crs_def, lon0, lat0, 5000, rng, half_m=50_000.0)
@@ -49,14 +50,14 @@ def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, l
 
 
 def test_backend_choice_and_compound_warning():
-    assert g.CrsTransformer("EPSG:32632", backend="osr").backend == "osr"
+    assert CrsTransformer("EPSG:32632", backend="osr").backend == "osr"
     with pytest.raises(ValueError, match="backend"):
-        g.CrsTransformer("EPSG:32632", backend="proj4")
-    assert "vertical part ignored" in g.CrsTransformer("EPSG:25832+5783").warning
-    assert g.CrsTransformer("EPSG:4258").is_geographic
+        CrsTransformer("EPSG:32632", backend="proj4")
+    assert "vertical part ignored" in CrsTransformer("EPSG:25832+5783").warning
+    assert CrsTransformer("EPSG:4258").is_geographic
     # a geographic CRS's unit is the degree: 1/360 of the equator
-    assert abs(g.CrsTransformer("EPSG:4326").unit_m * 360 - 2 * np.pi * g.WGS84_A) < 1e-6
-    assert abs(g.CrsTransformer("EPSG:2263").unit_m - 1200 / 3937) < 1e-12   # US survey foot
+    assert abs(CrsTransformer("EPSG:4326").unit_m * 360 - 2 * np.pi * WGS84_A) < 1e-6
+    assert abs(CrsTransformer("EPSG:2263").unit_m - 1200 / 3937) < 1e-12   # US survey foot
 
 
 @pytest.mark.parametrize("backend", ["pyproj", "osr"])
@@ -65,17 +66,17 @@ def test_tile_models_reproduce_proj(crs_def, lon0, lat0, backend):
     if backend == "pyproj":
         pytest.importorskip("pyproj")
     rng = np.random.default_rng(2)
-    crs = g.CrsTransformer(crs_def, backend=backend)
+    crs = CrsTransformer(crs_def, backend=backend)
     # 3 km around the centre: several tiles of TILE_M (4 km)
     x, y, lat, lon = _area(crs_def, lon0, lat0, 20000, rng)
     loc = crs.local(x, y)
     assert len(loc._groups) > 1 and all(m is not None for m, _ in loc._groups)
-    assert all(m.error_m <= g.TILE_TOLERANCE_M for m, _ in loc._groups)
+    assert all(m.error_m <= TILE_TOLERANCE_M for m, _ in loc._groups)
     assert _metres(crs, loc.lat - lat, loc.lon - lon, lat).max() < 1e-7
     # positions up to 30 m from the points (a correction's shifts), and 2 km away (through PROJ)
     for spread in (30.0, 2000.0):
-        la = lat + rng.normal(0, spread / g.WGS84_A, lat.size)
-        lo = lon + rng.normal(0, spread / g.WGS84_A, lon.size)
+        la = lat + rng.normal(0, spread / WGS84_A, lat.size)
+        lo = lon + rng.normal(0, spread / WGS84_A, lon.size)
         xe, ye = crs.from_geodetic(la, lo)
         xm, ym = loc.from_geodetic(la, lo)
         assert np.hypot(xm - xe, ym - ye).max() * crs.unit_m < 1e-7
@@ -85,10 +86,10 @@ def test_tile_models_reproduce_proj(crs_def, lon0, lat0, backend):
 def test_a_points_result_does_not_depend_on_its_company(half_m):
     # 6 km across: a few tiles scanned one by one; 50 km: more than _TILE_SCAN_MAX, grouped by np.unique
     rng = np.random.default_rng(3)
-    crs = g.CrsTransformer("EPSG:32632")
+    crs = CrsTransformer("EPSG:32632")
     x, y, lat, lon = _area("EPSG:32632", 9.5, 47.2, 6000, rng, half_m=half_m)
     whole = crs.local(x, y)
-    assert (len(whole._groups) > g._TILE_SCAN_MAX) == (half_m > 10_000)
+    assert (len(whole._groups) > _TILE_SCAN_MAX) == (half_m > 10_000)
     la, lo = lat + 1e-6, lon - 2e-6
     xw, yw = whole.from_geodetic(la, lo)
     assert np.hypot(xw - crs.from_geodetic(la, lo)[0], yw - crs.from_geodetic(la, lo)[1]).max() < 1e-7
@@ -102,7 +103,7 @@ def test_a_points_result_does_not_depend_on_its_company(half_m):
 def test_tiles_without_a_model_go_through_proj():
     # at the South Pole a latitude/longitude box cannot hold a polar stereographic tile
     rng = np.random.default_rng(4)
-    crs = g.CrsTransformer("EPSG:3031")
+    crs = CrsTransformer("EPSG:3031")
     x, y = rng.uniform(-3000, 3000, (2, 2000))
     loc = crs.local(x, y)
     assert all(m is None for m, _ in loc._groups)
@@ -111,7 +112,7 @@ def test_tiles_without_a_model_go_through_proj():
     xb, yb = loc.from_geodetic(lat, lon)
     assert np.hypot(xb - x, yb - y).max() < 1e-6
     # nor has a tile outside the projection's domain (20 000 km of northing)
-    utm = g.CrsTransformer("EPSG:32632")
+    utm = CrsTransformer("EPSG:32632")
     assert utm.tile(0, 0) is not None and utm.tile(0, 5000) is None
 
 
@@ -123,8 +124,8 @@ def test_ecef_to_geodetic_against_an_exact_inversion():
     lat[:4] = [np.pi / 2, -np.pi / 2, 0.0, 1e-9]
     lon = rng.uniform(-np.pi, np.pi, n)
     h = np.concatenate([rng.uniform(-1e4, 1e4, n // 2), rng.uniform(1e4, 4e7, n - n // 2)])
-    la, lo, hh = g.ecef_to_geodetic(g.geodetic_to_ecef(lat, lon, h))
+    la, lo, hh = ecef_to_geodetic(geodetic_to_ecef(lat, lon, h))
     assert np.abs(la - lat).max() < 2e-15
-    assert np.abs(g._wrap(lo - lon)[np.abs(lat) < 1.5]).max() < 2e-15
+    assert np.abs(_wrap(lo - lon)[np.abs(lat) < 1.5]).max() < 2e-15
     # heights: the float64 rounding of ECEF coordinates of up to 4.6e7 m (ulp 7.5e-9 m)
     assert np.abs(hh - h)[: n // 2].max() < 1e-8 and np.abs(hh - h).max() < 1e-7

@@ -21,10 +21,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from plugin.core import lasio
+from plugin.core.io import las as lasio
 from plugin.core.config import ASCII_OPTIONS, DEFAULTS, PARAMETERS, load_config
 from plugin.core.errors import ConfigError, StripCalError, TrajectoryError
-from plugin.core.trajectory import SBET_FIELDS, Trajectory, read_sbet, read_trajectory, write_sbet
+from plugin.core.io.trajectory import SBET_FIELDS, Trajectory, read_sbet, read_trajectory, write_sbet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLES = int(os.environ.get("STRIPCAL_FUZZ_EXAMPLES", "0"))
@@ -136,7 +136,7 @@ def vlr_count_beyond_the_file(data):
 _WORKER = r"""
 import sys
 sys.path.insert(0, sys.argv[1])
-from plugin.core import lasio
+from plugin.core.io import las as lasio
 from plugin.core.errors import StripCalError
 print("ready", flush=True)
 for line in sys.stdin:

@@ -10,7 +10,7 @@ import pytest
 from osgeo import osr
 
 from plugin.core.errors import Cancelled, CrsError, LasError
-from plugin.core.lasio import read_info, read_strips, require_crs, same_crs, write_las
+from plugin.core.io.las import read_info, read_strips, require_crs, same_crs, write_las
 from plugin.core.progress import Progress
 
 N = 2000

@@ -6,7 +6,7 @@ import os
 import pytest
 
 from plugin.core.errors import OutputError
-from plugin.core.outputs import OutputStaging, check_output_folder
+from plugin.core.io.staging import OutputStaging, check_output_folder
 
 
 def _inputs(tmp_path):

@@ -181,7 +181,7 @@ def test_second_run_needs_overwrite(calibrated, capsys):
 
 def test_existing_results_are_refused_before_the_work(calibrated, capsys, monkeypatch):
     """calibrate and apply into a folder that holds their results: refused before any strip is read."""
-    from plugin import stages
+    from plugin.workflow import stages
 
     def never(*a, **k):
         raise AssertionError("the strips were read before the output folder was checked")
@@ -197,13 +197,13 @@ def test_existing_results_are_refused_before_the_work(calibrated, capsys, monkey
 def test_apply_refuses_existing_corrected_files_before_correcting(calibrated, capsys, monkeypatch, tmp_path):
     import shutil
 
-    from plugin.core import correction
+    from plugin.core.correction import engine
 
     def never(*a, **k):
         raise AssertionError("a strip was corrected before the output folder was checked")
 
     sim = calibrated["sim"]
-    monkeypatch.setattr(correction, "correct_strip", never)
+    monkeypatch.setattr(engine, "correct_strip", never)
     cal = shutil.copy(calibrated["out"] / "calibration.json", tmp_path / "calibration.json")
     code = cli.main(["apply", "--quiet", "--calibration", str(cal),
                      "--strips", *sim.strips, "--trajectory", sim.trajectory, "--out", str(calibrated["out"])])

@@ -7,9 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from plugin.core import planes as pl
+from plugin.core.io.vectors import GPKG_FIELDS, write_planes_gpkg
+from plugin.core.planes.check import FLAT_ONLY_WARNING, format_geometry_check, geometry_check
+from plugin.core.planes.control import attach_control, read_control_planes
+from plugin.core.planes.match import combine_planes, extract_planes
+from plugin.core.planes.model import Plane, PlaneParams, fit_plane, orient, smallest_eigvec, sym_eigvals
 from plugin.core.errors import ConfigError, GeometryError, InputError
-from plugin.core.georeferencing import CrsTransformer, LocalFrame
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.frames import LocalFrame
 
 EPSG_UTM32 = "EPSG:32632"
 FRAME = LocalFrame(np.radians(47.4), np.radians(8.5), 400.0)
@@ -66,7 +71,7 @@ def true_faces(buildings=BUILDINGS, flat=False):
     z, f = height(gx, gy, buildings, flat)
     out = {}
     for k in np.unique(f):
-        n, d, _, _ = pl.fit_plane(np.column_stack([gx, gy, z])[f == k])
+        n, d, _, _ = fit_plane(np.column_stack([gx, gy, z])[f == k])
         out[int(k)] = (n, d)
     return out
 
@@ -98,7 +103,7 @@ def make_strips(seed=0, n_strips=2, density=4.0, buildings=BUILDINGS, flat=False
 @pytest.fixture(scope="module")
 def scene():
     xyz, faces, truth = make_strips(seed=0)
-    return xyz, faces, truth, pl.extract_planes(xyz), true_faces()
+    return xyz, faces, truth, extract_planes(xyz), true_faces()
 
 
 # --- numerics -----------------------------------------------------------------------------------
@@ -110,14 +115,14 @@ def test_closed_form_eigen_matches_lapack():
     m = np.einsum("nki,nkj->nij", q, q)
     c = m.reshape(-1, 9)[:, [0, 1, 2, 4, 5, 8]]
     w, v = np.linalg.eigh(m)
-    lam = pl.sym_eigvals(c)
+    lam = sym_eigvals(c)
     np.testing.assert_allclose(lam, w, rtol=1e-9, atol=1e-12)
-    n = pl.smallest_eigvec(c, lam[:, 0])
+    n = smallest_eigvec(c, lam[:, 0])
     assert np.all(np.abs(np.einsum("ij,ij->i", n, v[:, :, 0])) > 1 - 1e-10)
 
 
 def test_orient_follows_the_sign_convention():
-    n, d = pl.orient(np.array([[0.1, 0.2, -0.97], [0.6, -0.8, 0.0], [-1.0, 0.0, 0.0]]), np.array([1.0, 2.0, 3.0]))
+    n, d = orient(np.array([[0.1, 0.2, -0.97], [0.6, -0.8, 0.0], [-1.0, 0.0, 0.0]]), np.array([1.0, 2.0, 3.0]))
     assert n[0, 2] > 0 and d[0] == -1.0
     assert n[1, 1] > 0 and d[1] == -2.0           # vertical: s2 > 0
     assert n[2, 0] > 0 and d[2] == -3.0           # vertical along x: s1 > 0
@@ -126,12 +131,12 @@ def test_orient_follows_the_sign_convention():
 def test_params_validate_and_come_from_the_config():
     from plugin.core.config import load_config
 
-    p = pl.PlaneParams.from_config(load_config({"planes": {"max_sigma_m": 0.1, "min_points": 40}})["planes"])
+    p = PlaneParams.from_config(load_config({"planes": {"max_sigma_m": 0.1, "min_points": 40}})["planes"])
     assert p.max_sigma_m == 0.1 and p.min_points == 40 and p.min_extent_m == 2.0
     with pytest.raises(ConfigError, match="planes.knn"):
-        pl.PlaneParams(knn=4)
+        PlaneParams(knn=4)
     with pytest.raises(ConfigError, match="planes.max_sigma_m"):
-        pl.PlaneParams(max_sigma_m=0.0)
+        PlaneParams(max_sigma_m=0.0)
 
 
 # --- extraction on the synthetic scene ------------------------------------------------------
@@ -171,7 +176,7 @@ def test_no_plane_spans_two_faces(scene):
 def test_shallow_ridge_is_not_glued():
     """A 12-degree gable (24 deg between its faces) with noise 4 cm gives two planes."""
     xyz, faces, _ = make_strips(seed=5, buildings=(("gable_y", (20, 20, 40, 50), 4.0, 12.0),), flat=True, sz=0.04)
-    planes = pl.extract_planes(xyz)
+    planes = extract_planes(xyz)
     roofs = [p for p in planes if _main_face(p, faces)[0] >= 2]
     assert sorted(_main_face(p, faces)[0] for p in roofs) == [2, 3]
     assert all(_main_face(p, faces)[1] > 0.97 for p in roofs)
@@ -215,13 +220,13 @@ def test_tie_planes_hold_both_strips_with_their_offsets(scene):
 def test_single_strip_planes_are_dropped():
     xyz, faces, _ = make_strips(seed=1)
     far = xyz[1] + [500.0, 0.0, 0.0]                      # strip 1 no longer overlaps strip 0
-    assert pl.extract_planes([xyz[0], far]) == []
+    assert extract_planes([xyz[0], far]) == []
 
 
 def test_nan_rows_and_three_strips():
     xyz, faces, _ = make_strips(seed=2, n_strips=3, density=3.0)
     xyz[2][::7] = np.nan
-    planes = pl.extract_planes(xyz)
+    planes = extract_planes(xyz)
     assert len(planes) >= 14
     assert all(p.strips == [0, 1, 2] for p in planes[:10])
     assert all(np.isfinite(xyz[2][p.members[2]]).all() for p in planes if 2 in p.members)
@@ -263,19 +268,19 @@ def test_progress_and_cancel(scene):
     from tests.conftest import recording_progress as Rec
 
     rec = Rec()
-    pl.extract_planes(xyz, progress=rec)
+    extract_planes(xyz, progress=rec)
     assert rec.fractions[-1] == 1.0 and np.all(np.diff(rec.fractions) >= -1e-12)
     # cancel at the first report: the threaded path reports every 0.25 s, so a later one may
     # never come on a fast machine; the first always does, and is always checked
     with pytest.raises(Cancelled):
-        pl.extract_planes(xyz, progress=Rec(stop_after=1))
+        extract_planes(xyz, progress=Rec(stop_after=1))
 
 
 def test_bad_input_is_named():
     with pytest.raises(InputError, match="strip 1: expected"):
-        pl.extract_planes([np.zeros((100, 3)), np.zeros((100, 2))])
+        extract_planes([np.zeros((100, 3)), np.zeros((100, 2))])
     with pytest.raises(GeometryError, match="no strips"):
-        pl.extract_planes([])
+        extract_planes([])
 
 
 # --- simulator data -------------------------------------------------------------------------------
@@ -287,7 +292,7 @@ def test_simulator_planes_match_the_true_faces(sim_small):
     0.5 deg, no plane spans two faces, planes on the smooth terrain are planar about as well as
     the noise (at 30-100 points a curvature of ~1 sigma cannot be told from noise), and the faces
     seen by 2+ strips are found."""
-    from plugin.core import lasio
+    from plugin.core.io import las as lasio
 
     truth = sim_small.truth_data
     frame = sim_small.frame
@@ -299,7 +304,7 @@ def test_simulator_planes_match_the_true_faces(sim_small):
     pid = [tp[f"{s.name}_plane_id"] for s in strips]
     faces = {p["id"]: p for p in truth["planes"]}
     noise = truth["noise"]["range_m"]
-    planes = pl.extract_planes(xyz, [np.tile([0.01, 0.01, noise], (len(x), 1)) for x in xyz])
+    planes = extract_planes(xyz, [np.tile([0.01, 0.01, noise], (len(x), 1)) for x in xyz])
     matched, smooth_rms = set(), []
     for p in planes:
         ids = np.concatenate([pid[k][m] for k, m in p.members.items()])
@@ -307,7 +312,7 @@ def test_simulator_planes_match_the_true_faces(sim_small):
         on_face = ids[ids >= 0]
         if on_face.size < 0.5 * ids.size:
             # smooth (not exactly planar) terrain: allowed only when planar about as the noise
-            n, d, _, _ = pl.fit_plane(pts)
+            n, d, _, _ = fit_plane(pts)
             smooth_rms.append(np.sqrt(np.mean((pts @ n + d) ** 2)))
             continue
         vals, cnt = np.unique(on_face, return_counts=True)
@@ -315,7 +320,7 @@ def test_simulator_planes_match_the_true_faces(sim_small):
         assert face["kind"] != "wall"
         matched.add(face["id"])
         n_true, d_true = np.array(face["normal"]), face["d"]
-        n, d, _, mu = pl.fit_plane(pts[ids == face["id"]])
+        n, d, _, mu = fit_plane(pts[ids == face["id"]])
         assert np.degrees(np.arccos(min(1.0, abs(float(n @ n_true))))) < 0.5
         assert abs(float(n_true @ mu + d_true)) < 0.05
         for k in p.strips:
@@ -340,20 +345,20 @@ def test_simulator_planes_match_the_true_faces(sim_small):
 def test_geometry_check_flags_flat_only_sets():
     xyz, faces, _ = make_strips(seed=4, flat=True, buildings=(("flat", (10, 10, 30, 30), 6.0, 0.0),
                                                                ("flat", (60, 20, 80, 40), 9.0, 0.0)))
-    planes = pl.extract_planes(xyz)
+    planes = extract_planes(xyz)
     assert len(planes) == 3
-    chk = pl.geometry_check(planes, 2, ["a", "b"])
+    chk = geometry_check(planes, 2, ["a", "b"])
     assert chk["flat_only"] is True
-    assert pl.FLAT_ONLY_WARNING in chk["warnings"][0] and chk["verdict"] == chk["warnings"][0]
+    assert FLAT_ONLY_WARNING in chk["warnings"][0] and chk["verdict"] == chk["warnings"][0]
     assert chk["slope_classes"]["flat"] == 3 and sum(chk["aspect_sectors"].values()) == 0
     json.dumps(chk)
-    text = pl.format_geometry_check(chk)
+    text = format_geometry_check(chk)
     assert "pitch and heading bore-sight angles cannot be determined" in text
 
 
 def test_geometry_check_on_roofs(scene):
     xyz, faces, truth, planes, true = scene
-    chk = pl.geometry_check(planes, 3, ["s1", "s2", "s3"])
+    chk = geometry_check(planes, 3, ["s1", "s2", "s3"])
     assert not chk["flat_only"] and chk["n_planes"] == len(planes)
     assert chk["n_points"] == sum(p.n_points for p in planes)
     assert chk["strip_pairs"] == [{"strips": ["s1", "s2"], "n_planes": len(planes),
@@ -368,12 +373,12 @@ def test_geometry_check_on_roofs(scene):
 
 
 def test_geometry_check_one_direction_and_none():
-    one = [pl.Plane(plane_id=i, normal=np.array([0.0, np.sin(0.4), np.cos(0.4)]), d=0.0,
+    one = [Plane(plane_id=i, normal=np.array([0.0, np.sin(0.4), np.cos(0.4)]), d=0.0,
                     members={0: np.arange(50), 1: np.arange(50)}) for i in range(4)]
-    chk = pl.geometry_check(one, 2)
+    chk = geometry_check(one, 2)
     assert not chk["flat_only"] and "weakly determined" in chk["verdict"]
     assert chk["horizontal_observability"]["weak_azimuth_deg"] == pytest.approx(90.0, abs=1e-6)
-    none = pl.geometry_check([], 2)
+    none = geometry_check([], 2)
     assert "no tie planes" in none["verdict"]
 
 
@@ -389,13 +394,13 @@ def test_geopackage_written_and_read_back(scene, tmp_path):
     xyz, faces, truth, planes, true = scene
     crs = CrsTransformer(EPSG_UTM32)
     path = tmp_path / "planes.gpkg"
-    pl.write_planes_gpkg(str(path), planes, FRAME, EPSG_UTM32, ["north", "south"])
+    write_planes_gpkg(str(path), planes, FRAME, EPSG_UTM32, ["north", "south"])
     assert [p.name for p in tmp_path.iterdir()] == ["planes.gpkg"]          # no temporary left
     ds = ogr.Open(str(path))
     lyr = ds.GetLayerByName("tie_planes")
     assert ds.GetLayerCount() == 1 and lyr.GetFeatureCount() == len(planes)
     defn = lyr.GetLayerDefn()
-    assert [defn.GetFieldDefn(i).GetName() for i in range(defn.GetFieldCount())] == [f for f, _ in pl.GPKG_FIELDS]
+    assert [defn.GetFieldDefn(i).GetName() for i in range(defn.GetFieldCount())] == [f for f, _ in GPKG_FIELDS]
     assert lyr.GetSpatialRef().GetAuthorityCode(None) == "32632"
     for feat, p in zip(lyr, planes):
         assert feat["plane_id"] == p.plane_id and feat["n_points"] == p.n_points and feat["n_strips"] == 2
@@ -405,7 +410,7 @@ def test_geopackage_written_and_read_back(scene, tmp_path):
         c = _to_crs(FRAME, crs, xyz[0][p.members[0]].mean(axis=0)[None])[0]
         assert feat.GetGeometryRef().Contains(ogr.CreateGeometryFromWkt(f"POINT ({c[0]} {c[1]})"))
     ds = None
-    pl.write_planes_gpkg(str(path), planes[:3], FRAME, EPSG_UTM32)           # replaced, not appended
+    write_planes_gpkg(str(path), planes[:3], FRAME, EPSG_UTM32)           # replaced, not appended
     ds = ogr.Open(str(path))
     assert ds.GetLayerByName("tie_planes").GetFeatureCount() == 3
 
@@ -430,7 +435,7 @@ def test_control_planes_from_json_and_csv(scene, tmp_path):
         {"id": "local", "frame": "local", "normal": [0, 0, 1], "d": -5.0, "fixed": True}]}
     path = tmp_path / "control.json"
     path.write_text(json.dumps(doc))
-    ctl = pl.read_control_planes(str(path), FRAME, EPSG_UTM32)
+    ctl = read_control_planes(str(path), FRAME, EPSG_UTM32)
     assert [c.source for c in ctl] == ["control"] * 3 and [c.name for c in ctl] == ["flat roof", "shed", "local"]
     assert ctl[0].normal == pytest.approx(n_flat, abs=1e-9) and ctl[0].d == pytest.approx(d_flat, abs=1e-6)
     assert ctl[0].control["fixed"] is False and ctl[0].control["sigma_angle"] == pytest.approx(np.radians(0.01))
@@ -444,11 +449,11 @@ def test_control_planes_from_json_and_csv(scene, tmp_path):
         w.writerow(["id", "x", "y", "z", "sigma_m"])
         for row in shed_crs:
             w.writerow(["shed"] + list(row) + [0.02])
-    csv_ctl = pl.read_control_planes(str(tmp_path / "control.csv"), FRAME, EPSG_UTM32, fixed=False)
+    csv_ctl = read_control_planes(str(tmp_path / "control.csv"), FRAME, EPSG_UTM32, fixed=False)
     assert csv_ctl[0].normal == pytest.approx(ctl[1].normal) and csv_ctl[0].control["fixed"] is False
     # points on them, from both strips; strip 1's offset is seen against the known plane
     xy_crs = [_to_crs(FRAME, crs, x)[:, :2] for x in xyz]
-    att = pl.attach_control(ctl[:2], xyz, xy_crs=xy_crs)
+    att = attach_control(ctl[:2], xyz, xy_crs=xy_crs)
     assert [c.strips for c in att] == [[0, 1], [0, 1]]
     for c, face in zip(att, (8, 11)):
         assert (faces[0][c.members[0]] == face).all()
@@ -457,7 +462,7 @@ def test_control_planes_from_json_and_csv(scene, tmp_path):
         assert c.stats[1]["offset_m"] == pytest.approx(float(c.normal @ (moved(c0) - c0)), abs=0.03)
     assert att[0].normal == pytest.approx(ctl[0].normal)
     # combined with the automatic planes: the control planes replace the auto planes of those roofs
-    both = pl.combine_planes(xyz, att, planes)
+    both = combine_planes(xyz, att, planes)
     assert len(both) == len(planes) and [p.plane_id for p in both] == list(range(1, len(both) + 1))
     assert [p.source for p in both[:2]] == ["control", "control"]
 
@@ -470,12 +475,12 @@ def test_control_plane_errors_are_named(tmp_path):
         path = tmp_path / f"{key}.json"
         path.write_text(json.dumps([entry]))
         with pytest.raises(InputError, match=f"control plane '{entry['id']}'"):
-            pl.read_control_planes(str(path), FRAME, EPSG_UTM32)
+            read_control_planes(str(path), FRAME, EPSG_UTM32)
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(InputError, match="not valid JSON"):
-        pl.read_control_planes(str(tmp_path / "broken.json"), FRAME, EPSG_UTM32)
+        read_control_planes(str(tmp_path / "broken.json"), FRAME, EPSG_UTM32)
     with pytest.raises(InputError, match="no such"):
-        pl.read_control_planes(str(tmp_path / "missing.json"), FRAME, EPSG_UTM32)
+        read_control_planes(str(tmp_path / "missing.json"), FRAME, EPSG_UTM32)
 
 
 # --- the planes command ---------------------------------------------------------------------------
@@ -483,7 +488,7 @@ def test_planes_command_writes_the_layer_and_prints_the_check(tmp_path, capsys):
     from osgeo import ogr
 
     from plugin import cli
-    from plugin.core import lasio
+    from plugin.core.io import las as lasio
 
     crs = CrsTransformer(EPSG_UTM32)
     xyz, faces, _ = make_strips(seed=6, density=2.5)
@@ -506,7 +511,7 @@ def test_planes_command_writes_the_layer_and_prints_the_check(tmp_path, capsys):
     assert "verdict: good" in printed.out and "s0 / s1" in printed.out and "default for every point" in printed.out
     assert cli.main(argv) == 2 and "--overwrite" in capsys.readouterr().err
     # the same through the pipeline's entry point, with a planes setting from the config
-    from plugin import pipeline
+    from plugin.workflow import pipeline
 
     res = pipeline.run({"command": "planes", "strips": paths, "out": str(tmp_path / "out2"),
                         "planes": {"min_points": 40}})

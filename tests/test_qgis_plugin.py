@@ -518,7 +518,7 @@ def test_package_zip_installs_and_loads(tmp_path, qgis_iface):
     assert len(names) == n and all(name.startswith("stripcal/") for name in names)
     for needed in ("metadata.txt", "__init__.py", "ui/stripcal_dock.ui", "resources/icons/stripcal.svg",
                    "resources/icons/stripcal.png", "plugin/gui/plugin.py", "plugin/processing_provider/provider.py",
-                   "plugin/pipeline.py", "plugin/core/config.py"):
+                   "plugin/workflow/pipeline.py", "plugin/core/config.py"):
         assert f"stripcal/{needed}" in names
     assert not [x for x in names if "/tests/" in x or "__pycache__" in x or ".venv" in x or x.endswith(".pyc")]
     # unpacked into a plugins folder, it is an importable package whose classFactory works

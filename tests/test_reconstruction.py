@@ -3,7 +3,11 @@
 import numpy as np
 import pytest
 
-from plugin.core import georeferencing as g
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
+from plugin.core.geo.frames import LocalFrame
+from plugin.core.geo.rotations import rpy_matrix
+from plugin.core.geo.sensor import SensorModel, forward_ecef, inverse_ecef
 from plugin.core import reconstruction as rec
 
 UTM32 = "EPSG:32632"
@@ -25,9 +29,9 @@ def _obs(true_sensor, given_sensor, n=4000, seed=3, step_deg=1.0):
     with a LAS-like scan-angle field rounded to ``step_deg``."""
     rng = np.random.default_rng(seed)
     lat, lon, h, att, rho, theta = _pulses(n, rng)
-    pos = g.geodetic_to_ecef(lat, lon, h)
-    p = g.forward_ecef(pos, lat, lon, *att, rho, theta, true_sensor)
-    rho2, th2, along = g.inverse_ecef(p, pos, lat, lon, *att, given_sensor)
+    pos = geodetic_to_ecef(lat, lon, h)
+    p = forward_ecef(pos, lat, lon, *att, rho, theta, true_sensor)
+    rho2, th2, along = inverse_ecef(p, pos, lat, lon, *att, given_sensor)
     field = np.round(np.degrees(theta) / step_deg) * step_deg
     return rec.Observations(
         strip=0, time=np.linspace(0, 10, n), pos_ecef=pos, lat=lat, lon=lon, h=h, roll=att[0], pitch=att[1],
@@ -36,7 +40,7 @@ def _obs(true_sensor, given_sensor, n=4000, seed=3, step_deg=1.0):
 
 
 def _sensor(mounting_deg):
-    return g.SensorModel.from_degrees([0.12, -0.05, 0.31], mounting_deg, [0.04, -0.03, 0.08], 0.05, 1e-5, 0.002)
+    return SensorModel.from_degrees([0.12, -0.05, 0.31], mounting_deg, [0.04, -0.03, 0.08], 0.05, 1e-5, 0.002)
 
 
 def test_forward_of_inverse_reproduces_utm_points_below_a_millimetre():
@@ -44,13 +48,13 @@ def test_forward_of_inverse_reproduces_utm_points_below_a_millimetre():
     n = 3000
     lat, lon, h, att, rho, theta = _pulses(n, rng)
     s = _sensor([0.4, -0.2, 1.1])
-    pos = g.geodetic_to_ecef(lat, lon, h)
-    crs = g.CrsTransformer(UTM32)
-    e, nn, z = crs.from_ecef(g.forward_ecef(pos, lat, lon, *att, rho, theta, s))
+    pos = geodetic_to_ecef(lat, lon, h)
+    crs = CrsTransformer(UTM32)
+    e, nn, z = crs.from_ecef(forward_ecef(pos, lat, lon, *att, rho, theta, s))
     e, nn, z = (np.round(a, 3) for a in (e, nn, z))       # the LAS file's millimetres
     p = crs.to_ecef(e, nn, z)
-    rho2, th2, along = g.inverse_ecef(p, pos, lat, lon, *att, s)
-    back = np.column_stack(crs.from_ecef(g.forward_ecef(pos, lat, lon, *att, rho2, th2, s)))
+    rho2, th2, along = inverse_ecef(p, pos, lat, lon, *att, s)
+    back = np.column_stack(crs.from_ecef(forward_ecef(pos, lat, lon, *att, rho2, th2, s)))
     # the along-track residual is dropped by the forward model: its size is the only loss
     assert np.max(np.abs(along)) < 1e-3
     assert np.max(np.linalg.norm(back - np.column_stack([e, nn, z]), axis=1)) < 1e-3
@@ -86,7 +90,7 @@ def test_suggest_mounting_recovers_right_angle_and_small_mounting_errors(true_de
     assert not c["consistent"]
     m = rec.suggest_mounting(obs, _sensor(given_deg))
     assert m["explains"] and m["angle_rms_after_deg"] < 1e-6
-    err = g.rpy_matrix(*np.radians(true_deg)).T @ g.rpy_matrix(*np.radians(m["mounting_deg"]))
+    err = rpy_matrix(*np.radians(true_deg)).T @ rpy_matrix(*np.radians(m["mounting_deg"]))
     # pitch/heading from the along-track residual exactly; roll from the 1-degree scan-angle field
     assert np.degrees(np.arccos(np.clip((np.trace(err) - 1) / 2, -1, 1))) < 0.02
     assert m["right_angle_candidate"] == (max(abs(a - b) for a, b in zip(true_deg, given_deg)) >= 90)
@@ -122,14 +126,14 @@ def test_observations_subset_keeps_fields_aligned():
 # --- reconstruct() with a trajectory ---------------------------------------------------------------
 def _flight(t0=345600.0, duration=8.0, rate=200.0, heading_deg=30.0):
     """A straight 60 m/s line at 1500 m with a 0.5 Hz roll oscillation, as a Trajectory."""
-    from plugin.core.trajectory import Trajectory
+    from plugin.core.io.trajectory import Trajectory
 
     t = t0 + np.arange(int(duration * rate) + 1) / rate
-    frame = g.LocalFrame(np.radians(47.3), np.radians(8.5), 0.0)
+    frame = LocalFrame(np.radians(47.3), np.radians(8.5), 0.0)
     hd = np.radians(heading_deg)
     s = 60.0 * (t - t0)
     enu = np.column_stack([s * np.sin(hd), s * np.cos(hd), np.full(t.size, 1500.0)])
-    lat, lon, h = g.ecef_to_geodetic(frame.to_ecef(enu))
+    lat, lon, h = ecef_to_geodetic(frame.to_ecef(enu))
     vel = np.column_stack([np.full(t.size, 60 * np.cos(hd)), np.full(t.size, 60 * np.sin(hd)), np.zeros(t.size)])
     roll = np.radians(1.5) * np.sin(2 * np.pi * 0.5 * (t - t0))
     return Trajectory(time=t, lat=lat, lon=lon, h=h, roll=roll, pitch=np.full(t.size, np.radians(1.0)),
@@ -138,11 +142,11 @@ def _flight(t0=345600.0, duration=8.0, rate=200.0, heading_deg=30.0):
 
 def _strip_from(traj, sensor, t, rho, theta, crs=UTM32):
     """A Strip whose points are georeferenced from ``traj`` with ``sensor`` (float coordinates)."""
-    from plugin.core.pointcloud import LasInfo, Strip
+    from plugin.core.io.pointcloud import LasInfo, Strip
 
     st = traj.interpolate(t)
-    p = g.forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, sensor)
-    x, y, z = g.CrsTransformer(crs).from_ecef(p)
+    p = forward_ecef(st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, rho, theta, sensor)
+    x, y, z = CrsTransformer(crs).from_ecef(p)
     return Strip(name="synthetic", path="synthetic.las", x=x, y=y, z=z, gps_time=np.asarray(t, float),
                  index=np.arange(t.size), info=LasInfo(path="synthetic.las"), crs_wkt=crs,
                  scan_angle_deg=np.round(np.degrees(theta)).astype(np.float32))
@@ -161,7 +165,7 @@ def test_reconstruct_recovers_range_and_angle_from_a_trajectory_and_chunks_alike
     s = _sensor([0.3, -0.2, 0.4])
     t, rho, theta = _pulse_times(traj, 20000, rng)
     strip = _strip_from(traj, s, t, rho, theta)
-    obs = rec.reconstruct(strip, traj, s, g.CrsTransformer(UTM32))
+    obs = rec.reconstruct(strip, traj, s, CrsTransformer(UTM32))
     assert obs.n_valid == obs.n == 20000 and obs.n_outside == 0
     assert np.max(np.abs(obs.rho - rho)) < 1e-6 and np.max(np.abs(obs.theta - theta)) < 1e-10
     assert np.max(np.abs(obs.along)) < 1e-6
@@ -195,7 +199,7 @@ def test_points_outside_the_trajectory_are_counted_and_left_out():
     # the trajectory of the first 5 s only, and a 1.5 s gap in it
     short = traj.subset(traj.time[0], traj.time[0] + 5.0)
     keep = (short.time < short.time[0] + 2.0) | (short.time > short.time[0] + 3.5)
-    from plugin.core.trajectory import Trajectory
+    from plugin.core.io.trajectory import Trajectory
 
     cut = Trajectory(**{k: getattr(short, k)[keep] for k in ("time", "lat", "lon", "h", "roll", "pitch", "heading")},
                      vel_ned=short.vel_ned[keep], source="cut.out")
@@ -259,11 +263,11 @@ QUANT_BOUND_M = 0.5e-3 * np.sqrt(2 / 0.9996 ** 2 + 1) + 1e-6
 
 @pytest.fixture(scope="module")
 def sim_inputs(sim_small):
-    from plugin.core import lasio
-    from plugin.core.trajectory import read_trajectory
+    from plugin.core.io import las as lasio
+    from plugin.core.io.trajectory import read_trajectory
 
     strips = lasio.read_strips(sim_small.strips)
-    return sim_small, strips, read_trajectory(sim_small.trajectory), g.CrsTransformer(sim_small.truth_data["crs_wkt"])
+    return sim_small, strips, read_trajectory(sim_small.trajectory), CrsTransformer(sim_small.truth_data["crs_wkt"])
 
 
 def test_simulator_observations_recovered_in_floating_point(sim_inputs):

@@ -4,9 +4,10 @@ and the messages for polygons that cannot give a plane."""
 import numpy as np
 import pytest
 
-from plugin.core import regions as rg
+from plugin.core.planes.regions import planes_from_regions, points_in_polygon, robust_plane_fit
 from plugin.core.errors import GeometryError, InputError
-from plugin.core.georeferencing import CrsTransformer, LocalFrame
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.frames import LocalFrame
 
 FRAME = LocalFrame(np.radians(47.4), np.radians(8.5), 400.0)
 UTM = "EPSG:32632"
@@ -76,7 +77,7 @@ def _polygon_layer(path, driver, srs_code, polygons, names=None, geom_type=None)
 def _ring_crs(corners_l, crs, geographic=False):
     pts = np.column_stack([corners_l, np.zeros(len(corners_l))])
     if geographic:
-        lat, lon, _ = __import__("plugin.core.georeferencing", fromlist=["x"]).ecef_to_geodetic(FRAME.to_ecef(pts))
+        lat, lon, _ = __import__("plugin.core.geo.ellipsoid", fromlist=["x"]).ecef_to_geodetic(FRAME.to_ecef(pts))
         return np.column_stack([np.degrees(lon), np.degrees(lat)])
     return to_crs(pts, crs)[:, :2]
 
@@ -96,7 +97,7 @@ def test_point_in_polygon_with_holes_and_parts_matches_ogr():
     hole = np.array([[3, 3], [7, 3], [7, 7], [3, 7.0]])
     part2 = np.array([[20, 0], [25, 0], [22, 4.0]])
     xy = rng.uniform(-2, 27, (4000, 2))
-    got = rg.points_in_polygon(xy, [outer, hole, part2])
+    got = points_in_polygon(xy, [outer, hole, part2])
     wkt = ("MULTIPOLYGON (((0 0,10 0,10 10,5 14,0 10,0 0),(3 3,7 3,7 7,3 7,3 3)),((20 0,25 0,22 4,20 0)))")
     g = ogr.CreateGeometryFromWkt(wkt)
     want = np.array([g.Contains(ogr.CreateGeometryFromWkt(f"POINT ({x} {y})")) for x, y in xy])
@@ -110,7 +111,7 @@ def test_robust_fit_rejects_a_third_of_outliers():
     z = 0.3 * xy[:, 0] - 0.1 * xy[:, 1] + 2 + rng.normal(0, 0.02, n)
     bad = rng.random(n) < 0.33
     z[bad] += rng.uniform(0.5, 3.0, bad.sum())
-    inl, normal, d, s0 = rg.robust_plane_fit(np.column_stack([xy, z]))
+    inl, normal, d, s0 = robust_plane_fit(np.column_stack([xy, z]))
     true_n = np.array([-0.3, 0.1, 1.0]) / np.linalg.norm([-0.3, 0.1, 1.0])
     assert np.degrees(np.arccos(abs(normal @ true_n))) < 0.3
     assert not inl[bad].any() and inl[~bad].mean() > 0.98 and s0 < 0.03
@@ -119,14 +120,14 @@ def test_robust_fit_rejects_a_third_of_outliers():
 def test_region_in_the_strip_crs_gives_the_roof_plane_without_the_chimney(strips, tmp_path):
     path = tmp_path / "regions.gpkg"
     _polygon_layer(path, "GPKG", 32632, [[_ring_crs(ROOF_RING, strips["crs"])]], names=["roof A"])
-    planes = rg.planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM)
+    planes = planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM)
     assert len(planes) == 1
     p = planes[0]
     assert p.source == "region" and "roof A" in p.name and p.strips == [0, 1]
     for k in (0, 1):
         idx = p.members[k]
         assert not strips["chimney"][k][idx].any()                       # chimney points rejected
-        inside = strips["roof"][k] & rg.points_in_polygon(strips["crs_xyz"][k][:, :2],
+        inside = strips["roof"][k] & points_in_polygon(strips["crs_xyz"][k][:, :2],
                                                           [_ring_crs(ROOF_RING, strips["crs"])])
         assert np.isin(np.flatnonzero(inside), idx).mean() > 0.98       # and almost every roof point kept
         st = p.stats[k]
@@ -145,7 +146,7 @@ def test_region_from_geojson_in_wgs84_and_a_height_range(strips, tmp_path):
     _polygon_layer(path, "GeoJSON", 4326, [[ring]], names=["roof B"])
     z = [c[:, 2] for c in strips["crs_xyz"]]
     h_roof = to_crs(np.array([[40.0, 30.0, 8.0]]), strips["crs"])[0, 2]
-    planes = rg.planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM,
+    planes = planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM,
                                     height_range=(h_roof - 3.0, h_roof + 0.5), z_crs=z)
     p = planes[0]
     assert np.degrees(np.arccos(abs(float(p.stats[0]["normal"] @ ROOF_N)))) < 0.5
@@ -154,7 +155,7 @@ def test_region_from_geojson_in_wgs84_and_a_height_range(strips, tmp_path):
         assert not strips["chimney"][k][p.members[k]].any()
     # a height range that takes only the ground keeps it out: that polygon then holds too few
     with pytest.raises(GeometryError, match="between heights"):
-        rg.planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM, height_range=(h_roof + 5, h_roof + 9),
+        planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM, height_range=(h_roof + 5, h_roof + 9),
                                z_crs=z)
 
 
@@ -167,7 +168,7 @@ def test_polygons_that_give_no_plane_are_named(strips, tmp_path):
     _polygon_layer(path, "GPKG", 32632, [[_ring_crs(r, crs)] for r in (ROOF_RING, gap, tiny, far)],
                    names=["good", "gap", "tiny", "far away"])
     with pytest.raises(GeometryError) as err:
-        rg.planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM, strip_names=["north", "south"])
+        planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM, strip_names=["north", "south"])
     msg = str(err.value)
     assert msg.startswith("bad.gpkg: ")
     assert "polygon fid 2 (name 'gap') holds no points of any strip" in msg
@@ -181,14 +182,14 @@ def test_regions_file_errors(strips, tmp_path):
     from osgeo import ogr
 
     with pytest.raises(InputError, match="no such regions file"):
-        rg.planes_from_regions(str(tmp_path / "none.gpkg"), strips["xyz"], _xy(strips), UTM)
+        planes_from_regions(str(tmp_path / "none.gpkg"), strips["xyz"], _xy(strips), UTM)
     (tmp_path / "junk.gpkg").write_bytes(b"not a geopackage")
     with pytest.raises(InputError, match="not a vector file"):
-        rg.planes_from_regions(str(tmp_path / "junk.gpkg"), strips["xyz"], _xy(strips), UTM)
+        planes_from_regions(str(tmp_path / "junk.gpkg"), strips["xyz"], _xy(strips), UTM)
     path = tmp_path / "points.gpkg"
     _polygon_layer(path, "GPKG", 32632, ["POINT (1 2)"], geom_type=ogr.wkbPoint)
     with pytest.raises(InputError, match="is a POINT, not a polygon"):
-        rg.planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM)
+        planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM)
 
 
 def test_shapefile_without_crs_is_taken_in_the_strip_crs(strips, tmp_path):
@@ -204,6 +205,6 @@ def test_shapefile_without_crs_is_taken_in_the_strip_crs(strips, tmp_path):
     f.SetGeometry(ogr.CreateGeometryFromWkt(wkt))
     lyr.CreateFeature(f)
     ds = None
-    planes = rg.planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM)
+    planes = planes_from_regions(str(path), strips["xyz"], _xy(strips), UTM)
     assert len(planes) == 1 and planes[0].name == "fid 0"
     assert np.degrees(np.arccos(abs(float(planes[0].stats[1]["normal"] @ ROOF_N)))) < 0.5

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from osgeo import osr
 
-from plugin.core import report as rp
-from plugin.core.correction import partial_path
+from plugin.core.report.context import (Blunder, CrossSection, FlightLine, GlobalTest, InputFile,
+    ParameterRow, PlaneFootprint, QcPair, ReportContext, SectionProfile, library_versions)
+from plugin.core.report.pages import write_report
+from plugin.core.correction.engine import partial_path
 from plugin.core.errors import OutputError
 from plugin.core.qc import height_difference
 from tests.conftest import sha256
@@ -63,13 +65,13 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         p = os.path.join(tmpdir, f"strip_{k + 1:02d}.laz")
         with open(p, "wb") as fh:
             fh.write(rng.bytes(256))
-        inputs.append(rp.InputFile(p, "strip", sha256(p), int(rng.integers(800_000, 3_000_000)),
+        inputs.append(InputFile(p, "strip", sha256(p), int(rng.integers(800_000, 3_000_000)),
                                    "WGS 84 / UTM zone 32N (EPSG:32632)",
                                    "LAS 1.4 format 6, adjusted standard GPS time"))
     tp = os.path.join(tmpdir, "trajectory_2023-06-14_flight_block_north_processed_final.out")
     with open(tp, "wb") as fh:
         fh.write(rng.bytes(136 * 10))
-    inputs.append(rp.InputFile(tp, "trajectory", sha256(tp), note="SBET, 200 Hz, GPS week 2266"))
+    inputs.append(InputFile(tp, "trajectory", sha256(tp), note="SBET, 200 Hz, GPS week 2266"))
 
     qc = []
     for k in range(n_pairs):
@@ -84,19 +86,19 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         a2, b2 = _strip_pair(rng, E0, E0 + 700.0, y0, y0 + 150.0, lambda x, y: 0.002 + 0 * x)
         ta = os.path.join(tmpdir, f"qc_{k}_after.tif")
         sa = height_difference(a2, b2, 4.0, ta, wkt)
-        qc.append(rp.QcPair(f"strip_{k + 1:02d}", f"strip_{k + 2:02d}", tb, ta, sb, sa))
+        qc.append(QcPair(f"strip_{k + 1:02d}", f"strip_{k + 2:02d}", tb, ta, sb, sa))
 
     params = [
-        rp.ParameterRow("bore-sight roll", "deg", 0.0, 0.04215, 0.00041, 102.8, True),
-        rp.ParameterRow("bore-sight pitch", "deg", 0.0, -0.02877, 0.00063, -45.7, True),
-        rp.ParameterRow("bore-sight heading", "deg", 0.0, 0.00412, 0.00390, 1.1, False),
-        rp.ParameterRow("range bias", "m", 0.0, 0.0512, 0.0021, 24.4, True),
-        rp.ParameterRow("scan-angle offset", "deg", 0.0, 0.0, fixed=True,
+        ParameterRow("bore-sight roll", "deg", 0.0, 0.04215, 0.00041, 102.8, True),
+        ParameterRow("bore-sight pitch", "deg", 0.0, -0.02877, 0.00063, -45.7, True),
+        ParameterRow("bore-sight heading", "deg", 0.0, 0.00412, 0.00390, 1.1, False),
+        ParameterRow("range bias", "m", 0.0, 0.0512, 0.0021, 24.4, True),
+        ParameterRow("scan-angle offset", "deg", 0.0, 0.0, fixed=True,
                         reason="one degree of freedom with the bore-sight roll; held at its a priori value"),
-        rp.ParameterRow("lever arm x", "m", 0.12, 0.12, fixed=True, reason="by the user"),
-        rp.ParameterRow("lever arm y", "m", -0.05, -0.05, fixed=True, reason="by the user"),
-        rp.ParameterRow("lever arm z", "m", -0.31, -0.31, fixed=True, reason="by the user"),
-        rp.ParameterRow("range scale", "ppm", 0.0, 0.0, fixed=True, reason="by the user"),
+        ParameterRow("lever arm x", "m", 0.12, 0.12, fixed=True, reason="by the user"),
+        ParameterRow("lever arm y", "m", -0.05, -0.05, fixed=True, reason="by the user"),
+        ParameterRow("lever arm z", "m", -0.31, -0.31, fixed=True, reason="by the user"),
+        ParameterRow("range scale", "ppm", 0.0, 0.0, fixed=True, reason="by the user"),
     ]
     names = ["boresight_roll", "boresight_pitch", "boresight_heading", "range_bias",
              "strip_dz[1]", "strip_dz[2]", "strip_dz[3]", "strip_dz[4]"]
@@ -112,30 +114,30 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
     for k in range(n_planes):
         cx, cy = E0 + rng.uniform(50, 650), N0 + rng.uniform(20, 300 * n_pairs + 100)
         slope = float(rng.choice([0.0, 2.0, 25.0, 35.0, 42.0])) + float(rng.uniform(0, 3))
-        planes.append(rp.PlaneFootprint(k + 1, _rect(cx, cy, rng.uniform(8, 20), rng.uniform(6, 14),
+        planes.append(PlaneFootprint(k + 1, _rect(cx, cy, rng.uniform(8, 20), rng.uniform(6, 14),
                                                      rng.uniform(0, np.pi)),
                                         slope, float(rng.uniform(0.01, 0.05)), int(rng.integers(60, 900)),
                                         flagged=k in (3, 17)))
     t = np.linspace(0.0, 1.0, 50)[:, None]
-    lines = [rp.FlightLine(f"strip_{k + 1:02d}", np.column_stack([E0 - 50 + 800 * t[:, 0] if k % 2 == 0
+    lines = [FlightLine(f"strip_{k + 1:02d}", np.column_stack([E0 - 50 + 800 * t[:, 0] if k % 2 == 0
                                                                  else E0 + 750 - 800 * t[:, 0],
                                                                  np.full(50, N0 + 75 + 150 * k)]))
              for k in range(4)]
-    lines.append(rp.FlightLine("cross_01", np.column_stack([np.full(50, E0 + 350), N0 - 50 + 800 * t[:, 0]])))
+    lines.append(FlightLine("cross_01", np.column_stack([np.full(50, E0 + 350), N0 - 50 + 800 * t[:, 0]])))
 
-    profiles = [rp.SectionProfile("strip_01", _profile(rng, 0.35, 0.06), _profile(rng, 0.0, 0.0), 90.0),
-                rp.SectionProfile("strip_02", _profile(rng, -0.35, -0.06), _profile(rng, 0.0, 0.0), 270.0)]
+    profiles = [SectionProfile("strip_01", _profile(rng, 0.35, 0.06), _profile(rng, 0.0, 0.0), 90.0),
+                SectionProfile("strip_02", _profile(rng, -0.35, -0.06), _profile(rng, 0.0, 0.0), 270.0)]
     dref = np.linspace(0, 24, 400)
-    blunders = [rp.Blunder(f"strip_{1 + k % 4:02d}", int(rng.integers(0, 2_000_000)), int(rng.integers(1, 45)),
+    blunders = [Blunder(f"strip_{1 + k % 4:02d}", int(rng.integers(0, 2_000_000)), int(rng.integers(1, 45)),
                            float(rng.uniform(3.4, 9.0)) * (1 if k % 3 else -1), float(rng.uniform(0.12, 0.6)))
                 for k in range(n_blunders)]
-    return rp.ReportContext(
+    return ReportContext(
         title="Laser scanner calibration report",
         project="Block Nord 2023 — in-flight bore-sight calibration of the RIEGL-type scanner on D-ABCD",
         description="Calibration flight of 14 June 2023: four parallel strips flown in opposite directions at "
                     "1000 m above ground plus one cross strip, over the town centre and the industrial area.",
         created="2023-06-20 14:02:11",
-        software=rp.library_versions(),
+        software=library_versions(),
         inputs=inputs,
         settings=[("lever arm x, y, z (body frame)", "0.120, −0.050, −0.310 m"),
                   ("mounting roll, pitch, heading", "0.000, 0.000, 180.000 deg"),
@@ -149,7 +151,7 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         significance_note="two-sided t-test, α = 0.05, critical |t| = 1.96",
         correlation=corr, correlation_names=names,
         sigma0_apriori=1.0, sigma0_aposteriori=1.08, dof=18_412,
-        global_test=rp.GlobalTest(21_476.0, 18_035.0, 18_793.0, 0.05, False,
+        global_test=GlobalTest(21_476.0, 18_035.0, 18_793.0, 0.05, False,
                                   "σ0 slightly above 1: the observation standard deviations are somewhat "
                                   "optimistic (likely the range noise on dark roofs); the estimates are "
                                   "unaffected, their σ are scaled by σ0."),
@@ -157,7 +159,7 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         residuals_before=np.concatenate([rng.normal(0.0, 0.12, 9000), rng.normal(0.18, 0.05, 9600)]),
         residuals_after=rng.standard_t(6, 18_600) * 0.018,
         qc=qc, qc_cell_size_m=4.0,
-        cross_section=rp.CrossSection(
+        cross_section=CrossSection(
             "Section across the ridge of the building at E 512 310, N 5 231 120 (1 m wide, across strips "
             "strip_01 and strip_02).", profiles, np.column_stack([dref, _roof(dref)])),
         planes=planes, flight_lines=lines, plane_colour="slope",
@@ -183,7 +185,7 @@ def test_report_has_the_expected_pages(tmp_path):
     ctx = example_context(tmp_path)
     out = tmp_path / "out" / "report.pdf"
     out.parent.mkdir()
-    n = rp.write_report(out, ctx)
+    n = write_report(out, ctx)
     # title; parameters; correlations + sigma0; histograms; QC (table + first pair, second pair);
     # cross-section; planes; warnings
     assert n == 9
@@ -212,7 +214,7 @@ def test_long_tables_continue_on_further_pages(tmp_path):
     ctx = example_context(tmp_path, n_pairs=2, n_blunders=120, n_planes=200)
     ctx.warnings = ctx.warnings * 6
     out = tmp_path / "long.pdf"
-    n = rp.write_report(out, ctx)
+    n = write_report(out, ctx)
     assert _pdf_pages(out) == n
     # the second pair needs a second QC page; 120 blunder rows at ~0.18 in two more pages
     assert n >= 8 + 1 + 2
@@ -226,9 +228,9 @@ def test_long_tables_continue_on_further_pages(tmp_path):
 
 
 def test_sparse_context_still_gives_every_section(tmp_path):
-    ctx = rp.ReportContext(project="empty", software={"StripCal": "0.1.0"})
+    ctx = ReportContext(project="empty", software={"StripCal": "0.1.0"})
     out = tmp_path / "sparse.pdf"
-    assert rp.write_report(out, ctx) == 8
+    assert write_report(out, ctx) == 8
     if shutil.which("pdftotext"):
         text = subprocess.run(["pdftotext", str(out), "-"], capture_output=True, text=True).stdout
         assert "No cross-section" in text and "No overlapping strip pair" in text
@@ -239,7 +241,7 @@ def test_disk_full_leaves_no_partial_report(tmp_path):
     out.mkdir()
     os.symlink("/dev/full", partial_path(out / "report.pdf"))  # every write fails with ENOSPC
     with pytest.raises(OutputError, match="disk full"):
-        rp.write_report(out / "report.pdf", rp.ReportContext())
+        write_report(out / "report.pdf", ReportContext())
     assert os.listdir(out) == []
 
 
@@ -258,7 +260,7 @@ def test_cancel_leaves_no_partial_report(tmp_path):
 
     prog = StopAfterTwoPages()
     with pytest.raises(Cancelled):
-        rp.write_report(tmp_path / "r.pdf", rp.ReportContext(), progress=prog)
+        write_report(tmp_path / "r.pdf", ReportContext(), progress=prog)
     assert prog.pages == 2 and os.listdir(tmp_path) == []
 
 
@@ -267,7 +269,7 @@ def test_a_missing_raster_leaves_no_partial_report(tmp_path):
     os.remove(ctx.qc[0].after_tif)
     out = tmp_path / "r.pdf"
     with pytest.raises(OutputError, match="cannot read the QC raster"):
-        rp.write_report(out, ctx)
+        write_report(out, ctx)
     assert not out.exists() and not (tmp_path / ".r.pdf.partial").exists()
 
 
@@ -276,8 +278,9 @@ def test_report_uses_no_pyplot_and_no_global_state(tmp_path):
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = ("import sys, matplotlib; before = dict(matplotlib.rcParams)\n"
-            "from plugin.core import report as rp\n"
-            f"rp.write_report({str(tmp_path / 'x.pdf')!r}, rp.ReportContext())\n"
+            "from plugin.core.report.context import ReportContext\n"
+            "from plugin.core.report.pages import write_report\n"
+            f"write_report({str(tmp_path / 'x.pdf')!r}, ReportContext())\n"
             "assert 'matplotlib.pyplot' not in sys.modules\n"
             "assert dict(matplotlib.rcParams) == before\n")
     proc = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,

@@ -17,8 +17,9 @@ import laspy
 import numpy as np
 import pytest
 
-from plugin import cli, pipeline
-from plugin.core import lasio
+from plugin import cli
+from plugin.workflow import pipeline
+from plugin.core.io import las as lasio
 from plugin.core.errors import Cancelled
 from plugin.core.progress import Progress
 from tests.conftest import sha256
@@ -138,8 +139,8 @@ def calibrate(tiny, out, *extra):
 def calibration_json(tmp_path):
     """A calibration.json as calibrate writes it (the sections apply reads): the simulator's a
     priori model and its true errors as the estimate."""
-    from plugin.commands.calibrate import sensor_json
-    from plugin.core.georeferencing import SensorModel
+    from plugin.workflow.commands.calibrate import sensor_json
+    from plugin.core.geo.sensor import SensorModel
 
     apriori = SensorModel.from_degrees(lever_arm=[0.2, 0.0, -0.3])
     est = SensorModel.from_degrees(lever_arm=[0.2, 0.0, -0.3], boresight_deg=[0.05, -0.08, 0.12], range_bias=0.06)
@@ -469,7 +470,7 @@ def test_no_planes_found(tiny, tmp_path, indir, capsys, unchanged):
 @pytest.fixture(scope="module")
 def flat(tmp_path_factory):
     """The simulator's "flat" preset (flat terrain and flat roofs only), 6000 pulses/s, calibrated."""
-    from plugin.core.simulator import simulate
+    from plugin.core.sim.simulator import simulate
 
     d = tmp_path_factory.mktemp("flat")
     sim = simulate(str(d / "data"), preset="flat", seed=1, overrides={"pulse_rate_hz": 6000.0})
@@ -590,10 +591,10 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
     assert run(capsys, *args)[0] == 0
     previous = listing(out)
     assert sorted(previous) == [f"corrected/strip_0{k}.las" for k in (1, 2, 3)]
-    from plugin.core import correction
+    from plugin.core.correction.rawlas import _RawLas
 
     calls = {"n": 0}
-    real = correction._RawLas.write_points   # LAS to LAS: the points are copied as records
+    real = _RawLas.write_points   # LAS to LAS: the points are copied as records
 
     def full(self, points):
         calls["n"] += 1
@@ -601,7 +602,7 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(self, points)
 
-    monkeypatch.setattr(correction._RawLas, "write_points", full)
+    monkeypatch.setattr(_RawLas, "write_points", full)
     code, err, _ = run(capsys, *args, "--overwrite")
     assert calls["n"] == 12 and code == 2
     words_in(err, "disk full while writing", "nothing was kept", "free space and run again")
@@ -656,9 +657,9 @@ def test_cancel_in_the_middle_of_the_correction(tiny, tmp_path, unchanged):
 
 
 def test_interrupt_at_the_command_line_exits_130(tiny, tmp_path, indir, capsys, monkeypatch, unchanged):
-    from plugin.core import correction
+    from plugin.core.correction.engine import _correct_chunk
 
-    real = correction._correct_chunk
+    real = _correct_chunk
     calls = {"n": 0}
 
     def interrupted(*a, **k):
@@ -667,7 +668,9 @@ def test_interrupt_at_the_command_line_exits_130(tiny, tmp_path, indir, capsys, 
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(correction, "_correct_chunk", interrupted)
+    from plugin.core.correction import engine
+
+    monkeypatch.setattr(engine, "_correct_chunk", interrupted)
     cal = calibration_json(tmp_path)
     setup = indir / "chunks.json"
     setup.write_text(json.dumps({"output": {"chunk_size": 2000}}))
@@ -786,7 +789,7 @@ def test_broken_config_file(tmp_path, capsys):
 def test_an_internal_error_has_its_own_exit_status(monkeypatch, capsys, tmp_path):
     """A bug (not a bad input) exits 3 with a traceback, never 1 (check's 'inconsistent')."""
     from plugin import cli
-    from plugin.commands import qc
+    from plugin.workflow.commands import qc
 
     def broken(cfg, progress):
         raise ZeroDivisionError("boom")

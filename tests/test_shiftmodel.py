@@ -1,4 +1,4 @@
-"""The correction's shift model (plugin.core.shiftmodel) against the exact chain."""
+"""The correction's shift model (plugin.core.correction.shiftmodel) against the exact chain."""
 
 from types import SimpleNamespace
 
@@ -6,10 +6,11 @@ import laspy
 import numpy as np
 import pytest
 
-from plugin.core import correction as C
-from plugin.core import georeferencing as g
-from plugin.core import shiftmodel as S
-from plugin.core.correction import correct_strip
+from plugin.core.correction.engine import _correct_block_fast, _margin
+from plugin.core.correction.exact import _shifted
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.correction import engine, shiftmodel as S
+from plugin.core.correction.engine import correct_strip
 from tests.conftest import sha256
 from tests.test_correction import APRIORI, APRIORI_X, CRS, NEW_X, TRUE, flight, make_las, week_seconds
 
@@ -36,12 +37,12 @@ def errors_um(traj, t, xyz, crs, apriori, new, order=None):
     q = np.column_stack([arr[ax] * scales[i] + off[i] for i, ax in enumerate("XYZ")])
     model = S.ShiftModel(traj.interpolate, crs, apriori, new)
     ctx = SimpleNamespace(to_week_seconds=week_seconds, scales=scales, out_off=off, interpolate=traj.interpolate,
-                          frame=None, crs=crs, margin=C._margin(crs))
-    n = C._correct_block_fast(slice(0, t.size), arr, model, apriori, new, None, ctx)[0]
+                          frame=None, crs=crs, margin=_margin(crs))
+    n = _correct_block_fast(slice(0, t.size), arr, model, apriori, new, None, ctx)[0]
     assert n == t.size
     got = np.column_stack([arr[ax] * scales[i] + off[i] for i, ax in enumerate("XYZ")])
     tw = week_seconds(arr["gps_time"])
-    x, y, z, _ = C._shifted(q[:, 0], q[:, 1], q[:, 2], traj.interpolate(tw), apriori, new, None, crs)
+    x, y, z, _ = _shifted(q[:, 0], q[:, 1], q[:, 2], traj.interpolate(tw), apriori, new, None, crs)
     err = (got - np.column_stack([x, y, z])) * np.array([crs.unit_m, crs.unit_m, 1.0])
     return np.abs(err).max() * 1e6, model
 
@@ -54,7 +55,7 @@ def test_the_model_follows_the_exact_chain(crs_def, apriori, new, bound_um):
     (the exact chain itself: tests/test_correction.py)."""
     rng = np.random.default_rng(30)
     traj, t, _truth, las_xyz = flight(rng, n=6000)
-    crs = g.CrsTransformer(crs_def)
+    crs = CrsTransformer(crs_def)
     xyz = np.column_stack(crs.from_ecef(CRS.to_ecef(*las_xyz.T)))
     err, model = errors_um(traj, t, xyz, crs, apriori, new)
     assert err < bound_um
@@ -81,7 +82,7 @@ def test_files_do_not_depend_on_threads_and_hardly_on_chunks(tmp_path, monkeypat
         correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=threads)
         assert sha256(out) == sha256(ref), threads
     # other chunks and blocks: other matrix-product sizes, float32 sums in another order
-    monkeypatch.setattr(C, "BLOCK", 64)
+    monkeypatch.setattr(engine, "BLOCK", 64)
     monkeypatch.setattr(S, "RUN", 16)
     monkeypatch.setattr(S, "_WS", S._Workspace())
     out = tmp_path / "small.las"

@@ -10,9 +10,14 @@ import laspy
 import numpy as np
 import pytest
 
-from plugin.core import simulator as sim
+from plugin.core.sim.flight import DRIFT_RMS, NO_TRAJECTORY_ERRORS, flight_states
+from plugin.core.sim.scene import _axes
+from plugin.core.sim.simulator import PRESETS, existing_outputs, simulate
 from plugin.core.errors import Cancelled, ConfigError, OutputError
-from plugin.core.georeferencing import CrsTransformer, forward_ecef, geodetic_to_ecef, inverse_ecef, r_n2e
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.sensor import forward_ecef, inverse_ecef
+from plugin.core.geo.ellipsoid import geodetic_to_ecef
+from plugin.core.geo.rotations import r_n2e
 from plugin.core.progress import Progress, ensure
 
 TINY = {"pulse_rate_hz": 2000.0, "n_buildings": 6}
@@ -83,7 +88,7 @@ def test_sbet_is_the_measured_trajectory_with_consistent_velocities(sim_small):
         covered += r.shape[0]
         assert r[0, 0] <= line["t_start"] - 4.9 and r[-1, 0] >= line["t_end"] + 4.9
         assert np.allclose(np.diff(r[:, 0]), 0.005, atol=1e-9, rtol=0)
-        st = sim.flight_states(truth, k, r[:, 0], measured=True)
+        st = flight_states(truth, k, r[:, 0], measured=True)
         assert np.abs(r[:, 1] - st["lat"]).max() < 1e-14 and np.abs(r[:, 2] - st["lon"]).max() < 1e-14
         assert np.abs(r[:, 3] - st["h"]).max() < 1e-8
         for col, name in ((7, "roll"), (8, "pitch")):
@@ -96,7 +101,7 @@ def test_sbet_is_the_measured_trajectory_with_consistent_velocities(sim_small):
         assert np.abs(central - vel[1:-1]).max() < 1e-3
         assert 55.0 < np.median(np.linalg.norm(r[:, 4:6], axis=1)) < 65.0
         # the measured trajectory is the true one plus cm / milli-degree drifts
-        true = sim.flight_states(truth, k, r[:, 0])
+        true = flight_states(truth, k, r[:, 0])
         drift = np.linalg.norm(st["pos_ecef"] - true["pos_ecef"], axis=1)
         assert 0.001 < drift.max() < 0.15
         att = np.degrees(np.abs(st["roll"] - true["roll"]))
@@ -119,8 +124,8 @@ def test_config_json_is_a_calibrate_setup(sim_small):
     drift = json.load(open(sim_small.config))["sigmas"]
     assert {k: cfg["sigmas"][k] for k in drift} == drift
     par = truth["parameters"]
-    assert drift["position_m"] == pytest.approx(sim.DRIFT_RMS * par["trajectory_drift_m"])
-    assert drift["attitude_deg"] == pytest.approx(sim.DRIFT_RMS * par["trajectory_drift_deg"])
+    assert drift["position_m"] == pytest.approx(DRIFT_RMS * par["trajectory_drift_m"])
+    assert drift["attitude_deg"] == pytest.approx(DRIFT_RMS * par["trajectory_drift_deg"])
     assert drift["position_vertical_m"] > par["trajectory_height_offset_m"]
     assert not os.path.realpath(cfg["out"]).startswith(os.path.realpath(sim_small.out_dir) + os.sep)
     assert cfg["gps_week"] == truth["gps_week"] and cfg["time_system"] == "week_seconds"
@@ -203,7 +208,7 @@ def test_scene_planes_hold_the_points_that_hit_them(sim_small):
         # no ground is seen under a building: roofs and walls occlude it
         ground = ~on | is_terrain[np.maximum(pid, 0)]
         for b in truth["scene"]["buildings"]:
-            u, v = sim._axes(b["azimuth_deg"])
+            u, v = _axes(b["azimuth_deg"])
             dxy = loc[ground, :2] - b["centre"]
             inside = (np.abs(dxy @ u) < b["length_m"] / 2 - 1e-3) & (np.abs(dxy @ v) < b["width_m"] / 2 - 1e-3)
             assert not inside.any()
@@ -268,9 +273,9 @@ def _same(a, b, path=""):
 
 
 def test_deterministic_with_the_seed(tmp_path):
-    a = sim.simulate(str(tmp_path / "a"), preset="small", seed=5, overrides=TINY)
-    b = sim.simulate(str(tmp_path / "b"), preset="small", seed=5, overrides=TINY)
-    c = sim.simulate(str(tmp_path / "c"), preset="small", seed=6, overrides=TINY)
+    a = simulate(str(tmp_path / "a"), preset="small", seed=5, overrides=TINY)
+    b = simulate(str(tmp_path / "b"), preset="small", seed=5, overrides=TINY)
+    c = simulate(str(tmp_path / "c"), preset="small", seed=6, overrides=TINY)
     _same(a.truth_data, b.truth_data)
     ca, cb = (json.load(open(r.config)) for r in (a, b))
     assert ca.pop("out") == "../a_calibration" and cb.pop("out") == "../b_calibration" and ca == cb
@@ -296,7 +301,7 @@ def test_deterministic_with_the_seed(tmp_path):
 
 
 def test_flat_preset_has_no_slopes(tmp_path):
-    res = sim.simulate(str(tmp_path / "flat"), preset="flat", seed=2, overrides=TINY)
+    res = simulate(str(tmp_path / "flat"), preset="flat", seed=2, overrides=TINY)
     truth = res.truth_data
     assert truth["planes"] and all(p["slope_deg"] == 0.0 for p in truth["planes"])
     assert {p["kind"] for p in truth["planes"]} == {"terrain", "flat_roof"}
@@ -310,8 +315,8 @@ def test_flat_preset_has_no_slopes(tmp_path):
 
 
 def test_without_trajectory_errors_the_sbet_is_the_truth(tmp_path):
-    res = sim.simulate(str(tmp_path / "exact"), preset="small", seed=3,
-                       overrides=dict(TINY, **sim.NO_TRAJECTORY_ERRORS))
+    res = simulate(str(tmp_path / "exact"), preset="small", seed=3,
+                       overrides=dict(TINY, **NO_TRAJECTORY_ERRORS))
     true = res.sensor("true")
     rec = np.fromfile(res.trajectory, dtype="<f8").reshape(-1, 17)
     for k, pts, ct in _strip_arrays(res):
@@ -343,20 +348,20 @@ def test_cancel_leaves_no_partial_outputs(tmp_path):
     out = tmp_path / "c"
     prog = _CancelAfter(20)
     with pytest.raises(Cancelled):
-        sim.simulate(str(out), preset="small", seed=0, progress=prog, overrides=TINY)
-    assert sim.existing_outputs(str(out)) == []
+        simulate(str(out), preset="small", seed=0, progress=prog, overrides=TINY)
+    assert existing_outputs(str(out)) == []
     assert len(prog.updates) == 20 and prog.updates == sorted(prog.updates)
 
 
 def test_bad_preset_and_override_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match="preset.*'huge'"):
-        sim.simulate(str(tmp_path), preset="huge")
+        simulate(str(tmp_path), preset="huge")
     with pytest.raises(ConfigError, match="overrides.pulse_rate"):
-        sim.simulate(str(tmp_path), overrides={"pulse_rate": 1})
+        simulate(str(tmp_path), overrides={"pulse_rate": 1})
 
 
 def test_simulate_command(tmp_path, monkeypatch):
-    from plugin.commands import simulate as cmd
+    from plugin.workflow.commands import simulate as cmd
     from plugin.core.config import load_config
 
     p = argparse.ArgumentParser()
@@ -366,7 +371,7 @@ def test_simulate_command(tmp_path, monkeypatch):
     over = cmd.config_from_args(args)
     assert over == {"out": out, "seed": 4, "preset": "small"}
     cfg = load_config(None, command="simulate", **over)
-    monkeypatch.setitem(sim.PRESETS, "small", dict(sim.PRESETS["small"], **TINY))
+    monkeypatch.setitem(PRESETS, "small", dict(PRESETS["small"], **TINY))
     res = cmd.run(cfg, ensure(None))
     assert [os.path.basename(s) for s in res["strips"]] == ["strip_01.las", "strip_02.las", "strip_03.las",
                                                              "strip_04.las"]
@@ -386,11 +391,11 @@ def test_simulate_command(tmp_path, monkeypatch):
 
 
 def _all_commands_import():
-    from plugin import pipeline
+    from plugin.workflow import pipeline
 
     try:
         for name in pipeline.COMMANDS:
-            importlib.import_module(f"plugin.commands.{name}")
+            importlib.import_module(f"plugin.workflow.commands.{name}")
     except ImportError:
         return False
     return True
@@ -400,7 +405,7 @@ def _all_commands_import():
 def test_cli_simulate(tmp_path, monkeypatch, capsys):
     from plugin import cli
 
-    monkeypatch.setitem(sim.PRESETS, "small", dict(sim.PRESETS["small"], **TINY))
+    monkeypatch.setitem(PRESETS, "small", dict(PRESETS["small"], **TINY))
     out = str(tmp_path / "cli")
     assert cli.main(["simulate", "--out", out, "--preset", "small", "--quiet"]) == 0
     assert "4 strips" in capsys.readouterr().out

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from plugin.core.errors import TrajectoryError
-from plugin.core.georeferencing import ecef_to_geodetic, geodetic_to_ecef, r_enu2e, r_n2e
-from plugin.core.trajectory import Trajectory, read_ascii, read_sbet, read_trajectory, write_sbet
+from plugin.core.geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
+from plugin.core.geo.rotations import r_enu2e, r_n2e
+from plugin.core.io.trajectory import Trajectory, read_ascii, read_sbet, read_trajectory, write_sbet
 
 LAT0, LON0 = np.radians(50.0), np.radians(8.0)
 

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .correction import partial_path
+from .correction.engine import partial_path
 from .errors import Cancelled, GeometryError, OutputError
-from .outputs import wrap_os_error
+from .io.staging import wrap_os_error
 from .progress import ensure
 
 REJECT_FLOOR_M = 0.02

@@ -15,8 +15,10 @@ from typing import Optional
 import numpy as np
 
 from .errors import InputError, TimeSystemError
-from .georeferencing import CrsTransformer, inverse_ecef, rpy_from_matrix, rpy_matrix, true_range_angle
-from .lasio import SCAN_ANGLE_UNIT_DEG
+from .geo.crs import CrsTransformer
+from .geo.sensor import inverse_ecef, true_range_angle
+from .geo.rotations import rpy_from_matrix, rpy_matrix
+from .io.las import SCAN_ANGLE_UNIT_DEG
 from .progress import ensure
 
 #: Consistency limit on RMS(along / rho), degrees. The along-track residual of a consistent
@@ -111,7 +113,7 @@ def time_conversion(strip, traj, time_system="auto", gps_week=None, time_offset_
     (:func:`.timesystem.detect_system`; its remarks go first into ``conv.notes``). No overlap
     with the trajectory raises :class:`TimeSystemError` with both ranges and the likely cause.
     Correction applies the same rule chunk by chunk."""
-    from . import timesystem as ts
+    from .io import timesystem as ts
 
     off = float(time_offset_s or 0.0)
     raw = np.asarray(strip.gps_time, dtype=float) + off
@@ -125,7 +127,7 @@ def time_conversion(strip, traj, time_system="auto", gps_week=None, time_offset_
 def strip_week_seconds(strip, traj, time_system="auto", gps_week=None, time_offset_s=0.0):
     """LAS GPS time of ``strip`` as GPS seconds of week (``time_offset_s`` added) and how the
     time system was decided (JSON-able dict: system, reason, gps_week, notes, ranges)."""
-    from . import timesystem as ts
+    from .io import timesystem as ts
 
     conv, off = time_conversion(strip, traj, time_system, gps_week, time_offset_s)
     t = conv.apply(np.asarray(strip.gps_time, dtype=float) + off)

@@ -36,7 +36,7 @@ from qgis.PyQt.QtWidgets import (
     QTableWidgetItem,
 )
 
-from .. import pipeline
+from ..workflow import pipeline
 from ..core.config import DEFAULT_ESTIMATE, PARAMETERS, load_config, save_config
 from ..core.errors import ConfigError, StripCalError
 from . import layers

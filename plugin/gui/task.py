@@ -12,7 +12,7 @@ import traceback
 from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsTask
 from qgis.PyQt.QtCore import pyqtSignal
 
-from .. import pipeline
+from ..workflow import pipeline
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
 

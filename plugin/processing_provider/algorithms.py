@@ -36,7 +36,7 @@ from qgis.core import (
 from qgis.PyQt.QtCore import QCoreApplication
 from qgis.PyQt.QtGui import QIcon
 
-from .. import pipeline
+from ..workflow import pipeline
 from ..core.config import PARAMETERS, load_config
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
@@ -341,7 +341,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
     def _regions_file(self, parameters, context, crs_text, strips):
         """The REGIONS features written to a GeoPackage in the strips' CRS (for planes.regions);
         through the thread-safe feature source, as the algorithm may run in a worker thread."""
-        from ..core import lasio
+        from ..core.io import las as lasio
 
         layer = self.parameterAsSource(parameters, self.REGIONS, context)
         if layer is None:

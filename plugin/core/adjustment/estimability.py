@@ -1,0 +1,184 @@
+"""Which parameters the planes can determine, at the start values (before iterating)."""
+
+import math
+
+import numpy as np
+
+from .problem import AdjustOptions, Estimability, _ANGLES, _FIX_PREFERENCE, _JSON, _finite_or_none
+from .normals import _add_priors, _datum, _expand, _normals
+from .linearize import _initial_state, _linearize
+from .prepare import _prepare
+from ..config import PARAMETERS
+from ..errors import AdjustmentError
+
+
+# --- estimability ----------------------------------------------------------------------
+def estimability(problem, options=None):
+    """Which calibration parameters the data determine; see Estimability and the module docstring."""
+    options = options or AdjustOptions()
+    D = _prepare(problem, options)
+    st = _initial_state(D)
+    return _estimability(D, st, options)[0]
+
+
+def _metres_scale(D, names):
+    return np.array([D.rho_median if (n in _ANGLES or n == "range_scale") else 1.0 for n in names])
+
+
+def _estimability(D, st, options):
+    cand_idx = [i for i, m in enumerate(D.mode) if m != "fixed"]
+    cand = [PARAMETERS[i] for i in cand_idx]
+    user_fixed = {PARAMETERS[i]: f"fixed by the user at {_fmt(PARAMETERS[i], st.x[i])}"
+                  for i, m in enumerate(D.mode) if m == "fixed"}
+    lin = _linearize(D, st, tuple(cand_idx))
+    q = np.einsum("kn,k->n", lin.A ** 2, D.var)
+    lin.w = lin.f
+    W = 1.0 / q
+    ne = _normals(D, st, lin, tuple(cand_idx), W)
+    lam_p = np.linalg.eigvalsh(ne.Nyy[ne.has_unknowns])
+    bad = np.flatnonzero(ne.has_unknowns)[lam_p[:, 0] < 1e-12 * lam_p[:, 2]]
+    if bad.size:
+        raise AdjustmentError(f"plane {D.plane_ids[bad[0]]}: its points are (nearly) collinear, its orientation "
+                              f"cannot be estimated ({bad.size} such planes); remove them")
+    messages, extra = [], []
+    Ts, notes = _datum(D, st, extra)
+    messages += notes
+    nc = len(cand_idx)
+    # free offset combinations the planes cannot see (cal known; metres at the median range):
+    # constrain them to zero
+    if Ts.size and D.off_sigma is None:
+        from scipy.linalg import eigh
+
+        sd = np.tile([1.0 if c < 3 else D.rho_median for c in D.ocomps], D.n_strips)
+        Bm = Ts.T @ (sd[:, None] ** 2 * Ts)
+        lam, vec = eigh(Ts.T @ ne.Nred[nc:, nc:] @ Ts, Bm)
+        weak = lam < max(1.0 / options.max_sigma_m ** 2, lam.max() / options.condition_limit)
+        if weak.any():
+            for u in vec[:, weak].T:
+                extra.append(Ts @ (Bm @ u))
+            messages.append(f"{int(weak.sum())} combination(s) of the free strip offsets are not determined by the "
+                            f"planes (sigma above {options.max_sigma_m:g} m at the ground, e.g. horizontal offsets over "
+                            "flat terrain); constrained to zero")
+            Ts, _ = _datum(D, st, extra)
+    T = _expand(nc, Ts)
+    N = T.T @ ne.Nred @ T
+    r = np.zeros(N.shape[0])
+    _add_priors(D, cand_idx, st, N, r)
+    A11, A12, A22 = N[:nc, :nc], N[:nc, nc:], N[nc:, nc:]
+    Ncal = A11 - A12 @ np.linalg.solve(A22, A12.T) if A22.size else A11.copy()
+    # 1. the roll / scan-angle offset degree of freedom
+    not_det, degeneracy = {}, None
+    ex = D.rsb[:, 0]
+    sign = 1.0 if ex[0] > 0 else -1.0
+    exact = bool(np.linalg.norm(ex - sign * np.array([1.0, 0, 0])) < 1e-9)
+    iw, ia = PARAMETERS.index("boresight_roll"), PARAMETERS.index("scan_angle_bias")
+    if exact:
+        comb = "boresight_roll - scan_angle_bias" if sign > 0 else "boresight_roll + scan_angle_bias"
+        text = ("R_x(omega) r_s(theta) = r_s(theta - omega) for this mounting: the bore-sight roll and the "
+                f"scan-angle offset are one degree of freedom; only {comb} is determined")
+        mw, ma = D.mode[iw], D.mode[ia]
+        if mw == "free" and ma == "free":
+            res = "scan_angle_bias fixed at its a priori value, the bore-sight roll absorbs it"
+            not_det["scan_angle_bias"] = (f"not determinable: one degree of freedom with the bore-sight roll "
+                                          f"({text.split(':')[0]}); fixed at its a priori value "
+                                          f"{_fmt('scan_angle_bias', st.x[ia])}, the roll absorbs it")
+        elif mw != "fixed" and ma != "fixed":
+            res = "both estimated: their separation rests on the prior, their sigmas reflect it"
+        elif ma == "fixed" and mw != "fixed":
+            res = "scan_angle_bias is fixed (by the user): the bore-sight roll absorbs the scan-angle offset"
+        elif mw == "fixed" and ma != "fixed":
+            res = "boresight_roll is fixed (by the user): the scan-angle offset absorbs the roll"
+        else:
+            res = "both fixed by the user"
+        degeneracy = {"parameters": ["boresight_roll", "scan_angle_bias"], "exact": True,
+                      "determined": comb, "message": text, "resolution": res}
+        messages.append(f"{text}; {res}")
+    # 2. flat terrain
+    live_planes = np.bincount(D.plane, minlength=D.n_planes) > 0
+    slopes = np.arccos(np.clip(np.abs(st.n[live_planes, 2]), 0.0, 1.0))
+    flat = bool(slopes.size and slopes.max() < options.flat_slope_limit)
+    if flat:
+        txt = (f"flat terrain: all {slopes.size} planes slope less than {math.degrees(options.flat_slope_limit):.1f} deg "
+               f"(steepest {math.degrees(slopes.max()):.2f} deg); a bore-sight pitch or heading error moves the "
+               "points along the surface, not off it; add sloped planes (roofs) from different directions")
+        for name in ("boresight_pitch", "boresight_heading"):
+            i = PARAMETERS.index(name)
+            if D.mode[i] == "free":
+                not_det[name] = f"not determinable: {txt}; fixed at its a priori value {_fmt(name, st.x[i])}"
+            elif D.mode[i] == "prior":
+                messages.append(f"{name}: {txt}; it rests on its prior")
+        messages.append(txt)
+    # 3. numerical rank, weak combinations, insensitive parameters
+    scale = _metres_scale(D, cand)
+    Nm = Ncal / np.outer(scale, scale)
+    lam_all, vec_all = np.linalg.eigh(Nm) if nc else (np.zeros(0), np.zeros((0, 0)))
+    keep = [k for k in range(nc) if cand[k] not in not_det]
+    while keep:
+        sub = Nm[np.ix_(keep, keep)]
+        diag = np.diag(sub)
+        dead = [keep[k] for k in np.flatnonzero(~(diag > 0) | ~np.isfinite(diag))]
+        if dead:
+            for k in dead:
+                not_det[cand[k]] = "not determinable: the conditions do not depend on it for these data"
+                keep.remove(k)
+            continue
+        lam, vec = np.linalg.eigh(sub)
+        lmax = lam[-1]
+        prior = np.array([D.mode[cand_idx[k]] == "prior" for k in keep])
+        fix = None
+        for e in range(len(keep)):           # weakest first
+            lmin, u = lam[e], vec[:, e]
+            sig_m = 1.0 / math.sqrt(lmin) if lmin > 0 else math.inf
+            singular = lmax / max(lmin, 1e-300) > options.condition_limit
+            if not singular and sig_m <= options.max_sigma_m:
+                break
+            comp = ", ".join(f"{u[k]:+.2f} {cand[keep[k]]}" for k in np.argsort(-np.abs(u)) if abs(u[k]) > 0.1)
+            if np.sum(u[prior] ** 2) >= 0.25:   # a combination the priors carry: estimated, sigma from them
+                note = f"the combination {comp} rests on priors: sigma {sig_m:.3g} m at the ground"
+                if note not in messages:
+                    messages.append(note)
+                continue
+            choices = [k for k in range(len(keep)) if not prior[k] and abs(u[k]) >= 0.5 * np.abs(u).max()]
+            k = min(choices, key=lambda c: _FIX_PREFERENCE.index(cand[keep[c]]))
+            if singular:
+                why = f"the normal matrix is (nearly) singular in the combination {comp}"
+            else:
+                why = (f"the data determine the combination {comp} only to {sig_m:.3g} m at the ground "
+                       f"(limit {options.max_sigma_m:g} m)")
+            fix = (k, why)
+            break
+        if fix is None:
+            break
+        k, why = fix
+        name = cand[keep[k]]
+        not_det[name] = f"not determinable: {why}; fixed at its a priori value {_fmt(name, st.x[cand_idx[keep[k]]])}"
+        messages.append(f"{name}: {not_det[name]}")
+        keep.pop(k)
+    estimable = [cand[k] for k in keep]
+    sub = Ncal[np.ix_(keep, keep)]
+    lam_e = np.linalg.eigvalsh(Nm[np.ix_(keep, keep)]) if keep else np.ones(1)
+    Q = np.linalg.inv(sub) if keep else np.zeros((0, 0))
+    sd = np.sqrt(np.diag(Q))
+    corr = Q / np.outer(sd, sd) if keep else Q
+    high = [(estimable[a], estimable[b], float(corr[a, b])) for a in range(len(keep)) for b in range(a + 1, len(keep))
+            if abs(corr[a, b]) > options.correlation_limit]
+    for a, b, rr in high:
+        messages.append(f"high correlation {rr:+.3f} between {a} and {b}")
+    order = np.argsort(lam_all)
+    weak_dirs = [{"sigma_m": _finite_or_none(1 / math.sqrt(lam_all[k]) if lam_all[k] > 0 else math.inf),
+                  "composition": {cand[c]: float(vec_all[c, k]) for c in range(nc) if abs(vec_all[c, k]) > 0.05}}
+                 for k in order[:3]]
+    cond = float(lam_all.max() / lam_all.min()) if nc and lam_all.min() > 0 else math.inf
+    rank = int(np.sum(lam_all > lam_all.max() / options.condition_limit)) if nc else 0
+    est = Estimability(candidates=cand, estimable=estimable, not_determinable=not_det, user_fixed=user_fixed,
+                       degeneracy=degeneracy, eigenvalues=lam_all, eigenvectors=vec_all, condition=cond,
+                       condition_estimable=float(lam_e.max() / lam_e.min()) if lam_e.min() > 0 else math.inf, rank=rank,
+                       weak_directions=weak_dirs, predicted_sigmas=dict(zip(estimable, sd)), correlation=corr,
+                       high_correlations=high, messages=messages, flat_terrain=flat)
+    return est, extra
+
+
+def _fmt(name, value):
+    key, f = _JSON[name]
+    unit = " deg" if key.endswith("_deg") else (" m" if key.endswith("_m") else "")
+    return f"{value * f:.6g}{unit}"

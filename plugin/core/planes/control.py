@@ -1,0 +1,217 @@
+"""Control planes (surveyed roofs): their file, and the strips' points on them."""
+
+import json
+import os
+
+import numpy as np
+
+from ..errors import GeometryError, InputError
+from ..progress import ensure
+from .model import Plane, _PAIRS, convex_hull, fit_plane, orient, sym_eigvals
+from .regions import _fit_strips, _params, points_in_polygon
+
+
+# --- control planes ---------------------------------------------------------------------------
+CONTROL_FORMAT = """\
+Control planes: JSON or CSV.
+
+JSON: {"frame": F, "planes": [...]} or a bare list of planes (F = "ecef"). A plane is either
+  {"id": "hall", "normal": [s1, s2, s3], "d": s4, "sigma_angle_deg": 0.01, "sigma_d_m": 0.01,
+   "fixed": false, "footprint": [[x, y], ...]}        (known plane, in frame F)
+or {"id": "P2", "points": [[x, y, z], ...], "sigma_m": 0.01, "fixed": false}
+                                                     (3+ surveyed points in the strip CRS, ellipsoidal heights).
+  F (for the whole file or per plane, key "frame"): "ecef" (WGS84 Earth-centred), "local"
+  (the block's frame L that StripCal reports) or {"lat_deg", "lon_deg", "h_m"} (the origin of
+  an east-north-up frame). "footprint" (strip CRS, optional) limits the points that belong to it.
+CSV (surveyed points): header id,x,y,z[,sigma_m]; one row per point, grouped by id.
+"""
+
+
+def _ctl_err(path, pid, msg):
+    return InputError(f"{os.path.basename(path)}: control plane {pid!r}: {msg}")
+
+
+def _frame_rotation(path, pid, spec, frame):
+    """(R_F->e, origin_F in ECEF) for a frame spec of a control-plane file."""
+    from ..geo.frames import LocalFrame
+
+    if spec == "ecef":
+        return np.eye(3), np.zeros(3)
+    if spec == "local":
+        return frame.r_l2e, frame.origin
+    if isinstance(spec, dict) and {"lat_deg", "lon_deg"} <= set(spec):
+        f = LocalFrame(np.radians(float(spec["lat_deg"])), np.radians(float(spec["lon_deg"])),
+                       float(spec.get("h_m", 0.0)))
+        return f.r_l2e, f.origin
+    raise _ctl_err(path, pid, f"frame {spec!r} is not 'ecef', 'local' or {{'lat_deg', 'lon_deg', 'h_m'}}")
+
+
+def _footprint_to_local(fp, n, d, tr, frame):
+    """Strip-CRS polygon vertices -> frame L east/north on the plane (along the local vertical)."""
+    fp = np.asarray(fp, dtype=float)
+    p0 = frame.from_ecef(tr.to_ecef(fp[:, 0], fp[:, 1], np.zeros(len(fp))))
+    p1 = frame.from_ecef(tr.to_ecef(fp[:, 0], fp[:, 1], np.full(len(fp), 100.0)))
+    v = p1 - p0
+    den = v @ n
+    s = np.where(np.abs(den) > 1e-9, -(p0 @ n + d) / np.where(np.abs(den) > 1e-9, den, 1.0), 0.0)
+    return (p0 + s[:, None] * v)[:, :2]
+
+
+def read_control_planes(path, frame, crs_wkt, fixed=None):
+    """Known planes from a JSON/CSV file (format: CONTROL_FORMAT) in frame L, source "control",
+    without points (attach them with :func:`plugin.core.regions.attach_control`).
+    ``fixed`` overrides every plane's "fixed" flag when not None."""
+    from ..geo.crs import CrsTransformer
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: no such control-plane file")
+    entries, frame_spec = _read_control_entries(path)
+    tr = CrsTransformer(crs_wkt)
+    r_e2l = frame.rot_from_ecef()
+    out = []
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise InputError(f"{os.path.basename(path)}: entry {i + 1} is not an object")
+        pid = e.get("id", i + 1)
+        is_fixed = bool(e.get("fixed", False)) if fixed is None else bool(fixed)
+        if "points" in e:
+            pts = np.asarray(e["points"], dtype=float)
+            if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 3 or not np.isfinite(pts).all():
+                raise _ctl_err(path, pid, f"'points' must be 3 or more [x, y, z] rows, got shape {pts.shape}")
+            sig = float(e.get("sigma_m", 0.01))
+            if not sig > 0:
+                raise _ctl_err(path, pid, f"sigma_m must be > 0, got {sig}")
+            loc = frame.from_ecef(tr.to_ecef(pts[:, 0], pts[:, 1], pts[:, 2]))
+            n, d, s0, mu = fit_plane(loc)
+            q = loc - mu
+            lam = sym_eigvals(np.array([np.dot(q[:, a], q[:, b]) for a, b in _PAIRS]))
+            if lam[1] < 1e-6 * max(lam[2], 1e-12) or lam[1] < 1e-8:
+                raise _ctl_err(path, pid, "the surveyed points are (nearly) collinear: they do not define a plane")
+            ctl = {"fixed": is_fixed, "sigma_angle": float(sig / np.sqrt(lam[1])),
+                   "sigma_d": float(sig / np.sqrt(pts.shape[0])), "centroid": mu, "id": pid,
+                   "residual_rms_m": float(np.sqrt(np.mean((loc @ n + d) ** 2)))}
+            fp = convex_hull(loc[:, :2])
+        elif "normal" in e and "d" in e:
+            nf = np.asarray(e["normal"], dtype=float)
+            if nf.shape != (3,) or not np.isfinite(nf).all() or np.linalg.norm(nf) < 1e-9:
+                raise _ctl_err(path, pid, f"'normal' must be three finite numbers, not all zero, got {e['normal']!r}")
+            df = float(e["d"]) / np.linalg.norm(nf)
+            nf = nf / np.linalg.norm(nf)
+            rot, org = _frame_rotation(path, pid, e.get("frame", frame_spec), frame)
+            ne = rot @ nf
+            pe = org + rot @ (-df * nf)
+            n = r_e2l @ ne
+            pl = frame.from_ecef(pe[None])[0]
+            n, d = orient(n, -float(n @ pl))
+            d = float(d)
+            sa = float(e.get("sigma_angle_deg", 0.0))
+            sd = float(e.get("sigma_d_m", 0.0))
+            if sa < 0 or sd < 0 or (not is_fixed and (sa == 0 or sd == 0)):
+                raise _ctl_err(path, pid, "a weighted control plane needs sigma_angle_deg > 0 and sigma_d_m > 0 "
+                                          f"(got {sa}, {sd}); or set \"fixed\": true")
+            ctl = {"fixed": is_fixed, "sigma_angle": float(np.radians(sa)), "sigma_d": sd, "id": pid}
+            fp = np.empty((0, 2))
+            if e.get("footprint") is not None:
+                f = np.asarray(e["footprint"], dtype=float)
+                if f.ndim != 2 or f.shape[0] < 3 or f.shape[1] < 2:
+                    raise _ctl_err(path, pid, f"'footprint' must be 3 or more [x, y] vertices, got shape {f.shape}")
+                ctl["footprint_crs"] = f[:, :2]
+                fp = _footprint_to_local(f[:, :2], n, d, tr, frame)
+        else:
+            raise _ctl_err(path, pid, "needs either 'points' or 'normal' and 'd'")
+        out.append(Plane(plane_id=i + 1, normal=np.asarray(n, float), d=float(d), source="control", sigma0=0.0,
+                         footprint=fp, control=ctl, name=str(pid)))
+    if not out:
+        raise InputError(f"{path}: holds no control planes")
+    return out
+
+
+def _read_control_entries(path):
+    if path.lower().endswith(".csv"):
+        import csv
+
+        groups = {}
+        with open(path, newline="", encoding="utf-8") as fh:
+            rd = csv.DictReader(fh)
+            need = {"id", "x", "y", "z"}
+            if not rd.fieldnames or not need <= {c.strip().lower() for c in rd.fieldnames}:
+                raise InputError(f"{path}: a control-plane CSV needs the header id,x,y,z[,sigma_m]; "
+                                 f"got {rd.fieldnames}")
+            for line, row in enumerate(rd, start=2):
+                row = {k.strip().lower(): v for k, v in row.items() if k}
+                try:
+                    xyz = [float(row["x"]), float(row["y"]), float(row["z"])]
+                    sig = float(row["sigma_m"]) if row.get("sigma_m") not in (None, "") else None
+                except ValueError:
+                    raise InputError(f"{path}: line {line}: x, y, z (and sigma_m) must be numbers") from None
+                g = groups.setdefault(row["id"].strip(), {"id": row["id"].strip(), "points": []})
+                g["points"].append(xyz)
+                if sig is not None:
+                    g["sigma_m"] = sig
+        return list(groups.values()), "ecef"
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}); "
+                         "control planes are JSON or CSV (see the format in the docs)") from None
+    if isinstance(doc, dict):
+        return doc.get("planes", []), doc.get("frame", "ecef")
+    if isinstance(doc, list):
+        return doc, "ecef"
+    raise InputError(f"{path}: expected a list of planes or {{\"planes\": [...]}}")
+
+
+# --- control planes' points --------------------------------------------------------------------
+def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, progress=None):
+    """Give control planes (from read_control_planes) the points of each strip that lie on
+    them: inside the footprint (strip CRS when the file gave one and ``xy_crs`` is passed,
+    else the footprint in L), within match_distance_m of the known plane, then a robust fit
+    per strip. The plane keeps its known normal and d; stats' offset_m is each strip's mean
+    distance to it. A control plane with no strip points is left out (said via progress);
+    GeometryError when none is left."""
+    from .model import make_plane
+
+    p = _params(params)
+    progress = ensure(progress)
+    names = list(strip_names) if strip_names else [f"strip {k}" for k in range(len(xyz))]
+    xyz = [np.asarray(x, dtype=float) for x in xyz]
+    rng = np.random.default_rng(0)
+    out, missing = [], []
+    for c in control:
+        fp_crs = (c.control or {}).get("footprint_crs")
+        use_crs = fp_crs is not None and xy_crs is not None
+        ring = np.asarray(fp_crs if use_crs else c.footprint, dtype=float)
+        if ring.shape[0] < 3:
+            raise InputError(f"control plane {c.name!r} has no footprint: give 'footprint' (polygon in the strip "
+                             "CRS) or surveyed 'points', so that StripCal knows which points lie on it")
+        cand = {}
+        for k, x in enumerate(xyz):
+            xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if use_crs else x[:, :2]
+            ok = np.isfinite(x).all(axis=1)
+            ok &= np.abs(np.where(ok[:, None], x, 0.0) @ c.normal + c.d) <= p.match_distance_m
+            ok &= points_in_polygon(xy, [ring])
+            cand[k] = np.flatnonzero(ok)
+        fits = _fit_strips(cand, xyz, p, rng)
+        if not fits:
+            missing.append(f"{c.name!r} ({', '.join(f'{names[k]} {v.size}' for k, v in cand.items())} points "
+                           f"within {p.match_distance_m} m)")
+            continue
+        q = make_plane(c.plane_id, "control", xyz, {k: f["idx"] for k, f in fits.items()}, name=c.name,
+                       control=c.control)
+        q.normal, q.d = np.asarray(c.normal, float), float(c.d)
+        q.footprint = c.footprint if len(c.footprint) >= 3 else q.footprint
+        allr = []
+        for k, idx in q.members.items():
+            r = xyz[k][idx] @ q.normal + q.d
+            q.stats[k]["offset_m"] = float(r.mean())
+            allr.append(r)
+        q.sigma0 = float(np.sqrt(np.mean(np.concatenate(allr) ** 2)))
+        out.append(q)
+    if missing:
+        progress.info("control planes without points on them, left out: " + "; ".join(missing))
+    if control and not out:
+        raise GeometryError("no control plane has points of any strip on it: " + "; ".join(missing)
+                            + f"; at least planes.min_points = {p.min_points} are needed")
+    return out

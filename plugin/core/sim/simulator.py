@@ -1,0 +1,298 @@
+"""Synthetic calibration flights with known errors: the data of the tests and the demo.
+
+A scene in a local east-north-up frame L (terrain of smooth undulations with a few exactly
+planar facets, buildings with gable, hip and flat roofs as convex polyhedra) is scanned by
+an oscillating-mirror line scanner (triangle mirror motion) from analytic, smooth flight
+lines. Every pulse is cast exactly against the scene with the TRUE sensor model and the
+TRUE trajectory; the instrument reports ``rho_measured = rho_true - range_bias + noise`` and
+``theta_measured = theta_true - scan_angle_bias + noise``. The strips are written as a
+vendor would: forward geo-referencing with the MEASURED trajectory (truth plus slowly
+varying errors: what the SBET holds) and the A PRIORI sensor model (zero bore-sight and
+biases), then ECEF -> UTM 32N with ellipsoidal heights.
+
+Outputs in ``out_dir``: ``strip_NN.las`` (LAS 1.2 point format 1, GPS seconds of week,
+point_source_id = strip number, OGC WKT VLR), ``trajectory.out`` (SBET, 200 Hz, one segment
+per line with 5 s margins, wander angle 0), ``truth.json`` (parameters, scene planes, flight
+lines with their motion and error series: :func:`flight_states` evaluates them),
+``truth_points.npz`` (per strip ``strip_NN_<field>``, in file order: ``x, y, z`` true UTM,
+``x_las, y_las, z_las`` the written coordinates before quantisation, ``time``, ``rho_true``,
+``theta_true``, ``rho_measured``, ``theta_measured``, ``plane_id`` (-1: no planar face)) and
+``config.json`` (a set-up for ``calibrate --config``)."""
+
+from dataclasses import dataclass
+import copy
+import datetime
+import glob
+import json
+import os
+
+import numpy as np
+
+from ..config import DEFAULTS as CONFIG_DEFAULTS
+from ..errors import ConfigError
+from ..geo.crs import CrsTransformer
+from ..geo.frames import LocalFrame
+from ..geo.sensor import SensorModel
+from ..progress import ensure
+from .flight import (DRIFT_RMS, FIRST_LINE_S, TRAJECTORY_NOISE, _make_lines, _sbet_records,
+    flight_states, frame_from_truth)
+from .scene import _KIND_TERRAIN, _Terrain, _add_patches, _make_buildings, _make_terrain
+from .scan import _simulate_strip
+
+
+ORIGIN_DEG = (47.4, 8.5, 400.0)          # lat, lon (deg), ellipsoidal height (m) of frame L
+EPSG = 32632                              # WGS 84 / UTM zone 32N
+GPS_WEEK = 2300                           # Sunday 2024-02-04
+
+
+# line = (azimuth_deg, centre_x_m, centre_y_m, height above z_L = 0 (m), crab_deg)
+# (the opposite pair sees the block from both sides, up to 19 deg off nadir: heading and range bias)
+_SMALL_LINES = ((90.0, 0.0, 90.0, 550.0, 2.5), (270.0, 0.0, -90.0, 550.0, -1.8),
+                (90.0, 0.0, 0.0, 850.0, 3.0), (180.0, -40.0, 0.0, 650.0, 0.1))
+
+_BASE = {
+    "pulse_rate_hz": 12000.0,
+    "scan_rate_hz": 40.0,
+    "half_fov_deg": 20.0,
+    "speed_m_s": 60.0,
+    "block_half_m": (75.0, 90.0),    # buildings and planar terrain facets in |x|, |y| <= these
+    "line_extra_m": 30.0,             # lines run this far beyond the block
+    "lines": _SMALL_LINES,
+    "n_buildings": 40,                # at most: placement stops when the block is full
+    "n_patches": 2,
+    "flat": False,
+    "terrain_max_slope_deg": 12.0,
+    "roof_slope_deg": (15.0, 45.0),
+    "boresight_deg": (0.05, -0.08, 0.12),
+    "range_bias_m": 0.06,
+    "scan_angle_bias_deg": 0.01,
+    "lever_arm_m": (0.2, 0.0, -0.3),
+    "mounting_deg": (0.0, 0.0, 0.0),
+    "range_noise_m": 0.025,
+    "scan_angle_noise_deg": 0.00067,
+    # slowly varying trajectory errors per line (SBET = truth + these): sinusoids of the periods
+    # below (nearly constant over one strip, different between strips), a constant height offset
+    "trajectory_drift_m": 0.015,                # east, north, up amplitude
+    "trajectory_height_offset_m": 0.02,         # sigma of the constant height offset
+    "trajectory_drift_deg": 0.002,              # roll, pitch amplitude (heading 1.5 times)
+    "trajectory_drift_period_s": (120.0, 600.0),
+}
+
+PRESETS = {
+    "small": dict(_BASE),
+    "medium": dict(_BASE, pulse_rate_hz=25000.0, block_half_m=(130.0, 130.0), n_buildings=100, n_patches=5,
+                   lines=((90.0, 0.0, 60.0, 550.0, 2.5), (270.0, 0.0, -60.0, 550.0, -1.8),
+                          (90.0, 0.0, 0.0, 850.0, 3.0), (180.0, -60.0, 0.0, 550.0, 0.1),
+                          (0.0, 60.0, 0.0, 550.0, -2.2))),
+    "flat": dict(_BASE, flat=True, n_patches=0),
+}
+
+
+def sensor_from_truth(truth, which="true"):
+    """SensorModel of the truth file: ``which`` is "true" or "apriori"."""
+    q = truth[which]
+    return SensorModel.from_degrees(
+        lever_arm=truth["lever_arm_m"], mounting_deg=truth["mounting_deg"],
+        boresight_deg=(q["boresight_roll_deg"], q["boresight_pitch_deg"], q["boresight_heading_deg"]),
+        range_bias=q["range_bias_m"], range_scale=q.get("range_scale", 0.0),
+        scan_angle_bias_deg=q["scan_angle_bias_deg"])
+
+
+def _write_las(path, pts, psid, wkt, date):
+    """LAS 1.2, point format 1, scale 1 mm, GPS seconds of week, OGC WKT VLR."""
+    import laspy
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    xyz = np.column_stack([pts["x_las"], pts["y_las"], pts["z_las"]])
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.r_[np.floor(xyz[:, :2].min(axis=0) / 1000.0) * 1000.0, 0.0]
+    header.creation_date = date
+    header.system_identifier = "StripCal simulator"
+    header.generating_software = "StripCal simulate"
+    header.vlrs.append(WktCoordinateSystemVlr(wkt))
+    las = laspy.LasData(header)
+    ints = np.round((xyz - header.offsets) / header.scales).astype(np.int32)
+    las.X, las.Y, las.Z = ints[:, 0], ints[:, 1], ints[:, 2]
+    las.gps_time = pts["time"]
+    las.intensity = pts["intensity"]
+    las.return_number = np.ones(pts["time"].size, dtype=np.uint8)
+    las.number_of_returns = np.ones(pts["time"].size, dtype=np.uint8)
+    las.scan_angle_rank = np.clip(np.round(np.degrees(pts["theta_measured"])), -90, 90).astype(np.int8)
+    las.classification = np.where(pts["kind"] == _KIND_TERRAIN, 2, 6).astype(np.uint8)
+    las.point_source_id = np.full(pts["time"].size, psid, dtype=np.uint16)
+    las.update_header()
+    las.write(path)
+
+
+# --- the result ----------------------------------------------------------------------------------
+@dataclass
+class SimResult:
+    """Paths of a simulated data set, its frame L and the loaded truth.json (``truth_data``)."""
+
+    out_dir: str
+    strips: list
+    trajectory: str
+    truth: str
+    truth_points: str
+    config: str
+    frame: LocalFrame
+    truth_data: dict
+
+    def sensor(self, which="true"):
+        """The "true" or "apriori" SensorModel."""
+        return sensor_from_truth(self.truth_data, which)
+
+    def points(self, strip):
+        """The truth_points arrays of strip ``strip`` (0-based), keys without the prefix."""
+        name = self.truth_data["flight_lines"][strip]["name"] + "_"
+        with np.load(self.truth_points) as z:
+            return {k[len(name):]: z[k] for k in z.files if k.startswith(name)}
+
+    def states(self, strip, t, measured=False):
+        """True (or measured) trajectory states at times t; see :func:`flight_states`."""
+        return flight_states(self.truth_data, strip, t, measured)
+
+
+def open_simulation(out_dir):
+    """The SimResult of a simulation already written to out_dir."""
+    path = os.path.join(out_dir, "truth.json")
+    with open(path, encoding="utf-8") as fh:
+        truth = json.load(fh)
+    j = lambda name: os.path.join(out_dir, name)  # noqa: E731
+    return SimResult(out_dir=out_dir, strips=[j(f) for f in truth["strips"]], trajectory=j(truth["trajectory"]),
+                     truth=path, truth_points=j(truth["truth_points"]), config=j(truth["config"]),
+                     frame=frame_from_truth(truth), truth_data=truth)
+
+
+def config_sigmas(p):
+    """config.json's sigmas for preset parameters p: the simulated pulse noise, the drift's RMS as
+    the trajectory accuracy (nearly constant over a strip) and the small per-pulse remainder.
+
+    Only keys the configuration schema knows are given (the schema decides what the adjustment
+    models)."""
+    pos = DRIFT_RMS * p["trajectory_drift_m"]
+    att = DRIFT_RMS * p["trajectory_drift_deg"]
+    vertical = np.hypot(pos, p["trajectory_height_offset_m"])
+    values = {"position_m": max(pos, 1e-4), "position_vertical_m": max(vertical, 1e-4),
+              "attitude_deg": max(att, 1e-5), "heading_deg": max(1.5 * att, 1e-5),
+              "range_m": p["range_noise_m"], "scan_angle_deg": p["scan_angle_noise_deg"], **TRAJECTORY_NOISE}
+    return {k: float(v) for k, v in values.items() if k in CONFIG_DEFAULTS["sigmas"]}
+
+
+def _preset(preset, overrides):
+    if preset not in PRESETS:
+        raise ConfigError("preset", f"{preset!r} is not one of {', '.join(sorted(PRESETS))}")
+    p = copy.deepcopy(PRESETS[preset])
+    for k, v in (overrides or {}).items():
+        if k not in p:
+            raise ConfigError(f"overrides.{k}", f"unknown simulator parameter; known: {', '.join(sorted(p))}")
+        p[k] = v
+    return p
+
+
+def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, config_out=None):
+    """Simulate a calibration flight into out_dir (see the module docstring); returns SimResult.
+
+    ``overrides`` replaces preset parameters (keys of PRESETS[preset]). ``config_out`` is the
+    calibration output folder written into config.json, relative to out_dir (default: the
+    sibling ``../<out_dir name>_calibration``, since calibrate never writes into an input
+    folder). Deterministic for a seed. On cancel or error the files written so far are removed."""
+    progress = ensure(progress)
+    p = _preset(preset, overrides)
+    if config_out is None:
+        config_out = os.path.join("..", os.path.basename(os.path.abspath(out_dir)) + "_calibration")
+    os.makedirs(out_dir, exist_ok=True)
+    written = []
+    try:
+        return _simulate(out_dir, preset, p, int(seed), progress, written, config_out)
+    except BaseException:
+        for f in written:
+            if os.path.exists(f):
+                os.unlink(f)
+        raise
+
+
+def _simulate(out_dir, preset, p, seed, progress, written, config_out):
+    from osgeo import osr
+
+    srs = osr.SpatialReference()
+    srs.ImportFromEPSG(EPSG)
+    wkt = srs.ExportToWkt()
+    ct = CrsTransformer(wkt)
+    lat0, lon0, h0 = ORIGIN_DEG
+    frame = LocalFrame(np.radians(lat0), np.radians(lon0), h0)
+    rng = np.random.default_rng([seed, 1])
+    extent = max(p["block_half_m"]) + p["line_extra_m"] + 500.0
+    terrain_spec, planes = _make_terrain(rng, p, extent)
+    taken = []
+    planes += _add_patches(rng, p, terrain_spec, taken)
+    terrain = _Terrain(terrain_spec)
+    buildings, bplanes, solids = _make_buildings(rng, p, terrain, taken, len(planes))
+    planes += bplanes
+    lines = _make_lines(np.random.default_rng([seed, 2]), p, frame, ct)
+    date = datetime.date(1980, 1, 6) + datetime.timedelta(days=7 * GPS_WEEK + int(FIRST_LINE_S // 86400))
+    q_true = {"boresight_roll_deg": p["boresight_deg"][0], "boresight_pitch_deg": p["boresight_deg"][1],
+              "boresight_heading_deg": p["boresight_deg"][2], "range_bias_m": p["range_bias_m"],
+              "scan_angle_bias_deg": p["scan_angle_bias_deg"], "range_scale": 0.0}
+    q_apriori = {k: 0.0 for k in q_true}
+    truth = {
+        "preset": preset, "seed": seed, "parameters": {k: (list(v) if isinstance(v, tuple) else v)
+                                                       for k, v in p.items() if k != "lines"},
+        "true": q_true, "apriori": q_apriori,
+        "lever_arm_m": list(p["lever_arm_m"]), "mounting_deg": list(p["mounting_deg"]),
+        "noise": {"range_m": p["range_noise_m"], "scan_angle_deg": p["scan_angle_noise_deg"]},
+        "gps_week": GPS_WEEK, "time_system": "week_seconds", "creation_date": date.isoformat(),
+        "frame": {"lat0_deg": lat0, "lon0_deg": lon0, "h0_m": h0},
+        "crs": f"EPSG:{EPSG}", "crs_wkt": wkt,
+        "scanner": {"pulse_rate_hz": p["pulse_rate_hz"], "scan_rate_hz": p["scan_rate_hz"],
+                    "half_fov_deg": p["half_fov_deg"], "pattern": "triangle"},
+        "scene": {"terrain": terrain_spec, "buildings": buildings, "walls_absorb": bool(p["flat"])},
+        "planes": planes, "flight_lines": lines,
+        "strips": [ln["file"] for ln in lines], "trajectory": "trajectory.out",
+        "truth_points": "truth_points.npz", "config": "config.json",
+    }
+    true_sensor = sensor_from_truth(truth, "true")
+    apriori = sensor_from_truth(truth, "apriori")
+    arrays = {}
+    sbet = []
+    n_lines = len(lines)
+    for k, line in enumerate(lines):
+        sub = progress.sub(0.95 * k / n_lines, 0.95 * (k + 1) / n_lines)
+        pts = _simulate_strip(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, sub)
+        path = os.path.join(out_dir, line["file"])
+        written.append(path)
+        _write_las(path, pts, line["point_source_id"], wkt, date)
+        line["n_points"] = int(pts["time"].size)
+        for key in ("x", "y", "z", "x_las", "y_las", "z_las", "time", "rho_true", "theta_true",
+                    "rho_measured", "theta_measured", "plane_id"):
+            arrays[f"{line['name']}_{key}"] = pts[key]
+        sbet.append(_sbet_records(line, frame))
+        progress.check()
+    progress.update(0.96, "writing trajectory, truth and config")
+    files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config")}
+    files["truth"] = os.path.join(out_dir, "truth.json")
+    written.extend(files.values())
+    np.concatenate(sbet).astype("<f8").tofile(files["trajectory"])
+    np.savez(files["truth_points"], **arrays)
+    config = {
+        "command": "calibrate", "strips": list(truth["strips"]), "trajectory": truth["trajectory"],
+        "trajectory_format": "sbet", "time_system": "week_seconds", "gps_week": GPS_WEEK,
+        "lever_arm": list(p["lever_arm_m"]), "mounting_deg": list(p["mounting_deg"]),
+        "boresight_deg": [0.0, 0.0, 0.0], "range_bias_m": 0.0, "scan_angle_bias_deg": 0.0,
+        "sigmas": config_sigmas(p),
+        "out": config_out, "seed": seed, "preset": preset,
+    }
+    with open(files["config"], "w", encoding="utf-8") as fh:
+        json.dump(config, fh, indent=2)
+    with open(files["truth"], "w", encoding="utf-8") as fh:
+        json.dump(truth, fh, indent=1)
+    progress.update(1.0, f"simulated {n_lines} strips, {sum(ln['n_points'] for ln in lines)} points")
+    return open_simulation(out_dir)
+
+
+def existing_outputs(out_dir):
+    """Simulator outputs already present in out_dir."""
+    names = ["truth.json", "trajectory.out", "truth_points.npz", "config.json"]
+    found = [os.path.join(out_dir, n) for n in names if os.path.exists(os.path.join(out_dir, n))]
+    return found + sorted(glob.glob(os.path.join(out_dir, "strip_*.las")))

@@ -1,0 +1,327 @@
+"""calibrate: strips + trajectory -> calibration.json, corrected strips, planes, QC, report."""
+
+import json
+import os
+import time
+
+import numpy as np
+
+from .. import stages
+from ...core.geo.rotations import r_b2n
+from ...core.geo.sensor import SensorModel, body_vector
+from ...core.io.staging import OutputStaging
+from ._common import add_out_arg, add_sensor_args, add_strip_args, add_trajectory_args, common_config
+
+NAME = "calibrate"
+HELP = "estimate bore-sight, range bias and scan-angle offset from overlapping strips; write corrected strips and a report"
+
+JSON_NAMES = {
+    "boresight_roll": "boresight_roll_deg", "boresight_pitch": "boresight_pitch_deg",
+    "boresight_heading": "boresight_heading_deg", "range_bias": "range_bias_m",
+    "scan_angle_bias": "scan_angle_bias_deg", "lever_x": "lever_x_m", "lever_y": "lever_y_m",
+    "lever_z": "lever_z_m", "range_scale": "range_scale",
+}
+
+
+def add_arguments(p):
+    add_strip_args(p)
+    add_trajectory_args(p)
+    add_sensor_args(p)
+    add_out_arg(p)
+    p.add_argument("--estimate", nargs="+", metavar="PARAM=MODE",
+                   help="parameter modes, e.g. scan_angle_bias=prior:0:0.001 lever_z=free range_bias=fixed "
+                        "(prior:VALUE:SIGMA in degrees/metres)")
+    p.add_argument("--sigma-position", type=float, help="GNSS position std, m (default 0.05)")
+    p.add_argument("--sigma-attitude", type=float, help="attitude std, deg (default 0.005)")
+    p.add_argument("--sigma-range", type=float, help="range std, m (default 0.025)")
+    p.add_argument("--sigma-scan-angle", type=float, help="scan angle std, deg (default 0.00067)")
+    p.add_argument("--planes", choices=["auto", "regions", "both"], help="plane source (default auto)")
+    p.add_argument("--regions", metavar="FILE", help="polygons (GeoPackage/shapefile/GeoJSON) of candidate planes")
+    p.add_argument("--control", metavar="FILE", help="control planes file (JSON/CSV)")
+    p.add_argument("--strip-offsets", choices=["none", "z", "xyz", "full"],
+                   help="per-strip trajectory errors as nuisance parameters (full: position and attitude; default)")
+    p.add_argument("--laz", action="store_true", default=None, help="write corrected strips as LAZ")
+
+
+def _parse_estimate(items):
+    from ...core.errors import ConfigError
+
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError("estimate", f"{item!r}: expected PARAM=free|fixed|prior:VALUE:SIGMA")
+        name, mode = item.split("=", 1)
+        if mode.startswith("prior:"):
+            parts = mode.split(":")
+            try:
+                value = float(parts[1]) if parts[1] else None
+                sigma = float(parts[2])
+            except (IndexError, ValueError):
+                raise ConfigError(f"estimate.{name}", f"{mode!r}: expected prior:VALUE:SIGMA") from None
+            out[name] = {"prior": value, "sigma": sigma}
+        else:
+            out[name] = mode
+    return out
+
+
+def config_from_args(args):
+    cfg = common_config(args)
+    if args.estimate:
+        cfg["estimate"] = _parse_estimate(args.estimate)
+    sig = {k: v for k, v in (("position_m", args.sigma_position), ("attitude_deg", args.sigma_attitude),
+                             ("range_m", args.sigma_range), ("scan_angle_deg", args.sigma_scan_angle)) if v is not None}
+    if sig:
+        cfg["sigmas"] = sig
+    planes = {k: v for k, v in (("source", args.planes), ("regions", args.regions), ("control", args.control))
+              if v is not None}
+    if args.regions and not args.planes:
+        planes["source"] = "both"
+    if planes:
+        cfg["planes"] = planes
+    if args.strip_offsets:
+        cfg["strip_offsets"] = args.strip_offsets
+    if args.laz:
+        cfg["output"] = {"laz": True}
+    return cfg
+
+
+def versions():
+    """Software versions for calibration.json: the report's table, lower-case keys, plus PDAL."""
+    from ...core.report.context import library_versions
+
+    v = {k.lower(): val for k, val in library_versions().items()}
+    try:
+        import pdal
+
+        v["pdal"] = getattr(pdal, "__version__", "yes")
+    except ImportError:
+        v["pdal"] = None
+    return v
+
+
+def run(cfg, progress):
+    stages.require(cfg, "strips", "trajectory", "out")
+    t0 = time.time()
+    timings = {}
+    with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
+        st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
+        progress.update(0.0, "reading strips and trajectory")
+        inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.15))
+        stages.require_overlap(inputs.strips)
+        timings["read_s"] = time.time() - t0
+        cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
+        outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
+        timings["total_s"] = time.time() - t0
+        cal["json"]["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+        with open(st.path("calibration.json"), "w", encoding="utf-8") as fh:
+            json.dump(cal["json"], fh, indent=2, default=_json_default)
+    final = {k: _final_paths(st, v) for k, v in outputs.items()}
+    final["calibration"] = st.final("calibration.json")
+    progress.update(1.0, f"done: {final['report']}")
+    return {"command": NAME, "out": st.out_dir, "calibration": cal["json"], "outputs": final,
+            "warnings": cal["json"]["warnings"]}
+
+
+def _final_paths(st, v):
+    if isinstance(v, str):
+        return st.final(os.path.relpath(v, st.staging))
+    if isinstance(v, list):
+        return [_final_paths(st, x) for x in v]
+    if isinstance(v, dict):
+        return {k: _final_paths(st, x) if k in ("before", "after", "path", "stats_before", "stats_after") else x
+                for k, x in v.items()}
+    return v
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def calibrate_inputs(cfg, inputs, progress, timings):
+    """Reconstruct, find planes, check geometry, adjust. Returns a dict of everything made."""
+    from ...core.adjustment.problem import AdjustOptions
+    from ...core.adjustment.solve import adjust
+    from ...core.planes.check import geometry_check
+    from ...core import reconstruction as rec
+
+    t = time.time()
+    obs = stages.reconstruct_all(cfg, inputs, progress.sub(0.0, 0.3))
+    timings["reconstruct_s"] = time.time() - t
+    warnings = list(inputs.warnings)
+    consistency = []
+    for s, o in zip(inputs.strips, obs):
+        c = rec.consistency(o)
+        c["strip"] = s.name
+        consistency.append(c)
+        if not c.get("consistent", True):
+            warnings.append(f"{s.name}: along-track residual {c.get('angle_rms_deg', float('nan')):.4f} deg RMS: "
+                            "the data are not consistent with the trajectory/mounting; run `check`")
+        if getattr(o, "n_outside", 0):
+            warnings.append(f"{s.name}: {o.n_outside:,} of {o.n:,} points lie outside the trajectory (beyond its "
+                            f"ends or in gaps longer than {cfg['max_gap_s']:g} s): left out of the calibration "
+                            "and copied unchanged")
+        warnings += [n for n in o.time_info.get("notes", []) if n not in warnings]
+    frame = stages.block_frame(obs)
+    t = time.time()
+    planes = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.3, 0.6))
+    timings["planes_s"] = time.time() - t
+    geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
+    warnings += list(geometry.get("warnings", []))
+    problem, sample_idx = stages.build_problem(cfg, inputs, obs, planes, frame, seed=cfg["seed"])
+    a = cfg["adjustment"]
+    options = AdjustOptions(max_iterations=a["max_iterations"], tolerance=a["tolerance"],
+                                snooping=a["snooping"], alpha=a["alpha"],
+                                max_rejection_rounds=a["max_rejection_rounds"])
+    t = time.time()
+    result = adjust(problem, options, progress=progress.sub(0.6, 1.0))
+    timings["adjust_s"] = time.time() - t
+    warnings += list(result.warnings)
+    before, after = plane_residuals(problem, result, frame)
+    doc = {
+        "parameters": result.parameters_json(),
+        "sigma0": float(result.sigma0),
+        "n_planes": int(result.n_planes),
+        "n_points": int(result.n_points),
+        "converged": bool(result.converged),
+        "adjustment": result.to_dict(),
+        "geometry_check": geometry,
+        "consistency": consistency,
+        "frame": {"lat0_deg": np.degrees(frame.lat0), "lon0_deg": np.degrees(frame.lon0), "h0_m": frame.h0},
+        "sensor_apriori": sensor_json(inputs.sensor),
+        "sensor_estimated": sensor_json(result.sensor),
+        "strip_offsets_m": {n: list(map(float, v)) for n, v in zip([s.name for s in inputs.strips], result.strip_offsets)},
+        "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, obs)],
+                   "crs_wkt": inputs.crs.wkt},
+        "config": cfg,
+        "versions": versions(),
+        "residuals_m": {"before_rms": _rms(before), "after_rms": _rms(after[~result.rejected]) if after.size else None},
+        "warnings": warnings,
+    }
+    return {"json": doc, "obs": obs, "frame": frame, "planes": planes, "problem": problem,
+            "result": result, "residuals": (before, after), "geometry": geometry}
+
+
+def _rms(x):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def sensor_json(s):
+    return {"lever_arm_m": s.lever_arm.tolist(), "mounting_deg": np.degrees(s.mounting).tolist(),
+            "boresight_deg": np.degrees(s.boresight).tolist(), "range_bias_m": s.range_bias,
+            "range_scale": s.range_scale, "scan_angle_bias_deg": float(np.degrees(s.scan_angle_bias))}
+
+
+def sensor_from_json(d):
+    return SensorModel.from_degrees(d["lever_arm_m"], d["mounting_deg"], d["boresight_deg"],
+                                        d["range_bias_m"], d["range_scale"], d["scan_angle_bias_deg"])
+
+
+def strip_json(s, o):
+    return {"name": s.name, "path": s.path, "point_source_id": s.point_source_id, "n_points": s.n,
+            "n_outside_trajectory": int(getattr(o, "n_outside", 0)),
+            "time_range": [float(np.min(s.gps_time)), float(np.max(s.gps_time))] if s.n else None}
+
+
+def corrected_local(problem, sensor, offsets=None, attitude_offsets=None):
+    """The adjustment sample's points in frame L under a sensor model, optionally with the
+    per-strip position offsets (frame L, m) and attitude offsets (added to roll, pitch,
+    heading, rad) that the adjustment estimated."""
+    roll, pitch, heading = problem.roll, problem.pitch, problem.heading
+    if attitude_offsets is not None:
+        att = np.asarray(attitude_offsets, float)[problem.strip]
+        roll, pitch, heading = roll + att[:, 0], pitch + att[:, 1], heading + att[:, 2]
+    rb = body_vector(problem.rho, problem.theta, sensor)
+    rn = np.einsum("nij,nj->ni", r_b2n(roll, pitch, heading), rb)
+    p = problem.pos + np.einsum("nij,nj->ni", problem.r_nl, rn)
+    if offsets is not None:
+        p = p + np.asarray(offsets, float)[problem.strip]
+    return p
+
+
+def plane_residuals(problem, result, frame):
+    """Point-to-plane distances of the adjustment sample before (a priori, initial planes) and
+    after (estimated parameters and planes)."""
+    n0 = np.array([p.normal for p in problem.planes])
+    d0 = np.array([p.d for p in problem.planes])
+    p_before = corrected_local(problem, problem.sensor)
+    before = np.einsum("ij,ij->i", p_before, n0[problem.plane]) + d0[problem.plane]
+    n1 = np.asarray(result.plane_normals)
+    d1 = np.asarray(result.plane_d)
+    p_after = corrected_local(problem, result.sensor, result.strip_offsets,
+                              getattr(result, "strip_attitude_offsets", None))
+    after = np.einsum("ij,ij->i", p_after, n1[problem.plane]) + d1[problem.plane]
+    return before, after
+
+
+def write_products(cfg, inputs, cal, st, progress, timings):
+    """Corrected strips, planes layer, QC rasters and the report, into the staging folder."""
+    from ...core.io.vectors import write_planes_gpkg
+
+    outputs = {}
+    t = time.time()
+    from . import apply as apply_cmd
+
+    offsets = None
+    res = cal["result"]
+    if cfg["output"]["apply_strip_offsets"] and cfg["strip_offsets"] != "none":
+        att = getattr(res, "strip_attitude_offsets", None)
+        if att is None:
+            att = np.zeros((len(inputs.strips), 3))
+        offsets = [(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
+    reports = []
+    outputs["corrected"] = apply_cmd.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
+                                                 progress.sub(0.0, 0.5), strip_offsets=offsets,
+                                                 frame=cal["frame"], reports=reports)
+    for r in reports:  # points outside and the time systems are already said by the reconstruction
+        cal["json"]["warnings"] += [w for w in apply_cmd.correction_warnings(r, cfg, outside=False)
+                                    if w not in cal["json"]["warnings"]]
+    timings["correct_s"] = time.time() - t
+    write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
+                         [s.name for s in inputs.strips])
+    outputs["planes"] = st.path("planes.gpkg")
+    t = time.time()
+    from . import qc as qc_cmd
+
+    corrected_strips = qc_cmd.read_for_qc(outputs["corrected"], cfg, inputs)
+    outputs["qc"] = qc_cmd.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.8))
+    cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
+                          for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
+    timings["qc_s"] = time.time() - t
+    t = time.time()
+    from .. import reporting
+
+    outputs["report"] = st.path("report.pdf")
+    reporting.write(outputs["report"], cfg, inputs, cal, outputs, corrected_strips)
+    timings["report_s"] = time.time() - t
+    progress.update(1.0, "report written")
+    return outputs
+
+
+def summary(result):
+    cal = result["calibration"]
+    lines = ["parameter                 value          sigma"]
+    for name, p in cal["parameters"].items():
+        if p.get("fixed"):
+            lines.append(f"{name:24s} {p['value']:+12.6f}   fixed: {p.get('reason', '')}")
+        else:
+            lines.append(f"{name:24s} {p['value']:+12.6f}   {p['sigma']:.6f}")
+    lines.append(f"sigma0 {cal['sigma0']:.3f}, {cal['n_planes']} planes, {cal['n_points']} points, "
+                 f"converged: {cal['converged']}")
+    warnings = result.get("warnings", [])
+    plane_w = [w for w in warnings if w.startswith("plane ")]
+    for w in warnings:
+        if not w.startswith("plane "):
+            lines.append(f"warning: {w}")
+    for w in plane_w[:3]:
+        lines.append(f"warning: {w}")
+    if len(plane_w) > 3:
+        lines.append(f"warning: ... and {len(plane_w) - 3} more planes flagged by the plane tests "
+                     "(all in calibration.json and the report)")
+    lines.append(f"report: {result['outputs']['report']}")
+    return "\n".join(lines)

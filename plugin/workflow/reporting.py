@@ -1,0 +1,217 @@
+"""Fill the report's context from a calibration run and write the PDF (core/report.py)."""
+
+import os
+from datetime import datetime, timezone
+
+import numpy as np
+
+from ..core.report.context import (Blunder, CrossSection, FlightLine, GlobalTest, InputFile,
+    ParameterRow, PlaneFootprint, QcPair, ReportContext, SectionProfile, library_versions)
+from ..core.report.pages import write_report
+
+UNITS = {"_deg": "deg", "_m": "m"}
+
+
+def _unit(key):
+    for suffix, unit in UNITS.items():
+        if key.endswith(suffix):
+            return key[: -len(suffix)], unit
+    return key, "" if key != "range_scale" else "ppm"
+
+
+def parameter_rows(params):
+    rows = []
+    for key, p in params.items():
+        name, unit = _unit(key)
+        f = 1e6 if key == "range_scale" else 1.0
+        rows.append(ParameterRow(
+            name=name.replace("_", " "), unit=unit, apriori=p["apriori"] * f, estimate=p["value"] * f,
+            sigma=None if p["sigma"] is None else p["sigma"] * f, t_statistic=p.get("t"),
+            significant=p.get("significant"), fixed=bool(p.get("fixed")), reason=p.get("reason") or ""))
+    return rows
+
+
+def _headings(obs):
+    out = []
+    for o in obs:
+        h = o.heading[o.valid]
+        out.append(float(np.degrees(np.arctan2(np.nanmean(np.sin(h)), np.nanmean(np.cos(h)))) % 360) if h.size else None)
+    return out
+
+
+def cross_section(cal, inputs, corrected, half_length=20.0, half_width=1.5):
+    """A profile across a sloped roof seen by two strips of the most different directions."""
+    frame, obs, planes = cal["frame"], cal["obs"], cal["planes"]
+    heads = _headings(obs)
+    best = None
+    for p in planes:
+        n = np.asarray(p.normal, float)
+        slope = np.degrees(np.arccos(np.clip(n[2], -1, 1)))
+        strips = sorted(p.members)
+        if slope < 12 or len(strips) < 2:
+            continue
+        for a in range(len(strips)):
+            for b in range(a + 1, len(strips)):
+                i, j = strips[a], strips[b]
+                if heads[i] is None or heads[j] is None:
+                    continue
+                dh = abs((heads[i] - heads[j] + 180) % 360 - 180)
+                score = (dh > 45, dh, min(p.members[i].size, p.members[j].size))
+                if best is None or score > best[0]:
+                    best = (score, p, i, j)
+    if best is None:
+        return None
+    _, p, i, j = best
+    n = np.asarray(p.normal, float)
+    xyz_i = frame.from_ecef(obs[i].point_ecef[p.members[i]])
+    centre = np.nanmean(xyz_i, axis=0)
+    a = n[:2] / max(np.hypot(*n[:2]), 1e-12)          # downhill azimuth: across the ridge
+    perp = np.array([-a[1], a[0]])
+    profiles = []
+    for k in (i, j):
+        before = frame.from_ecef(obs[k].point_ecef)
+        s_after = corrected[k]
+        after = frame.from_ecef(inputs.crs.to_ecef(s_after.x, s_after.y, s_after.z))
+        sel = np.flatnonzero(np.isfinite(before[:, 0]))
+        rel = before[sel, :2] - centre[:2]
+        along, across = rel @ a, rel @ perp
+        m = sel[(np.abs(along) < half_length) & (np.abs(across) < half_width)]
+        along_b = (before[m, :2] - centre[:2]) @ a
+        along_a = (after[m, :2] - centre[:2]) @ a
+        profiles.append(SectionProfile(
+            strip=inputs.strips[k].name,
+            before=np.column_stack([along_b, before[m, 2] + frame.h0]),
+            after=np.column_stack([along_a, after[m, 2] + frame.h0]),
+            heading_deg=heads[k]))
+    e, nn, _ = inputs.crs.from_ecef(frame.to_ecef(centre[None]))
+    desc = (f"plane {p.plane_id} (slope {np.degrees(np.arccos(n[2])):.0f} deg) at E {e[0]:.0f} N {nn[0]:.0f}: "
+            f"{2 * half_length:.0f} m section along the slope, {2 * half_width:.0f} m wide; heights in frame L + h0")
+    return CrossSection(description=desc, profiles=profiles)
+
+
+def plane_footprints(cal, inputs):
+    frame = cal["frame"]
+    flagged = {t["plane_id"] for t in cal["result"].plane_tests if t.get("flagged")}
+    out = []
+    for p in cal["planes"]:
+        fp = np.asarray(p.footprint, float)
+        if fp.ndim != 2 or fp.shape[0] < 3:
+            continue
+        loc = np.column_stack([fp[:, 0], fp[:, 1], np.zeros(fp.shape[0])])
+        loc[:, 2] = -(p.normal[0] * loc[:, 0] + p.normal[1] * loc[:, 1] + p.d) / max(p.normal[2], 1e-6)
+        e, n, _ = inputs.crs.from_ecef(frame.to_ecef(loc))
+        out.append(PlaneFootprint(plane_id=p.plane_id, polygon=np.column_stack([e, n]), slope_deg=p.slope_deg,
+                                     sigma0_m=p.sigma0, n_points=p.n_points, source=p.source,
+                                     flagged=p.plane_id in flagged))
+    return out
+
+
+def flight_lines(cal, inputs):
+    out = []
+    for s, o in zip(inputs.strips, cal["obs"]):
+        m = np.flatnonzero(o.valid)
+        if m.size < 2:
+            continue
+        m = m[np.argsort(o.time[m])][:: max(1, m.size // 300)]
+        e, n = inputs.crs.from_geodetic(o.lat[m], o.lon[m])
+        out.append(FlightLine(name=s.name, xy=np.column_stack([e, n])))
+    return out
+
+
+def blunders(cal, inputs, limit=200):
+    res = cal["result"]
+    rows = []
+    for r in res.rejected_points()[:limit]:
+        k = int(r["strip"])
+        rows.append(Blunder(strip=inputs.strips[k].name, point=int(r["point_id"] % 10 ** 10),
+                               plane_id=int(r["plane_id"]), w_statistic=r["w"] if r["w"] is not None else float("nan"),
+                               residual_m=r["residual_m"]))
+    return rows
+
+
+def _g(v):
+    """Short display of a number or a list of numbers (4 significant digits)."""
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_g(x) for x in v) + "]"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def settings_rows(cfg):
+    s = {k: _g(v) if v is not None else None for k, v in cfg["sigmas"].items()}
+    cfg = dict(cfg, **{k: _g(cfg[k]) for k in ("lever_arm", "mounting_deg", "boresight_deg", "range_bias_m",
+                                                "scan_angle_bias_deg")})
+    rows = [
+        ("lever arm (x fwd, y right, z down)", f"{cfg['lever_arm']} m"),
+        ("mounting roll/pitch/heading", f"{cfg['mounting_deg']} deg"),
+        ("a priori bore-sight roll/pitch/heading", f"{cfg['boresight_deg']} deg"),
+        ("a priori range bias / scan-angle offset", f"{cfg['range_bias_m']} m / {cfg['scan_angle_bias_deg']} deg"),
+        ("sigma position (h / v)", f"{s['position_m']} / {s['position_vertical_m'] or s['position_m']} m"),
+        ("sigma attitude (roll, pitch / heading)", f"{s['attitude_deg']} / {s['heading_deg'] or s['attitude_deg']} deg"),
+        ("sigma range / scan angle", f"{s['range_m']} m / {s['scan_angle_deg']} deg"),
+        ("estimated", ", ".join(f"{k}: {v if isinstance(v, str) else 'prior'}" for k, v in cfg["estimate"].items())),
+        ("per-strip trajectory offsets", cfg["strip_offsets"]),
+        ("plane source", f"{cfg['planes']['source']} (max sigma {cfg['planes']['max_sigma_m']} m, "
+                         f"min {cfg['planes']['min_points']} points)"),
+        ("time system / GPS week", f"{cfg['time_system']} / {cfg['gps_week'] or 'from the LAS header'}"),
+        ("data snooping", f"{'on' if cfg['adjustment']['snooping'] else 'off'}, alpha {cfg['adjustment']['alpha']}"),
+        ("point correction", "shift model (within 15 micrometres of the exact chain)"
+         if cfg["output"].get("correction_method", "fast") == "fast" else "exact chain, point by point"),
+    ]
+    return rows
+
+
+def build_context(cfg, inputs, cal, outputs, corrected):
+    from ..core.io.las import crs_name
+
+    doc = cal["json"]
+    res = cal["result"]
+    before, after = cal["residuals"]
+    chi = res.chi2
+    lo, hi = chi.get("interval", [float("nan"), float("nan")])
+    files = []
+    strip_counts = {s.path: 0 for s in inputs.strips}
+    for s in inputs.strips:
+        strip_counts[s.path] += s.n
+    for f in inputs.files:
+        role = "strip" if f["path"] in {os.path.abspath(p) for p in strip_counts} else "trajectory"
+        if f["path"] == os.path.abspath(cfg["planes"].get("regions") or "-"):
+            role = "regions"
+        elif f["path"] == os.path.abspath(cfg["planes"].get("control") or "-"):
+            role = "control planes"
+        files.append(InputFile(path=f["path"], role=role, sha256=f["sha256"],
+                                  n_points=strip_counts.get(f["path"]) if role == "strip" else None,
+                                  crs=crs_name(inputs.crs.wkt) if role == "strip" else ""))
+    qc = [QcPair(name_a=q["pair"][0], name_b=q["pair"][1], before_tif=q["before"], after_tif=q["after"],
+                    stats_before=q["stats_before"], stats_after=q["stats_after"]) for q in outputs["qc"]]
+    cs = cross_section(cal, inputs, corrected)
+    plane_flags = [(t["plane_id"], t["flag_reason"]) for t in res.plane_tests if t.get("flagged")]
+    return ReportContext(
+        project=os.path.basename(os.path.normpath(cfg["out"])),
+        description=f"{len(inputs.strips)} strips, trajectory {os.path.basename(cfg['trajectory'])}",
+        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        software=library_versions(),
+        inputs=files,
+        settings=settings_rows(cfg),
+        parameters=parameter_rows(doc["parameters"]),
+        significance_note="two-sided t-test of (estimate - a priori) / sigma at alpha = 0.05",
+        correlation=np.asarray(res.correlation), correlation_names=list(res.names),
+        sigma0_apriori=1.0, sigma0_aposteriori=float(res.sigma0), dof=int(res.dof),
+        global_test=GlobalTest(statistic=float(chi["statistic"]), lower=float(lo), upper=float(hi),
+                                  alpha=float(chi.get("alpha", 0.05)), passed=bool(chi["passed"])),
+        iterations=int(res.iterations), converged=bool(res.converged),
+        n_planes=int(res.n_planes), n_points=int(res.n_points), n_strips=len(inputs.strips),
+        residuals_before=before, residuals_after=after[~res.rejected],
+        qc=qc, qc_cell_size_m=cfg["qc"]["cell_size_m"],
+        cross_section=cs,
+        planes=plane_footprints(cal, inputs), flight_lines=flight_lines(cal, inputs),
+        crs_name=crs_name(inputs.crs.wkt),
+        blunders=blunders(cal, inputs), plane_flags=plane_flags,
+        warnings=list(doc["warnings"]),
+        summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
+                                                       f"{doc['residuals_m']['after_rms']:.3f} m")],
+    )
+
+
+def write(path, cfg, inputs, cal, outputs, corrected):
+    write_report(path, build_context(cfg, inputs, cal, outputs, corrected))
+
