@@ -19,7 +19,7 @@ import tracemalloc
 
 import numpy as np
 
-from plugin.core.adjustment.problem import AdjustOptions, AdjustmentProblem, PlaneInit, plane_basis
+from plugin.core.adjustment.problem import AdjustmentProblem, AdjustOptions, PlaneInit, plane_basis
 from plugin.core.adjustment.solve import adjust
 from plugin.core.geo.ellipsoid import ecef_to_geodetic
 from plugin.core.geo.sensor import SensorModel, inverse_ecef

@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from plugin.core.geo.crs import CrsTransformer
 from plugin.core.correction.engine import correct_strip
+from plugin.core.geo.crs import CrsTransformer
 
 from . import synth
 

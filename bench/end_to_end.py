@@ -35,7 +35,7 @@ def demo(work, preset):
 
 
 def _calibration_json(path):
-    from plugin.workflow.commands.calibrate import sensor_json
+    from plugin.workflow.calibration_file import sensor_json
 
     with open(path, "w", encoding="utf-8") as fh:
         json.dump({"sensor_apriori": sensor_json(synth.SENSOR_APRIORI),

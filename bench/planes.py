@@ -74,8 +74,8 @@ def quality(xyz, label, true_planes, found):
 
 def stripcal(xyz):
     """extract_planes on two strips made of alternate points; [(normal, d, global indices)]."""
-    from plugin.core.planes.model import PlaneParams
     from plugin.core.planes.match import extract_planes
+    from plugin.core.planes.model import PlaneParams
 
     parts = [np.arange(0, xyz.shape[0], 2), np.arange(1, xyz.shape[0], 2)]
     sig = [np.tile(SIGMA, (p.size, 1)) for p in parts]

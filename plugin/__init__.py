@@ -1,3 +1,3 @@
 """StripCal: in-flight calibration of airborne laser scanners from overlapping strips."""
 
-__version__ = "0.1.0"
+from .core.version import __version__  # noqa: F401

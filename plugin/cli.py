@@ -10,9 +10,9 @@ import argparse
 import os
 import sys
 
-from .workflow import pipeline
 from .core.errors import StripCalError
 from .core.progress import PrintProgress
+from .workflow import pipeline
 
 
 def build_parser():

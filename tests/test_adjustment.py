@@ -9,15 +9,25 @@ import pytest
 
 from plugin.core.adjustment.estimability import estimability
 from plugin.core.adjustment.linearize import condition
-from plugin.core.adjustment.problem import (AdjustOptions, AdjustmentProblem, OBSERVATIONS, ParamSpec,
-    PlaneInit, _OFFSET_COMPONENTS, _OFFSET_NAMES, _sensor_vector, _vector_sensor, plane_basis)
+from plugin.core.adjustment.problem import (
+    _OFFSET_COMPONENTS,
+    _OFFSET_NAMES,
+    OBSERVATIONS,
+    AdjustmentProblem,
+    AdjustOptions,
+    ParamSpec,
+    PlaneInit,
+    _sensor_vector,
+    _vector_sensor,
+    plane_basis,
+)
 from plugin.core.adjustment.solve import adjust
 from plugin.core.config import PARAMETERS
+from plugin.core.errors import AdjustmentError, ConfigError
 from plugin.core.geo.ellipsoid import ecef_to_geodetic
 from plugin.core.geo.frames import LocalFrame
 from plugin.core.geo.rotations import r_b2n
 from plugin.core.geo.sensor import SensorModel, body_vector
-from plugin.core.errors import AdjustmentError, ConfigError
 
 FRAME = LocalFrame(math.radians(47.0), math.radians(8.0), 400.0)
 SIGMAS = {"position_h": 0.01, "position_v": 0.01, "roll_pitch": math.radians(0.0007),

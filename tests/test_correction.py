@@ -10,13 +10,14 @@ import laspy
 import numpy as np
 import pytest
 
+from plugin.core.correction.engine import correct_strip
+from plugin.core.errors import Cancelled, OutputError, TrajectoryError
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.geo.ellipsoid import ecef_to_geodetic
 from plugin.core.geo.frames import LocalFrame
 from plugin.core.geo.rotations import r_b2n, r_n2e
 from plugin.core.geo.sensor import SensorModel, forward_ecef, inverse_ecef, reapply_shift
-from plugin.core.correction.engine import correct_strip, partial_path
-from plugin.core.errors import Cancelled, OutputError, TrajectoryError
+from plugin.core.io.staging import partial_path
 from plugin.core.progress import Progress
 from tests.conftest import sha256
 

@@ -4,7 +4,7 @@ one-iteration ecef_to_geodetic against an exact inversion."""
 import numpy as np
 import pytest
 
-from plugin.core.geo.crs import CrsTransformer, TILE_TOLERANCE_M, _TILE_SCAN_MAX, _wrap
+from plugin.core.geo.crs import _TILE_SCAN_MAX, TILE_TOLERANCE_M, CrsTransformer, _wrap
 from plugin.core.geo.ellipsoid import WGS84_A, ecef_to_geodetic, geodetic_to_ecef
 
 # (CRS, lon, lat in degrees of the area tested): UTM, a Lambert conformal conic on another

@@ -21,9 +21,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from plugin.core.io import las as lasio
 from plugin.core.config import ASCII_OPTIONS, DEFAULTS, PARAMETERS, load_config
 from plugin.core.errors import ConfigError, StripCalError, TrajectoryError
+from plugin.core.io import las as lasio
 from plugin.core.io.trajectory import SBET_FIELDS, Trajectory, read_sbet, read_trajectory, write_sbet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

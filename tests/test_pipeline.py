@@ -181,14 +181,15 @@ def test_second_run_needs_overwrite(calibrated, capsys):
 
 def test_existing_results_are_refused_before_the_work(calibrated, capsys, monkeypatch):
     """calibrate and apply into a folder that holds their results: refused before any strip is read."""
-    from plugin.workflow import stages
+    from plugin.core.io import las
 
     def never(*a, **k):
         raise AssertionError("the strips were read before the output folder was checked")
 
     sim = calibrated["sim"]
     out = str(calibrated["out"])
-    monkeypatch.setattr(stages, "load_inputs", never)
+    monkeypatch.setattr(las, "read_strips", never)
+    monkeypatch.setattr(las, "read_time_ranges", never)
     code = cli.main(["calibrate", "--quiet", "--strips", *sim.strips, "--trajectory", sim.trajectory, "--out", out])
     assert code == 2
     assert "already holds calibration.json" in capsys.readouterr().err
@@ -210,3 +211,57 @@ def test_apply_refuses_existing_corrected_files_before_correcting(calibrated, ca
     assert code == 2
     err = capsys.readouterr().err
     assert "already holds corrected/" in err and "--overwrite" in err
+
+
+def test_planes_and_calibrate_read_one_control_file_the_same_way(sim_small, tmp_path, capsys):
+    """One control-plane file, one reading: an entry marked "fixed": true (without sigmas) stays
+    fixed under control_mode "weighted" for `planes` without a trajectory, `planes` with one and
+    the calibration's plane stage; a weighted entry keeps its sigmas in all three."""
+    from plugin.core.config import load_config
+    from plugin.core.geo.crs import CrsTransformer
+    from plugin.core.geo.frames import LocalFrame
+    from plugin.workflow import stages
+    from plugin.workflow.inputs import load_inputs
+
+    truth = json.load(open(sim_small.truth))
+    f = truth["frame"]
+    lf = LocalFrame(np.radians(f["lat0_deg"]), np.radians(f["lon0_deg"]), f["h0_m"])
+    utm = CrsTransformer("EPSG:32632")
+
+    def footprint(plane):   # the roof's outline in the strips' CRS
+        e, n, _h = utm.from_ecef(lf.to_ecef(np.asarray(plane["polygon_l"], float)))
+        return np.column_stack([e, n]).tolist()
+
+    roofs = [p for p in truth["planes"] if p["kind"] == "roof" and p["slope_deg"] > 10][:2]
+    entries = [{"id": "surveyed A", "normal": roofs[0]["normal"], "d": roofs[0]["d"], "fixed": True,
+                "footprint": footprint(roofs[0])},
+               {"id": "surveyed B", "normal": roofs[1]["normal"], "d": roofs[1]["d"],
+                "sigma_angle_deg": 0.02, "sigma_d_m": 0.01, "footprint": footprint(roofs[1])}]
+    (tmp_path / "in").mkdir()
+    path = tmp_path / "in" / "control.json"
+    path.write_text(json.dumps({"frame": {"lat_deg": f["lat0_deg"], "lon_deg": f["lon0_deg"], "h_m": f["h0_m"]},
+                                "planes": entries}))
+    cfg = load_config(sim_small.config, planes={"control": str(path)})
+    assert cfg["planes"]["control_mode"] == "weighted"
+    inputs = load_inputs(cfg)
+    obs = stages.reconstruct_all(cfg, inputs)
+    frame = stages.observations_frame(obs)
+
+    def control(found):
+        return {p.name: (p.control["fixed"], round(p.control["sigma_angle"], 12), round(p.control["sigma_d"], 12),
+                         sorted(p.members)) for p in found if p.source == "control"}
+
+    with_traj = control(stages.find_planes(cfg, inputs, obs, frame))
+    without = control(stages.find_planes(cfg, inputs, None, stages.strips_frame(inputs.strips, inputs.crs)))
+    assert set(with_traj) == set(without) == {"surveyed A", "surveyed B"}
+    for name in with_traj:
+        assert with_traj[name][:3] == without[name][:3], name
+        assert len(with_traj[name][3]) >= 2, name
+    assert with_traj["surveyed A"][0] is True and with_traj["surveyed B"][0] is False
+    assert with_traj["surveyed B"][1] == pytest.approx(np.radians(0.02))
+    # the calibration accepts the same file (it used to refuse the fixed entry without sigmas)
+    out = tmp_path / "cal"
+    code = cli.main(["calibrate", "--quiet", "--config", sim_small.config, "--control", str(path), "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    kinds = [p["kind"] for p in json.load(open(out / "calibration.json"))["adjustment"]["planes"]]
+    assert kinds.count("fixed control") == 1 and kinds.count("weighted control") == 1

@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
+from plugin.core.errors import ConfigError, GeometryError, InputError
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.frames import LocalFrame
 from plugin.core.io.vectors import GPKG_FIELDS, write_planes_gpkg
 from plugin.core.planes.check import FLAT_ONLY_WARNING, format_geometry_check, geometry_check
 from plugin.core.planes.control import attach_control, read_control_planes
 from plugin.core.planes.match import combine_planes, extract_planes
 from plugin.core.planes.model import Plane, PlaneParams, fit_plane, orient, smallest_eigvec, sym_eigvals
-from plugin.core.errors import ConfigError, GeometryError, InputError
-from plugin.core.geo.crs import CrsTransformer
-from plugin.core.geo.frames import LocalFrame
 
 EPSG_UTM32 = "EPSG:32632"
 FRAME = LocalFrame(np.radians(47.4), np.radians(8.5), 400.0)

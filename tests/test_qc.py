@@ -7,7 +7,7 @@ import pytest
 from osgeo import gdal, osr
 
 from plugin.core.errors import Cancelled, GeometryError, OutputError
-from plugin.core.correction.engine import partial_path
+from plugin.core.io.staging import partial_path
 from plugin.core.progress import Progress
 from plugin.core.qc import difference_stats, height_difference, overlap_pairs
 

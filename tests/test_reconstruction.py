@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from plugin.core import reconstruction as rec
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
 from plugin.core.geo.frames import LocalFrame
 from plugin.core.geo.rotations import rpy_matrix
 from plugin.core.geo.sensor import SensorModel, forward_ecef, inverse_ecef
-from plugin.core import reconstruction as rec
 
 UTM32 = "EPSG:32632"
 
@@ -177,7 +177,6 @@ def test_reconstruct_recovers_range_and_angle_from_a_trajectory_and_chunks_alike
 
 def test_reconstruct_reports_progress_and_can_be_cancelled():
     from plugin.core.errors import Cancelled
-
     from tests.conftest import recording_progress as Recorder
 
     traj = _flight()

@@ -4,10 +4,10 @@ and the messages for polygons that cannot give a plane."""
 import numpy as np
 import pytest
 
-from plugin.core.planes.regions import planes_from_regions, points_in_polygon, robust_plane_fit
 from plugin.core.errors import GeometryError, InputError
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.geo.frames import LocalFrame
+from plugin.core.planes.regions import planes_from_regions, points_in_polygon, robust_plane_fit
 
 FRAME = LocalFrame(np.radians(47.4), np.radians(8.5), 400.0)
 UTM = "EPSG:32632"

@@ -9,12 +9,23 @@ import numpy as np
 import pytest
 from osgeo import osr
 
-from plugin.core.report.context import (Blunder, CrossSection, FlightLine, GlobalTest, InputFile,
-    ParameterRow, PlaneFootprint, QcPair, ReportContext, SectionProfile, library_versions)
-from plugin.core.report.pages import write_report
-from plugin.core.correction.engine import partial_path
 from plugin.core.errors import OutputError
+from plugin.core.io.staging import partial_path
 from plugin.core.qc import height_difference
+from plugin.core.report.context import (
+    Blunder,
+    CrossSection,
+    FlightLine,
+    GlobalTest,
+    InputFile,
+    ParameterRow,
+    PlaneFootprint,
+    QcPair,
+    ReportContext,
+    SectionProfile,
+    library_versions,
+)
+from plugin.core.report.pages import write_report
 from tests.conftest import sha256
 
 E0, N0 = 512000.0, 5231000.0

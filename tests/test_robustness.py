@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from plugin import cli
-from plugin.workflow import pipeline
-from plugin.core.io import las as lasio
 from plugin.core.errors import Cancelled
+from plugin.core.io import las as lasio
 from plugin.core.progress import Progress
+from plugin.workflow import pipeline
 from tests.conftest import sha256
 
 SBET_FIELDS = 17
@@ -139,8 +139,8 @@ def calibrate(tiny, out, *extra):
 def calibration_json(tmp_path):
     """A calibration.json as calibrate writes it (the sections apply reads): the simulator's a
     priori model and its true errors as the estimate."""
-    from plugin.workflow.commands.calibrate import sensor_json
     from plugin.core.geo.sensor import SensorModel
+    from plugin.workflow.calibration_file import sensor_json
 
     apriori = SensorModel.from_degrees(lever_arm=[0.2, 0.0, -0.3])
     est = SensorModel.from_degrees(lever_arm=[0.2, 0.0, -0.3], boresight_deg=[0.05, -0.08, 0.12], range_bias=0.06)

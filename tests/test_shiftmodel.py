@@ -6,11 +6,11 @@ import laspy
 import numpy as np
 import pytest
 
-from plugin.core.correction.engine import _correct_block_fast, _margin
+from plugin.core.correction import engine
+from plugin.core.correction import shiftmodel as S
+from plugin.core.correction.engine import _correct_block_fast, _margin, correct_strip
 from plugin.core.correction.exact import _shifted
 from plugin.core.geo.crs import CrsTransformer
-from plugin.core.correction import engine, shiftmodel as S
-from plugin.core.correction.engine import correct_strip
 from tests.conftest import sha256
 from tests.test_correction import APRIORI, APRIORI_X, CRS, NEW_X, TRUE, flight, make_las, week_seconds
 

@@ -10,15 +10,15 @@ import laspy
 import numpy as np
 import pytest
 
+from plugin.core.errors import Cancelled, ConfigError, OutputError
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.ellipsoid import geodetic_to_ecef
+from plugin.core.geo.rotations import r_n2e
+from plugin.core.geo.sensor import forward_ecef, inverse_ecef
+from plugin.core.progress import Progress, ensure
 from plugin.core.sim.flight import DRIFT_RMS, NO_TRAJECTORY_ERRORS, flight_states
 from plugin.core.sim.scene import _axes
 from plugin.core.sim.simulator import PRESETS, existing_outputs, simulate
-from plugin.core.errors import Cancelled, ConfigError, OutputError
-from plugin.core.geo.crs import CrsTransformer
-from plugin.core.geo.sensor import forward_ecef, inverse_ecef
-from plugin.core.geo.ellipsoid import geodetic_to_ecef
-from plugin.core.geo.rotations import r_n2e
-from plugin.core.progress import Progress, ensure
 
 TINY = {"pulse_rate_hz": 2000.0, "n_buildings": 6}
 
@@ -361,8 +361,8 @@ def test_bad_preset_and_override_name_the_key(tmp_path):
 
 
 def test_simulate_command(tmp_path, monkeypatch):
-    from plugin.workflow.commands import simulate as cmd
     from plugin.core.config import load_config
+    from plugin.workflow.commands import simulate as cmd
 
     p = argparse.ArgumentParser()
     cmd.add_arguments(p)

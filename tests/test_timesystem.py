@@ -5,8 +5,16 @@ import pytest
 
 from plugin.core.errors import TimeSystemError
 from plugin.core.io.pointcloud import LasInfo
-from plugin.core.io.timesystem import (WEEK, TimeConversion, detect_system, full_week,
-    gps_week_from_date, reconcile, to_week_seconds, week_of)
+from plugin.core.io.timesystem import (
+    WEEK,
+    TimeConversion,
+    detect_system,
+    full_week,
+    gps_week_from_date,
+    reconcile,
+    to_week_seconds,
+    week_of,
+)
 
 # Adjusted standard time 0 is GPS time 1e9 s = 2011-09-14 01:46:40 GPS = week 1653, 265600 s.
 WEEK_1653_AT_ADJ0 = 1e9 - 1653 * 604800

@@ -18,9 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .correction.engine import partial_path
 from .errors import Cancelled, GeometryError, OutputError
-from .io.staging import wrap_os_error
+from .io.staging import partial_path, wrap_os_error
 from .progress import ensure
 
 REJECT_FLOOR_M = 0.02

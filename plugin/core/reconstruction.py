@@ -16,8 +16,8 @@ import numpy as np
 
 from .errors import InputError, TimeSystemError
 from .geo.crs import CrsTransformer
-from .geo.sensor import inverse_ecef, true_range_angle
 from .geo.rotations import rpy_from_matrix, rpy_matrix
+from .geo.sensor import inverse_ecef, true_range_angle
 from .io.las import SCAN_ANGLE_UNIT_DEG
 from .progress import ensure
 

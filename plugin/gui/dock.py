@@ -36,9 +36,9 @@ from qgis.PyQt.QtWidgets import (
     QTableWidgetItem,
 )
 
-from ..workflow import pipeline
 from ..core.config import DEFAULT_ESTIMATE, PARAMETERS, load_config, save_config
 from ..core.errors import ConfigError, StripCalError
+from ..workflow import pipeline
 from . import layers
 from .maptool import RegionMapTool
 from .settings import Settings, read_project_setup, write_project_setup

@@ -12,9 +12,9 @@ import traceback
 from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsTask
 from qgis.PyQt.QtCore import pyqtSignal
 
-from ..workflow import pipeline
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
+from ..workflow import pipeline
 
 LOG_TAG = "StripCal"
 

@@ -36,11 +36,11 @@ from qgis.core import (
 from qgis.PyQt.QtCore import QCoreApplication
 from qgis.PyQt.QtGui import QIcon
 
-from ..workflow import pipeline
 from ..core.config import PARAMETERS, load_config
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
 from ..gui import layers
+from ..workflow import pipeline
 
 ICON = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                     "resources", "icons", "stripcal.svg")

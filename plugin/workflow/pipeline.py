@@ -29,6 +29,6 @@ def run(config, progress=None):
 
 def preview(config, progress=None):
     """Footprints and flight lines of the configured strips (for the map, before any run)."""
-    from .stages import preview as _preview
+    from .inputs import preview as _preview
 
     return _preview(load_config(config), ensure(progress))

@@ -5,8 +5,19 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from ..core.report.context import (Blunder, CrossSection, FlightLine, GlobalTest, InputFile,
-    ParameterRow, PlaneFootprint, QcPair, ReportContext, SectionProfile, library_versions)
+from ..core.report.context import (
+    Blunder,
+    CrossSection,
+    FlightLine,
+    GlobalTest,
+    InputFile,
+    ParameterRow,
+    PlaneFootprint,
+    QcPair,
+    ReportContext,
+    SectionProfile,
+    library_versions,
+)
 from ..core.report.pages import write_report
 
 UNITS = {"_deg": "deg", "_m": "m"}

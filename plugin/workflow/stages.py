@@ -1,141 +1,19 @@
-"""The pipeline's stages, in the order data flows: load, reconstruct, find planes, adjust.
+"""The pipeline's stages, in the order data flows: reconstruct, find planes, adjust, correct, QC.
 
-Each stage is a plain function of the validated config (``core/config.py``) and the
-previous stage's result; the commands in ``plugin/commands/`` chain them. No qgis here.
+Each stage is a plain function of the validated set-up (``core/config.py``) and the previous
+stage's result (the load stage is ``inputs.py``); the commands in ``commands/`` chain them.
 """
 
-import hashlib
 import os
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.geo.crs import CrsTransformer
-from ..core.geo.ellipsoid import ecef_to_geodetic
-from ..core.geo.frames import LocalFrame
-from ..core.geo.sensor import SensorModel
-from ..core.errors import ConfigError, GeometryError
+from ..core.errors import GeometryError
+from ..core.geo.frames import block_frame
 from ..core.progress import ensure
-
-
-# --- configuration -> core objects -------------------------------------------------
-def sensor_from_config(cfg):
-    """The a priori sensor model (core units)."""
-    return SensorModel.from_degrees(
-        lever_arm=cfg["lever_arm"],
-        mounting_deg=cfg["mounting_deg"],
-        boresight_deg=cfg["boresight_deg"],
-        range_bias=cfg["range_bias_m"],
-        range_scale=cfg["range_scale"],
-        scan_angle_bias_deg=cfg["scan_angle_bias_deg"],
-    )
-
-
-#: config parameter name -> (unit conversion factor user->core)
-_USER_UNIT = {
-    "boresight_roll": np.pi / 180, "boresight_pitch": np.pi / 180, "boresight_heading": np.pi / 180,
-    "scan_angle_bias": np.pi / 180, "range_bias": 1.0, "lever_x": 1.0, "lever_y": 1.0, "lever_z": 1.0,
-    "range_scale": 1.0,
-}
-
-
-def param_specs(cfg):
-    """config['estimate'] -> {name: adjustment.ParamSpec} in core units."""
-    from ..core.adjustment.problem import ParamSpec
-
-    out = {}
-    for name, mode in cfg["estimate"].items():
-        f = _USER_UNIT[name]
-        if isinstance(mode, dict):
-            value = None if mode.get("prior") is None else mode["prior"] * f
-            out[name] = ParamSpec(mode="prior", value=value, sigma=mode["sigma"] * f)
-        else:
-            out[name] = ParamSpec(mode=mode)
-    return out
-
-
-def sigmas_from_config(cfg):
-    s = cfg["sigmas"]
-    d2r = np.pi / 180
-    return {
-        "position_h": s["position_m"],
-        "position_v": s["position_vertical_m"] if s["position_vertical_m"] is not None else s["position_m"],
-        "roll_pitch": s["attitude_deg"] * d2r,
-        "heading": (s["heading_deg"] if s["heading_deg"] is not None else s["attitude_deg"]) * d2r,
-        "range": s["range_m"],
-        "scan_angle": s["scan_angle_deg"] * d2r,
-        "position_noise": s["position_noise_m"],
-        "attitude_noise": s["attitude_noise_deg"] * d2r,
-    }
-
-
-def require(cfg, *keys):
-    for k in keys:
-        v = cfg.get(k)
-        if v is None or v == [] or v == "":
-            flag = {"strips": "--strips", "trajectory": "--trajectory", "out": "--out",
-                    "calibration": "--calibration"}.get(k, k)
-            raise ConfigError(k, f"missing: give {flag} (or '{k}' in the --config file)")
-
-
-def sha256(path, limit=None):
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-# --- load ----------------------------------------------------------------------------
-@dataclass
-class Inputs:
-    strips: list
-    trajectory: object
-    crs: object           # CrsTransformer
-    sensor: object        # a priori SensorModel
-    files: list = field(default_factory=list)   # [{"path", "sha256", "size"}]
-    warnings: list = field(default_factory=list)
-
-
-def input_files(cfg):
-    files = list(dict.fromkeys(cfg["strips"]))
-    for extra in (cfg.get("trajectory"), cfg["planes"].get("regions"), cfg["planes"].get("control"),
-                  cfg.get("calibration")):
-        if extra:
-            files.append(extra)
-    return files
-
-
-def describe_inputs(paths):
-    out = []
-    for p in paths:
-        if os.path.isfile(p):
-            out.append({"path": os.path.abspath(p), "size": os.path.getsize(p), "sha256": sha256(p)})
-    return out
-
-
-def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
-    """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
-    header and time range (the streaming production step needs no points in memory)."""
-    from ..core.io import las as lasio
-    from ..core.io.trajectory import read_trajectory
-
-    progress = ensure(progress)
-    require(cfg, "strips")
-    read = lasio.read_strips if points else lasio.read_time_ranges
-    strips = read(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                  crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
-    crs_wkt = lasio.require_crs(strips, cfg["crs"])
-    crs = CrsTransformer(crs_wkt)
-    traj = None
-    if need_trajectory:
-        require(cfg, "trajectory")
-        progress.update(0.85, "reading the trajectory")
-        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
-    progress.update(1.0, f"read {len(strips)} strips")
-    warnings = [crs.warning] if crs.warning else []
-    return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
-                  files=describe_inputs(input_files(cfg)), warnings=warnings)
+from .calibration_file import sensor_from_json
+from .inputs import covered_interpolator, time_converter
+from .settings import param_specs, plane_params, sigmas_from_config
 
 
 # --- reconstruct -------------------------------------------------------------------
@@ -156,13 +34,16 @@ def reconstruct_all(cfg, inputs, progress=None):
     return obs
 
 
-def block_frame(obs_list):
-    """Local ENU frame at the centre of all valid points."""
-    centres = [o.point_ecef[o.valid].mean(axis=0) for o in obs_list if np.any(o.valid)]
-    if not centres:
-        raise GeometryError("no point lies inside the trajectory's time span")
-    lat, lon, h = ecef_to_geodetic(np.mean(centres, axis=0)[None])
-    return LocalFrame(float(lat[0]), float(lon[0]), float(h[0]))
+def observations_frame(obs_list):
+    """Frame L at the centre of all points inside the trajectory (see geo.frames.block_frame)."""
+    return block_frame([o.point_ecef[o.valid] for o in obs_list],
+                       "no point lies inside the trajectory's time span")
+
+
+def strips_frame(strips, crs):
+    """Frame L at the centre of the strips' own coordinates (no trajectory)."""
+    return block_frame([crs.to_ecef([s.x.mean()], [s.y.mean()], [s.z.mean()]) for s in strips if s.n],
+                       "the strips hold no points")
 
 
 def point_sigmas(o, frame, sig):
@@ -181,52 +62,50 @@ def point_sigmas(o, frame, sig):
     return np.column_stack([horiz, horiz, vert])
 
 
-# --- planes ------------------------------------------------------------------------
-def plane_params(cfg):
-    from ..core.planes.model import PlaneParams
-
-    return PlaneParams.from_config(cfg["planes"])
-
-
-def local_points(obs_list, frame):
-    """Each strip's points in frame L (NaN rows for points outside the trajectory)."""
-    return [frame.from_ecef(o.point_ecef) for o in obs_list]
-
-
 def find_planes(cfg, inputs, obs_list, frame, progress=None):
     """Tie planes from the configured source(s) plus control planes, joined with priority
-    control > regions > auto (no point in two planes); GeometryError when none is found."""
-    from ..core.planes.control import read_control_planes
+    control > regions > auto (no point in two planes); GeometryError when none is found.
+
+    With observations (``obs_list``, the reconstruction) the points are the reconstructed ones
+    inside the trajectory, with per-point accuracies propagated from the configured sigmas;
+    without (``None``) the strips' own coordinates with PlaneParams' default accuracies."""
+    from ..core.planes.control import attach_control, read_control_planes
     from ..core.planes.match import combine_planes, extract_planes
     from ..core.planes.regions import planes_from_regions
-    from ..core.planes.control import attach_control
 
     progress = ensure(progress)
     params = plane_params(cfg)
     src = cfg["planes"]["source"]
-    xyz = local_points(obs_list, frame)
-    sig = sigmas_from_config(cfg)
-    names = [s.name for s in inputs.strips]
-    xy_crs = [np.column_stack([s.x, s.y]) for s in inputs.strips]
+    strips = inputs.strips
+    names = [s.name for s in strips]
+    xy_crs = [np.column_stack([s.x, s.y]) for s in strips]
+    if obs_list is None:
+        xyz = [frame.from_ecef(inputs.crs.to_ecef(s.x, s.y, s.z)) for s in strips]
+        valid = [np.ones(s.n, bool) for s in strips]
+        sigma = None
+    else:   # NaN rows for the points outside the trajectory
+        xyz = [frame.from_ecef(o.point_ecef) for o in obs_list]
+        valid = [o.valid for o in obs_list]
+        sig = sigmas_from_config(cfg)
+        sigma = [point_sigmas(o.subset(o.valid), frame, sig) for o in obs_list]
     auto, drawn, control = [], [], []
     if src in ("auto", "both"):
-        valid = [o.valid for o in obs_list]
-        xyz_v = [x[v] for x, v in zip(xyz, valid)]
-        sigma_v = [point_sigmas(o.subset(o.valid), frame, sig) for o in obs_list]
-        auto = extract_planes(xyz_v, sigma_v, params, progress=progress.sub(0.0, 0.9))
+        auto = extract_planes([x[v] for x, v in zip(xyz, valid)], sigma, params, progress=progress.sub(0.0, 0.9))
         # member indices refer to the valid subset: map back to strip indices
         idx = [np.flatnonzero(v) for v in valid]
         for p in auto:
             p.members = {k: idx[k][m] for k, m in p.members.items()}
     if src in ("regions", "both"):
         drawn = planes_from_regions(cfg["planes"]["regions"], xyz, xy_crs, inputs.crs.wkt,
-                                       height_range=cfg["planes"]["height_range"], params=params,
-                                       z_crs=[s.z for s in inputs.strips], strip_names=names)
+                                    height_range=cfg["planes"]["height_range"], params=params,
+                                    z_crs=[s.z for s in strips], strip_names=names,
+                                    progress=progress.sub(0.9, 0.95))
     if cfg["planes"]["control"]:
+        # control_mode "fixed" holds every control plane fixed; "weighted" keeps each file entry's own flag
         known = read_control_planes(cfg["planes"]["control"], frame, inputs.crs.wkt,
-                                       fixed=cfg["planes"]["control_mode"] == "fixed")
+                                    fixed=True if cfg["planes"]["control_mode"] == "fixed" else None)
         control = attach_control(known, xyz, params, xy_crs=xy_crs, strip_names=names,
-                                         progress=progress)
+                                 progress=progress.sub(0.95, 1.0))
     found = combine_planes(xyz, control, drawn, auto)
     progress.update(1.0, f"{len(found)} planes")
     if not found:
@@ -236,7 +115,6 @@ def find_planes(cfg, inputs, obs_list, frame, progress=None):
     return found
 
 
-# --- adjustment problem ----------------------------------------------------------------
 def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     """The AdjustmentProblem: a spatially spread sample of each plane's points per strip."""
     from ..core.adjustment.problem import AdjustmentProblem, PlaneInit
@@ -247,7 +125,7 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     inits = []
     for j, p in enumerate(planes):
         inits.append(PlaneInit(normal=np.asarray(p.normal, float), d=float(p.d), control=p.control,
-                               plane_id=p.plane_id))
+                     plane_id=p.plane_id))
         for k in sorted(p.members):
             sel = p.sample(k, maxp, rng)
             cols["strip"].append(np.full(sel.size, k))
@@ -281,100 +159,113 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     ), idx
 
 
-def time_converter(strip, traj, cfg):
-    """gps_time (as stored in the strip's file) -> GPS week seconds, decided as reconstruct does;
-    the function's ``notes`` say how the time system was decided when it was not plain."""
-    from ..core.reconstruction import time_conversion
+def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=None, frame=None, reports=None):
+    """Correct every input file once (all its strips) into st's corrected/ folder.
 
-    conv, off = time_conversion(strip, traj, cfg["time_system"], cfg["gps_week"], cfg["time_offset_s"])
+    strip_offsets: optional [(position (3,) in frame L, attitude (3,) rad)] per strip of
+    ``inputs.strips`` (the calibration flight's own trajectory errors, as estimated). Points
+    outside the trajectory (beyond its ends or in gaps longer than max_gap_s) are copied
+    unchanged. ``reports`` (a list) receives per file correct_strip's result with "name",
+    "input_offsets" and "time_notes" (see :func:`correction_warnings`)."""
+    from ..core.correction.engine import correct_strip
 
-    def convert(t):
-        return conv.apply(np.asarray(t, dtype=float) + off)
-
-    convert.notes = list(conv.notes)
-    return convert
-
-
-def covered_interpolator(traj, max_gap_s):
-    """``traj.interpolate`` whose ``valid`` is also False inside gaps between records longer than
-    ``max_gap_s`` (the rule of :meth:`Trajectory.coverage`): correction then leaves unchanged
-    exactly the points that reconstruction left out, instead of bridging the gap."""
-    long_gap = np.diff(traj.time) > max_gap_s
-
-    def interpolate(t):
-        st = traj.interpolate(t)
-        if long_gap.any():
-            t = np.asarray(t, dtype=float).ravel()
-            i = np.clip(np.searchsorted(traj.time, t, side="right") - 1, 0, traj.n - 2)
-            st.valid = st.valid & ~long_gap[i]
-        return st
-
-    return interpolate
-
-
-def require_overlap(strips, cell_m=10.0, max_points=200_000):
-    """GeometryError, before any heavy work, when calibration cannot have a tie plane: a single
-    strip, or no two strips whose points share ground (coarse occupancy grid of the strip CRS)."""
-    from ..core.qc import overlap_pairs
-
-    if len(strips) < 2:
-        what = f"a single strip ({strips[0].name})" if strips else "no strip"
-        raise GeometryError(f"{what}: calibration needs at least two overlapping strips (tie planes are "
-                            "surfaces seen by two or more strips); give the other strips of the flight")
-    xy = [np.column_stack([s.x[::max(1, s.n // max_points)], s.y[::max(1, s.n // max_points)]]) for s in strips]
-    if overlap_pairs(xy, [s.name for s in strips], cell_size=cell_m, min_overlap_m2=cell_m * cell_m):
-        return
-    extents = "; ".join(f"{s.name} x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}"
-                        for s in strips for b in [s.bounds()])
-    raise GeometryError(f"the strips do not overlap ({extents} in their CRS): no surface is seen by two "
-                        "strips, so there can be no tie plane; give strips of the same area")
+    new = sensor_from_json(sensor_estimated_json)
+    files = list(dict.fromkeys(s.path for s in inputs.strips))
+    out = []
+    for k, path in enumerate(files):
+        progress.check()
+        in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]
+        strip = in_file[0][1]
+        conv = time_converter(strip, inputs.trajectory, cfg)
+        sensor_new, offset = new, None
+        if strip_offsets is not None:
+            per = {s.point_source_id: strip_offsets[i] for i, s in in_file}
+            if strip.point_source_id is None:
+                pos, att = per[None]
+                sensor_new, offset = strip_sensor(new, att), np.asarray(pos, float)
+            else:
+                sensor_new = {psid: strip_sensor(new, att) for psid, (_pos, att) in per.items()}
+                offset = {psid: np.asarray(pos, float) for psid, (pos, _att) in per.items()}
+        laz = cfg["output"]["laz"]
+        dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
+        apriori = inputs.sensor
+        if isinstance(sensor_new, dict):
+            apriori = {psid: inputs.sensor for psid in sensor_new}
+        interpolate = covered_interpolator(inputs.trajectory, cfg["max_gap_s"])
+        res = correct_strip(path, dst, interpolate, conv, apriori, sensor_new, inputs.crs,
+                            offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
+                            method=cfg["output"]["correction_method"],
+                            progress=progress.sub(k / len(files), (k + 1) / len(files)))
+        if reports is not None:
+            reports.append(dict(res, name=os.path.basename(path), input_offsets=list(strip.info.offsets),
+                                time_notes=list(conv.notes)))
+        out.append(dst)
+    return out
 
 
-def footprint(x, y, max_points=20000):
-    """Convex hull of a strip's points (subsampled), closed ring [[x, y], ...]."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    n = x.size
-    if n < 3:
-        return []
-    step = max(1, n // max_points)
-    pts = np.column_stack([x[::step], y[::step]])
-    try:
-        hull = ConvexHull(pts)
-    except QhullError:
-        return []
-    ring = pts[hull.vertices]
-    return np.vstack([ring, ring[:1]]).tolist()
+def correction_warnings(report, cfg, outside=True):
+    """What a correction did beyond the plain (time system decided from the values, points left
+    out, new LAS offsets), as sentences naming the file."""
+    name = report["name"]
+    out = list(report["time_notes"])
+    if outside and report["n_outside"]:
+        out.append(f"{name}: {report['n_outside']:,} of {report['n_points']:,} points lie outside the trajectory "
+                   f"(beyond its ends or in gaps longer than {cfg['max_gap_s']:g} s) and were copied unchanged")
+    if report["offset_changed"]:
+        out.append(f"{name}: the corrected coordinates do not fit the LAS integer range of the input offsets "
+                   f"{list(report['input_offsets'])}: written with the offsets {report['offsets']} (same scale, "
+                   "same coordinates)")
+    return out
 
 
-def preview(cfg, progress=None):
-    """Strip footprints and, with a trajectory, the flight line of each strip, in the strip CRS."""
+def strip_sensor(sensor, attitude_offset):
+    """The sensor model one strip needs to also take out its estimated attitude offset.
+
+    R_b^n(r + dr, p + dp, h + dh) = R_b^n(r, p, h) R(dr, dp, dh) up to second order in the
+    aircraft's roll/pitch, so a strip's attitude offset composes with the bore-sight
+    (its rotation of the lever arm, micrometres, is neglected)."""
+    from ..core.geo.rotations import rpy_from_matrix, rpy_matrix
+
+    r = rpy_matrix(*np.asarray(attitude_offset, float)) @ sensor.r_bore()
+    return sensor.replace(boresight=np.array(rpy_from_matrix(r), dtype=float))
+
+
+def corrected_name(path, cfg):
+    """The name of a strip's corrected file (.laz when the set-up asks for LAZ)."""
+    name = os.path.basename(path)
+    if cfg["output"]["laz"] is True and not name.lower().endswith(".laz"):
+        name = os.path.splitext(name)[0] + ".laz"
+    return name
+
+
+def read_for_qc(paths, cfg, inputs):
+    """Re-read corrected files as strips (same splitting and CRS as the inputs)."""
     from ..core.io import las as lasio
 
-    progress = ensure(progress)
-    strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                               crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
-    crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
-    out = {"crs_wkt": crs_wkt, "footprints": [], "flight_lines": [], "warnings": []}
-    for s in strips:
-        out["footprints"].append({"name": s.name, "polygon": footprint(s.x, s.y), "n_points": s.n})
-    if cfg.get("trajectory") and crs_wkt:
-        from ..core.io.trajectory import read_trajectory
+    return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=inputs.crs.wkt)
 
-        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
-        crs = CrsTransformer(crs_wkt)
-        for s in strips:
-            try:
-                conv = time_converter(s, traj, cfg)
-            except Exception as exc:  # shown, not fatal, in a preview
-                out["warnings"].append(f"{s.name}: {exc}")
-                continue
-            t = conv(np.array([s.gps_time.min(), s.gps_time.max()]))
-            m = (traj.time >= t[0]) & (traj.time <= t[1])
-            idx = np.flatnonzero(m)[:: max(1, int(m.sum() // 200))]
-            if idx.size < 2:
-                continue
-            e, n = crs.from_geodetic(traj.lat[idx], traj.lon[idx])
-            out["flight_lines"].append({"name": s.name, "line": np.column_stack([e, n]).tolist()})
-    progress.update(1.0, "preview ready")
+
+def qc_pairs(cfg, strips, corrected, st, progress):
+    """Height differences for every overlapping pair; ``corrected`` (same order) adds 'after'."""
+    from ..core import qc
+
+    names = [s.name for s in strips]
+    step = [max(1, s.n // 200000) for s in strips]
+    xy = [np.column_stack([s.x[::k], s.y[::k]]) for s, k in zip(strips, step)]
+    pairs = [(p.i, p.j) for p in qc.overlap_pairs(xy, names)]
+    crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
+    cell = cfg["qc"]["cell_size_m"]
+    out = []
+    for k, (i, j) in enumerate(pairs):
+        progress.check()
+        tag = f"{names[i]}__{names[j]}".replace("#", "_")
+        item = {"pair": [names[i], names[j]]}
+        item["before"] = st.path(os.path.join("qc", f"dz_before_{tag}.tif"))
+        item["stats_before"] = qc.height_difference(strips[i].xyz(), strips[j].xyz(), cell, item["before"], crs_wkt)
+        if corrected is not None:
+            item["after"] = st.path(os.path.join("qc", f"dz_after_{tag}.tif"))
+            item["stats_after"] = qc.height_difference(corrected[i].xyz(), corrected[j].xyz(), cell,
+                                                       item["after"], crs_wkt)
+        out.append(item)
+        progress.update((k + 1) / max(len(pairs), 1), f"QC {names[i]} / {names[j]}")
     return out

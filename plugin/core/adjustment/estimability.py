@@ -4,12 +4,12 @@ import math
 
 import numpy as np
 
-from .problem import AdjustOptions, Estimability, _ANGLES, _FIX_PREFERENCE, _JSON, _finite_or_none
-from .normals import _add_priors, _datum, _expand, _normals
-from .linearize import _initial_state, _linearize
-from .prepare import _prepare
 from ..config import PARAMETERS
 from ..errors import AdjustmentError
+from .linearize import _initial_state, _linearize
+from .normals import _add_priors, _datum, _expand, _normals
+from .prepare import _prepare
+from .problem import _ANGLES, _FIX_PREFERENCE, _JSON, AdjustOptions, Estimability, _finite_or_none
 
 
 # --- estimability ----------------------------------------------------------------------

@@ -1,13 +1,13 @@
 """The condition equations linearised per point: misclosures and the analytic partials."""
 
-from types import SimpleNamespace
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
-from .problem import AdjustOptions, _sensor_vector, plane_basis
-from .prepare import _prepare, _unsort
 from ..geo.rotations import r_bore
+from .prepare import _prepare, _unsort
+from .problem import AdjustOptions, _sensor_vector, plane_basis
 
 
 def _initial_state(D):

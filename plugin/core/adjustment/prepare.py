@@ -1,16 +1,25 @@
 """Validation of an AdjustmentProblem and the sorted working state of one adjustment."""
 
-from types import SimpleNamespace
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
-from .problem import (AdjustOptions, AdjustmentProblem, NOISE_KEYS, ParamSpec, PlaneInit, SIGMA_KEYS,
-    _OFFSET_COMPONENTS, _sensor_vector, plane_basis)
 from ..config import DEFAULT_ESTIMATE, PARAMETERS
 from ..errors import AdjustmentError, ConfigError
-from ..geo.sensor import SensorModel
 from ..geo.rotations import rpy_matrix
+from ..geo.sensor import SensorModel
+from .problem import (
+    _OFFSET_COMPONENTS,
+    NOISE_KEYS,
+    SIGMA_KEYS,
+    AdjustmentProblem,
+    AdjustOptions,
+    ParamSpec,
+    PlaneInit,
+    _sensor_vector,
+    plane_basis,
+)
 
 
 # --- validation and set-up -------------------------------------------------------------

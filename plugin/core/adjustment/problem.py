@@ -1,14 +1,13 @@
 """The adjustment's data model: the problem, its parameters and options, and the result."""
 
-from dataclasses import dataclass, field
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..config import PARAMETERS
 from ..geo.sensor import SensorModel
 from ..planes.check import FLAT_SLOPE_DEG
-
 
 #: the eight observations of a point, in the columns of A
 OBSERVATIONS = ("position_n", "position_e", "position_d", "roll", "pitch", "heading", "range", "scan_angle")

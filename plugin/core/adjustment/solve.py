@@ -1,90 +1,22 @@
-"""Gauss-Helmert adjustment of the calibration on tie planes (seed eq. 5-10), with statistics,
-data snooping and an estimability check.
+"""The Gauss-Helmert adjustment of the calibration on tie planes (seed eq. 5-10): iterate,
+snoop, assemble the result. The model, the solution and the statistics: docs/ARCHITECTURE.md
+(Adjustment)."""
 
-Model (docs/CONVENTIONS.md). Point i of strip k on plane j gives the condition
-
-    f_i = n_j . p_i + d_j = 0,
-    p_i = pos_i + t_k + R_n^L_i R_b^n(roll + dr_k, pitch + dp_k, heading + dh_k) (l_b + R_bore R_s^b r_s(rho', theta')),
-    rho' = rho (1 + range_scale) + range_bias,  theta' = theta + scan_angle_bias.
-
-Observations per point (8, uncorrelated): a position perturbation in the aircraft's NED frame
-(sigmas h, h, v), roll, pitch, heading, range, scan angle (sigmas: see AdjustmentProblem). ``A = df/dl`` is one analytic row
-per point, so ``A Cvv A^T`` is diagonal (q_i). Unknowns: the free calibration parameters, the
-per-strip trajectory offsets t_k (frame L, nuisance) and three parameters per plane.
-
-Plane parametrisation (minimal, the unit length holds exactly): about the current normal n
-with an orthonormal tangent basis (e1, e2) (:func:`plane_basis`), the unknowns are two tangent
-rotations (a, b) and d' = d + n . c_j, the plane's offset at the fixed centroid c_j of its
-points: ``f = n(a, b) . (p - c_j) + d'`` with ``n(a, b) = (n + a e1 + b e2) / |.|``. After each
-iteration the normal is renormalised and (a, b) restart at zero.
-
-Solution. Linearised at the current observations l^ = l0 + v^ and parameters,
-``A v + B dx + w = 0`` with the rigorous misclosure ``w = f(l^, x^) + A (l0 - l^)``;
-``min v^T P v`` gives the normal equations ``B^T W B dx = -B^T W w`` (W = diag(1/q_i)), plus
-the priors on calibration parameters and the weighted control planes as pseudo-observations.
-The plane unknowns are eliminated plane by plane (Schur complement, 3x3 blocks). The points are
-sorted by (plane, strip) group once; every sum is a contiguous ``np.add.reduceat`` per group, so
-one iteration costs O(N) and memory stays linear (no N x N or (N, 3, 3) arrays). Then
-``v = -Cvv A^T W (B dx + w)``, re-linearise, repeat. Converged when every correction is below
-sqrt(tolerance) times its standard deviation and v^T P v changed by less than tolerance
-(relative) - defaults 1e-5 sigma and 1e-10.
-
-Strip offsets (strip_offsets none | z | xyz | full): constant trajectory errors per strip,
-position (frame L) and, with "full", roll/pitch/heading added to the strip's attitude (their B
-columns are A's attitude columns). Weighted (the trajectory accuracy sigmas as priors, when the
-per-pulse noise sigmas are given) or free. A bore-sight angle and the same attitude offset on
-every strip are one effect: with weighted offsets the bore-sight is separated through the
-priors (its sigma reflects the trajectory accuracy), with free attitude offsets it is not
-determinable (reported).
-
-Datum of free offsets. Tie planes float. A common shift of all strip offsets is absorbed by the
-tie planes' d: for every group of strips connected through tie planes, the position directions
-that no control plane fixes are constrained to a zero *sum* (the offsets are relative to the
-block mean). Free offset combinations the planes cannot see (e.g. horizontal offsets over flat
-terrain) are constrained to zero too, with a message. Weighted offsets need no datum.
-
-Range bias without control: a range bias moves every point along its ray; the common part is
-absorbed by the tie planes and the strip height offsets, only the "smile" d_rho (1 - cos theta)
-and a small cross-track scale remain. Per-strip height offsets remove most of the sensitivity
-to trajectory height errors; control planes fix the level.
-
-Estimability (at the start values, before iterating): (1) the roll / scan-angle offset: with
-R_s^b e_x = +-e_x, R_x(omega) r_s(theta) = r_s(theta - omega) exactly, one degree of freedom;
-unless one of them has a prior, the scan-angle offset is fixed at its a priori value and the roll
-absorbs it (only omega - scan_angle_bias is determined). (2) Flat terrain (every plane below
-flat_slope_limit): bore-sight pitch and heading are fixed. (3) The reduced normal matrix of the
-calibration parameters (planes and strip offsets eliminated), scaled to metres at the median
-range: while its weakest eigen-direction is (nearly) singular or has a predicted sigma above
-max_sigma_m, the dominant free parameter of that direction is fixed with the reason; directions
-carried by priors are kept. Correlations above correlation_limit are reported.
-
-Statistics: sigma0^2 = v^T P v / dof (eq. 9, priors and control pseudo-observations included),
-two-sided chi-square test against 1; Dxx = sigma0^2 Qxx (eq. 10); redundancy numbers
-r_i = 1 - p_i B_i Q B_i^T (B_i with the point's plane columns, the plane blocks of Q from the
-Schur elimination); Baarda's w-test w_i = e_i / (sigma0_apriori sqrt(q_ee,i)) with e_i = -A_i v_i.
-Each (plane, strip) group gets the w-test of a common shift of its points along the normal (the
-hypothesis "this strip's part of the plane does not match"), at the stricter level alpha_group.
-Data snooping, per round: the hypothesis type with the largest |w| wins (Baarda): either the
-groups with |w| > max(critical, rejection_ratio * max group |w|), one per plane, or the points
-with |w| > max(critical, rejection_ratio * max point |w|); re-adjust; repeat until nothing
-exceeds its critical value or max_rejection_rounds. Snooping truncates the w's at +-k, so the
-chi-square test compares v^T P v / c with c = E[w^2 | |w| < k] / (1 - alpha)."""
-
-from types import SimpleNamespace
 import math
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
-from .problem import AdjustOptions, AdjustmentResult, _OFFSET_NAMES, _vector_sensor
-from .normals import _add_priors, _control_omega, _datum, _expand, _normals
-from .statistics import _dof, _plane_reports, _statistics
-from .estimability import _estimability
-from .linearize import _initial_state, _linearize
-from .prepare import _prepare, _unsort
 from ..config import PARAMETERS
 from ..errors import AdjustmentError
 from ..progress import ensure
+from .estimability import _estimability
+from .linearize import _initial_state, _linearize
+from .normals import _add_priors, _control_omega, _datum, _expand, _normals
+from .prepare import _prepare, _unsort
+from .problem import _OFFSET_NAMES, AdjustmentResult, AdjustOptions, _vector_sensor
+from .statistics import _dof, _plane_reports, _statistics
 
 
 # --- the iteration -----------------------------------------------------------------------
@@ -101,7 +33,7 @@ def _omega(D, st, cal):
 
 def _iterate(D, st, cal, Ts):
     """One Gauss-Helmert iteration: linearise at st, solve, update st. Returns the pieces."""
-    from scipy.linalg import cho_factor, cho_solve, LinAlgError
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
     lin = _linearize(D, st, cal)
     A = lin.A
@@ -202,7 +134,8 @@ def _run(D, st, cal, Ts, options, progress, history, rnd, frac):
 def adjust(problem, options=None, progress=None):
     """Validate, check estimability, iterate the Gauss-Helmert adjustment, snoop for blunders
     and mismatching planes, and return an AdjustmentResult."""
-    from scipy.stats import chi2, norm, t as tdist
+    from scipy.stats import chi2, norm
+    from scipy.stats import t as tdist
 
     options = options or AdjustOptions()
     progress = ensure(progress)

@@ -1,47 +1,21 @@
-"""Re-georeference a LAS/LAZ strip with new sensor parameters, chunk by chunk.
+"""Re-georeference a LAS/LAZ strip with new sensor parameters, chunk by chunk, by one of two
+methods (the shift model or the exact chain); outputs are written under a partial name and
+renamed when complete (docs/ARCHITECTURE.md, Correction)."""
 
-Two methods give the same points (within 15 micrometres, tests/test_shiftmodel.py):
-
-- "fast" (the default): the shift model of :mod:`~.shiftmodel`. The re-georeferencing
-  shift is evaluated exactly at the nodes of short segments of the flight and, per point,
-  from a field quadratic in time and in the point's position around the aircraft (float32,
-  one small matrix product per block). Points of segments the model cannot serve (at the
-  ends of the trajectory and of its gaps) go through the exact chain.
-- "exact": per point, latitude/longitude of its LAS coordinates from the strip CRS's tile
-  models (:meth:`~.georeferencing.CrsTransformer.local`, PROJ to 5e-8 m), ECEF; the shift of
-  re-georeferencing it (:func:`~.georeferencing.reapply_shift`: inverted with the a priori
-  sensor model into the measured range/scan angle and the along-track residual, forward with
-  the new model, the residual kept along the new scanner x axis); an optional per-strip
-  offset; back to the CRS. This follows the reference chain (PROJ, inverse_ecef,
-  forward_ecef, PROJ) to 1e-8 m (tests/test_correction.py).
-
-Correcting with the a priori model returns every point unchanged with either.
-
-Uncompressed LAS to LAS is copied record by record without decoding (:class:`_RawLas`);
-LAZ goes through laspy/lazrs. Each chunk of ``chunk_size`` points is computed in blocks of
-BLOCK points on a pool of threads while the previous chunk is written and the next one
-read. The output does not depend on the number of threads; with the exact method not on the
-chunk size either (with the fast one a float32 rounding tie may, rarely, differ by a step).
-
-Only X/Y/Z and the header bounds change; every other dimension, the VLRs, EVLRs, CRS and
-header fields are copied. The output is written to a hidden ``.NAME.partial`` beside it and
-renamed when complete; on any error or cancel the partial file is removed."""
-
-from concurrent.futures import ThreadPoolExecutor
-from types import SimpleNamespace
 import copy
 import io
 import os
+from concurrent.futures import ThreadPoolExecutor
+from types import SimpleNamespace
 
 import numpy as np
 
-from .exact import INT32_MAX, INT32_MIN, _Overflow, _correct_block, _exact_ints
-from .rawlas import _RawChunk, _RawLas, _RecordingFile
 from ..errors import Cancelled, LasError, OutputError, TrajectoryError
-from ..io.staging import wrap_os_error
+from ..io.staging import partial_path, wrap_os_error
 from ..progress import ensure
+from .exact import INT32_MAX, INT32_MIN, _correct_block, _exact_ints, _Overflow
+from .rawlas import _RawChunk, _RawLas, _RecordingFile
 from .shiftmodel import ShiftModel, StepOverflow, shift_run
-
 
 #: room kept in the integer range for the correction's shifts when checking the offsets
 #: up front (CRS units: metres, or degrees horizontally for a geographic CRS)
@@ -61,12 +35,6 @@ def _write_error(exc, raw, out_path):
     if err is not None:
         return wrap_os_error(err, out_path)
     return OutputError(f"writing {out_path} failed ({exc}); nothing partial was kept")
-
-
-def partial_path(out_path):
-    """The temporary name an output is written under: ``.NAME.partial`` beside it."""
-    d, b = os.path.split(os.path.abspath(os.fspath(out_path)))
-    return os.path.join(d, f".{b}.partial")
 
 
 def _same_file(a, b):

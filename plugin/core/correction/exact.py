@@ -7,7 +7,6 @@ from ..geo.rotations import r_enu2e
 from ..geo.sensor import reapply_shift
 from .shiftmodel import covered_state
 
-
 INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 
 

@@ -1,50 +1,6 @@
-"""The correction's fast path: every point's re-georeferencing shift from a smooth field.
-
-Re-georeferencing a point from the a priori sensor model (scanner rotation R_o, lever arm
-l_o, range alpha_o rho_m + beta_o, scan angle theta_m + dtheta_o) to the new one moves it,
-in ECEF, by
-
-    Delta_e = R_eb(t) g,   g = k (M1 - I) u + (k - 1) u + (l_n - l_o)
-
-with u = b - l_o (b the body vector of the point), M1 = R_n Rx(dtheta) R_o^T,
-k = alpha + beta / rho (alpha = alpha_n / alpha_o, beta = beta_n - alpha beta_o, rho = |u|
-the old true range) and R_eb(t) the body-to-ECEF rotation at the pulse's time (the term
-(1 - k) R_n e_x v_x of the along-track residual v_x is left out: |k - 1| v_x, 1e-7 m for a
-1 cm residual). The exact chain (:func:`~.georeferencing.reapply_shift`, the ``exact``
-method of :func:`~.correction.correct_strip`) evaluates this per point with the attitude
-interpolated at each pulse and PROJ both ways. Here the things that vary along the flight
-are evaluated only at the nodes of short segments of it, and everything is expressed in the
-strip's CRS around an origin O (the aircraft at the start of each BASE_S-second base
-interval): with Phi the CRS -> ECEF map, Jinv = dPhi/dx and K = Jinv^-1 d2Phi/dx2 at O,
-A(t) = Jinv^-1 R_eb(t), p' = p - O, x_P(t) the aircraft - O and d = p' - x_P,
-
-    Delta = F(w) d + T(p') + h1(w) + kappa (F(w) d + d - S(p') - h2),   kappa = k - 1
-
-    F  = A (M1 - I) A^-1       (quadratic in the segment's time w in [0, 1], from 3 nodes)
-    S  = K(p', p') / 2         (the curvature of the CRS: Phi(p) - Phi(P) = Jinv (d + S))
-    T  = F S - K(p', F p')     (curvature, and the CRS's Jacobian moving from O to p)
-    h1 = A ((l_n - l_o) - (M1 - I) l_o) + the strip offset     (linear in w)
-    h2 = A M1 l_o,  rho^2 = |Jinv (d + S - h2)|^2
-
-Why it is accurate: every factor that carries the time or the geometry (attitude,
-aircraft position, CRS Jacobian and curvature) multiplies the small change of the model,
-so an error e in one moves the point by about e |M1 - I| rho. The time interpolation is
-checked per base interval against the exact values at quarter nodes and the interval is
-halved (down to BASE_S / 2^MAX_LEVEL) until it is below TIME_TOLERANCE_M at
-REFERENCE_RANGE_M; the rest is third order (|p'|^3 / R_earth^2 |M1 - I| and
-|p'| / R_earth |x_P| |M1 - I|: micrometres). tests/test_shiftmodel.py holds it to the exact
-chain within 4 micrometres for 0.1 deg bore-sight and 8 cm range changes, and within 15
-micrometres for changes of every parameter up to 0.5 deg under an a priori model with metre
-along-track residuals (UTM and geographic CRS). A point's result depends only on its own time and coordinates (segments are
-anchored at multiples of BASE_S), not on the thread it is computed on; another chunk size
-can change the float32 sums of the matrix product (BLAS) and so, rarely, a rounding tie.
-
-The per-point work is about 200 float32 operations on blocks of up to RUN points, with one
-small matrix product; points of blocks not sorted by time are sorted first. Validity:
-the trajectory's ``valid`` is sampled every VALID_STEP_S; points in a step whose ends
-differ are asked one by one; points of segments with an invalid node (at the ends of the
-trajectory and of its gaps) are left to the exact chain (``need_exact``).
-"""
+"""The correction's fast path: every point's re-georeferencing shift from a field evaluated
+exactly at the nodes of short flight segments (the derivation and its error budget:
+docs/ARCHITECTURE.md, The shift model)."""
 
 import threading
 

@@ -5,7 +5,6 @@ import numpy as np
 
 from .ellipsoid import WGS84_A, ecef_to_geodetic, geodetic_to_ecef
 
-
 #: side of the tiles of :meth:`CrsTransformer.local`, metres (converted to the CRS's units)
 TILE_M = 4096.0
 #: a tile's polynomial models are used only where they reproduce PROJ to this, metres

@@ -4,7 +4,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ellipsoid import geodetic_to_ecef
+from ..errors import GeometryError
+from .ellipsoid import ecef_to_geodetic, geodetic_to_ecef
 from .rotations import matmul, r_enu2e, r_n2e
 
 
@@ -36,3 +37,14 @@ class LocalFrame:
     def r_n2l(self, lat, lon):
         """Rotation from each point's NED frame into this frame, (N, 3, 3)."""
         return matmul(self.r_l2e.T, r_n2e(lat, lon))
+
+
+def block_frame(points_ecef, empty_message="no points"):
+    """Frame L of a block: east-north-up at the mean of the given point sets' centres (ECEF
+    (N, 3) arrays, one per strip; empty ones are skipped). GeometryError(empty_message) when
+    every set is empty."""
+    centres = [np.asarray(p, dtype=float).reshape(-1, 3).mean(axis=0) for p in points_ecef if len(p)]
+    if not centres:
+        raise GeometryError(empty_message)
+    lat, lon, h = ecef_to_geodetic(np.mean(centres, axis=0)[None])
+    return LocalFrame(float(lat[0]), float(lon[0]), float(h[0]))

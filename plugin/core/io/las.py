@@ -18,10 +18,10 @@ import struct
 
 import numpy as np
 
-from .staging import atomic_write
 from ..errors import Cancelled, CrsError, LasError
-from .pointcloud import LasInfo, Strip
 from ..progress import ensure
+from .pointcloud import LasInfo, Strip
+from .staging import atomic_write
 
 LAS_SIGNATURE = b"LASF"
 SCAN_ANGLE_UNIT_DEG = 0.006      # LAS 1.4 scaled scan angle

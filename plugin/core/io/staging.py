@@ -44,6 +44,12 @@ def check_output_folder(out_dir, inputs):
                 "StripCal never writes into an input folder; choose a folder outside it")
 
 
+def partial_path(out_path):
+    """The temporary name an output is written under: ``.NAME.partial`` beside it."""
+    d, b = os.path.split(os.path.abspath(os.fspath(out_path)))
+    return os.path.join(d, f".{b}.partial")
+
+
 class OutputStaging:
     """Stage a command's outputs and commit them atomically-per-file at the end."""
 

@@ -21,11 +21,11 @@ from typing import Optional
 
 import numpy as np
 
-from .staging import atomic_write
 from ..errors import TrajectoryError
 from ..geo.crs import CrsTransformer
 from ..geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
 from ..geo.rotations import r_n2e
+from .staging import atomic_write
 
 SBET_RECORD_BYTES = 136
 SBET_FIELDS = ("time", "lat", "lon", "h", "vx", "vy", "vz", "roll", "pitch", "platform_heading",

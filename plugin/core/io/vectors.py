@@ -4,10 +4,8 @@ import os
 
 import numpy as np
 
-from ..errors import InputError
-from ..errors import OutputError
+from ..errors import InputError, OutputError
 from ..progress import ensure
-
 
 # --- GeoPackage --------------------------------------------------------------------------------
 GPKG_LAYER = "tie_planes"

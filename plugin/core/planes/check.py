@@ -2,7 +2,6 @@
 
 import numpy as np
 
-
 SLOPE_CLASSES_DEG = (("flat", 0.0, 5.0), ("gentle", 5.0, 15.0), ("moderate", 15.0, 30.0),
                      ("steep", 30.0, 60.0), ("near-vertical", 60.0, 90.01))
 FLAT_SLOPE_DEG = 5.0

@@ -7,9 +7,8 @@ import numpy as np
 
 from ..errors import GeometryError, InputError
 from ..progress import ensure
-from .model import Plane, _PAIRS, convex_hull, fit_plane, orient, sym_eigvals
+from .model import _PAIRS, Plane, convex_hull, fit_plane, orient, sym_eigvals
 from .regions import _fit_strips, _params, points_in_polygon
-
 
 # --- control planes ---------------------------------------------------------------------------
 CONTROL_FORMAT = """\

@@ -3,9 +3,9 @@
 import numpy as np
 
 from ..errors import GeometryError, InputError
+from ..progress import ensure
 from .model import PlaneParams, _combine, _f_crit, make_plane, smallest_eigvec, sym_eigvals
 from .segment import _segment_strips
-from ..progress import ensure
 
 
 # --- matching across strips -------------------------------------------------------------------

@@ -1,12 +1,11 @@
 """Tie planes: the Plane record, its parameters, and plane fitting from moments."""
 
-from dataclasses import dataclass, field, fields
 import functools
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from ..errors import ConfigError, GeometryError
-
 
 # packed symmetric 3x3: xx, xy, xz, yy, yz, zz
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))

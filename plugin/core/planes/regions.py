@@ -5,8 +5,8 @@ import os
 import numpy as np
 
 from ..errors import GeometryError, InputError
-from ..progress import ensure
 from ..io.vectors import read_polygons
+from ..progress import ensure
 
 
 def _params(params):

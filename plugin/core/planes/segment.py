@@ -5,9 +5,19 @@ import os
 import numpy as np
 
 from ..errors import Cancelled
-from .model import (_PAIRS, _combine, _f_crit, _quad, _scatter, orient, plane_basis, sigma_d2,
-    smallest_eigvec, sym_eigvals)
 from ..progress import Progress
+from .model import (
+    _PAIRS,
+    _combine,
+    _f_crit,
+    _quad,
+    _scatter,
+    orient,
+    plane_basis,
+    sigma_d2,
+    smallest_eigvec,
+    sym_eigvals,
+)
 
 
 # --- per-strip segmentation ------------------------------------------------------------------

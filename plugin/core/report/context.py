@@ -192,10 +192,9 @@ class ReportContext:
 def library_versions():
     """{name: version} of StripCal, Python and the libraries the core uses."""
     import platform
-
-    from ... import __version__
-
     from importlib import metadata
+
+    from ..version import __version__
 
     out = {"StripCal": __version__, "Python": platform.python_version()}
     for name, dist in (("numpy", "numpy"), ("SciPy", "scipy"), ("matplotlib", "matplotlib"),

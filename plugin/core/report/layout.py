@@ -1,8 +1,7 @@
 """Page layout for the report: fonts, text wrapping, tables and axes on A4 figures."""
 
-from dataclasses import dataclass
 import math
-
+from dataclasses import dataclass
 
 PAGE_W, PAGE_H = 8.27, 11.69  # A4, inches
 MARGIN_L = MARGIN_R = 0.75

@@ -18,13 +18,39 @@ import os
 
 import numpy as np
 
-from ..correction.engine import partial_path
 from ..errors import OutputError
-from ..io.staging import wrap_os_error
+from ..io.staging import partial_path, wrap_os_error
 from ..progress import ensure
-from .layout import (CONTENT_W, DIVERGING, MARGIN_L, MARGIN_R, MONO, PAGE_H, PAGE_W, SANS, SIZE_BODY,
-    SIZE_H1, SIZE_H2, SIZE_SMALL, SIZE_TITLE, _Col, _Doc, _axes, _cm, _esc, _fixed, _hline, _label,
-    _nice_ceil, _num, _plain_ticks, _s0, _text, _width_pt, _wrap)
+from .layout import (
+    CONTENT_W,
+    DIVERGING,
+    MARGIN_L,
+    MARGIN_R,
+    MONO,
+    PAGE_H,
+    PAGE_W,
+    SANS,
+    SIZE_BODY,
+    SIZE_H1,
+    SIZE_H2,
+    SIZE_SMALL,
+    SIZE_TITLE,
+    _axes,
+    _cm,
+    _Col,
+    _Doc,
+    _esc,
+    _fixed,
+    _hline,
+    _label,
+    _nice_ceil,
+    _num,
+    _plain_ticks,
+    _s0,
+    _text,
+    _width_pt,
+    _wrap,
+)
 
 
 # --- sections ---------------------------------------------------------------------------
@@ -508,7 +534,7 @@ def write_report(path, ctx, progress=None):
     from matplotlib.backends.backend_pdf import PdfPages
     from matplotlib.figure import Figure
 
-    from ... import __version__
+    from ..version import __version__
 
     path = os.fspath(path)
     progress = ensure(progress)

@@ -2,11 +2,10 @@
 
 import numpy as np
 
-from ..geo.frames import LocalFrame
 from ..geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
+from ..geo.frames import LocalFrame
 from ..geo.rotations import r_b2n, r_n2e
 from .scene import _axes
-
 
 FIRST_LINE_S = 3 * 86400 + 9 * 3600       # Wednesday 09:00 GPS time, seconds of week
 SBET_RATE_HZ = 200.0

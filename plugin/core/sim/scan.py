@@ -3,11 +3,10 @@
 import numpy as np
 
 from ..geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
-from ..geo.sensor import forward_ecef, scanner_vector
 from ..geo.rotations import r_b2n
-from .scene import _ABSORBED, _KIND_ROOF, _KIND_TERRAIN
+from ..geo.sensor import forward_ecef, scanner_vector
 from .flight import _kinematics
-
+from .scene import _ABSORBED, _KIND_ROOF, _KIND_TERRAIN
 
 CHUNK_S = 0.25                            # ray-casting chunk (flight seconds)
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 
-
 _ROOF_CYCLE = ("gable", "hip", "gable", "flat", "hip")      # 40 % gable, 40 % hip, 20 % flat
 _KIND_TERRAIN, _KIND_ROOF, _KIND_WALL = 0, 1, 2
 _ABSORBED = -2            # plane id of a face without returns (walls of the flat preset)

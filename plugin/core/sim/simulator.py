@@ -1,30 +1,12 @@
-"""Synthetic calibration flights with known errors: the data of the tests and the demo.
+"""Synthetic calibration flights with known errors, the data of the tests and the demo: presets,
+:func:`simulate` and its outputs (docs/ARCHITECTURE.md, Simulator)."""
 
-A scene in a local east-north-up frame L (terrain of smooth undulations with a few exactly
-planar facets, buildings with gable, hip and flat roofs as convex polyhedra) is scanned by
-an oscillating-mirror line scanner (triangle mirror motion) from analytic, smooth flight
-lines. Every pulse is cast exactly against the scene with the TRUE sensor model and the
-TRUE trajectory; the instrument reports ``rho_measured = rho_true - range_bias + noise`` and
-``theta_measured = theta_true - scan_angle_bias + noise``. The strips are written as a
-vendor would: forward geo-referencing with the MEASURED trajectory (truth plus slowly
-varying errors: what the SBET holds) and the A PRIORI sensor model (zero bore-sight and
-biases), then ECEF -> UTM 32N with ellipsoidal heights.
-
-Outputs in ``out_dir``: ``strip_NN.las`` (LAS 1.2 point format 1, GPS seconds of week,
-point_source_id = strip number, OGC WKT VLR), ``trajectory.out`` (SBET, 200 Hz, one segment
-per line with 5 s margins, wander angle 0), ``truth.json`` (parameters, scene planes, flight
-lines with their motion and error series: :func:`flight_states` evaluates them),
-``truth_points.npz`` (per strip ``strip_NN_<field>``, in file order: ``x, y, z`` true UTM,
-``x_las, y_las, z_las`` the written coordinates before quantisation, ``time``, ``rho_true``,
-``theta_true``, ``rho_measured``, ``theta_measured``, ``plane_id`` (-1: no planar face)) and
-``config.json`` (a set-up for ``calibrate --config``)."""
-
-from dataclasses import dataclass
 import copy
 import datetime
 import glob
 import json
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,11 +16,17 @@ from ..geo.crs import CrsTransformer
 from ..geo.frames import LocalFrame
 from ..geo.sensor import SensorModel
 from ..progress import ensure
-from .flight import (DRIFT_RMS, FIRST_LINE_S, TRAJECTORY_NOISE, _make_lines, _sbet_records,
-    flight_states, frame_from_truth)
-from .scene import _KIND_TERRAIN, _Terrain, _add_patches, _make_buildings, _make_terrain
+from .flight import (
+    DRIFT_RMS,
+    FIRST_LINE_S,
+    TRAJECTORY_NOISE,
+    _make_lines,
+    _sbet_records,
+    flight_states,
+    frame_from_truth,
+)
 from .scan import _simulate_strip
-
+from .scene import _KIND_TERRAIN, _add_patches, _make_buildings, _make_terrain, _Terrain
 
 ORIGIN_DEG = (47.4, 8.5, 400.0)          # lat, lon (deg), ellipsoidal height (m) of frame L
 EPSG = 32632                              # WGS 84 / UTM zone 32N

@@ -6,10 +6,12 @@ import time
 
 import numpy as np
 
-from .. import stages
 from ...core.geo.rotations import r_b2n
-from ...core.geo.sensor import SensorModel, body_vector
+from ...core.geo.sensor import body_vector
 from ...core.io.staging import OutputStaging
+from .. import stages
+from ..calibration_file import sensor_json, strip_json
+from ..inputs import input_files, load_inputs, require, require_overlap
 from ._common import add_out_arg, add_sensor_args, add_strip_args, add_trajectory_args, common_config
 
 NAME = "calibrate"
@@ -100,14 +102,14 @@ def versions():
 
 
 def run(cfg, progress):
-    stages.require(cfg, "strips", "trajectory", "out")
+    require(cfg, "strips", "trajectory", "out")
     t0 = time.time()
     timings = {}
-    with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
+    with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
-        inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.15))
-        stages.require_overlap(inputs.strips)
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.15))
+        require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
@@ -143,10 +145,10 @@ def _json_default(o):
 
 def calibrate_inputs(cfg, inputs, progress, timings):
     """Reconstruct, find planes, check geometry, adjust. Returns a dict of everything made."""
+    from ...core import reconstruction as rec
     from ...core.adjustment.problem import AdjustOptions
     from ...core.adjustment.solve import adjust
     from ...core.planes.check import geometry_check
-    from ...core import reconstruction as rec
 
     t = time.time()
     obs = stages.reconstruct_all(cfg, inputs, progress.sub(0.0, 0.3))
@@ -165,7 +167,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
                             f"ends or in gaps longer than {cfg['max_gap_s']:g} s): left out of the calibration "
                             "and copied unchanged")
         warnings += [n for n in o.time_info.get("notes", []) if n not in warnings]
-    frame = stages.block_frame(obs)
+    frame = stages.observations_frame(obs)
     t = time.time()
     planes = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.3, 0.6))
     timings["planes_s"] = time.time() - t
@@ -211,23 +213,6 @@ def _rms(x):
     return float(np.sqrt(np.mean(x * x))) if x.size else None
 
 
-def sensor_json(s):
-    return {"lever_arm_m": s.lever_arm.tolist(), "mounting_deg": np.degrees(s.mounting).tolist(),
-            "boresight_deg": np.degrees(s.boresight).tolist(), "range_bias_m": s.range_bias,
-            "range_scale": s.range_scale, "scan_angle_bias_deg": float(np.degrees(s.scan_angle_bias))}
-
-
-def sensor_from_json(d):
-    return SensorModel.from_degrees(d["lever_arm_m"], d["mounting_deg"], d["boresight_deg"],
-                                        d["range_bias_m"], d["range_scale"], d["scan_angle_bias_deg"])
-
-
-def strip_json(s, o):
-    return {"name": s.name, "path": s.path, "point_source_id": s.point_source_id, "n_points": s.n,
-            "n_outside_trajectory": int(getattr(o, "n_outside", 0)),
-            "time_range": [float(np.min(s.gps_time)), float(np.max(s.gps_time))] if s.n else None}
-
-
 def corrected_local(problem, sensor, offsets=None, attitude_offsets=None):
     """The adjustment sample's points in frame L under a sensor model, optionally with the
     per-strip position offsets (frame L, m) and attitude offsets (added to roll, pitch,
@@ -265,8 +250,6 @@ def write_products(cfg, inputs, cal, st, progress, timings):
 
     outputs = {}
     t = time.time()
-    from . import apply as apply_cmd
-
     offsets = None
     res = cal["result"]
     if cfg["output"]["apply_strip_offsets"] and cfg["strip_offsets"] != "none":
@@ -275,21 +258,19 @@ def write_products(cfg, inputs, cal, st, progress, timings):
             att = np.zeros((len(inputs.strips), 3))
         offsets = [(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
     reports = []
-    outputs["corrected"] = apply_cmd.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
+    outputs["corrected"] = stages.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
                                                  progress.sub(0.0, 0.5), strip_offsets=offsets,
                                                  frame=cal["frame"], reports=reports)
     for r in reports:  # points outside and the time systems are already said by the reconstruction
-        cal["json"]["warnings"] += [w for w in apply_cmd.correction_warnings(r, cfg, outside=False)
+        cal["json"]["warnings"] += [w for w in stages.correction_warnings(r, cfg, outside=False)
                                     if w not in cal["json"]["warnings"]]
     timings["correct_s"] = time.time() - t
     write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
                          [s.name for s in inputs.strips])
     outputs["planes"] = st.path("planes.gpkg")
     t = time.time()
-    from . import qc as qc_cmd
-
-    corrected_strips = qc_cmd.read_for_qc(outputs["corrected"], cfg, inputs)
-    outputs["qc"] = qc_cmd.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.8))
+    corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs)
+    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.8))
     cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
                           for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t

@@ -9,8 +9,8 @@ explains the residual when one does, and exit 1.
 
 import numpy as np
 
-from .. import stages
 from ...core.errors import TimeSystemError, TrajectoryError
+from ..inputs import load_inputs, require
 from ._common import add_sensor_args, add_strip_args, add_trajectory_args, common_config
 
 NAME = "check"
@@ -143,9 +143,9 @@ def _explain(obs, traj, sensor, c, time_offset_s=0.0):
 def run(cfg, progress):
     from ...core import reconstruction as rec
 
-    stages.require(cfg, "strips", "trajectory")
+    require(cfg, "strips", "trajectory")
     progress.update(0.0, "reading strips and trajectory")
-    inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.3))
+    inputs = load_inputs(cfg, progress.sub(0.0, 0.3))
     traj = inputs.trajectory
     tj = _trajectory_json(traj, cfg["trajectory"])
     problems, warnings = [], list(inputs.warnings) + tj["warnings"]

@@ -9,8 +9,9 @@ point gets the default accuracy (PlaneParams: 0.05 m horizontal, 0.03 m vertical
 
 import numpy as np
 
-from .. import stages
 from ...core.io.staging import OutputStaging
+from .. import stages
+from ..inputs import input_files, load_inputs, require
 from ._common import add_out_arg, add_strip_args, add_trajectory_args, common_config
 
 NAME = "planes"
@@ -49,72 +50,24 @@ def config_from_args(args):
     return cfg
 
 
-def strip_frame(strips, crs):
-    """Frame L at the block centre: the mean of the strips' centres (through ECEF)."""
-    from ...core.errors import GeometryError
-    from ...core.geo.frames import LocalFrame
-    from ...core.geo.ellipsoid import ecef_to_geodetic
-
-    centres = [crs.to_ecef([s.x.mean()], [s.y.mean()], [s.z.mean()])[0] for s in strips if s.n]
-    if not centres:
-        raise GeometryError("the strips hold no points")
-    lat, lon, h = ecef_to_geodetic(np.mean(centres, axis=0)[None])
-    return LocalFrame(float(lat[0]), float(lon[0]), float(h[0]))
-
-
-def planes_without_trajectory(cfg, inputs, progress):
-    """Auto/region/control planes from the strips' own coordinates with the default accuracies."""
-    from ...core.planes.control import attach_control, read_control_planes
-    from ...core.planes.match import combine_planes, extract_planes
-    from ...core.planes.model import PlaneParams
-    from ...core.planes.regions import planes_from_regions
-    from ...core.errors import GeometryError
-
-    strips = inputs.strips
-    frame = strip_frame(strips, inputs.crs)
-    progress.update(0.0, "strips into the block frame")
-    xyz = [frame.from_ecef(inputs.crs.to_ecef(s.x, s.y, s.z)) for s in strips]
-    params = PlaneParams.from_config(cfg["planes"])
-    names = [s.name for s in strips]
-    src = cfg["planes"]["source"]
-    auto = region = control = []
-    if src in ("auto", "both"):
-        auto = extract_planes(xyz, None, params, progress.sub(0.05, 0.85))
-    if src in ("regions", "both"):
-        region = planes_from_regions(cfg["planes"]["regions"], xyz, [np.column_stack([s.x, s.y]) for s in strips],
-                                        inputs.crs.wkt, height_range=cfg["planes"]["height_range"], params=params,
-                                        z_crs=[s.z for s in strips], strip_names=names,
-                                        progress=progress.sub(0.85, 0.9))
-    if cfg["planes"]["control"]:
-        ctl = read_control_planes(cfg["planes"]["control"], frame, inputs.crs.wkt,
-                                     fixed=True if cfg["planes"]["control_mode"] == "fixed" else None)
-        control = attach_control(ctl, xyz, params, [np.column_stack([s.x, s.y]) for s in strips], names,
-                                    progress.sub(0.9, 0.95))
-    found = combine_planes(xyz, control, region, auto)
-    if not found:
-        raise GeometryError(
-            "no tie planes found in the strip overlaps: the strips may not overlap, or the scene has no planar "
-            f"surfaces within planes.max_sigma_m = {cfg['planes']['max_sigma_m']} m; draw regions or relax it")
-    return found, frame
-
-
 def run(cfg, progress):
     from ...core.io.vectors import write_planes_gpkg
     from ...core.planes.check import geometry_check
     from ...core.planes.model import PlaneParams
 
-    stages.require(cfg, "strips", "out")
-    with OutputStaging(cfg["out"], inputs=stages.input_files(cfg), overwrite=cfg["overwrite"]) as st:
+    require(cfg, "strips", "out")
+    with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips")
-        inputs = stages.load_inputs(cfg, progress.sub(0.0, 0.2), need_trajectory=bool(cfg["trajectory"]))
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), need_trajectory=bool(cfg["trajectory"]))
         if cfg["trajectory"]:
             obs = stages.reconstruct_all(cfg, inputs, progress.sub(0.2, 0.35))
-            frame = stages.block_frame(obs)
+            frame = stages.observations_frame(obs)
             found = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.35, 0.95))
             accuracy = "per point, propagated from the trajectory and the configured sigmas"
         else:
-            found, frame = planes_without_trajectory(cfg, inputs, progress.sub(0.2, 0.95))
+            frame = stages.strips_frame(inputs.strips, inputs.crs)
+            found = stages.find_planes(cfg, inputs, None, frame, progress.sub(0.2, 0.95))
             params = PlaneParams()
             accuracy = (f"default for every point ({params.default_sigma_xy_m} m horizontal, "
                         f"{params.default_sigma_z_m} m vertical): give --trajectory for per-point accuracies")
