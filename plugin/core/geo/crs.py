@@ -46,7 +46,7 @@ class CrsTransformer:
     The map projection runs in PROJ through pyproj when it is importable (``backend``
     "pyproj": vectorised on numpy arrays, several times faster) and through GDAL/osr
     otherwise ("osr"); both start from the same WKT and the same WGS84 geographic CRS
-    (tests/test_crs_fast.py: they agree to well below 0.1 mm). ``backend="osr"`` forces osr.
+    (tests/geo/test_crs.py: they agree to well below 0.1 mm). ``backend="osr"`` forces osr.
 
     Heights in the LAS files are taken as ellipsoidal (WGS84 or the datum's ellipsoid,
     which for ETRS89/NAD83(2011)-class datums differs from WGS84 by centimetres at most).

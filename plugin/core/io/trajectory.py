@@ -7,7 +7,7 @@ true north). Interpolation (:meth:`Trajectory.interpolate`):
   trajectory has them and they agree with the positions, else a not-a-knot cubic spline
   per ECEF coordinate; lat/lon/h from :func:`~.georeferencing.ecef_to_geodetic`. At
   200 Hz and 60 m/s in a 1 km-radius turn with climbing, both are within a few
-  micrometres of the truth (tests/test_trajectory.py).
+  micrometres of the truth (tests/io/test_trajectory.py).
 * attitude: not-a-knot cubic spline on roll, pitch and the unwrapped heading. Its error
   is about (5/384) h^4 max|angle''''| (h = record spacing): at 200 Hz about 8e-12 s^4
   times the fourth derivative, e.g. 2e-10 rad for a 1 Hz, 1 degree roll oscillation

@@ -28,8 +28,8 @@ from qgis.PyQt.QtWidgets import QAction, QDockWidget, QToolBar
 
 from plugin.core.config import load_config, save_config
 from plugin.core.errors import ConfigError
+from tests.conftest import ROOT
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.qgis
 
 

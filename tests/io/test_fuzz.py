@@ -4,7 +4,7 @@ may come out: never another exception, never a hang, never an abort. LAZ files a
 worker process with a timeout (lazrs is native code: a panic that escaped would end the process).
 
 The in-suite runs are short; ``STRIPCAL_FUZZ_EXAMPLES=N`` sets the examples per test for a
-long session (e.g. ``STRIPCAL_FUZZ_EXAMPLES=20000 pytest tests/test_fuzz.py``).
+long session (e.g. ``STRIPCAL_FUZZ_EXAMPLES=20000 pytest tests/io/test_fuzz.py``).
 """
 
 import copy
@@ -25,8 +25,8 @@ from plugin.core.config import ASCII_OPTIONS, DEFAULTS, PARAMETERS, load_config
 from plugin.core.errors import ConfigError, StripCalError, TrajectoryError
 from plugin.core.io import las as lasio
 from plugin.core.io.trajectory import SBET_FIELDS, Trajectory, read_sbet, read_trajectory, write_sbet
+from tests.conftest import ROOT
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLES = int(os.environ.get("STRIPCAL_FUZZ_EXAMPLES", "0"))
 WORKER_TIMEOUT_S = 10.0
 

@@ -5,14 +5,13 @@ from types import SimpleNamespace
 import laspy
 import numpy as np
 import pytest
-
 from plugin.core.correction import engine
 from plugin.core.correction import shiftmodel as S
 from plugin.core.correction.engine import _correct_block_fast, _margin, correct_strip
 from plugin.core.correction.exact import _shifted
 from plugin.core.geo.crs import CrsTransformer
 from tests.conftest import sha256
-from tests.test_correction import APRIORI, APRIORI_X, CRS, NEW_X, TRUE, flight, make_las, week_seconds
+from tests.correction.conftest import APRIORI, APRIORI_X, CRS, NEW_X, TRUE, flight, make_las, week_seconds
 
 RECORD = np.dtype([("X", "<i4"), ("Y", "<i4"), ("Z", "<i4"), ("gps_time", "<f8")])
 
@@ -52,7 +51,7 @@ def errors_um(traj, t, xyz, crs, apriori, new, order=None):
 def test_the_model_follows_the_exact_chain(crs_def, apriori, new, bound_um):
     """0.1 deg bore-sight and 8 cm range changes within 4 um; an a priori model with metre
     along-track residuals and a new one changing every parameter by up to 0.5 deg within 15 um
-    (the exact chain itself: tests/test_correction.py)."""
+    (the exact chain itself: tests/correction/test_correction.py)."""
     rng = np.random.default_rng(30)
     traj, t, _truth, las_xyz = flight(rng, n=6000)
     crs = CrsTransformer(crs_def)

@@ -287,7 +287,8 @@ def test_a_missing_raster_leaves_no_partial_report(tmp_path):
 def test_report_uses_no_pyplot_and_no_global_state(tmp_path):
     import sys
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    from tests.conftest import ROOT as root
+
     code = ("import sys, matplotlib; before = dict(matplotlib.rcParams)\n"
             "from plugin.core.report.context import ReportContext\n"
             "from plugin.core.report.pages import write_report\n"
