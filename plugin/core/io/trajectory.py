@@ -55,12 +55,32 @@ class TrajectoryState:
 
 
 @dataclass(eq=False)
+class TrajectoryAccuracy:
+    """The trajectory's own a priori accuracy per epoch (e.g. an SBET's smrmsg file): standard
+    deviations of the position (north, east, down, metres) and the attitude (roll, pitch,
+    heading, radians) at ``time`` (GPS seconds of week, increasing)."""
+
+    time: np.ndarray
+    position: np.ndarray     # (K, 3) north, east, down sigma, m
+    attitude: np.ndarray     # (K, 3) roll, pitch, heading sigma, rad
+    source: str = ""
+
+    def at(self, t):
+        """(position sigmas (N, 3), attitude sigmas (N, 3)) interpolated at times ``t``."""
+        t = np.asarray(t, dtype=float).ravel()
+        pos = np.column_stack([np.interp(t, self.time, self.position[:, c]) for c in range(3)])
+        att = np.column_stack([np.interp(t, self.time, self.attitude[:, c]) for c in range(3)])
+        return pos, att
+
+
+@dataclass(eq=False)
 class Trajectory:
     """Time (GPS s of week), lat/lon (rad), h (ellipsoidal m), roll/pitch/true heading (rad).
 
     ``vel_ned`` (N, 3) m/s or None. Validated on construction (TrajectoryError naming
     ``source``, the record and the field). ``warnings`` collects remarks (e.g. velocities
-    not used)."""
+    not used). ``accuracy``: the trajectory's own per-epoch sigmas (:class:`TrajectoryAccuracy`)
+    when a reader found them, else None."""
 
     time: np.ndarray
     lat: np.ndarray
@@ -72,6 +92,7 @@ class Trajectory:
     vel_ned: Optional[np.ndarray] = None
     source: str = ""
     warnings: list = field(default_factory=list, repr=False)
+    accuracy: Optional[TrajectoryAccuracy] = field(default=None, repr=False)
 
     _SCALARS = ("time", "lat", "lon", "h", "roll", "pitch", "heading")
 
