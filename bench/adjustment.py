@@ -19,7 +19,7 @@ import tracemalloc
 
 import numpy as np
 
-from plugin.core.adjustment.problem import AdjustmentProblem, AdjustOptions, PlaneInit, plane_basis
+from plugin.core.adjustment.problem import AdjustmentProblem, AdjustOptions, PlaneInit, TrajectoryModel, plane_basis
 from plugin.core.adjustment.solve import adjust
 from plugin.core.geo.ellipsoid import ecef_to_geodetic
 from plugin.core.geo.sensor import SensorModel, inverse_ecef
@@ -103,7 +103,7 @@ def make_problem(n_obs, seed=0):
     problem = AdjustmentProblem(
         sensor=APRIORI_SENSOR, pos=pos_l, r_nl=r_nl, roll=att[0], pitch=att[1],
         heading=att[2], rho=rho, theta=theta, strip=strip, plane=plane, planes=inits, sigmas=dict(SIGMAS),
-        params={}, strip_offsets="z", n_strips=len(LINES), point_id=np.arange(n_obs))
+        params={}, trajectory=TrajectoryModel(components="z", knot_spacing_s=None, free=True), n_strips=len(LINES), point_id=np.arange(n_obs))
     return problem
 
 

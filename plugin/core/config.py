@@ -52,24 +52,38 @@ DEFAULTS = {
     "scan_angle_bias_deg": 0.0,            # a priori
     "range_scale": 0.0,                    # a priori
     "estimate": dict(DEFAULT_ESTIMATE),
-    # per-strip trajectory errors as nuisance parameters: none | z | xyz | full (xyz + attitude);
-    # weighted by the trajectory accuracies below (sigmas.position_m, attitude_deg, ...) unless
-    # strip_offsets_free is true
+    # per-strip trajectory corrections the adjustment estimates (functions of time, see
+    # trajectory_model): none | z | xyz | full (xyz + roll, pitch, heading); weighted by the
+    # trajectory accuracies below (sigmas.position_m, attitude_deg, ...) unless strip_offsets_free
     "strip_offsets": "full",
     "strip_offsets_free": False,
     "sigmas": {
-        # trajectory accuracy (GNSS/INS, e.g. POSPAC): errors that stay nearly constant over a
-        # strip; priors of the per-strip offsets
-        "position_m": 0.05,
+        # trajectory accuracy (GNSS/INS, e.g. POSPAC): the slowly varying error (offset and drift
+        # over minutes; correlation time trajectory_model.drift_time_s), priors of the corrections
+        "position_m": 0.02,
         "position_vertical_m": None,       # None: same as position_m
-        "attitude_deg": 0.005,
+        "attitude_deg": 0.002,
         "heading_deg": None,               # None: same as attitude_deg
+        # --- adjustment helper (issue 13): the part that wanders within a strip (trajectory_model.wander_time_s)
+        "position_wander_m": 0.0125,
+        "attitude_wander_deg": 0.002,
+        "heading_wander_deg": None,        # None: attitude_wander_deg scaled as heading_deg / attitude_deg
+        # --- end adjustment helper
         # per-pulse random errors (white noise)
         "range_m": 0.025,
         "scan_angle_deg": 0.00067,
         "position_noise_m": 0.005,         # high-frequency trajectory noise
         "attitude_noise_deg": 0.0005,
     },
+    # --- adjustment helper (issue 13): the trajectory corrections' model
+    "trajectory_model": {
+        "knot_spacing_s": 1.0,             # piecewise linear in time, knots this far apart; null: constant per strip
+        "drift_time_s": 30.0,              # correlation time of the slow part (sigmas.position_m, attitude_deg)
+        "wander_time_s": 1.5,              # correlation time of the wander (sigmas.*_wander_*)
+        "min_planes_per_interval": 3,      # planes between two knots, else the interval grows
+        "max_parameters": 4000,            # above it the knot spacing grows
+    },
+    # --- end adjustment helper
     "planes": {
         "source": "auto",                  # auto | regions | both
         "regions": None,                   # OGR vector file of polygons
@@ -87,6 +101,7 @@ DEFAULTS = {
         "snooping": True,
         "alpha": 0.001,
         "max_rejection_rounds": 10,
+        "variance_components": True,       # adjustment helper (issue 13): a variance factor per observation group
     },
     "qc": {"cell_size_m": 2.0},
     # apply_strip_offsets: the calibration flight's corrected strips also take out each strip's
@@ -260,6 +275,23 @@ def validate(cfg):
             raise ConfigError(f"sigmas.{k}", f"must be > 0, got {s[k]}")
     for k in ("position_vertical_m", "heading_deg"):
         s[k] = _check_number(f"sigmas.{k}", s[k], 0.0, 100.0, allow_none=True)
+    # --- adjustment helper (issue 13)
+    for k in ("position_wander_m", "attitude_wander_deg"):
+        s[k] = _check_number(f"sigmas.{k}", s[k], 0.0, 100.0)
+    s["heading_wander_deg"] = _check_number("sigmas.heading_wander_deg", s["heading_wander_deg"], 0.0, 100.0,
+                                            allow_none=True)
+    if s["attitude_wander_deg"] > 1.0:
+        raise ConfigError("sigmas.attitude_wander_deg", f"{s['attitude_wander_deg']} deg is implausible for an "
+                          "attitude error: the unit is degrees")
+    tm = c["trajectory_model"]
+    tm["knot_spacing_s"] = _check_number("trajectory_model.knot_spacing_s", tm["knot_spacing_s"], 0.05, 3600.0,
+                                         allow_none=True, unit=" s")
+    for k in ("drift_time_s", "wander_time_s"):
+        tm[k] = _check_number(f"trajectory_model.{k}", tm[k], 0.01, 1e6, unit=" s")
+    for k, lo, hi in (("min_planes_per_interval", 1, 1000), ("max_parameters", 10, 100000)):
+        if not _is_int(tm[k]) or not lo <= tm[k] <= hi:
+            raise ConfigError(f"trajectory_model.{k}", f"expected an integer {lo}..{hi}, got {tm[k]!r}")
+    # --- end adjustment helper
     if s["attitude_deg"] > 1.0 or s["attitude_noise_deg"] > 1.0:
         raise ConfigError("sigmas.attitude_deg", f"{s['attitude_deg']} deg is implausible for an attitude accuracy: the unit is degrees, not arc-seconds or radians*1000")
     p = c["planes"]
@@ -280,8 +312,9 @@ def validate(cfg):
     for k, lo, hi in (("max_iterations", 1, 1000), ("max_rejection_rounds", 0, 1000)):
         if not _is_int(a[k]) or not lo <= a[k] <= hi:
             raise ConfigError(f"adjustment.{k}", f"expected an integer {lo}..{hi}, got {a[k]!r}")
-    if not isinstance(a["snooping"], bool):
-        raise ConfigError("adjustment.snooping", f"expected true or false, got {a['snooping']!r}")
+    for k in ("snooping", "variance_components"):
+        if not isinstance(a[k], bool):
+            raise ConfigError(f"adjustment.{k}", f"expected true or false, got {a[k]!r}")
     a["alpha"] = _check_number("adjustment.alpha", a["alpha"], 1e-9, 0.5)
     a["tolerance"] = _check_number("adjustment.tolerance", a["tolerance"], 0.0, 1.0)
     c["qc"]["cell_size_m"] = _check_number("qc.cell_size_m", c["qc"]["cell_size_m"], 0.05, 1000.0, unit=" m")

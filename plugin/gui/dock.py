@@ -91,6 +91,8 @@ def missing_packages():
 
 def result_label(key):
     """A calibration.json parameter key (e.g. boresight_roll_deg) -> (label, unit, factor)."""
+    if key == "boresight_roll_effective_deg":   # only roll - scan-angle offset is determined
+        return "Effective bore-sight roll (roll − scan-angle offset)", "°", 1.0
     for suffix, unit in (("_deg", "°"), ("_m", "m")):
         if key.endswith(suffix):
             base = key[: -len(suffix)]

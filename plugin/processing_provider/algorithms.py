@@ -445,8 +445,10 @@ class CalibrateAlgorithm(StripCalAlgorithm):
         out = {"CALIBRATION": outputs["calibration"], "REPORT": outputs["report"], "PLANES": planes,
                "CORRECTED": outputs["corrected"], "SIGMA0": cal["sigma0"], "N_PLANES": cal["n_planes"],
                "CONVERGED": cal["converged"], "WARNINGS": "\n".join(result.get("warnings", []))}
+        from ..workflow.calibration_file import parameter_entry
+
         for name, key in self.PARAMETER_OUTPUTS.items():
-            out[name] = cal["parameters"].get(key, {}).get("value")
+            out[name] = parameter_entry(cal["parameters"], key).get("value")
         out.update(self._qc_outputs(outputs.get("qc", []), context))
         return out
 

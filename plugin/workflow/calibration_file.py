@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 
+from ..core.adjustment.problem import EFFECTIVE_ROLL_KEY
 from ..core.errors import InputError
 from ..core.geo.sensor import SensorModel
 
@@ -17,6 +18,16 @@ def sensor_json(s):
 def sensor_from_json(d):
     return SensorModel.from_degrees(d["lever_arm_m"], d["mounting_deg"], d["boresight_deg"],
                                     d["range_bias_m"], d["range_scale"], d["scan_angle_bias_deg"])
+
+
+def parameter_entry(params, key):
+    """calibration.json's entry of a parameter key ({} when absent); "boresight_roll_deg" also
+    finds the effective roll (EFFECTIVE_ROLL_KEY, the roll with the scan-angle offset held)."""
+    if key in params:
+        return params[key]
+    if key == "boresight_roll_deg":
+        return params.get(EFFECTIVE_ROLL_KEY, {})
+    return {}
 
 
 def strip_json(s, o):

@@ -27,8 +27,10 @@ _USER_UNIT = {
 
 
 def param_specs(cfg):
-    """config['estimate'] -> {name: adjustment.ParamSpec} in core units."""
+    """config['estimate'] -> {name: adjustment.ParamSpec} in core units; a mode equal to the
+    default set-up's is marked by_default (the report says "held by default", not "by the user")."""
     from ..core.adjustment.problem import ParamSpec
+    from ..core.config import DEFAULT_ESTIMATE
 
     out = {}
     for name, mode in cfg["estimate"].items():
@@ -37,8 +39,20 @@ def param_specs(cfg):
             value = None if mode.get("prior") is None else mode["prior"] * f
             out[name] = ParamSpec(mode="prior", value=value, sigma=mode["sigma"] * f)
         else:
-            out[name] = ParamSpec(mode=mode)
+            out[name] = ParamSpec(mode=mode, by_default=mode == DEFAULT_ESTIMATE[name])
     return out
+
+
+def trajectory_model(cfg, accuracy=None):
+    """The adjustment's TrajectoryModel from the set-up (strip_offsets, strip_offsets_free,
+    trajectory_model); accuracy: the trajectory's own per-epoch sigmas (io.trajectory.TrajectoryAccuracy)."""
+    from ..core.adjustment.problem import TrajectoryModel
+
+    tm = cfg["trajectory_model"]
+    return TrajectoryModel(components=cfg["strip_offsets"], knot_spacing_s=tm["knot_spacing_s"],
+                           free=cfg["strip_offsets_free"], drift_time_s=tm["drift_time_s"],
+                           wander_time_s=tm["wander_time_s"], accuracy=accuracy,
+                           min_planes_per_interval=tm["min_planes_per_interval"], max_parameters=tm["max_parameters"])
 
 
 def sigmas_from_config(cfg):
@@ -53,6 +67,9 @@ def sigmas_from_config(cfg):
         "scan_angle": s["scan_angle_deg"] * d2r,
         "position_noise": s["position_noise_m"],
         "attitude_noise": s["attitude_noise_deg"] * d2r,
+        "position_wander": s["position_wander_m"],
+        "attitude_wander": s["attitude_wander_deg"] * d2r,
+        **({"heading_wander": s["heading_wander_deg"] * d2r} if s.get("heading_wander_deg") is not None else {}),
     }
 
 

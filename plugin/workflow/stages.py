@@ -13,7 +13,7 @@ from ..core.geo.frames import block_frame
 from ..core.progress import ensure
 from .calibration_file import sensor_from_json
 from .inputs import covered_interpolator, time_converter
-from .settings import param_specs, plane_params, sigmas_from_config
+from .settings import param_specs, plane_params, sigmas_from_config, trajectory_model
 
 
 # --- reconstruct -------------------------------------------------------------------
@@ -134,12 +134,12 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     strip = np.concatenate(cols["strip"]).astype(np.int64)
     plane = np.concatenate(cols["plane"]).astype(np.int64)
     idx = np.concatenate(cols["idx"]).astype(np.int64)
-    gather = {name: [] for name in ("pos", "lat", "lon", "roll", "pitch", "heading", "rho", "theta", "pid")}
+    gather = {name: [] for name in ("pos", "lat", "lon", "roll", "pitch", "heading", "rho", "theta", "time", "pid")}
     for k, o in enumerate(obs_list):
         m = strip == k
         i = idx[m]
         gather["pos"].append(o.pos_ecef[i])
-        for name in ("lat", "lon", "roll", "pitch", "heading", "rho", "theta"):
+        for name in ("lat", "lon", "roll", "pitch", "heading", "rho", "theta", "time"):
             gather[name].append(getattr(o, name)[i])
         gather["pid"].append(o.index[i] + k * 10 ** 10)
     order = np.concatenate([np.flatnonzero(strip == k) for k in range(len(obs_list))])
@@ -151,10 +151,10 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
         pos=frame.from_ecef(cat["pos"]),
         r_nl=frame.r_n2l(cat["lat"], cat["lon"]),
         roll=cat["roll"], pitch=cat["pitch"], heading=cat["heading"],
-        rho=cat["rho"], theta=cat["theta"],
+        rho=cat["rho"], theta=cat["theta"], time=cat["time"],
         strip=strip, plane=plane, planes=inits,
         sigmas=sigmas_from_config(cfg), params=param_specs(cfg),
-        strip_offsets=cfg["strip_offsets"], strip_offsets_free=cfg["strip_offsets_free"], n_strips=len(obs_list),
+        trajectory=trajectory_model(cfg, getattr(inputs.trajectory, "accuracy", None)), n_strips=len(obs_list),
         point_id=cat["pid"], strip_names=[s.name for s in inputs.strips],
     ), idx
 

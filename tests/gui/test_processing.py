@@ -201,7 +201,7 @@ def test_calibrate_through_processing_run(calibrated, sim_small):
     assert res["OUTPUT"] == str(out) and os.path.isfile(res["REPORT"])
     assert res["SIGMA0"] == cal["sigma0"] and res["N_PLANES"] == cal["n_planes"]
     assert res["CONVERGED"] == cal["converged"]
-    assert res["BORESIGHT_ROLL_DEG"] == cal["parameters"]["boresight_roll_deg"]["value"]
+    assert res["BORESIGHT_ROLL_DEG"] == cal["parameters"]["boresight_roll_effective_deg"]["value"]
     assert res["RANGE_BIAS_M"] == cal["parameters"]["range_bias_m"]["value"]
     assert sorted(map(os.path.basename, res["CORRECTED"])) == sorted(map(os.path.basename, sim_small.strips))
     planes = QgsVectorLayer(res["PLANES"], "planes", "ogr")

@@ -161,8 +161,8 @@ def test_the_task_calibrates_the_small_flight_and_shows_the_results(dock, sim_sm
     # the table shows what calibration.json holds
     t = dock.resultsTable
     assert t.rowCount() == len(cal["parameters"])
-    roll = cal["parameters"]["boresight_roll_deg"]
-    row = next(r for r in range(t.rowCount()) if t.item(r, 0).text() == "Bore-sight roll")
+    roll = cal["parameters"]["boresight_roll_effective_deg"]
+    row = next(r for r in range(t.rowCount()) if t.item(r, 0).text().startswith("Effective bore-sight roll"))
     assert t.item(row, 1).text() == f"{roll['value']:+.5f} °"
     assert f"{cal['n_planes']} planes" in dock.summaryLabel.text()
     # the result layers

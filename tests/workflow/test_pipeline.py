@@ -10,7 +10,8 @@ import pytest
 from plugin import cli
 from tests.conftest import sha256
 
-TRUTH_KEYS = ("boresight_roll_deg", "boresight_pitch_deg", "boresight_heading_deg", "range_bias_m")
+#: with the scan-angle offset held (the default) the roll is the effective roll, named so
+TRUTH_KEYS = ("boresight_roll_effective_deg", "boresight_pitch_deg", "boresight_heading_deg", "range_bias_m")
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +54,8 @@ def test_calibration_recovers_the_truth(calibrated):
     p = cal["parameters"]
     # roll and scan-angle offset are one degree of freedom: the determinable combination
     combos = {
-        "boresight_roll_deg": (p["boresight_roll_deg"]["value"] - p["scan_angle_bias_deg"]["value"],
-                               truth["boresight_roll_deg"] - truth["scan_angle_bias_deg"]),
+        "boresight_roll_effective_deg": (p["boresight_roll_effective_deg"]["value"] - p["scan_angle_bias_deg"]["value"],
+                                         truth["boresight_roll_deg"] - truth["scan_angle_bias_deg"]),
         "boresight_pitch_deg": (p["boresight_pitch_deg"]["value"], truth["boresight_pitch_deg"]),
         "boresight_heading_deg": (p["boresight_heading_deg"]["value"], truth["boresight_heading_deg"]),
         "range_bias_m": (p["range_bias_m"]["value"], truth["range_bias_m"]),

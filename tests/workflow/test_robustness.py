@@ -488,7 +488,8 @@ def test_only_horizontal_planes(flat, capsys):
         assert p[name]["fixed"] is True and p[name]["sigma"] is None, name
         assert p[name]["value"] == p[name]["apriori"] == 0.0
         words_in(p[name]["reason"], "not determinable", "flat terrain")
-    assert not p["boresight_roll_deg"]["fixed"] and 0 < p["boresight_roll_deg"]["sigma"] < 0.01
+    roll = p["boresight_roll_effective_deg"]
+    assert not roll["fixed"] and 0 < roll["sigma"] < 0.01
     flat_msg = [w for w in cal["warnings"] if w.startswith("flat ground only")]
     assert flat_msg
     words_in(flat_msg[0], "pitch and heading bore-sight angles cannot be determined", "add sloped roofs")

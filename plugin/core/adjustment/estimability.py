@@ -26,10 +26,14 @@ def _metres_scale(D, names):
 
 
 def _estimability(D, st, options):
-    cand_idx = [i for i, m in enumerate(D.mode) if m != "fixed"]
+    cand_idx = [i for i, m in enumerate(D.cal.mode) if m != "fixed"]
     cand = [PARAMETERS[i] for i in cand_idx]
-    user_fixed = {PARAMETERS[i]: f"fixed by the user at {_fmt(PARAMETERS[i], st.x[i])}"
-                  for i, m in enumerate(D.mode) if m == "fixed"}
+    user_fixed = {}
+    for i, m in enumerate(D.cal.mode):
+        if m == "fixed":
+            name = PARAMETERS[i]
+            user_fixed[name] = (f"held at its a priori value {_fmt(name, st.x[i])} (the default set-up)"
+                                if D.cal.by_default[i] else f"fixed by the user at {_fmt(name, st.x[i])}")
     lin = _linearize(D, st, tuple(cand_idx))
     q = np.einsum("kn,k->n", lin.A ** 2, D.var)
     lin.w = lin.f
@@ -38,37 +42,42 @@ def _estimability(D, st, options):
     lam_p = np.linalg.eigvalsh(ne.Nyy[ne.has_unknowns])
     bad = np.flatnonzero(ne.has_unknowns)[lam_p[:, 0] < 1e-12 * lam_p[:, 2]]
     if bad.size:
-        raise AdjustmentError(f"plane {D.plane_ids[bad[0]]}: its points are (nearly) collinear, its orientation "
+        raise AdjustmentError(f"plane {D.planes.ids[bad[0]]}: its points are (nearly) collinear, its orientation "
                               f"cannot be estimated ({bad.size} such planes); remove them")
     messages, extra = [], []
     Ts, notes = _datum(D, st, extra)
     messages += notes
     nc = len(cand_idx)
-    # free offset combinations the planes cannot see (cal known; metres at the median range):
+    lay = D.layout
+    # free correction combinations the planes cannot see (cal known; metres at the median range):
     # constrain them to zero
-    if Ts.size and D.off_sigma is None:
+    if Ts is not None and Ts.size:
         from scipy.linalg import eigh
 
-        sd = np.tile([1.0 if c < 3 else D.rho_median for c in D.ocomps], D.n_strips)
+        sd = np.zeros(lay.size)
+        for ci, c in enumerate(lay.components):
+            for s in range(D.n_strips):
+                sd[lay.comp_index(s, ci)] = 1.0 if c < 3 else D.rho_median
         Bm = Ts.T @ (sd[:, None] ** 2 * Ts)
-        lam, vec = eigh(Ts.T @ ne.Nred[nc:, nc:] @ Ts, Bm)
+        lam, vec = eigh(Ts.T @ ne.N[nc:, nc:] @ Ts, Bm)
         weak = lam < max(1.0 / options.max_sigma_m ** 2, lam.max() / options.condition_limit)
         if weak.any():
             for u in vec[:, weak].T:
                 extra.append(Ts @ (Bm @ u))
-            messages.append(f"{int(weak.sum())} combination(s) of the free strip offsets are not determined by the "
-                            f"planes (sigma above {options.max_sigma_m:g} m at the ground, e.g. horizontal offsets over "
-                            "flat terrain); constrained to zero")
+            messages.append(f"{int(weak.sum())} combination(s) of the free trajectory corrections are not determined "
+                            f"by the planes (sigma above {options.max_sigma_m:g} m at the ground, e.g. horizontal "
+                            "offsets over flat terrain or a rotation of the whole block); constrained to zero "
+                            "(minimal constraints)")
             Ts, _ = _datum(D, st, extra)
     T = _expand(nc, Ts)
-    N = T.T @ ne.Nred @ T
+    N = ne.N.copy() if T is None else T.T @ ne.N @ T
     r = np.zeros(N.shape[0])
     _add_priors(D, cand_idx, st, N, r)
     A11, A12, A22 = N[:nc, :nc], N[:nc, nc:], N[nc:, nc:]
     Ncal = A11 - A12 @ np.linalg.solve(A22, A12.T) if A22.size else A11.copy()
     # 1. the roll / scan-angle offset degree of freedom
     not_det, degeneracy = {}, None
-    ex = D.rsb[:, 0]
+    ex = D.cal.rsb[:, 0]
     sign = 1.0 if ex[0] > 0 else -1.0
     exact = bool(np.linalg.norm(ex - sign * np.array([1.0, 0, 0])) < 1e-9)
     iw, ia = PARAMETERS.index("boresight_roll"), PARAMETERS.index("scan_angle_bias")
@@ -76,7 +85,7 @@ def _estimability(D, st, options):
         comb = "boresight_roll - scan_angle_bias" if sign > 0 else "boresight_roll + scan_angle_bias"
         text = ("R_x(omega) r_s(theta) = r_s(theta - omega) for this mounting: the bore-sight roll and the "
                 f"scan-angle offset are one degree of freedom; only {comb} is determined")
-        mw, ma = D.mode[iw], D.mode[ia]
+        mw, ma = D.cal.mode[iw], D.cal.mode[ia]
         if mw == "free" and ma == "free":
             res = "scan_angle_bias fixed at its a priori value, the bore-sight roll absorbs it"
             not_det["scan_angle_bias"] = (f"not determinable: one degree of freedom with the bore-sight roll "
@@ -85,11 +94,14 @@ def _estimability(D, st, options):
         elif mw != "fixed" and ma != "fixed":
             res = "both estimated: their separation rests on the prior, their sigmas reflect it"
         elif ma == "fixed" and mw != "fixed":
-            res = "scan_angle_bias is fixed (by the user): the bore-sight roll absorbs the scan-angle offset"
+            how = "by default" if D.cal.by_default[ia] else "by the user"
+            res = (f"scan_angle_bias is held ({how}): the bore-sight roll absorbs the scan-angle offset and is the "
+                   f"effective roll, {comb}")
         elif mw == "fixed" and ma != "fixed":
-            res = "boresight_roll is fixed (by the user): the scan-angle offset absorbs the roll"
+            how = "by default" if D.cal.by_default[iw] else "by the user"
+            res = f"boresight_roll is held ({how}): the scan-angle offset absorbs the roll"
         else:
-            res = "both fixed by the user"
+            res = "both held by the set-up"
         degeneracy = {"parameters": ["boresight_roll", "scan_angle_bias"], "exact": True,
                       "determined": comb, "message": text, "resolution": res}
         messages.append(f"{text}; {res}")
@@ -103,9 +115,9 @@ def _estimability(D, st, options):
                "points along the surface, not off it; add sloped planes (roofs) from different directions")
         for name in ("boresight_pitch", "boresight_heading"):
             i = PARAMETERS.index(name)
-            if D.mode[i] == "free":
+            if D.cal.mode[i] == "free":
                 not_det[name] = f"not determinable: {txt}; fixed at its a priori value {_fmt(name, st.x[i])}"
-            elif D.mode[i] == "prior":
+            elif D.cal.mode[i] == "prior":
                 messages.append(f"{name}: {txt}; it rests on its prior")
         messages.append(txt)
     # 3. numerical rank, weak combinations, insensitive parameters
@@ -124,7 +136,7 @@ def _estimability(D, st, options):
             continue
         lam, vec = np.linalg.eigh(sub)
         lmax = lam[-1]
-        prior = np.array([D.mode[cand_idx[k]] == "prior" for k in keep])
+        prior = np.array([D.cal.mode[cand_idx[k]] == "prior" for k in keep])
         fix = None
         for e in range(len(keep)):           # weakest first
             lmin, u = lam[e], vec[:, e]
@@ -155,6 +167,22 @@ def _estimability(D, st, options):
         messages.append(f"{name}: {not_det[name]}")
         keep.pop(k)
     estimable = [cand[k] for k in keep]
+    ce = [cand.index(n) for n in estimable]
+    sel = ce + list(range(nc, N.shape[0]))
+    Tsel = None if T is None else T[np.ix_(ce + list(range(nc, T.shape[0])), sel)]
+    traj_corr = _trajectory_correlations(D, N[np.ix_(sel, sel)], Tsel, estimable, len(estimable))
+    for name, rr in traj_corr.items():
+        if abs(rr) > options.correlation_limit:
+            axis = name.split("_")[1]
+            constant = lay.spacing_s is None or all(k.size == 1 for k in lay.knots)
+            what = ("constant per-strip attitude offsets are a per-strip bore-sight (a constant attitude error in the "
+                    "body frame is one): " if constant else "")
+            prior = "free: nothing separates them" if not D.weighted else "the trajectory attitude prior"
+            messages.append(f"{what}{name} and the strips' mean {axis} correction are one effect for these data "
+                            f"(correlation {rr:+.3f}); the bore-sight is separated from the trajectory's attitude "
+                            f"error only through {prior}"
+                            + ("; use time-varying corrections (trajectory_model.knot_spacing_s) or position "
+                               "corrections only (strip_offsets xyz or z)" if constant else ""))
     sub = Ncal[np.ix_(keep, keep)]
     lam_e = np.linalg.eigvalsh(Nm[np.ix_(keep, keep)]) if keep else np.ones(1)
     Q = np.linalg.inv(sub) if keep else np.zeros((0, 0))
@@ -174,8 +202,55 @@ def _estimability(D, st, options):
                        degeneracy=degeneracy, eigenvalues=lam_all, eigenvectors=vec_all, condition=cond,
                        condition_estimable=float(lam_e.max() / lam_e.min()) if lam_e.min() > 0 else math.inf, rank=rank,
                        weak_directions=weak_dirs, predicted_sigmas=dict(zip(estimable, sd)), correlation=corr,
-                       high_correlations=high, messages=messages, flat_terrain=flat)
+                       high_correlations=high, messages=messages, flat_terrain=flat, trajectory_correlations=traj_corr)
     return est, extra
+
+
+def mean_correction_vectors(D, active=None):
+    """Per strip and component position ci: g (mt,) with g . t the correction's mean over the
+    strip's (active) points. Returns {(strip, ci): g}."""
+    lay, Gr = D.layout, D.groups
+    act = np.ones(D.n, bool) if active is None else active
+    ia = np.take(lay.start[Gr.strip] + Gr.knot_a * lay.n_comp, Gr.of_point)
+    ib = np.take(lay.start[Gr.strip] + Gr.knot_b * lay.n_comp, Gr.of_point)
+    out = {}
+    for s in range(D.n_strips):
+        m = act & (D.strip == s)
+        cnt = int(m.sum())
+        for ci in range(lay.n_comp):
+            g = np.zeros(lay.size)
+            if cnt:
+                g += np.bincount(ia[m] + ci, weights=1.0 - D.lam[m], minlength=lay.size)
+                g += np.bincount(ib[m] + ci, weights=D.lam[m], minlength=lay.size)
+                g /= cnt
+            out[(s, ci)] = g
+    return out
+
+
+def _trajectory_correlations(D, N, T, cand, nc):
+    """Correlation of each candidate bore-sight angle with the mean attitude correction of the
+    same axis over all points (the one effect both are for a body-frame attitude error)."""
+    lay = D.layout
+    out = {}
+    axes = {"boresight_roll": 3, "boresight_pitch": 4, "boresight_heading": 5}
+    want = [(name, lay.components.index(c)) for name, c in axes.items() if name in cand and c in lay.components]
+    if not want or N.shape[0] == nc:
+        return out
+    try:
+        Q = np.linalg.inv(N)
+    except np.linalg.LinAlgError:
+        return out
+    if T is not None:
+        Q = T @ Q @ T.T
+    vecs = mean_correction_vectors(D)
+    for name, ci in want:
+        g = sum(vecs[(s, ci)] for s in range(D.n_strips)) / D.n_strips
+        c = cand.index(name)
+        cov = Q[c, nc:] @ g
+        var = g @ Q[nc:, nc:] @ g
+        if var > 0 and Q[c, c] > 0:
+            out[name] = float(cov / np.sqrt(var * Q[c, c]))
+    return out
 
 
 def _fmt(name, value):

@@ -1,48 +1,111 @@
 """The condition equations linearised per point: misclosures and the analytic partials."""
 
 import math
-from types import SimpleNamespace
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..geo.rotations import r_bore
 from .prepare import _prepare, _unsort
-from .problem import AdjustOptions, _sensor_vector, plane_basis
+from .problem import AdjustOptions, TrajectoryModel, _sensor_vector, plane_basis
+
+
+@dataclass
+class State:
+    """The current estimates: calibration x (9,), trajectory parameters t, plane normals n
+    (J, 3), centroids c (J, 3) and offsets dp (J,) (d' = d + n . c), observation corrections v
+    (8, N), the active points with their rejection reason and round, and the variance factors
+    (per point group ``point_factor``, per trajectory-prior kind ``prior_factor`` (2,))."""
+
+    x: np.ndarray
+    t: np.ndarray
+    n: np.ndarray
+    c: np.ndarray
+    dp: np.ndarray
+    v: np.ndarray
+    active: np.ndarray
+    reason: np.ndarray
+    round: np.ndarray
+    vce_group: np.ndarray      # per point: its variance-component group
+    point_factor: np.ndarray   # per variance-component group of points
+    prior_factor: np.ndarray   # (2,): trajectory position, attitude priors
+
+    def point_scale(self):
+        """Per point the variance factor of its group."""
+        return self.point_factor[self.vce_group]
+
+
+@dataclass
+class Linearization:
+    """At a state: conditions f (N,), A (8, N), the calibration columns Bc (nc, N), the plane
+    columns e1.(p - c), e2.(p - c) with the planes' tangent basis e1, e2 (J, 3), the points p
+    (3, N, only when asked) and the misclosure w (set by the iteration)."""
+
+    f: np.ndarray
+    A: np.ndarray | None = None
+    Bc: np.ndarray | None = None
+    e1p: np.ndarray | None = None
+    e2p: np.ndarray | None = None
+    e1: np.ndarray | None = None
+    e2: np.ndarray | None = None
+    p: np.ndarray | None = None
+    w: np.ndarray | None = None
+
+
+def vce_groups(D):
+    """Per point its variance-component group (strip, plane kind tie / control) and the
+    groups' (strip, kind) list."""
+    kind = (D.planes.kind[D.plane] != 0).astype(np.int64)
+    key = D.strip * 2 + kind
+    uniq, inv = np.unique(key, return_inverse=True)
+    return inv, [(int(k // 2), int(k % 2)) for k in uniq]
 
 
 def _initial_state(D):
-    st = SimpleNamespace()
-    st.x = D.x0.copy()
-    st.off = np.zeros((D.n_strips, 6))     # strip offsets: position (L, m), attitude (rad)
-    st.n = D.normals.copy()
-    st.v = np.zeros((8, D.n))
-    st.active = np.ones(D.n, dtype=bool)
-    st.reason = np.zeros(D.n, dtype=np.int8)
-    st.round = np.zeros(D.n, dtype=np.int32)
-    st.c = np.zeros((D.n_planes, 3))
-    st.dp = D.d.copy()
+    g, groups = vce_groups(D)
+    st = State(x=D.cal.x0.copy(), t=np.zeros(D.layout.size), n=D.planes.normals.copy(),
+               c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy(), v=np.zeros((8, D.n)),
+               active=np.ones(D.n, dtype=bool), reason=np.zeros(D.n, dtype=np.int8),
+               round=np.zeros(D.n, dtype=np.int32), vce_group=g, point_factor=np.ones(len(groups)),
+               prior_factor=np.ones(2))
     p = _linearize(D, st, (), partials=False).p
     cnt = np.bincount(D.plane, minlength=D.n_planes)
     st.c = np.stack([np.bincount(D.plane, weights=p[k], minlength=D.n_planes) for k in range(3)], 1) / cnt[:, None]
-    st.dp = D.d + np.einsum("jk,jk->j", D.normals, st.c)
+    st.dp = D.planes.d + np.einsum("jk,jk->j", D.planes.normals, st.c)
     return st
+
+
+def point_corrections(D, t):
+    """The trajectory correction at every point (6, N): east, north, up (m), roll, pitch,
+    heading (rad); zero for components not estimated."""
+    lay, G = D.layout, D.groups
+    out = np.zeros((6, D.n))
+    if not lay.n_comp:
+        return out
+    ia = np.take(lay.start[G.strip] + G.knot_a * lay.n_comp, G.of_point)
+    ib = np.take(lay.start[G.strip] + G.knot_b * lay.n_comp, G.of_point)
+    for ci, c in enumerate(lay.components):
+        va, vb = t[ia + ci], t[ib + ci]
+        out[c] = va + D.lam * (vb - va)
+    return out
 
 
 # --- the model ---------------------------------------------------------------------------
 def _linearize(D, st, cal, partials=True):
     """Conditions f, A (8, N), B columns Bc of the parameters `cal` (indices into PARAMETERS),
     the plane columns e1.(p - c), e2.(p - c) and the points p (3, N), at the state st. Written
-    out component by component: a few products per point instead of (N, 3, 3) chains."""
+    out component by component: a few products per point instead of (N, 3, 3) chains. The
+    geometry is geo.sensor's forward model (tests/adjustment check it against it)."""
     v, x = st.v, st.x
+    gidx = D.groups.of_point
 
     def rep(a):       # group values -> points
-        return np.take(a, D.gidx)
+        return np.take(a, gidx)
 
-    r, pt, hd = D.att[0] + v[3], D.att[1] + v[4], D.att[2] + v[5]
-    g_att = st.off[D.g_strip, 3:]
-    for k, a in enumerate((r, pt, hd)):
-        if np.any(g_att[:, k]):
-            a += rep(g_att[:, k])
+    corr = point_corrections(D, st.t)
+    r = D.att[0] + v[3] + corr[3]
+    pt = D.att[1] + v[4] + corr[4]
+    hd = D.att[2] + v[5] + corr[5]
     cr, sr, cp, sp, ch, sh = np.cos(r), np.sin(r), np.cos(pt), np.sin(pt), np.cos(hd), np.sin(hd)
     del r, pt, hd
     rho_hat = D.rho + v[6]
@@ -54,7 +117,7 @@ def _linearize(D, st, cal, partials=True):
     del thp
     rs_y, rs_z = rho_p * s_t, rho_p * c_t
     rbore = r_bore(x[0], x[1], x[2])
-    rc = rbore @ D.rsb
+    rc = rbore @ D.cal.rsb
     rb = []
     for k in range(3):
         b = rc[k, 1] * rs_y
@@ -73,16 +136,14 @@ def _linearize(D, st, cal, partials=True):
     a1 += v[1]
     del y1, z1, x2
     R = D.rnl
-    gp = D.g_plane
+    gp = D.groups.plane
     gn = st.n[gp]
-    gc = st.c[gp]
     e1, e2 = plane_basis(st.n)
     ge1, ge2 = e1[gp], e2[gp]
-    gt = st.off[D.g_strip, :3] - gc
-    # f = n . (p - c) + d', e1p = e1 . (p - c), e2p = e2 . (p - c); p - c = pos + t - c + r_nl a
-    f = rep(st.dp[gp] + np.einsum("gk,gk->g", gn, gt))
-    e1p = rep(np.einsum("gk,gk->g", ge1, gt))
-    e2p = rep(np.einsum("gk,gk->g", ge2, gt))
+    # f = n . (p - c) + d', e1p = e1 . (p - c), e2p = e2 . (p - c); p = pos + dpos + r_nl a
+    f = rep(st.dp[gp] - np.einsum("gk,gk->g", gn, st.c[gp]))
+    e1p = rep(-np.einsum("gk,gk->g", ge1, st.c[gp]))
+    e2p = rep(-np.einsum("gk,gk->g", ge2, st.c[gp]))
     p = np.empty((3, D.n)) if not partials else None
     nj = [rep(gn[:, k]) for k in range(3)]
     for k in range(3):
@@ -90,15 +151,16 @@ def _linearize(D, st, cal, partials=True):
         pk += R[3 * k + 1] * a1
         pk += R[3 * k + 2] * a2
         pk += D.pos[k]
+        pk += corr[k]
         f += nj[k] * pk
         e1p += rep(ge1[:, k]) * pk
         e2p += rep(ge2[:, k]) * pk
         if p is not None:
-            p[k] = pk + rep(gt[:, k] + gc[:, k])
+            p[k] = pk
         del pk
-    out = SimpleNamespace(f=f, p=p)
+    del corr
     if not partials:
-        return out
+        return Linearization(f=f, p=p)
     m = []
     for k in range(3):                       # m = r_nl^T n
         mk = R[k] * nj[0]
@@ -154,8 +216,7 @@ def _linearize(D, st, cal, partials=True):
             Bc[col] = nb[i - 5]
         else:
             np.multiply(g, rho_hat, out=Bc[col])
-    out.A, out.Bc, out.e1p, out.e2p, out.e1, out.e2 = A, Bc, e1p, e2p, e1, e2
-    return out
+    return Linearization(f=f, A=A, Bc=Bc, e1p=e1p, e2p=e2p, e1=e1, e2=e2)
 
 
 def condition(problem, corrections=None, sensor=None, strip_offsets=None, normals=None, d=None):
@@ -163,18 +224,28 @@ def condition(problem, corrections=None, sensor=None, strip_offsets=None, normal
 
     corrections: (N, 8) added to the observations (OBSERVATIONS order); sensor: parameter values
     (default the problem's; the mounting R_s^b is always the problem's); strip_offsets (n_strips,
-    3) or (n_strips, 6) with the attitude offsets; normals (J, 3), d (J,): planes. Returns f (N,),
-    A (N, 8) and B (N, 15): d f / d (PARAMETERS, the point's strip offset x, y, z, the tangent
-    rotations a, b of its plane's normal about plane_basis(normals), its d). The columns of the
-    strip attitude offsets equal A's roll, pitch and heading columns."""
-    D = _prepare(problem, AdjustOptions(min_planes=1, min_plane_points=1))
+    3) or (n_strips, 6) constant trajectory corrections (with the attitude); normals (J, 3), d
+    (J,): planes. Returns f (N,), A (N, 8) and B (N, 15): d f / d (PARAMETERS, the point's
+    position correction east, north, up, the tangent rotations a, b of its plane's normal about
+    plane_basis(normals), its d). The columns of attitude corrections equal A's roll, pitch and
+    heading columns."""
+    import dataclasses
+
+    model = TrajectoryModel(components="full", knot_spacing_s=None, free=True)
+    D = _prepare(dataclasses.replace(problem, trajectory=model),
+                 AdjustOptions(min_planes=1, min_plane_points=1))
     off = np.zeros((D.n_strips, 6))
     if strip_offsets is not None:
         so = np.asarray(strip_offsets, float)
         off[:, :so.shape[1]] = so
-    st = SimpleNamespace(x=_sensor_vector(sensor or problem.sensor), v=np.zeros((8, D.n)), off=off,
-                         n=D.normals.copy() if normals is None else np.asarray(normals, float),
-                         c=np.zeros((D.n_planes, 3)), dp=D.d.copy() if d is None else np.asarray(d, float))
+    t = np.zeros(D.layout.size)
+    for s in range(D.n_strips):
+        t[D.layout.rows(np.array([s]), np.array([0]))[0]] = off[s]
+    st = State(x=_sensor_vector(sensor or problem.sensor), t=t, v=np.zeros((8, D.n)),
+               n=D.planes.normals.copy() if normals is None else np.asarray(normals, float),
+               c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy() if d is None else np.asarray(d, float),
+               active=np.ones(D.n, bool), reason=np.zeros(D.n, np.int8), round=np.zeros(D.n, np.int32),
+               vce_group=np.zeros(D.n, np.int64), point_factor=np.ones(1), prior_factor=np.ones(2))
     if corrections is not None:
         st.v = np.asarray(corrections, dtype=float).T[:, D.order].copy()
     lin = _linearize(D, st, tuple(range(9)))
@@ -182,16 +253,24 @@ def condition(problem, corrections=None, sensor=None, strip_offsets=None, normal
     return _unsort(D, lin.f), _unsort(D, lin.A).T.copy(), _unsort(D, B).T.copy()
 
 
-# --- normal equations, Schur elimination of the planes --------------------------------------
-def _strip_map(D, st):
-    """Per group, the strip-offset columns as combinations of (attitude columns of A, 1):
-    E (G, nsb, na + 1); a position offset acts through the plane normal, an attitude offset
-    through A's roll/pitch/heading column."""
-    na = len(D.acomps)
-    E = np.zeros((D.n_groups, len(D.ocomps), na + 1))
-    for r, c in enumerate(D.ocomps):
-        if c < 3:
-            E[:, r, na] = st.n[D.g_plane, c]
-        else:
-            E[:, r, D.acomps.index(c - 3)] = 1.0
-    return E
+def points_local(problem, corrections=None, sensor=None, trajectory=None):
+    """The problem's points in frame L (N, 3) as the adjustment's model puts them: sensor
+    (default the problem's), observation corrections (N, 8), trajectory corrections (one
+    geo.TrajectoryCorrection per strip, evaluated at problem.time)."""
+    import dataclasses
+
+    model = TrajectoryModel(components="none", knot_spacing_s=None, free=True)
+    D = _prepare(dataclasses.replace(problem, trajectory=model), AdjustOptions(min_planes=1, min_plane_points=1))
+    v = np.zeros((8, D.n)) if corrections is None else np.asarray(corrections, float).T[:, D.order].copy()
+    if trajectory is not None:
+        t = np.zeros(D.n) if problem.time is None else np.asarray(problem.time, float)[D.order]
+        for s, tc in enumerate(trajectory):
+            m = D.strip == s
+            dpos, datt = tc.at(t[m])
+            v[3:6, m] += datt.T
+            v[0:3, m] += np.einsum("kjn,kn->jn", D.rnl.reshape(3, 3, -1)[:, :, m], dpos.T)   # L -> NED
+    st = State(x=_sensor_vector(sensor or problem.sensor), t=np.zeros(0), v=v, n=D.planes.normals.copy(),
+               c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy(), active=np.ones(D.n, bool),
+               reason=np.zeros(D.n, np.int8), round=np.zeros(D.n, np.int32), vce_group=np.zeros(D.n, np.int64),
+               point_factor=np.ones(1), prior_factor=np.ones(2))
+    return _unsort(D, _linearize(D, st, (), partials=False).p).T.copy()

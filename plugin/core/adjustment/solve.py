@@ -1,42 +1,92 @@
 """The Gauss-Helmert adjustment of the calibration on tie planes (seed eq. 5-10): iterate,
-snoop, assemble the result. The model, the solution and the statistics: docs/ARCHITECTURE.md
-(Adjustment)."""
+estimate the variance components, snoop, assemble the result. The model, the solution and the
+statistics: docs/ARCHITECTURE.md (Adjustment)."""
 
+import dataclasses
 import math
 import time
-from types import SimpleNamespace
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..config import PARAMETERS
 from ..errors import AdjustmentError
 from ..progress import ensure
-from .estimability import _estimability
-from .linearize import _initial_state, _linearize
-from .normals import _add_priors, _control_omega, _datum, _expand, _normals
+from . import vce
+from .estimability import _estimability, mean_correction_vectors
+from .linearize import _initial_state, _linearize, point_corrections
+from .normals import _add_priors, _control_omega, _datum, _expand, _normals, prior_omega
 from .prepare import _prepare, _unsort
-from .problem import _OFFSET_NAMES, AdjustmentResult, AdjustOptions, _vector_sensor
+from .problem import COMPONENT_NAMES, AdjustmentResult, AdjustOptions, Datum, _vector_sensor
 from .statistics import _dof, _plane_reports, _statistics
+
+
+@dataclass
+class Iteration:
+    """One Gauss-Helmert iteration: the linearisation, q_i = A_i C A_i^T, weights W, the
+    ReducedNormals, Qxx (over x = (cal, trajectory); None when not computed this time), the
+    condition residuals e = B d + w, the steps dx, dy and the largest step / sigma."""
+
+    lin: object
+    q: np.ndarray
+    W: np.ndarray
+    ne: object
+    Qxx: np.ndarray | None
+    e: np.ndarray
+    dx: np.ndarray
+    dy: np.ndarray
+    rel: float
+    N: np.ndarray
+    T: np.ndarray | None
 
 
 # --- the iteration -----------------------------------------------------------------------
 def _omega(D, st, cal):
     act = st.active
-    om = float(np.sum((st.v[:, act] ** 2) / D.var[:, None]))
+    scale = st.point_scale()
+    om = float(np.sum((st.v[:, act] ** 2) / (D.var[:, None] * scale[act])))
     for i in cal:
-        if D.mode[i] == "prior":
-            om += ((st.x[i] - D.prior[i]) / D.prior_sigma[i]) ** 2
-    if D.off_sigma is not None:
-        om += float(np.sum((st.off[:, list(D.ocomps)] / D.off_sigma) ** 2))
-    return om + _control_omega(D, st)
+        if D.cal.mode[i] == "prior":
+            om += ((st.x[i] - D.cal.prior[i]) / D.cal.prior_sigma[i]) ** 2
+    return om + prior_omega(D, st) + _control_omega(D, st)
 
 
-def _iterate(D, st, cal, Ts):
-    """One Gauss-Helmert iteration: linearise at st, solve, update st. Returns the pieces."""
-    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+def _inverse(N):
+    """(Cholesky factor, scaling, inverse or None) of a positive definite N, scaled to unit diagonal."""
+    from scipy.linalg import LinAlgError, cho_factor
+
+    dsc = np.diag(N).copy()
+    if not np.all(dsc > 0) or not np.all(np.isfinite(N)):
+        raise AdjustmentError("the reduced normal matrix has a zero or non-finite diagonal: a parameter does not "
+                              "influence the conditions; see the estimability messages")
+    dsc = 1.0 / np.sqrt(dsc)
+    try:
+        cf = cho_factor(N * np.outer(dsc, dsc), lower=False)
+    except LinAlgError:
+        raise AdjustmentError("the reduced normal matrix is singular: the planes do not determine the unknowns "
+                              "(see the estimability messages)") from None
+    return cf, dsc
+
+
+def _full_inverse(cf, dsc):
+    from scipy.linalg.lapack import dpotri
+
+    inv, info = dpotri(cf[0], lower=0)
+    if info != 0:
+        raise AdjustmentError("the reduced normal matrix could not be inverted (LAPACK dpotri info "
+                              f"{info}); see the estimability messages")
+    inv = np.triu(inv) + np.triu(inv, 1).T
+    return inv * np.outer(dsc, dsc)
+
+
+def _iterate(D, st, cal, Ts, want_inverse, sx):
+    """One Gauss-Helmert iteration: linearise at st, solve, update st. sx: the sigmas of x
+    for the convergence test (None: from this iteration's inverse)."""
+    from scipy.linalg import cho_solve
 
     lin = _linearize(D, st, cal)
     A = lin.A
+    scale = st.point_scale()
     q = np.zeros(D.n)
     w = lin.f                          # becomes the misclosure w = f + A (l0 - l^)
     tmp = np.empty(D.n)
@@ -46,94 +96,117 @@ def _iterate(D, st, cal, Ts):
         q += tmp
         np.multiply(A[k], st.v[k], out=tmp)
         w -= tmp
+    q *= scale
     lin.w = w
     W = 1.0 / q
     W[~st.active] = 0.0
     ne = _normals(D, st, lin, cal, W)
-    nc, nsb = ne.nc, ne.nsb
+    nc = ne.nc
     T = _expand(nc, Ts)
-    N = T.T @ ne.Nred @ T
-    r = T.T @ ne.rred
+    N, r = ne.N, ne.r.copy()
     _add_priors(D, cal, st, N, r)
-    Qt = np.zeros_like(N)
+    if T is not None:
+        N, r = T.T @ N @ T, T.T @ r
+    Qxx = None
     if N.size:
-        dsc = np.diag(N).copy()
-        if not np.all(dsc > 0) or not np.all(np.isfinite(N)):
-            raise AdjustmentError("the reduced normal matrix has a zero or non-finite diagonal: a parameter does not "
-                                  "influence the conditions; see the estimability messages")
-        dsc = 1.0 / np.sqrt(dsc)
-        try:
-            cf = cho_factor(N * np.outer(dsc, dsc))
-        except LinAlgError:
-            raise AdjustmentError("the reduced normal matrix is singular: the planes do not determine the unknowns "
-                                  "(see the estimability messages)") from None
-        Qt = cho_solve(cf, np.eye(N.shape[0])) * np.outer(dsc, dsc)
-    dt = Qt @ r
-    dx = T @ dt
-    Qxx = T @ Qt @ T.T
-    dy = ne.Nry - ne.K @ dx
-    # points: v = -Cvv A^T W (B d + w)
-    dts = dx[nc:].reshape(D.n_strips, nsb)
-    coef = np.einsum("gra,gr->ga", ne.E, dts[D.g_strip])        # per group, on (Sa, 1)
-    dyg = dy[D.g_plane]
-    e = np.take(coef[:, -1] + dyg[:, 2], D.gidx)                # e = B d + w
-    e += lin.w
+        cf, dsc = _inverse(N)
+        dt = cho_solve(cf, dsc * r) * dsc
+        if want_inverse or sx is None:
+            Qt = _full_inverse(cf, dsc)
+            Qxx = Qt if T is None else T @ Qt @ T.T
+            sx = np.sqrt(np.maximum(np.diag(Qxx), 0))
+    else:
+        dt = np.zeros(0)
+    dx = dt if T is None else T @ dt
+    dy = ne.plane_step(dx)
+    # the condition residuals e = B d + w per point, then v = -Cvv A^T W e
+    e = w + np.take(dy[:, 2], D.plane)
     if nc:
         e += dx[:nc] @ lin.Bc
-    for a, c in enumerate(D.acomps):
-        np.multiply(lin.A[3 + c], np.take(coef[:, a], D.gidx), out=tmp)
+    dcorr = point_corrections(D, dx[nc:])
+    gn = st.n[D.groups.plane]
+    for c in D.layout.components:
+        if c < 3:
+            np.multiply(np.take(gn[:, c], D.groups.of_point), dcorr[c], out=tmp)
+        else:
+            np.multiply(A[c], dcorr[c], out=tmp)
         e += tmp
-    np.multiply(lin.e1p, np.take(dyg[:, 0], D.gidx), out=tmp)
+    del dcorr
+    np.multiply(lin.e1p, np.take(dy[:, 0], D.plane), out=tmp)
     e += tmp
-    np.multiply(lin.e2p, np.take(dyg[:, 1], D.gidx), out=tmp)
+    np.multiply(lin.e2p, np.take(dy[:, 1], D.plane), out=tmp)
     e += tmp
-    np.multiply(W, e, out=tmp)                              # k = W (B d + w); v = -Cvv A^T k
-    tmp *= -1.0
+    np.multiply(W, e, out=tmp)
+    tmp *= -scale
     np.multiply(A, tmp, out=st.v)
     st.v *= D.var[:, None]
     st.x[list(cal)] += dx[:nc]
-    st.off[:, list(D.ocomps)] += dts
+    st.t += dx[nc:]
     nn = st.n + dy[:, :1] * lin.e1 + dy[:, 1:2] * lin.e2
     st.n = nn / np.linalg.norm(nn, axis=1)[:, None]
     st.dp = st.dp + dy[:, 2]
-    if not (np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))):
+    if not (np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v)) and np.all(np.isfinite(st.t))):
         raise AdjustmentError("the adjustment diverged (non-finite corrections); check the start values and planes")
-    Qyy_d = np.einsum("jam,mn,jan->ja", ne.K, Qxx, ne.K) + np.einsum("jaa->ja", ne.Ninv)
-    sx = np.sqrt(np.maximum(np.diag(Qxx), 0))
-    relx = np.abs(dx) / np.where(sx > 0, sx, np.inf)
-    sy = np.sqrt(np.maximum(Qyy_d, 0))
+    relx = np.abs(dx) / np.where(sx > 0, sx, np.inf) if dx.size else np.zeros(0)
+    sy = np.sqrt(np.maximum(np.einsum("jaa->ja", ne.Ninv), 0))
     rely = np.abs(dy) / np.where(sy > 0, sy, np.inf)
     rel = float(max(relx.max(initial=0.0), rely.max(initial=0.0)))
-    return SimpleNamespace(lin=lin, q=q, W=W, ne=ne, Qxx=Qxx, e=e, dx=dx, dy=dy, rel=rel, T=T)
+    return Iteration(lin=lin, q=q, W=W, ne=ne, Qxx=Qxx, e=e, dx=dx, dy=dy, rel=rel, N=N, T=T)
 
 
-def _run(D, st, cal, Ts, options, progress, history, rnd, frac):
-    """Iterate to convergence. Returns (last iteration, iterations, converged)."""
+def _finish_inverse(it):
+    """Qxx of the last iteration when it was not computed."""
+    if it.Qxx is None and it.N.size:
+        Qt = _full_inverse(*_inverse(it.N))
+        it.Qxx = Qt if it.T is None else it.T @ Qt @ it.T.T
+    elif it.Qxx is None:
+        it.Qxx = np.zeros((0, 0))
+    return it
+
+
+#: an intermediate phase (before a variance-component update or a snooping round) stops when
+#: every correction is below this many sigmas: its statistics do not need more
+LOOSE_SIGMA = 0.05
+
+
+def _run(D, st, cal, Ts, options, progress, history, rnd, label, loose, single=False):
+    """Iterate to convergence (loose: to LOOSE_SIGMA; single: one step, from a converged state
+    whose weights or points changed). Returns (last iteration with Qxx, iterations, converged)."""
     om_prev = None
     it = None
     tol = options.tolerance
-    for i in range(1, options.max_iterations + 1):
+    sx = None
+    done = sum(1 for h in history if h["round"] == rnd)
+    span = 1.0 / (options.max_rejection_rounds + 1 if options.snooping else 1)
+    budget = max(1, options.max_iterations - done)       # max_iterations holds per round, over its phases
+    for i in range(1, budget + 1):
         progress.check()
         it = None                      # free the previous iteration's arrays first
         t0 = time.perf_counter()
-        it = _iterate(D, st, cal, Ts)
+        it = _iterate(D, st, cal, Ts, want_inverse=i == 1, sx=sx)
+        if it.Qxx is not None:
+            sx = np.sqrt(np.maximum(np.diag(it.Qxx), 0))
         seconds = time.perf_counter() - t0
         om = _omega(D, st, cal)
         dof = _dof(D, st, cal, Ts)
-        history.append({"round": rnd, "iteration": i, "max_correction_sigma": it.rel,
+        history.append({"round": rnd, "vce": label, "iteration": done + i, "max_correction_sigma": it.rel,
                         "sigma0": math.sqrt(om / dof) if dof > 0 else float("nan"), "vtpv": om,
                         "seconds": seconds})
-        progress.update(frac(i), f"adjustment round {rnd}, iteration {i}: sigma0 {history[-1]['sigma0']:.4f}")
+        frac = min(0.98, (rnd + 1.0 - 0.7 ** (done + i)) * span)      # monotone over phases and rounds
+        progress.update(frac, f"adjustment round {rnd}, iteration {done + i}: sigma0 {history[-1]['sigma0']:.4f}")
+        if loose and (single or it.rel <= LOOSE_SIGMA):
+            return _finish_inverse(it), i, True
         if om_prev is not None and it.rel <= math.sqrt(tol) and abs(om - om_prev) <= tol * max(om, 1.0):
-            return it, i, True
+            return _finish_inverse(it), i, True
         om_prev = om
-    return it, options.max_iterations, False
+    return _finish_inverse(it), budget, False
 
 
 # --- adjust ----------------------------------------------------------------------------
 def adjust(problem, options=None, progress=None):
-    """Validate, check estimability, iterate the Gauss-Helmert adjustment, snoop for blunders
-    and mismatching planes, and return an AdjustmentResult."""
+    """Validate, check estimability, iterate the Gauss-Helmert adjustment, estimate the
+    variance components, snoop for blunders and mismatching planes, and return an
+    AdjustmentResult."""
     from scipy.stats import chi2, norm
     from scipy.stats import t as tdist
 
@@ -153,29 +226,34 @@ def adjust(problem, options=None, progress=None):
         warnings.append(f"{name} {why}")
     history = []
     rnd_max = options.max_rejection_rounds if options.snooping else 0
+    vce_max = options.vce_max_iterations if options.variance_components else 0
     total_iter = 0
     converged_all = True
     rnd = 0
+    n_vce = 0
+    comps = []
+    final = False
     while True:
         Ts, dnotes = _datum(D, st, extra)
         if _dof(D, st, cal, Ts) <= 0:
             raise AdjustmentError(f"{int(st.active.sum())} conditions do not give any redundancy for "
-                                  f"{len(cal)} calibration parameters, the strip offsets and {D.n_planes} planes")
-        span = 1.0 / (rnd_max + 1)
-
-        def frac(i, rnd=rnd):
-            return min(0.98, (rnd + min(i, options.max_iterations) / options.max_iterations) * span)
-
-        it, n_it, conv = _run(D, st, cal, Ts, options, progress, history, rnd, frac)
+                                  f"{len(cal)} calibration parameters, the trajectory corrections and {D.n_planes} planes")
+        it, n_it, conv = _run(D, st, cal, Ts, options, progress, history, rnd, n_vce, loose=not final,
+                              single=bool(history))
         total_iter += n_it
-        converged_all &= conv
         stats = _statistics(D, st, it, options)
-        if rnd >= rnd_max:
+        comps, f_pts, f_pri = vce.components(D, st, it, stats, options)
+        if final or sum(1 for h in history if h["round"] == rnd) >= options.max_iterations:
+            converged_all &= conv and final
             break
-        rejected = _snoop(D, st, stats, options, rnd + 1)
-        if not rejected:
-            break
-        rnd += 1
+        if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance):
+            st.point_factor, st.prior_factor = f_pts, f_pri
+            n_vce += 1
+            continue
+        if rnd < rnd_max and _snoop(D, st, stats, options, rnd + 1):
+            rnd += 1
+            continue
+        final = True          # nothing changes any more: converge strictly from here
     if not converged_all:
         warnings.append(f"the adjustment did not converge within {options.max_iterations} iterations "
                         f"(last correction {history[-1]['max_correction_sigma']:.3g} sigma)")
@@ -184,6 +262,9 @@ def adjust(problem, options=None, progress=None):
         if left:
             warnings.append(f"data snooping stopped after {rnd} rounds with {left} points still above the "
                             f"critical value {stats.crit:.2f}")
+    if vce_max and n_vce >= vce_max:
+        warnings.append(f"the variance components did not settle within {vce_max} iterations; the sigmas may be "
+                        "off by a few per cent")
     # --- estimates and statistics
     om = _omega(D, st, cal)
     dof = _dof(D, st, cal, Ts)
@@ -191,38 +272,51 @@ def adjust(problem, options=None, progress=None):
     # snooping truncates the w's at +-k: the kept points' expected sigma0^2 is c < 1
     k = stats.crit
     c_trunc = (1 - 2 * (k * norm.pdf(k) + norm.sf(k))) / (1 - options.alpha) if options.snooping and rnd_max else 1.0
-    cdf = float(chi2.cdf(om / c_trunc, dof))
+    om_apriori = _omega_apriori(D, st, cal)
+    sigma0_apriori = math.sqrt(om_apriori / dof)
+    cdf = float(chi2.cdf(om_apriori / c_trunc, dof))
     p_chi = 2 * min(cdf, 1 - cdf)
-    chi = {"statistic": om, "dof": dof, "truncation_factor": c_trunc, "p_value": p_chi, "alpha": options.alpha_global,
-           "passed": bool(p_chi >= options.alpha_global),
+    chi = {"statistic": om_apriori, "dof": dof, "truncation_factor": c_trunc, "p_value": p_chi,
+           "alpha": options.alpha_global, "passed": bool(p_chi >= options.alpha_global),
            "interval": [float(c_trunc * chi2.ppf(options.alpha_global / 2, dof)),
-                        float(c_trunc * chi2.ppf(1 - options.alpha_global / 2, dof))]}
-    if not chi["passed"]:
-        warnings.append(f"sigma0 = {sigma0:.3f}: the chi-square test of sigma0^2 against 1 fails (p = {p_chi:.3g}); "
-                        "the a priori sigmas do not match the data" + (" (too optimistic)" if sigma0 > 1 else " (too pessimistic)"))
-    nc, nsb = len(cal), len(D.ocomps)
+                        float(c_trunc * chi2.ppf(1 - options.alpha_global / 2, dof))],
+           "of": "the a priori sigmas (variance factors 1)", "variance_factor": sigma0_apriori ** 2}
+    warnings += vce.messages(comps, sigma0_apriori, options) if options.variance_components else (
+        [] if chi["passed"] or 0.8 <= sigma0 ** 2 <= 1.25 else
+        [f"sigma0 = {sigma0:.3f}: the a priori sigmas do not match the data "
+         + ("(too optimistic)" if sigma0 > 1 else "(too pessimistic)")])
+    nc = len(cal)
     Qxx = it.Qxx
-    all_names = [PARAMETERS[i] for i in cal] + [f"{_OFFSET_NAMES[c]}[{k}]" for k in range(D.n_strips) for c in D.ocomps]
-    keep = [i for i in range(len(all_names)) if i < nc or Qxx[i, i] > 1e-18 * max(1.0, np.abs(Qxx).max())]
-    names = [all_names[i] for i in keep]
-    Qk = Qxx[np.ix_(keep, keep)]
-    cov = sigma0 ** 2 * Qk
+    names = [PARAMETERS[i] for i in cal]
+    cov = sigma0 ** 2 * Qxx[:nc, :nc]
     sd = np.sqrt(np.diag(cov))
-    corr = cov / np.outer(sd, sd)
-    xall = np.concatenate([st.x[list(cal)], st.off[:, list(D.ocomps)].ravel()])
-    values = {n: float(xall[i]) for n, i in zip(names, keep)}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(sd, sd) if nc else cov
+    values = {n: float(st.x[i]) for n, i in zip(names, cal)}
     sigmas = {n: float(s) for n, s in zip(names, sd)}
     tcrit = float(tdist.isf(options.alpha_global / 2, dof))
     tests = {}
     for c, i in enumerate(cal):
-        tt = (st.x[i] - D.apriori[i]) / sd[c]
+        tt = (st.x[i] - D.cal.apriori[i]) / sd[c]
         tests[PARAMETERS[i]] = {"t": float(tt), "critical": tcrit, "significant": bool(abs(tt) > tcrit),
-                                "correction": float(st.x[i] - D.apriori[i])}
-    offs_sd = np.zeros((D.n_strips, 6))
-    offs_sd[:, list(D.ocomps)] = (sigma0 * np.sqrt(np.maximum(np.diag(Qxx)[nc:], 0))).reshape(D.n_strips, nsb)
+                                "correction": float(st.x[i] - D.cal.apriori[i])}
+    # trajectory corrections
+    lay = D.layout
+    Qtt = Qxx[nc:, nc:]
+    t_sd = sigma0 * np.sqrt(np.maximum(np.diag(Qtt), 0)) if lay.size else np.zeros(0)
+    corrections = lay.corrections(st.t, t_sd)
+    means = np.zeros((D.n_strips, 6))
+    means_sd = np.zeros((D.n_strips, 6))
+    for (s, ci), g in mean_correction_vectors(D, st.active).items():
+        c = lay.components[ci]
+        means[s, c] = g @ st.t
+        means_sd[s, c] = sigma0 * math.sqrt(max(g @ Qtt @ g, 0.0))
     # planes: covariance of (a, b, d) = J (Ninv + K Q K^T) J^T with d = d' - n . c
     ne = it.ne
-    Qyy = ne.Ninv + np.einsum("jam,mn,jbn->jab", ne.K, Qxx, ne.K)
+    from .statistics import _plane_local
+
+    _, S_kqk = _plane_local(D, it)
+    Qyy = ne.Ninv + S_kqk
     e1, e2 = it.lin.e1, it.lin.e2
     Jd = np.stack([-np.einsum("jk,jk->j", e1, st.c), -np.einsum("jk,jk->j", e2, st.c), np.ones(D.n_planes)], axis=1)
     plane_d = st.dp - np.einsum("jk,jk->j", st.n, st.c)
@@ -234,25 +328,36 @@ def adjust(problem, options=None, progress=None):
     for pt_ in plane_tests:
         if pt_["flagged"]:
             warnings.append(f"plane {pt_['plane_id']}: {pt_['flag_reason']}")
+    datum = _datum_report(D, st, it, Ts, sigma0)
+    rb_note = _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options)
     rejected = ~st.active
-    red = stats.red
-    sensor = _vector_sensor(st.x, D.mounting)
+    sensor = _vector_sensor(st.x, D.cal.mounting)
     res = AdjustmentResult(
-        names=names, values=values, sigmas=sigmas, apriori={n: float(D.apriori[i]) for i, n in enumerate(PARAMETERS)},
-        sensor=sensor, fixed=fixed, strip_offsets=st.off[:, :3].copy(), strip_offset_sigmas=offs_sd[:, :3],
-        strip_attitude_offsets=st.off[:, 3:].copy(), strip_attitude_offset_sigmas=offs_sd[:, 3:],
-        strip_offsets_weighted=D.off_sigma is not None, sigma0=sigma0, dof=dof,
+        names=names, values=values, sigmas=sigmas,
+        apriori={n: float(D.cal.apriori[i]) for i, n in enumerate(PARAMETERS)},
+        sensor=sensor, fixed=fixed, trajectory_corrections=corrections,
+        strip_offsets=means[:, :3].copy(), strip_offset_sigmas=means_sd[:, :3].copy(),
+        strip_attitude_offsets=means[:, 3:].copy(), strip_attitude_offset_sigmas=means_sd[:, 3:].copy(),
+        strip_offsets_weighted=D.weighted, trajectory_components=tuple(lay.components), sigma0=sigma0, dof=dof,
         chi2=chi, covariance=cov, correlation=corr, tests=tests, iterations=total_iter, converged=converged_all,
-        history=history, plane_ids=list(D.plane_ids), plane_normals=st.n.copy(), plane_d=plane_d,
+        history=history, plane_ids=list(D.planes.ids), plane_normals=st.n.copy(), plane_d=plane_d,
         plane_sigma_angle=sig_angle, plane_sigma_d=sig_d, residual=_unsort(D, it.e), w=_unsort(D, stats.w),
-        redundancy=_unsort(D, red), rejected=_unsort(D, rejected), rejection_round=_unsort(D, st.round),
+        redundancy=_unsort(D, stats.red), rejected=_unsort(D, rejected), rejection_round=_unsort(D, st.round),
         rejection_reason=_unsort(D, st.reason), point_id=_unsort(D, D.point_id),
         plane_tests=plane_tests, group_tests=group_tests, warnings=warnings, estimability=est,
         n_points=int(st.active.sum()), n_planes=int(np.sum(np.bincount(D.plane[st.active], minlength=D.n_planes) > 0)),
         n_rejected=int(rejected.sum()), rounds=rnd, strip_names=list(D.strip_names), point_plane=_unsort(D, D.plane),
-        point_strip=_unsort(D, D.strip), notes=est.messages + [n for n in dnotes if n not in est.messages])
+        point_strip=_unsort(D, D.strip), variance_components=comps, sigma0_apriori_model=sigma0_apriori,
+        datum=datum, range_bias_note=rb_note,
+        notes=est.messages + [n for n in dnotes + lay.notes if n not in est.messages])
     progress.update(1.0, f"adjustment done: sigma0 {sigma0:.3f}, {res.n_rejected} points rejected")
     return res
+
+
+def _omega_apriori(D, st, cal):
+    """v^T P v with the a priori weights (every variance factor 1)."""
+    s = dataclasses.replace(st, point_factor=np.ones_like(st.point_factor), prior_factor=np.ones_like(st.prior_factor))
+    return _omega(D, s, cal)
 
 
 def _snoop(D, st, stats, options, rnd):
@@ -260,6 +365,7 @@ def _snoop(D, st, stats, options, rnd):
     (plane, strip) groups with |w| > max(critical, ratio * max group |w|), one per plane, or the
     points with |w| > max(critical, ratio * max point |w|). Returns the number rejected."""
     act = st.active
+    Gr = D.groups
     crit, ratio = stats.crit, options.rejection_ratio
     aw = np.where(act, np.abs(np.nan_to_num(stats.w)), 0.0)
     gw = np.where((stats.n_act > 0) & ~stats.excl, np.abs(np.nan_to_num(stats.wg)), 0.0)
@@ -270,10 +376,10 @@ def _snoop(D, st, stats, options, rnd):
         cand = np.flatnonzero(gw > max(stats.crit_g, ratio * gmax))
         best = {}
         for g in cand[np.argsort(-gw[cand])]:
-            best.setdefault(int(D.g_plane[g]), g)
-        bad = np.zeros(D.n_groups, dtype=bool)
+            best.setdefault(int(Gr.plane[g]), g)
+        bad = np.zeros(Gr.n, dtype=bool)
         bad[list(best.values())] = True
-        drop, code = act & bad[D.gidx], 2
+        drop, code = act & bad[Gr.of_point], 2
     else:
         drop, code = aw > max(crit, ratio * wmax), 1
     st.reason[drop], st.round[drop] = code, rnd
@@ -288,3 +394,125 @@ def _snoop(D, st, stats, options, rnd):
     st.active = act
     st.v[:, ~act] = 0.0
     return count
+
+
+# --- what the data cannot see -------------------------------------------------------------
+_DIRECTIONS = ("shift east", "shift north", "shift up", "rotation about east", "rotation about north",
+               "rotation about up")
+
+
+def _datum_directions(D, st):
+    """The six directions tie planes cannot see, as vectors over the trajectory parameters
+    (None when the components cannot express one): a common shift, and a common rotation
+    about the block centre (positions rotate about it, attitudes with it)."""
+    from ..geo.rotations import rot_z
+
+    lay = D.layout
+    centre = np.mean(D.pos, axis=1)
+    out = []
+    for k in range(6):
+        u = np.zeros(lay.size)
+        ok = True
+        for s, kn in enumerate(lay.knots):
+            pos, att, rnl = lay.state[s]
+            if k < 3:
+                vals = np.zeros((kn.size, 6))
+                vals[:, k] = 1.0
+            else:
+                axis = np.eye(3)[k - 3]
+                vals = np.zeros((kn.size, 6))
+                vals[:, :3] = np.cross(axis, pos - centre)
+                for q in range(kn.size):
+                    r, p, h = att[q]
+                    w_n = rnl[q].T @ axis                       # the rotation vector in NED
+                    ez, ey = np.array([0.0, 0, 1]), rot_z(h) @ np.array([0.0, 1, 0])
+                    ex = rot_z(h) @ np.array([np.cos(p), 0.0, -np.sin(p)])
+                    vals[q, 3:] = np.linalg.solve(np.column_stack([ex, ey, ez]), w_n)
+            for c in range(6):
+                if c in lay.components:
+                    u[lay.comp_index(s, lay.components.index(c))] = vals[:, c]
+                elif np.abs(vals[:, c]).max() > 1e-9:
+                    ok = False
+        out.append(u if ok and lay.size else None)
+    return out
+
+
+def _datum_report(D, st, it, Ts, sigma0):
+    """Datum: for each invisible direction what fixes it (control, the trajectory priors or
+    minimal constraints) and its sigma."""
+    nc = it.ne.nc
+    Qtt = it.Qxx[nc:, nc:]
+    prior_info = np.zeros((D.layout.size, D.layout.size))
+    for pb in D.priors:
+        prior_info[np.ix_(pb.index, pb.index)] += pb.precision / st.prior_factor[pb.kind]
+    Ntt = it.ne.N[nc:, nc:]
+    has_control = bool(np.any(D.planes.kind != 0))
+    rows = []
+    for name, u in zip(_DIRECTIONS, _datum_directions(D, st)):
+        if u is None or not u.any():
+            rows.append({"direction": name, "fixed_by": "not corrected (the trajectory's own)", "sigma": None})
+            continue
+        h = u / (u @ u)
+        sigma = sigma0 * math.sqrt(max(h @ Qtt @ h, 0.0))
+        data = float(u @ (Ntt - prior_info) @ u)
+        if Ts is not None and np.linalg.norm(Ts.T @ u) < 1e-6 * np.linalg.norm(u):
+            by = "minimal constraints (zero mean correction)"
+        elif has_control and data > float(u @ prior_info @ u):
+            by = "control planes"
+        elif D.weighted:
+            by = "trajectory priors (stays at the trajectory's own, zero mean correction)"
+        else:
+            by = "control planes" if has_control else "minimal constraints (zero mean correction)"
+        unit = "m" if name.startswith("shift") else "deg"
+        rows.append({"direction": name, "fixed_by": by,
+                     "sigma": sigma if unit == "m" else math.degrees(sigma), "unit": unit})
+    groups = {}
+    for r in rows:
+        groups.setdefault(r["fixed_by"], []).append(r["direction"])
+    summary = ("Tie planes cannot see a common shift or rotation of all strips. " +
+               "; ".join(f"{', '.join(v)}: {k}" for k, v in groups.items()) + ".")
+    return Datum(directions=rows, summary=summary)
+
+
+def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
+    """How well the range bias is determined, and without control what one surveyed plane would bring."""
+    if "range_bias" not in sigmas:
+        return None
+    have = bool(np.any(D.planes.kind != 0))
+    s_now = sigmas["range_bias"]
+    if have:
+        return (f"control planes fix the height datum: the range bias is determined to {100 * s_now:.2f} cm "
+                "(it also rests on the trajectory's height prior)")
+    live = np.bincount(D.plane[st.active], minlength=D.n_planes)
+    flat = np.flatnonzero((np.abs(st.n[:, 2]) > math.cos(math.radians(5.0))) & (live > 0))
+    if flat.size == 0:
+        return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm by the tie planes "
+                "alone; a surveyed flat plane (a sports ground, a flat roof) would fix the height datum")
+    j = int(flat[np.argmax(live[flat])])
+    kind = D.planes.kind.copy()
+    kind[j] = 1
+    sig = D.planes.ctrl_sigma.copy()
+    sig[j] = (math.radians(0.01), 0.02)
+    Dh = dataclasses.replace(D, planes=dataclasses.replace(D.planes, kind=kind, ctrl_sigma=sig))
+    lin = _linearize(Dh, st, cal)
+    lin.w = lin.f
+    ne = _normals(Dh, st, lin, cal, it.W)
+    N, r = ne.N, np.zeros(ne.m)
+    _add_priors(Dh, cal, st, N, r)
+    T = _expand(len(cal), Ts)
+    if T is not None:
+        N = T.T @ N @ T
+    try:
+        Q = np.linalg.inv(N)
+    except np.linalg.LinAlgError:
+        return None
+    c = [PARAMETERS[i] for i in cal].index("range_bias")
+    s_ctrl = sigma0 * math.sqrt(max(Q[c, c], 0.0))
+    return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm by the tie planes alone "
+            f"(through the different scan angles on flat surfaces); one surveyed plane of +-2 cm, e.g. plane "
+            f"{D.planes.ids[j]} ({int(live[j])} points), would bring it to {100 * s_ctrl:.2f} cm and fix the "
+            "height datum")
+
+
+def component_names(lay):
+    return [COMPONENT_NAMES[c] for c in lay.components]

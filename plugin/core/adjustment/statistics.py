@@ -1,72 +1,125 @@
 """Statistics after the adjustment: sigma0, redundancy, w-tests, plane and group tests."""
 
-from types import SimpleNamespace
+from dataclasses import dataclass
 
 import numpy as np
 
+from .normals import column_layout, point_columns
 from .problem import _finite_or_none
+
+#: points per block of the per-point quadratic forms (memory: block x L^2 floats)
+_BLOCK = 20000
+
+
+@dataclass
+class PointStatistics:
+    """After a converged round: h_i = B_i Q B_i^T, w_i, r_i per point; per group the w-test of
+    a common shift (wg, shift, its sigma, mean residual, excluded = no active point, n_act);
+    per plane the variance factor s2 over its redundancy r_sum and its p-value; the critical
+    values of points and groups."""
+
+    h: np.ndarray
+    w: np.ndarray
+    red: np.ndarray
+    crit: float
+    crit_g: float
+    wg: np.ndarray
+    shift: np.ndarray
+    sshift: np.ndarray
+    gmean: np.ndarray
+    excl: np.ndarray
+    n_act: np.ndarray
+    s2: np.ndarray
+    r_sum: np.ndarray
+    pvar: np.ndarray
 
 
 def _dof(D, st, cal, Ts):
     act = st.active
     live = np.bincount(D.plane[act], minlength=D.n_planes) > 0
-    n_obs = int(act.sum()) + sum(D.mode[i] == "prior" for i in cal) + 3 * int(np.sum(live & (D.kind == 1)))
-    if D.off_sigma is not None:
-        n_obs += D.n_strips * len(D.ocomps)
-    n_unk = len(cal) + Ts.shape[1] + 3 * int(np.sum(live & (D.kind != 2)))
+    n_obs = int(act.sum()) + sum(D.cal.mode[i] == "prior" for i in cal) + 3 * int(np.sum(live & (D.planes.kind == 1)))
+    mt = D.layout.size
+    if D.weighted:
+        n_obs += mt
+    n_traj = mt if Ts is None else Ts.shape[1]
+    n_unk = len(cal) + n_traj + 3 * int(np.sum(live & (D.planes.kind != 2)))
     return n_obs - n_unk
 
 
 # --- statistics ------------------------------------------------------------------------
-def _point_columns(D, it):
-    """The per-point columns z = (Bc, Sa, e1.(p - c), e2.(p - c), 1) of the group forms (None = 1)."""
-    lin = it.lin
-    return list(lin.Bc) + [lin.A[3 + c] for c in D.acomps] + [lin.e1p, lin.e2p, None]
+def _plane_local(D, it):
+    """Per plane RK = Q_loc K^T (J, l, 3) and S = K Q_loc K^T (J, 3, 3), Q_loc = Qxx over the
+    plane's columns (chunked over planes: memory stays linear)."""
+    from .normals import scatter
+
+    ne = it.ne
+    J, l = ne.cols.shape
+    m = ne.m
+    Qflat = np.zeros((m + 1, m + 1))
+    Qflat[:m, :m] = it.Qxx
+    Qflat = Qflat.ravel()
+    RK = np.zeros((J, l, 3))
+    S = np.empty((J, 3, 3))
+    for planes, width, idx in scatter(D, ne.nc).plane_chunks(m):
+        Q = Qflat[idx].reshape(planes.size, width, width)
+        rk = Q @ ne.K[planes, :, :width].transpose(0, 2, 1)
+        RK[planes, :width] = rk
+        S[planes] = ne.K[planes, :, :width] @ rk
+    return RK, S
 
 
 def _group_forms(D, it):
-    """Per (plane, strip) group g the matrix H_g with B_i Q B_k^T = z_i^T H_g z_k for two points of
-    the group (z from _point_columns): Q the cofactor matrix of all unknowns, the plane blocks from
-    the Schur elimination (Q_yy = Ninv + K Qxx K^T, Q_xy = -Qxx K^T)."""
-    ne = it.ne
-    nc, na, nsb, m = ne.nc, ne.na, ne.nsb, ne.m
-    G = D.n_groups
-    L = nc + na + 3
-    M = np.zeros((G, m, L))                                # z -> (cal, strip offsets, plane) columns
-    M[:, np.arange(nc), np.arange(nc)] = 1.0
-    rows = nc + D.g_strip[:, None] * nsb + np.arange(nsb)
-    Ms = np.zeros((G, nsb, L))
-    Ms[:, :, nc:nc + na] = ne.E[:, :, :na]
-    Ms[:, :, L - 1] = ne.E[:, :, na]
-    M[np.arange(G)[:, None], rows] = Ms
-    M[:, :, nc + na:] -= ne.K[D.g_plane].transpose(0, 2, 1)
-    H = np.einsum("gml,mn,gnk->glk", M, it.Qxx, M, optimize=True)
-    H[:, nc + na:, nc + na:] += ne.Ninv[D.g_plane]
+    """Per (plane, strip, interval) group g the matrix H_g with B_i Q B_k^T = z_i^T H_g z_k for
+    two points of the group (z = (Bc, point_columns)): Q the cofactor matrix of all unknowns,
+    the plane blocks from the Schur elimination (Q_yy = Ninv + K Qxx K^T, Q_xy = -Qxx K^T)."""
+    ne, Gr = it.ne, D.groups
+    nc = ne.nc
+    na, s_idx, y_idx = column_layout(D)
+    nv = 2 * na + 4
+    L = nc + nv
+    nsb = Gr.rows.shape[1]
+    G = Gr.n
+    xg = np.concatenate([np.broadcast_to(np.arange(nc), (G, nc)), nc + Gr.rows], axis=1)   # global x of the group
+    Mc = np.zeros((G, nc + nsb, L))
+    Mc[:, np.arange(nc), np.arange(nc)] = 1.0
+    if nsb:
+        Mc[:, nc:, nc + np.array(s_idx)] = ne.E
+    Qg = it.Qxx[xg[:, :, None], xg[:, None, :]]
+    H = np.transpose(Mc, (0, 2, 1)) @ Qg @ Mc
+    RK, S = _plane_local(D, it)
+    jl = np.concatenate([np.broadcast_to(np.arange(nc), (G, nc)), nc + Gr.local], axis=1)      # local places
+    Rg = RK[Gr.plane[:, None], jl]                                                          # (G, nx, 3)
+    C = np.transpose(Mc, (0, 2, 1)) @ Rg                                                    # (G, L, 3)
+    yz = nc + np.array(y_idx)
+    H[:, :, yz] -= C
+    H[:, yz, :] -= np.transpose(C, (0, 2, 1))
+    H[:, yz[:, None], yz[None, :]] += S[Gr.plane] + ne.Ninv[Gr.plane]
     return H
 
 
+def _z_columns(D, it):
+    return list(it.lin.Bc) + point_columns(D, it.lin)
+
+
 def _point_quadratic(D, it, H):
-    """h_i = B_i Q B_i^T per point, from the group forms."""
-    z = _point_columns(D, it)
-    h = np.zeros(D.n)
-    for a in range(len(z)):
-        for b in range(a, len(z)):
-            term = np.take(H[:, a, b] * (1.0 if a == b else 2.0), D.gidx)
-            if z[a] is not None:
-                term *= z[a]
-            if z[b] is not None:
-                term *= z[b]
-            h += term
+    """h_i = B_i Q B_i^T per point, from the group forms (in blocks of points)."""
+    z = _z_columns(D, it)
+    h = np.empty(D.n)
+    for a in range(0, D.n, _BLOCK):
+        sl = slice(a, min(a + _BLOCK, D.n))
+        Z = np.column_stack([np.ones(sl.stop - sl.start) if c is None else c[sl] for c in z])
+        Hp = H[D.groups.of_point[sl]]
+        h[sl] = np.sum(Z * (Hp @ Z[:, :, None])[:, :, 0], axis=1)
     return h
 
 
 def _group_quadratic(D, it, H, wt):
     """Per group: sum p, sum p e and c^T P B Q B^T P c (c the group's indicator) for weights wt."""
     def gs(x):
-        return np.add.reduceat(x, D.g_start)
+        return np.add.reduceat(x, D.groups.start)
 
-    zeta = np.array([gs(wt) if x is None else gs(wt * x) for x in _point_columns(D, it)])
-    return zeta[-1], gs(wt * it.e), np.einsum("lg,glk,kg->g", zeta, H, zeta)
+    zeta = np.array([gs(wt) if x is None else gs(wt * x) for x in _z_columns(D, it)])
+    return gs(wt), gs(wt * it.e), np.einsum("lg,glk,kg->g", zeta, H, zeta)
 
 
 def _statistics(D, st, it, options):
@@ -84,8 +137,9 @@ def _statistics(D, st, it, options):
     crit_g = float(norm.isf(options.alpha_group / 2))
     # groups: the active part, or (wholly excluded groups) the prediction
     Sp, Pe, quad = _group_quadratic(D, it, H, p * act)
-    n_act = np.add.reduceat(act.astype(np.int64), D.g_start)
-    excl = (n_act == 0) & (D.g_count > 0)
+    Gr = D.groups
+    n_act = np.add.reduceat(act.astype(np.int64), Gr.start)
+    excl = (n_act == 0) & (Gr.count > 0)
     var = Sp - quad
     valid = var > 1e-6 * np.maximum(Sp, 1e-300)
     if excl.any():
@@ -98,8 +152,8 @@ def _statistics(D, st, it, options):
         shift = np.where(valid, np.where(excl, Pe / np.where(Sp > 0, Sp, 1), Pe / np.where(valid, var, 1.0)), np.nan)
         sshift = np.where(valid, np.where(excl, np.sqrt(np.abs(var)) / np.where(Sp > 0, Sp, 1),
                                           1 / np.sqrt(np.where(valid, var, 1.0))), np.nan)
-    esum = np.bincount(D.gidx, weights=np.where(act | excl[D.gidx], it.e, 0.0), minlength=D.n_groups)
-    ecnt = np.where(excl, D.g_count, n_act)
+    esum = np.bincount(Gr.of_point, weights=np.where(act | excl[Gr.of_point], it.e, 0.0), minlength=Gr.n)
+    ecnt = np.where(excl, Gr.count, n_act)
     with np.errstate(invalid="ignore", divide="ignore"):
         gmean = esum / ecnt
     # planes: variance factor from their active points
@@ -109,8 +163,8 @@ def _statistics(D, st, it, options):
     with np.errstate(invalid="ignore", divide="ignore"):
         s2 = pe2 / r_sum
     pvar = np.where(r_sum > 0.5, chi2.sf(pe2, np.maximum(r_sum, 1e-9)), np.nan)
-    return SimpleNamespace(h=h, w=w, red=red, crit=crit, crit_g=crit_g, wg=wg, shift=shift, sshift=sshift, gmean=gmean,
-                           excl=excl, n_act=n_act, s2=s2, r_sum=r_sum, pvar=pvar)
+    return PointStatistics(h=h, w=w, red=red, crit=crit, crit_g=crit_g, wg=wg, shift=shift, sshift=sshift,
+                           gmean=gmean, excl=excl, n_act=n_act, s2=s2, r_sum=r_sum, pvar=pvar)
 
 
 def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
@@ -118,17 +172,30 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
 
     act = st.active
     crit = stats.crit_g
+    Gr = D.groups
+    with np.errstate(invalid="ignore"):
+        p_g = 2 * norm.sf(np.abs(stats.wg))
+    per_ps = {}
+    for g in range(Gr.n):
+        j, k = int(Gr.plane[g]), int(Gr.strip[g])
+        per_ps.setdefault((j, k), []).append(g)
     groups = []
     per_plane = {j: [] for j in range(D.n_planes)}
-    for g in range(D.n_groups):
-        j, k = int(D.g_plane[g]), int(D.g_strip[g])
+    for (j, k), gl in sorted(per_ps.items()):
+        # one row per (plane, strip): the interval with the largest |w| speaks for it
+        g = max(gl, key=lambda q: abs(stats.wg[q]) if np.isfinite(stats.wg[q]) else -1.0)
         wg = stats.wg[g]
         flagged = bool(np.isfinite(wg) and abs(wg) > crit)
-        entry = {"plane_id": D.plane_ids[j], "strip": k, "strip_name": D.strip_names[k], "n": int(D.g_count[g]),
-                 "n_used": int(stats.n_act[g]), "mean_residual_m": _finite_or_none(stats.gmean[g]),
+        n = int(sum(Gr.count[q] for q in gl))
+        n_used = int(sum(stats.n_act[q] for q in gl))
+        num = sum(stats.gmean[q] * (stats.n_act[q] if not stats.excl[q] else Gr.count[q]) for q in gl
+                  if np.isfinite(stats.gmean[q]))
+        den = sum((stats.n_act[q] if not stats.excl[q] else Gr.count[q]) for q in gl if np.isfinite(stats.gmean[q]))
+        entry = {"plane_id": D.planes.ids[j], "strip": k, "strip_name": D.strip_names[k], "n": n,
+                 "n_used": n_used, "mean_residual_m": _finite_or_none(num / den) if den else None,
                  "shift_m": _finite_or_none(stats.shift[g]), "shift_sigma_m": _finite_or_none(stats.sshift[g]),
-                 "w": _finite_or_none(wg), "p_value": _finite_or_none(2 * norm.sf(abs(wg))) if np.isfinite(wg) else None,
-                 "flagged": flagged, "excluded": bool(stats.excl[g])}
+                 "w": _finite_or_none(wg), "p_value": _finite_or_none(p_g[g]) if np.isfinite(wg) else None,
+                 "flagged": flagged, "excluded": bool(all(stats.excl[q] for q in gl))}
         groups.append(entry)
         per_plane[j].append(entry)
     planes = []
@@ -151,8 +218,8 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
             reasons.append(f"residuals too large for the a priori sigmas (variance factor {stats.s2[j]:.2f}, p = {pvar:.2g})")
         if cnt_act[j] == 0:
             reasons.append("no points left")
-        kind = ("tie", "weighted control", "fixed control")[int(D.kind[j])]
-        planes.append({"plane_id": D.plane_ids[j], "kind": kind, "normal": st.n[j].tolist(), "d": float(plane_d[j]),
+        kind = ("tie", "weighted control", "fixed control")[int(D.planes.kind[j])]
+        planes.append({"plane_id": D.planes.ids[j], "kind": kind, "normal": st.n[j].tolist(), "d": float(plane_d[j]),
                        "sigma_angle_deg": float(np.degrees(sig_angle[j])), "sigma_d_m": float(sig_d[j]),
                        "slope_deg": float(np.degrees(np.arccos(np.clip(st.n[j, 2], -1, 1)))),
                        "n_points": int(cnt[j]), "n_used": int(cnt_act[j]), "n_rejected_w": int(rej_w[j]),

@@ -94,11 +94,17 @@ def _apply_t(r, v):
     return np.einsum("nji,nj->ni", r, v)
 
 
-def forward_ecef(pos_ecef, lat, lon, roll, pitch, heading, rho_measured, theta_measured, sensor):
-    """Seed eq. 6 in ECEF: p = X + R_n^e R_b^n (l_b + R_bore R_s^b r_s(rho, theta))."""
+def forward(pos, r_nav, roll, pitch, heading, rho_measured, theta_measured, sensor):
+    """Seed eq. 6 in any frame F: p = X + R_n^F R_b^n (l_b + R_bore R_s^b r_s(rho, theta)), X in
+    F and r_nav = R_n^F (N, 3, 3) or (3, 3): R_n^e for ECEF, R_n^L for a local frame."""
     rb = body_vector(rho_measured, theta_measured, sensor)
     rn = _apply(r_b2n(roll, pitch, heading), rb)
-    return np.asarray(pos_ecef, dtype=float) + _apply(r_n2e(lat, lon), rn)
+    return np.asarray(pos, dtype=float) + _apply(np.asarray(r_nav, dtype=float), rn)
+
+
+def forward_ecef(pos_ecef, lat, lon, roll, pitch, heading, rho_measured, theta_measured, sensor):
+    """Seed eq. 6 in ECEF: p = X + R_n^e R_b^n (l_b + R_bore R_s^b r_s(rho, theta))."""
+    return forward(pos_ecef, r_n2e(lat, lon), roll, pitch, heading, rho_measured, theta_measured, sensor)
 
 
 def inverse_ecef(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor):

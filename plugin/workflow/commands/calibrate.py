@@ -6,8 +6,7 @@ import time
 
 import numpy as np
 
-from ...core.geo.rotations import r_b2n
-from ...core.geo.sensor import body_vector
+from ...core.geo.sensor import forward
 from ...core.io.staging import OutputStaging
 from .. import stages
 from ..calibration_file import sensor_json, strip_json
@@ -176,8 +175,8 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     problem, sample_idx = stages.build_problem(cfg, inputs, obs, planes, frame, seed=cfg["seed"])
     a = cfg["adjustment"]
     options = AdjustOptions(max_iterations=a["max_iterations"], tolerance=a["tolerance"],
-                                snooping=a["snooping"], alpha=a["alpha"],
-                                max_rejection_rounds=a["max_rejection_rounds"])
+                            snooping=a["snooping"], alpha=a["alpha"], max_rejection_rounds=a["max_rejection_rounds"],
+                            variance_components=a["variance_components"])
     t = time.time()
     result = adjust(problem, options, progress=progress.sub(0.6, 1.0))
     timings["adjust_s"] = time.time() - t
@@ -195,7 +194,13 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "frame": {"lat0_deg": np.degrees(frame.lat0), "lon0_deg": np.degrees(frame.lon0), "h0_m": frame.h0},
         "sensor_apriori": sensor_json(inputs.sensor),
         "sensor_estimated": sensor_json(result.sensor),
-        "strip_offsets_m": {n: list(map(float, v)) for n, v in zip([s.name for s in inputs.strips], result.strip_offsets)},
+        "trajectory_corrections": result.corrections_json(),
+        "strip_mean_offsets_m": {n: list(map(float, v)) for n, v in zip(result.strip_names, result.strip_offsets)},
+        "strip_mean_attitude_offsets_deg": {n: np.degrees(v).tolist()
+                                            for n, v in zip(result.strip_names, result.strip_attitude_offsets)},
+        "datum": result.datum.to_dict() if result.datum else None,
+        "variance_components": [v.to_dict() for v in result.variance_components],
+        "range_bias_note": result.range_bias_note,
         "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, obs)],
                    "crs_wkt": inputs.crs.wkt},
         "config": cfg,
@@ -213,33 +218,33 @@ def _rms(x):
     return float(np.sqrt(np.mean(x * x))) if x.size else None
 
 
-def corrected_local(problem, sensor, offsets=None, attitude_offsets=None):
-    """The adjustment sample's points in frame L under a sensor model, optionally with the
-    per-strip position offsets (frame L, m) and attitude offsets (added to roll, pitch,
-    heading, rad) that the adjustment estimated."""
+def corrected_local(problem, sensor, corrections=None):
+    """The adjustment sample's points in frame L under a sensor model (geo.sensor's forward
+    model), optionally with each strip's trajectory correction (one geo.TrajectoryCorrection per
+    strip, evaluated at the points' times) added to the recorded position and attitude."""
+    pos = np.asarray(problem.pos, float)
     roll, pitch, heading = problem.roll, problem.pitch, problem.heading
-    if attitude_offsets is not None:
-        att = np.asarray(attitude_offsets, float)[problem.strip]
-        roll, pitch, heading = roll + att[:, 0], pitch + att[:, 1], heading + att[:, 2]
-    rb = body_vector(problem.rho, problem.theta, sensor)
-    rn = np.einsum("nij,nj->ni", r_b2n(roll, pitch, heading), rb)
-    p = problem.pos + np.einsum("nij,nj->ni", problem.r_nl, rn)
-    if offsets is not None:
-        p = p + np.asarray(offsets, float)[problem.strip]
-    return p
+    if corrections is not None:
+        t = np.zeros(pos.shape[0]) if problem.time is None else np.asarray(problem.time, float)
+        dpos, datt = np.zeros_like(pos), np.zeros_like(pos)
+        for k, tc in enumerate(corrections):
+            m = problem.strip == k
+            dpos[m], datt[m] = tc.at(t[m])
+        pos = pos + dpos
+        roll, pitch, heading = roll + datt[:, 0], pitch + datt[:, 1], heading + datt[:, 2]
+    return forward(pos, problem.r_nl, roll, pitch, heading, problem.rho, problem.theta, sensor)
 
 
 def plane_residuals(problem, result, frame):
     """Point-to-plane distances of the adjustment sample before (a priori, initial planes) and
-    after (estimated parameters and planes)."""
+    after (estimated parameters, trajectory corrections and planes)."""
     n0 = np.array([p.normal for p in problem.planes])
     d0 = np.array([p.d for p in problem.planes])
     p_before = corrected_local(problem, problem.sensor)
     before = np.einsum("ij,ij->i", p_before, n0[problem.plane]) + d0[problem.plane]
     n1 = np.asarray(result.plane_normals)
     d1 = np.asarray(result.plane_d)
-    p_after = corrected_local(problem, result.sensor, result.strip_offsets,
-                              getattr(result, "strip_attitude_offsets", None))
+    p_after = corrected_local(problem, result.sensor, result.trajectory_corrections)
     after = np.einsum("ij,ij->i", p_after, n1[problem.plane]) + d1[problem.plane]
     return before, after
 
@@ -286,14 +291,36 @@ def write_products(cfg, inputs, cal, st, progress, timings):
 
 def summary(result):
     cal = result["calibration"]
-    lines = ["parameter                 value          sigma"]
+    lines = ["parameter                      value          sigma"]
     for name, p in cal["parameters"].items():
         if p.get("fixed"):
-            lines.append(f"{name:24s} {p['value']:+12.6f}   fixed: {p.get('reason', '')}")
+            lines.append(f"{name:29s} {p['value']:+12.6f}   {p.get('reason', '')}")
         else:
-            lines.append(f"{name:24s} {p['value']:+12.6f}   {p['sigma']:.6f}")
+            lines.append(f"{name:29s} {p['value']:+12.6f}   {p['sigma']:.6f}")
+        if p.get("meaning"):
+            lines.append(f"  ({p['meaning']})")
+    adj = cal.get("adjustment", {})
     lines.append(f"sigma0 {cal['sigma0']:.3f}, {cal['n_planes']} planes, {cal['n_points']} points, "
                  f"converged: {cal['converged']}")
+    s0 = adj.get("sigma0_apriori_model")
+    if s0 is not None:
+        vcs = [v for v in cal.get("variance_components", []) if v["estimated"]]
+        factors = ", ".join(f"{v['name']} {v['sigma_factor']:.2f}" for v in vcs[:8])
+        lines.append(f"a priori sigmas: sigma0 {s0:.3f} before the variance components"
+                     + (f"; sigma factors: {factors}" if factors else ""))
+    tc = cal.get("trajectory_corrections") or {}
+    if tc:
+        rows = []
+        for name, c in tc.items():
+            pos = np.asarray(c["position_m"], float)
+            att = np.asarray(c["attitude_deg"], float)
+            rows.append(f"{name} {len(c['knots_s'])} knots, up to {100 * np.abs(pos).max():.1f} cm, "
+                        f"{np.abs(att).max():.4f} deg")
+        lines.append("trajectory corrections: " + "; ".join(rows[:6]) + (" ..." if len(rows) > 6 else ""))
+    if cal.get("datum"):
+        lines.append(cal["datum"]["summary"])
+    if cal.get("range_bias_note"):
+        lines.append(cal["range_bias_note"])
     warnings = result.get("warnings", [])
     plane_w = [w for w in warnings if w.startswith("plane ")]
     for w in warnings:

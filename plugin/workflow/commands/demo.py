@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 
+from ..calibration_file import EFFECTIVE_ROLL_KEY
 from ._common import add_out_arg
 
 NAME = "demo"
@@ -59,14 +60,15 @@ def compare_with_truth(sim, result):
     params = result["calibration"]["parameters"]
     cmp_params = {}
     for name, p in params.items():
-        if name in true_params:
-            truth_value = true_params[name]
+        truth_name = "boresight_roll_deg" if name == EFFECTIVE_ROLL_KEY else name
+        if truth_name in true_params:
+            truth_value = true_params[truth_name]
             note = ""
-            if name == "boresight_roll_deg" and params.get("scan_angle_bias_deg", {}).get("fixed"):
+            if truth_name == "boresight_roll_deg" and params.get("scan_angle_bias_deg", {}).get("fixed"):
                 # roll and scan-angle offset are one degree of freedom (docs/CONVENTIONS.md):
                 # with the offset fixed at its a priori value the roll absorbs the rest
                 sab = params["scan_angle_bias_deg"]["value"]
-                truth_value = true_params[name] - (true_params.get("scan_angle_bias_deg", 0.0) - sab)
+                truth_value = true_params[truth_name] - (true_params.get("scan_angle_bias_deg", 0.0) - sab)
                 note = "roll - (true scan-angle offset - fixed value)"
             cmp_params[name] = {"estimate": p["value"], "sigma": p["sigma"], "truth": truth_value,
                                 "error": None if p.get("fixed") else p["value"] - truth_value,

@@ -1,0 +1,126 @@
+"""Variance component estimation: a variance factor per observation group (the points of each
+strip on tie planes and on control planes, the trajectory priors of position and attitude),
+by Foerstner's iteration f <- f * (v^T P v)_g / r_g, robust to blunders not yet snooped."""
+
+import math
+
+import numpy as np
+
+from .linearize import vce_groups
+from .normals import prior_omega
+from .problem import VarianceComponent
+
+_KIND = ("tie planes", "control planes")
+_PRIOR_NAMES = ("trajectory position prior", "trajectory attitude prior")
+_LIMITS = (1e-4, 1e4)
+
+
+def truncation_factor(k):
+    """E[w^2 | |w| < k] for a standard normal w: the expected v^T P v / r of kept points."""
+    from scipy.stats import norm
+
+    inside = 2 * norm.cdf(k) - 1
+    return 1.0 - 2 * k * norm.pdf(k) / inside
+
+
+def _prior_parts(D, st, it):
+    """Per trajectory-prior kind (position, attitude): (n, v^T P v, redundancy) with the current factors."""
+    nc = it.ne.nc
+    out = []
+    for kind in (0, 1):
+        n, tr = 0, 0.0
+        for pb in D.priors:
+            if pb.kind != kind:
+                continue
+            idx = nc + pb.index
+            n += idx.size
+            tr += float(np.sum(pb.precision * it.Qxx[np.ix_(idx, idx)])) / st.prior_factor[kind]
+        out.append((n, prior_omega(D, st, kind), n - tr))
+    return out
+
+
+def components(D, st, it, stats, options):
+    """The VarianceComponents at the current solution and the factors the next iteration
+    would take: (list, new point factors, new prior factors)."""
+    _, keys = vce_groups(D)
+    act = st.active & np.isfinite(stats.w)
+    k = stats.crit
+    kept = act & (np.abs(stats.w) <= k) if options.snooping else act
+    c = truncation_factor(k) if options.snooping else 1.0
+    p = 1.0 / it.q
+    om = np.bincount(st.vce_group[kept], weights=(p * it.e ** 2)[kept], minlength=len(keys))
+    red = np.bincount(st.vce_group[kept], weights=stats.red[kept], minlength=len(keys))
+    n = np.bincount(st.vce_group[act], minlength=len(keys))
+    out, f_pts = [], st.point_factor.copy()
+    for g, (s, kind) in enumerate(keys):
+        ok = red[g] >= options.vce_min_redundancy
+        if ok:
+            f_pts[g] = float(np.clip(st.point_factor[g] * om[g] / (red[g] * c), *_LIMITS))
+        out.append(VarianceComponent(name=f"points of {D.strip_names[s]} on {_KIND[kind]}", kind="points",
+                                     n=int(n[g]), redundancy=float(red[g]), factor=float(st.point_factor[g]),
+                                     estimated=bool(ok), strip=int(s)))
+    f_pri = st.prior_factor.copy()
+    if D.priors:
+        for kind, (n_k, om_k, r_k) in enumerate(_prior_parts(D, st, it)):
+            if n_k == 0:
+                continue
+            ok = r_k >= options.vce_min_redundancy
+            if ok:
+                f_pri[kind] = float(np.clip(st.prior_factor[kind] * om_k / r_k, *_LIMITS))
+            out.append(VarianceComponent(name=_PRIOR_NAMES[kind], kind="trajectory prior", n=int(n_k),
+                                         redundancy=float(r_k), factor=float(st.prior_factor[kind]), estimated=bool(ok)))
+    return out, f_pts, f_pri
+
+
+def converged(st, f_pts, f_pri, tol):
+    """True when no factor would change by more than tol (relative)."""
+    rel = [abs(a / b - 1) for a, b in zip(np.r_[f_pts, f_pri], np.r_[st.point_factor, st.prior_factor])]
+    return max(rel, default=0.0) <= tol
+
+
+def disagreement(comps, alpha):
+    """Per point group the two-sided F-test of its factor against the others' pooled factor
+    (p_value set on the components); returns the groups that disagree."""
+    from scipy.stats import f as fdist
+
+    pts = [c for c in comps if c.kind == "points" and c.estimated]
+    bad = []
+    if len(pts) < 2:
+        return bad
+    for c in pts:
+        rest = [o for o in pts if o is not c]
+        r_rest = sum(o.redundancy for o in rest)
+        pooled = sum(o.redundancy * o.factor for o in rest) / r_rest
+        F = c.factor / pooled
+        cdf = float(fdist.cdf(F, c.redundancy, r_rest))
+        c.p_value = 2 * min(cdf, 1 - cdf)
+        if c.p_value < alpha:
+            bad.append((c, F))
+    return bad
+
+
+def messages(comps, sigma0_apriori, options):
+    """Warnings that matter: the a priori sigmas off by more than options.vce_warn, or one
+    group disagreeing with the rest (significant and outside the same range)."""
+    lo, hi = options.vce_warn
+    out = []
+    f0 = sigma0_apriori ** 2
+    if not lo <= f0 <= hi:
+        out.append(f"the a priori sigmas are too {'optimistic' if f0 > 1 else 'pessimistic'}: the residuals say "
+                   f"sigma0 = {sigma0_apriori:.2f} (variance factor {f0:.2f}, outside {lo:g}-{hi:g}); the variance "
+                   "components rescale the observation groups, so the sigmas reported are the data's; to keep them "
+                   f"from the set-up, multiply the range, scan-angle and trajectory-noise sigmas by about "
+                   f"{math.sqrt(f0):.2f}")
+    for c, F in disagreement(comps, options.alpha_global):
+        if not lo <= F <= hi:
+            out.append(f"{c.name}: variance factor {c.factor:.2f}, {F:.2f} times the other strips' (p = {c.p_value:.2g}): "
+                       "this strip's points scatter differently (another scanner setting, a worse trajectory, "
+                       "vegetation on the planes?); check it in the report's residual plots")
+    for c in comps:
+        if c.kind == "trajectory prior" and c.estimated and not lo <= c.factor <= hi:
+            what = "position" if "position" in c.name else "attitude"
+            out.append(f"{c.name}: the trajectory {what} errors are {math.sqrt(c.factor):.2f} times the configured "
+                       f"sigmas (variance factor {c.factor:.2f}); the corrections and every sigma use the data's value; "
+                       f"set sigmas.{'position_m' if what == 'position' else 'attitude_deg'} and the wander "
+                       "accordingly for the next flights")
+    return out
