@@ -16,6 +16,8 @@ from ..core.report.context import (
     QcPair,
     ReportContext,
     SectionProfile,
+    TrajectorySeries,
+    VarianceRow,
     library_versions,
 )
 from ..core.report.pages import write_report
@@ -162,7 +164,7 @@ def settings_rows(cfg):
         ("sigma attitude (roll, pitch / heading)", f"{s['attitude_deg']} / {s['heading_deg'] or s['attitude_deg']} deg"),
         ("sigma range / scan angle", f"{s['range_m']} m / {s['scan_angle_deg']} deg"),
         ("estimated", ", ".join(f"{k}: {v if isinstance(v, str) else 'prior'}" for k, v in cfg["estimate"].items())),
-        ("per-strip trajectory offsets", cfg["strip_offsets"]),
+        ("trajectory corrections", _trajectory_setting(cfg)),
         ("plane source", f"{cfg['planes']['source']} (max sigma {cfg['planes']['max_sigma_m']} m, "
                          f"min {cfg['planes']['min_points']} points)"),
         ("time system / GPS week", f"{cfg['time_system']} / {cfg['gps_week'] or 'from the LAS header'}"),
@@ -171,6 +173,52 @@ def settings_rows(cfg):
          if cfg["output"].get("correction_method", "fast") == "fast" else "exact chain, point by point"),
     ]
     return rows
+
+
+def trajectory_series(res):
+    """The report's TrajectorySeries of an AdjustmentResult (times from each strip's first knot)."""
+    from ..core.adjustment.problem import COMPONENT_NAMES
+
+    names = [COMPONENT_NAMES[c] for c in res.trajectory_components]
+    out = []
+    for name, tc in zip(res.strip_names, res.trajectory_corrections):
+        zero = np.zeros_like(tc.position)
+        out.append(TrajectorySeries(
+            strip=name, time_s=tc.knots - tc.knots[0], position_m=tc.position,
+            position_sigma_m=tc.position_sigma if tc.position_sigma is not None else zero,
+            attitude_deg=np.degrees(tc.attitude),
+            attitude_sigma_deg=np.degrees(tc.attitude_sigma) if tc.attitude_sigma is not None else zero,
+            components=names))
+    return out if names else []
+
+
+def stochastic_notes(res):
+    """Sentences on the a priori sigmas' chi-square test, the datum and the range bias."""
+    chi = res.chi2
+    lo, hi = chi.get("interval", [float("nan"), float("nan")])
+    s0 = res.sigma0_apriori_model
+    notes = []
+    if s0 is not None:
+        notes.append(f"The a priori sigmas: sigma0 = {s0:.3f} with every variance factor 1; chi-square test "
+                     f"{chi['statistic']:.0f} in [{lo:.0f}, {hi:.0f}] at alpha {chi.get('alpha', 0.05):g}: "
+                     f"{'passed' if chi['passed'] else 'failed'} (p = {chi['p_value']:.2g}). After the variance "
+                     f"components sigma0 = {res.sigma0:.3f}; a warning is given only when a factor leaves "
+                     "0.8-1.25 or one group disagrees with the rest.")
+    if res.datum is not None:
+        notes.append(res.datum.summary)
+    if res.range_bias_note:
+        notes.append(res.range_bias_note[0].upper() + res.range_bias_note[1:] + ".")
+    return notes
+
+
+def _trajectory_setting(cfg):
+    comps = {"none": "none", "z": "height", "xyz": "position", "full": "position and attitude"}[cfg["strip_offsets"]]
+    tm = cfg.get("trajectory_model", {})
+    spacing = tm.get("knot_spacing_s")
+    how = "constant per strip" if spacing is None else f"in time, knots every {spacing:g} s"
+    prior = "free (minimal constraints)" if cfg["strip_offsets_free"] else (
+        f"priors: drift {tm.get('drift_time_s', 0):g} s, wander {tm.get('wander_time_s', 0):g} s")
+    return f"{comps}, {how}; {prior}" if comps != "none" else "none"
 
 
 def build_context(cfg, inputs, cal, outputs, corrected):
@@ -220,6 +268,10 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         crs_name=crs_name(inputs.crs.wkt),
         blunders=blunders(cal, inputs), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
+        trajectory_corrections=trajectory_series(res),
+        variance_components=[VarianceRow(name=v.name, n=v.n, redundancy=v.redundancy, sigma_factor=v.sigma_factor,
+                                         estimated=v.estimated, p_value=v.p_value) for v in res.variance_components],
+        stochastic_notes=stochastic_notes(res),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")],
     )

@@ -129,6 +129,34 @@ class Blunder:
 
 
 @dataclass
+class TrajectorySeries:
+    """One strip's estimated trajectory correction: knot times (s after the strip's first
+    knot), position east, north, up (K, 3, m) and attitude roll, pitch, heading (K, 3, deg)
+    with their sigmas; components: the names of the estimated ones."""
+
+    strip: str
+    time_s: np.ndarray
+    position_m: np.ndarray
+    position_sigma_m: np.ndarray
+    attitude_deg: np.ndarray
+    attitude_sigma_deg: np.ndarray
+    components: list
+
+
+@dataclass
+class VarianceRow:
+    """One observation group's variance component: name, observations, redundancy, the factor
+    of its a priori sigmas, whether it was estimated, and the test against the other groups."""
+
+    name: str
+    n: int
+    redundancy: float
+    sigma_factor: float
+    estimated: bool
+    p_value: Optional[float] = None
+
+
+@dataclass
 class ReportContext:
     """Everything the report shows. Units: as each field says; angles in degrees."""
 
@@ -187,6 +215,11 @@ class ReportContext:
     warnings: list = field(default_factory=list)
     #: extra (label, value) rows for the title page's results summary
     summary_extra: list = field(default_factory=list)
+    #: list of TrajectorySeries (one per strip) and VarianceRow; stochastic_notes: sentences on
+    #: the a priori sigmas' test, the datum and the range bias
+    trajectory_corrections: list = field(default_factory=list)
+    variance_components: list = field(default_factory=list)
+    stochastic_notes: list = field(default_factory=list)
 
 
 def library_versions():

@@ -51,6 +51,7 @@ from .layout import (
     _width_pt,
     _wrap,
 )
+from .trajectory_page import trajectory_section
 
 
 # --- sections ---------------------------------------------------------------------------
@@ -541,8 +542,8 @@ def write_report(path, ctx, progress=None):
     if not ctx.created:
         ctx = _with_created(ctx)
     doc = _Doc()
-    for section in (_title_page, _parameters, _correlations, _residuals, _qc, _cross_section, _planes_map,
-                    _blunders):
+    for section in (_title_page, _parameters, _correlations, trajectory_section, _residuals, _qc, _cross_section,
+                    _planes_map, _blunders):
         section(doc, ctx)
     tmp = partial_path(path)
     n = len(doc.pages)
