@@ -79,10 +79,10 @@ class TrajectoryModel:
     that scale both parts over time. max_parameters: above it the knot spacing grows."""
 
     components: str = "full"
-    knot_spacing_s: float | None = 3.0
+    knot_spacing_s: float | None = 1.0
     free: bool = False
-    drift_time_s: float = 600.0
-    wander_time_s: float = 10.0
+    drift_time_s: float = 30.0
+    wander_time_s: float = 1.5
     accuracy: object | None = None
     min_planes_per_interval: int = 3
     max_parameters: int = 4000
@@ -177,6 +177,13 @@ class Estimability:
     flat_terrain: bool = False
     trajectory_correlations: dict = field(default_factory=dict)   # bore-sight angle -> r with the mean correction
 
+    @property
+    def effective_roll(self):
+        """True when only omega - scan_angle_bias is determined and the roll carries it."""
+        d = self.degeneracy
+        return bool(d and d.get("exact") and "scan_angle_bias" not in self.estimable
+                    and "boresight_roll" in self.estimable)
+
     def to_dict(self):
         return {
             "candidates": list(self.candidates), "estimable": list(self.estimable),
@@ -185,7 +192,7 @@ class Estimability:
             "condition": _finite_or_none(self.condition),
             "condition_estimable": _finite_or_none(self.condition_estimable), "rank": int(self.rank),
             "weak_directions": self.weak_directions,
-            "predicted_sigmas": user_units(self.predicted_sigmas),
+            "predicted_sigmas": user_units(self.predicted_sigmas, self.effective_roll),
             "correlation": {"names": list(self.estimable), "matrix": np.round(self.correlation, 6).tolist()},
             "high_correlations": [[a, b, float(r)] for a, b, r in self.high_correlations],
             "boresight_vs_mean_trajectory_correction": {k: float(v) for k, v in self.trajectory_correlations.items()},
@@ -300,9 +307,7 @@ class AdjustmentResult:
     @property
     def effective_roll(self):
         """True when only omega - scan_angle_bias is determined and the roll carries it."""
-        deg = self.estimability.degeneracy
-        return bool(deg and deg.get("exact") and "scan_angle_bias" not in self.names
-                    and "boresight_roll" in self.names)
+        return self.estimability.effective_roll
 
     def parameters_json(self):
         """All nine calibration parameters at the user boundary (degrees / metres). With the
@@ -372,11 +377,14 @@ class AdjustmentResult:
         }
 
 
-def user_units(values):
-    """{core name: value} -> {user key (``_deg`` / ``_m``): value in degrees / metres}."""
+def user_units(values, effective_roll=False):
+    """{core name: value} -> {user key (``_deg`` / ``_m``; the effective roll's key when the roll
+    is the effective roll): value in degrees / metres}."""
     out = {}
     for name, v in values.items():
         key, f = _JSON.get(name, (name, 1.0))
+        if name == "boresight_roll" and effective_roll:
+            key = EFFECTIVE_ROLL_KEY
         out[key] = float(v) * f
     return out
 

@@ -79,8 +79,9 @@ def converged(st, f_pts, f_pri, tol):
 
 
 def disagreement(comps, alpha):
-    """Per point group the two-sided F-test of its factor against the others' pooled factor
-    (p_value set on the components); returns the groups that disagree."""
+    """Per point group the two-sided F-test of its factor against the others' (their median,
+    so that one deviant group does not make the rest look deviant; p_value set on the
+    components); returns the groups that disagree with their ratio."""
     from scipy.stats import f as fdist
 
     pts = [c for c in comps if c.kind == "points" and c.estimated]
@@ -90,8 +91,7 @@ def disagreement(comps, alpha):
     for c in pts:
         rest = [o for o in pts if o is not c]
         r_rest = sum(o.redundancy for o in rest)
-        pooled = sum(o.redundancy * o.factor for o in rest) / r_rest
-        F = c.factor / pooled
+        F = c.factor / float(np.median([o.factor for o in rest]))
         cdf = float(fdist.cdf(F, c.redundancy, r_rest))
         c.p_value = 2 * min(cdf, 1 - cdf)
         if c.p_value < alpha:

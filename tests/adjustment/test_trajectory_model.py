@@ -1,0 +1,171 @@
+"""The time-varying trajectory corrections, the variance components and what the result says
+(datum, range bias, held parameters), on synthetic flights (tests/adjustment/flights.py)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from plugin.core.adjustment.linearize import points_local
+from plugin.core.adjustment.problem import AdjustOptions, ParamSpec, PlaneInit, TrajectoryModel
+from plugin.core.adjustment.solve import adjust
+from plugin.core.adjustment.trajectory import place_knots
+from plugin.core.geo.sensor import forward
+from plugin.core.geo.trajectory_correction import TrajectoryCorrection
+from plugin.workflow.commands.calibrate import corrected_local
+
+from . import flights as F
+
+TRUE_EFFECTIVE = {"boresight_roll": F.TRUE.boresight[0] - F.TRUE.scan_angle_bias, "boresight_pitch": F.TRUE.boresight[1],
+                  "boresight_heading": F.TRUE.boresight[2], "range_bias": F.TRUE.range_bias}
+NOISY = {**F.SIGMAS, "position_h": 0.03, "position_v": 0.05, "roll_pitch": math.radians(0.003),
+         "heading": math.radians(0.005), "position_noise": 0.01, "attitude_noise": math.radians(0.0007)}
+CONSTANT = TrajectoryModel(components="full", knot_spacing_s=None)
+
+
+def test_knots_are_placed_where_the_strip_has_planes():
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0.0, 20.0, 4000))
+    planes = (t * 3).astype(int)                       # a new plane every third of a second
+    gap = (t > 8.0) & (t < 12.0)
+    planes[gap] = 999                                  # one plane only for four seconds
+    knots = place_knots(t, planes, 1.0, 3)
+    assert knots[0] == t[0] and knots[-1] == t[-1] and np.all(np.diff(knots) > 0)
+    steps = np.diff(knots)
+    assert np.all(steps[(knots[:-1] < 7.0)] < 1.2)     # one second apart where planes are dense
+    across = steps[(knots[:-1] <= 8.5) & (knots[1:] >= 11.5)]
+    assert across.size == 1 and across[0] > 3.0        # the interval grows over the gap to hold 3 planes
+    assert place_knots(t, planes, None, 3).tolist() == [0.5 * (t[0] + t[-1])]
+
+
+def test_the_adjustment_puts_the_points_where_the_forward_model_does():
+    """linearize's component-wise model equals geo.sensor's forward model, with trajectory corrections."""
+    problem, _ = F.simulate(3, n_per_group=6, strips=F.STRIPS[:2], planes=F.ROOFS[:5])
+    rng = np.random.default_rng(1)
+    sensor = F.TRUE.replace(range_scale=1e-4)
+    corr = []
+    for k in range(2):
+        t = problem.time[problem.strip == k]
+        kn = np.linspace(t.min(), t.max(), 4)
+        corr.append(TrajectoryCorrection(kn, rng.normal(0, 0.05, (4, 3)), rng.normal(0, 1e-4, (4, 3))))
+    got = points_local(problem, sensor=sensor, trajectory=corr)
+    want = corrected_local(problem, sensor, corr)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    plain = forward(problem.pos, problem.r_nl, problem.roll, problem.pitch, problem.heading, problem.rho,
+                    problem.theta, sensor)
+    np.testing.assert_allclose(points_local(problem, sensor=sensor), plain, rtol=0, atol=1e-9)
+    assert np.abs(got - plain).max() > 0.01
+
+
+@pytest.fixture(scope="module")
+def wandering():
+    """Four strips (an opposite pair, a higher line, a cross line) over a town, the trajectory
+    errors of issue 13's realistic profile (offsets, wander over 3-30 s and 60-600 s, white)."""
+    rng = np.random.default_rng(7)
+    planes = F.town(rng, half=450.0, step=50.0)
+    strips = F.long_strips(length=1100.0)[:4]
+    errors = F.realistic_errors(rng, len(strips))
+    problem, truth = F.simulate(7, n_per_group=12, planes=planes, strips=strips, errors=errors,
+                                sigmas=F.realistic_sigmas(), trajectory_model=TrajectoryModel(),
+                                noise={"range": 0.02})
+    return problem, truth, adjust(problem)
+
+
+def test_time_varying_corrections_follow_wandering_trajectory_errors(wandering):
+    problem, truth, res = wandering
+    assert res.converged and res.strip_offsets_weighted
+    for name, true in TRUE_EFFECTIVE.items():
+        err, sig = res.values[name] - true, res.sigmas[name]
+        assert abs(err) <= 4 * sig, (name, err, sig)
+        if name != "range_bias":
+            assert abs(err) <= math.radians(0.003) and sig < math.radians(0.004), (name, err, sig)
+    # the corrections: functions of time with knots about a second apart, with sigmas
+    for tc in res.trajectory_corrections:
+        assert tc.knots.size >= 10 and np.all(np.diff(tc.knots) < 3.0)
+        assert tc.position_sigma is not None and np.all(tc.attitude_sigma > 0)
+        back = TrajectoryCorrection.from_json(tc.to_json())
+        np.testing.assert_allclose(back.attitude, tc.attitude, rtol=1e-12, atol=1e-15)
+    # the corrected points are much nearer the truth than the true calibration alone puts them
+    # (the common shift of all strips is invisible to tie planes: compared with it removed)
+    keep = ~res.rejected
+    est = corrected_local(problem, res.sensor, res.trajectory_corrections) - truth["x"]
+    alone = corrected_local(problem, F.TRUE) - truth["x"]
+    rms = [np.sqrt(np.mean(np.sum((d[keep] - d[keep].mean(0)) ** 2, 1))) for d in (est, alone)]
+    assert rms[0] < 0.6 * rms[1], rms
+    # the variance components are estimated for every strip and both trajectory priors, near 1
+    groups = {v.name: v for v in res.variance_components}
+    assert {"trajectory position prior", "trajectory attitude prior"} <= set(groups)
+    assert all(0.8 < v.factor < 1.25 for v in groups.values() if v.kind == "points" and v.estimated)
+    assert all(v.estimated and 0.3 < v.factor < 3.0 for v in groups.values() if v.kind == "trajectory prior")
+    # and the datum: the priors hold what the tie planes cannot see
+    assert all("trajectory priors" in d["fixed_by"] for d in res.datum.directions)
+    assert "one surveyed plane" in res.range_bias_note
+
+
+def test_variance_components_make_the_sigmas_the_datas():
+    """The noise is twice the configured sigmas: the factors say so, sigma0 and the parameters'
+    sigmas are the same as with the right sigmas, and the report warns once."""
+    double = {k: 2 * v for k, v in F.SIGMAS.items()}
+    wrong, _ = F.simulate(21, n_per_group=60, noise=double)
+    right = dataclasses.replace(wrong, sigmas=double)
+    res_w, res_r = adjust(wrong), adjust(right)
+    assert 1.8 < res_w.sigma0_apriori_model < 2.2 and not res_w.chi2["passed"]
+    assert 0.9 < res_r.sigma0_apriori_model < 1.1
+    assert 0.95 < res_w.sigma0 < 1.05
+    f = [v.factor for v in res_w.variance_components if v.kind == "points"]
+    assert all(3.4 < x < 4.6 for x in f), f
+    for name in res_r.names:
+        assert 0.97 < res_w.sigmas[name] / res_r.sigmas[name] < 1.03, name
+        assert abs(res_w.values[name] - res_r.values[name]) < 0.05 * res_r.sigmas[name], name
+    said = [w for w in res_w.warnings if "too optimistic" in w]
+    assert len(said) == 1 and "multiply the range" in said[0]
+    assert not any("sigmas are too" in w for w in res_r.warnings)
+    # without the variance components the sigmas stay the a priori ones scaled by sigma0 only
+    plain = adjust(wrong, AdjustOptions(variance_components=False))
+    assert plain.variance_components and all(v.factor == 1.0 for v in plain.variance_components)
+
+
+def test_a_strip_that_disagrees_with_the_others_is_named():
+    problem, _ = F.simulate(22, n_per_group=60)
+    rng = np.random.default_rng(5)
+    m = problem.strip == 2
+    rho = problem.rho.copy()
+    rho[m] += rng.normal(0, 2.0 * F.SIGMAS["range"], m.sum())        # strip 2 scatters more
+    res = adjust(dataclasses.replace(problem, rho=rho))
+    comps = {v.strip: v for v in res.variance_components if v.kind == "points"}
+    assert comps[2].factor > 1.6 and all(0.8 < comps[k].factor < 1.25 for k in (0, 1, 3))
+    said = [w for w in res.warnings if "strip 2" in w and "other strips" in w]
+    assert len(said) == 1 and comps[2].p_value < 1e-6
+    assert not any("strip 0" in w or "strip 1" in w for w in res.warnings)
+
+
+def test_control_planes_fix_the_height_and_the_result_says_what_fixes_what():
+    problem, _ = F.simulate(23, n_per_group=40, sigmas=NOISY, trajectory_model=CONSTANT,
+                            errors=np.zeros((4, 6)), params=F.default_params())
+    res = adjust(problem)
+    assert {d["fixed_by"].split(" ")[0] for d in res.datum.directions} == {"trajectory"}
+    assert "one surveyed plane" in res.range_bias_note and "cm" in res.range_bias_note
+    # the flat plane (index 12, at the origin) surveyed: height fixed by control
+    planes = list(problem.planes)
+    planes[12] = PlaneInit(np.array([0.0, 0.0, 1.0]), 0.0, {"fixed": False, "sigma_angle": math.radians(0.01),
+                                                          "sigma_d": 0.01}, planes[12].plane_id)
+    res_c = adjust(dataclasses.replace(problem, planes=planes))
+    by = {d["direction"]: d["fixed_by"] for d in res_c.datum.directions}
+    assert by["shift up"] == "control planes" and "trajectory priors" in by["shift east"]
+    assert res_c.range_bias_note.startswith("control planes fix the height datum")
+    assert res_c.sigmas["range_bias"] < res.sigmas["range_bias"]
+
+
+def test_held_parameters_say_whether_the_user_or_the_default_held_them():
+    problem, _ = F.simulate(24, n_per_group=20)
+    params = F.default_params(lever_x=ParamSpec("fixed", by_default=True))
+    res = adjust(dataclasses.replace(problem, params=params))
+    pj = res.parameters_json()
+    assert "default set-up" in pj["lever_x_m"]["reason"] and "user" not in pj["lever_x_m"]["reason"]
+    assert "fixed by the user" in pj["lever_y_m"]["reason"]
+    # no value in radians under a key that reads as degrees
+    doc = res.to_dict()
+    assert set(doc["estimability"]["predicted_sigmas"]) <= set(pj)
+    roll = pj["boresight_roll_effective_deg"]
+    assert abs(doc["estimability"]["predicted_sigmas"]["boresight_roll_effective_deg"] - roll["sigma"]) < 0.5 * roll["sigma"]
