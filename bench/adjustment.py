@@ -3,7 +3,9 @@
 Synthetic block: four crossing flight lines 800 m up, planes (terrain facets and roof faces)
 spread over the block, every observation a pulse of one line hitting one plane, cast with
 the TRUE sensor (bore-sight and range bias errors) through plugin.core.georeferencing; the
-problem carries the a priori sensor (zero errors), as the pipeline gives it.
+problem carries the a priori sensor (zero errors), as the pipeline gives it, and the default
+trajectory model (per-strip corrections varying in time, knots 1 s apart, Gauss-Markov priors,
+variance components).
 
 Reference: linear extrapolation from the smallest size (ratio = extrapolated / measured,
 1 = linear, < 1 super-linear), the fitted exponent of time vs N, and the target of one
@@ -32,8 +34,15 @@ TARGET_N = 1_000_000
 TRUE_SENSOR = SensorModel.from_degrees(lever_arm=(0.2, 0.0, -0.3), boresight_deg=(0.05, -0.08, 0.12),
                                            range_bias=0.06)
 APRIORI_SENSOR = SensorModel.from_degrees(lever_arm=(0.2, 0.0, -0.3))
+#: the per-pulse noise drawn; the adjustment's sigmas add the trajectory's slow and wandering
+#: errors (the default model: time-varying corrections with Gauss-Markov priors)
 SIGMAS = {"position_h": 0.05, "position_v": 0.05, "roll_pitch": np.radians(0.005), "heading": np.radians(0.005),
           "range": 0.025, "scan_angle": np.radians(0.001)}
+MODEL_SIGMAS = {"position_h": 0.02, "position_v": 0.02, "roll_pitch": np.radians(0.002), "heading": np.radians(0.002),
+                "position_wander": 0.0125, "attitude_wander": np.radians(0.002), "position_noise": 0.05,
+                "attitude_noise": np.radians(0.005), "range": 0.025, "scan_angle": np.radians(0.001)}
+SPEED = 60.0          # m/s along the lines
+LINE_GAP_S = 60.0     # between the starts of two lines
 # (heading of the line in degrees, start point east, north in frame L)
 LINES = ((90.0, -400.0, -150.0), (270.0, 400.0, 150.0), (0.0, -100.0, -400.0), (180.0, 100.0, 400.0))
 FLY_HEIGHT = 800.0
@@ -102,8 +111,9 @@ def make_problem(n_obs, seed=0):
         inits.append(PlaneInit(normal=nj, d=float(d[j] + rng.normal(0.0, 0.2)), plane_id=j + 1))
     problem = AdjustmentProblem(
         sensor=APRIORI_SENSOR, pos=pos_l, r_nl=r_nl, roll=att[0], pitch=att[1],
-        heading=att[2], rho=rho, theta=theta, strip=strip, plane=plane, planes=inits, sigmas=dict(SIGMAS),
-        params={}, trajectory=TrajectoryModel(components="z", knot_spacing_s=None, free=True), n_strips=len(LINES), point_id=np.arange(n_obs))
+        heading=att[2], rho=rho, theta=theta, strip=strip, plane=plane, planes=inits, sigmas=dict(MODEL_SIGMAS),
+        params={}, time=300000.0 + strip * LINE_GAP_S + (s + 600.0) / SPEED, trajectory=TrajectoryModel(),
+        n_strips=len(LINES), point_id=np.arange(n_obs))
     return problem
 
 

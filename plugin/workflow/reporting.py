@@ -271,7 +271,8 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         trajectory_corrections=trajectory_series(res),
         variance_components=[VarianceRow(name=v.name, n=v.n, redundancy=v.redundancy, sigma_factor=v.sigma_factor,
                                          estimated=v.estimated, p_value=v.p_value) for v in res.variance_components],
-        stochastic_notes=stochastic_notes(res),
+        stochastic_notes=stochastic_notes(res) + ([f"The corrected strips take out: {doc['trajectory_applied']}."]
+                                                  if doc.get("trajectory_applied") else []),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")],
     )

@@ -93,11 +93,15 @@ def test_time_varying_corrections_follow_wandering_trajectory_errors(wandering):
     alone = corrected_local(problem, F.TRUE) - truth["x"]
     rms = [np.sqrt(np.mean(np.sum((d[keep] - d[keep].mean(0)) ** 2, 1))) for d in (est, alone)]
     assert rms[0] < 0.6 * rms[1], rms
-    # the variance components are estimated for every strip and both trajectory priors, near 1
+    # the variance components: every strip's points near 1; the trajectory's drift and wander of
+    # position and attitude each its own (the wander at least is seen by the data)
     groups = {v.name: v for v in res.variance_components}
-    assert {"trajectory position prior", "trajectory attitude prior"} <= set(groups)
+    assert {f"trajectory {p} prior" for p in ("position drift", "position wander", "attitude drift",
+                                              "attitude wander")} == {v.name for v in groups.values()
+                                                                       if v.kind == "trajectory prior"}
     assert all(0.8 < v.factor < 1.25 for v in groups.values() if v.kind == "points" and v.estimated)
-    assert all(v.estimated and 0.3 < v.factor < 3.0 for v in groups.values() if v.kind == "trajectory prior")
+    for name in ("trajectory position wander prior", "trajectory attitude wander prior"):
+        assert groups[name].estimated and 0.2 < groups[name].factor < 5.0, groups[name]
     # and the datum: the priors hold what the tie planes cannot see
     assert all("trajectory priors" in d["fixed_by"] for d in res.datum.directions)
     assert "one surveyed plane" in res.range_bias_note

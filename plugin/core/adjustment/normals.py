@@ -256,27 +256,26 @@ def _control_omega(D, st):
     return om
 
 
-def prior_matrix(D, st, kind=None):
-    """The trajectory priors' precision (mt, mt) with their variance factors (one kind or all)."""
-    mats = D.cache.get("prior")
-    if mats is None:
-        mats = [np.zeros((D.layout.size, D.layout.size)) for _ in range(2)]
-        for pb in D.priors:
-            mats[pb.kind][np.ix_(pb.index, pb.index)] += pb.precision
-        D.cache["prior"] = mats
-    if kind is not None:
-        return mats[kind] / st.prior_factor[kind]
-    return mats[0] / st.prior_factor[0] + mats[1] / st.prior_factor[1]
-
-
-def prior_omega(D, st, kind=None):
-    """t^T P t of the trajectory priors (with their variance factors), of one kind or all."""
-    om = 0.0
+def prior_matrix(D, st):
+    """The trajectory priors' precision (mt, mt) with the current variance factors (cached per factors)."""
+    key = ("prior", tuple(np.round(st.prior_factor, 12)))
+    hit = D.cache.get(key)
+    if hit is not None:
+        return hit
+    P = np.zeros((D.layout.size, D.layout.size))
     for pb in D.priors:
-        if kind is None or pb.kind == kind:
-            x = st.t[pb.index]
-            om += float(x @ pb.precision @ x) / st.prior_factor[pb.kind]
-    return om
+        P[np.ix_(pb.index, pb.index)] += pb.precision(st.prior_factor)
+    for k in [k for k in D.cache if isinstance(k, tuple) and k and k[0] == "prior"]:
+        del D.cache[k]                      # one set of factors at a time
+    D.cache[key] = P
+    return P
+
+
+def prior_omega(D, st):
+    """t^T P t of the trajectory priors (with their variance factors)."""
+    if not D.priors:
+        return 0.0
+    return float(st.t @ prior_matrix(D, st) @ st.t)
 
 
 # --- datum of free corrections ----------------------------------------------------------

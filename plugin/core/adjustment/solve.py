@@ -15,7 +15,7 @@ from ..progress import ensure
 from . import vce
 from .estimability import _estimability, mean_correction_vectors
 from .linearize import _initial_state, _linearize, point_corrections
-from .normals import _add_priors, _control_omega, _datum, _expand, _normals, prior_omega
+from .normals import _add_priors, _control_omega, _datum, _expand, _normals, prior_matrix, prior_omega
 from .prepare import _prepare, _unsort
 from .problem import COMPONENT_NAMES, AdjustmentResult, AdjustOptions, Datum, _vector_sensor
 from .statistics import _dof, _plane_reports, _statistics
@@ -246,7 +246,7 @@ def adjust(problem, options=None, progress=None):
         if final or sum(1 for h in history if h["round"] == rnd) >= options.max_iterations:
             converged_all &= conv and final
             break
-        if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance):
+        if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps):
             st.point_factor, st.prior_factor = f_pts, f_pri
             n_vce += 1
             continue
@@ -442,9 +442,7 @@ def _datum_report(D, st, it, Ts, sigma0):
     minimal constraints) and its sigma."""
     nc = it.ne.nc
     Qtt = it.Qxx[nc:, nc:]
-    prior_info = np.zeros((D.layout.size, D.layout.size))
-    for pb in D.priors:
-        prior_info[np.ix_(pb.index, pb.index)] += pb.precision / st.prior_factor[pb.kind]
+    prior_info = prior_matrix(D, st) if D.priors else np.zeros((D.layout.size, D.layout.size))
     Ntt = it.ne.N[nc:, nc:]
     has_control = bool(np.any(D.planes.kind != 0))
     rows = []

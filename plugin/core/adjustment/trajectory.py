@@ -156,15 +156,33 @@ def layout(model, time, strip, plane, n_strips, pos, att, rnl):
 
 
 # --- priors ------------------------------------------------------------------------------
+#: the four trajectory-prior variance components: (kind, part) with kind 0 position, 1 attitude
+#: and part 0 the slow drift, 1 the wander; index = 2 kind + part
+PRIOR_PARTS = ("position drift", "position wander", "attitude drift", "attitude wander")
+
+
 @dataclass
 class PriorBlock:
-    """The prior of one component of one strip's knots: parameter indices and the precision."""
+    """The prior of one component of one strip's knots: parameter indices and the covariance's
+    two parts (drift, wander), each (K, K); kind 0 position, 1 attitude. The precision with
+    variance factors f is (f_drift C_drift + f_wander C_wander)^-1."""
 
     strip: int
     component: int          # 0..5 (COMPONENT_NAMES)
     index: np.ndarray       # (K,) into the trajectory block
-    precision: np.ndarray   # (K, K)
-    kind: int               # 0 position, 1 attitude (the variance-component groups)
+    parts: tuple            # (C_drift, C_wander)
+    kind: int
+
+    def covariance(self, factors):
+        return factors[2 * self.kind] * self.parts[0] + factors[2 * self.kind + 1] * self.parts[1]
+
+    def precision(self, factors):
+        try:
+            P = np.linalg.inv(self.covariance(factors))
+        except np.linalg.LinAlgError:
+            raise AdjustmentError(f"trajectory prior of {COMPONENT_NAMES[self.component]}: the covariance of the "
+                                  "knots is singular; check the trajectory sigmas and correlation times") from None
+        return 0.5 * (P + P.T)
 
 
 def _mean_variance_factor(span, tau):
@@ -177,8 +195,8 @@ def _mean_variance_factor(span, tau):
 
 def prior_blocks(lay, slow, fast, model):
     """PriorBlocks of the knots: covariance sigma_slow(t) sigma_slow(t') exp(-|t - t'| /
-    drift_time) + the same for the wander. slow, fast: (6,) sigmas (east, north, up, roll,
-    pitch, heading). One-knot strips take the variance of the process' mean over the strip."""
+    drift_time) plus the same for the wander. slow, fast: (6,) sigmas (east, north, up, roll,
+    pitch, heading). One-knot strips take the variance of the processes' mean over the strip."""
     out = []
     for s, kn in enumerate(lay.knots):
         scale = np.ones((kn.size, 6))
@@ -193,22 +211,17 @@ def prior_blocks(lay, slow, fast, model):
             scale = np.where(good, acc / np.where(total > 0, total, 1.0), 1.0)
         dt = np.abs(kn[:, None] - kn[None, :])
         for ci, c in enumerate(lay.components):
-            sc = scale[:, c]
+            sc = np.outer(scale[:, c], scale[:, c])
             if kn.size == 1:
                 L = lay.span[s][1] - lay.span[s][0]
-                var = (slow[c] ** 2 * _mean_variance_factor(L, model.drift_time_s)
-                       + fast[c] ** 2 * _mean_variance_factor(L, model.wander_time_s))
-                cov = np.array([[var * sc[0] ** 2]])
+                parts = (sc * slow[c] ** 2 * _mean_variance_factor(L, model.drift_time_s),
+                         sc * fast[c] ** 2 * _mean_variance_factor(L, model.wander_time_s))
             else:
-                cov = np.outer(sc, sc) * (slow[c] ** 2 * np.exp(-dt / model.drift_time_s)
-                                          + fast[c] ** 2 * np.exp(-dt / model.wander_time_s))
-            try:
-                P = np.linalg.inv(cov)
-            except np.linalg.LinAlgError:
-                raise AdjustmentError(f"trajectory prior of {COMPONENT_NAMES[c]}: the covariance of the knots is "
-                                      "singular; check the trajectory sigmas and correlation times") from None
-            out.append(PriorBlock(strip=s, component=c, index=lay.comp_index(s, ci), precision=0.5 * (P + P.T),
-                                  kind=0 if c < 3 else 1))
+                parts = (sc * slow[c] ** 2 * np.exp(-dt / model.drift_time_s),
+                         sc * fast[c] ** 2 * np.exp(-dt / model.wander_time_s))
+            pb = PriorBlock(strip=s, component=c, index=lay.comp_index(s, ci), parts=parts, kind=0 if c < 3 else 1)
+            pb.precision(np.ones(4))        # refuses a singular covariance before any work
+            out.append(pb)
     return out
 
 

@@ -7,12 +7,15 @@ import math
 import numpy as np
 
 from .linearize import vce_groups
-from .normals import prior_omega
+from .trajectory import PRIOR_PARTS
 from .problem import VarianceComponent
 
 _KIND = ("tie planes", "control planes")
-_PRIOR_NAMES = ("trajectory position prior", "trajectory attitude prior")
+_PRIOR_NAMES = tuple(f"trajectory {p} prior" for p in PRIOR_PARTS)
 _LIMITS = (1e-4, 1e4)
+#: a trajectory prior's factor stays above this (sigma x 0.22): below it the data see no trajectory
+#: error worth modelling, and the factor would only creep towards zero
+PRIOR_FLOOR = 0.05
 
 
 def truncation_factor(k):
@@ -24,19 +27,26 @@ def truncation_factor(k):
 
 
 def _prior_parts(D, st, it):
-    """Per trajectory-prior kind (position, attitude): (n, v^T P v, redundancy) with the current factors."""
+    """Per trajectory-prior part (PRIOR_PARTS): (n, Omega, redundancy) with the current factors:
+    Omega = t^T P C_k P t and r = tr(C_k P) - tr(C_k P Q P), C_k the part's covariance with its
+    factor (Foerstner's estimator for covariance components; one part: v^T P v and n - tr(P Q))."""
     nc = it.ne.nc
-    out = []
-    for kind in (0, 1):
-        n, tr = 0, 0.0
-        for pb in D.priors:
-            if pb.kind != kind:
+    n, om, red = np.zeros(4, int), np.zeros(4), np.zeros(4)
+    for pb in D.priors:
+        idx = nc + pb.index
+        P = pb.precision(st.prior_factor)
+        Q = it.Qxx[np.ix_(idx, idx)]
+        Pt = P @ st.t[pb.index]
+        PQP = P @ Q @ P
+        for part in (0, 1):
+            k = 2 * pb.kind + part
+            Ck = st.prior_factor[k] * pb.parts[part]
+            if not np.any(Ck):
                 continue
-            idx = nc + pb.index
-            n += idx.size
-            tr += float(np.sum(pb.precision * it.Qxx[np.ix_(idx, idx)])) / st.prior_factor[kind]
-        out.append((n, prior_omega(D, st, kind), n - tr))
-    return out
+            n[k] += idx.size
+            om[k] += float(Pt @ Ck @ Pt)
+            red[k] += float(np.sum(Ck * P) - np.sum(Ck * PQP))
+    return [(int(n[k]), float(om[k]), float(red[k])) for k in range(4)]
 
 
 def components(D, st, it, stats, options):
@@ -66,16 +76,19 @@ def components(D, st, it, stats, options):
                 continue
             ok = r_k >= options.vce_min_redundancy
             if ok:
-                f_pri[kind] = float(np.clip(st.prior_factor[kind] * om_k / r_k, *_LIMITS))
+                f_pri[kind] = float(np.clip(st.prior_factor[kind] * om_k / r_k, PRIOR_FLOOR, _LIMITS[1]))
             out.append(VarianceComponent(name=_PRIOR_NAMES[kind], kind="trajectory prior", n=int(n_k),
                                          redundancy=float(r_k), factor=float(st.prior_factor[kind]), estimated=bool(ok)))
     return out, f_pts, f_pri
 
 
-def converged(st, f_pts, f_pri, tol):
-    """True when no factor would change by more than tol (relative)."""
+def converged(st, f_pts, f_pri, tol, comps=()):
+    """True when no factor would change by more than tol (relative), or by more than a quarter
+    of its own relative precision sqrt(2 / r) (the trajectory priors' redundancy is small)."""
+    red = {c.name: c.redundancy for c in comps if c.kind == "trajectory prior"}
+    lim = [tol] * len(f_pts) + [max(tol, 0.25 * np.sqrt(2.0 / max(red.get(n, 1e9), 1.0))) for n in _PRIOR_NAMES]
     rel = [abs(a / b - 1) for a, b in zip(np.r_[f_pts, f_pri], np.r_[st.point_factor, st.prior_factor])]
-    return max(rel, default=0.0) <= tol
+    return all(r <= t for r, t in zip(rel, lim))
 
 
 def disagreement(comps, alpha):
@@ -119,8 +132,16 @@ def messages(comps, sigma0_apriori, options):
     for c in comps:
         if c.kind == "trajectory prior" and c.estimated and not lo <= c.factor <= hi:
             what = "position" if "position" in c.name else "attitude"
-            out.append(f"{c.name}: the trajectory {what} errors are {math.sqrt(c.factor):.2f} times the configured "
-                       f"sigmas (variance factor {c.factor:.2f}); the corrections and every sigma use the data's value; "
-                       f"set sigmas.{'position_m' if what == 'position' else 'attitude_deg'} and the wander "
-                       "accordingly for the next flights")
+            part = "wander" if "wander" in c.name else "drift"
+            key = {("position", "drift"): "sigmas.position_m", ("position", "wander"): "sigmas.position_wander_m",
+                   ("attitude", "drift"): "sigmas.attitude_deg",
+                   ("attitude", "wander"): "sigmas.attitude_wander_deg"}[(what, part)]
+            if c.factor <= PRIOR_FLOOR * (1 + 1e-9):
+                out.append(f"{c.name}: the data see less trajectory {what} {part} than {math.sqrt(PRIOR_FLOOR):.2f} "
+                           f"times the configured sigma; the prior is held at that (variance factor {PRIOR_FLOOR:g}); "
+                           f"set {key} lower for the next flights")
+                continue
+            out.append(f"{c.name}: the trajectory's {what} {part} is {math.sqrt(c.factor):.2f} times the configured "
+                       f"sigma (variance factor {c.factor:.2f}); the corrections and every sigma use the data's value; "
+                       f"set {key} accordingly for the next flights")
     return out

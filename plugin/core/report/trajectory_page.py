@@ -52,8 +52,7 @@ def trajectory_section(doc, ctx):
     doc.paragraph("The recorded trajectory (GNSS/INS) is not wrong by a constant per strip: its errors wander. "
                   "The adjustment estimated, per strip, corrections of the position (east, north, up in the "
                   "block's local frame) and of the attitude (roll, pitch, heading) as functions of time, "
-                  "linear between the knots, held to the trajectory's own accuracy by a prior. Shaded: +-1 sigma. "
-                  "The corrected strips are the recorded trajectory plus these corrections.")
+                  "linear between the knots, held to the trajectory's own accuracy by a prior. Shaded: +-1 sigma.")
     for note in ctx.stochastic_notes:
         doc.paragraph(note, bullet=True)
     if ctx.variance_components:

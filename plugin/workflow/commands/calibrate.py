@@ -257,11 +257,12 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     t = time.time()
     offsets = None
     res = cal["result"]
+    applied = "none: the calibration only (output.apply_strip_offsets is false)"
     if cfg["output"]["apply_strip_offsets"] and cfg["strip_offsets"] != "none":
-        att = getattr(res, "strip_attitude_offsets", None)
-        if att is None:
-            att = np.zeros((len(inputs.strips), 3))
-        offsets = [(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
+        # the correction engine takes a constant offset per strip: each strip's mean correction
+        offsets = [(res.strip_offsets[k], res.strip_attitude_offsets[k]) for k in range(len(inputs.strips))]
+        applied = "each strip's mean trajectory correction, as a constant offset"
+    cal["json"]["trajectory_applied"] = applied
     reports = []
     outputs["corrected"] = stages.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
                                                  progress.sub(0.0, 0.5), strip_offsets=offsets,
