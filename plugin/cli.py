@@ -46,6 +46,15 @@ def _reexec_in_venv():
         sys.exit(2)
 
 
+def _in_cli_words(exc, args):
+    """A set-up error about an option given on this command line names its flag too."""
+    from .core.errors import ConfigError
+    from .workflow.commands._common import given_flag
+
+    flag = given_flag(args, exc.key) if isinstance(exc, ConfigError) else None
+    return f"{flag} (config key '{exc.key}'): {exc.detail}" if flag else str(exc)
+
+
 def main(argv=None):
     os.environ.setdefault("PROJ_DATA", "/usr/share/proj")
     if argv is None:
@@ -62,7 +71,7 @@ def main(argv=None):
         cfg = load_config(args.config, **overrides)
         result = mod.run(cfg, progress or PrintProgress(open(os.devnull, "w")))
     except StripCalError as exc:
-        sys.stderr.write(f"stripcal {args.command}: error: {exc}\n")
+        sys.stderr.write(f"stripcal {args.command}: error: {_in_cli_words(exc, args)}\n")
         return exc.exit_code
     except KeyboardInterrupt:
         sys.stderr.write(f"stripcal {args.command}: interrupted; partial outputs were removed\n")

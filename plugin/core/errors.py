@@ -44,6 +44,7 @@ class ConfigError(StripCalError):
 
     def __init__(self, key, message):
         self.key = key
+        self.detail = message
         super().__init__(f"config key '{key}': {message}")
 
 

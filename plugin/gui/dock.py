@@ -37,9 +37,11 @@ from qgis.PyQt.QtWidgets import (
 )
 
 from ..core.config import DEFAULT_ESTIMATE, PARAMETERS, load_config, save_config
+from ..core.options import get, put
 from ..core.errors import ConfigError, StripCalError
 from ..workflow import pipeline
-from . import layers
+from . import bindings, layers
+from .bindings import crs_setting
 from .maptool import RegionMapTool
 from .settings import Settings, read_project_setup, write_project_setup
 from .task import StripCalTask, start
@@ -69,13 +71,6 @@ QC_GROUPS = {"before": "Overlap dz before calibration", "after": "Overlap dz aft
 
 def icon(name):
     return QIcon(os.path.join(ICON_DIR, name))
-
-
-def crs_setting(crs):
-    """The config 'crs' value for a QgsCoordinateReferenceSystem (authority id when it has one)."""
-    if not crs.isValid():
-        return None
-    return crs.authid() or crs.toWkt(QgsCoordinateReferenceSystem.WKT_PREFERRED)
 
 
 #: Python packages the pipeline needs beyond what QGIS ships (pip names)
@@ -153,6 +148,7 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
         self._regions_layer_id = None
         self._strip_crs = QgsCoordinateReferenceSystem()
         self._filling = False
+        self._restoring_layers = False
         self.map_tool = RegionMapTool(iface.mapCanvas())
         self._save_timer = QTimer(self, singleShot=True, interval=400)
         self._save_timer.timeout.connect(self.save_settings)
@@ -171,19 +167,9 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
 
     # ------------------------------------------------------------------ set-up
     def _init_widgets(self):
-        for combo, items in (
-            (self.trajectoryFormatCombo, (("Automatic", "auto"), ("SBET (binary)", "sbet"), ("ASCII", "ascii"))),
-            (self.asciiAnglesCombo, (("degrees", "deg"), ("radians", "rad"))),
-            (self.timeSystemCombo, (("From the LAS header", "auto"), ("GPS seconds of week", "week_seconds"),
-                                    ("Adjusted standard GPS time", "adjusted_standard"))),
-            (self.lazCombo, (("as each input", None), ("LAS", False), ("LAZ", True))),
-            (self.methodCombo, (("shift model (fast)", "fast"), ("exact chain", "exact"))),
-            (self.stripOffsetsCombo, (("none", "none"), ("height (z)", "z"), ("x, y, z", "xyz"),
-                                      ("x, y, z and attitude", "full"))),
-            (self.controlModeCombo, (("weighted", "weighted"), ("fixed", "fixed"))),
-        ):
-            for text, data in items:
-                combo.addItem(text, data)
+        bindings.fill_combos(self)   # the option combos: the schema's choices
+        for text, data in (("degrees", "deg"), ("radians", "rad")):
+            self.asciiAnglesCombo.addItem(text, data)
         self.regionsLayerCombo.setFilters(QgsMapLayerProxyModel.PolygonLayer)
         self.regionsLayerCombo.setAllowEmptyLayer(True)
         self.crsWidget.setOptionVisible(self.crsWidget.CrsNotSet, True)
@@ -397,95 +383,71 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
             event.acceptProposedAction()
 
     # ------------------------------------------------------------------ config <-> widgets
-    @staticmethod
-    def _num(spin, base):
-        """Spin value, or the base value it shows (keeps the precision of a loaded set-up)."""
-        v = spin.value()
-        if base is not None and round(float(base), spin.decimals()) == round(v, spin.decimals()):
-            return base
-        return v
-
-    @staticmethod
-    def _set_combo(combo, data):
-        """Select ``data``; a value the combo does not list is added, never replaced."""
-        i = combo.findData(data)
-        if i < 0:
-            combo.addItem(str(data), data)
-            i = combo.count() - 1
-        combo.setCurrentIndex(i)
-
     def raw_config(self, command="calibrate"):
-        """The widgets' set-up as a config dict (not validated)."""
-        b = self._base
-        c = copy.deepcopy(b)
+        """The widgets' set-up as a config dict (not validated): every option the schema binds
+        to the dock read from its widgets; the others kept from the last loaded set-up."""
+        c = copy.deepcopy(self._base)
         c["command"] = command
-        c["strips"] = self.strips()
-        c["split_by_point_source"] = self.splitPsidCheck.isChecked()
-        c["crs"] = crs_setting(self.crsWidget.crs()) if self.crsCheck.isChecked() else None
-        c["trajectory"] = self.trajectoryFile.filePath() or None
-        c["trajectory_format"] = self.trajectoryFormatCombo.currentData()
-        ascii_opts = dict(b["trajectory_ascii"] or {})
-        columns = columns_from_text(self.asciiColumnsEdit.text())
-        if columns:
-            ascii_opts["columns"] = columns
-            ascii_opts["angle_units"] = self.asciiAnglesCombo.currentData()
-        else:
-            ascii_opts.pop("columns", None)
-        c["trajectory_ascii"] = ascii_opts
-        c["time_system"] = self.timeSystemCombo.currentData()
-        c["gps_week"] = self.gpsWeekSpin.value() or None
-        c["time_offset_s"] = self._num(self.timeOffsetSpin, b["time_offset_s"])
-        c["max_gap_s"] = self._num(self.maxGapSpin, b["max_gap_s"])
-        c["lever_arm"] = [self._num(s, v) for s, v in zip((self.leverXSpin, self.leverYSpin, self.leverZSpin),
-                                                            b["lever_arm"])]
-        c["mounting_deg"] = [self._num(s, v) for s, v in zip(
-            (self.mountRollSpin, self.mountPitchSpin, self.mountHeadingSpin), b["mounting_deg"])]
-        c["boresight_deg"] = [self._num(s, v) for s, v in zip(
-            (self.boreRollSpin, self.borePitchSpin, self.boreHeadingSpin), b["boresight_deg"])]
-        c["range_bias_m"] = self._num(self.rangeBiasSpin, b["range_bias_m"])
-        c["scan_angle_bias_deg"] = self._num(self.scanBiasSpin, b["scan_angle_bias_deg"])
-        ppm = self._num(self.rangeScaleSpin, b["range_scale"] * 1e6)
-        c["range_scale"] = b["range_scale"] if ppm == b["range_scale"] * 1e6 else ppm * 1e-6
-        s, bs = c["sigmas"], b["sigmas"]
-        s["position_m"] = self._num(self.sigPosSpin, bs["position_m"])
-        s["position_vertical_m"] = self._num(self.sigPosVSpin, bs["position_vertical_m"]) or None
-        s["attitude_deg"] = self._num(self.sigAttSpin, bs["attitude_deg"])
-        s["heading_deg"] = self._num(self.sigHeadSpin, bs["heading_deg"]) or None
-        s["range_m"] = self._num(self.sigRangeSpin, bs["range_m"])
-        s["scan_angle_deg"] = self._num(self.sigScanSpin, bs["scan_angle_deg"])
-        c["estimate"] = self._estimate()
-        c["strip_offsets"] = self.stripOffsetsCombo.currentData()
-        a = c["adjustment"]
-        a["max_iterations"] = self.maxIterSpin.value()
-        a["alpha"] = self._num(self.alphaSpin, b["adjustment"]["alpha"])
-        a["snooping"] = self.snoopingCheck.isChecked()
-        p, bp = c["planes"], b["planes"]
-        auto, regions = self.autoPlanesCheck.isChecked(), self.regionsCheck.isChecked()
-        p["source"] = {(True, False): "auto", (False, True): "regions", (True, True): "both"}.get(
-            (auto, regions), "none")
-        p["regions"] = self.regions_path() if regions else None
-        if regions and p["regions"] is None:
-            raise ConfigError("planes.regions", "no regions: draw them on the map or choose a polygon layer")
-        p["height_range"] = ([self.zMinSpin.value(), self.zMaxSpin.value()]
-                             if self.heightRangeCheck.isChecked() else None)
-        p["control"] = (self.controlFile.filePath() or None) if self.controlCheck.isChecked() else None
-        p["control_mode"] = self.controlModeCombo.currentData()
-        p["max_sigma_m"] = self._num(self.maxSigmaSpin, bp["max_sigma_m"])
-        p["min_points"] = self.minPointsSpin.value()
-        p["min_extent_m"] = self._num(self.minExtentSpin, bp["min_extent_m"])
-        p["max_points_per_plane_strip"] = self.maxPointsSpin.value()
-        c["out"] = self.outFolder.filePath() or None
-        c["overwrite"] = self.overwriteCheck.isChecked()
-        c["output"]["laz"] = self.lazCombo.currentData()
-        c["output"]["correction_method"] = self.methodCombo.currentData()
-        c["qc"]["cell_size_m"] = self._num(self.qcCellSpin, b["qc"]["cell_size_m"])
+        for o in bindings.DOCK_OPTIONS:
+            base = get(self._base, o.key)
+            custom = self._CUSTOM.get(o.key)
+            put(c, o.key, getattr(self, f"_get_{custom}")(base) if custom else bindings.read(self, o, base))
         return c
 
     def config(self, command="calibrate"):
         """The validated config for ``command`` (raises ConfigError naming the key)."""
         return load_config(self.raw_config(command))
 
-    def _estimate(self):
+    def set_config(self, cfg, restore_layers=True):
+        """Fill the widgets from a config dict or set-up file (validated first) and, unless
+        ``restore_layers`` is False, show its regions and footprints on the map."""
+        cfg = load_config(cfg)
+        self._filling = True
+        try:
+            self._base = copy.deepcopy(cfg)
+            self._restoring_layers = restore_layers
+            for o in bindings.DOCK_OPTIONS:
+                custom = self._CUSTOM.get(o.key)
+                if custom:
+                    getattr(self, f"_set_{custom}")(get(cfg, o.key))
+                else:
+                    bindings.write(self, o, get(cfg, o.key))
+            self._format_changed()
+            self._regions_enabled(self.regionsCheck.isChecked())
+            self.controlModeCombo.setEnabled(self.controlCheck.isChecked())
+        finally:
+            self._filling = False
+        self._changed()
+        if restore_layers:
+            self._preview_timer.start()
+
+    #: options whose widgets need more than one binding: key -> name of the _get_/_set_ pair
+    _CUSTOM = {"strips": "strips", "trajectory_ascii": "ascii", "estimate": "estimate",
+               "planes.source": "plane_source", "planes.regions": "regions"}
+
+    def _get_strips(self, _base):
+        return self.strips()
+
+    def _set_strips(self, paths):
+        self.stripsList.clear()
+        self.add_strips(paths)
+
+    def _get_ascii(self, base):
+        ascii_opts = dict(base or {})
+        columns = columns_from_text(self.asciiColumnsEdit.text())
+        if columns:
+            ascii_opts["columns"] = columns
+            ascii_opts["angle_units"] = self.asciiAnglesCombo.currentData()
+        else:
+            ascii_opts.pop("columns", None)
+        return ascii_opts
+
+    def _set_ascii(self, ascii_opts):
+        ascii_opts = ascii_opts or {}
+        self.asciiColumnsEdit.setText(columns_to_text(ascii_opts.get("columns")))
+        bindings.set_combo(self.asciiAnglesCombo, ascii_opts.get("angle_units", "deg"))
+
+    def _get_estimate(self, _base):
         out = {}
         for name in PARAMETERS:
             mode = self._mode_combos[name].currentText()
@@ -499,92 +461,39 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
                 raise ConfigError(f"estimate.{name}", "a prior needs a standard deviation (Estimate tab)") from None
         return out
 
-    def set_config(self, cfg, restore_layers=True):
-        """Fill the widgets from a config dict or set-up file (validated first) and, unless
-        ``restore_layers`` is False, show its regions and footprints on the map."""
-        cfg = load_config(cfg)
-        self._filling = True
-        try:
-            self._base = copy.deepcopy(cfg)
-            self.stripsList.clear()
-            self.add_strips(cfg["strips"])
-            self.splitPsidCheck.setChecked(cfg["split_by_point_source"])
-            self.crsCheck.setChecked(bool(cfg["crs"]))
-            self.crsWidget.setEnabled(bool(cfg["crs"]))
-            self.crsWidget.setCrs(layers.crs_from_setting(cfg["crs"]))
-            self.trajectoryFile.setFilePath(cfg["trajectory"] or "")
-            self._set_combo(self.trajectoryFormatCombo, cfg["trajectory_format"])
-            ascii_opts = cfg["trajectory_ascii"] or {}
-            self.asciiColumnsEdit.setText(columns_to_text(ascii_opts.get("columns")))
-            self._set_combo(self.asciiAnglesCombo, ascii_opts.get("angle_units", "deg"))
-            self._format_changed()
-            self._set_combo(self.timeSystemCombo, cfg["time_system"])
-            self.gpsWeekSpin.setValue(cfg["gps_week"] or 0)
-            self.timeOffsetSpin.setValue(cfg["time_offset_s"])
-            self.maxGapSpin.setValue(cfg["max_gap_s"])
-            for spins, key in (((self.leverXSpin, self.leverYSpin, self.leverZSpin), "lever_arm"),
-                               ((self.mountRollSpin, self.mountPitchSpin, self.mountHeadingSpin), "mounting_deg"),
-                               ((self.boreRollSpin, self.borePitchSpin, self.boreHeadingSpin), "boresight_deg")):
-                for spin, v in zip(spins, cfg[key]):
-                    spin.setValue(v)
-            self.rangeBiasSpin.setValue(cfg["range_bias_m"])
-            self.scanBiasSpin.setValue(cfg["scan_angle_bias_deg"])
-            self.rangeScaleSpin.setValue(cfg["range_scale"] * 1e6)
-            s = cfg["sigmas"]
-            self.sigPosSpin.setValue(s["position_m"])
-            self.sigPosVSpin.setValue(s["position_vertical_m"] or 0.0)
-            self.sigAttSpin.setValue(s["attitude_deg"])
-            self.sigHeadSpin.setValue(s["heading_deg"] or 0.0)
-            self.sigRangeSpin.setValue(s["range_m"])
-            self.sigScanSpin.setValue(s["scan_angle_deg"])
-            for name in PARAMETERS:
-                mode = cfg["estimate"].get(name, DEFAULT_ESTIMATE[name])
-                value_edit, sigma_edit = self._prior_edits[name]
-                if isinstance(mode, dict):
-                    self._mode_combos[name].setCurrentText("prior")
-                    value_edit.setText("" if mode.get("prior") is None else repr(mode["prior"]))
-                    sigma_edit.setText(repr(mode["sigma"]))
-                else:
-                    self._mode_combos[name].setCurrentText(mode)
-                    value_edit.clear()
-                    sigma_edit.clear()
-                self._mode_changed(name, self._mode_combos[name].currentText())
-            self._set_combo(self.stripOffsetsCombo, cfg["strip_offsets"])
-            a = cfg["adjustment"]
-            self.maxIterSpin.setValue(a["max_iterations"])
-            self.alphaSpin.setValue(a["alpha"])
-            self.snoopingCheck.setChecked(a["snooping"])
-            p = cfg["planes"]
-            self.autoPlanesCheck.setChecked(p["source"] in ("auto", "both"))
-            self.regionsCheck.setChecked(p["source"] in ("regions", "both"))
-            if restore_layers:
-                self._load_regions(p["regions"])
-            self._regions_enabled(self.regionsCheck.isChecked())
-            self.heightRangeCheck.setChecked(p["height_range"] is not None)
-            if p["height_range"] is not None:
-                self.zMinSpin.setValue(p["height_range"][0])
-                self.zMaxSpin.setValue(p["height_range"][1])
-            self.zMinSpin.setEnabled(p["height_range"] is not None)
-            self.zMaxSpin.setEnabled(p["height_range"] is not None)
-            self.controlCheck.setChecked(bool(p["control"]))
-            self.controlFile.setFilePath(p["control"] or "")
-            self.controlFile.setEnabled(bool(p["control"]))
-            self._set_combo(self.controlModeCombo, p["control_mode"])
-            self.controlModeCombo.setEnabled(bool(p["control"]))
-            self.maxSigmaSpin.setValue(p["max_sigma_m"])
-            self.minPointsSpin.setValue(p["min_points"])
-            self.minExtentSpin.setValue(p["min_extent_m"])
-            self.maxPointsSpin.setValue(p["max_points_per_plane_strip"])
-            self.outFolder.setFilePath(cfg["out"] or "")
-            self.overwriteCheck.setChecked(cfg["overwrite"])
-            self._set_combo(self.lazCombo, cfg["output"]["laz"])
-            self._set_combo(self.methodCombo, cfg["output"]["correction_method"])
-            self.qcCellSpin.setValue(cfg["qc"]["cell_size_m"])
-        finally:
-            self._filling = False
-        self._changed()
-        if restore_layers:
-            self._preview_timer.start()
+    def _set_estimate(self, modes):
+        for name in PARAMETERS:
+            mode = modes.get(name, DEFAULT_ESTIMATE[name])
+            value_edit, sigma_edit = self._prior_edits[name]
+            if isinstance(mode, dict):
+                self._mode_combos[name].setCurrentText("prior")
+                value_edit.setText("" if mode.get("prior") is None else repr(mode["prior"]))
+                sigma_edit.setText(repr(mode["sigma"]))
+            else:
+                self._mode_combos[name].setCurrentText(mode)
+                value_edit.clear()
+                sigma_edit.clear()
+            self._mode_changed(name, self._mode_combos[name].currentText())
+
+    def _get_plane_source(self, _base):
+        auto, regions = self.autoPlanesCheck.isChecked(), self.regionsCheck.isChecked()
+        return {(True, False): "auto", (False, True): "regions", (True, True): "both"}.get((auto, regions), "none")
+
+    def _set_plane_source(self, source):
+        self.autoPlanesCheck.setChecked(source in ("auto", "both"))
+        self.regionsCheck.setChecked(source in ("regions", "both"))
+
+    def _get_regions(self, _base):
+        if not self.regionsCheck.isChecked():
+            return None
+        path = self.regions_path()
+        if path is None:
+            raise ConfigError("planes.regions", "no regions: draw them on the map or choose a polygon layer")
+        return path
+
+    def _set_regions(self, path):
+        if self._restoring_layers:
+            self._load_regions(path)
 
     def restore_layers(self):
         """The set-up's layers (drawn regions, footprints), once QGIS can take layers."""

@@ -36,7 +36,9 @@ from qgis.core import (
 from qgis.PyQt.QtCore import QCoreApplication
 from qgis.PyQt.QtGui import QIcon
 
-from ..core.config import PARAMETERS, load_config
+from ..core.config import load_config
+from ..core.options import PARAMETERS, Crs, Modes, for_command, get, option, put
+from ..core.schema import Boolean, Choice, Integer, Number, Path, PathList, Vector
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
 from ..gui import layers
@@ -98,51 +100,34 @@ def _style_difference(limit):
     return style
 
 
+_NOT_GIVEN = object()
+_UNIT_WORDS = {"deg": "degrees"}
+
+
+def _is_destination(o):
+    return isinstance(o.type, Path) and o.type.kind == "folder"
+
+
+def _number(name, label, integer, lo, hi):
+    kind = QgsProcessingParameterNumber.Integer if integer else QgsProcessingParameterNumber.Double
+    p = QgsProcessingParameterNumber(name, label, kind, None, True)
+    if lo is not None:
+        p.setMinimum(lo)
+    if hi is not None:
+        p.setMaximum(hi)
+    return p
+
+
 class StripCalAlgorithm(QgsProcessingAlgorithm):
-    """Shared parameters and the run; subclasses set COMMAND, GROUPS and the texts."""
+    """The parameters (one per option of the schema the command takes, core/options.py) and
+    the run; subclasses set COMMAND and the texts."""
 
     COMMAND = ""
     DISPLAY = ""
     HELP = ""
-    #: which parameter groups the algorithm has, in dialog order
-    GROUPS = ()
     TRAJECTORY_REQUIRED = True
-
     CONFIG = "CONFIG"
-    STRIPS = "STRIPS"
-    SPLIT = "SPLIT_BY_POINT_SOURCE"
-    CRS = "CRS"
-    CALIBRATION = "CALIBRATION"
-    TRAJECTORY = "TRAJECTORY"
-    TRAJECTORY_FORMAT = "TRAJECTORY_FORMAT"
-    TIME_SYSTEM = "TIME_SYSTEM"
-    GPS_WEEK = "GPS_WEEK"
-    LEVER = ("LEVER_X", "LEVER_Y", "LEVER_Z")
-    MOUNTING = ("MOUNTING_ROLL", "MOUNTING_PITCH", "MOUNTING_HEADING")
-    BORESIGHT = ("BORESIGHT_ROLL", "BORESIGHT_PITCH", "BORESIGHT_HEADING")
-    ESTIMATE = "ESTIMATE"
-    SIGMAS = {"SIGMA_POSITION": "position_m", "SIGMA_ATTITUDE": "attitude_deg", "SIGMA_RANGE": "range_m",
-              "SIGMA_SCAN_ANGLE": "scan_angle_deg"}
-    STRIP_OFFSETS = "STRIP_OFFSETS"
-    PLANE_SOURCE = "PLANE_SOURCE"
-    REGIONS = "REGIONS"
-    CONTROL = "CONTROL"
-    CONTROL_MODE = "CONTROL_MODE"
-    MAX_SIGMA = "MAX_SIGMA"
-    MIN_POINTS = "MIN_POINTS"
-    CELL_SIZE = "CELL_SIZE"
-    LAZ = "LAZ"
-    CORRECTION_METHOD = "CORRECTION_METHOD"
     OUTPUT = "OUTPUT"
-    OVERWRITE = "OVERWRITE"
-
-    FORMATS = ("auto", "sbet", "ascii")
-    TIME_SYSTEMS = ("auto", "week_seconds", "adjusted_standard")
-    PLANE_SOURCES = ("auto", "regions", "both", "none")
-    CONTROL_MODES = ("weighted", "fixed")
-    OFFSET_MODES = ("none", "z", "xyz", "full")
-    LAZ_MODES = (None, False, True)
-    CORRECTION_METHODS = ("fast", "exact")
 
     # -- identity --------------------------------------------------------------------
     def tr(self, text):
@@ -171,82 +156,57 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         return QIcon(ICON)
 
     # -- parameters ------------------------------------------------------------------
-    def _add(self, param, advanced=False):
-        if advanced:
-            param.setFlags(param.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
-        self.addParameter(param)
-
-    def _number(self, name, label, lo=None, hi=None, advanced=False, integer=False):
-        kind = QgsProcessingParameterNumber.Integer if integer else QgsProcessingParameterNumber.Double
-        p = QgsProcessingParameterNumber(name, self.tr(label), kind, None, True)
-        if lo is not None:
-            p.setMinimum(lo)
-        if hi is not None:
-            p.setMaximum(hi)
-        self._add(p, advanced)
-
-    def _enum(self, name, label, options, advanced=False, multiple=False):
-        self._add(QgsProcessingParameterEnum(name, self.tr(label), list(options), multiple, None, True), advanced)
+    def options(self):
+        """The schema's options this algorithm shows, destinations last."""
+        shown = for_command(self.COMMAND, "processing")
+        return [o for o in shown if not _is_destination(o)] + [o for o in shown if _is_destination(o)]
 
     def initAlgorithm(self, config=None):  # noqa: N802
-        self._add(QgsProcessingParameterFile(
+        self.addParameter(QgsProcessingParameterFile(
             self.CONFIG, self.tr("Set-up file (JSON; the parameters given here override it)"),
             extension="json", optional=True))
-        if "calibration" in self.GROUPS:
-            self._add(QgsProcessingParameterFile(self.CALIBRATION, self.tr("Calibration (calibration.json)"),
-                                                 extension="json", optional=True))
-        self._add(QgsProcessingParameterMultipleLayers(self.STRIPS, self.tr("Strips (LAS/LAZ files)"),
-                                                       QgsProcessing.TypeFile, optional=True))
-        self._add(QgsProcessingParameterBoolean(self.SPLIT, self.tr("Split files by point source ID"),
-                                                optional=True), advanced=True)
-        self._add(QgsProcessingParameterCrs(self.CRS, self.tr("CRS of the strips (overrides the files')"),
-                                            optional=True), advanced=True)
-        if "trajectory" in self.GROUPS:
-            label = "Trajectory (SBET or ASCII)" if self.TRAJECTORY_REQUIRED else \
-                "Trajectory (SBET or ASCII; optional, for per-point accuracies)"
-            self._add(QgsProcessingParameterFile(self.TRAJECTORY, self.tr(label), optional=True))
-            self._enum(self.TRAJECTORY_FORMAT, "Trajectory format", ("automatic", "SBET", "ASCII"))
-            self._enum(self.TIME_SYSTEM, "LAS time system",
-                       ("from the LAS header", "GPS seconds of week", "adjusted standard GPS time"), advanced=True)
-            self._number(self.GPS_WEEK, "GPS week (else from the LAS header date)", 1, 9999, True, integer=True)
-        if "sensor" in self.GROUPS:
-            for name, axis in zip(self.LEVER, "xyz"):
-                self._number(name, f"Lever arm {axis} (m, body frame x fwd, y right, z down)", -50, 50)
-            for name, angle in zip(self.BORESIGHT, ("roll", "pitch", "heading")):
-                self._number(name, f"A priori bore-sight {angle} (degrees)", -5, 5)
-            for name, angle in zip(self.MOUNTING, ("roll", "pitch", "heading")):
-                self._number(name, f"Scanner mounting {angle} (degrees)", -360, 360, advanced=True)
-        if "estimate" in self.GROUPS:
-            self._enum(self.ESTIMATE, "Parameters to estimate (unset: the set-up's; not selected: fixed)",
-                       PARAMETERS, multiple=True)
-            self._enum(self.STRIP_OFFSETS, "Per-strip trajectory offsets", self.OFFSET_MODES, advanced=True)
-        if "sigmas" in self.GROUPS:
-            for name, label in (("SIGMA_POSITION", "Position accuracy (m)"),
-                                ("SIGMA_ATTITUDE", "Attitude accuracy (degrees)"),
-                                ("SIGMA_RANGE", "Range accuracy (m)"),
-                                ("SIGMA_SCAN_ANGLE", "Scan-angle accuracy (degrees)")):
-                self._number(name, label, 1e-9, 100, advanced=True)
-        if "planes" in self.GROUPS:
-            self._enum(self.PLANE_SOURCE, "Tie-plane source",
-                       ("automatic", "regions", "automatic and regions", "control planes only"))
-            self._add(QgsProcessingParameterFeatureSource(
-                self.REGIONS, self.tr("Candidate plane regions (polygons)"),
-                [QgsProcessing.TypeVectorPolygon], optional=True))
-            self._add(QgsProcessingParameterFile(self.CONTROL, self.tr("Control planes (JSON/CSV)"),
-                                                 optional=True))
-            self._enum(self.CONTROL_MODE, "Control planes are", self.CONTROL_MODES, advanced=True)
-            self._number(self.MAX_SIGMA, "Plane acceptance: max. sigma0 (m)", 0.001, 5, advanced=True)
-            self._number(self.MIN_POINTS, "Plane acceptance: min. points", 3, 10 ** 7, advanced=True, integer=True)
-        if "qc" in self.GROUPS:
-            self._number(self.CELL_SIZE, "QC raster cell size (m)", 0.05, 1000)
-        if "laz" in self.GROUPS:
-            self._enum(self.LAZ, "Write corrected strips as", ("as each input", "LAS", "LAZ"), advanced=True)
-            self._enum(self.CORRECTION_METHOD, "Point correction",
-                       ("shift model (fast; within 15 micrometres of the exact chain)", "exact chain"), advanced=True)
-        self._add(QgsProcessingParameterBoolean(self.OVERWRITE, self.tr("Replace earlier results in the folder"),
-                                                optional=True))
-        self._add(QgsProcessingParameterFolderDestination(self.OUTPUT, self.tr("Output folder")))
+        for o in self.options():
+            for param in self._definitions(o):
+                if o.advanced:
+                    param.setFlags(param.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+                param.setHelp(self.tr(o.help))
+                self.addParameter(param)
         self.init_outputs()
+
+    def _definitions(self, o):
+        """The Processing parameter(s) of an option, by its type."""
+        t, names, label = o.type, o.processing_names, self.tr(o.label)
+        if isinstance(t, Vector):
+            bound = min((b for b, _m in t.limits), default=None)
+            unit = _UNIT_WORDS.get(t.unit, t.unit)
+            return [_number(name, self.tr(f"{o.label}: {c} ({unit})" if unit else f"{o.label}: {c}"), False,
+                            -bound if bound else None, bound) for name, c in zip(names, t.components)]
+        name = names[0]
+        if isinstance(t, Modes):
+            return [QgsProcessingParameterEnum(name, self.tr(f"{o.label} (unset: the set-up's; not selected: fixed)"),
+                                               list(PARAMETERS), True, None, True)]
+        if isinstance(t, PathList):
+            return [QgsProcessingParameterMultipleLayers(name, label, QgsProcessing.TypeFile, optional=True)]
+        if isinstance(t, Crs):
+            return [QgsProcessingParameterCrs(name, label, optional=True)]
+        if isinstance(t, Path):
+            if t.kind == "folder":
+                return [QgsProcessingParameterFolderDestination(name, label)]
+            if t.kind == "polygons":
+                return [QgsProcessingParameterFeatureSource(name, label, [QgsProcessing.TypeVectorPolygon],
+                                                            optional=True)]
+            if o.key == "trajectory" and not self.TRAJECTORY_REQUIRED:
+                label = self.tr(f"{o.label} (optional, for per-point accuracies)")
+            return [QgsProcessingParameterFile(name, label, extension=t.extension, optional=True)]
+        if isinstance(t, Boolean) and not t.nullable:
+            return [QgsProcessingParameterBoolean(name, label, optional=True)]
+        if isinstance(t, (Choice, Boolean)):
+            return [QgsProcessingParameterEnum(name, label, [self.tr(x) for x in t.labels], False, None, True)]
+        if isinstance(t, (Number, Integer)):
+            unit = _UNIT_WORDS.get(t.unit, t.unit)
+            return [_number(name, self.tr(f"{o.label} ({unit})") if unit else label, isinstance(t, Integer),
+                            t.lo, t.hi)]
+        raise TypeError(f"option {o.key}: no Processing parameter for {type(t).__name__}")
 
     def init_outputs(self):
         """Add the algorithm's outputs (beyond the OUTPUT folder)."""
@@ -257,95 +217,61 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         v = parameters.get(name)
         return v is not None and v != "" and v != []
 
-    def _opt_number(self, parameters, name, context, integer=False):
-        if not self._given(parameters, name):
-            return None
-        return (self.parameterAsInt if integer else self.parameterAsDouble)(parameters, name, context)
-
-    def _opt_enum(self, parameters, name, context, values):
-        if not self._given(parameters, name):
-            return None
-        return values[self.parameterAsEnum(parameters, name, context)]
-
-    def _vec3(self, parameters, names, context, base):
-        given = [self._opt_number(parameters, n, context) for n in names]
-        if all(v is None for v in given):
-            return None
-        return [b if v is None else v for v, b in zip(given, base)]
-
     def overrides(self, parameters, context, base, feedback):
         """Config keys set by the parameters that were given."""
         o = {"command": self.COMMAND}
-        strips = self.parameterAsFileList(parameters, self.STRIPS, context) if self._given(parameters, self.STRIPS) else []
-        if strips:
-            o["strips"] = strips
-        if self._given(parameters, self.SPLIT):
-            o["split_by_point_source"] = self.parameterAsBoolean(parameters, self.SPLIT, context)
-        if self._given(parameters, self.CRS):
-            crs = self.parameterAsCrs(parameters, self.CRS, context)
-            if crs.isValid():
-                o["crs"] = crs.authid() or crs.toWkt()
-        if self._given(parameters, self.OVERWRITE):
-            o["overwrite"] = self.parameterAsBoolean(parameters, self.OVERWRITE, context)
-        o["out"] = self.parameterAsString(parameters, self.OUTPUT, context)
-        g = self.GROUPS
-        if "calibration" in g and self._given(parameters, self.CALIBRATION):
-            o["calibration"] = self.parameterAsFile(parameters, self.CALIBRATION, context)
-        if "trajectory" in g:
-            if self._given(parameters, self.TRAJECTORY):
-                o["trajectory"] = self.parameterAsFile(parameters, self.TRAJECTORY, context)
-            o["trajectory_format"] = self._opt_enum(parameters, self.TRAJECTORY_FORMAT, context, self.FORMATS)
-            o["time_system"] = self._opt_enum(parameters, self.TIME_SYSTEM, context, self.TIME_SYSTEMS)
-            o["gps_week"] = self._opt_number(parameters, self.GPS_WEEK, context, integer=True)
-        if "sensor" in g:
-            o["lever_arm"] = self._vec3(parameters, self.LEVER, context, base["lever_arm"])
-            o["boresight_deg"] = self._vec3(parameters, self.BORESIGHT, context, base["boresight_deg"])
-            o["mounting_deg"] = self._vec3(parameters, self.MOUNTING, context, base["mounting_deg"])
-        if "estimate" in g:
-            if self._given(parameters, self.ESTIMATE):
-                free = {PARAMETERS[i] for i in self.parameterAsEnums(parameters, self.ESTIMATE, context)}
-                o["estimate"] = {n: (base["estimate"][n] if isinstance(base["estimate"][n], dict) else "free")
-                                 if n in free else "fixed" for n in PARAMETERS}
-            o["strip_offsets"] = self._opt_enum(parameters, self.STRIP_OFFSETS, context, self.OFFSET_MODES)
-        if "sigmas" in g:
-            sig = {key: self._opt_number(parameters, name, context) for name, key in self.SIGMAS.items()}
-            sig = {k: v for k, v in sig.items() if v is not None}
-            if sig:
-                o["sigmas"] = sig
-        if "planes" in g:
-            planes = {
-                "source": self._opt_enum(parameters, self.PLANE_SOURCE, context, self.PLANE_SOURCES),
-                "control_mode": self._opt_enum(parameters, self.CONTROL_MODE, context, self.CONTROL_MODES),
-                "max_sigma_m": self._opt_number(parameters, self.MAX_SIGMA, context),
-                "min_points": self._opt_number(parameters, self.MIN_POINTS, context, integer=True),
-            }
-            if self._given(parameters, self.CONTROL):
-                planes["control"] = self.parameterAsFile(parameters, self.CONTROL, context)
-            if self._given(parameters, self.REGIONS):
-                planes["regions"] = self._regions_file(parameters, context, o.get("crs") or base["crs"],
-                                                       o.get("strips") or base["strips"])
-                if planes["source"] is None and base["planes"]["source"] == "auto":
-                    planes["source"] = "both"
-            o["planes"] = {k: v for k, v in planes.items() if v is not None}
-        if "qc" in g:
-            cell = self._opt_number(parameters, self.CELL_SIZE, context)
-            if cell is not None:
-                o["qc"] = {"cell_size_m": cell}
-        if "laz" in g and self._given(parameters, self.LAZ):
-            o.setdefault("output", {})["laz"] = self.LAZ_MODES[self.parameterAsEnum(parameters, self.LAZ, context)]
-        if "laz" in g and self._given(parameters, self.CORRECTION_METHOD):
-            o.setdefault("output", {})["correction_method"] = self.CORRECTION_METHODS[
-                self.parameterAsEnum(parameters, self.CORRECTION_METHOD, context)]
+        for opt in self.options():
+            value = self._value(opt, parameters, context, base, o)
+            if value is not _NOT_GIVEN:
+                put(o, opt.key, value)
         return o
+
+    def _value(self, o, parameters, context, base, given):
+        """An option's value from its parameter(s), or _NOT_GIVEN."""
+        t, names = o.type, o.processing_names
+        if isinstance(t, Vector):
+            values = [self.parameterAsDouble(parameters, n, context) if self._given(parameters, n) else None
+                      for n in names]
+            if all(v is None for v in values):
+                return _NOT_GIVEN
+            return [b if v is None else v for v, b in zip(values, get(base, o.key) or [0.0] * t.n)]
+        name = names[0]
+        if isinstance(t, Path) and t.kind == "folder":
+            return self.parameterAsString(parameters, name, context)
+        if not self._given(parameters, name):
+            return _NOT_GIVEN
+        if isinstance(t, Modes):
+            free = {PARAMETERS[i] for i in self.parameterAsEnums(parameters, name, context)}
+            modes = base["estimate"]
+            return {n: (modes[n] if isinstance(modes[n], dict) else "free") if n in free else "fixed"
+                    for n in PARAMETERS}
+        if isinstance(t, PathList):
+            return self.parameterAsFileList(parameters, name, context) or _NOT_GIVEN
+        if isinstance(t, Crs):
+            crs = self.parameterAsCrs(parameters, name, context)
+            return (crs.authid() or crs.toWkt()) if crs.isValid() else _NOT_GIVEN
+        if isinstance(t, Path) and t.kind == "polygons":
+            return self._regions_file(parameters, context, given.get("crs") or base["crs"],
+                                      given.get("strips") or base["strips"])
+        if isinstance(t, Path):
+            return self.parameterAsFile(parameters, name, context)
+        if isinstance(t, Boolean) and not t.nullable:
+            return self.parameterAsBoolean(parameters, name, context)
+        if isinstance(t, (Choice, Boolean)):
+            return t.values[self.parameterAsEnum(parameters, name, context)]
+        if isinstance(t, Integer):
+            return self.parameterAsInt(parameters, name, context)
+        return self.parameterAsDouble(parameters, name, context)
 
     def _regions_file(self, parameters, context, crs_text, strips):
         """The REGIONS features written to a GeoPackage in the strips' CRS (for planes.regions);
         through the thread-safe feature source, as the algorithm may run in a worker thread."""
         from ..core.io import las as lasio
 
-        layer = self.parameterAsSource(parameters, self.REGIONS, context)
+        name = option("planes.regions").processing
+        layer = self.parameterAsSource(parameters, name, context)
         if layer is None:
-            raise QgsProcessingException(self.invalidSourceError(parameters, self.REGIONS))
+            raise QgsProcessingException(self.invalidSourceError(parameters, name))
         wkt = crs_text or (lasio.read_info(strips[0]).crs_wkt if strips else None)
         return layers.export_regions(layer, QgsProcessingUtils.generateTempFilename("regions.gpkg"),
                                      layers.crs_from_setting(wkt))
@@ -361,9 +287,9 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             raise QgsProcessingException(str(exc)) from exc
         if not cfg["strips"]:
             raise QgsProcessingException("STRIPS: give the strips (LAS/LAZ files) or a set-up file that lists them")
-        if "trajectory" in self.GROUPS and self.TRAJECTORY_REQUIRED and not cfg["trajectory"]:
+        if self.COMMAND in option("trajectory").commands and self.TRAJECTORY_REQUIRED and not cfg["trajectory"]:
             raise QgsProcessingException("TRAJECTORY: give the trajectory file (SBET or ASCII)")
-        if "calibration" in self.GROUPS and not cfg["calibration"]:
+        if self.COMMAND in option("calibration").commands and not cfg["calibration"]:
             raise QgsProcessingException("CALIBRATION: give the calibration.json written by Calibrate strips")
         return cfg
 
@@ -417,7 +343,6 @@ class CalibrateAlgorithm(StripCalAlgorithm):
     HELP = ("Estimates the bore-sight angles, range bias and scan-angle offset of an airborne laser scanner "
             "from overlapping strips (Gauss-Helmert adjustment on tie planes) and writes calibration.json, "
             "the corrected strips, the tie planes, before/after overlap rasters and a PDF report.")
-    GROUPS = ("trajectory", "sensor", "estimate", "sigmas", "planes", "laz")
     PARAMETER_OUTPUTS = {
         "BORESIGHT_ROLL_DEG": "boresight_roll_deg", "BORESIGHT_PITCH_DEG": "boresight_pitch_deg",
         "BORESIGHT_HEADING_DEG": "boresight_heading_deg", "RANGE_BIAS_M": "range_bias_m",
@@ -457,7 +382,6 @@ class ApplyAlgorithm(StripCalAlgorithm):
     HELP = ("Re-georeferences every point of the strips with a finished calibration (calibration.json of "
             "Calibrate strips): the production step for the other strips of a project. Writes the corrected "
             "LAS/LAZ files into OUTPUT/corrected/.")
-    GROUPS = ("calibration", "trajectory", "laz")
 
     def init_outputs(self):
         self.addOutput(QgsProcessingOutputMultipleLayers("CORRECTED", self.tr("Corrected strips")))
@@ -471,7 +395,6 @@ class QcAlgorithm(StripCalAlgorithm):
     DISPLAY = "Overlap QC"
     HELP = ("Height differences between every pair of overlapping strips: one GeoTIFF per pair in OUTPUT/qc/ "
             "with its mean, RMS and sigma-MAD (no trajectory needed).")
-    GROUPS = ("qc",)
 
     def init_outputs(self):
         self._add_qc_outputs()
@@ -486,7 +409,6 @@ class PlanesAlgorithm(StripCalAlgorithm):
     HELP = ("Finds the tie planes seen by two or more strips (automatically, in candidate regions, and control "
             "planes) and checks which calibration parameters they can determine. Writes OUTPUT/planes.gpkg "
             "(layer tie_planes).")
-    GROUPS = ("trajectory", "sensor", "sigmas", "planes")
     TRAJECTORY_REQUIRED = False
 
     def init_outputs(self):

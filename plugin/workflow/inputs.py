@@ -8,6 +8,7 @@ import numpy as np
 
 from ..core.errors import ConfigError, GeometryError
 from ..core.geo.crs import CrsTransformer
+from ..core.options import option
 from ..core.progress import ensure
 from .settings import sensor_from_config
 
@@ -16,8 +17,7 @@ def require(cfg, *keys):
     for k in keys:
         v = cfg.get(k)
         if v is None or v == [] or v == "":
-            flag = {"strips": "--strips", "trajectory": "--trajectory", "out": "--out",
-                    "calibration": "--calibration"}.get(k, k)
+            flag = option(k).cli or k
             raise ConfigError(k, f"missing: give {flag} (or '{k}' in the --config file)")
 
 

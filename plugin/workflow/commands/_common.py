@@ -1,59 +1,71 @@
-"""Argument groups shared by several commands (strips, trajectory, sensor, output)."""
+"""The command line of a command, made from the option schema (core/options.py): one flag per
+option the command takes, and the set-up overrides they give."""
+
+from ...core.errors import ConfigError
+from ...core.options import Modes, for_command, put
+from ...core.schema import Boolean, Choice, Integer, Invalid, Number, PathList, Vector
 
 
-def add_strip_args(p, required=True):
-    p.add_argument("--strips", nargs="+", required=False, metavar="LAS",
-                   help="LAS/LAZ strips (one file per strip, or see --split-by-point-source)")
-    p.add_argument("--split-by-point-source", action="store_true", default=None,
-                   help="treat each point_source_id inside a file as its own strip")
-    p.add_argument("--crs", help="CRS of the strips (EPSG:XXXX or WKT), overriding the files'")
+def _help(o):
+    text = o.help
+    if o.default is not None and isinstance(o.type, (Number, Integer, Choice)) and o.default != "":
+        text += f" (default {o.default:g}{' ' + o.unit if o.unit else ''})" if isinstance(o.default, float) \
+            else f" (default {o.default})"
+    return text.replace("%", "%%")
 
 
-def add_trajectory_args(p):
-    p.add_argument("--trajectory", metavar="FILE", help="SBET (.out/.sbet) or ASCII trajectory")
-    p.add_argument("--trajectory-format", choices=["auto", "sbet", "ascii"], default=None)
-    p.add_argument("--time-system", choices=["auto", "week_seconds", "adjusted_standard"], default=None,
-                   help="time system of the LAS GPS time (auto: header global-encoding bit 0)")
-    p.add_argument("--gps-week", type=int, default=None,
-                   help="GPS week of week-second LAS times when it matters (adjusted standard times carry their own)")
-    p.add_argument("--time-offset", type=float, dest="time_offset_s", default=None,
-                   help="seconds added to the LAS times before they meet the trajectory (default 0)")
-    p.add_argument("--max-gap", type=float, default=None, dest="max_gap_s",
-                   help="longest trajectory gap inside a strip, seconds (default 1)")
+def argument(o):
+    """argparse's add_argument keywords for an option."""
+    kw = {"dest": o.key, "default": None, "help": _help(o)}
+    t = o.type
+    if isinstance(t, Boolean):
+        kw["action"] = "store_true"
+        return kw
+    if not isinstance(t, Choice):
+        kw["metavar"] = o.metavar or o.cli.lstrip("-").upper().replace("-", "_")
+    if isinstance(t, Vector):
+        kw.update(nargs=t.n, type=float)
+    elif isinstance(t, (PathList, Modes)):
+        kw["nargs"] = "+"
+    elif isinstance(t, Integer):
+        kw["type"] = int
+    elif isinstance(t, Number):
+        kw["type"] = float
+    elif isinstance(t, Choice):
+        kw["choices"] = list(t.values)
+    return kw
 
 
-def add_sensor_args(p):
-    p.add_argument("--lever-arm", nargs=3, type=float, metavar=("X", "Y", "Z"),
-                   help="lever arm, body frame (x fwd, y right, z down), metres")
-    p.add_argument("--mounting", nargs=3, type=float, metavar=("R", "P", "H"),
-                   help="a priori scanner mounting roll pitch heading, degrees")
-    p.add_argument("--boresight", nargs=3, type=float, metavar=("R", "P", "H"),
-                   help="a priori bore-sight roll pitch heading, degrees")
+def add_options(parser, command):
+    """The flags of every option ``command`` takes on the command line."""
+    for o in for_command(command, "cli"):
+        parser.add_argument(o.cli, **argument(o))
 
 
-def add_out_arg(p, required=False):
-    p.add_argument("--out", metavar="DIR", help="output folder (must not contain inputs)")
-    p.add_argument("--overwrite", action="store_true", default=None,
-                   help="replace outputs already in --out")
+def options_from_args(args, command):
+    """The set-up overrides of the flags given (flags not given are left out)."""
+    out = {}
+    for o in for_command(command, "cli"):
+        v = getattr(args, o.key, None)
+        if v is None:
+            continue
+        if isinstance(o.type, Modes):
+            try:
+                v = Modes.parse_cli(v)
+            except Invalid as exc:
+                raise ConfigError(exc.key, exc.message) from None
+        elif isinstance(o.type, (Vector, PathList)):
+            v = list(v)
+        put(out, o.key, v)
+    return out
 
 
-def common_config(args):
-    """The overrides the shared groups produce (None values are dropped by load_config)."""
-    g = lambda name: getattr(args, name, None)  # noqa: E731
-    cfg = {
-        "strips": g("strips"),
-        "split_by_point_source": g("split_by_point_source"),
-        "crs": g("crs"),
-        "trajectory": g("trajectory"),
-        "trajectory_format": g("trajectory_format"),
-        "time_system": g("time_system"),
-        "gps_week": g("gps_week"),
-        "max_gap_s": g("max_gap_s"),
-        "time_offset_s": g("time_offset_s"),
-        "lever_arm": g("lever_arm"),
-        "mounting_deg": g("mounting"),
-        "boresight_deg": g("boresight"),
-        "out": g("out"),
-        "overwrite": g("overwrite"),
-    }
-    return {k: v for k, v in cfg.items() if v is not None}
+def given_flag(args, key):
+    """The flag of ``key`` when it was given on this command line, else None."""
+    from ...core.options import option
+
+    try:
+        o = option(key)
+    except KeyError:
+        return None
+    return o.cli if o.cli and getattr(args, o.key, None) is not None else None

@@ -7,27 +7,18 @@ from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
 from ..inputs import input_files, load_inputs, require
 from ..stages import correct_all, corrected_name, correction_warnings
-from ._common import add_out_arg, add_strip_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "apply"
 HELP = "apply a calibration.json to strips: re-georeference every point, write corrected LAS/LAZ"
 
 
 def add_arguments(p):
-    p.add_argument("--calibration", metavar="JSON", help="calibration.json written by calibrate")
-    add_strip_args(p)
-    add_trajectory_args(p)
-    add_out_arg(p)
-    p.add_argument("--laz", action="store_true", default=None, help="write LAZ (default: as the input)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if args.calibration:
-        cfg["calibration"] = args.calibration
-    if args.laz:
-        cfg["output"] = {"laz": True}
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

@@ -12,7 +12,7 @@ from ...core.io.staging import OutputStaging
 from .. import stages
 from ..calibration_file import sensor_json, strip_json
 from ..inputs import input_files, load_inputs, require, require_overlap
-from ._common import add_out_arg, add_sensor_args, add_strip_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "calibrate"
 HELP = "estimate bore-sight, range bias and scan-angle offset from overlapping strips; write corrected strips and a report"
@@ -26,65 +26,11 @@ JSON_NAMES = {
 
 
 def add_arguments(p):
-    add_strip_args(p)
-    add_trajectory_args(p)
-    add_sensor_args(p)
-    add_out_arg(p)
-    p.add_argument("--estimate", nargs="+", metavar="PARAM=MODE",
-                   help="parameter modes, e.g. scan_angle_bias=prior:0:0.001 lever_z=free range_bias=fixed "
-                        "(prior:VALUE:SIGMA in degrees/metres)")
-    p.add_argument("--sigma-position", type=float, help="GNSS position std, m (default 0.05)")
-    p.add_argument("--sigma-attitude", type=float, help="attitude std, deg (default 0.005)")
-    p.add_argument("--sigma-range", type=float, help="range std, m (default 0.025)")
-    p.add_argument("--sigma-scan-angle", type=float, help="scan angle std, deg (default 0.00067)")
-    p.add_argument("--planes", choices=["auto", "regions", "both"], help="plane source (default auto)")
-    p.add_argument("--regions", metavar="FILE", help="polygons (GeoPackage/shapefile/GeoJSON) of candidate planes")
-    p.add_argument("--control", metavar="FILE", help="control planes file (JSON/CSV)")
-    p.add_argument("--strip-offsets", choices=["none", "z", "xyz", "full"],
-                   help="per-strip trajectory errors as nuisance parameters (full: position and attitude; default)")
-    p.add_argument("--laz", action="store_true", default=None, help="write corrected strips as LAZ")
-
-
-def _parse_estimate(items):
-    from ...core.errors import ConfigError
-
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError("estimate", f"{item!r}: expected PARAM=free|fixed|prior:VALUE:SIGMA")
-        name, mode = item.split("=", 1)
-        if mode.startswith("prior:"):
-            parts = mode.split(":")
-            try:
-                value = float(parts[1]) if parts[1] else None
-                sigma = float(parts[2])
-            except (IndexError, ValueError):
-                raise ConfigError(f"estimate.{name}", f"{mode!r}: expected prior:VALUE:SIGMA") from None
-            out[name] = {"prior": value, "sigma": sigma}
-        else:
-            out[name] = mode
-    return out
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if args.estimate:
-        cfg["estimate"] = _parse_estimate(args.estimate)
-    sig = {k: v for k, v in (("position_m", args.sigma_position), ("attitude_deg", args.sigma_attitude),
-                             ("range_m", args.sigma_range), ("scan_angle_deg", args.sigma_scan_angle)) if v is not None}
-    if sig:
-        cfg["sigmas"] = sig
-    planes = {k: v for k, v in (("source", args.planes), ("regions", args.regions), ("control", args.control))
-              if v is not None}
-    if args.regions and not args.planes:
-        planes["source"] = "both"
-    if planes:
-        cfg["planes"] = planes
-    if args.strip_offsets:
-        cfg["strip_offsets"] = args.strip_offsets
-    if args.laz:
-        cfg["output"] = {"laz": True}
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def versions():

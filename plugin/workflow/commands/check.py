@@ -11,7 +11,7 @@ import numpy as np
 
 from ...core.errors import TimeSystemError, TrajectoryError
 from ..inputs import load_inputs, require
-from ._common import add_sensor_args, add_strip_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "check"
 HELP = ("preflight: time systems, trajectory overlap, CRS, point counts, range/scan-angle statistics and "
@@ -22,13 +22,11 @@ OVERLAP_CELL_M = 10.0
 
 
 def add_arguments(p):
-    add_strip_args(p)
-    add_trajectory_args(p)
-    add_sensor_args(p)
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    return common_config(args)
+    return options_from_args(args, NAME)
 
 
 # --- pieces of the report --------------------------------------------------------------------------

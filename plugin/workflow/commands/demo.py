@@ -5,24 +5,18 @@ import os
 
 import numpy as np
 
-from ._common import add_out_arg
+from ._common import add_options, options_from_args
 
 NAME = "demo"
 HELP = "simulate the built-in calibration flight, calibrate it, write everything and print where the report is"
 
 
 def add_arguments(p):
-    add_out_arg(p)
-    p.add_argument("--preset", choices=["small", "medium", "flat"], help="simulated data set (default medium)")
-    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = {"out": args.out or "demo_out"}
-    for k in ("preset", "seed", "overwrite"):
-        if getattr(args, k, None) is not None:
-            cfg[k] = getattr(args, k)
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

@@ -12,7 +12,7 @@ import numpy as np
 from ...core.io.staging import OutputStaging
 from .. import stages
 from ..inputs import input_files, load_inputs, require
-from ._common import add_out_arg, add_strip_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "planes"
 HELP = ("find tie planes (automatic, regions, control) in the strip overlaps; write planes.gpkg and print "
@@ -20,34 +20,11 @@ HELP = ("find tie planes (automatic, regions, control) in the strip overlaps; wr
 
 
 def add_arguments(p):
-    add_strip_args(p)
-    add_trajectory_args(p)
-    add_out_arg(p)
-    p.add_argument("--planes", choices=["auto", "regions", "both"], dest="plane_source",
-                   help="plane source (default auto; --regions alone means both)")
-    p.add_argument("--regions", metavar="FILE", help="polygons (GeoPackage/shapefile/GeoJSON) around planar surfaces")
-    p.add_argument("--height-range", nargs=2, type=float, metavar=("ZMIN", "ZMAX"),
-                   help="only region points between these heights (strip CRS), m")
-    p.add_argument("--control", metavar="FILE", help="control planes file (JSON/CSV)")
-    p.add_argument("--control-mode", choices=["weighted", "fixed"], help="hold control planes fixed or weight them")
-    p.add_argument("--max-sigma", type=float, dest="max_sigma_m", help="largest plane sigma0, m (default 0.15)")
-    p.add_argument("--min-points", type=int, help="fewest points of a plane per strip (default 30)")
-    p.add_argument("--min-extent", type=float, dest="min_extent_m", help="smallest plane width, m (default 2)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    g = lambda name: getattr(args, name, None)  # noqa: E731
-    planes = {"source": g("plane_source"), "regions": g("regions"), "control": g("control"),
-              "control_mode": g("control_mode"), "max_sigma_m": g("max_sigma_m"), "min_points": g("min_points"),
-              "min_extent_m": g("min_extent_m"),
-              "height_range": list(args.height_range) if g("height_range") else None}
-    planes = {k: v for k, v in planes.items() if v is not None}
-    if g("regions") and not g("plane_source"):
-        planes["source"] = "both"
-    if planes:
-        cfg["planes"] = planes
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

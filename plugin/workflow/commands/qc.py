@@ -5,23 +5,18 @@ import os
 from ...core.io.staging import OutputStaging
 from ..inputs import input_files, require
 from ..stages import qc_pairs
-from ._common import add_out_arg, add_strip_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "qc"
 HELP = "overlap QC: height-difference GeoTIFFs and statistics for every overlapping strip pair"
 
 
 def add_arguments(p):
-    add_strip_args(p)
-    add_out_arg(p)
-    p.add_argument("--cell-size", type=float, help="raster cell size, m (default 2)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if args.cell_size is not None:
-        cfg["qc"] = {"cell_size_m": args.cell_size}
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

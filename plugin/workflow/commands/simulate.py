@@ -5,7 +5,7 @@ import os
 from ...core.errors import ConfigError, OutputError
 from ...core.io.staging import OutputStaging
 from ...core.sim.simulator import PRESETS, existing_outputs, open_simulation, simulate
-from ._common import add_out_arg
+from ._common import add_options, options_from_args
 
 NAME = "simulate"
 HELP = ("simulate a calibration flight with known bore-sight, range and scan-angle errors: LAS strips, "
@@ -13,17 +13,11 @@ HELP = ("simulate a calibration flight with known bore-sight, range and scan-ang
 
 
 def add_arguments(p):
-    add_out_arg(p)
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0); same seed, same files")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="small (tests), medium (demo, default) or flat (flat terrain and roofs only)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = {"out": args.out, "seed": args.seed, "preset": args.preset}
-    if getattr(args, "overwrite", None):
-        cfg["overwrite"] = True
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
