@@ -15,6 +15,20 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 
+#: examples per fuzz test (tests/io/test_fuzz.py explains): STRIPCAL_FUZZ_EXAMPLES overrides
+FUZZ_EXAMPLES = int(os.environ.get("STRIPCAL_FUZZ_EXAMPLES", "0"))
+
+
+def fuzz_settings(n):
+    """Hypothesis settings of a fuzz test: n examples in the suite (STRIPCAL_FUZZ_EXAMPLES
+    overrides), no deadline, no example database in the project folder."""
+    from hypothesis import HealthCheck, settings
+
+    return settings(max_examples=FUZZ_EXAMPLES or n, deadline=None, database=None, print_blob=True,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
+                                           HealthCheck.data_too_large])
+
+
 @pytest.fixture(scope="session")
 def sim_small(tmp_path_factory):
     """The simulator's small calibration flight, made once per test session (read-only!).

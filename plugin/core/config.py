@@ -12,7 +12,7 @@ import os
 from .errors import ConfigError
 from .options import ASCII_OPTIONS, DEFAULT_ESTIMATE, OPTIONS, OVERRIDE_RULES, PARAMETERS, RULES, defaults, put
 from .options import sections as _sections
-from .schema import Invalid, Path, PathList, did_you_mean
+from .schema import Invalid, Path, PathList, did_you_mean, read_json_file
 
 __all__ = ["ASCII_OPTIONS", "DEFAULTS", "DEFAULT_ESTIMATE", "PARAMETERS", "load_config", "save_config",
            "unknown_key", "validate"]
@@ -66,32 +66,7 @@ def validate(cfg):
 
 def _read_file(path):
     """The JSON object of a set-up file, or a ConfigError that says what is wrong with the file."""
-    try:
-        size = os.path.getsize(path)
-        if os.path.isdir(path):
-            raise ConfigError("config", f"{path} is a folder: give the set-up file (JSON) in it")
-        if size > MAX_FILE_BYTES:
-            raise ConfigError("config", f"{path}: {size:,} bytes is too large for a set-up file "
-                                        f"(at most {MAX_FILE_BYTES:,}): is it the right file?")
-        with open(path, "rb") as fh:
-            raw = fh.read()
-    except FileNotFoundError:
-        raise ConfigError("config", f"{path}: no such file") from None
-    except OSError as exc:
-        raise ConfigError("config", f"{path}: cannot be read ({exc.strerror or exc})") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise ConfigError("config", f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}): "
-                                    "save the set-up as UTF-8 (JSON)") from None
-    try:
-        given = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ConfigError("config", f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    except RecursionError:
-        raise ConfigError("config", f"{path}: nested too deeply to be a set-up file") from None
-    except ValueError as exc:   # e.g. an integer of more than 4300 digits
-        raise ConfigError("config", f"{path}: not a usable JSON value ({exc})") from None
+    given = read_json_file(path, lambda message: ConfigError("config", message), MAX_FILE_BYTES)
     if not isinstance(given, dict):
         raise ConfigError("config", f"{path}: expected a JSON object at the top level, got {type(given).__name__}")
     return given

@@ -48,6 +48,15 @@ class ConfigError(StripCalError):
         super().__init__(f"config key '{key}': {message}")
 
 
+class DocumentError(InputError):
+    """A JSON document StripCal reads (calibration.json) has a bad value: the message names the
+    file and the key (``path``, ``key`` attributes too)."""
+
+    def __init__(self, path, key, message):
+        self.path, self.key, self.detail = path, key, message
+        super().__init__(f"{path}: key '{key}': {message}")
+
+
 class GeometryError(StripCalError):
     """The data cannot support the requested computation (no planes, no overlap...)."""
 

@@ -102,7 +102,11 @@ class Modes(Type):
         return out
 
     def text(self, value):
-        return ", ".join(f"{k}: {v if isinstance(v, str) else 'prior'}" for k, v in value.items())
+        groups = {}
+        for name, mode in value.items():
+            groups.setdefault(mode if isinstance(mode, str) else "prior", []).append(
+                name if isinstance(mode, str) else f"{name} (σ {mode['sigma']:g})")
+        return "; ".join(f"{mode}: {', '.join(names)}" for mode, names in groups.items())
 
 
 class AsciiOptions(Type):
@@ -346,7 +350,7 @@ OPTIONS = (
                                  expected="true, false or null (keep each input's)"), None,
            "Write corrected strips as", "write the corrected strips as LAZ (default: as each input)", CORRECT,
            cli="--laz", processing="LAZ", advanced=True, dock="lazCombo", none_text="as each input"),
-    Option("output.chunk_size", Integer(1000), 1_000_000, "Points per chunk",
+    Option("output.chunk_size", Integer(1000, 10 ** 9), 1_000_000, "Points per chunk",
            "points read, corrected and written at a time", CORRECT),
     # the calibration flight's corrected strips also take out each strip's estimated trajectory
     # offsets (apply, on other flights, uses the sensor parameters only)
@@ -364,7 +368,7 @@ OPTIONS = (
     Option("preset", Choice(("small", "medium", "flat")), "medium", "Simulated data set",
            "small (tests), medium (demo) or flat (flat terrain and roofs only)", ("simulate", "demo"),
            cli="--preset"),
-    Option("seed", Integer(), 0, "Random seed", "random seed; same seed, same files", ("simulate", "demo"),
+    Option("seed", Integer(0, 2 ** 32 - 1), 0, "Random seed", "random seed; same seed, same files", ("simulate", "demo"),
            cli="--seed"),
 )
 

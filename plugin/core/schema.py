@@ -7,6 +7,7 @@ the key, what was expected and the limit; the caller turns that into its own Str
 
 import difflib
 import math
+import os
 
 
 class Invalid(Exception):
@@ -50,6 +51,41 @@ def _short(value, depth):
         items = [f"{show(k, 30)}: {_short(v, depth - 1)}" for k, v in list(value.items())[:8]]
         return "{" + ", ".join(items + (["..."] if len(value) > 8 else [])) + "}"
     return show(value)
+
+
+def read_json_file(path, fail, max_bytes=64 * 1024 * 1024):
+    """The JSON value of a file, or ``fail(message)`` raised for a file that is missing, a
+    folder, too large, not UTF-8, not JSON or nested too deeply (message starts with the path)."""
+    import json
+
+    try:
+        if os.path.isdir(path):
+            raise fail(f"{path} is a folder, not a file")
+        size = os.path.getsize(path)
+        if size > max_bytes:
+            raise fail(f"{path}: {size:,} bytes is too large (at most {max_bytes:,}): is it the right file?")
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except FileNotFoundError:
+        raise fail(f"{path}: no such file") from None
+    except OSError as exc:
+        raise fail(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise fail(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}): "
+                   "save it as UTF-8 JSON") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise fail(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise fail(f"{path}: nested too deeply (lists or objects inside each other hundreds of times)") from None
+    except ValueError as exc:
+        if "digits" in str(exc):    # Python's limit on integer conversion (4300 digits)
+            raise fail(f"{path}: holds an integer of thousands of digits: no value StripCal reads is that "
+                       "long; is it the right file?") from None
+        raise fail(f"{path}: not a usable JSON value ({exc})") from None
 
 
 def did_you_mean(key, known):
@@ -127,8 +163,13 @@ class Number(Type):
         return "–" if value is None else f"{value:g}{_with_unit(self.unit)}"
 
 
+#: the largest integer a JSON reader keeps exactly (the ceiling of an Integer without ``hi``)
+MAX_JSON_INT = 2 ** 53 - 1
+
+
 class Integer(Type):
-    """An integer in [lo, hi] (a float like 3.0 is refused: JSON integers only)."""
+    """An integer in [lo, hi] (a float like 3.0 is refused: JSON integers only); without ``hi``,
+    at most :data:`MAX_JSON_INT`."""
 
     def __init__(self, lo=None, hi=None, unit="", *, nullable=False, expected=None):
         self.lo, self.hi, self.unit, self.nullable = lo, hi, unit, nullable
@@ -142,6 +183,8 @@ class Integer(Type):
             return None
         if not is_int(value) or (self.lo is not None and value < self.lo) or (self.hi is not None and value > self.hi):
             self.fail(key, value)
+        if abs(value) > MAX_JSON_INT:
+            raise Invalid(key, f"{show(value)} is beyond the largest integer JSON keeps exactly ({MAX_JSON_INT})")
         return value
 
 
@@ -208,7 +251,7 @@ class Path(Text):
         self.kind, self.extension = kind, extension
 
     def text(self, value):
-        return "–" if value is None else value
+        return "–" if value is None else os.path.basename(value) or value
 
 
 class PathList(Type):
@@ -311,18 +354,18 @@ class Object(Type):
         if not isinstance(value, dict):
             self.fail(key, value)
         prefix = f"{key}." if key else ""
+        if not self.open:       # first: a misspelt key is better named than the key it lacks
+            for name in value:
+                if name not in self.fields:
+                    raise Invalid(prefix + str(name), f"unknown key{did_you_mean(name, self.fields)}; "
+                                                      f"known keys: {', '.join(self.fields)}")
         out = {}
         for name, f in self.fields.items():
             if name in value:
                 out[name] = f.type.check(prefix + name, value[name])
             elif f.required:
                 raise Invalid(prefix + name, "missing")
-        for name in value:
-            if name not in self.fields:
-                if not self.open:
-                    raise Invalid(prefix + str(name), f"unknown key{did_you_mean(name, self.fields)}; "
-                                                      f"known keys: {', '.join(self.fields)}")
-                out[name] = value[name]
+        out.update((name, v) for name, v in value.items() if name not in self.fields)
         for rule in self.rules:
             bad = rule(out)
             if bad:

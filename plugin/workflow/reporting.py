@@ -5,6 +5,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
+from ..core.options import OPTIONS, get
 from ..core.report.context import (
     Blunder,
     CrossSection,
@@ -140,35 +141,9 @@ def blunders(cal, inputs, limit=200):
     return rows
 
 
-def _g(v):
-    """Short display of a number or a list of numbers (4 significant digits)."""
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_g(x) for x in v) + "]"
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-
 def settings_rows(cfg):
-    s = {k: _g(v) if v is not None else None for k, v in cfg["sigmas"].items()}
-    cfg = dict(cfg, **{k: _g(cfg[k]) for k in ("lever_arm", "mounting_deg", "boresight_deg", "range_bias_m",
-                                                "scan_angle_bias_deg")})
-    rows = [
-        ("lever arm (x fwd, y right, z down)", f"{cfg['lever_arm']} m"),
-        ("mounting roll/pitch/heading", f"{cfg['mounting_deg']} deg"),
-        ("a priori bore-sight roll/pitch/heading", f"{cfg['boresight_deg']} deg"),
-        ("a priori range bias / scan-angle offset", f"{cfg['range_bias_m']} m / {cfg['scan_angle_bias_deg']} deg"),
-        ("sigma position (h / v)", f"{s['position_m']} / {s['position_vertical_m'] or s['position_m']} m"),
-        ("sigma attitude (roll, pitch / heading)", f"{s['attitude_deg']} / {s['heading_deg'] or s['attitude_deg']} deg"),
-        ("sigma range / scan angle", f"{s['range_m']} m / {s['scan_angle_deg']} deg"),
-        ("estimated", ", ".join(f"{k}: {v if isinstance(v, str) else 'prior'}" for k, v in cfg["estimate"].items())),
-        ("per-strip trajectory offsets", cfg["strip_offsets"]),
-        ("plane source", f"{cfg['planes']['source']} (max sigma {cfg['planes']['max_sigma_m']} m, "
-                         f"min {cfg['planes']['min_points']} points)"),
-        ("time system / GPS week", f"{cfg['time_system']} / {cfg['gps_week'] or 'from the LAS header'}"),
-        ("data snooping", f"{'on' if cfg['adjustment']['snooping'] else 'off'}, alpha {cfg['adjustment']['alpha']}"),
-        ("point correction", "shift model (within 15 micrometres of the exact chain)"
-         if cfg["output"].get("correction_method", "fast") == "fast" else "exact chain, point by point"),
-    ]
-    return rows
+    """The report's set-up table: (label, value in words) of every option the schema marks for it."""
+    return [(o.label, o.text(get(cfg, o.key))) for o in OPTIONS if o.report]
 
 
 def build_context(cfg, inputs, cal, outputs, corrected):

@@ -19,7 +19,10 @@ from qgis.core import (
     QgsVectorLayer,
 )
 
+from plugin.core import options
 from plugin.core.config import PARAMETERS, load_config, save_config
+from plugin.core.options import OPTIONS, for_command, get
+from plugin.core.schema import Boolean, Choice, Integer, Number, Vector
 from plugin.core.errors import Cancelled
 
 pytestmark = pytest.mark.qgis
@@ -244,3 +247,58 @@ def test_planes_through_processing_run(provider, sim_small, tmp_path):
     assert {"plane_id", "n_points", "n_strips", "sigma0_m", "slope_deg", "aspect_deg", "source"} <= fields
     assert all(f["n_strips"] >= 2 for f in layer.getFeatures())
     assert res["VERDICT"]
+
+
+# -- made from the option schema (core/options.py) -------------------------------------
+@pytest.fixture
+def algorithms(provider):
+    return {a.name(): create(a.id()) for a in provider.algorithms()}
+
+
+def test_each_algorithm_has_exactly_its_commands_options(algorithms):
+    for command, alg in algorithms.items():
+        names = {p.name() for p in alg.parameterDefinitions()} - {"CONFIG"}
+        want = {n for o in for_command(command, "processing") for n in o.processing_names}
+        assert names == want, command
+
+
+def processing_example(o):
+    """(parameter values, expected set-up value) of an option other than its default."""
+    t = o.type
+    names = o.processing_names
+    if isinstance(t, Vector):
+        values = [float(k + 1) / 10 for k in range(t.n)]
+        return dict(zip(names, values)), values
+    if o.key == "estimate":
+        return {names[0]: [0, 3]}, {n: "free" if n in ("boresight_roll", "range_bias") else "fixed"
+                                    for n in options.PARAMETERS}
+    if isinstance(t, Boolean) and not t.nullable:
+        return {names[0]: not o.default}, not o.default
+    if isinstance(t, (Choice, Boolean)):
+        i = next(i for i in reversed(range(len(t.values))) if t.values[i] is not o.default and t.values[i] != o.default)
+        return {names[0]: i}, t.values[i]
+    if isinstance(t, Integer):
+        return {names[0]: (t.lo or 0) + 7}, (t.lo or 0) + 7
+    if isinstance(t, Number):
+        v = o.default * 0.5 if o.default else 0.5
+        return {names[0]: v}, v
+    return None
+
+
+def test_every_processing_parameter_reaches_its_key(algorithms, tmp_path):
+    ctx, fb = QgsProcessingContext(), QgsProcessingFeedback()
+    strips = [touch(tmp_path / "a.las")]
+    base = {"STRIPS": strips, "TRAJECTORY": touch(tmp_path / "t.out"), "CALIBRATION": touch(tmp_path / "c.json"),
+            "OUTPUT": str(tmp_path / "out")}
+    for command, alg in algorithms.items():
+        plain = alg.build_config({k: v for k, v in base.items() if alg.parameterDefinition(k)}, ctx, fb)
+        for o in for_command(command, "processing"):
+            ex = processing_example(o)
+            if ex is None:       # paths, CRS and regions: test_processing.py gives them
+                continue
+            params, want = ex
+            cfg = alg.build_config(dict({k: v for k, v in base.items() if alg.parameterDefinition(k)}, **params),
+                                   ctx, fb)
+            assert get(cfg, o.key) == want, (command, o.key)
+            changed = {p.key for p in OPTIONS if get(cfg, p.key) != get(plain, p.key)}
+            assert changed == {o.key}, (command, o.key, changed)

@@ -18,25 +18,16 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from plugin.core.config import ASCII_OPTIONS, DEFAULTS, PARAMETERS, load_config
 from plugin.core.errors import ConfigError, StripCalError, TrajectoryError
 from plugin.core.io import las as lasio
 from plugin.core.io.trajectory import SBET_FIELDS, Trajectory, read_sbet, read_trajectory, write_sbet
-from tests.conftest import ROOT
+from tests.conftest import ROOT, fuzz_settings
 
-EXAMPLES = int(os.environ.get("STRIPCAL_FUZZ_EXAMPLES", "0"))
 WORKER_TIMEOUT_S = 10.0
-
-
-def fuzz_settings(n):
-    """n examples in the suite (STRIPCAL_FUZZ_EXAMPLES overrides), no deadline, no example
-    database in the project folder."""
-    return settings(max_examples=EXAMPLES or n, deadline=None, database=None, print_blob=True,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
-                                           HealthCheck.data_too_large])
 
 
 # --- mutations of bytes ---------------------------------------------------------------------------

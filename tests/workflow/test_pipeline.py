@@ -27,6 +27,16 @@ def calibrated(sim_small, tmp_path_factory):
             "cal": json.load(open(out / "calibration.json"))}
 
 
+def test_calibrate_writes_a_calibration_json_that_its_own_schema_accepts(calibrated):
+    from plugin.workflow.calibration_file import FORMAT_VERSION, read_calibration
+
+    notes = []
+    doc = read_calibration(str(calibrated["out"] / "calibration.json"), notes)
+    assert calibrated["cal"]["format_version"] == FORMAT_VERSION and notes == []
+    assert doc["sensor_estimated"] == calibrated["cal"]["sensor_estimated"]
+    assert not [w for w in calibrated["cal"]["warnings"] if "apply will refuse" in w]
+
+
 def test_calibration_json_contract(calibrated):
     cal = calibrated["cal"]
     for key in ("sigma0", "n_planes", "n_points", "converged"):

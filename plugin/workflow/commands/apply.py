@@ -2,7 +2,6 @@
 
 import os
 
-from ...core.errors import ConfigError
 from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
 from ..inputs import input_files, load_inputs, require
@@ -23,10 +22,9 @@ def config_from_args(args):
 
 def run(cfg, progress):
     require(cfg, "calibration", "strips", "trajectory", "out")
-    doc = read_calibration(cfg["calibration"])
-    apriori = doc.get("sensor_apriori")
-    if apriori is None:
-        raise ConfigError("calibration", f"{cfg['calibration']}: no 'sensor_apriori' section")
+    notes = []
+    doc = read_calibration(cfg["calibration"], notes)      # validated before any output exists
+    apriori = doc["sensor_apriori"]
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
@@ -36,7 +34,7 @@ def run(cfg, progress):
         reports = []
         paths = correct_all(cfg, inputs, doc["sensor_estimated"], st, progress.sub(0.2, 1.0), reports=reports)
     final = [st.final(os.path.relpath(p, st.staging)) for p in paths]
-    warnings = list(inputs.warnings)
+    warnings = notes + list(inputs.warnings)
     for r in reports:
         warnings += correction_warnings(r, cfg)
     return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,

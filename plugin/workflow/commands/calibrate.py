@@ -6,11 +6,12 @@ import time
 
 import numpy as np
 
+from ...core.errors import DocumentError
 from ...core.geo.rotations import r_b2n
 from ...core.geo.sensor import body_vector
 from ...core.io.staging import OutputStaging
 from .. import stages
-from ..calibration_file import sensor_json, strip_json
+from ..calibration_file import FORMAT_VERSION, check_document, sensor_json, strip_json
 from ..inputs import input_files, load_inputs, require, require_overlap
 from ._common import add_options, options_from_args
 
@@ -130,6 +131,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     warnings += list(result.warnings)
     before, after = plane_residuals(problem, result, frame)
     doc = {
+        "format_version": FORMAT_VERSION,
         "parameters": result.parameters_json(),
         "sigma0": float(result.sigma0),
         "n_planes": int(result.n_planes),
@@ -149,6 +151,10 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "residuals_m": {"before_rms": _rms(before), "after_rms": _rms(after[~result.rejected]) if after.size else None},
         "warnings": warnings,
     }
+    try:                 # what apply will refuse, said now
+        check_document(doc)
+    except DocumentError as exc:
+        warnings.append(f"calibration.json {exc.key}: {exc.detail}: apply will refuse this calibration")
     return {"json": doc, "obs": obs, "frame": frame, "planes": planes, "problem": problem,
             "result": result, "residuals": (before, after), "geometry": geometry}
 
