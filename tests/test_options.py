@@ -26,6 +26,7 @@ def test_every_option_has_all_its_fields():
         assert o.type.check(o.key, o.default) == o.default, f"{o.key}: the default does not validate"
         assert o.label and o.label[0].isupper(), f"{o.key}: no label"
         assert o.help and not o.help.endswith("."), f"{o.key}: no help (a phrase, no full stop)"
+        assert "--" not in o.help, f"{o.key}: the help is shown by every front end: no flags in it"
         assert set(o.commands) <= set(pipeline.COMMANDS), o.key
         assert o.text(o.default), f"{o.key}: no words for its default"
         if o.cli:
