@@ -190,3 +190,23 @@ def test_validation_errors_name_the_key_and_what_was_expected():
         with pytest.raises(ConfigError) as info:
             load_config(given)
         assert info.value.key == key and words in str(info.value), (key, str(info.value))
+
+
+def test_a_choice_of_words_and_truth_values():
+    """e.g. "auto", true, false: true is not 1, and the command line writes them as words."""
+    from plugin.core.options import Option
+    from plugin.workflow.commands._common import argument
+
+    t = Choice(("auto", True, False), ("automatic", "yes", "no"))
+    assert t.check("k", True) is True and t.check("k", "auto") == "auto" and t.text(False) == "no"
+    for bad in (1, 0, "true", None):
+        with pytest.raises(Exception, match="is not one of auto, true, false"):
+            t.check("k", bad)
+    o = Option("split", t, "auto", "Split", "split the files", ("qc",), cli="--split")
+    parser = argparse.ArgumentParser()
+    parser.add_argument(o.cli, **argument(o))
+    assert parser.parse_args(["--split", "false"]).split == "false"
+    flag = Option("split", t, "auto", "Split", "split the files", ("qc",), cli="--split", cli_const=True)
+    parser = argparse.ArgumentParser()
+    parser.add_argument(flag.cli, **argument(flag))
+    assert parser.parse_args(["--split"]).split is True and parser.parse_args([]).split is None

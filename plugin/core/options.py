@@ -73,7 +73,8 @@ class Modes(Type):
                 out[name] = mode
             elif isinstance(mode, dict):
                 if set(mode) - {"prior", "sigma"} or "sigma" not in mode:
-                    raise Invalid(sub, "a prior is {\"prior\": value, \"sigma\": s} (value optional: the a priori value)")
+                    raise Invalid(sub, "a prior is {\"prior\": value, \"sigma\": s} "
+                                       "(value optional: the a priori value)")
                 sigma = Number(0.0, positive=True).check(sub + ".sigma", mode["sigma"])
                 prior = Number(nullable=True).check(sub + ".prior", mode.get("prior"))
                 out[name] = {"prior": prior, "sigma": sigma}
@@ -155,7 +156,8 @@ class Option:
     per component of a vector), ``advanced`` in the dialog; ``dock``: the objectName(s) of
     its dock widget(s), ``dock_check`` a check box that switches it on (off: null),
     ``dock_scale`` the factor the widget shows it with (1e6: ppm); ``report``: a row of the
-    report's set-up table; ``none_text``: what null means, in words."""
+    report's set-up table; ``none_text``: what null means, in words; ``cli_const``: the value
+    a flag that takes no value sets (true/false options: true)."""
 
     key: str
     type: Type
@@ -172,6 +174,7 @@ class Option:
     dock_scale: float = 1.0
     report: bool = False
     none_text: str = ""
+    cli_const: object = None
 
     @property
     def unit(self):
@@ -311,7 +314,8 @@ OPTIONS = (
            cli="--planes", processing="PLANE_SOURCE", dock=("autoPlanesCheck", "regionsCheck"), report=True),
     Option("planes.regions", Path("polygons"), None, "Candidate plane regions (polygons)",
            "polygons (GeoPackage/shapefile/GeoJSON) around planar surfaces", PLANES,
-           cli="--regions", metavar="FILE", processing="REGIONS", dock=("drawnRadio", "layerRadio", "regionsLayerCombo")),
+           cli="--regions", metavar="FILE", processing="REGIONS",
+           dock=("drawnRadio", "layerRadio", "regionsLayerCombo")),
     Option("planes.height_range", Vector(2, "m", components=("min", "max"), nullable=True, increasing=True,
                                          expected="[zmin, zmax] with zmin < zmax"), None,
            "Height range of region points", "only region points between these heights (strip CRS), m", PLANES,
@@ -363,12 +367,14 @@ OPTIONS = (
            advanced=True, dock="methodCombo", report=True),
     Option("out", Path("folder"), None, "Output folder", "output folder (must not contain inputs)", WRITE,
            cli="--out", metavar="DIR", processing="OUTPUT", dock="outFolder"),
-    Option("overwrite", Boolean(), False, "Replace earlier results", "replace the results of an earlier run in the output folder", WRITE,
+    Option("overwrite", Boolean(), False, "Replace earlier results",
+           "replace the results of an earlier run in the output folder", WRITE,
            cli="--overwrite", processing="OVERWRITE", dock="overwriteCheck"),
     Option("preset", Choice(("small", "medium", "flat")), "medium", "Simulated data set",
            "small (tests), medium (demo) or flat (flat terrain and roofs only)", ("simulate", "demo"),
            cli="--preset"),
-    Option("seed", Integer(0, 2 ** 32 - 1), 0, "Random seed", "random seed; same seed, same files", ("simulate", "demo"),
+    Option("seed", Integer(0, 2 ** 32 - 1), 0, "Random seed", "random seed; same seed, same files",
+           ("simulate", "demo"),
            cli="--seed"),
 )
 

@@ -26,7 +26,8 @@ def show(value, limit=80):
         return {None: "null", True: "true", False: "false"}[value]
     if isinstance(value, int):
         if abs(value) >= 10 ** 30:
-            digits = len(str(abs(value))) if abs(value).bit_length() < 14000 else int(abs(value).bit_length() * 0.30103) + 1
+            bits = abs(value).bit_length()   # str() of an integer beyond 4300 digits is itself an error
+            digits = len(str(abs(value))) if bits < 14000 else int(bits * 0.30103) + 1
             return f"a {digits}-digit integer"
         return repr(value)
     if isinstance(value, float):
@@ -140,7 +141,8 @@ class Number(Type):
     refused when |value| > bound with the message (``{value}`` is replaced)."""
 
     def __init__(self, lo=None, hi=None, unit="", *, positive=False, nullable=False, limits=(), expected=None):
-        self.lo, self.hi, self.unit, self.positive, self.nullable, self.limits = lo, hi, unit, positive, nullable, limits
+        self.lo, self.hi, self.unit, self.positive = lo, hi, unit, positive
+        self.nullable, self.limits = nullable, limits
         self.expected = expected or f"a finite number{_with_unit(unit)}"
 
     def check(self, key, value):
@@ -210,8 +212,9 @@ class Boolean(Type):
 
 
 class Choice(Type):
-    """One of ``values``; ``labels``: the same values in the front ends' words (dock combos,
-    Processing enums, the report)."""
+    """One of ``values`` (strings, numbers, true/false or null: a choice like "auto", true,
+    false); ``labels``: the same values in the front ends' words (dock combos, Processing
+    enums, the report)."""
 
     def __init__(self, values, labels=None, *, expected=None):
         self.values = tuple(values)
@@ -220,14 +223,23 @@ class Choice(Type):
         self.expected = expected
 
     def check(self, key, value):
-        if isinstance(value, (str, int, float, type(None))) and not isinstance(value, bool) and value in self.values:
+        if self.index(value) is not None:
             return value
         if self.expected:
             self.fail(key, value)
-        raise Invalid(key, f"{show(value)} is not one of {', '.join(map(str, self.values))}")
+        words = ", ".join(v if isinstance(v, str) else show(v) for v in self.values)
+        raise Invalid(key, f"{show(value)} is not one of {words}")
+
+    def index(self, value):
+        """The position of ``value`` among the choices (same type: true is not 1), or None."""
+        for i, v in enumerate(self.values):
+            if type(v) is type(value) and v == value:
+                return i
+        return None
 
     def text(self, value):
-        return self.labels[self.values.index(value)] if value in self.values else str(value)
+        i = self.index(value)
+        return str(value) if i is None else self.labels[i]
 
 
 class Text(Type):
@@ -326,7 +338,8 @@ class Numbers(Type):
             if not is_number(v):
                 raise Invalid(f"{key}[{i}]", f"expected a finite number, got {show(v)}")
             if self.increasing and i and not v > value[i - 1]:
-                raise Invalid(f"{key}[{i}]", f"{show(v)} does not follow {show(value[i - 1])}: the values must increase")
+                raise Invalid(f"{key}[{i}]", f"{show(v)} does not follow {show(value[i - 1])}: "
+                                             "the values must increase")
         return [float(v) for v in value]
 
 

@@ -17,7 +17,7 @@ def crs_setting(crs):
     """The config 'crs' value for a QgsCoordinateReferenceSystem (authority id when it has one)."""
     if not crs.isValid():
         return None
-    return crs.authid() or crs.toWkt(QgsCoordinateReferenceSystem.WKT_PREFERRED)
+    return crs.authid() or crs.toWkt(QgsCoordinateReferenceSystem.WktVariant.WKT_PREFERRED)
 
 
 def widgets(form, o):

@@ -41,7 +41,6 @@ from ..core.options import get, put
 from ..core.errors import ConfigError, StripCalError
 from ..workflow import pipeline
 from . import bindings, layers
-from .bindings import crs_setting
 from .maptool import RegionMapTool
 from .settings import Settings, read_project_setup, write_project_setup
 from .task import StripCalTask, start

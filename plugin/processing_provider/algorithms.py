@@ -109,7 +109,7 @@ def _is_destination(o):
 
 
 def _number(name, label, integer, lo, hi):
-    kind = QgsProcessingParameterNumber.Integer if integer else QgsProcessingParameterNumber.Double
+    kind = QgsProcessingParameterNumber.Type.Integer if integer else QgsProcessingParameterNumber.Type.Double
     p = QgsProcessingParameterNumber(name, label, kind, None, True)
     if lo is not None:
         p.setMinimum(lo)
@@ -168,7 +168,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         for o in self.options():
             for param in self._definitions(o):
                 if o.advanced:
-                    param.setFlags(param.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+                    param.setFlags(param.flags() | QgsProcessingParameterDefinition.Flag.FlagAdvanced)
                 param.setHelp(self.tr(o.help))
                 self.addParameter(param)
         self.init_outputs()
@@ -186,14 +186,14 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             return [QgsProcessingParameterEnum(name, self.tr(f"{o.label} (unset: the set-up's; not selected: fixed)"),
                                                list(PARAMETERS), True, None, True)]
         if isinstance(t, PathList):
-            return [QgsProcessingParameterMultipleLayers(name, label, QgsProcessing.TypeFile, optional=True)]
+            return [QgsProcessingParameterMultipleLayers(name, label, QgsProcessing.SourceType.TypeFile, optional=True)]
         if isinstance(t, Crs):
             return [QgsProcessingParameterCrs(name, label, optional=True)]
         if isinstance(t, Path):
             if t.kind == "folder":
                 return [QgsProcessingParameterFolderDestination(name, label)]
             if t.kind == "polygons":
-                return [QgsProcessingParameterFeatureSource(name, label, [QgsProcessing.TypeVectorPolygon],
+                return [QgsProcessingParameterFeatureSource(name, label, [QgsProcessing.SourceType.TypeVectorPolygon],
                                                             optional=True)]
             if o.key == "trajectory" and not self.TRAJECTORY_REQUIRED:
                 label = self.tr(f"{o.label} (optional, for per-point accuracies)")
@@ -353,7 +353,7 @@ class CalibrateAlgorithm(StripCalAlgorithm):
         self.addOutput(QgsProcessingOutputFile("CALIBRATION", self.tr("Calibration (JSON)")))
         self.addOutput(QgsProcessingOutputFile("REPORT", self.tr("Report (PDF)")))
         self.addOutput(QgsProcessingOutputVectorLayer("PLANES", self.tr("Tie planes"),
-                                                      QgsProcessing.TypeVectorPolygon))
+                                                      QgsProcessing.SourceType.TypeVectorPolygon))
         self.addOutput(QgsProcessingOutputMultipleLayers("CORRECTED", self.tr("Corrected strips")))
         self._add_qc_outputs()
         self.addOutput(QgsProcessingOutputNumber("SIGMA0", self.tr("sigma0 (a posteriori)")))
@@ -413,7 +413,7 @@ class PlanesAlgorithm(StripCalAlgorithm):
 
     def init_outputs(self):
         self.addOutput(QgsProcessingOutputVectorLayer("PLANES", self.tr("Tie planes"),
-                                                      QgsProcessing.TypeVectorPolygon))
+                                                      QgsProcessing.SourceType.TypeVectorPolygon))
         self.addOutput(QgsProcessingOutputNumber("N_PLANES", self.tr("Number of tie planes")))
         self.addOutput(QgsProcessingOutputString("VERDICT", self.tr("Geometry check verdict")))
         self.addOutput(QgsProcessingOutputString("GEOMETRY_WARNINGS", self.tr("Geometry check warnings")))

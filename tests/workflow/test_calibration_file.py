@@ -166,7 +166,8 @@ def _apply_config(path, sim, out):
 
 @fuzz_settings(150)
 @pytest.mark.filterwarnings("ignore::hypothesis.errors.HypothesisWarning")
-@given(edits=st.lists(_edit, min_size=1, max_size=4), garble=st.none() | st.tuples(st.integers(0, 2000), st.binary(max_size=4)))
+@given(edits=st.lists(_edit, min_size=1, max_size=4),
+       garble=st.none() | st.tuples(st.integers(0, 2000), st.binary(max_size=4)))
 def test_fuzzed_calibration_is_valid_or_refused_and_apply_writes_nothing(sim_small, tmp_path, edits, garble):
     doc = document()
     for key, value in edits:

@@ -3,7 +3,7 @@ option the command takes, and the set-up overrides they give."""
 
 from ...core.errors import ConfigError
 from ...core.options import Modes, for_command, put
-from ...core.schema import Boolean, Choice, Integer, Invalid, Number, PathList, Vector
+from ...core.schema import Boolean, Choice, Integer, Invalid, Number, PathList, Vector, show
 
 
 def _help(o):
@@ -18,6 +18,9 @@ def argument(o):
     """argparse's add_argument keywords for an option."""
     kw = {"dest": o.key, "default": None, "help": _help(o)}
     t = o.type
+    if o.cli_const is not None:
+        kw.update(action="store_const", const=o.cli_const)
+        return kw
     if isinstance(t, Boolean):
         kw["action"] = "store_true"
         return kw
@@ -31,9 +34,14 @@ def argument(o):
         kw["type"] = int
     elif isinstance(t, Number):
         kw["type"] = float
-    elif isinstance(t, Choice):
-        kw["choices"] = list(t.values)
+    elif isinstance(t, Choice):      # true/false/null choices are written as on the command line
+        kw["choices"] = [_word(v) for v in t.values]
     return kw
+
+
+def _word(value):
+    """A choice as the command line writes it: true, false, null, 3, auto."""
+    return value if isinstance(value, str) else show(value)
 
 
 def add_options(parser, command):
@@ -56,6 +64,8 @@ def options_from_args(args, command):
                 raise ConfigError(exc.key, exc.message) from None
         elif isinstance(o.type, (Vector, PathList)):
             v = list(v)
+        elif isinstance(o.type, Choice) and o.cli_const is None:
+            v = next(c for c in o.type.values if _word(c) == v)
         put(out, o.key, v)
     return out
 
