@@ -3,12 +3,16 @@
 Each sub-command is defined in ``plugin/commands/<name>.py``; every one also takes
 ``--config FILE`` (JSON, the same set-up the GUI saves) whose values the options override.
 Exit status: 0 success, 1 data inconsistent (check), 2 a StripCal error with its message,
-3 an internal error (a bug: the traceback is printed), 130 cancelled.
+3 an internal error (a bug: the traceback is printed), 130 cancelled or interrupted (Ctrl-C,
+SIGTERM, SIGHUP: the outputs are left as the message says).
 """
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
+import threading
 
 from .core.errors import StripCalError
 from .core.progress import PrintProgress
@@ -46,6 +50,38 @@ def _reexec_in_venv():
         sys.exit(2)
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C's KeyboardInterrupt (the outputs are handled alike)."""
+
+
+def _interrupt(signum, _frame):
+    raise Interrupted(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGTERM and SIGHUP interrupt the command as SIGINT (Ctrl-C) does; the handlers are
+    restored afterwards (main() also runs in-process, in tests)."""
+    saved = {}
+    if threading.current_thread() is threading.main_thread():
+        for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+            sig = getattr(signal, name, None)
+            if sig is not None and signal.getsignal(sig) not in (None, signal.SIG_IGN):
+                saved[sig] = signal.signal(sig, _interrupt)
+    try:
+        yield
+    finally:
+        for sig, old in saved.items():
+            signal.signal(sig, old)
+
+
+def _outputs_note(committed):
+    """What the interrupted or failed run left, in true words."""
+    if committed:
+        return f"the results in {', '.join(committed)} were complete before it stopped and are kept"
+    return "nothing of this run was written (an output folder holds what it held before)"
+
+
 def main(argv=None):
     os.environ.setdefault("PROJ_DATA", "/usr/share/proj")
     if argv is None:
@@ -54,28 +90,39 @@ def main(argv=None):
     args = parser.parse_args(argv)
     mod = pipeline.command_module(args.command)
     progress = None if args.quiet else PrintProgress()
-    try:
-        from .core.config import load_config
+    from .core.io import staging
 
-        overrides = mod.config_from_args(args)
-        overrides["command"] = args.command
-        cfg = load_config(args.config, **overrides)
-        result = mod.run(cfg, progress or PrintProgress(open(os.devnull, "w")))
+    done_before = len(staging.committed_folders())
+    try:
+        with _signals_interrupt():
+            from .core.config import load_config
+
+            overrides = mod.config_from_args(args)
+            overrides["command"] = args.command
+            cfg = load_config(args.config, **overrides)
+            result = mod.run(cfg, progress or PrintProgress(open(os.devnull, "w")))
     except StripCalError as exc:
-        sys.stderr.write(f"stripcal {args.command}: error: {exc}\n")
+        committed = staging.committed_folders()[done_before:]
+        note = f" ({_outputs_note(committed)})" if committed else ""
+        sys.stderr.write(f"stripcal {args.command}: error: {exc}{note}\n")
         return exc.exit_code
-    except KeyboardInterrupt:
-        sys.stderr.write(f"stripcal {args.command}: interrupted; partial outputs were removed\n")
+    except KeyboardInterrupt as exc:
+        how = f" ({exc.args[0]})" if isinstance(exc, Interrupted) and exc.args else ""
+        committed = staging.committed_folders()[done_before:]
+        sys.stderr.write(f"stripcal {args.command}: interrupted{how}; {_outputs_note(committed)}\n")
         return 130
     except Exception:  # a bug, not the user's input: say so, with the traceback to report
         import traceback
 
-        sys.stderr.write(f"stripcal {args.command}: internal error (partial outputs were removed); "
+        committed = staging.committed_folders()[done_before:]
+        sys.stderr.write(f"stripcal {args.command}: internal error ({_outputs_note(committed)}); "
                          "please report it with this traceback:\n" + traceback.format_exc())
         return 3
     text = mod.summary(result)
     if text:
         sys.stdout.write(text.rstrip("\n") + "\n")
+    for note in (result.get("notes") or []) if isinstance(result, dict) else []:
+        sys.stdout.write(f"note: {note}\n")
     return int(result.get("exit_code", 0)) if isinstance(result, dict) else 0
 
 

@@ -348,8 +348,7 @@ def _resolve_paths(c, base):
 
 
 def save_config(cfg, path):
-    """Write a set-up as JSON (atomic: temporary name, then rename)."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(cfg, fh, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    """Write a set-up as JSON (atomic: core.atomic's temporary name, then rename)."""
+    from .atomic import atomic_write_json
+
+    atomic_write_json(path, cfg, indent=2, sort_keys=True)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import Cancelled, GeometryError, OutputError
-from .io.staging import partial_path, wrap_os_error
+from .io.staging import finish_partial, partial_path, wrap_os_error
 from .progress import ensure
 
 REJECT_FLOOR_M = 0.02
@@ -239,7 +239,7 @@ def height_difference(xyz_a, xyz_b, cell_size, out_tif, crs_wkt, progress=None, 
     xyz_a, xyz_b: (N, 3) coordinates in the strips' CRS (the same for both); cell_size in
     CRS units. Cells on a grid aligned to multiples of cell_size over the common extent.
     The raster (float32, nodata NaN, DEFLATE, the CRS when crs_wkt is given) is written to
-    a hidden ``.NAME.partial`` and renamed when complete. Returns difference_stats() of the
+    a hidden partial_path() and renamed when complete. Returns difference_stats() of the
     cells plus path, cell_size, width, height, geotransform and warning (None, or why the
     raster carries no CRS)."""
     from osgeo import gdal
@@ -299,7 +299,7 @@ def height_difference(xyz_a, xyz_b, cell_size, out_tif, crs_wkt, progress=None, 
             raise OutputError(f"{out_tif}: writing the GeoTIFF failed ({gdal.GetLastErrorMsg()}); "
                               "is the disk full?")
         try:
-            os.replace(tmp, out_tif)
+            finish_partial(tmp, out_tif)
         except OSError as exc:
             raise wrap_os_error(exc, out_tif) from exc
     except BaseException as exc:

@@ -377,17 +377,23 @@ def test_simulate_command(tmp_path, monkeypatch):
                                                              "strip_04.las"]
     assert all(os.path.isfile(res[k]) for k in ("trajectory", "truth", "truth_points", "config"))
     assert res["n_points"] == [ln["n_points"] for ln in json.load(open(res["truth"]))["flight_lines"]]
-    assert not [f for f in os.listdir(out) if f.startswith(".stripcal-partial")]
+    assert not [f for f in os.listdir(out) if f.startswith((".stripcal-partial", ".stripcal-staging"))]
     assert load_config(res["config"])["out"] == str(tmp_path / "s_calibration")
     text = cmd.summary(res)
     assert "4 strips" in text and "calibrate --config" in text and out in text
     with pytest.raises(OutputError, match="--overwrite"):
         cmd.run(cfg, ensure(None))
-    open(os.path.join(out, "strip_09.las"), "wb").close()      # from an earlier, longer simulation
+    open(os.path.join(out, "strip_09.las"), "wb").close()      # from an earlier, longer simulation:
+    manifest = os.path.join(out, ".stripcal-manifest.json")     # in that run's manifest
+    doc = json.load(open(manifest))
+    json.dump(dict(doc, files=doc["files"] + ["strip_09.las"]), open(manifest, "w"))
+    open(os.path.join(out, "notes.txt"), "w").write("the user's")   # never touched
     again = cmd.run(dict(cfg, overwrite=True), ensure(None))
     assert again["n_points"] == res["n_points"]
     assert sorted(os.listdir(out)) == sorted([os.path.basename(s) for s in res["strips"]]
-                                             + ["config.json", "trajectory.out", "truth.json", "truth_points.npz"])
+                                             + ["config.json", "trajectory.out", "truth.json", "truth_points.npz",
+                                                ".stripcal-manifest.json", "notes.txt"])
+    assert any("strip_09.las" in n for n in again["notes"])
 
 
 def _all_commands_import():

@@ -26,7 +26,7 @@ from tests.conftest import sha256
 
 SBET_FIELDS = 17
 WEEK = 604800
-PARTIAL_MARKS = (".stripcal-partial-", ".partial", ".part", ".tmp-")
+PARTIAL_MARKS = (".stripcal-staging-", ".stripcal-partial-", ".partial", ".part", ".tmp-")
 
 
 # --- helpers -------------------------------------------------------------------------------------
@@ -590,7 +590,7 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
     args = apply_args(tiny, cal, out, tiny.strips[:3], "--config", setup)
     assert run(capsys, *args)[0] == 0
     previous = listing(out)
-    assert sorted(previous) == [f"corrected/strip_0{k}.las" for k in (1, 2, 3)]
+    assert sorted(previous) == [".stripcal-manifest.json"] + [f"corrected/strip_0{k}.las" for k in (1, 2, 3)]
     from plugin.core.correction.rawlas import _RawLas
 
     calls = {"n": 0}
@@ -677,7 +677,7 @@ def test_interrupt_at_the_command_line_exits_130(tiny, tmp_path, indir, capsys, 
     out = tmp_path / "out"
     code, err, _ = run(capsys, *apply_args(tiny, cal, out, tiny.strips[:2], "--config", setup))
     assert code == 130
-    words_in(err, "stripcal apply: interrupted", "partial outputs were removed")
+    words_in(err, "stripcal apply: interrupted", "nothing of this run was written")
     assert_no_output(out, tmp_path)
 
 

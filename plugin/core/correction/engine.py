@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..errors import Cancelled, LasError, OutputError, TrajectoryError
-from ..io.staging import partial_path, wrap_os_error
+from ..io.staging import finish_partial, partial_path, wrap_os_error
 from ..progress import ensure
 from .exact import INT32_MAX, INT32_MIN, _correct_block, _exact_ints, _Overflow
 from .rawlas import _RawChunk, _RawLas, _RecordingFile
@@ -394,7 +394,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
                         writer.write_evlrs(evlrs)
                     writer.close()
                     writer = None
-                os.replace(tmp, out_path)
+                finish_partial(tmp, out_path)
             except Exception as exc:  # noqa: BLE001
                 raise _write_error(exc, raw, out_path) from exc
     except BaseException as exc:

@@ -4,6 +4,7 @@ import os
 
 import numpy as np
 
+from ..atomic import finish_partial, partial_path, remove_quietly
 from ..errors import InputError, OutputError
 from ..progress import ensure
 
@@ -42,13 +43,14 @@ def write_planes_gpkg(path, planes, frame, crs_wkt, strip_names=None):
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise OutputError(f"{path}: the folder {folder} does not exist")
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}.gpkg")
+    tmp = partial_path(path)
     drv = ogr.GetDriverByName("GPKG")
     if os.path.exists(tmp):
         drv.DeleteDataSource(tmp)
     ds = drv.CreateDataSource(tmp)
     if ds is None:
         raise OutputError(f"{path}: cannot create a GeoPackage in {folder}")
+    complete = False
     try:
         srs = osr.SpatialReference()
         srs.ImportFromWkt(tr.wkt)
@@ -78,12 +80,18 @@ def write_planes_gpkg(path, planes, frame, crs_wkt, strip_names=None):
                 poly.AddGeometry(ring)
                 f.SetGeometry(poly)
             lyr.CreateFeature(f)
-        lyr.CommitTransaction()
+        if lyr.CommitTransaction() != 0:
+            raise OutputError(f"{path}: writing the GeoPackage failed; is the disk full?")
+        complete = True
     finally:
         ds = None
+        if not complete:
+            for f in (tmp, tmp + "-journal", tmp + "-wal", tmp + "-shm"):
+                remove_quietly(f)
     try:
-        os.replace(tmp, path)
+        finish_partial(tmp, path)
     except OSError as exc:
+        remove_quietly(tmp)
         raise OutputError(f"{path}: cannot write ({exc.strerror})") from exc
     return path
 

@@ -9,7 +9,7 @@ images); a cross-section through a roof seen by two strips before/after; a map o
 planes and flight lines; warnings, rejected observations and plane flags. Long tables and
 texts continue on further pages with the header row repeated.
 
-The lead fills a :class:`ReportContext`; :func:`write_report` writes ``.NAME.partial`` and
+The lead fills a :class:`ReportContext`; :func:`write_report` writes a hidden partial_path() and
 renames it when complete."""
 
 import datetime
@@ -19,7 +19,7 @@ import os
 import numpy as np
 
 from ..errors import OutputError
-from ..io.staging import partial_path, wrap_os_error
+from ..io.staging import finish_partial, partial_path, wrap_os_error
 from ..progress import ensure
 from .layout import (
     CONTENT_W,
@@ -560,7 +560,7 @@ def write_report(path, ctx, progress=None):
             progress.check()
         pdf.close()
         pdf = None
-        os.replace(tmp, path)
+        finish_partial(tmp, path)
     except BaseException as exc:
         if pdf is not None:
             try:  # a failed write leaves the PDF writer unusable: its close fails too

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import DEFAULTS as CONFIG_DEFAULTS
+from ..atomic import atomic_write, atomic_write_json
 from ..errors import ConfigError
 from ..geo.crs import CrsTransformer
 from ..geo.frames import LocalFrame
@@ -110,7 +111,7 @@ def _write_las(path, pts, psid, wkt, date):
     las.classification = np.where(pts["kind"] == _KIND_TERRAIN, 2, 6).astype(np.uint8)
     las.point_source_id = np.full(pts["time"].size, psid, dtype=np.uint16)
     las.update_header()
-    las.write(path)
+    atomic_write(path, lambda fh: las.write(fh, do_compress=path.lower().endswith(".laz")))
 
 
 # --- the result ----------------------------------------------------------------------------------
@@ -261,8 +262,9 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
     files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config")}
     files["truth"] = os.path.join(out_dir, "truth.json")
     written.extend(files.values())
-    np.concatenate(sbet).astype("<f8").tofile(files["trajectory"])
-    np.savez(files["truth_points"], **arrays)
+    records = np.concatenate(sbet).astype("<f8")
+    atomic_write(files["trajectory"], lambda fh: fh.write(records.tobytes()))
+    atomic_write(files["truth_points"], lambda fh: np.savez(fh, **arrays))
     config = {
         "command": "calibrate", "strips": list(truth["strips"]), "trajectory": truth["trajectory"],
         "trajectory_format": "sbet", "time_system": "week_seconds", "gps_week": GPS_WEEK,
@@ -271,10 +273,8 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
         "sigmas": config_sigmas(p),
         "out": config_out, "seed": seed, "preset": preset,
     }
-    with open(files["config"], "w", encoding="utf-8") as fh:
-        json.dump(config, fh, indent=2)
-    with open(files["truth"], "w", encoding="utf-8") as fh:
-        json.dump(truth, fh, indent=1)
+    atomic_write_json(files["config"], config, indent=2)
+    atomic_write_json(files["truth"], truth, indent=1)
     progress.update(1.0, f"simulated {n_lines} strips, {sum(ln['n_points'] for ln in lines)} points")
     return open_simulation(out_dir)
 

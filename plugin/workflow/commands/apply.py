@@ -48,7 +48,7 @@ def run(cfg, progress):
     warnings = list(inputs.warnings)
     for r in reports:
         warnings += correction_warnings(r, cfg)
-    return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,
+    return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings, "notes": st.notes,
             "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets")}
                       for r in reports]}
 

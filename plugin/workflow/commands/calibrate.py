@@ -1,6 +1,5 @@
 """calibrate: strips + trajectory -> calibration.json, corrected strips, planes, QC, report."""
 
-import json
 import os
 import time
 
@@ -8,7 +7,7 @@ import numpy as np
 
 from ...core.geo.rotations import r_b2n
 from ...core.geo.sensor import body_vector
-from ...core.io.staging import OutputStaging
+from ...core.io.staging import OutputStaging, atomic_write_json
 from .. import stages
 from ..calibration_file import sensor_json, strip_json
 from ..inputs import input_files, load_inputs, require, require_overlap
@@ -115,13 +114,12 @@ def run(cfg, progress):
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
         timings["total_s"] = time.time() - t0
         cal["json"]["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
-        with open(st.path("calibration.json"), "w", encoding="utf-8") as fh:
-            json.dump(cal["json"], fh, indent=2, default=_json_default)
+        atomic_write_json(st.path("calibration.json"), cal["json"], indent=2, default=_json_default)
     final = {k: _final_paths(st, v) for k, v in outputs.items()}
     final["calibration"] = st.final("calibration.json")
     progress.update(1.0, f"done: {final['report']}")
     return {"command": NAME, "out": st.out_dir, "calibration": cal["json"], "outputs": final,
-            "warnings": cal["json"]["warnings"]}
+            "warnings": cal["json"]["warnings"], "notes": st.notes}
 
 
 def _final_paths(st, v):

@@ -27,8 +27,8 @@ def config_from_args(args):
 
 def run(cfg, progress):
     from ...core.config import load_config
-    from ...core.io.staging import check_output_folder
-    from ...core.sim.simulator import simulate
+    from ...core.io.staging import OutputStaging, atomic_write_json, check_output_folder
+    from ...core.sim.simulator import open_simulation, simulate
     from . import calibrate
 
     out = os.path.abspath(cfg["out"] or "demo_out")
@@ -40,13 +40,16 @@ def run(cfg, progress):
 
         raise OutputError(f"{cal_dir} already holds results: use --overwrite or another --out")
     progress.update(0.0, f"simulating the '{cfg['preset']}' data set")
-    sim = simulate(data_dir, preset=cfg["preset"], seed=cfg["seed"], progress=progress.sub(0.0, 0.25))
+    with OutputStaging(data_dir, overwrite=True) as st:     # the demo's own data: always made anew
+        simulate(st.staging, preset=cfg["preset"], seed=cfg["seed"], progress=progress.sub(0.0, 0.25),
+                 config_out=os.path.join("..", "calibration"))
+    sim = open_simulation(data_dir)
     ccfg = load_config(sim.config, command="calibrate", out=cal_dir, overwrite=True)
     result = calibrate.run(ccfg, progress.sub(0.25, 1.0))
     result["truth"] = compare_with_truth(sim, result)
     result["command"] = NAME
-    with open(os.path.join(cal_dir, "truth_comparison.json"), "w", encoding="utf-8") as fh:
-        json.dump(result["truth"], fh, indent=2)
+    atomic_write_json(os.path.join(cal_dir, "truth_comparison.json"), result["truth"], indent=2)
+    result["notes"] = st.notes + result.get("notes", [])
     return result
 
 

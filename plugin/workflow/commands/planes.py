@@ -79,7 +79,7 @@ def run(cfg, progress):
             "point_accuracy": accuracy, "geometry_check": check,
             "frame": {"lat0_deg": float(np.degrees(frame.lat0)), "lon0_deg": float(np.degrees(frame.lon0)),
                       "h0_m": float(frame.h0)},
-            "warnings": list(inputs.warnings) + list(check["warnings"])}
+            "warnings": list(inputs.warnings) + list(check["warnings"]), "notes": st.notes}
 
 
 def summary(result):

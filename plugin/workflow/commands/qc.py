@@ -39,7 +39,7 @@ def run(cfg, progress):
     for q in pairs:
         q["before"] = st.final(os.path.relpath(q["before"], st.staging))
         q["stats_before"]["path"] = q["before"]
-    return {"command": NAME, "out": st.out_dir, "outputs": {"qc": pairs}, "warnings": warnings}
+    return {"command": NAME, "out": st.out_dir, "outputs": {"qc": pairs}, "warnings": warnings, "notes": st.notes}
 
 
 def summary(result):

@@ -41,10 +41,7 @@ def run(cfg, progress):
     with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
         simulate(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
                  config_out=os.path.join("..", name + "_calibration"))
-    sim = open_simulation(os.path.abspath(out))
-    kept = set(sim.strips) | {sim.trajectory, sim.truth, sim.truth_points, sim.config}
-    for stale in set(map(os.path.abspath, old)) - kept:
-        os.unlink(stale)       # strips of an overwritten simulation that had more lines
+    sim = open_simulation(os.path.abspath(out))   # a previous simulation's extra strips: removed by the commit
     truth = sim.truth_data
     return {
         "command": NAME, "out": sim.out_dir, "preset": preset, "seed": truth["seed"],
@@ -52,7 +49,7 @@ def run(cfg, progress):
         "truth_points": sim.truth_points, "config": sim.config,
         "n_points": [ln["n_points"] for ln in truth["flight_lines"]],
         "n_planes": len(truth["planes"]), "n_buildings": len(truth["scene"]["buildings"]),
-        "true": truth["true"],
+        "true": truth["true"], "notes": st.notes,
     }
 
 
