@@ -7,6 +7,7 @@ import numpy as np
 from ..atomic import finish_partial, partial_path, remove_quietly
 from ..errors import InputError, OutputError
 from ..progress import ensure
+from .staging import wrap_os_error
 
 # --- GeoPackage --------------------------------------------------------------------------------
 GPKG_LAYER = "tie_planes"
@@ -92,7 +93,7 @@ def write_planes_gpkg(path, planes, frame, crs_wkt, strip_names=None):
         finish_partial(tmp, path)
     except OSError as exc:
         remove_quietly(tmp)
-        raise OutputError(f"{path}: cannot write ({exc.strerror})") from exc
+        raise wrap_os_error(exc, path) from exc
     return path
 
 
