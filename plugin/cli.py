@@ -115,7 +115,7 @@ def main(argv=None):
         import traceback
 
         committed = staging.committed_folders()[done_before:]
-        sys.stderr.write(f"stripcal {args.command}: internal error ({_outputs_note(committed)}); "
+        sys.stderr.write(f"stripcal {args.command}: internal error; {_outputs_note(committed)}; "
                          "please report it with this traceback:\n" + traceback.format_exc())
         return 3
     text = mod.summary(result)

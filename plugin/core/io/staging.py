@@ -244,19 +244,27 @@ class OutputStaging:
         return self
 
     def _lock(self):
-        fd = os.open(self.root + ".lock", os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o644)
-        try:
-            os.write(fd, f"{os.getpid()}\n".encode())
-            locked = _try_lock(fd)
-        except OSError as exc:
-            if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
-                os.close(fd)
-                raise
-            locked = True           # a file system without locks: liveness by the process id
-        if not locked:
+        """Create and lock this run's lock file (before its staging folder exists)."""
+        path = self.root + ".lock"
+        for _attempt in range(3):
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o644)
+            try:
+                os.write(fd, f"{os.getpid()}\n".encode())
+                locked = _try_lock(fd)
+            except OSError as exc:
+                if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
+                    os.close(fd)
+                    raise
+                locked = True           # a file system without locks: liveness by the process id
+            try:
+                mine = locked and os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:   # another run took it for a dead one's in the instant before the lock
+                mine = False
+            if mine:
+                self._lock_fd = fd
+                return
             os.close(fd)
-            raise OutputError(f"{self.out_dir}: cannot lock the staging folder {self.name}")
-        self._lock_fd = fd
+        raise OutputError(f"{self.out_dir}: cannot lock the staging folder {self.name}; run again")
 
     def _recover_others(self):
         """Refuse when another live run writes here; clean up after dead ones."""
@@ -278,16 +286,17 @@ class OutputStaging:
             lock = root + ".lock"
             fd = None
             try:
+                alive = False         # a staging without its lock file: its run died while cleaning up
                 if os.path.exists(lock):
                     try:
                         fd = os.open(lock, os.O_RDWR)
                     except FileNotFoundError:
                         continue          # its run just finished
-                    if not _try_lock(fd):
-                        raise OutputError(
-                            f"another StripCal run (process {pid}) is writing into {self.out_dir} now: wait for it "
-                            "to finish or choose another folder")
-                elif pid and _pid_alive(pid) and os.path.isdir(root):
+                    try:
+                        alive = not _try_lock(fd)
+                    except OSError:       # a file system without locks: by the process id
+                        alive = bool(pid and _pid_alive(pid))
+                if alive:
                     raise OutputError(
                         f"another StripCal run (process {pid}) is writing into {self.out_dir} now: wait for it "
                         "to finish or choose another folder")
@@ -404,10 +413,10 @@ class OutputStaging:
         if not self._keep_root:
             shutil.rmtree(self.root, ignore_errors=True)
         if self._lock_fd is not None:
+            os.close(self._lock_fd)       # first: an open file cannot be removed on Windows
+            self._lock_fd = None
             if not (self._keep_root or os.path.isdir(self.root)):
                 remove_quietly(self.root + ".lock")
-            os.close(self._lock_fd)
-            self._lock_fd = None
 
     def user_paths(self, text):
         """text with staging paths turned into the paths the user will see."""
