@@ -13,6 +13,9 @@ import sys
 import zipfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+from plugin.core.atomic import atomic_output  # noqa: E402 - after ROOT is on the path
 PLUGIN_NAME = "stripcal"
 TOP_FILES = ("metadata.txt", "__init__.py", "README.md", "LICENSE")
 TOP_DIRS = ("plugin", "ui", "resources", "docs")
@@ -58,16 +61,11 @@ def check_metadata(root=ROOT):
 def build(out_path, root=ROOT):
     version = check_metadata(root)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-    tmp = f"{out_path}.tmp-{os.getpid()}"
     files = plugin_files(root)
-    try:
+    with atomic_output(out_path) as tmp:        # StripCal's one temporary name and atomic write
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
             for path, arcname in files:
                 zf.write(path, arcname)
-        os.replace(tmp, out_path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return version, len(files)
 
 

@@ -5,6 +5,7 @@ back by the next one, which says so; messages name the user's paths."""
 import errno
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -395,3 +396,13 @@ def test_unwritable_output_folder(tmp_path):
         with pytest.raises(OutputError, match="not writable|cannot"):
             with OutputStaging(str(ro / "out")):
                 pass
+
+
+def test_a_staging_removed_under_the_run_is_an_error_not_an_empty_success(tmp_path):
+    out = tmp_path / "out"
+    write_result(out, {"a.txt": "a"})
+    with pytest.raises(OutputError, match="was removed while StripCal was writing into it: nothing of this run"):
+        with OutputStaging(str(out), overwrite=True) as st:
+            open(st.path("a.txt"), "w").write("new")
+            shutil.rmtree(st.root)
+    assert (out / "a.txt").read_text() == "a" and hidden_leftovers(out) == []

@@ -353,6 +353,9 @@ class OutputStaging:
         return sorted(rels)
 
     def commit(self):
+        if not os.path.isdir(self.staging):
+            raise OutputError(f"the hidden staging folder {self.name} in {self.out_dir} was removed while StripCal "
+                              "was writing into it: nothing of this run was kept; run again")
         new = self._new_files()
         if not new:                 # nothing written: the folder stays as it is
             self._committed = True
