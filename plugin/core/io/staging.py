@@ -28,6 +28,7 @@ from ..errors import OutputError, StripCalError
 
 MANIFEST = ".stripcal-manifest.json"
 MANIFEST_FORMAT = 1
+MANIFEST_MAX_BYTES = 64 << 20       # a million files; a larger one is not StripCal's
 STAGING_PREFIX = ".stripcal-staging-"
 LEGACY_STAGING_PREFIX = ".stripcal-partial-"     # StripCal before the manifest: no lock, no journal
 RESERVED = (MANIFEST, STAGING_PREFIX, LEGACY_STAGING_PREFIX)
@@ -82,6 +83,8 @@ def read_manifest(out_dir):
     if not os.path.lexists(path):
         return [], None
     try:
+        if os.path.getsize(path) > MANIFEST_MAX_BYTES:
+            raise ValueError(f"{os.path.getsize(path)} bytes, more than a manifest's {MANIFEST_MAX_BYTES}")
         with open(path, encoding="utf-8") as fh:
             doc = json.load(fh)
         files = doc["files"]
