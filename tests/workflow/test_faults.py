@@ -391,3 +391,17 @@ def test_sigkill_in_the_middle_of_the_commit(runs, tmp_path):
     (note,) = st.notes
     assert "was stopped while moving its results into" in note and "the previous results restored" in note
     assert not leftovers(out)                                            # as before it: a rerun is as above
+
+
+def test_a_users_file_in_the_way_is_refused_before_the_adjustment(runs, tmp_path, capsys, monkeypatch):
+    """--overwrite over a folder whose corrected/strip_01.las is the user's (not in the manifest):
+    refused before any work, the file untouched."""
+    out = tmp_path / "out"
+    (out / "corrected").mkdir(parents=True)
+    (out / "corrected" / "strip_01.las").write_bytes(b"the user's own")
+    monkeypatch.setattr(calibrate_cmd, "calibrate_inputs", lambda *a: pytest.fail("the adjustment ran"))
+    code = cli.main(runs.argv["new"] + ["--out", str(out), "--overwrite"])
+    err = capsys.readouterr().err
+    assert code == 2 and f"output folder {out} holds corrected/strip_01.las, which no StripCal run recorded" in err
+    assert visible(out) == {os.path.join("corrected", "strip_01.las"): sha256(out / "corrected" / "strip_01.las")}
+    assert (out / "corrected" / "strip_01.las").read_bytes() == b"the user's own" and not leftovers(out)

@@ -108,6 +108,8 @@ def run(cfg, progress):
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
         inputs = load_inputs(cfg, progress.sub(0.0, 0.15))
+        st.refuse_existing([os.path.join("corrected", stages.corrected_name(p, cfg))     # before the adjustment
+                            for p in dict.fromkeys(s.path for s in inputs.strips)])
         require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
