@@ -79,7 +79,7 @@ def _outputs_note(committed):
     """What the interrupted or failed run left, in true words."""
     if committed:
         return f"the results in {', '.join(committed)} were complete before it stopped and are kept"
-    return "nothing of this run was written (an output folder holds what it held before)"
+    return "nothing of this run was written: the output folder holds what it held before"
 
 
 def main(argv=None):
