@@ -406,3 +406,21 @@ def test_a_staging_removed_under_the_run_is_an_error_not_an_empty_success(tmp_pa
             open(st.path("a.txt"), "w").write("new")
             shutil.rmtree(st.root)
     assert (out / "a.txt").read_text() == "a" and hidden_leftovers(out) == []
+
+
+def test_a_live_run_of_another_process_is_refused_and_its_staging_left_alone(tmp_path):
+    out = tmp_path / "out"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[1]); "
+         "from plugin.core.io.staging import OutputStaging\n"
+         "with OutputStaging(sys.argv[2]) as st:\n"
+         "    open(st.path('a.txt'), 'w').write('a'); print('ready', flush=True); sys.stdin.readline()",
+         ROOT, str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        with pytest.raises(OutputError, match=f"another StripCal run \\(process {holder.pid}\\) is writing"):
+            write_result(out, {"b.txt": "b"})
+        assert len(hidden_leftovers(out)) == 2                     # its staging and lock, untouched
+    finally:
+        holder.communicate("go\n", timeout=30)
+    assert holder.returncode == 0 and sorted(os.listdir(out)) == [MANIFEST, "a.txt"]
