@@ -34,10 +34,11 @@ def run(cfg, progress):
         reports = []
         paths = correct_all(cfg, inputs, doc["sensor_estimated"], st, progress.sub(0.2, 1.0), reports=reports)
     final = [st.final(os.path.relpath(p, st.staging)) for p in paths]
-    warnings = notes + list(inputs.warnings)
+    warnings = list(inputs.warnings)
     for r in reports:
         warnings += correction_warnings(r, cfg)
     return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,
+            "notes": notes + list(st.notes),
             "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets")}
                       for r in reports]}
 
