@@ -2,40 +2,29 @@
 
 import os
 
-from ...core.errors import ConfigError
 from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
 from ..inputs import input_files, load_inputs, require
 from ..stages import correct_all, corrected_name, correction_warnings
-from ._common import add_out_arg, add_strip_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "apply"
 HELP = "apply a calibration.json to strips: re-georeference every point, write corrected LAS/LAZ"
 
 
 def add_arguments(p):
-    p.add_argument("--calibration", metavar="JSON", help="calibration.json written by calibrate")
-    add_strip_args(p)
-    add_trajectory_args(p)
-    add_out_arg(p)
-    p.add_argument("--laz", action="store_true", default=None, help="write LAZ (default: as the input)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if args.calibration:
-        cfg["calibration"] = args.calibration
-    if args.laz:
-        cfg["output"] = {"laz": True}
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
     require(cfg, "calibration", "strips", "trajectory", "out")
-    doc = read_calibration(cfg["calibration"])
-    apriori = doc.get("sensor_apriori")
-    if apriori is None:
-        raise ConfigError("calibration", f"{cfg['calibration']}: no 'sensor_apriori' section")
+    notes = []
+    doc = read_calibration(cfg["calibration"], notes)      # validated before any output exists
+    apriori = doc["sensor_apriori"]
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
@@ -48,7 +37,8 @@ def run(cfg, progress):
     warnings = list(inputs.warnings)
     for r in reports:
         warnings += correction_warnings(r, cfg)
-    return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings, "notes": st.notes,
+    return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,
+            "notes": notes + list(st.notes),
             "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets")}
                       for r in reports]}
 
