@@ -1,89 +1,27 @@
 """calibrate: strips + trajectory -> calibration.json, corrected strips, planes, QC, report."""
 
-import json
 import os
 import time
 
 import numpy as np
 
+from ...core.errors import DocumentError
 from ...core.geo.sensor import forward
-from ...core.io.staging import OutputStaging
+from ...core.io.staging import OutputStaging, atomic_write_json
 from .. import stages
-from ..calibration_file import sensor_json, strip_json
+from ..calibration_file import FORMAT_VERSION, check_document, sensor_json, strip_json
 from ..inputs import input_files, load_inputs, require, require_overlap
-from ._common import add_out_arg, add_sensor_args, add_strip_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "calibrate"
 HELP = "estimate bore-sight, range bias and scan-angle offset from overlapping strips; write corrected strips and a report"
 
-JSON_NAMES = {
-    "boresight_roll": "boresight_roll_deg", "boresight_pitch": "boresight_pitch_deg",
-    "boresight_heading": "boresight_heading_deg", "range_bias": "range_bias_m",
-    "scan_angle_bias": "scan_angle_bias_deg", "lever_x": "lever_x_m", "lever_y": "lever_y_m",
-    "lever_z": "lever_z_m", "range_scale": "range_scale",
-}
-
-
 def add_arguments(p):
-    add_strip_args(p)
-    add_trajectory_args(p)
-    add_sensor_args(p)
-    add_out_arg(p)
-    p.add_argument("--estimate", nargs="+", metavar="PARAM=MODE",
-                   help="parameter modes, e.g. scan_angle_bias=prior:0:0.001 lever_z=free range_bias=fixed "
-                        "(prior:VALUE:SIGMA in degrees/metres)")
-    p.add_argument("--sigma-position", type=float, help="GNSS position std, m (default 0.05)")
-    p.add_argument("--sigma-attitude", type=float, help="attitude std, deg (default 0.005)")
-    p.add_argument("--sigma-range", type=float, help="range std, m (default 0.025)")
-    p.add_argument("--sigma-scan-angle", type=float, help="scan angle std, deg (default 0.00067)")
-    p.add_argument("--planes", choices=["auto", "regions", "both"], help="plane source (default auto)")
-    p.add_argument("--regions", metavar="FILE", help="polygons (GeoPackage/shapefile/GeoJSON) of candidate planes")
-    p.add_argument("--control", metavar="FILE", help="control planes file (JSON/CSV)")
-    p.add_argument("--strip-offsets", choices=["none", "z", "xyz", "full"],
-                   help="per-strip trajectory errors as nuisance parameters (full: position and attitude; default)")
-    p.add_argument("--laz", action="store_true", default=None, help="write corrected strips as LAZ")
-
-
-def _parse_estimate(items):
-    from ...core.errors import ConfigError
-
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError("estimate", f"{item!r}: expected PARAM=free|fixed|prior:VALUE:SIGMA")
-        name, mode = item.split("=", 1)
-        if mode.startswith("prior:"):
-            parts = mode.split(":")
-            try:
-                value = float(parts[1]) if parts[1] else None
-                sigma = float(parts[2])
-            except (IndexError, ValueError):
-                raise ConfigError(f"estimate.{name}", f"{mode!r}: expected prior:VALUE:SIGMA") from None
-            out[name] = {"prior": value, "sigma": sigma}
-        else:
-            out[name] = mode
-    return out
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if args.estimate:
-        cfg["estimate"] = _parse_estimate(args.estimate)
-    sig = {k: v for k, v in (("position_m", args.sigma_position), ("attitude_deg", args.sigma_attitude),
-                             ("range_m", args.sigma_range), ("scan_angle_deg", args.sigma_scan_angle)) if v is not None}
-    if sig:
-        cfg["sigmas"] = sig
-    planes = {k: v for k, v in (("source", args.planes), ("regions", args.regions), ("control", args.control))
-              if v is not None}
-    if args.regions and not args.planes:
-        planes["source"] = "both"
-    if planes:
-        cfg["planes"] = planes
-    if args.strip_offsets:
-        cfg["strip_offsets"] = args.strip_offsets
-    if args.laz:
-        cfg["output"] = {"laz": True}
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def versions():
@@ -108,19 +46,20 @@ def run(cfg, progress):
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
         inputs = load_inputs(cfg, progress.sub(0.0, 0.15))
+        st.refuse_existing([os.path.join("corrected", stages.corrected_name(p, cfg))     # before the adjustment
+                            for p in dict.fromkeys(s.path for s in inputs.strips)])
         require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
         timings["total_s"] = time.time() - t0
         cal["json"]["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
-        with open(st.path("calibration.json"), "w", encoding="utf-8") as fh:
-            json.dump(cal["json"], fh, indent=2, default=_json_default)
+        atomic_write_json(st.path("calibration.json"), cal["json"], indent=2, default=_json_default)
     final = {k: _final_paths(st, v) for k, v in outputs.items()}
     final["calibration"] = st.final("calibration.json")
     progress.update(1.0, f"done: {final['report']}")
     return {"command": NAME, "out": st.out_dir, "calibration": cal["json"], "outputs": final,
-            "warnings": cal["json"]["warnings"]}
+            "warnings": cal["json"]["warnings"], "notes": st.notes}
 
 
 def _final_paths(st, v):
@@ -183,6 +122,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     warnings += list(result.warnings)
     before, after = plane_residuals(problem, result, frame)
     doc = {
+        "format_version": FORMAT_VERSION,
         "parameters": result.parameters_json(),
         "sigma0": float(result.sigma0),
         "n_planes": int(result.n_planes),
@@ -208,6 +148,10 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "residuals_m": {"before_rms": _rms(before), "after_rms": _rms(after[~result.rejected]) if after.size else None},
         "warnings": warnings,
     }
+    try:                 # what apply will refuse, said now
+        check_document(doc)
+    except DocumentError as exc:
+        warnings.append(f"calibration.json {exc.key}: {exc.detail}: apply will refuse this calibration")
     return {"json": doc, "obs": obs, "frame": frame, "planes": planes, "problem": problem,
             "result": result, "residuals": (before, after), "geometry": geometry}
 

@@ -5,7 +5,7 @@ import os
 from ...core.errors import ConfigError, OutputError
 from ...core.io.staging import OutputStaging
 from ...core.sim.simulator import PRESETS, existing_outputs, open_simulation, simulate
-from ._common import add_out_arg
+from ._common import add_options, options_from_args
 
 NAME = "simulate"
 HELP = ("simulate a calibration flight with known bore-sight, range and scan-angle errors: LAS strips, "
@@ -13,17 +13,11 @@ HELP = ("simulate a calibration flight with known bore-sight, range and scan-ang
 
 
 def add_arguments(p):
-    add_out_arg(p)
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0); same seed, same files")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="small (tests), medium (demo, default) or flat (flat terrain and roofs only)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = {"out": args.out, "seed": args.seed, "preset": args.preset}
-    if getattr(args, "overwrite", None):
-        cfg["overwrite"] = True
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
@@ -41,10 +35,7 @@ def run(cfg, progress):
     with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
         simulate(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
                  config_out=os.path.join("..", name + "_calibration"))
-    sim = open_simulation(os.path.abspath(out))
-    kept = set(sim.strips) | {sim.trajectory, sim.truth, sim.truth_points, sim.config}
-    for stale in set(map(os.path.abspath, old)) - kept:
-        os.unlink(stale)       # strips of an overwritten simulation that had more lines
+    sim = open_simulation(os.path.abspath(out))   # a previous simulation's extra strips: removed by the commit
     truth = sim.truth_data
     return {
         "command": NAME, "out": sim.out_dir, "preset": preset, "seed": truth["seed"],
@@ -52,7 +43,7 @@ def run(cfg, progress):
         "truth_points": sim.truth_points, "config": sim.config,
         "n_points": [ln["n_points"] for ln in truth["flight_lines"]],
         "n_planes": len(truth["planes"]), "n_buildings": len(truth["scene"]["buildings"]),
-        "true": truth["true"],
+        "true": truth["true"], "notes": st.notes,
     }
 
 
