@@ -336,7 +336,7 @@ def direct_solution(problem, res):
     comps = list(lay.components)
     if D.weighted:                          # every knot value, with its prior
         n_off = lay.size
-        chol = [(pb.index, np.linalg.cholesky(pb.precision(np.ones(4)))) for pb in D.priors]
+        chol = [(pb.index, np.linalg.cholesky(pb.precision(np.ones(6)))) for pb in D.priors]
     else:                                   # free one-knot height offsets with the zero-sum datum, or none
         assert comps in ([], [2]) and lay.size in (0, S)
         n_off = S - 1 if comps else 0

@@ -96,9 +96,8 @@ def test_time_varying_corrections_follow_wandering_trajectory_errors(wandering):
     # the variance components: every strip's points near 1; the trajectory's drift and wander of
     # position and attitude each its own (the wander at least is seen by the data)
     groups = {v.name: v for v in res.variance_components}
-    assert {f"trajectory {p} prior" for p in ("position drift", "position wander", "attitude drift",
-                                              "attitude wander")} == {v.name for v in groups.values()
-                                                                       if v.kind == "trajectory prior"}
+    assert {f"trajectory {k} {p} prior" for k in ("position", "attitude") for p in ("offset", "drift", "wander")} \
+        == {v.name for v in groups.values() if v.kind == "trajectory prior"}
     assert all(0.8 < v.factor < 1.25 for v in groups.values() if v.kind == "points" and v.estimated)
     for name in ("trajectory position wander prior", "trajectory attitude wander prior"):
         assert groups[name].estimated and 0.2 < groups[name].factor < 5.0, groups[name]

@@ -15,7 +15,7 @@ class State:
     """The current estimates: calibration x (9,), trajectory parameters t, plane normals n
     (J, 3), centroids c (J, 3) and offsets dp (J,) (d' = d + n . c), observation corrections v
     (8, N), the active points with their rejection reason and round, and the variance factors
-    (per point group ``point_factor``, per trajectory-prior part ``prior_factor`` (4,):
+    (per point group ``point_factor``, per trajectory-prior part ``prior_factor`` (6,):
     trajectory.PRIOR_PARTS)."""
 
     x: np.ndarray
@@ -29,7 +29,7 @@ class State:
     round: np.ndarray
     vce_group: np.ndarray      # per point: its variance-component group
     point_factor: np.ndarray   # per variance-component group of points
-    prior_factor: np.ndarray   # (4,): trajectory.PRIOR_PARTS
+    prior_factor: np.ndarray   # (6,): trajectory.PRIOR_PARTS
 
     def point_scale(self):
         """Per point the variance factor of its group."""
@@ -68,7 +68,7 @@ def _initial_state(D):
                c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy(), v=np.zeros((8, D.n)),
                active=np.ones(D.n, dtype=bool), reason=np.zeros(D.n, dtype=np.int8),
                round=np.zeros(D.n, dtype=np.int32), vce_group=g, point_factor=np.ones(len(groups)),
-               prior_factor=np.ones(4))
+               prior_factor=np.ones(6))
     p = _linearize(D, st, (), partials=False).p
     cnt = np.bincount(D.plane, minlength=D.n_planes)
     st.c = np.stack([np.bincount(D.plane, weights=p[k], minlength=D.n_planes) for k in range(3)], 1) / cnt[:, None]
@@ -246,7 +246,7 @@ def condition(problem, corrections=None, sensor=None, strip_offsets=None, normal
                n=D.planes.normals.copy() if normals is None else np.asarray(normals, float),
                c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy() if d is None else np.asarray(d, float),
                active=np.ones(D.n, bool), reason=np.zeros(D.n, np.int8), round=np.zeros(D.n, np.int32),
-               vce_group=np.zeros(D.n, np.int64), point_factor=np.ones(1), prior_factor=np.ones(4))
+               vce_group=np.zeros(D.n, np.int64), point_factor=np.ones(1), prior_factor=np.ones(6))
     if corrections is not None:
         st.v = np.asarray(corrections, dtype=float).T[:, D.order].copy()
     lin = _linearize(D, st, tuple(range(9)))
@@ -273,5 +273,5 @@ def points_local(problem, corrections=None, sensor=None, trajectory=None):
     st = State(x=_sensor_vector(sensor or problem.sensor), t=np.zeros(0), v=v, n=D.planes.normals.copy(),
                c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy(), active=np.ones(D.n, bool),
                reason=np.zeros(D.n, np.int8), round=np.zeros(D.n, np.int32), vce_group=np.zeros(D.n, np.int64),
-               point_factor=np.ones(1), prior_factor=np.ones(4))
+               point_factor=np.ones(1), prior_factor=np.ones(6))
     return _unsort(D, _linearize(D, st, (), partials=False).p).T.copy()

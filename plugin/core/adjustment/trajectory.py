@@ -156,25 +156,32 @@ def layout(model, time, strip, plane, n_strips, pos, att, rnl):
 
 
 # --- priors ------------------------------------------------------------------------------
-#: the four trajectory-prior variance components: (kind, part) with kind 0 position, 1 attitude
-#: and part 0 the slow drift, 1 the wander; index = 2 kind + part
-PRIOR_PARTS = ("position drift", "position wander", "attitude drift", "attitude wander")
+#: the six trajectory-prior variance components: (kind, part) with kind 0 position, 1 attitude
+#: and part 0 the offset (constant over a strip), 1 the drift, 2 the wander; index = 3 kind + part
+PRIOR_PARTS = ("position offset", "position drift", "position wander",
+               "attitude offset", "attitude drift", "attitude wander")
+#: the slow error's variance (sigmas.position_m, attitude_deg) starts split evenly between the
+#: offset and the drift; the variance components find the data's split
+OFFSET_SHARE = 0.5
 
 
 @dataclass
 class PriorBlock:
     """The prior of one component of one strip's knots: parameter indices and the covariance's
-    two parts (drift, wander), each (K, K); kind 0 position, 1 attitude. The precision with
-    variance factors f is (f_drift C_drift + f_wander C_wander)^-1."""
+    three parts (offset, drift, wander), each (K, K); kind 0 position, 1 attitude. The
+    precision with variance factors f is (sum_k f_k C_k)^-1."""
 
     strip: int
     component: int          # 0..5 (COMPONENT_NAMES)
     index: np.ndarray       # (K,) into the trajectory block
-    parts: tuple            # (C_drift, C_wander)
+    parts: tuple            # (C_offset, C_drift, C_wander)
     kind: int
 
+    def factor_index(self, part):
+        return 3 * self.kind + part
+
     def covariance(self, factors):
-        return factors[2 * self.kind] * self.parts[0] + factors[2 * self.kind + 1] * self.parts[1]
+        return sum(factors[self.factor_index(k)] * c for k, c in enumerate(self.parts))
 
     def precision(self, factors):
         try:
@@ -194,9 +201,11 @@ def _mean_variance_factor(span, tau):
 
 
 def prior_blocks(lay, slow, fast, model):
-    """PriorBlocks of the knots: covariance sigma_slow(t) sigma_slow(t') exp(-|t - t'| /
-    drift_time) plus the same for the wander. slow, fast: (6,) sigmas (east, north, up, roll,
-    pitch, heading). One-knot strips take the variance of the processes' mean over the strip."""
+    """PriorBlocks of the knots: covariance s(t) s(t') (sigma_slow^2 (OFFSET_SHARE + (1 -
+    OFFSET_SHARE) exp(-|t - t'| / drift_time)) + sigma_wander^2 exp(-|t - t'| / wander_time)),
+    an offset, a drift and a wander. slow, fast: (6,) sigmas (east, north, up, roll, pitch,
+    heading). One-knot strips take the variance of the processes' mean over the strip, the
+    slow part all as the offset (the two are one there)."""
     out = []
     for s, kn in enumerate(lay.knots):
         scale = np.ones((kn.size, 6))
@@ -214,13 +223,15 @@ def prior_blocks(lay, slow, fast, model):
             sc = np.outer(scale[:, c], scale[:, c])
             if kn.size == 1:
                 L = lay.span[s][1] - lay.span[s][0]
-                parts = (sc * slow[c] ** 2 * _mean_variance_factor(L, model.drift_time_s),
+                drift = OFFSET_SHARE + (1 - OFFSET_SHARE) * _mean_variance_factor(L, model.drift_time_s)
+                parts = (sc * slow[c] ** 2 * drift, np.zeros((1, 1)),
                          sc * fast[c] ** 2 * _mean_variance_factor(L, model.wander_time_s))
             else:
-                parts = (sc * slow[c] ** 2 * np.exp(-dt / model.drift_time_s),
+                parts = (sc * slow[c] ** 2 * OFFSET_SHARE,
+                         sc * slow[c] ** 2 * (1 - OFFSET_SHARE) * np.exp(-dt / model.drift_time_s),
                          sc * fast[c] ** 2 * np.exp(-dt / model.wander_time_s))
             pb = PriorBlock(strip=s, component=c, index=lay.comp_index(s, ci), parts=parts, kind=0 if c < 3 else 1)
-            pb.precision(np.ones(4))        # refuses a singular covariance before any work
+            pb.precision(np.ones(len(PRIOR_PARTS)))    # refuses a singular covariance before any work
             out.append(pb)
     return out
 

@@ -31,22 +31,23 @@ def _prior_parts(D, st, it):
     Omega = t^T P C_k P t and r = tr(C_k P) - tr(C_k P Q P), C_k the part's covariance with its
     factor (Foerstner's estimator for covariance components; one part: v^T P v and n - tr(P Q))."""
     nc = it.ne.nc
-    n, om, red = np.zeros(4, int), np.zeros(4), np.zeros(4)
+    K = len(PRIOR_PARTS)
+    n, om, red = np.zeros(K, int), np.zeros(K), np.zeros(K)
     for pb in D.priors:
         idx = nc + pb.index
         P = pb.precision(st.prior_factor)
         Q = it.Qxx[np.ix_(idx, idx)]
         Pt = P @ st.t[pb.index]
         PQP = P @ Q @ P
-        for part in (0, 1):
-            k = 2 * pb.kind + part
-            Ck = st.prior_factor[k] * pb.parts[part]
+        for part, C in enumerate(pb.parts):
+            k = pb.factor_index(part)
+            Ck = st.prior_factor[k] * C
             if not np.any(Ck):
                 continue
             n[k] += idx.size
             om[k] += float(Pt @ Ck @ Pt)
             red[k] += float(np.sum(Ck * P) - np.sum(Ck * PQP))
-    return [(int(n[k]), float(om[k]), float(red[k])) for k in range(4)]
+    return [(int(n[k]), float(om[k]), float(red[k])) for k in range(K)]
 
 
 def components(D, st, it, stats, options):
@@ -132,10 +133,9 @@ def messages(comps, sigma0_apriori, options):
     for c in comps:
         if c.kind == "trajectory prior" and c.estimated and not lo <= c.factor <= hi:
             what = "position" if "position" in c.name else "attitude"
-            part = "wander" if "wander" in c.name else "drift"
-            key = {("position", "drift"): "sigmas.position_m", ("position", "wander"): "sigmas.position_wander_m",
-                   ("attitude", "drift"): "sigmas.attitude_deg",
-                   ("attitude", "wander"): "sigmas.attitude_wander_deg"}[(what, part)]
+            part = next(p for p in ("offset", "drift", "wander") if p in c.name)
+            key = {"position": "sigmas.position_wander_m", "attitude": "sigmas.attitude_wander_deg"}[what] \
+                if part == "wander" else {"position": "sigmas.position_m", "attitude": "sigmas.attitude_deg"}[what]
             if c.factor <= PRIOR_FLOOR * (1 + 1e-9):
                 out.append(f"{c.name}: the data see less trajectory {what} {part} than {math.sqrt(PRIOR_FLOOR):.2f} "
                            f"times the configured sigma; the prior is held at that (variance factor {PRIOR_FLOOR:g}); "
