@@ -256,19 +256,24 @@ def _control_omega(D, st):
     return om
 
 
-def prior_matrix(D, st):
-    """The trajectory priors' precision (mt, mt) with the current variance factors (cached per factors)."""
-    key = ("prior", tuple(np.round(st.prior_factor, 12)))
-    hit = D.cache.get(key)
-    if hit is not None:
-        return hit
+def prior_precisions(D, st):
+    """Per PriorBlock its precision with the current variance factors, and the whole (mt, mt)
+    matrix: (list, matrix), cached for one set of factors at a time."""
+    key = tuple(np.round(st.prior_factor, 12))
+    hit = D.cache.get("prior")
+    if hit is not None and hit[0] == key:
+        return hit[1], hit[2]
+    blocks = [pb.precision(st.prior_factor) for pb in D.priors]
     P = np.zeros((D.layout.size, D.layout.size))
-    for pb in D.priors:
-        P[np.ix_(pb.index, pb.index)] += pb.precision(st.prior_factor)
-    for k in [k for k in D.cache if isinstance(k, tuple) and k and k[0] == "prior"]:
-        del D.cache[k]                      # one set of factors at a time
-    D.cache[key] = P
-    return P
+    for pb, Pb in zip(D.priors, blocks):
+        P[np.ix_(pb.index, pb.index)] += Pb
+    D.cache["prior"] = (key, blocks, P)
+    return blocks, P
+
+
+def prior_matrix(D, st):
+    """The trajectory priors' precision (mt, mt) with the current variance factors."""
+    return prior_precisions(D, st)[1]
 
 
 def prior_omega(D, st):

@@ -209,7 +209,7 @@ class VarianceComponent:
     n: int                      # observations (points, or prior pseudo-observations)
     redundancy: float           # its share of the degrees of freedom
     factor: float               # the variance factor applied (1 = the a priori sigmas hold)
-    estimated: bool             # False: too little redundancy, kept at 1
+    estimated: bool             # False: too little redundancy, never moved from 1
     strip: int | None = None
     p_value: float | None = None   # two-sided test of the group's last factor against the others'
 

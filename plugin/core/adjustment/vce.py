@@ -7,8 +7,9 @@ import math
 import numpy as np
 
 from .linearize import vce_groups
-from .trajectory import PRIOR_PARTS
+from .normals import prior_precisions
 from .problem import VarianceComponent
+from .trajectory import PRIOR_PARTS
 
 _KIND = ("tie planes", "control planes")
 _PRIOR_NAMES = tuple(f"trajectory {p} prior" for p in PRIOR_PARTS)
@@ -33,9 +34,8 @@ def _prior_parts(D, st, it):
     nc = it.ne.nc
     K = len(PRIOR_PARTS)
     n, om, red = np.zeros(K, int), np.zeros(K), np.zeros(K)
-    for pb in D.priors:
+    for pb, P in zip(D.priors, prior_precisions(D, st)[0]):
         idx = nc + pb.index
-        P = pb.precision(st.prior_factor)
         Q = it.Qxx[np.ix_(idx, idx)]
         Pt = P @ st.t[pb.index]
         PQP = P @ Q @ P
@@ -69,7 +69,7 @@ def components(D, st, it, stats, options):
             f_pts[g] = float(np.clip(st.point_factor[g] * om[g] / (red[g] * c), *_LIMITS))
         out.append(VarianceComponent(name=f"points of {D.strip_names[s]} on {_KIND[kind]}", kind="points",
                                      n=int(n[g]), redundancy=float(red[g]), factor=float(st.point_factor[g]),
-                                     estimated=bool(ok), strip=int(s)))
+                                     estimated=bool(ok or st.point_factor[g] != 1.0), strip=int(s)))
     f_pri = st.prior_factor.copy()
     if D.priors:
         for kind, (n_k, om_k, r_k) in enumerate(_prior_parts(D, st, it)):
@@ -79,7 +79,8 @@ def components(D, st, it, stats, options):
             if ok:
                 f_pri[kind] = float(np.clip(st.prior_factor[kind] * om_k / r_k, PRIOR_FLOOR, _LIMITS[1]))
             out.append(VarianceComponent(name=_PRIOR_NAMES[kind], kind="trajectory prior", n=int(n_k),
-                                         redundancy=float(r_k), factor=float(st.prior_factor[kind]), estimated=bool(ok)))
+                                         redundancy=float(r_k), factor=float(st.prior_factor[kind]),
+                                         estimated=bool(ok or st.prior_factor[kind] != 1.0)))
     return out, f_pts, f_pri
 
 
