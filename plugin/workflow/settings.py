@@ -52,6 +52,8 @@ def trajectory_model(cfg, accuracy=None):
     return TrajectoryModel(components=cfg["strip_offsets"], knot_spacing_s=tm["knot_spacing_s"],
                            free=cfg["strip_offsets_free"], drift_time_s=tm["drift_time_s"],
                            wander_time_s=tm["wander_time_s"], accuracy=accuracy,
+                           position_offset_share=tm["position_offset_share"],
+                           attitude_offset_share=tm["attitude_offset_share"],
                            min_planes_per_interval=tm["min_planes_per_interval"], max_parameters=tm["max_parameters"])
 
 
@@ -69,7 +71,6 @@ def sigmas_from_config(cfg):
         "attitude_noise": s["attitude_noise_deg"] * d2r,
         "position_wander": s["position_wander_m"],
         "attitude_wander": s["attitude_wander_deg"] * d2r,
-        **({"heading_wander": s["heading_wander_deg"] * d2r} if s.get("heading_wander_deg") is not None else {}),
     }
 
 

@@ -1,7 +1,7 @@
 """Synthetic calibration flights made here with the geo-referencing model: rays of a TRUE sensor
 model intersect known planes, the recorded trajectory is the true one minus its errors (constant
 per strip, or wandering within a strip), noise is added to the observations, and the adjustment
-starts from the a priori (zero) values. Shared by the tests and bench/accuracy_adjustment.py."""
+starts from the a priori (zero) values."""
 
 import math
 
@@ -205,59 +205,57 @@ def fit_planes(problem, n_planes):
 
 
 # --- realistic trajectory errors (issue 13's profile) -------------------------------------------
-#: constant offsets, wander over 3-30 s and over 60-600 s (RMS of each band), white noise per pulse
-REALISTIC = {"constant_m": (0.01, 0.02), "constant_deg": (0.0003, 0.0005),
-             "wander_m": (0.01, 0.015), "wander_deg": (0.0015, 0.0025),
-             "fast_periods_s": (3.0, 30.0), "slow_periods_s": (60.0, 600.0),
-             "white_m": 0.002, "white_deg": 0.0003}
+#: issue 13's realistic profile as the simulator draws it: a constant offset per strip, two
+#: Gauss-Markov wanders continuous over the whole flight (correlation times drawn per component in
+#: the two bands), white noise per pulse (simulate's noise); heading 1.5 times the roll and pitch
+GM_PROFILE = {"constant_m": (0.01, 0.02), "constant_deg": (0.0003, 0.0005), "wander_m": (0.01, 0.015),
+              "wander_deg": (0.0015, 0.0025), "tau_s": ((3.0, 30.0), (60.0, 600.0)), "heading_factor": 1.5}
 
 
-def _band(rng, rms, periods, n_sines=4):
-    """A sum of sinusoids with periods in the band and the given RMS: (amplitudes, omegas, phases)."""
-    per = np.exp(rng.uniform(np.log(periods[0]), np.log(periods[1]), n_sines))
-    amp = rng.uniform(0.5, 1.0, n_sines)
-    amp *= rms * math.sqrt(2.0) / math.sqrt(np.sum(amp ** 2))
-    return amp, 2 * np.pi / per, rng.uniform(0, 2 * np.pi, n_sines)
+def _gauss_markov(rng, n, step, tau, sigma):
+    phi = math.exp(-step / tau)
+    x = np.empty(n)
+    x[0] = rng.normal(0.0, sigma)
+    e = rng.normal(0.0, sigma * math.sqrt(1 - phi ** 2), n)
+    for i in range(1, n):
+        x[i] = phi * x[i - 1] + e[i]
+    return x
 
 
-def realistic_errors(rng, n_strips, profile=REALISTIC, constant_only=False):
-    """errors(k, t) -> (N, 6): per strip constant offsets of random sign, two wandering bands
-    (one realisation per strip and component, continuous over the flight), as the issue's
-    realistic profile; constant_only: the constant part alone."""
-    parts = []
-    for k in range(n_strips):
-        comp = []
-        for c in range(6):
-            lo, hi = profile["constant_m"] if c < 3 else profile["constant_deg"]
-            const = rng.choice([-1, 1]) * rng.uniform(lo, hi)
-            wl, wh = profile["wander_m"] if c < 3 else profile["wander_deg"]
-            f = _band(rng, rng.uniform(wl, wh), profile["fast_periods_s"])
-            s = _band(rng, rng.uniform(wl, wh), profile["slow_periods_s"])
-            scale = 1.0 if c < 3 else math.pi / 180
-            comp.append((const * scale, [(a * scale, w, p) for a, w, p in zip(*f)] +
-                         [(a * scale, w, p) for a, w, p in zip(*s)]))
-        parts.append(comp)
+def gauss_markov_errors(rng, strips, profile=GM_PROFILE, constant_only=False, step=1.0):
+    """errors(k, t) -> (N, 6) for simulate: per strip constants (sigma drawn once per flight),
+    and (unless constant_only) two Gauss-Markov wanders on one grid over the whole flight,
+    cubic spline between the grid points."""
+    from scipy.interpolate import CubicSpline
+
+    factor = np.array([1.0, 1.0, 1.0, 1.0, 1.0, profile["heading_factor"]])
+    unit = np.array([1.0, 1.0, 1.0] + [math.pi / 180] * 3)
+    sc = np.array([rng.uniform(*profile["constant_m"])] * 3 + [rng.uniform(*profile["constant_deg"])] * 3)
+    const = rng.normal(0.0, 1.0, (len(strips), 6)) * sc * factor * unit
+    t_end = strip_start(len(strips), strips)
+    n = int(math.ceil((t_end - T0 + 20.0) / step)) + 1
+    grid_t = T0 - 10.0 + np.arange(n) * step
+    grid = np.zeros((n, 6))
+    if not constant_only:
+        for band in profile["tau_s"]:
+            sm, sd = rng.uniform(*profile["wander_m"]), rng.uniform(*profile["wander_deg"])
+            sig = np.array([sm] * 3 + [sd] * 3) * factor * unit
+            for c in range(6):
+                grid[:, c] += _gauss_markov(rng, n, step, rng.uniform(*band), sig[c])
+    spline = CubicSpline(grid_t, grid, axis=0)
 
     def errors(k, t):
-        t = np.asarray(t, float) - T0
-        out = np.zeros((t.size, 6))
-        for c, (const, sines) in enumerate(parts[k]):
-            out[:, c] = const
-            if not constant_only:
-                for a, w, p in sines:
-                    out[:, c] += a * np.sin(w * t + p)
-        return out
+        return const[k] + spline(np.asarray(t, float))
     return errors
 
 
-def realistic_sigmas(profile=REALISTIC):
-    """The adjustment's sigmas for the realistic profile: slow part = constant and the 60-600 s
-    band, wander = the 3-30 s band, per-pulse noise = the white noise."""
-    cm = np.mean(profile["constant_m"])
-    cd = math.radians(np.mean(profile["constant_deg"]))
-    wm = np.mean(profile["wander_m"])
-    wd = math.radians(np.mean(profile["wander_deg"]))
+def gauss_markov_sigmas(profile=GM_PROFILE):
+    """The adjustment's sigmas for GM_PROFILE: slow part = the offset and the 60-600 s wander,
+    wander = the 3-30 s one, per-pulse noise = the white noise, heading 1.5 times."""
+    cm, cd = np.mean(profile["constant_m"]), math.radians(np.mean(profile["constant_deg"]))
+    wm, wd = np.mean(profile["wander_m"]), math.radians(np.mean(profile["wander_deg"]))
+    hf = profile["heading_factor"]
     return {"position_h": math.hypot(cm, wm), "position_v": math.hypot(cm, wm), "roll_pitch": math.hypot(cd, wd),
-            "heading": math.hypot(cd, wd), "position_wander": wm, "attitude_wander": wd,
-            "position_noise": profile["white_m"], "attitude_noise": math.radians(profile["white_deg"]),
-            "range": 0.02, "scan_angle": math.radians(0.0007)}
+            "heading": hf * math.hypot(cd, wd), "position_wander": wm, "attitude_wander": wd, "heading_wander": hf * wd,
+            "position_noise": 0.002, "attitude_noise": math.radians(0.0003), "range": 0.02,
+            "scan_angle": math.radians(0.0007)}

@@ -200,7 +200,8 @@ def test_weighted_constant_trajectory_offsets_per_strip():
     """Constant position and attitude corrections per strip (asked for: not the default), weighted
     by the trajectory accuracy; the bore-sight rests on their priors, and the check says so."""
     errs = trajectory_errors(np.random.default_rng(31), 4)
-    model = TrajectoryModel(components="full", knot_spacing_s=None)
+    model = TrajectoryModel(components="full", knot_spacing_s=None, position_offset_share=0.99,
+                            attitude_offset_share=0.99)        # the errors: independent per strip
     problem, _ = simulate(31, n_per_group=50, trajectory_model=model, sigmas=NOISY, errors=errs)
     res = adjust(problem, AdjustOptions(vce_min_redundancy=1e9))
     assert res.strip_offsets_weighted and res.converged and res.chi2["passed"]

@@ -61,13 +61,14 @@ def test_the_adjustment_puts_the_points_where_the_forward_model_does():
 @pytest.fixture(scope="module")
 def wandering():
     """Four strips (an opposite pair, a higher line, a cross line) over a town, the trajectory
-    errors of issue 13's realistic profile (offsets, wander over 3-30 s and 60-600 s, white)."""
+    errors of issue 13's realistic profile (offsets per strip, Gauss-Markov wanders of 3-30 s and
+    60-600 s continuous over the flight, white noise)."""
     rng = np.random.default_rng(7)
     planes = F.town(rng, half=450.0, step=50.0)
     strips = F.long_strips(length=1100.0)[:4]
-    errors = F.realistic_errors(rng, len(strips))
+    errors = F.gauss_markov_errors(rng, strips)
     problem, truth = F.simulate(7, n_per_group=12, planes=planes, strips=strips, errors=errors,
-                                sigmas=F.realistic_sigmas(), trajectory_model=TrajectoryModel(),
+                                sigmas=F.gauss_markov_sigmas(), trajectory_model=TrajectoryModel(),
                                 noise={"range": 0.02})
     return problem, truth, adjust(problem)
 
@@ -75,11 +76,16 @@ def wandering():
 def test_time_varying_corrections_follow_wandering_trajectory_errors(wandering):
     problem, truth, res = wandering
     assert res.converged and res.strip_offsets_weighted
+    # a slow attitude error shared by the strips is a bore-sight: the bore-sight takes the
+    # trajectory's mean attitude error over the points, and its sigma says so
+    true_err = np.vstack([truth["errors"](k, problem.time[problem.strip == k]) for k in range(problem.n_strips)])
     for name, true in TRUE_EFFECTIVE.items():
         err, sig = res.values[name] - true, res.sigmas[name]
         assert abs(err) <= 4 * sig, (name, err, sig)
         if name != "range_bias":
-            assert abs(err) <= math.radians(0.003) and sig < math.radians(0.004), (name, err, sig)
+            axis = 3 + ("boresight_roll", "boresight_pitch", "boresight_heading").index(name)
+            common = true_err[:, axis].mean()
+            assert abs(err - common) <= math.radians(0.0015) and sig < math.radians(0.004), (name, err, common, sig)
     # the corrections: functions of time with knots about a second apart, with sigmas
     for tc in res.trajectory_corrections:
         assert tc.knots.size >= 10 and np.all(np.diff(tc.knots) < 3.0)

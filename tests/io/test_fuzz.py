@@ -366,9 +366,10 @@ TYPES = {
     "adjustment.alpha": NUMBER, "adjustment.max_rejection_rounds": int, "qc.cell_size_m": NUMBER,
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,
     "output.correction_method": str,
-    "sigmas.heading_wander_deg": (NUMBER, None), "trajectory_model.knot_spacing_s": (NUMBER, None),
+    "trajectory_model.knot_spacing_s": (NUMBER, None),
     "trajectory_model.min_planes_per_interval": int, "trajectory_model.max_parameters": int,
     "trajectory_model.drift_time_s": NUMBER, "trajectory_model.wander_time_s": NUMBER,
+    "trajectory_model.position_offset_share": NUMBER, "trajectory_model.attitude_offset_share": NUMBER,
     "adjustment.variance_components": bool,
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
 }

@@ -72,17 +72,21 @@ class TrajectoryModel:
     knot_spacing_s: the corrections are piecewise linear in time with knots about this far
     apart where the strip has points of at least min_planes_per_interval planes between two
     knots; None: one constant correction per strip. free: no priors (the datum by minimal
-    constraints); else the priors are first-order Gauss-Markov processes: the slow part (the
-    problem's trajectory sigmas, correlation time drift_time_s) plus the wander
-    (WANDER_KEYS, wander_time_s). accuracy: optional per-epoch sigmas (an object with
-    ``at(t) -> (position NED (N, 3), attitude (N, 3))``, e.g. io.trajectory.TrajectoryAccuracy)
-    that scale both parts over time. max_parameters: above it the knot spacing grows."""
+    constraints); else the prior is the trajectory's error as processes in time over the whole
+    flight: the slow part (the problem's trajectory sigmas) a constant offset per strip (its
+    variance share position_offset_share, attitude_offset_share) plus a first-order Gauss-Markov
+    drift (drift_time_s), and the wander (WANDER_KEYS, wander_time_s). accuracy: optional
+    per-epoch sigmas (an object with ``at(t) -> (position NED (N, 3), attitude (N, 3))``, e.g.
+    io.trajectory.TrajectoryAccuracy) that scale them over time. max_parameters: above it the
+    knot spacing grows."""
 
     components: str = "full"
     knot_spacing_s: float | None = 1.0
     free: bool = False
-    drift_time_s: float = 30.0
-    wander_time_s: float = 1.5
+    drift_time_s: float = 300.0
+    wander_time_s: float = 10.0
+    position_offset_share: float = 0.5
+    attitude_offset_share: float = 0.1
     accuracy: object | None = None
     min_planes_per_interval: int = 3
     max_parameters: int = 4000

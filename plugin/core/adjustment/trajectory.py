@@ -160,16 +160,14 @@ def layout(model, time, strip, plane, n_strips, pos, att, rnl):
 #: and part 0 the offset (constant over a strip), 1 the drift, 2 the wander; index = 3 kind + part
 PRIOR_PARTS = ("position offset", "position drift", "position wander",
                "attitude offset", "attitude drift", "attitude wander")
-#: the slow error's variance (sigmas.position_m, attitude_deg) starts split evenly between the
-#: offset and the drift; the variance components find the data's split
-OFFSET_SHARE = 0.5
+
 
 
 @dataclass
 class PriorBlock:
-    """The prior of one component of one strip's knots: parameter indices and the covariance's
-    three parts (offset, drift, wander), each (K, K); kind 0 position, 1 attitude. The
-    precision with variance factors f is (sum_k f_k C_k)^-1."""
+    """The prior of one component over the knots of all strips (strip -1; or one strip's):
+    parameter indices and the covariance's three parts (offset, drift, wander), each (K, K);
+    kind 0 position, 1 attitude. The precision with variance factors f is (sum_k f_k C_k)^-1."""
 
     strip: int
     component: int          # 0..5 (COMPONENT_NAMES)
@@ -201,38 +199,51 @@ def _mean_variance_factor(span, tau):
 
 
 def prior_blocks(lay, slow, fast, model):
-    """PriorBlocks of the knots: covariance s(t) s(t') (sigma_slow^2 (OFFSET_SHARE + (1 -
-    OFFSET_SHARE) exp(-|t - t'| / drift_time)) + sigma_wander^2 exp(-|t - t'| / wander_time)),
-    an offset, a drift and a wander. slow, fast: (6,) sigmas (east, north, up, roll, pitch,
-    heading). One-knot strips take the variance of the processes' mean over the strip, the
-    slow part all as the offset (the two are one there)."""
+    """One PriorBlock per component over the knots of all strips: the trajectory's error is one
+    process in time, so the drift and the wander are Gauss-Markov processes over the whole
+    flight (strips flown close in time share them), the offset is constant per strip:
+
+        C(t, t') = s(t) s(t') (sigma_slow^2 (a [same strip] + (1 - a) exp(-|t - t'| / drift_time))
+                   + sigma_wander^2 exp(-|t - t'| / wander_time)),
+
+    a the model's offset share (position or attitude), s the trajectory's own accuracy over the
+    configured one (1 without it). slow, fast: (6,)
+    sigmas (east, north, up, roll, pitch, heading). A one-knot strip's own variance is that of
+    the processes' mean over its span."""
+    strips = [s for s, kn in enumerate(lay.knots) if kn.size]
+    times = np.concatenate([lay.knots[s] for s in strips])
+    which = np.concatenate([np.full(lay.knots[s].size, s) for s in strips])
+    scale = np.ones((times.size, 6))
+    if model.accuracy is not None:
+        try:
+            pos_ned, att = model.accuracy.at(times)
+        except Exception as exc:   # a reader's object: say what failed
+            raise AdjustmentError(f"trajectory accuracy: cannot evaluate at the knots ({exc})") from None
+        acc = np.column_stack([pos_ned[:, 1], pos_ned[:, 0], pos_ned[:, 2], att])
+        total = np.hypot(slow, fast)
+        good = np.isfinite(acc) & (acc > 0)
+        scale = np.where(good, acc / np.where(total > 0, total, 1.0), 1.0)
+    dt = np.abs(times[:, None] - times[None, :])
+    same = which[:, None] == which[None, :]
+    drift_corr = np.exp(-dt / model.drift_time_s)
+    wander_corr = np.exp(-dt / model.wander_time_s)
+    for s in strips:            # a one-knot strip stands for its mean over the strip
+        if lay.knots[s].size == 1:
+            i = int(np.flatnonzero(which == s)[0])
+            L = lay.span[s][1] - lay.span[s][0]
+            drift_corr[i, i] = _mean_variance_factor(L, model.drift_time_s)
+            wander_corr[i, i] = _mean_variance_factor(L, model.wander_time_s)
     out = []
-    for s, kn in enumerate(lay.knots):
-        scale = np.ones((kn.size, 6))
-        if model.accuracy is not None:
-            try:
-                pos_ned, att = model.accuracy.at(kn)
-            except Exception as exc:   # a reader's object: say what failed
-                raise AdjustmentError(f"trajectory accuracy: cannot evaluate at the knots ({exc})") from None
-            acc = np.column_stack([pos_ned[:, 1], pos_ned[:, 0], pos_ned[:, 2], att])
-            total = np.hypot(slow, fast)
-            good = np.isfinite(acc) & (acc > 0)
-            scale = np.where(good, acc / np.where(total > 0, total, 1.0), 1.0)
-        dt = np.abs(kn[:, None] - kn[None, :])
-        for ci, c in enumerate(lay.components):
-            sc = np.outer(scale[:, c], scale[:, c])
-            if kn.size == 1:
-                L = lay.span[s][1] - lay.span[s][0]
-                drift = OFFSET_SHARE + (1 - OFFSET_SHARE) * _mean_variance_factor(L, model.drift_time_s)
-                parts = (sc * slow[c] ** 2 * drift, np.zeros((1, 1)),
-                         sc * fast[c] ** 2 * _mean_variance_factor(L, model.wander_time_s))
-            else:
-                parts = (sc * slow[c] ** 2 * OFFSET_SHARE,
-                         sc * slow[c] ** 2 * (1 - OFFSET_SHARE) * np.exp(-dt / model.drift_time_s),
-                         sc * fast[c] ** 2 * np.exp(-dt / model.wander_time_s))
-            pb = PriorBlock(strip=s, component=c, index=lay.comp_index(s, ci), parts=parts, kind=0 if c < 3 else 1)
-            pb.precision(np.ones(len(PRIOR_PARTS)))    # refuses a singular covariance before any work
-            out.append(pb)
+    for ci, c in enumerate(lay.components):
+        sc = np.outer(scale[:, c], scale[:, c])
+        share = model.position_offset_share if c < 3 else model.attitude_offset_share
+        parts = (sc * slow[c] ** 2 * share * same,
+                 sc * slow[c] ** 2 * (1 - share) * drift_corr,
+                 sc * fast[c] ** 2 * wander_corr)
+        index = np.concatenate([lay.comp_index(s, ci) for s in strips])
+        pb = PriorBlock(strip=-1, component=c, index=index, parts=parts, kind=0 if c < 3 else 1)
+        pb.precision(np.ones(len(PRIOR_PARTS)))    # refuses a singular covariance before any work
+        out.append(pb)
     return out
 
 
@@ -246,6 +257,10 @@ def check_model(model):
         v = getattr(model, key)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ConfigError(f"trajectory_model.{key}", f"expected a number of seconds > 0, got {v!r}")
+    for key in ("position_offset_share", "attitude_offset_share"):
+        v = getattr(model, key)
+        if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
+            raise ConfigError(f"trajectory_model.{key}", f"expected a fraction in [0, 1), got {v!r}")
     if not isinstance(model.min_planes_per_interval, int) or model.min_planes_per_interval < 1:
         raise ConfigError("trajectory_model.min_planes_per_interval",
                           f"expected an integer >= 1, got {model.min_planes_per_interval!r}")
