@@ -8,9 +8,10 @@ from plugin.core.geo.crs import _TILE_SCAN_MAX, TILE_TOLERANCE_M, CrsTransformer
 from plugin.core.geo.ellipsoid import WGS84_A, ecef_to_geodetic, geodetic_to_ecef
 
 # (CRS, lon, lat in degrees of the area tested): UTM, a Lambert conformal conic on another
-# datum, a geographic CRS (degrees as coordinates) and a compound CRS (vertical part stripped)
+# datum, a geographic CRS (degrees as coordinates) and a compound CRS (EGM96 heights: the geoid
+# grid egm96_15.gtx of Debian's proj-data)
 CASES = [("EPSG:32632", 9.5, 47.2), ("EPSG:2154", 2.5, 46.5), ("EPSG:4258", 10.0, 51.0),
-         ("EPSG:25832+5783", 10.0, 51.0)]
+         ("EPSG:32632+5773", 9.5, 47.2)]
 
 
 def _area(crs_def, lon0, lat0, n, rng, half_m=3000.0):
@@ -41,6 +42,8 @@ def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, l
     xf, yf = fast.from_geodetic(lat, lon)
     assert np.hypot(xf - x, yf - y).max() * fast.unit_m < 1e-6
     h = rng.uniform(-50.0, 3000.0, x.size)
+    if fast.vertical_name != "ellipsoidal":   # orthometric: the heights of the round trip are the CRS's
+        h = fast.crs_height(lat, lon, h)
     p_f, p_s = fast.to_ecef(x, y, h), slow.to_ecef(x, y, h)
     assert np.linalg.norm(p_f - p_s, axis=1).max() < 1e-6
     e_f, n_f, h_f = fast.from_ecef(p_s)
@@ -49,11 +52,11 @@ def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, l
     assert np.abs(h_f - h).max() < 1e-6
 
 
-def test_backend_choice_and_compound_warning():
+def test_backend_choice_and_units():
     assert CrsTransformer("EPSG:32632", backend="osr").backend == "osr"
     with pytest.raises(ValueError, match="backend"):
         CrsTransformer("EPSG:32632", backend="proj4")
-    assert "vertical part ignored" in CrsTransformer("EPSG:25832+5783").warning
+    assert CrsTransformer("EPSG:32632").warning is None
     assert CrsTransformer("EPSG:4258").is_geographic
     # a geographic CRS's unit is the degree: 1/360 of the equator
     assert abs(CrsTransformer("EPSG:4326").unit_m * 360 - 2 * np.pi * WGS84_A) < 1e-6

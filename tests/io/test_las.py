@@ -103,10 +103,12 @@ def test_crs_from_geotiff_keys(tmp_path):
     assert epsg(read_info(path).crs_wkt) == "4326"
     g.geo_keys = [GeoKeyEntryStruct(1024, 0, 1, 1), GeoKeyEntryStruct(3072, 0, 1, 1999)]
     las.write(path)
+    info = read_info(path)     # an EPSG code that does not exist: GDAL's local CRS (as PDAL), and said why
+    assert info.crs_wkt.startswith("LOCAL_CS") and "EPSG:1999" in info.warnings[0]
     with pytest.raises(CrsError) as e:
-        read_info(path)
-    assert str(path) in str(e.value) and "ProjectedCSTypeGeoKey = 1999" in str(e.value)
-    assert "--crs EPSG:XXXX" in str(e.value)
+        require_crs(read_strips([path]))
+    assert str(path) in str(e.value) and "local (engineering) CRS" in str(e.value)
+    assert "EPSG:1999" in str(e.value) and "--crs EPSG:XXXX" in str(e.value)
     (s,) = read_strips([path], crs="EPSG:25832")  # an override makes the bad key harmless
     assert epsg(s.crs_wkt) == "25832"
 
@@ -282,7 +284,7 @@ def test_same_stem_names(tmp_path):
     write(tmp_path / "d2" / "s.laz", seed=2)
     names = [s.name for s in read_strips([tmp_path / "d1" / "s.las", tmp_path / "d2" / "s.las",
                                           tmp_path / "d2" / "s.laz"])]
-    assert names == ["d1/s.las", "d2/s.las", "s.laz"]
+    assert names == ["d1_s", "d2_s", "s.laz"]   # never a "/" (names make file names)
 
 
 def test_progress_and_cancel(tmp_path):

@@ -1,8 +1,13 @@
-"""A map projection (or geographic CRS) with ellipsoidal heights <-> ECEF, through PROJ, and
-per-tile polynomial models of it for the hot paths."""
+"""A map projection (or geographic CRS) with its heights <-> ECEF, through PROJ, per-tile
+polynomial models of it for the hot paths, and the CRS of GeoTIFF keys read the way GDAL does."""
+
+import struct
+import threading
+import uuid
 
 import numpy as np
 
+from ..errors import CrsError
 from .ellipsoid import WGS84_A, ecef_to_geodetic, geodetic_to_ecef
 
 #: side of the tiles of :meth:`CrsTransformer.local`, metres (converted to the CRS's units)
@@ -14,6 +19,143 @@ _TILE_FIT_NODES = 8     # Chebyshev nodes per axis the models are fitted to
 _TILE_CHECK_NODES = 9   # equispaced nodes per axis, edges included, they are checked on
 _TILE_MARGIN = 0.125    # the forward model's box extends the tile's image by this share per side
 _TILE_SCAN_MAX = 64     # more tiles than this in one call: grouped with np.unique
+#: the ``vertical`` of a CrsTransformer that takes the heights as ellipsoidal whatever the CRS says
+ELLIPSOIDAL = "ellipsoidal"
+_PIPELINE_HINT = ("a PROJ pipeline or coordinate operation is not a CRS; give the strips' CRS as EPSG:XXXX "
+                  "(e.g. EPSG:25832), a WKT or a PROJ CRS string (+proj=utm +zone=32 +type=crs)")
+
+
+# --- CRS text -------------------------------------------------------------------------
+class _QuietGdal:
+    """GDAL/PROJ messages collected instead of printed (``messages``), exceptions as set before."""
+
+    def __init__(self):
+        self.messages = []
+
+    def _handler(self, level, code, msg):
+        self.messages.append(str(msg))
+
+    def __enter__(self):
+        from osgeo import gdal
+
+        gdal.PushErrorHandler(self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        from osgeo import gdal
+
+        gdal.PopErrorHandler()
+        return False
+
+
+def parse_srs(text, what="--crs"):
+    """osr.SpatialReference of a user's or a file's CRS text (WKT, EPSG:XXXX, PROJ string,
+    URN...); CrsError naming ``what`` when it is not a CRS with a horizontal part on the earth
+    (a PROJ pipeline, a vertical or local CRS alone, nonsense)."""
+    from osgeo import osr
+
+    text = str(text)
+    shown = text if len(text) <= 80 else text[:77] + "..."
+    srs = osr.SpatialReference()
+    with _QuietGdal() as quiet:
+        try:
+            ok = srs.SetFromUserInput(text)
+        except (RuntimeError, TypeError, ValueError) as exc:
+            raise CrsError(f"{what}: cannot understand the CRS {shown!r} ({exc})") from None
+    if ok != 0:
+        detail = f" ({quiet.messages[-1]})" if quiet.messages else ""
+        raise CrsError(f"{what}: cannot understand the CRS {shown!r}{detail}")
+    with _QuietGdal():
+        wkt = srs.ExportToWkt() or ""
+    head = wkt.split("[", 1)[0].strip().upper()
+    if head in ("CONVERSION", "COORDINATEOPERATION", "CONCATENATEDOPERATION", "PROJ-BASED", ""):
+        raise CrsError(f"{what}: {shown!r}: {_PIPELINE_HINT}")
+    if not (srs.IsProjected() or srs.IsGeographic()):
+        kind = ("a vertical CRS alone" if srs.IsVertical() else
+                "a local (engineering) CRS, not tied to the earth" if srs.IsLocal() else
+                "a geocentric CRS" if srs.IsGeocentric() else "not a projected or geographic CRS")
+        raise CrsError(f"{what}: {shown!r} is {kind}; StripCal needs the strips' projected (or geographic) "
+                       "CRS, e.g. EPSG:25832, optionally with its vertical part (EPSG:25832+7837)")
+    return srs
+
+
+def srs_name(srs):
+    """Name of a CRS, with its EPSG code when it has one."""
+    code = srs.GetAuthorityCode(None)
+    name = srs.GetName() or "unnamed"
+    return f"{name} (EPSG:{code})" if code else name
+
+
+# --- GeoTIFF keys ---------------------------------------------------------------------
+def _tiff_with_geokeys(directory, doubles, ascii_params):
+    """A 1x1 8-bit little-endian TIFF holding the three GeoTIFF tags (34735 GeoKeyDirectory,
+    34736 GeoDoubleParams, 34737 GeoAsciiParams) as bytes, for GDAL's GeoTIFF reader."""
+    entries = [(256, 3, 1, struct.pack("<H", 1)), (257, 3, 1, struct.pack("<H", 1)),
+               (258, 3, 1, struct.pack("<H", 8)), (259, 3, 1, struct.pack("<H", 1)),
+               (262, 3, 1, struct.pack("<H", 1)), (273, 4, 1, None), (277, 3, 1, struct.pack("<H", 1)),
+               (278, 3, 1, struct.pack("<H", 1)), (279, 4, 1, struct.pack("<I", 1)),
+               (34735, 3, len(directory) // 2, directory)]
+    if doubles:
+        entries.append((34736, 12, len(doubles) // 8, doubles))
+    if ascii_params:
+        entries.append((34737, 2, len(ascii_params), ascii_params))
+    data_at = 8 + 2 + 12 * len(entries) + 4
+    blobs = bytearray()
+    values = []
+    for _tag, _typ, _count, payload in entries:
+        if payload is None or len(payload) <= 4:
+            values.append(None if payload is None else payload.ljust(4, b"\0"))
+            continue
+        if (data_at + len(blobs)) % 2:
+            blobs += b"\0"
+        values.append(struct.pack("<I", data_at + len(blobs)))
+        blobs += payload
+    if (data_at + len(blobs)) % 2:
+        blobs += b"\0"
+    pixel = struct.pack("<I", data_at + len(blobs))
+    blobs += b"\0"
+    ifd = bytearray(struct.pack("<H", len(entries)))
+    for (tag, typ, count, _payload), value in zip(entries, values):
+        ifd += struct.pack("<HHI", tag, typ, count) + (pixel if value is None else value)
+    ifd += struct.pack("<I", 0)
+    return b"II*\0" + struct.pack("<I", 8) + bytes(ifd) + bytes(blobs)
+
+
+def crs_from_geotiff_keys(directory, doubles=b"", ascii_params=b""):
+    """(WKT or None, [messages]) of GeoTIFF keys as a LAS file stores them (the record data of
+    the LASF_Projection VLRs 34735, 34736, 34737), interpreted by GDAL's GeoTIFF reader (libgeotiff,
+    as PDAL's readers.las does): EPSG codes and user-defined projections, datums, ellipsoids and
+    units alike, and a compound CRS when vertical keys are present. None when GDAL finds no CRS
+    in them (corrupt or incomplete keys: the messages say why)."""
+    from osgeo import gdal
+
+    directory, doubles, ascii_params = bytes(directory), bytes(doubles or b""), bytes(ascii_params or b"")
+    if len(directory) < 8:
+        return None, [f"GeoKeyDirectory of {len(directory)} bytes, shorter than its 8-byte header"]
+    n_keys = struct.unpack_from("<H", directory, 6)[0]
+    if len(directory) < (n_keys + 1) * 8:
+        return None, [f"GeoKeyDirectory declares {n_keys} keys but holds {len(directory) // 8 - 1}"]
+    directory = directory[:(n_keys + 1) * 8]
+    doubles = doubles[:len(doubles) // 8 * 8]
+    name = f"/vsimem/stripcal-geokeys-{uuid.uuid4().hex}.tif"
+    gdal.FileFromMemBuffer(name, _tiff_with_geokeys(directory, doubles, ascii_params.rstrip(b"\0") + b"\0"))
+    old = gdal.GetThreadLocalConfigOption("GTIFF_REPORT_COMPD_CS", None)
+    gdal.SetThreadLocalConfigOption("GTIFF_REPORT_COMPD_CS", "YES")
+    try:
+        with _QuietGdal() as quiet:
+            try:
+                ds = gdal.Open(name)
+                srs = ds.GetSpatialRef() if ds is not None else None
+                wkt = srs.ExportToWkt() if srs is not None else None
+            except RuntimeError as exc:
+                quiet.messages.append(str(exc))
+                wkt = None
+            ds = None
+    finally:
+        gdal.SetThreadLocalConfigOption("GTIFF_REPORT_COMPD_CS", old)
+        gdal.Unlink(name)
+    messages = [m.replace(name + ": ", "").replace(name, "the GeoTIFF keys") for m in quiet.messages]
+    return wkt or None, messages
 
 
 def _pyproj_transformers(src_wkt, geo_wkt):
@@ -41,41 +183,37 @@ def _osr_points(ct, a, b):
 
 
 class CrsTransformer:
-    """Projected (or geographic) CRS with ellipsoidal heights <-> ECEF, through PROJ.
+    """Projected (or geographic) CRS with its heights <-> ECEF, through PROJ.
 
     The map projection runs in PROJ through pyproj when it is importable (``backend``
     "pyproj": vectorised on numpy arrays, several times faster) and through GDAL/osr
     otherwise ("osr"); both start from the same WKT and the same WGS84 geographic CRS
     (tests/geo/test_crs.py: they agree to well below 0.1 mm). ``backend="osr"`` forces osr.
 
-    Heights in the LAS files are taken as ellipsoidal (WGS84 or the datum's ellipsoid,
-    which for ETRS89/NAD83(2011)-class datums differs from WGS84 by centimetres at most).
-    Only the horizontal part of the CRS is used; a compound CRS's vertical part is ignored
-    and said so in ``warning``.
+    Units: x, y in the CRS's horizontal unit (``unit_m`` metres each: US survey feet, feet,
+    degrees...), z in its vertical unit (``vertical_unit_m``): the vertical part's unit of a
+    compound CRS, else the horizontal linear unit of a projected CRS (said in ``warnings``
+    when it is not the metre), else the metre. Heights: ellipsoidal unless the CRS has a
+    vertical datum (a compound CRS: orthometric heights on a geoid model) or ``vertical``
+    names one; then h = z * vertical_unit_m + N(lat, lon) with the geoid undulation N from
+    PROJ (its grid must be installed: CrsError naming it otherwise). ``vertical``: None (as the
+    CRS says), ELLIPSOIDAL (heights ellipsoidal, the CRS's vertical datum ignored) or a
+    vertical CRS (EPSG:5703, WKT: the datum and unit of the heights, overriding the CRS's).
+    Every method that takes or returns heights (:meth:`to_ecef`, :meth:`from_ecef`,
+    :meth:`ellipsoidal_height`, :meth:`crs_height`, :meth:`local`) applies them.
     """
 
-    def __init__(self, crs_wkt, backend="auto"):
-        import threading
-
+    def __init__(self, crs_wkt, backend="auto", vertical=None):
         from osgeo import osr
-
-        from ..errors import CrsError
 
         if backend not in ("auto", "pyproj", "osr"):
             raise ValueError(f"backend must be 'auto', 'pyproj' or 'osr', got {backend!r}")
         if not crs_wkt:
             raise CrsError("no CRS: the strips carry none and none was given (use --crs EPSG:XXXX)")
-        src = osr.SpatialReference()
-        try:
-            ok = src.SetFromUserInput(str(crs_wkt))
-        except RuntimeError as exc:  # osr raises when exceptions are enabled
-            raise CrsError(f"cannot understand the CRS {str(crs_wkt)[:80]!r}: {exc}") from exc
-        if ok != 0:
-            raise CrsError(f"cannot understand the CRS {str(crs_wkt)[:80]!r}")
-        self.warning = None
+        full = parse_srs(crs_wkt, "CRS")
+        self.warnings = []
+        src = full.Clone()
         if src.IsCompound():
-            self.warning = "compound CRS: vertical part ignored, heights taken as ellipsoidal"
-            src = src.Clone()
             src.StripVertical()
         src.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
         geo = osr.SpatialReference()
@@ -92,9 +230,84 @@ class CrsTransformer:
         self.backend = "osr" if self._pyproj is None else "pyproj"
         #: metres per horizontal CRS unit (for a geographic CRS: per angular unit on the equator)
         self.unit_m = WGS84_A * src.GetAngularUnits() if self.is_geographic else src.GetLinearUnits()
+        self.unit_name = _unit_name(src, self.is_geographic)
         self._tile_side = TILE_M / self.unit_m
         self._tiles = {}
         self._lock = threading.Lock()   # osr transformations are not thread-safe
+        self._heights(full, vertical)
+        self.warning = "; ".join(self.warnings) or None
+
+    # -- heights ---------------------------------------------------------------------
+    def _heights(self, full, vertical):
+        """vertical_unit_m, vertical_unit_name, vertical_name, full_wkt and the geoid (if any)."""
+        from osgeo import osr
+
+        self._geoid = None
+        vert = None                      # (name, unit_m, unit name, compound srs) of a vertical datum
+        if isinstance(vertical, str) and vertical.strip().lower() == ELLIPSOIDAL:
+            vertical = ELLIPSOIDAL
+        if vertical not in (None, ELLIPSOIDAL):
+            v = osr.SpatialReference()
+            with _QuietGdal():
+                ok = v.SetFromUserInput(str(vertical))
+            if ok != 0 or not v.IsVertical() or v.IsCompound():
+                raise CrsError(f"vertical CRS {str(vertical)[:80]!r}: not a vertical CRS; give the heights' "
+                               f"datum as EPSG:XXXX of a vertical CRS (e.g. EPSG:5703 NAVD88 height, "
+                               f"EPSG:6360 NAVD88 height (ftUS), EPSG:5773 EGM96 height) or '{ELLIPSOIDAL}'")
+            compound = osr.SpatialReference()
+            compound.SetCompoundCS(f"{self.srs.GetName()} + {v.GetName()}", self.srs, v)
+            vert = (v.GetName(), v.GetLinearUnits(), v.GetLinearUnitsName(), compound)
+        elif full.IsCompound():
+            unit = full.GetTargetLinearUnits("VERT_CS") or 1.0
+            name = full.GetAttrValue("VERT_CS") or "unnamed vertical CRS"
+            unit_name = _vertical_unit_name(full, unit)
+            if vertical == ELLIPSOIDAL:
+                self.vertical_unit_m, self.vertical_unit_name = unit, unit_name
+                self.vertical_name = f"ellipsoidal (as stated; the CRS says {name})"
+                self.full_wkt = self.wkt
+                return
+            vert = (name, unit, unit_name, full.Clone())
+        if vert is None:
+            if self.is_geographic:
+                self.vertical_unit_m, self.vertical_unit_name = 1.0, "metre"
+            else:
+                self.vertical_unit_m, self.vertical_unit_name = self.unit_m, self.unit_name
+                if abs(self.unit_m - 1.0) > 1e-12:
+                    self.warnings.append(f"the CRS states no vertical unit: heights taken in its horizontal "
+                                         f"unit ({self.unit_name}, {self.unit_m:.12g} m)")
+            self.vertical_name = "ellipsoidal"
+            self.full_wkt = self.wkt
+            return
+        name, unit, unit_name, compound = vert
+        self.vertical_unit_m, self.vertical_unit_name, self.vertical_name = float(unit), unit_name, name
+        compound.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+        self.full_wkt = compound.ExportToWkt()
+        self._geoid = _Geoid(compound, self.srs, name)
+
+    def ellipsoidal_height(self, lat, lon, z):
+        """Ellipsoidal heights (m) of CRS heights ``z`` at lat, lon (radians)."""
+        z = np.asarray(z, dtype=float).ravel()
+        if self._geoid is None:
+            return z if self.vertical_unit_m == 1.0 else z * self.vertical_unit_m
+        return z * self.vertical_unit_m + self._geoid.undulation(lat, lon)
+
+    def crs_height(self, lat, lon, h):
+        """CRS heights (vertical unit, vertical datum) of ellipsoidal heights ``h`` (m) at lat, lon."""
+        h = np.asarray(h, dtype=float).ravel()
+        if self._geoid is None:
+            return h if self.vertical_unit_m == 1.0 else h / self.vertical_unit_m
+        return (h - self._geoid.undulation(lat, lon)) / self.vertical_unit_m
+
+    @property
+    def heights_plain(self):
+        """True when CRS heights are ellipsoidal metres (nothing to convert)."""
+        return self._geoid is None and self.vertical_unit_m == 1.0
+
+    def describe(self):
+        """JSON-able facts: name, units, vertical datum, geoid grid."""
+        return {"name": srs_name(self.srs), "horizontal_unit": self.unit_name, "horizontal_unit_m": self.unit_m,
+                "vertical_unit": self.vertical_unit_name, "vertical_unit_m": self.vertical_unit_m,
+                "heights": self.vertical_name, "geoid": None if self._geoid is None else self._geoid.description}
 
     def _lonlat(self, x, y):
         """lon, lat (degrees) of CRS coordinates (float64 arrays)."""
@@ -118,22 +331,30 @@ class CrsTransformer:
         lon, lat = self._lonlat(x, y)
         return np.radians(lat), np.radians(lon)
 
-    def from_geodetic(self, lat, lon):
+    def from_geodetic(self, lat, lon, h=None):
+        """lat, lon (radians) to easting/northing (or lon/lat degrees); with ellipsoidal
+        heights ``h`` (m) also the CRS heights: x, y, z."""
         lat = np.asarray(lat, dtype=float).ravel()
         lon = np.asarray(lon, dtype=float).ravel()
         if lat.size == 0:
-            return np.empty(0), np.empty(0)
-        e, n = self._xy(np.degrees(lon), np.degrees(lat))
-        return np.asarray(e, dtype=float), np.asarray(n, dtype=float)
+            e = n = np.empty(0)
+        else:
+            e, n = self._xy(np.degrees(lon), np.degrees(lat))
+            e, n = np.asarray(e, dtype=float), np.asarray(n, dtype=float)
+        if h is None:
+            return e, n
+        return e, n, self.crs_height(lat, lon, h)
 
     def to_ecef(self, x, y, z):
+        """ECEF (N, 3) of CRS coordinates (heights converted, see the class)."""
         lat, lon = self.to_geodetic(x, y)
-        return geodetic_to_ecef(lat, lon, np.asarray(z, dtype=float).ravel())
+        return geodetic_to_ecef(lat, lon, self.ellipsoidal_height(lat, lon, z))
 
     def from_ecef(self, xyz):
+        """CRS x, y, z of ECEF points (N, 3)."""
         lat, lon, h = ecef_to_geodetic(xyz)
         e, n = self.from_geodetic(lat, lon)
-        return e, n, h
+        return e, n, self.crs_height(lat, lon, h)
 
     # -- per-tile polynomial models of the projection ------------------------------------
     def tile_side(self):
@@ -149,10 +370,148 @@ class CrsTransformer:
             self._tiles[key] = TileModel.fit(self, *key)
         return self._tiles[key]
 
-    def local(self, x, y):
-        """:class:`LocalGeodetic` of the points (x, y): their latitude/longitude, and CRS
-        coordinates of positions near them, from their tiles' polynomial models."""
-        return LocalGeodetic(self, x, y)
+    def local(self, x, y, z=None):
+        """:class:`LocalGeodetic` of the points (x, y): their latitude/longitude (and with
+        ``z`` their ellipsoidal heights ``h``), and CRS coordinates of positions near them,
+        from their tiles' polynomial models."""
+        return LocalGeodetic(self, x, y, z)
+
+
+def _unit_name(srs, geographic):
+    if geographic:
+        return srs.GetAngularUnitsName() or "degree"
+    name = srs.GetLinearUnitsName() or "metre"
+    return {"Foot_US": "US survey foot", "US survey foot": "US survey foot", "foot": "foot",
+            "Foot": "foot", "meter": "metre", "Meter": "metre"}.get(name, name)
+
+
+def _vertical_unit_name(srs, unit_m):
+    """Name of a compound CRS's vertical unit (from its factor: osr names only the first unit)."""
+    for name, factor in (("metre", 1.0), ("US survey foot", 1200.0 / 3937.0), ("foot", 0.3048)):
+        if abs(unit_m - factor) < 1e-12:
+            return name
+    return f"{unit_m:.12g} m"
+
+
+class _Geoid:
+    """Undulation N(lat, lon) of a vertical datum above the ellipsoid of a CRS's own geodetic
+    datum, through PROJ (pyproj when importable, else osr): h = H + N. CrsError when PROJ has
+    only a ballpark transformation (the geoid grid is not installed), naming the grid."""
+
+    def __init__(self, compound, horizontal, name):
+        from osgeo import osr
+
+        geog3d = horizontal.CloneGeogCS()
+        geog3d.PromoteTo3D(None)
+        geog3d.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+        geog2d = horizontal.CloneGeogCS()
+        geog2d.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+        self.name = name
+        self._lock = threading.Lock()
+        self._to_lonlat = osr.CoordinateTransformation(geog2d, _wgs84())     # lat/lon given are WGS84
+        self._from_wgs84 = osr.CoordinateTransformation(_wgs84(), geog2d)
+        src = osr.SpatialReference()
+        src.SetCompoundCS("geoid", geog2d, _vertical_part(compound))
+        src.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+        self._pyproj = None
+        missing = []
+        try:
+            import pyproj
+            from pyproj.transformer import TransformerGroup
+        except ImportError:
+            pyproj = None
+        if pyproj is not None:
+            import warnings
+
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    group = TransformerGroup(pyproj.CRS.from_wkt(src.ExportToWkt()),
+                                             pyproj.CRS.from_wkt(geog3d.ExportToWkt()), always_xy=True)
+            except pyproj.exceptions.ProjError as exc:
+                raise CrsError(f"heights on {name}: PROJ finds no transformation to ellipsoidal heights ({exc})") from None
+            usable = [t for t in group.transformers if "ballpark" not in t.description.lower()]
+            # PROJ sorts the operations best first: their missing grids in that order
+            missing = list(dict.fromkeys(g.short_name for op in group.unavailable_operations
+                                         for g in op.grids if not g.available))
+            if usable:
+                self._pyproj = usable[0]
+                self.description = usable[0].description
+        if self._pyproj is None:
+            options = osr.CoordinateTransformationOptions()
+            options.SetBallparkAllowed(False)
+            with _QuietGdal():
+                ct = osr.CoordinateTransformation(src, geog3d, options)
+            if ct is None or getattr(ct, "this", None) is None:
+                if not missing:
+                    raise CrsError(
+                        f"heights on {name}: PROJ knows no transformation of them to ellipsoidal heights (no "
+                        "geoid model of this vertical datum in its database); state the heights' datum with "
+                        f"--vertical-crs (a vertical CRS PROJ can convert, or {ELLIPSOIDAL})")
+                grids = f"the geoid grid {' or '.join(missing[:3])}"
+                raise CrsError(
+                    f"heights on {name}: converting them to ellipsoidal heights needs {grids}, which is not "
+                    f"installed in PROJ's data folder ({_proj_data_dir()}): put it there (e.g. `projsync --file "
+                    f"{missing[0]}`), or state the heights' datum with --vertical-crs "
+                    f"(--vertical-crs {ELLIPSOIDAL} when they are ellipsoidal heights after all)")
+            self._osr = ct
+            self.description = f"PROJ (osr) {name} to ellipsoidal heights"
+
+    def undulation(self, lat, lon):
+        """N (m) at WGS84 latitudes/longitudes (radians)."""
+        lat = np.asarray(lat, dtype=float).ravel()
+        lon = np.asarray(lon, dtype=float).ravel()
+        if lat.size == 0:
+            return np.empty(0)
+        ok = np.isfinite(lat) & np.isfinite(lon)
+        out = np.full(lat.size, np.nan)
+        if not ok.any():
+            return out
+        with self._lock:
+            lo, la = _osr_points(self._from_wgs84, np.degrees(lon[ok]), np.degrees(lat[ok]))
+            if self._pyproj is not None:
+                n = np.asarray(self._pyproj.transform(lo, la, np.zeros(lo.size))[2], dtype=float)
+            else:
+                res = self._osr.TransformPoints(np.column_stack([lo, la, np.zeros(lo.size)]))
+                n = np.array([r[2] for r in res], dtype=float)
+        n[~(np.abs(n) < 1000.0)] = np.nan    # PROJ's HUGE_VAL outside the grid
+        out[ok] = n
+        return out
+
+
+def _proj_data_dir():
+    import os
+
+    return os.environ.get("PROJ_DATA") or os.environ.get("PROJ_LIB") or "/usr/share/proj"
+
+
+def _wgs84():
+    from osgeo import osr
+
+    s = osr.SpatialReference()
+    s.SetWellKnownGeogCS("WGS84")
+    s.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+    return s
+
+
+def _vertical_part(compound):
+    """The vertical CRS of a compound CRS (osr has no accessor: from its WKT2)."""
+    from osgeo import osr
+
+    if compound.IsVertical() and not compound.IsCompound():
+        return compound
+    wkt2 = compound.ExportToWkt(["FORMAT=WKT2_2019"])
+    at = wkt2.find("VERTCRS[")
+    if at < 0:
+        raise CrsError(f"{compound.GetName()}: no vertical CRS in the compound CRS")
+    depth, end = 0, at
+    for end in range(at, len(wkt2)):
+        depth += {"[": 1, "]": -1}.get(wkt2[end], 0)
+        if depth == 0 and wkt2[end] == "]":
+            break
+    v = osr.SpatialReference()
+    v.SetFromUserInput(wkt2[at:end + 1])
+    return v
 
 
 def _exponents(degree):
@@ -268,19 +627,22 @@ class LocalGeodetic:
     coordinates of positions near them (:meth:`from_geodetic`), from each point's tile's
     :class:`TileModel`; exact PROJ on tiles without a model and for positions outside
     their tile's forward box. A point's result depends only on its own coordinates, not
-    on the other points given with it."""
+    on the other points given with it. Given CRS heights ``z``, ``h`` holds their ellipsoidal
+    heights (m) and :meth:`from_geodetic` with heights returns CRS heights too (the CRS's
+    vertical unit and datum, :meth:`CrsTransformer.crs_height`); ``h`` is None without."""
 
-    def __init__(self, crs, x, y):
+    def __init__(self, crs, x, y, z=None):
         self._crs = crs
         x = np.asarray(x, dtype=float).ravel()
         y = np.asarray(y, dtype=float).ravel()
         self._groups = self._group(crs, x, y)
         if len(self._groups) == 1 and self._groups[0][1] is None:
             self.lat, self.lon = self._inverse(self._groups[0][0], x, y)
-            return
-        self.lat, self.lon = np.empty(x.size), np.empty(x.size)
-        for model, idx in self._groups:
-            self.lat[idx], self.lon[idx] = self._inverse(model, x[idx], y[idx])
+        else:
+            self.lat, self.lon = np.empty(x.size), np.empty(x.size)
+            for model, idx in self._groups:
+                self.lat[idx], self.lon[idx] = self._inverse(model, x[idx], y[idx])
+        self.h = None if z is None else crs.ellipsoidal_height(self.lat, self.lon, z)
 
     @staticmethod
     def _group(crs, x, y):
@@ -317,14 +679,17 @@ class LocalGeodetic:
             x[outside], y[outside] = self._crs.from_geodetic(lat[outside], lon[outside])
         return x, y
 
-    def from_geodetic(self, lat, lon):
+    def from_geodetic(self, lat, lon, h=None):
         """x, y of positions (lat, lon), one per point and near it (within a few hundred
-        metres: farther ones go through PROJ)."""
+        metres: farther ones go through PROJ); with ellipsoidal heights ``h``: x, y, z."""
         lat = np.asarray(lat, dtype=float).ravel()
         lon = np.asarray(lon, dtype=float).ravel()
         if len(self._groups) == 1 and self._groups[0][1] is None:
-            return self._forward(self._groups[0][0], lat, lon)
-        x, y = np.empty(lat.size), np.empty(lat.size)
-        for model, idx in self._groups:
-            x[idx], y[idx] = self._forward(model, lat[idx], lon[idx])
-        return x, y
+            x, y = self._forward(self._groups[0][0], lat, lon)
+        else:
+            x, y = np.empty(lat.size), np.empty(lat.size)
+            for model, idx in self._groups:
+                x[idx], y[idx] = self._forward(model, lat[idx], lon[idx])
+        if h is None:
+            return x, y
+        return x, y, self._crs.crs_height(lat, lon, h)

@@ -5,9 +5,10 @@ Points come through PDAL (``readers.las``) when the ``pdal`` module imports, els
 (not LAS, truncated, no GPS time, empty, given twice, mixed CRSs) are done here once,
 whatever the backend, before any point is read.
 
-CRS: the OGC WKT VLR/EVLR (LASF_Projection 2112) first, else the GeoTIFF keys
-(34735: ProjectedCSTypeGeoKey 3072, else GeographicTypeGeoKey 2048) turned into WKT by
-osr. laspy's own ``parse_crs`` needs pyproj, which the core does not use.
+CRS in PDAL's order: the OGC WKT VLR/EVLR (LASF_Projection or liblas 2112), else the GeoTIFF
+keys (34735-34737) interpreted by GDAL's GeoTIFF reader (:func:`~.crs.crs_from_geotiff_keys`),
+else a WKT2 (4224) or PROJJSON (PDAL 4225) record; an empty or unreadable WKT falls back to the
+keys with a warning. LAZ goes through lazrs, or laszip where lazrs cannot decode the file.
 """
 
 import datetime
@@ -19,6 +20,7 @@ import struct
 import numpy as np
 
 from ..errors import Cancelled, CrsError, LasError
+from ..geo.crs import crs_from_geotiff_keys, parse_srs, srs_name
 from ..progress import ensure
 from .pointcloud import LasInfo, Strip
 from .staging import atomic_write
@@ -30,6 +32,12 @@ _CHECKSUM_BYTES = 1 << 20
 _GEOKEY_PROJECTED = 3072
 _GEOKEY_GEOGRAPHIC = 2048
 _INT32 = 2 ** 31 - 1
+_VLR_HEADER = 54
+#: points beyond the header bounds by more than this share of the extent (and LAS steps) are corrupt
+BOUNDS_TOLERANCE = 0.01
+BOUNDS_TOLERANCE_STEPS = 1000
+#: at most this share of a file's points may lie outside its bounds (they are left out); more: corrupt
+OUTLIER_SHARE = 0.001
 
 # The standard dimensions write_las accepts in ``extra`` (laspy names).
 EXTRA_DIMS = ("intensity", "return_number", "number_of_returns", "classification",
@@ -38,21 +46,13 @@ EXTRA_DIMS = ("intensity", "return_number", "number_of_returns", "classification
 
 # --- CRS helpers ---------------------------------------------------------------------
 def _srs(text, what):
-    """osr.SpatialReference from WKT / 'EPSG:XXXX' / PROJ text; CrsError naming ``what``."""
-    from osgeo import osr
-
-    srs = osr.SpatialReference()
-    try:
-        ok = srs.SetFromUserInput(str(text))
-    except RuntimeError as exc:
-        raise CrsError(f"{what}: cannot understand the CRS {str(text)[:80]!r} ({exc})") from exc
-    if ok != 0:
-        raise CrsError(f"{what}: cannot understand the CRS {str(text)[:80]!r}")
-    return srs
+    """osr.SpatialReference of a CRS text; CrsError naming ``what`` when it is not a usable CRS."""
+    return parse_srs(text, what)
 
 
 def crs_to_wkt(crs, what="--crs"):
-    """A user's CRS ('EPSG:25832', WKT, PROJ string) as WKT."""
+    """A user's CRS ('EPSG:25832', WKT, PROJ CRS string) as WKT; CrsError for anything else
+    (a PROJ pipeline, a vertical CRS alone, nonsense)."""
     return _srs(crs, what).ExportToWkt()
 
 
@@ -60,40 +60,106 @@ def crs_name(wkt):
     """Short name of a CRS for messages."""
     if not wkt:
         return "no CRS"
+    from osgeo import osr
+
+    srs = osr.SpatialReference()
     try:
-        srs = _srs(wkt, "CRS")
-    except CrsError:
+        if srs.SetFromUserInput(str(wkt)) != 0:
+            return str(wkt)[:60]
+    except RuntimeError:
         return str(wkt)[:60]
-    code = srs.GetAuthorityCode(None)
-    name = srs.GetName() or str(wkt)[:60]
-    return f"{name} (EPSG:{code})" if code else name
+    return srs_name(srs)
+
+
+def _vlr_bytes(v):
+    try:
+        return bytes(v.record_data_bytes())
+    except Exception:  # noqa: BLE001 - laspy's parsed VLRs re-serialise; a broken one has no bytes
+        return b""
+
+
+def _find_vlr(vlrs, user_ids, record_id):
+    for v in vlrs:
+        if getattr(v, "record_id", None) == record_id and str(getattr(v, "user_id", "")).strip("\0 ") in user_ids:
+            return v
+    return None
+
+
+def _wkt_text(v):
+    raw = getattr(v, "string", None)
+    if raw is None:
+        raw = _vlr_bytes(v).decode("utf-8", errors="replace")
+    return str(raw).replace("\0", "").strip()
 
 
 def _header_crs(header, path):
-    """WKT of the file's CRS, or None; CrsError naming the file when it is unusable."""
-    from laspy.vlrs.known import GeoKeyDirectoryVlr, WktCoordinateSystemVlr
-
-    hint = "; give the CRS with --crs EPSG:XXXX"
+    """(WKT or None, source, warnings) of the file's CRS, in PDAL's order (module docstring).
+    CrsError naming the file when it states a CRS that cannot be understood and holds no other."""
     vlrs = list(header.vlrs) + list(header.evlrs or [])
-    for v in vlrs:
-        if isinstance(v, WktCoordinateSystemVlr) and v.string.strip("\0 \n"):
-            wkt = v.string.strip("\0 \n")
-            try:
-                _srs(wkt, f"{path}: WKT VLR")
-            except CrsError as exc:
-                raise CrsError(f"{exc}{hint}") from None
-            return wkt
-    for v in vlrs:
-        if isinstance(v, GeoKeyDirectoryVlr):
-            keys = {k.id: int(k.value_offset) for k in v.geo_keys if k.tiff_tag_location == 0}
-            for key, name in ((_GEOKEY_PROJECTED, "ProjectedCSTypeGeoKey"),
-                              (_GEOKEY_GEOGRAPHIC, "GeographicTypeGeoKey")):
-                code = keys.get(key)
-                if code is not None and 1024 <= code <= 32766:
-                    try:
-                        return _srs(f"EPSG:{code}", f"{path}: GeoTIFF key {name} = {code}").ExportToWkt()
-                    except CrsError as exc:
-                        raise CrsError(f"{exc}{hint}") from None
+    warnings = []
+    hint = "; give the CRS with --crs EPSG:XXXX"
+    bad_wkt = None
+    wkt_vlr = _find_vlr(vlrs, ("LASF_Projection", "liblas"), 2112)
+    if wkt_vlr is not None:
+        wkt = _wkt_text(wkt_vlr)
+        if not wkt:
+            warnings.append(f"{path}: the WKT VLR is empty: the CRS is read from the GeoTIFF keys")
+        else:
+            if _parses(wkt):
+                return wkt, "WKT VLR", warnings
+            shown = wkt if len(wkt) <= 60 else wkt[:57] + "..."
+            bad_wkt = CrsError(f"{path}: WKT VLR: cannot understand the CRS {shown!r}")
+            warnings.append(f"{bad_wkt}: the CRS is read from the GeoTIFF keys")
+    keys = _find_vlr(vlrs, ("LASF_Projection",), 34735)
+    if keys is not None:
+        doubles = _find_vlr(vlrs, ("LASF_Projection",), 34736)
+        ascii_params = _find_vlr(vlrs, ("LASF_Projection",), 34737)
+        wkt, messages = crs_from_geotiff_keys(_vlr_bytes(keys), b"" if doubles is None else _vlr_bytes(doubles),
+                                              b"" if ascii_params is None else _vlr_bytes(ascii_params))
+        code = _geokey_code(keys)
+        if wkt:
+            if wkt.startswith(("LOCAL_CS", "ENGCRS", "COMPD_CS[\"unnamed + ")) and "LOCAL_CS" in wkt:
+                named = f": they name EPSG:{code}, which PROJ does not know" if code else ""
+                warnings.append(f"{path}: GDAL reads the GeoTIFF keys as a local CRS, not tied to the earth{named}")
+            return wkt, "GeoTIFF keys", warnings
+        said = f" (they name EPSG:{code}; if that is right, give --crs EPSG:{code})" if code else ""
+        why = f": {messages[-1]}" if messages else ""
+        warnings.append(f"{path}: GDAL finds no CRS in the GeoTIFF keys{why}{said}")
+    for users, rid, what in ((("LASF_Projection",), 4224, "WKT2 VLR"), (("PDAL",), 4225, "PROJJSON VLR")):
+        v = _find_vlr(vlrs, users, rid)
+        if v is not None:
+            text = _wkt_text(v)
+            if _parses(text):
+                return text, what, warnings
+            warnings.append(f"{path}: {what}: cannot understand the CRS {text[:60]!r}")
+    if bad_wkt is not None:
+        raise CrsError(f"{bad_wkt}{hint}") from None
+    return None, "", warnings
+
+
+def _parses(text):
+    """True when osr reads the text as a spatial reference (whether usable or not)."""
+    from osgeo import gdal, osr
+
+    srs = osr.SpatialReference()
+    gdal.PushErrorHandler("CPLQuietErrorHandler")
+    try:
+        return srs.SetFromUserInput(str(text)) == 0
+    except RuntimeError:
+        return False
+    finally:
+        gdal.PopErrorHandler()
+
+
+def _geokey_code(vlr):
+    """The EPSG code of ProjectedCSTypeGeoKey (else GeographicTypeGeoKey), or None."""
+    try:
+        keys = {k.id: int(k.value_offset) for k in vlr.geo_keys if k.tiff_tag_location == 0}
+    except Exception:  # noqa: BLE001 - a directory laspy could not parse
+        return None
+    for key in (_GEOKEY_PROJECTED, _GEOKEY_GEOGRAPHIC):
+        if 1024 <= keys.get(key, 0) <= 32766:
+            return keys[key]
     return None
 
 
@@ -103,18 +169,35 @@ def same_crs(wkt_a, wkt_b):
         return True
     if not wkt_a or not wkt_b:
         return False
-    return bool(_srs(wkt_a, "CRS").IsSame(_srs(wkt_b, "CRS")))
+    from osgeo import osr
+
+    a, b = osr.SpatialReference(), osr.SpatialReference()
+    if not (_parses(wkt_a) and _parses(wkt_b)):
+        return False
+    a.SetFromUserInput(str(wkt_a))
+    b.SetFromUserInput(str(wkt_b))
+    return bool(a.IsSame(b))
 
 
 def require_crs(strips, crs=None):
     """The one CRS (WKT) of the strips, or the override; CrsError when there is none."""
     if crs:
         return crs_to_wkt(crs)
-    missing = [s.name for s in strips if not s.crs_wkt]
+    missing = [s for s in strips if not s.crs_wkt]
     if missing or not strips:
-        raise CrsError(f"no CRS: {', '.join(missing) or 'the strips'} carry none and none was "
-                       "given; give --crs EPSG:XXXX (the strips' projected CRS, ellipsoidal heights)")
-    return strips[0].crs_wkt
+        why = [w for s in missing for w in s.info.warnings if "CRS" in w or "GeoTIFF" in w]
+        names = ", ".join(dict.fromkeys(s.name for s in missing)) or "the strips"
+        raise CrsError(f"no CRS: {names} carry none and none was given"
+                       + (f" ({'; '.join(dict.fromkeys(why))})" if why else "")
+                       + "; give --crs EPSG:XXXX (the strips' projected CRS)")
+    s = strips[0]
+    try:
+        _srs(s.crs_wkt, f"{s.path}: the CRS of its {s.info.crs_source or 'header'}")
+    except CrsError as exc:
+        why = [w for w in s.info.warnings if "CRS" in w]
+        raise CrsError(f"{exc}{' (' + '; '.join(why) + ')' if why else ''}; give the strips' CRS with "
+                       "--crs EPSG:XXXX") from None
+    return s.crs_wkt
 
 
 # --- header ------------------------------------------------------------------------
@@ -124,20 +207,47 @@ def _fatal(exc):
     return isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit, LasError, CrsError, Cancelled))
 
 
-def _laz_backends():
-    """lazrs's sequential decompressor: as fast as the parallel one on chunked reads, and a
-    corrupt laszip VLR (absurd chunk size) gives an error instead of aborting the process."""
+def _laz_backends(name=""):
+    """laspy LAZ backends: lazrs's sequential decompressor (as fast as the parallel one on
+    chunked reads, and a corrupt laszip VLR gives an error instead of aborting the process),
+    or only laszip (``name`` "laszip") for the files lazrs cannot decode."""
     import laspy
 
     found = laspy.LazBackend.detect_available()
-    return tuple(b for b in found if b != laspy.LazBackend.LazrsParallel) or found
+    if name == "laszip":
+        return (laspy.LazBackend.Laszip,)
+    return tuple(b for b in found if b not in (laspy.LazBackend.LazrsParallel, laspy.LazBackend.Laszip)) or found
 
 
-def _open(path):
+def laszip_available():
+    """True when laspy's laszip backend (the ``laszip`` package) is installed."""
+    import laspy
+
+    return laspy.LazBackend.Laszip in laspy.LazBackend.detect_available()
+
+
+def _laz_backend_for(path, kind):
+    """"lazrs", or "laszip" for LASzip 1.x point-wise compression (which lazrs cannot decode);
+    LasError saying what to install when laszip is needed and missing."""
+    if kind != "pointwise":
+        return "lazrs"
+    if laszip_available():
+        return "laszip"
+    raise LasError(f"{path}: compressed with LASzip's old point-wise scheme (LASzip 1.x, compressor 1), which "
+                   "lazrs cannot decode: install the laszip package (pip install laszip) into QGIS's Python, "
+                   "or re-compress the file with a current LASzip/PDAL")
+
+
+def open_las(path, info=None):
+    """laspy reader of a checked file, with the LAZ backend its header asked for (:func:`read_info`)."""
+    return _open(os.fspath(path), info.laz_backend if info is not None else "")
+
+
+def _open(path, laz_backend=""):
     import laspy
 
     try:
-        return laspy.open(path, read_evlrs=True, laz_backend=_laz_backends())
+        return laspy.open(path, read_evlrs=True, laz_backend=_laz_backends(laz_backend))
     except BaseException as exc:  # laspy raises many kinds on corrupt headers
         if _fatal(exc):
             raise
@@ -163,11 +273,46 @@ def _check_raw_header(path):
         raise LasError(f"{path}: corrupt header: {n_vlrs} VLRs cannot fit (54 bytes each at least) between "
                        f"the header ({header_size} bytes) and byte {min(point_offset, size)} "
                        f"(the {'points' if point_offset <= size else 'end of the file'})")
+    _check_vlr_lengths(path, header_size, point_offset, n_vlrs, size)
     if head[25] >= 4 and header_size >= 247 and len(head) >= 247:
         first_evlr, n_evlrs = struct.unpack_from("<QI", head, 235)
         if n_evlrs and (first_evlr > size or n_evlrs * 60 > size - first_evlr):
             raise LasError(f"{path}: corrupt or truncated: {n_evlrs} EVLRs from byte {first_evlr} "
                            f"do not fit in the file's {size} bytes")
+
+
+def _check_vlr_lengths(path, header_size, point_offset, n_vlrs, size):
+    """The VLRs, walked by their own lengths, end where the points begin (PDAL refuses a
+    header whose VLR count or lengths run past the point data; laspy would read points as VLRs)."""
+    end = header_size
+    with open(path, "rb") as fh:
+        for i in range(n_vlrs):
+            fh.seek(end)
+            b = fh.read(_VLR_HEADER)
+            if len(b) < _VLR_HEADER:
+                raise LasError(f"{path}: truncated: VLR {i + 1} of {n_vlrs} starts at byte {end}, past the end "
+                               f"of the file ({size} bytes)")
+            user = "".join(c if c.isascii() and c.isprintable() else "?" for c in
+                           b[2:18].split(b"\0", 1)[0].decode("ascii", errors="replace"))
+            rid, length = struct.unpack_from("<HH", b, 18)
+            end += _VLR_HEADER + length
+            if end > point_offset:
+                raise LasError(
+                    f"{path}: corrupt header: VLR {i + 1} of {n_vlrs} (user id {user!r}, record {rid}, "
+                    f"{length} bytes) ends at byte {end}, past the start of the points at byte {point_offset}: "
+                    "the header's VLR count or a VLR's length is wrong (PDAL refuses it too); re-export the file")
+
+
+def _records_in_file(h, size):
+    """How many whole point records an uncompressed file holds between the point offset and
+    the first EVLR / waveform packet or the end of the file."""
+    start = int(h.offset_to_point_data)
+    end = size
+    for attr in ("start_of_first_evlr", "start_of_waveform_data_packet_record"):
+        v = int(getattr(h, attr, 0) or 0)
+        if start < v < end:
+            end = v
+    return max(end - start, 0) // max(int(h.point_format.size), 1)
 
 
 def _check_laz(path, header, size):
@@ -192,7 +337,7 @@ def _check_laz(path, header, size):
         raise LasError(f"{path}: corrupt laszip VLR: its items make {item_bytes}-byte points, "
                        f"the header says {record}")
     if struct.unpack_from("<H", raw, 0)[0] not in (2, 3):
-        return  # not chunked (LASzip 1 pointwise): no chunk table; lazrs reports on it
+        return "pointwise"  # LASzip 1.x point-wise compression: no chunk table, and lazrs cannot decode it
     start = int(header.offset_to_point_data)
     with open(path, "rb") as fh:
         fh.seek(start)
@@ -236,13 +381,14 @@ def _info(path, need_crs=True):
             compressed=bool(h.are_points_compressed),
         )
         try:
-            info.crs_wkt = _header_crs(h, path)
+            info.crs_wkt, info.crs_source, crs_warnings = _header_crs(h, path)
+            info.warnings += crs_warnings
         except CrsError:
             if need_crs:
                 raise
         size = os.path.getsize(path)
         if info.compressed:
-            _check_laz(path, h, size)
+            info.laz_backend = _laz_backend_for(path, _check_laz(path, h, size))
         else:
             record = int(h.point_format.size)
             needed = int(h.offset_to_point_data) + info.point_count * record
@@ -252,6 +398,15 @@ def _info(path, need_crs=True):
                     f"{path}: truncated: the header claims {info.point_count} points of {record} "
                     f"bytes from byte {h.offset_to_point_data} ({needed} bytes), but the file has "
                     f"{size} bytes (room for {room} points); copy the file again")
+            records = _records_in_file(h, size)
+            if records > info.point_count:
+                extra = records - info.point_count
+                info.warnings.append(
+                    f"{path}: the header counts {info.point_count:,} points but the file holds {records:,} point "
+                    f"records: the {extra:,} records after the counted ones are not read (as PDAL does): they "
+                    "take no part in the calibration or QC, a corrected LAS copies them unchanged after the "
+                    "corrected points and a corrected LAZ leaves them out; fix the header's point count to "
+                    "include them")
     return info
 
 
@@ -299,7 +454,7 @@ def _read_laspy(info, progress, chunk_size):
     out = _alloc_for(info)
     pos = 0
     try:
-        with _open(info.path) as reader:
+        with _open(info.path, info.laz_backend) as reader:
             scaled = reader.header.point_format.id >= 6
             for chunk in reader.chunk_iterator(chunk_size):
                 k = len(chunk)
@@ -397,12 +552,17 @@ def _checked(paths, crs):
 
 
 def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
-                chunk_size=1_000_000):
-    """Read LAS/LAZ files into Strips (one per file, or per point_source_id).
+                chunk_size=1_000_000, split_by_time_gap_s=None):
+    """Read LAS/LAZ files into Strips (one per file, per point_source_id, or per flight line).
 
     ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
     CRSs are refused (CrsError) and strips without a CRS keep ``crs_wkt=None`` (see
-    :func:`require_crs`). Every check runs on the headers before the points are read."""
+    :func:`require_crs`). Every check runs on the headers before the points are read, and
+    on the points (finite GPS times, coordinates inside the header bounds) before they are
+    returned. ``split_by_point_source``: True (each id a strip), False (each file a strip)
+    or "auto" (files holding several flight lines, i.e. ids, are split, and their
+    ``info.warnings`` say so). ``split_by_time_gap_s``: files whose point source ids are all
+    0 are split into flight lines where the sorted times jump by more than this (seconds)."""
     progress = ensure(progress)
     paths, crs_wkt, infos = _checked(paths, crs)
     if crs_wkt is not None:
@@ -411,21 +571,187 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
                 progress.info(f"{info.path}: its CRS {crs_name(info.crs_wkt)} is overridden by "
                               f"{crs_name(crs_wkt)}")
     use = _backend(backend)
-    names = _names(paths)
+    names = unique_names(paths)
     total = float(sum(i.point_count for i in infos))
     done = 0.0
     strips = []
     for info, name in zip(infos, names):
         sub = progress.sub(done / total, (done + info.point_count) / total)
-        arrays = _read_pdal(info, sub) if use == "pdal" else _read_laspy(info, sub, chunk_size)
+        arrays = _read_points(info, sub, chunk_size, use)
+        keep = _check_points(info, arrays)
         done += info.point_count
         base = Strip(name=name, path=info.path, index=np.arange(info.point_count, dtype=np.int64),
                      info=info, crs_wkt=crs_wkt or info.crs_wkt, **arrays)
-        if split_by_point_source:
-            strips.extend(_split(base))
-        else:
-            strips.append(base)
+        if keep is not None:
+            base = base.subset(keep)
+        strips.extend(divide(base, split_by_point_source, split_by_time_gap_s))
     return strips
+
+
+def _read_points(info, progress, chunk_size, use):
+    """The arrays of one file through PDAL or laspy; a LAZ that lazrs fails to decode is read
+    again with laszip when it is installed (a warning says so)."""
+    if use == "pdal":
+        arrays = _read_pdal(info, progress)
+        info.reader = "pdal"
+        return arrays
+    try:
+        arrays = _read_laspy(info, progress, chunk_size)
+    except LasError as exc:
+        if not (info.compressed and info.laz_backend == "lazrs"):
+            raise
+        if not laszip_available():
+            raise LasError(f"{exc}; lazrs could not decode it: installing the laszip package (pip install "
+                           "laszip) lets StripCal try LASzip itself") from None
+        info.laz_backend = "laszip"
+        try:
+            arrays = _read_laspy(info, progress, chunk_size)
+        except LasError:
+            raise exc from None
+        info.warnings.append(f"{info.path}: lazrs could not decode the points ({exc}); read with LASzip instead")
+    info.reader = "laspy"
+    return arrays
+
+
+def _check_times(info, t, first=0):
+    """LasError when GPS times of a chunk (point ``first`` on) are NaN or infinite."""
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.argmax(bad))
+        n_nan = int(np.isnan(t).sum())
+        where = f"of the {t.size:,} points from point {first:,} on" if first else f"of {t.size:,} points"
+        raise LasError(f"{info.path}: {int(bad.sum()):,} {where} have a GPS time that is not a finite number "
+                       f"({n_nan:,} NaN, {int(bad.sum()) - n_nan:,} infinite; the first is point {first + i:,}): "
+                       "they cannot be matched to the trajectory; the file is corrupt or was exported wrongly: "
+                       "re-export it, or remove those points")
+
+
+def _check_points(info, arrays):
+    """The points just read: finite GPS times (LasError otherwise), and coordinates inside the
+    header's bounds. In a LAS file a few points outside (at most OUTLIER_SHARE of them: spurious
+    records, bounds written before a filter) are left out, said in ``info.warnings``; more are
+    refused, and so is any in a LAZ file (damaged compressed data decode to far-away
+    coordinates), before any work. Returns the mask of the points kept, or None for all."""
+    n = arrays["x"].size
+    if not n:
+        return None
+    _check_times(info, arrays["gps_time"])
+    mins, maxs = np.asarray(info.mins, float), np.asarray(info.maxs, float)
+    if not (np.any(mins != 0) or np.any(maxs != 0)):
+        info.warnings.append(f"{info.path}: the header bounds are all zero (not written): the coordinates "
+                             "could not be checked against them")
+        return None
+    tol = np.maximum(BOUNDS_TOLERANCE * (maxs - mins), BOUNDS_TOLERANCE_STEPS * np.asarray(info.scales, float))
+    outside = np.zeros(n, bool)
+    worst = []
+    for k, axis in enumerate("xyz"):
+        v = arrays[axis]
+        lo, hi = float(v.min()), float(v.max())
+        if lo >= mins[k] - tol[k] and hi <= maxs[k] + tol[k]:
+            continue
+        outside |= (v < mins[k] - tol[k]) | (v > maxs[k] + tol[k])
+        worst.append(f"{axis} {lo:.6g} .. {hi:.6g} against the header's {mins[k]:.6g} .. {maxs[k]:.6g}")
+    m = int(outside.sum())
+    if not m:
+        return None
+    if info.compressed:
+        raise LasError(f"{info.path}: {m:,} of {n:,} points decode outside the header's bounds ({'; '.join(worst)}): "
+                       "the compressed data are damaged (after a damaged byte LASzip decodes the rest of its "
+                       "chunk to wrong coordinates, most of them still inside the bounds); copy or re-export the file")
+    if m > OUTLIER_SHARE * n:
+        raise LasError(f"{info.path}: {m:,} of {n:,} points lie outside the header's bounds ({'; '.join(worst)}): "
+                       "the points are corrupt or the header is wrong; re-export or repair the file")
+    info.warnings.append(f"{info.path}: {m:,} of {n:,} points lie outside the header's bounds "
+                         f"({'; '.join(worst)}): left out as spurious (they take no part in the calibration)")
+    return ~outside
+
+
+#: a file's point source id (or time-gap line) with fewer points than this is no flight line
+MIN_LINE_POINTS = 100
+#: ... nor one holding less than this share of the file's points
+MIN_LINE_SHARE = 0.01
+
+
+def divide(strip, split_by_point_source=False, split_by_time_gap_s=None):
+    """One file's Strip as calibration strips: itself, one per point source id, or one per
+    flight line between time gaps (see :func:`read_strips`); what was done is said in
+    ``strip.info.warnings``."""
+    info = strip.info
+    psid = strip.point_source if strip.point_source is not None else np.zeros(strip.n, np.uint16)
+    ids, counts = np.unique(psid, return_counts=True)
+    gap = split_by_time_gap_s
+    zero_ids = ids.size == 1 and int(ids[0]) == 0
+    if gap and zero_ids and split_by_point_source is not True:
+        return _split_time(strip, float(gap))
+    if gap and not zero_ids:
+        info.warnings.append(f"{strip.path}: its points carry point source ids ({_id_list(ids)}): the split at "
+                             "time gaps applies only to files whose ids are all 0")
+    lines = ids[counts >= max(MIN_LINE_POINTS, MIN_LINE_SHARE * strip.n)]
+    if split_by_point_source is True:
+        return _split(strip)
+    if split_by_point_source == "auto" and lines.size > 1:
+        parts = _split(strip, keep=lines)
+        left = int(strip.n - sum(p.n for p in parts))
+        rest = (f"; the {left:,} points of the other ids ({_id_list(np.setdiff1d(ids, lines))}, too few for a "
+                "line) take no part and are copied unchanged" if left else "")
+        info.warnings.append(
+            f"{strip.path}: holds {lines.size} flight lines (point source ids {_id_list(lines)}): calibrated "
+            f"and checked as the strips {', '.join(p.name for p in parts)}{rest} (split_by_point_source false, "
+            "--no-split-by-point-source, keeps the file as one strip)")
+        return parts
+    if split_by_point_source is False and lines.size > 1:
+        info.warnings.append(f"{strip.path}: holds {lines.size} point source ids ({_id_list(lines)}) but is "
+                             "taken as one strip, as asked (--split-by-point-source splits it)")
+    return [strip]
+
+
+def _id_list(ids, most=8):
+    ids = [int(i) for i in ids]
+    return ", ".join(map(str, ids[:most])) + (f" and {len(ids) - most} more" if len(ids) > most else "")
+
+
+def _split(strip, keep=None):
+    """One Strip per point source id (only those in ``keep`` when given)."""
+    psid = strip.point_source
+    order = np.argsort(psid, kind="stable")
+    ids, starts = np.unique(psid[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    out = []
+    for pid, a, b in zip(ids, starts, ends):
+        if keep is not None and pid not in keep:
+            continue
+        s = strip.subset(order[a:b])
+        s.name = f"{strip.name}#{int(pid)}"
+        s.point_source_id = int(pid)
+        out.append(s)
+    return out
+
+
+def _split_time(strip, gap):
+    """The flight lines of a file with no point source ids: the points between jumps of more
+    than ``gap`` seconds in their sorted times (lines of too few points are left out)."""
+    order = np.argsort(strip.gps_time, kind="stable")
+    t = strip.gps_time[order]
+    cuts = np.flatnonzero(np.diff(t) > gap) + 1
+    if not cuts.size:
+        return [strip]
+    bounds = np.concatenate([[0], cuts, [t.size]])
+    out, left = [], 0
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a < max(MIN_LINE_POINTS, MIN_LINE_SHARE * strip.n):
+            left += int(b - a)
+            continue
+        s = strip.subset(np.sort(order[a:b]))
+        s.line = len(out) + 1
+        s.name = f"{strip.name}#line{s.line}"
+        out.append(s)
+    if len(out) < 2:
+        return [strip]
+    rest = f"; {left:,} points between them, too few for a line, take no part" if left else ""
+    strip.info.warnings.append(
+        f"{strip.path}: no point source ids (all 0); split at time gaps longer than {gap:g} s into "
+        f"{len(out)} flight lines {', '.join(s.name for s in out)}{rest}")
+    return out
 
 
 def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000):
@@ -433,25 +759,29 @@ def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None
 
     For the production step (`apply`), which needs each strip's time system and CRS but not
     its points in memory: each Strip's gps_time is [min, max] and its x/y/z/index are empty.
-    The same header checks as :func:`read_strips` run first."""
+    The same header checks as :func:`read_strips` run first, and the GPS times are checked
+    to be finite. ``split_by_point_source`` as in :func:`read_strips` (time gaps do not
+    matter here: every line of a file gets the same sensor model)."""
     progress = ensure(progress)
     paths, crs_wkt, infos = _checked(paths, crs)
     out = []
     empty = np.empty(0)
-    for k, (info, name) in enumerate(zip(infos, _names(paths))):
-        ranges = {}
+    for k, (info, name) in enumerate(zip(infos, unique_names(paths))):
+        ranges, counts = {}, {}
         pos = 0
         try:
-            with _open(info.path) as reader:
+            with _open(info.path, info.laz_backend) as reader:
                 for chunk in reader.chunk_iterator(chunk_size):
                     if len(chunk) == 0:
                         break
                     t = np.asarray(chunk.gps_time)
-                    keys = np.asarray(chunk.point_source_id) if split_by_point_source else np.zeros(1, int)
-                    for key in np.unique(keys):
-                        tk = t[keys == key] if split_by_point_source else t
+                    _check_times(info, t, pos)
+                    keys = np.asarray(chunk.point_source_id)
+                    for key, c in zip(*np.unique(keys, return_counts=True)):
+                        tk = t[keys == key]
                         lo, hi = ranges.get(int(key), (np.inf, -np.inf))
                         ranges[int(key)] = (min(lo, float(tk.min())), max(hi, float(tk.max())))
+                        counts[int(key)] = counts.get(int(key), 0) + int(c)
                     pos += len(chunk)
                     progress.update((k + pos / max(info.point_count, 1)) / len(infos),
                                     f"scanning {os.path.basename(info.path)}")
@@ -461,39 +791,47 @@ def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None
                 raise
             raise LasError(f"{info.path}: cannot read the points after point {pos} of {info.point_count} "
                            f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
-        for key, (lo, hi) in sorted(ranges.items()):
-            psid = key if split_by_point_source else None
-            out.append(Strip(name=f"{name}#{key}" if split_by_point_source else name, path=info.path,
+        ids = sorted(ranges)
+        lines = [i for i in ids if counts[i] >= max(MIN_LINE_POINTS, MIN_LINE_SHARE * info.point_count)]
+        split = split_by_point_source is True or (split_by_point_source == "auto" and len(lines) > 1)
+        if split_by_point_source == "auto" and split:
+            info.warnings.append(f"{info.path}: holds {len(lines)} flight lines (point source ids "
+                                 f"{_id_list(lines)}): each is corrected as its own strip")
+        groups = [(i, ranges[i]) for i in (ids if split_by_point_source is True else lines)] if split else \
+            [(None, (min(r[0] for r in ranges.values()), max(r[1] for r in ranges.values())))] if ranges else []
+        for key, (lo, hi) in groups:
+            out.append(Strip(name=name if key is None else f"{name}#{key}", path=info.path,
                              x=empty, y=empty, z=empty, gps_time=np.array([lo, hi]),
                              index=np.empty(0, np.int64), info=info, crs_wkt=crs_wkt or info.crs_wkt,
-                             point_source_id=psid))
+                             point_source_id=key))
     return out
 
 
-def _names(paths):
-    """File stems; the file name, then folder/name, where stems collide."""
+def unique_names(paths):
+    """A name per file for strips, tables and output files: its stem; where stems collide
+    the file name (foo.las, foo.laz), and where those collide too the names of the folders
+    that tell them apart, joined with '_' (d1_strip, d2_strip). Never a path separator."""
+    paths = [os.path.abspath(os.fspath(p)) for p in paths]
     stems = [os.path.splitext(os.path.basename(p))[0] for p in paths]
     bases = [os.path.basename(p) for p in paths]
     out = []
     for p, s, b in zip(paths, stems, bases):
         if stems.count(s) > 1:
-            s = b if bases.count(b) == 1 else f"{os.path.basename(os.path.dirname(os.path.abspath(p)))}/{b}"
+            s = b if bases.count(b) == 1 else _folder_prefixed(p, [q for q, c in zip(paths, bases) if c == b], s)
         out.append(s)
     return out
 
 
-def _split(strip):
-    psid = strip.point_source
-    order = np.argsort(psid, kind="stable")
-    ids, starts = np.unique(psid[order], return_index=True)
-    ends = np.append(starts[1:], len(order))
-    out = []
-    for pid, a, b in zip(ids, starts, ends):
-        s = strip.subset(order[a:b])
-        s.name = f"{strip.name}#{int(pid)}"
-        s.point_source_id = int(pid)
-        out.append(s)
-    return out
+def _folder_prefixed(path, same, name):
+    """``name`` preceded by the shortest tail of ``path``'s folders that no other path in
+    ``same`` shares, joined with '_'."""
+    parts = os.path.dirname(path).strip(os.sep).split(os.sep)
+    others = [os.path.dirname(q).strip(os.sep).split(os.sep) for q in same if q != path]
+    for k in range(1, len(parts) + 1):
+        tail = parts[-k:]
+        if all(o[-k:] != tail for o in others):
+            return "_".join(tail + [name])
+    return "_".join(parts + [name])
 
 
 def _check_duplicates(paths):

@@ -29,6 +29,14 @@ class LasInfo:
     generating_software: str = ""
     crs_wkt: Optional[str] = None
     compressed: bool = False
+    #: where the CRS came from: "WKT VLR", "GeoTIFF keys", "" (none); "--crs" when overridden
+    crs_source: str = ""
+    #: remarks on the file (a CRS fallback, records beyond the point count, a split...)
+    warnings: list = field(default_factory=list)
+    #: laspy's LAZ backend for this file ("lazrs", or "laszip" for what lazrs cannot decode)
+    laz_backend: str = ""
+    #: what read the points: "laspy" or "pdal" (empty until they are read)
+    reader: str = ""
 
     @property
     def adjusted_standard_time(self):
@@ -66,6 +74,8 @@ class Strip:
     number_of_returns: Optional[np.ndarray] = None
     classification: Optional[np.ndarray] = None
     point_source: Optional[np.ndarray] = None
+    #: 1, 2, ... when the strip is one of the flight lines of a file split at time gaps
+    line: Optional[int] = None
     extra: dict = field(default_factory=dict)
 
     @property
