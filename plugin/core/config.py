@@ -36,7 +36,15 @@ DEFAULT_ESTIMATE = {
 DEFAULTS = {
     "command": "calibrate",
     "strips": [],
-    "split_by_point_source": False,
+    # --- inputs helper (issue 16): ad-hoc until the one option schema lands ----------------
+    # split_by_point_source: "auto" splits files holding several flight lines (point source ids)
+    # and says so; true splits every file by id; false keeps each file one strip
+    "split_by_point_source": "auto",
+    # seconds: files whose point source ids are all 0 are split into flight lines at longer time gaps
+    "split_by_time_gap_s": None,
+    # the heights' datum: null (as the files' CRS says), "ellipsoidal", or a vertical CRS (EPSG:5703)
+    "vertical_crs": None,
+    # --- end of the inputs helper's block ------------------------------------------------
     "trajectory": None,
     "trajectory_format": "auto",          # auto | sbet | ascii
     "trajectory_ascii": {},                # columns, angle_units, position, crs, delimiter, skip_rows
@@ -227,9 +235,18 @@ def validate(cfg):
     for k in ("regions", "control"):
         if c["planes"][k] is not None and not isinstance(c["planes"][k], str):
             raise ConfigError(f"planes.{k}", f"expected a file path (a string), got {c['planes'][k]!r}")
-    for k in ("split_by_point_source", "overwrite", "strip_offsets_free"):
+    for k in ("overwrite", "strip_offsets_free"):
         if not isinstance(c[k], bool):
             raise ConfigError(k, f"expected true or false, got {c[k]!r}")
+    # --- inputs helper (issue 16) ---
+    if not (isinstance(c["split_by_point_source"], bool) or c["split_by_point_source"] == "auto"):
+        raise ConfigError("split_by_point_source", f"expected true, false or \"auto\", got {c['split_by_point_source']!r}")
+    c["split_by_time_gap_s"] = _check_number("split_by_time_gap_s", c["split_by_time_gap_s"], 0.001, 86400.0,
+                                             allow_none=True, unit=" s")
+    if c["vertical_crs"] is not None and (not isinstance(c["vertical_crs"], str) or not c["vertical_crs"].strip()):
+        raise ConfigError("vertical_crs", f"expected null, \"ellipsoidal\" or a vertical CRS such as \"EPSG:5703\", "
+                                          f"got {c['vertical_crs']!r}")
+    # --- end of the inputs helper's block ---
     _check_choice("trajectory_format", c["trajectory_format"], ("auto", "sbet", "ascii"))
     c["trajectory_ascii"] = _check_ascii(c["trajectory_ascii"])
     _check_choice("time_system", c["time_system"], ("auto", "week_seconds", "adjusted_standard"))

@@ -57,28 +57,95 @@ def describe_inputs(paths):
     return out
 
 
+def read_strips(cfg, paths=None, progress=None, points=True, crs=None):
+    """The configured strips (or ``paths``) read with the set-up's splitting and CRS override:
+    Strips with their points, or (``points=False``) only their header and time range."""
+    from ..core.io import las as lasio
+
+    paths = cfg["strips"] if paths is None else paths
+    if points:
+        return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=crs or cfg["crs"],
+                                 progress=progress, split_by_time_gap_s=cfg["split_by_time_gap_s"])
+    return lasio.read_time_ranges(paths, split_by_point_source=cfg["split_by_point_source"], crs=crs or cfg["crs"],
+                                  progress=progress)
+
+
+def file_warnings(strips):
+    """What reading the strips' files found (CRS fallbacks, splits, extra records...), once each."""
+    return list(dict.fromkeys(w for s in strips for w in s.info.warnings))
+
+
+def strips_crs(strips, cfg):
+    """The CrsTransformer of the strips (the --crs override or their files' CRS, with the set-up's
+    vertical_crs); a CrsError names the file whose CRS it is."""
+    from ..core.errors import CrsError
+    from ..core.io import las as lasio
+
+    crs_wkt = lasio.require_crs(strips, cfg["crs"])
+    try:
+        return CrsTransformer(crs_wkt, vertical=cfg["vertical_crs"])
+    except CrsError as exc:
+        if cfg["crs"] or str(exc).startswith(strips[0].path):
+            raise
+        raise CrsError(f"{strips[0].path}: {exc}") from None
+
+
 def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
     """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
     header and time range (the streaming production step needs no points in memory)."""
-    from ..core.io import las as lasio
     from ..core.io.trajectory import read_trajectory
 
     progress = ensure(progress)
     require(cfg, "strips")
-    read = lasio.read_strips if points else lasio.read_time_ranges
-    strips = read(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                  crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
-    crs_wkt = lasio.require_crs(strips, cfg["crs"])
-    crs = CrsTransformer(crs_wkt)
+    strips = read_strips(cfg, progress=progress.sub(0.0, 0.8), points=points)
+    crs = strips_crs(strips, cfg)
     traj = None
     if need_trajectory:
         require(cfg, "trajectory")
         progress.update(0.85, "reading the trajectory")
         traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
+        if points:
+            require_near_trajectory(strips, traj, crs)
     progress.update(1.0, f"read {len(strips)} strips")
-    warnings = [crs.warning] if crs.warning else []
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
-                  files=describe_inputs(input_files(cfg)), warnings=warnings)
+                  files=describe_inputs(input_files(cfg)), warnings=list(crs.warnings) + file_warnings(strips))
+
+
+#: farther than this from every trajectory position a point cannot have been scanned from it
+MAX_RANGE_M = 20_000.0
+
+
+def require_near_trajectory(strips, traj, crs, max_range_m=MAX_RANGE_M, max_points=200_000):
+    """GeometryError, at reading time, when points lie farther than ``max_range_m`` (horizontally)
+    from every position of the trajectory: corrupt coordinates, a wrong CRS or another flight's
+    trajectory. Checked on a sample of each strip's points against the trajectory every 0.5 s."""
+    from scipy.spatial import cKDTree
+
+    step = max(1, int(round(0.5 / max(float(np.median(np.diff(traj.time))), 1e-6))))
+    lat, lon = traj.lat[::step], traj.lon[::step]
+    try:
+        with np.errstate(all="ignore"):
+            e, n = crs.from_geodetic(lat, lon)
+    except Exception:  # noqa: BLE001 - a CRS PROJ cannot place the trajectory in: said by the stages
+        return
+    ok = np.isfinite(e) & np.isfinite(n)
+    if not ok.any():
+        return
+    tree = cKDTree(np.column_stack([e[ok], n[ok]]) * crs.unit_m)
+    for s in strips:
+        if not s.n:
+            continue
+        k = max(1, s.n // max_points)
+        d, _ = tree.query(np.column_stack([s.x[::k], s.y[::k]]) * crs.unit_m, distance_upper_bound=max_range_m)
+        far = ~np.isfinite(d)
+        if far.any():
+            share = far.mean()
+            i = int(np.argmax(far)) * k
+            raise GeometryError(
+                f"{s.path} ({s.name}): {100 * share:.3g}% of its points lie more than {max_range_m / 1000:g} km from "
+                f"every position of the trajectory {traj.source or ''} (e.g. point {i:,} at x {s.x[i]:.3f}, y "
+                f"{s.y[i]:.3f} in {crs.describe()['name']}): corrupt coordinates, a wrong CRS (--crs) or the "
+                "trajectory of another flight")
 
 
 def time_converter(strip, traj, cfg):
@@ -112,17 +179,34 @@ def covered_interpolator(traj, max_gap_s):
     return interpolate
 
 
-def require_overlap(strips, cell_m=10.0, max_points=200_000):
+def single_strip_hint(strips):
+    """What to do when only one strip was given (a file of several lines, or a single line)."""
+    if len(strips) == 1:
+        s = strips[0]
+        ids = np.unique(s.point_source) if s.point_source is not None and s.n else np.empty(0)
+        if ids.size == 1 and int(ids[0]) == 0:
+            return ("give the other strips of the flight, or, if the file holds several flight lines without "
+                    "point source ids, split it at the time gaps between them with --split-by-time-gap SECONDS")
+        if ids.size > 1:
+            return (f"the file holds point source ids {', '.join(map(str, ids[:8].tolist()))} but is taken whole: "
+                    "split it with --split-by-point-source")
+    return "give the other strips of the flight"
+
+
+def require_overlap(strips, cell_m=10.0, max_points=200_000, unit_m=1.0):
     """GeometryError, before any heavy work, when calibration cannot have a tie plane: a single
-    strip, or no two strips whose points share ground (coarse occupancy grid of the strip CRS)."""
+    strip, or no two strips whose points share ground (coarse occupancy grid of ``cell_m``
+    metres; ``unit_m``: metres per CRS unit)."""
     from ..core.qc import overlap_pairs
 
     if len(strips) < 2:
         what = f"a single strip ({strips[0].name})" if strips else "no strip"
         raise GeometryError(f"{what}: calibration needs at least two overlapping strips (tie planes are "
-                            "surfaces seen by two or more strips); give the other strips of the flight")
+                            f"surfaces seen by two or more strips); {single_strip_hint(strips)}")
+    # cell in the strips' CRS units (unit_m metres each)
+    cell = cell_m / unit_m
     xy = [np.column_stack([s.x[::max(1, s.n // max_points)], s.y[::max(1, s.n // max_points)]]) for s in strips]
-    if overlap_pairs(xy, [s.name for s in strips], cell_size=cell_m, min_overlap_m2=cell_m * cell_m):
+    if overlap_pairs(xy, [s.name for s in strips], cell_size=cell, min_overlap_m2=cell * cell):
         return
     extents = "; ".join(f"{s.name} x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}"
                         for s in strips for b in [s.bounds()])
@@ -149,20 +233,17 @@ def footprint(x, y, max_points=20000):
 
 def preview(cfg, progress=None):
     """Strip footprints and, with a trajectory, the flight line of each strip, in the strip CRS."""
-    from ..core.io import las as lasio
-
     progress = ensure(progress)
-    strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                               crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    strips = read_strips(cfg, progress=progress.sub(0.0, 0.8))
     crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
-    out = {"crs_wkt": crs_wkt, "footprints": [], "flight_lines": [], "warnings": []}
+    out = {"crs_wkt": crs_wkt, "footprints": [], "flight_lines": [], "warnings": file_warnings(strips)}
     for s in strips:
         out["footprints"].append({"name": s.name, "polygon": footprint(s.x, s.y), "n_points": s.n})
     if cfg.get("trajectory") and crs_wkt:
         from ..core.io.trajectory import read_trajectory
 
         traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
-        crs = CrsTransformer(crs_wkt)
+        crs = CrsTransformer(crs_wkt, vertical=cfg["vertical_crs"])
         for s in strips:
             try:
                 conv = time_converter(s, traj, cfg)

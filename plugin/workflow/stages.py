@@ -171,6 +171,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
 
     new = sensor_from_json(sensor_estimated_json)
     files = list(dict.fromkeys(s.path for s in inputs.strips))
+    names = corrected_names(files, cfg)
     out = []
     for k, path in enumerate(files):
         progress.check()
@@ -178,7 +179,15 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
         strip = in_file[0][1]
         conv = time_converter(strip, inputs.trajectory, cfg)
         sensor_new, offset = new, None
-        if strip_offsets is not None:
+        notes = []
+        if names[path] != os.path.basename(path) and names[path] != corrected_name(path, cfg):
+            notes.append(f"{path}: written as corrected/{names[path]} (another input has the same name)")
+        lines = strip_offsets is not None and any(s.line is not None for _i, s in in_file)
+        if lines:   # the engine selects points by point source id: lines cut at time gaps share one
+            notes.append(f"{os.path.basename(path)}: its flight lines were cut at time gaps (no point source ids): "
+                         "corrected with the calibrated sensor model only, without each line's own trajectory "
+                         "offsets")
+        elif strip_offsets is not None:
             per = {s.point_source_id: strip_offsets[i] for i, s in in_file}
             if strip.point_source_id is None:
                 pos, att = per[None]
@@ -187,7 +196,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
                 sensor_new = {psid: strip_sensor(new, att) for psid, (_pos, att) in per.items()}
                 offset = {psid: np.asarray(pos, float) for psid, (pos, _att) in per.items()}
         laz = cfg["output"]["laz"]
-        dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
+        dst = st.path(os.path.join("corrected", names[path]))
         apriori = inputs.sensor
         if isinstance(sensor_new, dict):
             apriori = {psid: inputs.sensor for psid in sensor_new}
@@ -198,7 +207,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
                             progress=progress.sub(k / len(files), (k + 1) / len(files)))
         if reports is not None:
             reports.append(dict(res, name=os.path.basename(path), input_offsets=list(strip.info.offsets),
-                                time_notes=list(conv.notes)))
+                                time_notes=list(conv.notes), notes=notes))
         out.append(dst)
     return out
 
@@ -207,7 +216,7 @@ def correction_warnings(report, cfg, outside=True):
     """What a correction did beyond the plain (time system decided from the values, points left
     out, new LAS offsets), as sentences naming the file."""
     name = report["name"]
-    out = list(report["time_notes"])
+    out = list(report["time_notes"]) + list(report.get("notes", []))
     if outside and report["n_outside"]:
         out.append(f"{name}: {report['n_outside']:,} of {report['n_points']:,} points lie outside the trajectory "
                    f"(beyond its ends or in gaps longer than {cfg['max_gap_s']:g} s) and were copied unchanged")
@@ -238,11 +247,44 @@ def corrected_name(path, cfg):
     return name
 
 
+def corrected_names(paths, cfg):
+    """{input path: corrected file name}, one distinct name per input (compared without case,
+    as Windows and macOS do): inputs of the same name from different folders get the names of
+    the folders that tell them apart (d1_strip.las, d2_strip.las); OutputError, before any work,
+    when two inputs of one folder would still share a name (foo.las and foo.laz with --laz)."""
+    from ..core.errors import OutputError
+    from ..core.io.las import _folder_prefixed
+
+    paths = list(dict.fromkeys(paths))
+    plain = {p: corrected_name(p, cfg) for p in paths}
+    out = {}
+    for p in paths:
+        same = [q for q in paths if plain[q].lower() == plain[p].lower()]
+        out[p] = plain[p] if len(same) == 1 else _folder_prefixed(os.path.abspath(p), [os.path.abspath(q) for q in same],
+                                                                  plain[p])
+    seen = {}
+    for p in paths:
+        key = out[p].lower()
+        if key in seen:
+            why = " (--laz writes every corrected strip as .laz)" if cfg["output"]["laz"] else ""
+            raise OutputError(f"{seen[key]} and {p} would both be written as corrected/{out[p]}{why}: give only "
+                              "one of them (the same strip in two formats?) or rename one")
+        seen[key] = p
+    return out
+
+
 def read_for_qc(paths, cfg, inputs):
     """Re-read corrected files as strips (same splitting and CRS as the inputs)."""
-    from ..core.io import las as lasio
+    from .inputs import read_strips
 
-    return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=inputs.crs.wkt)
+    return read_strips(cfg, paths=paths, crs=inputs.crs.full_wkt)
+
+
+def _tag(text):
+    """A file-name part: letters, digits, '.', '-' and '_' kept, anything else '_'."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "strip"
 
 
 def qc_pairs(cfg, strips, corrected, st, progress):
@@ -250,22 +292,66 @@ def qc_pairs(cfg, strips, corrected, st, progress):
     from ..core import qc
 
     names = [s.name for s in strips]
-    step = [max(1, s.n // 200000) for s in strips]
-    xy = [np.column_stack([s.x[::k], s.y[::k]]) for s, k in zip(strips, step)]
-    pairs = [(p.i, p.j) for p in qc.overlap_pairs(xy, names)]
+    pairs = [(p.i, p.j) for p in qc.overlap_pairs(*overlap_sample(strips, cfg))]
     crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
-    cell = cfg["qc"]["cell_size_m"]
-    out = []
+    unit_m, vunit_m = _units(crs_wkt, cfg)
+    cell = cfg["qc"]["cell_size_m"] / unit_m            # the grid in CRS units, the differences in metres
+    out, tags = [], set()
     for k, (i, j) in enumerate(pairs):
         progress.check()
-        tag = f"{names[i]}__{names[j]}".replace("#", "_")
+        tag = _tag(f"{names[i]}__{names[j]}")
+        while tag.lower() in tags:                      # two pairs whose names differ only in '/' or '#'
+            tag += "_"
+        tags.add(tag.lower())
         item = {"pair": [names[i], names[j]]}
         item["before"] = st.path(os.path.join("qc", f"dz_before_{tag}.tif"))
-        item["stats_before"] = qc.height_difference(strips[i].xyz(), strips[j].xyz(), cell, item["before"], crs_wkt)
+        item["stats_before"] = qc.height_difference(_metric(strips[i], vunit_m), _metric(strips[j], vunit_m), cell,
+                                                    item["before"], crs_wkt)
         if corrected is not None:
             item["after"] = st.path(os.path.join("qc", f"dz_after_{tag}.tif"))
-            item["stats_after"] = qc.height_difference(corrected[i].xyz(), corrected[j].xyz(), cell,
-                                                       item["after"], crs_wkt)
+            item["stats_after"] = qc.height_difference(_metric(corrected[i], vunit_m), _metric(corrected[j], vunit_m),
+                                                       cell, item["after"], crs_wkt)
         out.append(item)
         progress.update((k + 1) / max(len(pairs), 1), f"QC {names[i]} / {names[j]}")
     return out
+
+
+def _units(crs_wkt, cfg):
+    """(metres per horizontal, per vertical CRS unit) of the strips' CRS; (1, 1) without one."""
+    from ..core.errors import CrsError
+    from ..core.geo.crs import crs_facts
+
+    if not crs_wkt:
+        return 1.0, 1.0
+    try:
+        f = crs_facts(crs_wkt, cfg["vertical_crs"])
+    except CrsError:
+        return 1.0, 1.0
+    return float(f["horizontal_unit_m"]), float(f["vertical_unit_m"])
+
+
+def _metric(strip, vunit_m):
+    """x, y in CRS units and z in metres (N, 3): height differences in metres whatever the unit."""
+    return np.column_stack([strip.x, strip.y, strip.z * vunit_m if vunit_m != 1.0 else strip.z])
+
+
+def overlap_sample(strips, cfg, cell_m=10.0, max_points=200_000):
+    """(xy samples, names, cell, min overlap) for :func:`..core.qc.overlap_pairs`, in CRS units."""
+    crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
+    unit_m, _ = _units(crs_wkt, cfg)
+    step = [max(1, s.n // max_points) for s in strips]
+    xy = [np.column_stack([s.x[::k], s.y[::k]]) for s, k in zip(strips, step)]
+    cell = cell_m / unit_m
+    return xy, [s.name for s in strips], cell, 500.0 / unit_m ** 2
+
+
+def no_pair_reason(strips, cfg):
+    """Why a QC found no overlapping pair, as a sentence with what to do."""
+    from .inputs import single_strip_hint
+
+    if len(strips) < 2:
+        what = f"a single strip ({strips[0].name})" if strips else "no strip"
+        return f"{what}: the overlap QC compares strips that overlap; {single_strip_hint(strips)}"
+    ext = "; ".join(f"{s.name} x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}" for s in strips for b in [s.bounds()])
+    return (f"no two of the {len(strips)} strips overlap by 500 m2 or more ({ext} in their CRS): there is nothing "
+            "to compare; give strips of the same area")

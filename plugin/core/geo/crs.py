@@ -4,6 +4,7 @@ polynomial models of it for the hot paths, and the CRS of GeoTIFF keys read the 
 import struct
 import threading
 import uuid
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -240,49 +241,11 @@ class CrsTransformer:
     # -- heights ---------------------------------------------------------------------
     def _heights(self, full, vertical):
         """vertical_unit_m, vertical_unit_name, vertical_name, full_wkt and the geoid (if any)."""
-        from osgeo import osr
-
-        self._geoid = None
-        vert = None                      # (name, unit_m, unit name, compound srs) of a vertical datum
-        if isinstance(vertical, str) and vertical.strip().lower() == ELLIPSOIDAL:
-            vertical = ELLIPSOIDAL
-        if vertical not in (None, ELLIPSOIDAL):
-            v = osr.SpatialReference()
-            with _QuietGdal():
-                ok = v.SetFromUserInput(str(vertical))
-            if ok != 0 or not v.IsVertical() or v.IsCompound():
-                raise CrsError(f"vertical CRS {str(vertical)[:80]!r}: not a vertical CRS; give the heights' "
-                               f"datum as EPSG:XXXX of a vertical CRS (e.g. EPSG:5703 NAVD88 height, "
-                               f"EPSG:6360 NAVD88 height (ftUS), EPSG:5773 EGM96 height) or '{ELLIPSOIDAL}'")
-            compound = osr.SpatialReference()
-            compound.SetCompoundCS(f"{self.srs.GetName()} + {v.GetName()}", self.srs, v)
-            vert = (v.GetName(), v.GetLinearUnits(), v.GetLinearUnitsName(), compound)
-        elif full.IsCompound():
-            unit = full.GetTargetLinearUnits("VERT_CS") or 1.0
-            name = full.GetAttrValue("VERT_CS") or "unnamed vertical CRS"
-            unit_name = _vertical_unit_name(full, unit)
-            if vertical == ELLIPSOIDAL:
-                self.vertical_unit_m, self.vertical_unit_name = unit, unit_name
-                self.vertical_name = f"ellipsoidal (as stated; the CRS says {name})"
-                self.full_wkt = self.wkt
-                return
-            vert = (name, unit, unit_name, full.Clone())
-        if vert is None:
-            if self.is_geographic:
-                self.vertical_unit_m, self.vertical_unit_name = 1.0, "metre"
-            else:
-                self.vertical_unit_m, self.vertical_unit_name = self.unit_m, self.unit_name
-                if abs(self.unit_m - 1.0) > 1e-12:
-                    self.warnings.append(f"the CRS states no vertical unit: heights taken in its horizontal "
-                                         f"unit ({self.unit_name}, {self.unit_m:.12g} m)")
-            self.vertical_name = "ellipsoidal"
-            self.full_wkt = self.wkt
-            return
-        name, unit, unit_name, compound = vert
-        self.vertical_unit_m, self.vertical_unit_name, self.vertical_name = float(unit), unit_name, name
-        compound.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
-        self.full_wkt = compound.ExportToWkt()
-        self._geoid = _Geoid(compound, self.srs, name)
+        facts = _vertical_facts(full, self.srs, self.unit_m, self.unit_name, self.is_geographic, vertical)
+        self.vertical_unit_m, self.vertical_unit_name = facts.unit_m, facts.unit_name
+        self.vertical_name, self.full_wkt = facts.name, facts.full_wkt
+        self.warnings += facts.warnings
+        self._geoid = None if facts.compound is None else _Geoid(facts.compound, self.srs, facts.name)
 
     def ellipsoidal_height(self, lat, lon, z):
         """Ellipsoidal heights (m) of CRS heights ``z`` at lat, lon (radians)."""
@@ -385,12 +348,90 @@ def _unit_name(srs, geographic):
             "Foot": "foot", "meter": "metre", "Meter": "metre"}.get(name, name)
 
 
-def _vertical_unit_name(srs, unit_m):
-    """Name of a compound CRS's vertical unit (from its factor: osr names only the first unit)."""
+def _vertical_unit_name(unit_m):
+    """Name of a vertical unit (from its factor: osr names only a compound CRS's first unit)."""
     for name, factor in (("metre", 1.0), ("US survey foot", 1200.0 / 3937.0), ("foot", 0.3048)):
         if abs(unit_m - factor) < 1e-12:
             return name
     return f"{unit_m:.12g} m"
+
+
+@dataclass
+class _VerticalFacts:
+    name: str                 # "ellipsoidal", or the vertical CRS's name
+    unit_m: float
+    unit_name: str
+    full_wkt: str             # the CRS as taken: horizontal, or compound with the vertical datum
+    compound: object = None   # osr compound CRS when the heights are on a vertical datum
+    warnings: list = field(default_factory=list)
+
+
+def _vertical_facts(full, horizontal, unit_m, unit_name, geographic, vertical):
+    """The heights of a CRS (``full``, osr) as :class:`CrsTransformer` takes them (its docstring)."""
+    from osgeo import osr
+
+    if isinstance(vertical, str) and vertical.strip().lower() == ELLIPSOIDAL:
+        vertical = ELLIPSOIDAL
+    h_wkt = horizontal.ExportToWkt()
+    if vertical not in (None, ELLIPSOIDAL):
+        v = osr.SpatialReference()
+        with _QuietGdal():
+            try:
+                ok = v.SetFromUserInput(str(vertical))
+            except RuntimeError:
+                ok = 1
+        if ok != 0 or not v.IsVertical() or v.IsCompound():
+            raise CrsError(f"vertical CRS {str(vertical)[:80]!r}: not a vertical CRS; give the heights' "
+                           f"datum as EPSG:XXXX of a vertical CRS (e.g. EPSG:5703 NAVD88 height, "
+                           f"EPSG:6360 NAVD88 height (ftUS), EPSG:5773 EGM96 height) or '{ELLIPSOIDAL}'")
+        compound = osr.SpatialReference()
+        compound.SetCompoundCS(f"{horizontal.GetName()} + {v.GetName()}", horizontal, v)
+        compound.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+        unit = v.GetLinearUnits()
+        return _VerticalFacts(v.GetName(), unit, _vertical_unit_name(unit), compound.ExportToWkt(), compound)
+    if full.IsCompound():
+        unit = full.GetTargetLinearUnits("VERT_CS") or 1.0
+        name = full.GetAttrValue("VERT_CS") or "unnamed vertical CRS"
+        if vertical == ELLIPSOIDAL:
+            return _VerticalFacts(f"ellipsoidal (as stated; the CRS says {name})", unit, _vertical_unit_name(unit),
+                                  h_wkt)
+        compound = full.Clone()
+        compound.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
+        return _VerticalFacts(name, unit, _vertical_unit_name(unit), compound.ExportToWkt(), compound)
+    if geographic:
+        return _VerticalFacts("ellipsoidal", 1.0, "metre", h_wkt)
+    warnings = []
+    if abs(unit_m - 1.0) > 1e-12:
+        warnings.append(f"the CRS states no vertical unit: heights taken in its horizontal unit ({unit_name}, "
+                        f"{unit_m:.12g} m)")
+    return _VerticalFacts("ellipsoidal", unit_m, unit_name, h_wkt, None, warnings)
+
+
+def crs_facts(crs_wkt, vertical=None):
+    """JSON-able facts of a CRS without converting anything (no geoid grid needed): name,
+    horizontal and vertical unit names and factors, heights (ellipsoidal or the vertical
+    datum), kind ("projected", "geographic", "local", ...). For any CRS osr reads."""
+    from osgeo import osr
+
+    srs = osr.SpatialReference()
+    with _QuietGdal():
+        try:
+            ok = srs.SetFromUserInput(str(crs_wkt))
+        except RuntimeError:
+            ok = 1
+    if ok != 0:
+        raise CrsError(f"cannot understand the CRS {str(crs_wkt)[:80]!r}")
+    h = srs.Clone()
+    if h.IsCompound():
+        h.StripVertical()
+    geographic = bool(h.IsGeographic())
+    kind = ("projected" if h.IsProjected() else "geographic" if geographic else "local" if h.IsLocal()
+            else "geocentric" if h.IsGeocentric() else "other")
+    unit_m = 6378137.0 * h.GetAngularUnits() if geographic else h.GetLinearUnits()
+    unit_name = _unit_name(h, geographic)
+    v = _vertical_facts(srs, h, unit_m, unit_name, geographic, vertical)
+    return {"name": srs_name(srs), "kind": kind, "horizontal_unit": unit_name, "horizontal_unit_m": unit_m,
+            "vertical_unit": v.unit_name, "vertical_unit_m": v.unit_m, "heights": v.name, "warnings": v.warnings}
 
 
 class _Geoid:

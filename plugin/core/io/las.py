@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import Cancelled, CrsError, LasError
 from ..geo.crs import crs_from_geotiff_keys, parse_srs, srs_name
 from ..progress import ensure
-from .pointcloud import LasInfo, Strip
+from .pointcloud import LasInfo, LasSummary, Strip
 from .staging import atomic_write
 
 LAS_SIGNATURE = b"LASF"
@@ -413,6 +413,128 @@ def _info(path, need_crs=True):
 def read_info(path):
     """Header facts of a LAS/LAZ file (no points read). LasError/CrsError when unusable."""
     return _info(path)
+
+
+#: cells of the occupancy grid a summary counts the density on: at most this many
+DENSITY_MAX_CELLS = 1 << 24
+
+
+def summarize(path, crs=None, progress=None, chunk_size=1_000_000):
+    """:class:`LasSummary` of one file: every point read in chunks (no GPS time, no points,
+    any CRS allowed: as PDAL reads it). LasError/CrsError when the file is unreadable.
+    The density counts the points per square metre of the cells of a grid (side about two
+    mean point spacings, at least 1 m) that hold points; ``crs`` (WKT) gives the unit when
+    the file has none."""
+    from .timesystem import detect_system
+
+    progress = ensure(progress)
+    info = _info(os.fspath(path), need_crs=False)
+    out = LasSummary(info=info)
+    grid = _DensityGrid(info, crs or info.crs_wkt)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    t_lo, t_hi, a_lo, a_hi = np.inf, -np.inf, np.inf, -np.inf
+    ids = {}
+    mins, maxs = np.asarray(info.mins, float), np.asarray(info.maxs, float)
+    tol = np.maximum(BOUNDS_TOLERANCE * (maxs - mins), BOUNDS_TOLERANCE_STEPS * np.asarray(info.scales, float))
+    bounded = bool(np.any(mins != 0) or np.any(maxs != 0))
+    for attempt in ("first", "laszip"):
+        pos = 0
+        try:
+            with _open(info.path, info.laz_backend) as reader:
+                scaled = reader.header.point_format.id >= 6
+                has_time = "gps_time" in reader.header.point_format.dimension_names
+                for chunk in reader.chunk_iterator(chunk_size):
+                    k = len(chunk)
+                    if k == 0:
+                        break
+                    xyz = [np.asarray(getattr(chunk, a), dtype=float) for a in "xyz"]
+                    for i, v in enumerate(xyz):
+                        lo[i], hi[i] = min(lo[i], v.min()), max(hi[i], v.max())
+                        if bounded:
+                            out.outside_bounds += int(np.count_nonzero((v < mins[i] - tol[i]) | (v > maxs[i] + tol[i])))
+                    grid.add(xyz[0], xyz[1])
+                    if has_time:
+                        t = np.asarray(chunk.gps_time, dtype=float)
+                        ok = np.isfinite(t)
+                        out.non_finite_times += int(k - ok.sum())
+                        if ok.any():
+                            t_lo, t_hi = min(t_lo, t[ok].min()), max(t_hi, t[ok].max())
+                    a = (np.asarray(chunk.scan_angle, dtype=float) * SCAN_ANGLE_UNIT_DEG if scaled
+                         else np.asarray(chunk.scan_angle_rank, dtype=float))
+                    a_lo, a_hi = min(a_lo, a.min()), max(a_hi, a.max())
+                    for key, c in zip(*np.unique(np.asarray(chunk.point_source_id), return_counts=True)):
+                        ids[int(key)] = ids.get(int(key), 0) + int(c)
+                    pos += k
+                    progress.update(pos / max(info.point_count, 1), f"reading {os.path.basename(info.path)}")
+                    progress.check()
+            break
+        except BaseException as exc:  # lazrs errors, pyo3 panics, laspy errors, short reads
+            if _fatal(exc):
+                raise
+            if attempt == "first" and info.compressed and info.laz_backend == "lazrs" and laszip_available():
+                info.laz_backend = "laszip"
+                out, ids, grid = LasSummary(info=info), {}, _DensityGrid(info, crs or info.crs_wkt)
+                lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+                t_lo, t_hi, a_lo, a_hi = np.inf, -np.inf, np.inf, -np.inf
+                continue
+            raise LasError(f"{info.path}: cannot read the points after point {pos} of {info.point_count} "
+                           f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
+    info.reader = "laspy"
+    out.n_points = pos
+    if pos != info.point_count:
+        raise LasError(f"{info.path}: truncated: the header claims {info.point_count} points but only {pos} "
+                       "could be read")
+    out.point_source_ids = dict(sorted(ids.items()))
+    if pos:
+        out.bounds = tuple(float(v) for v in np.concatenate([lo, hi]))
+        out.scan_angle_deg = (float(a_lo), float(a_hi))
+        out.density_per_m2, out.density_cell_m = grid.density(pos)
+    if t_lo <= t_hi:
+        out.gps_time = (float(t_lo), float(t_hi))
+        out.time_system = detect_system(info, out.gps_time)
+    return out
+
+
+class _DensityGrid:
+    """Occupied cells of a regular grid over the header's bounds (a bitmap of at most
+    DENSITY_MAX_CELLS cells)."""
+
+    def __init__(self, info, crs_wkt):
+        unit_m, lat = 1.0, 0.0
+        if crs_wkt:
+            try:
+                from osgeo import osr
+
+                srs = parse_srs(crs_wkt, "CRS")
+                geographic = bool(srs.IsGeographic())
+                unit_m = (6378137.0 * srs.GetAngularUnits()) if geographic else srs.GetLinearUnits()
+                if geographic:
+                    lat = np.radians(0.5 * (info.mins[1] + info.maxs[1]))
+                    del osr
+            except CrsError:
+                pass
+        self.mx, self.my = unit_m * max(np.cos(lat), 1e-6), unit_m    # metres per CRS unit in x, y
+        self.x0, self.y0 = float(info.mins[0]), float(info.mins[1])
+        w = max(float(info.maxs[0] - info.mins[0]) * self.mx, 1e-9)
+        h = max(float(info.maxs[1] - info.mins[1]) * self.my, 1e-9)
+        n = max(int(info.point_count), 1)
+        self.cell_m = max(1.0, 2.0 * np.sqrt(w * h / n), np.sqrt(w * h / DENSITY_MAX_CELLS))
+        self.nx = int(w // self.cell_m) + 1
+        self.ny = int(h // self.cell_m) + 1
+        self.bits = np.zeros(self.nx * self.ny, dtype=bool) if self.nx * self.ny <= 4 * DENSITY_MAX_CELLS else None
+
+    def add(self, x, y):
+        if self.bits is None:
+            return
+        ix = np.floor((x - self.x0) * self.mx / self.cell_m)
+        iy = np.floor((y - self.y0) * self.my / self.cell_m)
+        ok = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
+        self.bits[(ix[ok] * self.ny + iy[ok]).astype(np.int64)] = True
+
+    def density(self, n):
+        if self.bits is None or not self.bits.any():
+            return None, None
+        return float(n / (np.count_nonzero(self.bits) * self.cell_m ** 2)), float(self.cell_m)
 
 
 def _checksum(path):

@@ -99,3 +99,20 @@ class Strip:
         if self.n == 0:
             return (np.nan,) * 4
         return (float(self.x.min()), float(self.y.min()), float(self.x.max()), float(self.y.max()))
+
+
+@dataclass
+class LasSummary:
+    """What :func:`~.las.summarize` finds in one file, reading every point (the facts of ``info``)."""
+
+    info: LasInfo
+    n_points: int = 0
+    gps_time: Optional[tuple] = None          # (min, max) of the finite times, as stored
+    time_system: Optional[str] = None         # "week_seconds" | "adjusted_standard" | None (no time)
+    non_finite_times: int = 0
+    point_source_ids: dict = field(default_factory=dict)   # id -> count
+    bounds: Optional[tuple] = None            # (minx, miny, minz, maxx, maxy, maxz) of the points
+    scan_angle_deg: Optional[tuple] = None    # (min, max)
+    density_per_m2: Optional[float] = None    # points per occupied square metre
+    density_cell_m: Optional[float] = None    # side of the occupancy cells it was counted on
+    outside_bounds: int = 0                   # points outside the header's bounds

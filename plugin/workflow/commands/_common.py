@@ -5,7 +5,18 @@ def add_strip_args(p, required=True):
     p.add_argument("--strips", nargs="+", required=False, metavar="LAS",
                    help="LAS/LAZ strips (one file per strip, or see --split-by-point-source)")
     p.add_argument("--split-by-point-source", action="store_true", default=None,
-                   help="treat each point_source_id inside a file as its own strip")
+                   help="treat each point_source_id inside a file as its own strip (default: files holding "
+                        "several ids are split, and said so)")
+    # --- inputs helper (issue 16): ad-hoc until the one option schema lands ---
+    p.add_argument("--no-split-by-point-source", action="store_false", dest="split_by_point_source", default=None,
+                   help="keep each file one strip, whatever point source ids it holds")
+    p.add_argument("--split-by-time-gap", type=float, metavar="SECONDS", dest="split_by_time_gap_s", default=None,
+                   help="split files whose point source ids are all 0 into flight lines at time gaps longer "
+                        "than SECONDS")
+    p.add_argument("--vertical-crs", metavar="CRS", default=None,
+                   help="datum of the strips' heights when the files do not say it or say it wrong: a vertical "
+                        "CRS (EPSG:5703 NAVD88, EPSG:6360 NAVD88 ftUS...) or 'ellipsoidal'")
+    # --- end of the inputs helper's block ---
     p.add_argument("--crs", help="CRS of the strips (EPSG:XXXX or WKT), overriding the files'")
 
 
@@ -43,6 +54,8 @@ def common_config(args):
     cfg = {
         "strips": g("strips"),
         "split_by_point_source": g("split_by_point_source"),
+        "split_by_time_gap_s": g("split_by_time_gap_s"),
+        "vertical_crs": g("vertical_crs"),
         "crs": g("crs"),
         "trajectory": g("trajectory"),
         "trajectory_format": g("trajectory_format"),

@@ -6,7 +6,7 @@ from ...core.errors import ConfigError
 from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
 from ..inputs import input_files, load_inputs, require
-from ..stages import correct_all, corrected_name, correction_warnings
+from ..stages import correct_all, corrected_names, correction_warnings
 from ._common import add_out_arg, add_strip_args, add_trajectory_args, common_config
 
 NAME = "apply"
@@ -36,11 +36,12 @@ def run(cfg, progress):
     apriori = doc.get("sensor_apriori")
     if apriori is None:
         raise ConfigError("calibration", f"{cfg['calibration']}: no 'sensor_apriori' section")
+    names = corrected_names(cfg["strips"], cfg)    # two inputs onto one output: refused before any work
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
         inputs.sensor = sensor_from_json(apriori)
-        st.refuse_existing([os.path.join("corrected", corrected_name(p, cfg))
+        st.refuse_existing([os.path.join("corrected", names[p])
                             for p in dict.fromkeys(s.path for s in inputs.strips)])   # before the work
         reports = []
         paths = correct_all(cfg, inputs, doc["sensor_estimated"], st, progress.sub(0.2, 1.0), reports=reports)

@@ -103,13 +103,14 @@ def versions():
 
 def run(cfg, progress):
     require(cfg, "strips", "trajectory", "out")
+    stages.corrected_names(cfg["strips"], cfg)    # two inputs onto one corrected file: refused before any work
     t0 = time.time()
     timings = {}
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
         inputs = load_inputs(cfg, progress.sub(0.0, 0.15))
-        require_overlap(inputs.strips)
+        require_overlap(inputs.strips, unit_m=inputs.crs.unit_m)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)

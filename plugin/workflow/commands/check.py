@@ -35,7 +35,10 @@ def config_from_args(args):
 def _crs_json(crs):
     from ...core.io.las import crs_name
 
-    return {"name": crs_name(crs.wkt), "wkt": crs.wkt, "warning": crs.warning}
+    facts = crs.describe()
+    return {"name": crs_name(crs.wkt), "wkt": crs.wkt, "warning": crs.warning,
+            "horizontal_unit": facts["horizontal_unit"], "vertical_unit": facts["vertical_unit"],
+            "heights": facts["heights"], "geoid": facts["geoid"]}
 
 
 def _trajectory_json(traj, path):
@@ -64,21 +67,24 @@ def _time_overlap(t, traj_range):
             "overlap_fraction": ov / (hi - lo) if hi > lo else float(lo >= traj_range[0] and hi <= traj_range[1])}
 
 
-def footprint_overlap(strips, cell_m=OVERLAP_CELL_M, max_points=200_000):
+def footprint_overlap(strips, cell_m=OVERLAP_CELL_M, max_points=200_000, unit_m=1.0):
     """Strip-to-strip footprint overlap: bounding boxes, and the area of the coarse grid cells
     (:func:`..core.qc.overlap_pairs`, on at most ``max_points`` points per strip) that both
-    strips' points occupy, also as a fraction of the smaller strip's bounding box."""
+    strips' points occupy, also as a fraction of the smaller strip's bounding box. ``cell_m``
+    and the areas in metres (``unit_m`` metres per CRS unit)."""
     from ...core.qc import overlap_pairs
 
     xy = [np.column_stack([s.x[::max(1, s.n // max_points)], s.y[::max(1, s.n // max_points)]]) for s in strips]
     boxes = [s.bounds() for s in strips]
     pairs = []
-    for p in overlap_pairs(xy, [s.name for s in strips], cell_size=cell_m, min_overlap_m2=cell_m * cell_m):
+    cell = cell_m / unit_m
+    u2 = unit_m * unit_m
+    for p in overlap_pairs(xy, [s.name for s in strips], cell_size=cell, min_overlap_m2=cell * cell):
         bi, bj = boxes[p.i], boxes[p.j]
         w = max(0.0, min(bi[2], bj[2]) - max(bi[0], bj[0]))
         h = max(0.0, min(bi[3], bj[3]) - max(bi[1], bj[1]))
         smaller = min((b[2] - b[0]) * (b[3] - b[1]) for b in (bi, bj))
-        pairs.append({"strips": [p.name_a, p.name_b], "bbox_overlap_m2": w * h, "grid_overlap_m2": p.area_m2,
+        pairs.append({"strips": [p.name_a, p.name_b], "bbox_overlap_m2": w * h * u2, "grid_overlap_m2": p.area_m2 * u2,
                       "grid_overlap_fraction": min(1.0, p.area_m2 / smaller) if smaller > 0 else 0.0})
     return {"cell_m": float(cell_m), "pairs": pairs}
 
@@ -186,7 +192,7 @@ def run(cfg, progress):
                 text += ": " + diag["message"]
             problems.append(f"{strip.name}: {text}")
         sub.update(1.0, f"checked {strip.name}")
-    overlap = footprint_overlap(inputs.strips)
+    overlap = footprint_overlap(inputs.strips, unit_m=inputs.crs.unit_m)
     if n < 2:
         warnings.append("a single strip: calibration needs at least two overlapping strips")
     else:
@@ -225,7 +231,8 @@ def summary(result):
     crs = result["crs"]
     lines = [f"trajectory: {t['path']} ({t['n_records']:,} records, {_fmt_range(t['time_range_s'], '.3f')} s of week, "
              f"{t['rate_hz'] or 0:.0f} Hz, longest gap {t['longest_gap_s'] or 0:.3f} s)",
-             f"CRS: {crs['name']}",
+             f"CRS: {crs['name']} (x, y in {crs.get('horizontal_unit', 'metre')}, heights in "
+             f"{crs.get('vertical_unit', 'metre')}, {crs.get('heights', 'ellipsoidal')})",
              f"sensor: lever arm {result['sensor']['lever_arm_m']} m, mounting {result['sensor']['mounting_deg']} deg, "
              f"bore-sight {result['sensor']['boresight_deg']} deg, time offset {result['time_offset_s']:g} s", ""]
     head = (f"{'strip':<16} {'points':>10} {'outside':>9} {'time (s of week)':>23} {'overlap':>8} "

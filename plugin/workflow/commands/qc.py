@@ -3,8 +3,8 @@
 import os
 
 from ...core.io.staging import OutputStaging
-from ..inputs import input_files, require
-from ..stages import qc_pairs
+from ..inputs import file_warnings, input_files, read_strips, require
+from ..stages import overlap_sample, no_pair_reason, qc_pairs
 from ._common import add_out_arg, add_strip_args, common_config
 
 NAME = "qc"
@@ -14,7 +14,7 @@ HELP = "overlap QC: height-difference GeoTIFFs and statistics for every overlapp
 def add_arguments(p):
     add_strip_args(p)
     add_out_arg(p)
-    p.add_argument("--cell-size", type=float, help="raster cell size, m (default 2)")
+    p.add_argument("--cell-size", type=float, help="raster cell size, m (default 2; metres whatever the CRS unit)")
 
 
 def config_from_args(args):
@@ -25,16 +25,18 @@ def config_from_args(args):
 
 
 def run(cfg, progress):
-    from ...core.io import las as lasio
+    from ...core import qc
+    from ...core.errors import GeometryError
 
     require(cfg, "strips", "out")
-    warnings = []
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                                   crs=cfg["crs"], progress=progress.sub(0.0, 0.3))
+        strips = read_strips(cfg, progress=progress.sub(0.0, 0.3))
+        warnings = file_warnings(strips)
         if not (cfg["crs"] or any(s.crs_wkt for s in strips)):
             warnings.append("the strips carry no CRS: heights compared in the files' own coordinates, "
                             "rasters written without a CRS")
+        if not qc.overlap_pairs(*overlap_sample(strips, cfg)):   # before any raster
+            raise GeometryError(no_pair_reason(strips, cfg))
         pairs = qc_pairs(cfg, strips, None, st, progress.sub(0.3, 1.0))
     for q in pairs:
         q["before"] = st.final(os.path.relpath(q["before"], st.staging))
