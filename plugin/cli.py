@@ -73,7 +73,7 @@ def main(argv=None):
         sys.stderr.write(f"stripcal {args.command}: internal error (partial outputs were removed); "
                          "please report it with this traceback:\n" + traceback.format_exc())
         return 3
-    text = mod.summary(result)
+    text = mod.json_output(result) if getattr(args, "json", False) and hasattr(mod, "json_output") else mod.summary(result)
     if text:
         sys.stdout.write(text.rstrip("\n") + "\n")
     return int(result.get("exit_code", 0)) if isinstance(result, dict) else 0

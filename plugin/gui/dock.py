@@ -31,8 +31,11 @@ from qgis.PyQt.QtWidgets import (
     QComboBox,
     QFileDialog,
     QHeaderView,
+    QBoxLayout,
+    QLayout,
     QLineEdit,
     QListWidgetItem,
+    QPushButton,
     QTableWidgetItem,
 )
 
@@ -160,6 +163,7 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
         self._preview_timer.timeout.connect(self.update_preview)
         self._init_widgets()
         self._connect()
+        self._init_info_button()   # inputs helper: the `info` command in the dock
         self.setAcceptDrops(True)
         stored = self.settings.setup()  # layers follow in restore_layers(), once QGIS has started
         self.set_config(stored if stored is not None else load_config({}), restore_layers=False)
@@ -420,7 +424,10 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
         c = copy.deepcopy(b)
         c["command"] = command
         c["strips"] = self.strips()
-        c["split_by_point_source"] = self.splitPsidCheck.isChecked()
+        # ticked: split every file by point source id; unticked: "auto" (files of several lines are split),
+        # or false when the loaded set-up said so (inputs helper)
+        c["split_by_point_source"] = (True if self.splitPsidCheck.isChecked() else
+                                      False if self._base.get("split_by_point_source") is False else "auto")
         c["crs"] = crs_setting(self.crsWidget.crs()) if self.crsCheck.isChecked() else None
         c["trajectory"] = self.trajectoryFile.filePath() or None
         c["trajectory_format"] = self.trajectoryFormatCombo.currentData()
@@ -508,7 +515,7 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
             self._base = copy.deepcopy(cfg)
             self.stripsList.clear()
             self.add_strips(cfg["strips"])
-            self.splitPsidCheck.setChecked(cfg["split_by_point_source"])
+            self.splitPsidCheck.setChecked(cfg["split_by_point_source"] is True)
             self.crsCheck.setChecked(bool(cfg["crs"]))
             self.crsWidget.setEnabled(bool(cfg["crs"]))
             self.crsWidget.setCrs(layers.crs_from_setting(cfg["crs"]))
@@ -1046,6 +1053,51 @@ class StripCalDock(QgsDockWidget, FORM_CLASS):
         layers.remove_role("corrected")
         added = [layers.add_layer(layers.point_cloud_layer(p), "corrected", replace=False) for p in paths]
         return added
+
+    # ------------------------------------------------------------------ info (inputs helper)
+    def _init_info_button(self):
+        """An "Info" button after the strip list's Remove button: what StripCal reads in the
+        selected strip files (all when none is selected), written to the log panel."""
+        self._info_task = None
+        self.infoStripsButton = QPushButton("Info", self)
+        self.infoStripsButton.setObjectName("infoStripsButton")
+        self.infoStripsButton.setToolTip("What StripCal reads in the selected (or all) strip files: LAS version, "
+                                         "point format and count, CRS and units, GPS times, flight lines "
+                                         "(point source ids), extent, scan angles, density")
+        for layout in self.findChildren(QLayout):
+            if isinstance(layout, QBoxLayout) and layout.indexOf(self.removeStripsButton) >= 0:
+                layout.insertWidget(layout.indexOf(self.removeStripsButton) + 1, self.infoStripsButton)
+                break
+        self.infoStripsButton.clicked.connect(self.show_strip_info)
+
+    def show_strip_info(self):
+        """Start the `info` command on the selected (or all) strips; returns its task (None when busy)."""
+        if self._info_task is not None:
+            return None
+        paths = [i.data(Qt.UserRole) for i in self.stripsList.selectedItems()] or self.strips()
+        if not paths:
+            self.error("Info: no strips: add LAS/LAZ files first")
+            return None
+        self._info_task = StripCalTask({"command": "info", "strips": paths}, self._info_finished,
+                                       description="StripCal info")
+        self.set_status(f"info: reading {len(paths)} file{'s' if len(paths) != 1 else ''}…")
+        return start(self._info_task)
+
+    def _info_finished(self, task):
+        self._info_task = None
+        if sip.isdeleted(self):
+            return
+        if task.result is None:
+            self.error(f"info: {task.message}", task.details or None)
+            return
+        from ..workflow.commands import info
+
+        for line in info.summary(task.result).splitlines():
+            self.log(line)
+        bad = sum("error" in f for f in task.result["files"])
+        text = f"info: {len(task.result['files'])} file(s) read" + (f", {bad} unreadable" if bad else "")
+        self.set_status(text + " (details in the log panel)")
+        self.message(text + " (details in the log panel)", Qgis.Warning if bad else Qgis.Info)
 
     # ------------------------------------------------------------------ messages
     def set_status(self, text):

@@ -280,7 +280,8 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         if strips:
             o["strips"] = strips
         if self._given(parameters, self.SPLIT):
-            o["split_by_point_source"] = self.parameterAsBoolean(parameters, self.SPLIT, context)
+            # unticked: "auto" (files holding several flight lines are split, and the log says so)
+            o["split_by_point_source"] = True if self.parameterAsBoolean(parameters, self.SPLIT, context) else "auto"
         if self._given(parameters, self.CRS):
             crs = self.parameterAsCrs(parameters, self.CRS, context)
             if crs.isValid():
