@@ -42,15 +42,16 @@ def _shifted(x, y, z, st, sensor_apriori, sensor_new, offset_ecef, crs):
 
     The points' latitude/longitude come from the CRS's tile models (PROJ to 5e-8 m), the
     shift from :func:`~.georeferencing.reapply_shift` (plus the offset), the corrected
-    points' CRS coordinates from ecef_to_geodetic and the same tiles' models back."""
-    loc = crs.local(x, y)
-    p = geodetic_to_ecef(loc.lat, loc.lon, z)
+    points' CRS coordinates from ecef_to_geodetic and the same tiles' models back. Heights
+    go through the CRS's vertical unit and datum (``loc.h``; unchanged for ellipsoidal metres)."""
+    loc = crs.local(x, y, z)
+    p = geodetic_to_ecef(loc.lat, loc.lon, loc.h)
     shift = reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, sensor_apriori, sensor_new)
     if offset_ecef is not None:
         shift += offset_ecef
     lat, lon, h = ecef_to_geodetic(p + shift)
-    xn, yn = loc.from_geodetic(lat, lon)
-    return xn, yn, h, np.sqrt(np.einsum("ij,ij->i", shift, shift))
+    xn, yn, zn = loc.from_geodetic(lat, lon, h)
+    return xn, yn, zn, np.sqrt(np.einsum("ij,ij->i", shift, shift))
 
 
 def _exact_ints(t, ints, apri, new, offset, psid, ctx):

@@ -128,7 +128,7 @@ class ShiftModel:
     def _jacobians(self, origin):
         """Jinv (n, 3, 3) and K (n, 3, 3, 3) of the CRS at the CRS points ``origin`` (n, 3)."""
         n = origin.shape[0]
-        step = np.array([STENCIL_M / self.crs.unit_m] * 2 + [STENCIL_M])
+        step = np.array([STENCIL_M / self.crs.unit_m] * 2 + [STENCIL_M / self.crs.vertical_unit_m])
         offs = [np.zeros(3)]
         for j in range(3):
             e = np.zeros(3)
@@ -180,8 +180,8 @@ class ShiftModel:
         p_crs = np.full((nb * (_FINE + 1), 3), np.nan)
         sel = ok.ravel()
         if sel.any():
-            e, nn = self.crs.from_geodetic(lat[sel], lon[sel])
-            p_crs[sel] = np.column_stack([e, nn, h[sel]])
+            e, nn, zc = self.crs.from_geodetic(lat[sel], lon[sel], h[sel])   # CRS heights (unit, datum)
+            p_crs[sel] = np.column_stack([e, nn, zc])
         p_crs = p_crs.reshape(nb, _FINE + 1, 3)
         safe = lambda a: np.where(np.isfinite(a), a, 0.0)  # noqa: E731 - invalid nodes are never used
         r_eb = matmul(r_n2e(safe(lat), safe(lon)),
