@@ -260,8 +260,11 @@ def corrected_names(paths, cfg):
     out = {}
     for p in paths:
         same = [q for q in paths if plain[q].lower() == plain[p].lower()]
-        out[p] = plain[p] if len(same) == 1 else _folder_prefixed(os.path.abspath(p), [os.path.abspath(q) for q in same],
-                                                                  plain[p])
+        one_folder = [q for q in same if os.path.dirname(os.path.abspath(q)) == os.path.dirname(os.path.abspath(p))]
+        if len(same) == 1 or len(one_folder) > 1:     # unique, or folders cannot tell them apart
+            out[p] = plain[p]
+        else:
+            out[p] = _folder_prefixed(os.path.abspath(p), [os.path.abspath(q) for q in same], plain[p])
     seen = {}
     for p in paths:
         key = out[p].lower()

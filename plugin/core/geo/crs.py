@@ -84,7 +84,15 @@ def srs_name(srs):
     """Name of a CRS, with its EPSG code when it has one."""
     code = srs.GetAuthorityCode(None)
     name = srs.GetName() or "unnamed"
-    return f"{name} (EPSG:{code})" if code else name
+    if code:
+        return f"{name} (EPSG:{code})"
+    h = srs.Clone()
+    if h.IsCompound():
+        h.StripVertical()
+    zone = h.GetUTMZone() if h.IsProjected() else 0
+    if zone and "UTM" not in name:     # user-defined keys or WKT of a UTM zone: say which
+        name += f" (UTM zone {abs(zone)}{'N' if zone > 0 else 'S'})"
+    return name
 
 
 # --- GeoTIFF keys ---------------------------------------------------------------------
