@@ -46,7 +46,7 @@ DEFAULTS = {
     "vertical_crs": None,
     # --- end of the inputs helper's block ------------------------------------------------
     "trajectory": None,
-    "trajectory_format": "auto",          # auto | sbet | ascii
+    "trajectory_format": "auto",          # auto | sbet | trj | ascii
     "trajectory_ascii": {},                # columns, angle_units, position, crs, delimiter, skip_rows
     "time_system": "auto",                 # auto | week_seconds | adjusted_standard
     "gps_week": None,
@@ -247,7 +247,7 @@ def validate(cfg):
         raise ConfigError("vertical_crs", f"expected null, \"ellipsoidal\" or a vertical CRS such as \"EPSG:5703\", "
                                           f"got {c['vertical_crs']!r}")
     # --- end of the inputs helper's block ---
-    _check_choice("trajectory_format", c["trajectory_format"], ("auto", "sbet", "ascii"))
+    _check_choice("trajectory_format", c["trajectory_format"], ("auto", "sbet", "trj", "ascii"))
     c["trajectory_ascii"] = _check_ascii(c["trajectory_ascii"])
     _check_choice("time_system", c["time_system"], ("auto", "week_seconds", "adjusted_standard"))
     if c["gps_week"] is not None:

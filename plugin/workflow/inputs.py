@@ -103,7 +103,8 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
     if need_trajectory:
         require(cfg, "trajectory")
         progress.update(0.85, "reading the trajectory")
-        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
+        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], strip_crs=crs,
+                               **(cfg["trajectory_ascii"] or {}))
         if points:
             require_near_trajectory(strips, traj, crs)
     progress.update(1.0, f"read {len(strips)} strips")
@@ -242,8 +243,9 @@ def preview(cfg, progress=None):
     if cfg.get("trajectory") and crs_wkt:
         from ..core.io.trajectory import read_trajectory
 
-        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
         crs = CrsTransformer(crs_wkt, vertical=cfg["vertical_crs"])
+        traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], strip_crs=crs,
+                               **(cfg["trajectory_ascii"] or {}))
         for s in strips:
             try:
                 conv = time_converter(s, traj, cfg)

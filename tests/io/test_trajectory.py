@@ -413,7 +413,7 @@ def test_read_trajectory_auto(tmp_path):
     c.write_bytes(b.read_bytes()[:-10])
     with pytest.raises(TrajectoryError, match="not a multiple of the 136-byte SBET record"):
         read_trajectory(c)
-    with pytest.raises(TrajectoryError, match="not auto, sbet or ascii"):
+    with pytest.raises(TrajectoryError, match="not auto, sbet, trj or ascii"):
         read_trajectory(a, fmt="pos")
 
 

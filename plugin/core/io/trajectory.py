@@ -1,4 +1,5 @@
-"""The aircraft trajectory: SBET and ASCII readers, validation, interpolation, coverage.
+"""The aircraft trajectory: SBET (with its smrmsg accuracy file), TerraScan TRJ and ASCII
+readers, validation, interpolation, coverage.
 
 Internal units: GPS seconds of week, radians, metres, TRUE heading (clockwise from
 true north). Interpolation (:meth:`Trajectory.interpolate`):
@@ -16,6 +17,8 @@ true north). Interpolation (:meth:`Trajectory.interpolate`):
 """
 
 import os
+import re
+import struct
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -316,9 +319,163 @@ def read_sbet(path):
     with np.errstate(invalid="ignore", over="ignore"):   # non-finite records: Trajectory says which
         ca, sa = np.cos(col["wander"]), np.sin(col["wander"])
         vel = np.column_stack([col["vx"] * ca + col["vy"] * sa, -col["vx"] * sa + col["vy"] * ca, col["vz"]])
-    return Trajectory(time=col["time"], lat=col["lat"], lon=col["lon"], h=col["h"], roll=col["roll"],
+    traj = Trajectory(time=col["time"], lat=col["lat"], lon=col["lon"], h=col["h"], roll=col["roll"],
                       pitch=col["pitch"], heading=col["platform_heading"] - col["wander"],
                       vel_ned=vel, source=path)
+    acc = smrmsg_beside(path)
+    if acc is not None:
+        traj.accuracy = read_smrmsg(acc)
+    return traj
+
+
+# --- smrmsg ---------------------------------------------------------------------------
+SMRMSG_RECORD_BYTES = 80
+#: smrmsg records: time, north/east/down position RMS (m), north/east/down velocity RMS (m/s),
+#: roll/pitch/heading RMS (arc minutes), little-endian float64
+SMRMSG_FIELDS = ("time", "north", "east", "down", "v_north", "v_east", "v_down", "roll", "pitch", "heading")
+_ARCMIN = np.pi / (180.0 * 60.0)
+
+
+def smrmsg_beside(sbet_path):
+    """The smrmsg file POSPac writes beside an SBET (sbet_X.out -> smrmsg_X.out, any case), or None."""
+    folder, name = os.path.split(os.fspath(sbet_path))
+    low = name.lower()
+    if "sbet" not in low:
+        return None
+    at = low.index("sbet")
+    wanted = (name[:at] + "smrmsg" + name[at + 4:]).lower()
+    try:
+        names = os.listdir(folder or ".")
+    except OSError:
+        return None
+    for n in names:
+        if n.lower() == wanted and os.path.isfile(os.path.join(folder, n)):
+            return os.path.join(folder, n)
+    return None
+
+
+def read_smrmsg(path):
+    """:class:`TrajectoryAccuracy` of an Applanix smrmsg file (SMRMSG_FIELDS); TrajectoryError
+    naming the file, the record and the field when it is not one."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise TrajectoryError(f"{path}: no such file")
+    size = os.path.getsize(path)
+    n, rest = divmod(size, SMRMSG_RECORD_BYTES)
+    if rest or n < 2:
+        raise TrajectoryError(f"{path}: {size} bytes is not a whole number (>= 2) of the {SMRMSG_RECORD_BYTES}-byte "
+                              "smrmsg records; the file is truncated or not an smrmsg")
+    rec = np.fromfile(path, dtype="<f8").reshape(n, 10)
+    bad = ~np.isfinite(rec)
+    if bad.any():
+        i, j = (int(v[0]) for v in np.nonzero(bad))
+        raise TrajectoryError(f"{path}: record {i + 1} of {n}: {SMRMSG_FIELDS[j]} is {rec[i, j]!r}; repair or cut the records")
+    neg = rec[:, 1:] < 0
+    if neg.any() or (rec[:, 1:4] > 1000).any() or (rec[:, 7:] > 6000).any():
+        i = int(np.argmax(neg.any(axis=1) | (rec[:, 1:4] > 1000).any(axis=1) | (rec[:, 7:] > 6000).any(axis=1)))
+        raise TrajectoryError(f"{path}: record {i + 1} of {n} holds RMS values {rec[i, 1:].tolist()}: negative or beyond "
+                              "1 km / 100 deg; the file is not an smrmsg")
+    if not (np.diff(rec[:, 0]) > 0).all():
+        i = int(np.argmax(~(np.diff(rec[:, 0]) > 0)))
+        raise TrajectoryError(f"{path}: time is not increasing at record {i + 2} ({rec[i + 1, 0]!r} s after "
+                              f"{rec[i, 0]!r} s)")
+    return TrajectoryAccuracy(time=rec[:, 0].copy(), position=rec[:, 1:4].copy(), attitude=rec[:, 7:10] * _ARCMIN,
+                              source=path)
+
+
+def accuracy_summary(acc):
+    """JSON-able medians and maxima of a TrajectoryAccuracy (metres, degrees), for `check`."""
+    if acc is None:
+        return None
+    pos, att = acc.position, np.degrees(acc.attitude)
+    return {"source": acc.source, "records": int(acc.time.size),
+            "time_range_s": [float(acc.time[0]), float(acc.time[-1])],
+            "position_m_median": np.median(pos, axis=0).tolist(), "position_m_max": pos.max(axis=0).tolist(),
+            "attitude_deg_median": np.median(att, axis=0).tolist(), "attitude_deg_max": att.max(axis=0).tolist()}
+
+
+# --- TerraScan TRJ ----------------------------------------------------------------------
+TRJ_SIGNATURE = b"TSCANTRJ"
+#: TerraScan's TrajHdr as far as it is read: signature, version, header size, record count and size
+_TRJ_HEAD = struct.Struct("<8siiii")
+_TRJ_BEGIN_END_AT = 8 + 4 * 4 + 78 + 2      # BegTime, EndTime (float64) after Desc[78], SysIdv, Quality
+#: TrajPos: time, x, y, z, heading, roll, pitch (float64; angles in degrees), then quality bytes and flags
+_TRJ_RECORD = np.dtype([("time", "<f8"), ("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("heading", "<f8"),
+                        ("roll", "<f8"), ("pitch", "<f8"), ("q_xy", "u1"), ("q_z", "u1"), ("q_h", "u1"),
+                        ("q_rp", "u1"), ("mark", "<i2"), ("flag", "<i2")])
+
+
+def is_trj(path):
+    with open(path, "rb") as fh:
+        return fh.read(8) == TRJ_SIGNATURE
+
+
+def read_trj(path, crs=None, heading_is="true"):
+    """TerraScan binary trajectory (.trj): the TrajHdr (signature TSCANTRJ, version, header size,
+    record count and size) and TrajPos records of time, x, y, z in the project's CRS, heading,
+    roll, pitch in degrees and quality bytes (TerraScan User's Guide). ``crs``: a
+    :class:`~..geo.crs.CrsTransformer` or CRS text of x, y, z (heights in its vertical unit and
+    datum); ``heading_is`` "true" (default) or "grid" (the meridian convergence is added). Times
+    that are adjusted standard GPS time are turned into seconds of week (said in warnings).
+    The quality bytes, when set, fill ``accuracy`` (TerraScan: (q^1.5) mm for x, y, z and
+    (q^1.5) / 10000 deg for the angles)."""
+    path = os.fspath(path)
+    if crs is None:
+        raise TrajectoryError(f"{path}: a TerraScan trajectory's x, y, z are in the project's CRS: give it "
+                              "(trajectory_ascii.crs, or the strips' CRS)")
+    if heading_is not in ("true", "grid"):
+        raise TrajectoryError(f"{path}: heading_is {heading_is!r} is not 'true' or 'grid'")
+    size = os.path.getsize(path)
+    with open(path, "rb") as fh:
+        head = fh.read(max(_TRJ_HEAD.size, _TRJ_BEGIN_END_AT + 16))
+    if len(head) < _TRJ_HEAD.size or head[:8] != TRJ_SIGNATURE:
+        raise TrajectoryError(f"{path}: not a TerraScan trajectory (it does not start with {TRJ_SIGNATURE!r})")
+    _sig, version, hdr_size, count, rec_size = _TRJ_HEAD.unpack_from(head)
+    if rec_size < _TRJ_RECORD.itemsize or hdr_size < _TRJ_HEAD.size or count < 2:
+        raise TrajectoryError(f"{path}: TerraScan header (version {version}) says {count} records of {rec_size} bytes "
+                              f"after a {hdr_size}-byte header; a trajectory needs at least 2 records of at least "
+                              f"{_TRJ_RECORD.itemsize} bytes")
+    if hdr_size + count * rec_size > size:
+        raise TrajectoryError(f"{path}: truncated: the header says {count} records of {rec_size} bytes from byte "
+                              f"{hdr_size} ({hdr_size + count * rec_size} bytes), the file has {size}")
+    raw = np.fromfile(path, dtype=np.uint8, count=count * rec_size, offset=hdr_size).reshape(count, rec_size)
+    rec = np.ascontiguousarray(raw[:, :_TRJ_RECORD.itemsize]).view(_TRJ_RECORD).ravel()
+    tr = _crs_transformer(crs)
+    lat, lon = tr.to_geodetic(rec["x"], rec["y"])
+    h = tr.ellipsoidal_height(lat, lon, rec["z"])
+    heading = np.radians(rec["heading"])
+    if heading_is == "grid":
+        heading = heading + _convergence(tr, lat, lon)
+    heading = np.mod(heading + np.pi, 2 * np.pi) - np.pi
+    t, warnings = _week_seconds(path, np.asarray(rec["time"], dtype=float))
+    traj = Trajectory(time=t, lat=lat, lon=lon, h=h, roll=np.radians(rec["roll"]), pitch=np.radians(rec["pitch"]),
+                      heading=heading, source=path)
+    traj.warnings += warnings
+    q = np.column_stack([rec[k] for k in ("q_xy", "q_z", "q_h", "q_rp")]).astype(float)
+    if (q > 0).all():
+        pos = np.column_stack([q[:, 0], q[:, 0], q[:, 1]]) ** 1.5 * 0.001
+        att = np.radians(np.column_stack([q[:, 3], q[:, 3], q[:, 2]]) ** 1.5 * 0.0001)
+        traj.accuracy = TrajectoryAccuracy(time=t.copy(), position=pos, attitude=att, source=f"{path} (quality bytes)")
+    return traj
+
+
+def _crs_transformer(crs):
+    if isinstance(crs, CrsTransformer):
+        return crs
+    return CrsTransformer(crs)
+
+
+def _week_seconds(path, t):
+    """Trajectory times as GPS seconds of week: adjusted standard GPS time (beyond a week) is
+    turned into the seconds of its week."""
+    from .timesystem import ADJUSTED_OFFSET, WEEK, looks_like_week_seconds
+
+    if t.size == 0 or not np.isfinite(t).all() or looks_like_week_seconds(float(t.min()), float(t.max())):
+        return t, []
+    week = np.floor((t[0] + ADJUSTED_OFFSET) / WEEK)
+    out = t + ADJUSTED_OFFSET - WEEK * week
+    return out, [f"{path}: times {t[0]:.3f} .. {t[-1]:.3f} s are adjusted standard GPS time: taken as seconds of "
+                 f"GPS week {int(week)}"]
 
 
 def write_sbet(path, traj):
@@ -466,13 +623,21 @@ def read_ascii(path, columns=None, angle_units="deg", position="geodetic", crs=N
     if (position == "projected" or heading_is == "grid") and not crs:
         what = "projected position" if position == "projected" else "grid heading"
         raise TrajectoryError(f"{path}: a {what} needs the trajectory's CRS (crs='EPSG:XXXX')")
-    columns = dict(columns or DEFAULT_COLUMNS[position])
-    _check_keys(path, columns, tuple(DEFAULT_COLUMNS[position]))
     try:
         with open(path, "r", encoding="utf-8", errors="replace") as fh:
             lines = fh.read().splitlines()
     except OSError as exc:
         raise TrajectoryError(f"{path}: cannot read ({exc})") from exc
+    if columns is None:
+        sniffed = sniff_columns(lines, int(skip_rows), delimiter)
+        if sniffed is not None:
+            columns, position, units = sniffed.columns, sniffed.position, sniffed.angle_units
+            angle_units = units or angle_units
+            if position == "projected" and not crs:
+                raise TrajectoryError(f"{path}: its header names projected columns ({', '.join(sniffed.names)}): "
+                                      "give the trajectory's CRS (trajectory_ascii.crs)")
+    columns = dict(columns or DEFAULT_COLUMNS[position])
+    _check_keys(path, columns, tuple(DEFAULT_COLUMNS[position]))
     first, idx, delimiter = _locate_data(path, lines, columns, int(skip_rows), delimiter)
     keys = list(idx)
     try:
@@ -483,7 +648,7 @@ def read_ascii(path, columns=None, angle_units="deg", position="geodetic", crs=N
         raise TrajectoryError(msg or f"{path}: cannot parse the data ({exc})") from exc
     col = {k: data[:, j] for j, k in enumerate(keys)}
     f = np.radians if angle_units == "deg" else np.asarray
-    tr = CrsTransformer(crs) if crs else None
+    tr = CrsTransformer(crs) if crs and (position == "projected" or heading_is == "grid") else None
     if position == "projected":
         lat, lon = tr.to_geodetic(col["x"], col["y"])
     else:
@@ -494,6 +659,69 @@ def read_ascii(path, columns=None, angle_units="deg", position="geodetic", crs=N
     vel = np.column_stack([col[k] for k in _OPTIONAL]) if "vel_n" in col else None
     return Trajectory(time=col["time"], lat=lat, lon=lon, h=col["h"], roll=f(col["roll"]),
                       pitch=f(col["pitch"]), heading=heading, vel_ned=vel, source=path)
+
+
+#: header names of the fields (lower case, units in brackets removed), as exports write them
+COLUMN_NAMES = {
+    "time": ("time", "gps_time", "gpstime", "gps time", "t", "sow", "time_s", "seconds", "gps_seconds", "utctime",
+             "week_seconds", "timestamp"),
+    "lat": ("lat", "latitude", "lat_deg", "phi"),
+    "lon": ("lon", "long", "longitude", "lon_deg", "lambda"),
+    "h": ("h", "height", "ellipsoidal height", "ellipsoid height", "ellh", "h_ell", "alt", "altitude", "z",
+          "elevation"),
+    "x": ("x", "easting", "east", "e"),
+    "y": ("y", "northing", "north", "n"),
+    "roll": ("roll", "phi_roll", "bank"),
+    "pitch": ("pitch", "theta", "elevation angle"),
+    "heading": ("heading", "yaw", "true heading", "hdg", "azimuth", "psi"),
+    "vel_n": ("vel_n", "vn", "v_north", "north velocity", "velocity north", "vnorth"),
+    "vel_e": ("vel_e", "ve", "v_east", "east velocity", "velocity east", "veast"),
+    "vel_d": ("vel_d", "vd", "v_down", "down velocity", "velocity down", "vdown"),
+}
+
+
+@dataclass
+class SniffedColumns:
+    """What a header line names: field -> header name, geodetic or projected, angle unit (or None)."""
+
+    columns: dict
+    position: str
+    angle_units: Optional[str]
+    names: list
+
+
+def _plain_name(cell):
+    """'Latitude [deg]' -> ('latitude', 'deg'); 'Roll(rad)' -> ('roll', 'rad')."""
+    m = re.match(r"^\s*(.*?)\s*(?:[\[(]\s*([^\])]*)\s*[\])])?\s*$", cell)
+    name, unit = (m.group(1), m.group(2)) if m else (cell, None)
+    return name.strip().strip('"').lower(), (unit or "").strip().lower() or None
+
+
+def sniff_columns(lines, skip_rows=0, delimiter=None):
+    """The columns of an ASCII export from its header line (the first content line, when most of its
+    cells are not numbers), by the usual names (COLUMN_NAMES); None without such a line or when it
+    does not name time, position and attitude."""
+    for _k, cells, _delim in _content(lines, skip_rows, delimiter):
+        if sum(_is_float(c) for c in cells) * 2 >= len(cells):
+            return None
+        plain = [_plain_name(c) for c in cells]
+        found, units = {}, set()
+        for field_name, names in COLUMN_NAMES.items():
+            for (name, unit), cell in zip(plain, cells):
+                if name in names and field_name not in found and cell not in found.values():
+                    found[field_name] = cell.strip()
+                    if field_name in ("lat", "lon", "roll", "pitch", "heading") and unit:
+                        units.add("rad" if unit.startswith("rad") else "deg" if unit.startswith("deg") else unit)
+                    break
+        geodetic = all(k in found for k in ("lat", "lon"))
+        need = ("time", "h", "roll", "pitch", "heading") + (("lat", "lon") if geodetic else ("x", "y"))
+        if not all(k in found for k in need):
+            return None
+        keep = set(need) | ({"vel_n", "vel_e", "vel_d"} if all(k in found for k in ("vel_n", "vel_e", "vel_d")) else set())
+        cols = {k: v for k, v in found.items() if k in keep}
+        unit = units.pop() if len(units) == 1 and next(iter(units)) in ("deg", "rad") else None
+        return SniffedColumns(cols, "geodetic" if geodetic else "projected", unit, [c.strip() for c in cells])
+    return None
 
 
 def _convergence(tr, lat, lon, dlat=1e-7):
@@ -514,19 +742,29 @@ def _is_binary(path):
     return len(head.translate(None, _CONTROL)) != len(head)
 
 
-def read_trajectory(path, fmt="auto", **ascii_opts):
-    """Read an SBET or ASCII trajectory. ``fmt`` auto: SBET when the file is binary
-    (control bytes in its first 4 KiB: its size and values are then checked as an SBET's),
-    else ASCII."""
+def read_trajectory(path, fmt="auto", strip_crs=None, **ascii_opts):
+    """Read an SBET (with its smrmsg beside it), a TerraScan TRJ or an ASCII trajectory.
+    ``fmt`` auto: TRJ when the file starts with TSCANTRJ, SBET when it is binary (control bytes in
+    its first 4 KiB: its size and values are then checked as an SBET's), else ASCII (columns
+    from ``ascii_opts``, or sniffed from a header line naming them). ``strip_crs`` (the strips'
+    CrsTransformer) is the CRS of a TRJ's (and a projected ASCII's) coordinates unless
+    ``ascii_opts`` give ``crs``."""
     path = os.fspath(path)
-    if fmt not in ("auto", "sbet", "ascii"):
-        raise TrajectoryError(f"{path}: trajectory format {fmt!r} is not auto, sbet or ascii")
+    if fmt not in ("auto", "sbet", "ascii", "trj"):
+        raise TrajectoryError(f"{path}: trajectory format {fmt!r} is not auto, sbet, trj or ascii")
     if not os.path.isfile(path):
         raise TrajectoryError(f"{path}: no such file")
     if fmt == "auto":
-        fmt = "sbet" if _is_binary(path) else "ascii"
+        fmt = "trj" if is_trj(path) else "sbet" if _is_binary(path) else "ascii"
+    if fmt == "trj":
+        unknown = sorted(set(ascii_opts) - {"crs", "heading_is"})
+        if unknown:
+            raise TrajectoryError(f"{path}: options {unknown} do not apply to a TerraScan trajectory (crs, heading_is do)")
+        return read_trj(path, crs=ascii_opts.get("crs") or strip_crs, heading_is=ascii_opts.get("heading_is", "true"))
     if fmt == "sbet":
         if ascii_opts:
             raise TrajectoryError(f"{path}: ASCII options {sorted(ascii_opts)} given for an SBET")
         return read_sbet(path)
+    if strip_crs is not None and not ascii_opts.get("crs"):
+        ascii_opts = dict(ascii_opts, crs=getattr(strip_crs, "wkt", strip_crs))
     return read_ascii(path, **ascii_opts)

@@ -21,8 +21,9 @@ def add_strip_args(p, required=True):
 
 
 def add_trajectory_args(p):
-    p.add_argument("--trajectory", metavar="FILE", help="SBET (.out/.sbet) or ASCII trajectory")
-    p.add_argument("--trajectory-format", choices=["auto", "sbet", "ascii"], default=None)
+    p.add_argument("--trajectory", metavar="FILE",
+                   help="SBET (.out/.sbet; its smrmsg beside it is read too), TerraScan .trj or ASCII trajectory")
+    p.add_argument("--trajectory-format", choices=["auto", "sbet", "trj", "ascii"], default=None)
     p.add_argument("--time-system", choices=["auto", "week_seconds", "adjusted_standard"], default=None,
                    help="time system of the LAS GPS time (auto: header global-encoding bit 0)")
     p.add_argument("--gps-week", type=int, default=None,

@@ -43,9 +43,11 @@ def _crs_json(crs):
 
 def _trajectory_json(traj, path):
     dt = np.diff(traj.time)
+    from ...core.io.trajectory import accuracy_summary
+
     return {"path": path, "source": traj.source, "n_records": traj.n, "time_range_s": list(traj.time_range()),
             "rate_hz": float(1.0 / np.median(dt)), "longest_gap_s": float(dt.max()),
-            "warnings": list(traj.warnings)}
+            "accuracy": accuracy_summary(traj.accuracy), "warnings": list(traj.warnings)}
 
 
 def _strip_header(strip):
@@ -222,6 +224,13 @@ def _common_suggestion(strips_out):
 
 
 # --- printed table -----------------------------------------------------------------------------------
+def _accuracy_line(a):
+    pm, am = a["position_m_median"], a["attitude_deg_median"]
+    return (f"trajectory accuracy: {a['source']} ({a['records']:,} records): median sigma north/east/down "
+            f"{pm[0]:.3f}/{pm[1]:.3f}/{pm[2]:.3f} m, roll/pitch/heading {am[0]:.4f}/{am[1]:.4f}/{am[2]:.4f} deg "
+            f"(largest {max(a['position_m_max']):.3f} m, {max(a['attitude_deg_max']):.4f} deg)")
+
+
 def _fmt_range(r, fmt):
     return "-" if r is None or r[0] is None else f"{r[0]:{fmt}}..{r[1]:{fmt}}"
 
@@ -231,6 +240,7 @@ def summary(result):
     crs = result["crs"]
     lines = [f"trajectory: {t['path']} ({t['n_records']:,} records, {_fmt_range(t['time_range_s'], '.3f')} s of week, "
              f"{t['rate_hz'] or 0:.0f} Hz, longest gap {t['longest_gap_s'] or 0:.3f} s)",
+             *([_accuracy_line(t["accuracy"])] if t.get("accuracy") else []),
              f"CRS: {crs['name']} (x, y in {crs.get('horizontal_unit', 'metre')}, heights in "
              f"{crs.get('vertical_unit', 'metre')}, {crs.get('heights', 'ellipsoidal')})",
              f"sensor: lever arm {result['sensor']['lever_arm_m']} m, mounting {result['sensor']['mounting_deg']} deg, "
