@@ -194,3 +194,24 @@ def test_a_laz_with_zeroed_bytes_is_refused_at_reading(tiny, tmp_path, indir, ca
     assert code == 2 and "Traceback" not in err
     assert laz in err and ("damaged" in err or "corrupt" in err)
     assert_no_output(out, tmp_path)
+
+
+def test_points_far_from_the_trajectory_are_refused_at_reading(tiny, tmp_path, indir, capsys, unchanged):
+    far = rewrite(tiny.strips[1], indir / "elsewhere.las", dx=30000.0)
+    out = tmp_path / "out"
+    code, err, _ = run(capsys, *calibrate(tiny, out, "--strips", tiny.strips[0], far))
+    assert code == 2 and "Traceback" not in err
+    words_in(err, far, "100% of its points lie more than 20 km from every position of the trajectory",
+             "a wrong CRS (--crs)")
+    assert_no_output(out, tmp_path)
+
+
+def test_laz_backend_for_an_old_laszip_file():
+    import laspy
+
+    from tests.io.test_corpus import corpus_file
+
+    path = corpus_file("laz/simple-laszip-compressor-version-1.2r0.laz")
+    assert lasio.laz_backends_for(path) == (laspy.LazBackend.Laszip,)
+    with laspy.open(path, laz_backend=lasio.laz_backends_for(path)) as r:
+        assert len(r.read().points) == 1065

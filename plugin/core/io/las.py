@@ -238,6 +238,12 @@ def _laz_backend_for(path, kind):
                    "or re-compress the file with a current LASzip/PDAL")
 
 
+def laz_backends_for(path):
+    """The laspy ``laz_backend`` argument that decodes this file (laszip for LASzip 1.x point-wise
+    LAZ, which lazrs cannot read): for every ``laspy.open`` of an input, e.g. the correction's."""
+    return _laz_backends(read_info(path).laz_backend)
+
+
 def open_las(path, info=None):
     """laspy reader of a checked file, with the LAZ backend its header asked for (:func:`read_info`)."""
     return _open(os.fspath(path), info.laz_backend if info is not None else "")
