@@ -80,6 +80,18 @@ def parse_srs(text, what="--crs"):
     return srs
 
 
+def read_srs(text):
+    """osr.SpatialReference of any CRS text osr reads (usable or not), quietly; None otherwise."""
+    from osgeo import osr
+
+    srs = osr.SpatialReference()
+    with _QuietGdal():
+        try:
+            return srs if srs.SetFromUserInput(str(text)) == 0 else None
+        except RuntimeError:
+            return None
+
+
 def srs_name(srs):
     """Name of a CRS, with its EPSG code when it has one."""
     code = srs.GetAuthorityCode(None)
@@ -382,13 +394,8 @@ def _vertical_facts(full, horizontal, unit_m, unit_name, geographic, vertical):
         vertical = ELLIPSOIDAL
     h_wkt = horizontal.ExportToWkt()
     if vertical not in (None, ELLIPSOIDAL):
-        v = osr.SpatialReference()
-        with _QuietGdal():
-            try:
-                ok = v.SetFromUserInput(str(vertical))
-            except RuntimeError:
-                ok = 1
-        if ok != 0 or not v.IsVertical() or v.IsCompound():
+        v = read_srs(vertical)
+        if v is None or not v.IsVertical() or v.IsCompound():
             raise CrsError(f"vertical CRS {str(vertical)[:80]!r}: not a vertical CRS; give the heights' "
                            f"datum as EPSG:XXXX of a vertical CRS (e.g. EPSG:5703 NAVD88 height, "
                            f"EPSG:6360 NAVD88 height (ftUS), EPSG:5773 EGM96 height) or '{ELLIPSOIDAL}'")
@@ -419,15 +426,8 @@ def crs_facts(crs_wkt, vertical=None):
     """JSON-able facts of a CRS without converting anything (no geoid grid needed): name,
     horizontal and vertical unit names and factors, heights (ellipsoidal or the vertical
     datum), kind ("projected", "geographic", "local", ...). For any CRS osr reads."""
-    from osgeo import osr
-
-    srs = osr.SpatialReference()
-    with _QuietGdal():
-        try:
-            ok = srs.SetFromUserInput(str(crs_wkt))
-        except RuntimeError:
-            ok = 1
-    if ok != 0:
+    srs = read_srs(crs_wkt)
+    if srs is None:
         raise CrsError(f"cannot understand the CRS {str(crs_wkt)[:80]!r}")
     h = srs.Clone()
     if h.IsCompound():

@@ -20,7 +20,7 @@ import struct
 import numpy as np
 
 from ..errors import Cancelled, CrsError, LasError
-from ..geo.crs import crs_from_geotiff_keys, parse_srs, srs_name
+from ..geo.crs import crs_from_geotiff_keys, parse_srs, read_srs, srs_name
 from ..progress import ensure
 from .pointcloud import LasInfo, LasSummary, Strip
 from .staging import atomic_write
@@ -60,15 +60,8 @@ def crs_name(wkt):
     """Short name of a CRS for messages."""
     if not wkt:
         return "no CRS"
-    from osgeo import osr
-
-    srs = osr.SpatialReference()
-    try:
-        if srs.SetFromUserInput(str(wkt)) != 0:
-            return str(wkt)[:60]
-    except RuntimeError:
-        return str(wkt)[:60]
-    return srs_name(srs)
+    srs = read_srs(wkt)
+    return str(wkt)[:60] if srs is None else srs_name(srs)
 
 
 def _vlr_bytes(v):
@@ -139,16 +132,7 @@ def _header_crs(header, path):
 
 def _parses(text):
     """True when osr reads the text as a spatial reference (whether usable or not)."""
-    from osgeo import gdal, osr
-
-    srs = osr.SpatialReference()
-    gdal.PushErrorHandler("CPLQuietErrorHandler")
-    try:
-        return srs.SetFromUserInput(str(text)) == 0
-    except RuntimeError:
-        return False
-    finally:
-        gdal.PopErrorHandler()
+    return read_srs(text) is not None
 
 
 def _geokey_code(vlr):
@@ -169,14 +153,8 @@ def same_crs(wkt_a, wkt_b):
         return True
     if not wkt_a or not wkt_b:
         return False
-    from osgeo import osr
-
-    a, b = osr.SpatialReference(), osr.SpatialReference()
-    if not (_parses(wkt_a) and _parses(wkt_b)):
-        return False
-    a.SetFromUserInput(str(wkt_a))
-    b.SetFromUserInput(str(wkt_b))
-    return bool(a.IsSame(b))
+    a, b = read_srs(wkt_a), read_srs(wkt_b)
+    return a is not None and b is not None and bool(a.IsSame(b))
 
 
 def require_crs(strips, crs=None):
