@@ -44,7 +44,17 @@ class ConfigError(StripCalError):
 
     def __init__(self, key, message):
         self.key = key
+        self.detail = message
         super().__init__(f"config key '{key}': {message}")
+
+
+class DocumentError(InputError):
+    """A JSON document StripCal reads (calibration.json) has a bad value: the message names the
+    file and the key (``path``, ``key`` attributes too)."""
+
+    def __init__(self, path, key, message):
+        self.path, self.key, self.detail = path, key, message
+        super().__init__(f"{path}: key '{key}': {message}")
 
 
 class GeometryError(StripCalError):

@@ -123,9 +123,10 @@ def test_one_file_of_four_lines_is_split_for_qc_and_calibration(tiny, tmp_path, 
     code, err, text = run(capsys, "check", "--quiet", "--config", tiny.config, "--strips", one)
     assert code == 0, err
     words_in(text, "holds 4 flight lines", "flight#4", "data consistent: ready to calibrate")
-    # kept whole on request: then qc says why it has nothing to compare, and what to do
-    code, err, _ = run(capsys, "qc", "--quiet", "--strips", one, "--no-split-by-point-source", "--out",
-                       tmp_path / "qc2")
+    # kept whole on request (split_by_point_source false): then qc says why it has nothing to compare
+    setup = tmp_path / "whole.json"
+    setup.write_text('{"split_by_point_source": false}')
+    code, err, _ = run(capsys, "qc", "--quiet", "--config", setup, "--strips", one, "--out", tmp_path / "qc2")
     assert code == 2
     words_in(err, "a single strip (flight)", "the overlap QC compares strips that overlap", "--split-by-point-source")
     assert_no_output(tmp_path / "qc2", tmp_path)

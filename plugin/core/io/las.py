@@ -802,8 +802,8 @@ def divide(strip, split_by_point_source=False, split_by_time_gap_s=None):
                 "line) take no part and are copied unchanged" if left else "")
         info.warnings.append(
             f"{strip.path}: holds {lines.size} flight lines (point source ids {_id_list(lines)}): calibrated "
-            f"and checked as the strips {', '.join(p.name for p in parts)}{rest} (split_by_point_source false, "
-            "--no-split-by-point-source, keeps the file as one strip)")
+            f"and checked as the strips {', '.join(p.name for p in parts)}{rest} (\"split_by_point_source\": false "
+            "in the set-up keeps the file as one strip)")
         return parts
     if split_by_point_source is False and lines.size > 1:
         info.warnings.append(f"{strip.path}: holds {lines.size} point source ids ({_id_list(lines)}) but is "

@@ -4,23 +4,26 @@ import json
 import os
 
 from ...core.errors import StripCalError
+from ._common import add_options, options_from_args
 
 NAME = "info"
+#: arguments of this command that are no set-up option: the files (positional) and the output format
+OWN_ARGUMENTS = ("files", "json")
 HELP = ("what StripCal reads in LAS/LAZ files: version, point format and count, CRS and units, GPS time range "
         "and system, point source ids, bounds, scan angles, density; --json for the same as JSON")
 
 
 def add_arguments(p):
-    p.add_argument("files", nargs="+", metavar="FILE", help="LAS/LAZ files")
+    p.add_argument("files", nargs="*", metavar="FILE", help="LAS/LAZ files")
     p.add_argument("--json", action="store_true", help="print the facts as JSON ({\"files\": [...]})")
-    p.add_argument("--crs", help="CRS to assume for files without one (EPSG:XXXX or WKT)")
-    p.add_argument("--vertical-crs", metavar="CRS", default=None,
-                   help="datum of the heights (a vertical CRS, or 'ellipsoidal') when the files do not say it")
+    add_options(p, NAME)      # --crs, --vertical-crs
 
 
 def config_from_args(args):
-    cfg = {"strips": list(args.files), "crs": args.crs, "vertical_crs": args.vertical_crs}
-    return {k: v for k, v in cfg.items() if v is not None}
+    cfg = options_from_args(args, NAME)
+    if args.files:
+        cfg["strips"] = list(args.files)
+    return cfg
 
 
 def file_facts(summary, crs=None, vertical=None):
@@ -71,7 +74,7 @@ def run(cfg, progress):
     if not files:
         from ...core.errors import ConfigError
 
-        raise ConfigError("strips", "missing: give the LAS/LAZ files")
+        raise ConfigError("strips", "missing: give the LAS/LAZ files (python3 -m plugin.cli info FILE...)")
     crs = crs_to_wkt(cfg["crs"]) if cfg["crs"] else None
     out, failed = [], 0
     for k, path in enumerate(files):

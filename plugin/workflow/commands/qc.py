@@ -4,24 +4,19 @@ import os
 
 from ...core.io.staging import OutputStaging
 from ..inputs import file_warnings, input_files, read_strips, require
-from ..stages import overlap_sample, no_pair_reason, qc_pairs
-from ._common import add_out_arg, add_strip_args, common_config
+from ..stages import no_pair_reason, overlap_sample, qc_pairs
+from ._common import add_options, options_from_args
 
 NAME = "qc"
 HELP = "overlap QC: height-difference GeoTIFFs and statistics for every overlapping strip pair"
 
 
 def add_arguments(p):
-    add_strip_args(p)
-    add_out_arg(p)
-    p.add_argument("--cell-size", type=float, help="raster cell size, m (default 2; metres whatever the CRS unit)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    if args.cell_size is not None:
-        cfg["qc"] = {"cell_size_m": args.cell_size}
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
