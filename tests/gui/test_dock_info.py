@@ -1,25 +1,12 @@
 """The dock's Info button: the `info` command on the strip list, in the log panel."""
 
 import pytest
-from qgis.core import QgsSettings
 
+from tests.gui.test_option_bindings import dock  # noqa: F401 - the fixture
 from tests.gui.test_qgis_task import wait_until
 from tests.io.test_corpus import corpus_file
 
 pytestmark = pytest.mark.qgis
-
-
-@pytest.fixture
-def dock(qgis_iface, qgis_new_project, tmp_path):
-    from plugin.gui.dock import StripCalDock
-
-    QgsSettings().remove("StripCal")
-    QgsSettings().setValue("StripCal/regions_dir", str(tmp_path / "regions"))
-    d = StripCalDock(qgis_iface)
-    yield d
-    d.cleanup()
-    d.deleteLater()
-    QgsSettings().remove("StripCal")
 
 
 def test_info_button_reads_the_strips_into_the_log(dock):
