@@ -5,7 +5,6 @@ Every layer goes into the "StripCal" group of the layer tree and carries a role 
 property) so a new run replaces the layers of the previous one.
 """
 
-import math
 import os
 
 import numpy as np
@@ -289,17 +288,11 @@ def planes_layer(gpkg, name="Tie planes"):
 
 
 # -- overlap rasters ---------------------------------------------------------------------
-def _nice_ceiling(v):
-    """Round up to 1, 2 or 5 times a power of ten."""
-    if not v > 0 or not math.isfinite(v):
-        return 0.1
-    e = 10 ** math.floor(math.log10(v))
-    return next(m * e for m in (1, 2, 5, 10) if m * e >= v * (1 - 1e-12))
+def symmetric_limit(paths):
+    """The symmetric colour limit (m) of height-difference rasters: the report's
+    (``report.pages.dz_colour_limit``) over all valid cells of ``paths``."""
+    from ..core.report.pages import dz_colour_limit
 
-
-def symmetric_limit(paths, percentile=98.0):
-    """A symmetric colour limit for height-difference rasters: the given percentile of |dz|
-    over all valid cells of ``paths``, rounded up to a 1-2-5 value."""
     values = []
     for p in paths:
         ds = gdal.Open(p)
@@ -311,9 +304,8 @@ def symmetric_limit(paths, percentile=98.0):
         ok = np.isfinite(a)
         if nodata is not None:
             ok &= a != nodata
-        values.append(np.abs(a[ok]))
-    v = np.concatenate(values) if values else np.zeros(0)
-    return _nice_ceiling(float(np.percentile(v, percentile)) if v.size else 0.0)
+        values.append(a[ok])
+    return dz_colour_limit(np.concatenate(values) if values else np.zeros(0))
 
 
 def diverging_renderer(provider, limit, ramp_name="RdBu", stops=11):
@@ -323,10 +315,11 @@ def diverging_renderer(provider, limit, ramp_name="RdBu", stops=11):
     shader_fn.setColorRampType(QgsColorRampShader.Interpolated)
     shader_fn.setSourceColorRamp(ramp.clone())
     items = []
+    digits = 0 if 200 * limit / (stops - 1) >= 1 - 1e-9 else 1  # cm labels: a decimal for fine steps
     for k in range(stops):
         t = k / (stops - 1)
         value = -limit + 2 * limit * t
-        items.append(QgsColorRampShader.ColorRampItem(value, ramp.color(t), f"{100 * value:+.0f} cm"))
+        items.append(QgsColorRampShader.ColorRampItem(value, ramp.color(t), f"{100 * value:+.{digits}f} cm"))
     shader_fn.setColorRampItemList(items)
     shader = QgsRasterShader()
     shader.setRasterShaderFunction(shader_fn)

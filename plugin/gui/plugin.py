@@ -10,7 +10,13 @@ import os
 from qgis.core import QgsApplication, QgsProject
 from qgis.PyQt.QtCore import Qt
 from qgis.PyQt.QtGui import QIcon
-from qgis.PyQt.QtWidgets import QAction
+
+from . import installer
+
+try:  # Qt 6 (QGIS 4): QAction lives in QtGui
+    from qgis.PyQt.QtGui import QAction
+except ImportError:  # Qt 5
+    from qgis.PyQt.QtWidgets import QAction
 
 MENU = "&StripCal"
 ICON_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
@@ -19,6 +25,7 @@ ICON_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.
 
 class StripCalPlugin:
     def __init__(self, iface):
+        installer.activate(installer.profile_packages_dir())  # packages the dock installed earlier
         self.iface = iface
         self.provider = None
         self.dock = None
@@ -52,7 +59,6 @@ class StripCalPlugin:
         self.initProcessing()
         self.dock = StripCalDock(self.iface, self.iface.mainWindow())
         self.dock.hide()
-        self.iface.addDockWidget(Qt.RightDockWidgetArea, self.dock)
         self.toolbar = self.iface.addToolBar("StripCal")
         self.toolbar.setObjectName("StripCalToolbar")
         self.dock_action = self._action("StripCalShowDock", "StripCal calibration", "stripcal.svg",
@@ -61,7 +67,10 @@ class StripCalPlugin:
         self.draw_action = self._action("StripCalDrawRegions", "Draw tie-plane regions", "regions.svg",
                                         self._draw, checkable=True,
                                         tip="Draw candidate plane regions on the map (right-click closes a polygon)")
-        self.dock.visibilityChanged.connect(self.dock_action.setChecked)
+        # connected before the dock joins the window: QGIS may show it there (a restored layout)
+        self.dock.visibilityChanged.connect(self._sync_dock_action)
+        self.iface.addDockWidget(Qt.DockWidgetArea.RightDockWidgetArea, self.dock)
+        self._sync_dock_action(self.dock.isVisible())
         self.dock.drawingChanged.connect(self._sync_draw_action)
         for action in (self.dock_action, self.draw_action):
             self.toolbar.addAction(action)
@@ -81,6 +90,12 @@ class StripCalPlugin:
         if on:
             self.dock.show()
         self.dock.set_drawing(on)
+
+    def _sync_dock_action(self, visible):
+        """The toolbar button shows whether the dock is open (without toggling it again)."""
+        self.dock_action.blockSignals(True)
+        self.dock_action.setChecked(bool(visible))
+        self.dock_action.blockSignals(False)
 
     def _sync_draw_action(self, on):
         self.draw_action.blockSignals(True)

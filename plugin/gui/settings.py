@@ -1,9 +1,13 @@
-"""Where the set-up persists: QgsSettings (per user) and the QGIS project (per project).
+"""Where the set-up persists: QgsSettings (per user, absolute paths), the QGIS project (paths
+as the project stores its layers', relative by default) and set-up files (paths relative to
+the file where they lie below its folder; the drawn regions always).
 
-Both hold the same JSON text as a set-up file written by ``core.config.save_config``.
+All hold the same JSON as a set-up file written by ``core.config.save_config``.
 """
 
+import copy
 import json
+import os
 
 from qgis.core import QgsProject, QgsSettings
 
@@ -55,14 +59,63 @@ def parse_setup(text):
         return None
 
 
+def map_paths(cfg, fn, keys=None):
+    """A copy of the set-up with ``fn`` applied to its file paths (those named in ``keys``
+    when given: "strips", "trajectory", "calibration", "out", "planes.regions", "planes.control")."""
+    out = copy.deepcopy(cfg)
+
+    def want(key):
+        return keys is None or key in keys
+
+    if want("strips") and isinstance(out.get("strips"), list):
+        out["strips"] = [fn(p) if isinstance(p, str) else p for p in out["strips"]]
+    for k in ("trajectory", "calibration", "out"):
+        if want(k) and isinstance(out.get(k), str) and out[k]:
+            out[k] = fn(out[k])
+    planes = out.get("planes") or {}
+    for k in ("regions", "control"):
+        if want(f"planes.{k}") and isinstance(planes.get(k), str) and planes[k]:
+            planes[k] = fn(planes[k])
+    return out
+
+
+def relative_setup(cfg, folder):
+    """The set-up for a file in ``folder``: paths below it relative, the regions file relative
+    wherever it is (it lives beside the user's data: a copied folder keeps them together),
+    other paths absolute. ``load_config`` resolves them against the file's folder."""
+    folder = os.path.abspath(folder)
+
+    def below(p):
+        rel = os.path.relpath(os.path.abspath(p), folder) if _same_drive(p, folder) else None
+        return rel if rel is not None and not rel.startswith("..") else p
+
+    def always(p):
+        return os.path.relpath(os.path.abspath(p), folder) if _same_drive(p, folder) else p
+
+    out = map_paths(cfg, below, keys=("strips", "trajectory", "calibration", "out", "planes.control"))
+    return map_paths(out, always, keys=("planes.regions",))
+
+
+def _same_drive(a, b):
+    return os.path.splitdrive(os.path.abspath(a))[0].lower() == os.path.splitdrive(os.path.abspath(b))[0].lower()
+
+
 def write_project_setup(cfg, project=None):
-    """Store the set-up in the project (saved with the .qgz)."""
+    """Store the set-up in the project (saved with the .qgz), its paths written the way the
+    project writes its layers' (relative to the project file unless the user chose absolute)."""
     project = project or QgsProject.instance()
-    project.writeEntry(PROJECT_SCOPE, PROJECT_KEY, json.dumps(cfg, sort_keys=True))
+    stored = map_paths(cfg, project.writePath)
+    project.writeEntry(PROJECT_SCOPE, PROJECT_KEY, json.dumps(stored, sort_keys=True))
 
 
 def read_project_setup(project=None):
-    """The set-up stored in the project, or None."""
+    """The set-up stored in the project (paths resolved against the project file), or None."""
     project = project or QgsProject.instance()
     text, ok = project.readEntry(PROJECT_SCOPE, PROJECT_KEY, "")
-    return parse_setup(text) if ok else None
+    if not ok or not text:
+        return None
+    try:
+        raw = json.loads(text)
+    except ValueError:
+        return None
+    return parse_setup(json.dumps(map_paths(raw, project.readPath)) if isinstance(raw, dict) else "")

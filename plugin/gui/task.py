@@ -9,7 +9,7 @@ as QGIS deletes a task whose wrapper was garbage-collected.
 import copy
 import traceback
 
-from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsTask
+from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsSettings, QgsTask
 from qgis.PyQt.QtCore import pyqtSignal
 
 from ..core.errors import Cancelled, StripCalError
@@ -55,7 +55,7 @@ class StripCalTask(QgsTask):
 
     def __init__(self, config, on_finished=None, job=None, description=None):
         command = config.get("command", "calibrate")
-        super().__init__(description or f"StripCal {command}", QgsTask.CanCancel)
+        super().__init__(description or f"StripCal {command}", QgsTask.Flag.CanCancel)
         self.config = copy.deepcopy(config)
         self.job = job or pipeline.run
         self.on_finished = on_finished
@@ -80,10 +80,14 @@ class StripCalTask(QgsTask):
         if not ok and self.error is None:
             self.cancelled = True  # cancelled before run() started
         if self.cancelled:
-            QgsMessageLog.logMessage(f"{self.description()}: cancelled", LOG_TAG, Qgis.Warning)
-        elif self.error is not None:
-            level = Qgis.Critical
-            QgsMessageLog.logMessage(f"{self.description()}: {self.error}\n{self.details}", LOG_TAG, level)
+            QgsMessageLog.logMessage(f"{self.description()}: cancelled", LOG_TAG, Qgis.MessageLevel.Warning)
+        elif isinstance(self.error, StripCalError):  # the user's to fix: one line, the traceback only
+            debug = QgsSettings().value("StripCal/debug", False, bool)  # with the debug setting
+            QgsMessageLog.logMessage(f"{self.description()}: {self.error}" + (f"\n{self.details}" if debug else ""),
+                                     LOG_TAG, Qgis.MessageLevel.Info if debug else Qgis.MessageLevel.Warning)
+        elif self.error is not None:  # a bug: the traceback is what a report needs
+            QgsMessageLog.logMessage(f"{self.description()}: {self.error}\n{self.details}", LOG_TAG,
+                                     Qgis.MessageLevel.Critical)
         try:
             if self.on_finished is not None:
                 self.on_finished(self)

@@ -130,9 +130,12 @@ def flight_lines(cal, inputs):
 
 
 def blunders(cal, inputs, limit=200):
+    """The report's list of rejected observations: the ``limit`` largest |w| (all are in
+    calibration.json; the report states the total, ``n_rejected``)."""
     res = cal["result"]
     rows = []
-    for r in res.rejected_points()[:limit]:
+    points = sorted(res.rejected_points(), key=lambda r: -abs(r["w"]) if r["w"] is not None else 0.0)
+    for r in points[:limit]:
         k = int(r["strip"])
         rows.append(Blunder(strip=inputs.strips[k].name, point=int(r["point_id"] % 10 ** 10),
                                plane_id=int(r["plane_id"]), w_statistic=r["w"] if r["w"] is not None else float("nan"),
@@ -216,13 +219,20 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         cross_section=cs,
         planes=plane_footprints(cal, inputs), flight_lines=flight_lines(cal, inputs),
         crs_name=crs_name(inputs.crs.wkt),
-        blunders=blunders(cal, inputs), plane_flags=plane_flags,
+        blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")],
     )
 
 
-def write(path, cfg, inputs, cal, outputs, corrected):
-    write_report(path, build_context(cfg, inputs, cal, outputs, corrected))
+def write(path, cfg, inputs, cal, outputs, corrected, progress=None):
+    """Build the report's context and write the PDF, with progress per page."""
+    from ..core.progress import ensure
+
+    progress = ensure(progress)
+    progress.update(0.0, "report: collecting the results")
+    ctx = build_context(cfg, inputs, cal, outputs, corrected)
+    progress.check()
+    write_report(path, ctx, progress.sub(0.1, 1.0))
 

@@ -47,10 +47,9 @@ def stripcal_children(window):
 
 @pytest.fixture
 def settings_sandbox(tmp_path):
-    """StripCal's QgsSettings emptied before and after; drawn regions go to tmp_path."""
+    """StripCal's QgsSettings emptied before and after."""
     s = QgsSettings()
     s.remove("StripCal")
-    s.setValue("StripCal/regions_dir", str(tmp_path / "regions"))
     yield tmp_path
     QgsSettings().remove("StripCal")
 
@@ -149,6 +148,7 @@ def test_class_factory_load_and_unload_leave_nothing(qgis_iface, qgis_new_projec
     assert sorted(a.name() for a in provider.algorithms()) == ["apply", "calibrate", "planes", "qc"]
     names = stripcal_children(window)
     assert {"StripCalDock", "StripCalToolbar", "StripCalShowDock", "StripCalDrawRegions"} <= set(names)
+    p.dock.outFolder.setFilePath(str(settings_sandbox / "out"))  # the drawn regions go beside it
     p.draw_action.setChecked(True)
     assert canvas.mapTool() is p.dock.map_tool
     assert p.dock.isVisible() or not window.isVisible()
@@ -311,7 +311,8 @@ def test_region_tool_draws_polygons_that_reach_the_pipeline_file(plugin, qgis_if
     cfg = dock.prepare(dock.config())
     assert cfg["planes"]["source"] == "regions"
     path = cfg["planes"]["regions"]
-    assert path.startswith(str(tmp_path / "regions")) and not path.startswith(cfg["out"])
+    # beside the output folder (never in it: it must not hold inputs), not in the QGIS profile
+    assert path == str(tmp_path / "stripcal-regions" / "out-regions.gpkg")
     ds = ogr.Open(path)
     lyr = ds.GetLayerByName("regions")
     assert lyr.GetFeatureCount() == 1
@@ -330,7 +331,7 @@ def test_region_tool_draws_polygons_that_reach_the_pipeline_file(plugin, qgis_if
     assert dock.config()["planes"]["regions"] == path
     dock.clear_regions()
     assert ogr.Open(path).GetLayerByName("regions").GetFeatureCount() == 0
-    with pytest.raises(ConfigError, match="no regions"):
+    with pytest.raises(ConfigError, match="No candidate regions"):
         dock.prepare(dock.config())
     dock.set_drawing(False)
     assert canvas.mapTool() is None
@@ -362,14 +363,19 @@ def test_difference_rasters_get_a_symmetric_diverging_ramp(tmp_path):
     from plugin.gui import layers
 
     rng = np.random.default_rng(3)
-    dz = rng.normal(0.03, 0.08, (40, 50))
+    # a roll error: a tilt of +-5 cm across the overlap, 1 cm noise, and a fifth of the cells
+    # vegetation or edges (+-1 m): those must not wash out the 5 cm (issue 18, item 9)
+    across = np.linspace(-0.05, 0.05, 50)[None, :]
+    dz = across + rng.normal(0.0, 0.01, (40, 50))
+    rough = rng.random((40, 50)) < 0.2
+    dz[rough] = rng.uniform(-1.0, 1.0, rough.sum())
     dz[:5, :5] = -9999.0  # nodata stays out of the limit
     path = write_tif(tmp_path / "dz.tif", dz)
     limit = layers.symmetric_limit([path])
-    p98 = np.percentile(np.abs(dz[dz != -9999.0]), 98)
-    assert p98 <= limit <= 2.5 * p98
+    assert np.percentile(np.abs(dz[dz != -9999.0]), 98) > 0.5  # what the old percentile rule saw
+    assert 0.05 <= limit <= 0.2  # a 5 cm difference takes at least a quarter of the colour scale
     mantissa = limit / 10 ** np.floor(np.log10(limit))
-    assert min(abs(mantissa - m) for m in (1, 2, 5, 10)) < 1e-9
+    assert min(abs(mantissa - m) for m in (1, 2, 2.5, 5, 10)) < 1e-9
     lyr = layers.difference_layer(path, "dz", limit)
     r = lyr.renderer()
     assert isinstance(r, QgsSingleBandPseudoColorRenderer)

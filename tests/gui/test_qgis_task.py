@@ -70,22 +70,35 @@ def test_progress_and_cancel_are_forwarded_to_the_task():
         sub.check()
 
 
-def test_an_exception_in_the_worker_reaches_the_message_bar_and_the_log(dock, qgis_iface):
+def log_panel():
+    """Messages that reach QGIS's log panel: [(tag, level, text)]."""
+    from qgis.core import QgsApplication
+
+    seen = []
+    QgsApplication.messageLog().messageReceived.connect(lambda text, tag, level: seen.append((tag, level, text)))
+    return seen
+
+
+def test_a_bug_in_the_worker_is_one_sentence_for_the_operator_and_a_traceback_in_the_log_panel(dock, qgis_iface):
     from plugin.gui.task import RUNNING, StripCalTask, start
 
     def boom(cfg, progress):
         progress.update(0.3, "about to fail")
         return 1 / 0
 
+    panel = log_panel()
     task = start(StripCalTask({"command": "calibrate"}, dock._task_finished, job=boom))
     dock._task = task
     assert task in RUNNING
     wait_until(lambda: dock._task is None)
     assert task not in RUNNING
-    critical = qgis_iface.messageBar().get_messages(Qgis.Critical)
-    assert len(critical) == 1 and "ZeroDivisionError" in critical[0]
+    (critical,) = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    assert "ZeroDivisionError" in critical and "log panel" in critical and "Traceback" not in critical
     log = dock.logText.toPlainText()
-    assert "Traceback" in log and "1 / 0" in log and "ZeroDivisionError" in log
+    assert "ZeroDivisionError" in log and "Traceback" not in log and "log panel" in log
+    assert "failed" in dock.statusLabel.text() and "Traceback" not in dock.statusLabel.text()
+    tracebacks = [text for tag, _level, text in panel if tag == "StripCal" and "Traceback" in text]
+    assert tracebacks and "1 / 0" in tracebacks[0]
     assert dock.runButton.isEnabled() and not dock.cancelButton.isEnabled()
 
 

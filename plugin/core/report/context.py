@@ -180,8 +180,10 @@ class ReportContext:
     plane_colour: str = "slope"
     #: name of the strips' CRS (map axes, QC maps)
     crs_name: str = ""
-    #: list of Blunder; plane_flags: (plane_id, text) rows
+    #: list of Blunder (the largest |w| first; may be shortened) and n_rejected, how many
+    #: observations were rejected in all (None: len(blunders)); plane_flags: (plane_id, text) rows
     blunders: list = field(default_factory=list)
+    n_rejected: Optional[int] = None
     plane_flags: list = field(default_factory=list)
     #: estimability and other warnings (the roll / scan-angle degeneracy note among them)
     warnings: list = field(default_factory=list)

@@ -53,6 +53,24 @@ from .layout import (
 )
 
 
+#: the smallest colour limit of the height-difference maps (m): below, noise fills the scale
+DZ_LIMIT_MIN_M = 0.02
+
+
+def dz_colour_limit(dz, floor=DZ_LIMIT_MIN_M):
+    """The symmetric colour limit of height-difference maps (same unit as ``dz``, metres for
+    ``floor``): |median| + 2.5 σMAD of the finite values, rounded up to 1, 2, 2.5 or 5 x 10^k.
+    Robust: the vegetation and edge cells that dominate a high percentile of real overlaps do
+    not wash out the few-centimetre differences a calibration removes."""
+    v = np.asarray(dz, float).ravel()
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return _nice_ceil(floor)
+    med = float(np.median(v))
+    sigma = 1.4826 * float(np.median(np.abs(v - med)))
+    return _nice_ceil(max(abs(med) + 2.5 * sigma, floor))
+
+
 # --- sections ---------------------------------------------------------------------------
 def _summary_rows(ctx):
     rows = [
@@ -68,7 +86,8 @@ def _summary_rows(ctx):
         ra = np.nanmedian([p.stats_after.get("rms_m", np.nan) for p in ctx.qc]) * 100.0
         rows.append(("Overlap height differences", f"median RMS over {len(ctx.qc)} strip pairs: "
                      f"{_num(rb, 'cm')} cm before, {_num(ra, 'cm')} cm after"))
-    rows.append(("Rejected observations", str(len(ctx.blunders))))
+    n_rejected = ctx.n_rejected if ctx.n_rejected is not None else len(ctx.blunders)
+    rows.append(("Rejected observations", f"{n_rejected:,}"))
     if ctx.warnings:
         rows.append(("Warnings", f"{len(ctx.warnings)} (see the last section)"))
     rows.extend((str(a), str(b)) for a, b in ctx.summary_extra)
@@ -346,7 +365,7 @@ def _qc_pair_block(p, crs_name):
         ref = before[np.isfinite(before)]
         if not ref.size:
             ref = after[np.isfinite(after)]
-        vmax = _nice_ceil(float(np.percentile(np.abs(ref), 98))) if ref.size else 1.0
+        vmax = dz_colour_limit(ref, floor=100.0 * DZ_LIMIT_MIN_M)  # cm
         im = None
         for k, (arr, ext, stats, label) in enumerate(((before, ext_b, p.stats_before, "before"),
                                                        (after, ext_a, p.stats_after, "after"))):
@@ -496,6 +515,11 @@ def _blunders(doc, ctx):
         doc.paragraph("None.")
     doc.gap()
     doc.subheading("Rejected observations (data snooping)")
+    n_rejected = ctx.n_rejected if ctx.n_rejected is not None else len(ctx.blunders)
+    if ctx.blunders and n_rejected > len(ctx.blunders):
+        doc.paragraph(f"{n_rejected:,} observations were rejected; the {len(ctx.blunders):,} with the largest "
+                      "|w| are listed (all of them are in calibration.json, adjustment.rejected_points).",
+                      size=SIZE_SMALL)
     if ctx.blunders:
         doc.table([_Col("Strip", 0.34), _Col("Point", 0.16, "right"), _Col("Plane", 0.14, "right"),
                    _Col("w-statistic", 0.18, "right"), _Col("Residual (cm)", 0.18, "right")],

@@ -270,7 +270,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     outputs["planes"] = st.path("planes.gpkg")
     t = time.time()
     corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs)
-    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.8))
+    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.75))
     cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
                           for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t
@@ -278,7 +278,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     from .. import reporting
 
     outputs["report"] = st.path("report.pdf")
-    reporting.write(outputs["report"], cfg, inputs, cal, outputs, corrected_strips)
+    reporting.write(outputs["report"], cfg, inputs, cal, outputs, corrected_strips, progress.sub(0.75, 1.0))
     timings["report_s"] = time.time() - t
     progress.update(1.0, "report written")
     return outputs
