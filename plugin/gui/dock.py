@@ -520,9 +520,11 @@ class StripCalDock(StripsPart, RegionsPart, RunsPart, ResultsPart, InstallerPart
 
     def load_from_project(self, *_args):
         cfg = read_project_setup()
+        self._run_outcome = None  # another project: the last run's outcome is not its
         if cfg is not None:
             self.set_config(cfg)
             self.log("set-up read from the project")
+        self._status_timer.start()
 
     def load_setup(self, path):
         self.set_config(path)

@@ -205,7 +205,7 @@ def install(names, target, on_line=None, is_cancelled=None):
             f"pip installed {', '.join(installed) or 'nothing'} into {target} but {', '.join(still)} still cannot "
             "be imported: restart QGIS and try again."), output=output)
     return InstallResult(True, target, installed, message=(
-        f"Installed {', '.join(installed)} into {target}: StripCal is ready (no restart needed)."), output=output)
+        f"Installed {' and '.join(installed)}: StripCal is ready."), output=output)
 
 
 # --- in QGIS: the task and the dock's button -----------------------------------------------
@@ -286,7 +286,7 @@ class InstallerPart:
             self.log(f"pip: {line}")
         self.progressBar.setValue(100 if result.ok else 0)
         if result.ok:
-            self.log(result.message)
+            self.log(f"{result.message} (in {result.target}, put on Python's path at every start)")
             self.message(result.message, Qgis.MessageLevel.Success)
             self.update_install_strip()
             self._run_outcome = None

@@ -82,6 +82,9 @@ VALUE_WORDS = {
 }
 # END OPERATOR-OPTIONS
 
+#: how a failed run is announced (the dock's buttons)
+COMMAND_WORDS = {"calibrate": "Calibration failed", "planes": "Detect planes failed", "check": "Check failed"}
+
 #: estimate.<parameter> keys -> the Estimate tab's row names
 PARAMETER_NAMES = {
     "boresight_roll": "Bore-sight roll", "boresight_pitch": "Bore-sight pitch",
@@ -131,8 +134,25 @@ def _flag_words(match):
     return f"“{name}” = “{VALUE_WORDS.get(value, value)}”{where}"
 
 
+_COLUMNS_DICT = re.compile(r"(?:\(columns=)?\{('[A-Za-z_]+': [^{}]+)\}\)?")
+
+
+def _columns_words(match):
+    """A Python dict of ASCII columns ({'time': 0, 'lat': 1}) as the ASCII columns field reads."""
+    pairs = re.findall(r"'([A-Za-z_]+)': ('[^']*'|\d+)", match.group(1))
+    if not pairs:
+        return match.group(0)
+    if all(v.isdigit() for _k, v in pairs):
+        text = ",".join(k for k, _v in sorted(pairs, key=lambda kv: int(kv[1])))
+    else:
+        text = ",".join(f"{k}={v.strip(chr(39))}" for k, v in pairs)
+    return f"(“ASCII columns”: {text})"
+
+
 def dock_wording(text):
-    """A core message worded for the command line, in the dock's words (flags -> option names)."""
+    """A core message worded for the command line, in the dock's words (flags -> option names,
+    Python dicts of columns -> the ASCII columns field's text)."""
+    text = _COLUMNS_DICT.sub(_columns_words, text)
     text = _CONFIG_FILE_NOTE.sub("", text)
     text = _KEY_NOTE.sub(lambda m: "" if "--" not in m.group(0) else m.group(0), text)
     text = re.sub(r"use (?=--overwrite)", "", text)
@@ -165,7 +185,7 @@ class OperatorMessage:
 
 def operator_message(exc, command=None, details=None):
     """The operator's reading of an exception raised by StripCal (or by a bug in it)."""
-    prefix = f"{command}: " if command else ""
+    prefix = f"{COMMAND_WORDS.get(command, command)}: " if command else ""
     if isinstance(exc, Cancelled):
         return OperatorMessage(_sentence(f"{prefix}cancelled; no partial output was kept"))
     if isinstance(exc, ConfigError):
@@ -174,7 +194,10 @@ def operator_message(exc, command=None, details=None):
         body = raw[len(head):] if raw.startswith(head) else raw
         return OperatorMessage(_sentence(f"{prefix}{option_words(exc.key)}: {dock_wording(body)}"))
     if isinstance(exc, StripCalError):
-        return OperatorMessage(_sentence(prefix + dock_wording(str(exc))))
+        text = dock_wording(str(exc))
+        if "no line with numbers" in text:  # most often a binary SBET read as text
+            text += f"; if it is a binary SBET file, set {option_words('trajectory_format')} to Automatic or SBET"
+        return OperatorMessage(_sentence(prefix + text))
     if isinstance(exc, OSError):  # e.g. a set-up file that cannot be written
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         return OperatorMessage(_sentence(f"{prefix}{exc.strerror or exc}{where}"))

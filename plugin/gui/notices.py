@@ -13,6 +13,7 @@ from qgis.PyQt.QtWidgets import QPushButton
 from .messages import OperatorMessage, operator_message
 
 LOG_TAG = "StripCal"
+LONG_MESSAGE = 110  # characters the message bar shows in two lines of a narrow window
 DEBUG_SETTING = "debug"  # StripCal/debug = true: tracebacks of user errors too, in QGIS's log panel
 
 
@@ -53,6 +54,8 @@ class NoticesPart:
         """The message bar: one sentence; ``action`` = (button text, slot) adds a button."""
         bar = self.iface.messageBar()
         duration = 8 if level == Qgis.MessageLevel.Info else 0
+        if action is None and len(text) > LONG_MESSAGE:  # the bar shows two lines: all of it behind Show more
+            return bar.pushMessage("StripCal", text, text, level, duration)
         if action is None:
             return bar.pushMessage("StripCal", text, level, duration)
         item = bar.createMessage("StripCal", text)

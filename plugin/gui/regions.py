@@ -131,6 +131,10 @@ class RegionsPart:
         self._missing_regions = None
         if path and not os.path.isfile(path):
             self._missing_regions = path
+            current = self.regions_layer()
+            if current is not None and not os.path.isfile(current.source().split("|")[0]):
+                QgsProject.instance().removeMapLayer(current.id())  # its file went away too
+                self._regions_layer_id = None
             self.log(missing_regions_text(path))
         elif path and is_drawn_regions_file(path):
             self.drawnRadio.setChecked(True)

@@ -127,7 +127,8 @@ class ResultsPart:
             parts.append(f"{cal['n_points']:,} points")
         if "converged" in cal:
             parts.append("converged" if cal["converged"] else "<b>NOT converged</b>")
-        self._summary_parts = [x.replace("<b>", "").replace("</b>", "") for x in parts]
+        self._summary_parts = [x.replace("<b>", "").replace("</b>", "") for x in parts
+                               if not x.endswith(" points")]
         text = ", ".join(parts)
         warnings = result.get("warnings", [])
         if warnings:

@@ -8,12 +8,17 @@ import os
 
 from qgis.core import Qgis, QgsCoordinateTransform, QgsProject, QgsRectangle
 from qgis.PyQt import sip
+from qgis.PyQt.QtCore import QTimer
 
 from ..core.errors import StripCalError
 from ..workflow import pipeline
 from . import installer, layers
 from .messages import OperatorMessage, operator_message, option_words
 from .task import StripCalTask, start
+
+
+#: what a calibration writes that a new one must not silently replace (calibrate.run refuses them too)
+RESULT_FILES = ("calibration.json", "report.pdf", "planes.gpkg")
 
 
 class RunsPart:
@@ -46,6 +51,12 @@ class RunsPart:
                                        "(Data tab).")
         if not cfg["out"]:
             return OperatorMessage("Choose the output folder (Data tab): a folder outside the folders of the inputs.")
+        if command == "calibrate" and not cfg["overwrite"]:
+            held = [f for f in RESULT_FILES if os.path.exists(os.path.join(cfg["out"], f))]
+            if held:
+                return OperatorMessage(f"The output folder {cfg['out']} already holds the results of an earlier run "
+                                       f"({', '.join(held)}): tick {option_words('overwrite')} or choose another "
+                                       "output folder.")
         problem = self.regions_problem(cfg)
         if problem:
             return OperatorMessage(problem)
@@ -194,7 +205,7 @@ class RunsPart:
             self.message(f"{command}: {task.message}", Qgis.MessageLevel.Warning)
         elif task.error is not None:
             self.progressBar.setValue(0)
-            msg = self.error(task.error, command=f"{command} failed", details=task.details)
+            msg = self.error(task.error, command=command, details=task.details)
             if msg.bug:
                 self.log("the details (traceback) are in QGIS's log panel, tab StripCal")
         else:
@@ -207,6 +218,7 @@ class RunsPart:
                 self.add_run_layers()
                 self.set_run_outcome(f"{command} finished")
                 report = (task.result.get("outputs") or {}).get("report")
-                if report:
-                    self.message(f"Calibration finished: {self.summary_line()}", Qgis.MessageLevel.Success,
-                                 action=("Open report", self.open_report))
+                if report:  # after QGIS's own "Task complete", so that this one is on top
+                    QTimer.singleShot(300, lambda: self.message(
+                        f"Calibration finished: {self.summary_line()}.", Qgis.MessageLevel.Success,
+                        action=("Open report", self.open_report)))
