@@ -39,7 +39,7 @@ from qgis.core import (
     QgsVectorLayer,
     QgsWkbTypes,
 )
-from qgis.PyQt.QtCore import QVariant
+from qgis.PyQt.QtCore import QMetaType, QVariant
 from qgis.PyQt.QtGui import QColor
 
 from ..core.errors import OutputError
@@ -47,6 +47,12 @@ from ..core.errors import OutputError
 GROUP = "StripCal"
 ROLE = "stripcal/role"
 LAS_SUFFIXES = (".las", ".laz")
+
+try:  # QGIS >= 3.38 and QGIS 4 (Qt 6): fields are typed with QMetaType
+    QgsField("probe", QMetaType.Type.QString)
+    FIELD_STRING, FIELD_INT = QMetaType.Type.QString, QMetaType.Type.Int
+except TypeError:  # QGIS 3.22 - 3.36: QVariant types
+    FIELD_STRING, FIELD_INT = QVariant.Type.String, QVariant.Type.Int  # qt5-compat
 
 #: qualitative colours for strips (ColorBrewer Set1/Dark2 mix)
 STRIP_COLOURS = ("#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628", "#f781bf",
@@ -120,7 +126,7 @@ def _strip_categories(names, make_symbol):
 def footprints_layer(preview):
     """Polygon memory layer of the strips' footprints (``pipeline.preview()['footprints']``)."""
     crs = crs_from_wkt(preview.get("crs_wkt"))
-    layer = _memory_layer("Polygon", "Strip footprints", crs, [QgsField("name", QVariant.String)])
+    layer = _memory_layer("Polygon", "Strip footprints", crs, [QgsField("name", FIELD_STRING)])
     feats = []
     for fp in preview.get("footprints", []):
         ring = [QgsPointXY(float(x), float(y)) for x, y in fp["polygon"]]
@@ -136,7 +142,7 @@ def footprints_layer(preview):
     def symbol(colour):
         fill = QColor(colour)
         fill.setAlpha(45)
-        return QgsFillSymbol.createSimple({"color": fill.name(QColor.HexArgb), "outline_color": colour.name(),
+        return QgsFillSymbol.createSimple({"color": fill.name(QColor.NameFormat.HexArgb), "outline_color": colour.name(),
                                            "outline_width": "0.5"})
 
     layer.setRenderer(_strip_categories([f["name"] for f in feats], symbol))
@@ -146,7 +152,7 @@ def footprints_layer(preview):
 def flight_lines_layer(preview):
     """Line memory layer of the flight lines, with arrows in the flight direction."""
     crs = crs_from_wkt(preview.get("crs_wkt"))
-    layer = _memory_layer("LineString", "Flight lines", crs, [QgsField("name", QVariant.String)])
+    layer = _memory_layer("LineString", "Flight lines", crs, [QgsField("name", FIELD_STRING)])
     feats = []
     for fl in preview.get("flight_lines", []):
         line = [QgsPointXY(float(x), float(y)) for x, y in fl["line"]]
@@ -164,7 +170,7 @@ def flight_lines_layer(preview):
         arrow = QgsMarkerSymbol.createSimple({"name": "filled_arrowhead", "color": colour.name(), "size": "3",
                                               "outline_style": "no"})
         marker_line = QgsMarkerLineSymbolLayer(True, 20)
-        marker_line.setPlacement(QgsMarkerLineSymbolLayer.CentralPoint)
+        marker_line.setPlacement(QgsMarkerLineSymbolLayer.Placement.CentralPoint)
         marker_line.setSubSymbol(arrow)
         sym.appendSymbolLayer(marker_line)
         return sym
@@ -186,13 +192,13 @@ def regions_layer(path, crs):
     opened as an editable layer: what is drawn is on disk at once."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fields = QgsFields()
-    fields.append(QgsField("id", QVariant.Int))
+    fields.append(QgsField("id", FIELD_INT))
     opts = QgsVectorFileWriter.SaveVectorOptions()
     opts.driverName = "GPKG"
     opts.layerName = "regions"
-    writer = QgsVectorFileWriter.create(path, fields, QgsWkbTypes.MultiPolygon, crs,
+    writer = QgsVectorFileWriter.create(path, fields, QgsWkbTypes.Type.MultiPolygon, crs,
                                         QgsProject.instance().transformContext(), opts)
-    if writer.hasError() != QgsVectorFileWriter.NoError:
+    if writer.hasError() != QgsVectorFileWriter.WriterError.NoError:
         raise OutputError(f"{path}: cannot create the regions file ({writer.errorMessage()})")
     del writer
     return open_regions_layer(path)
@@ -240,10 +246,10 @@ def export_regions(source, path, crs=None):
     opts.driverName = "GPKG"
     opts.layerName = "regions"
     fields = QgsFields()
-    fields.append(QgsField("id", QVariant.Int))
-    writer = QgsVectorFileWriter.create(path, fields, QgsWkbTypes.MultiPolygon, dest_crs,
+    fields.append(QgsField("id", FIELD_INT))
+    writer = QgsVectorFileWriter.create(path, fields, QgsWkbTypes.Type.MultiPolygon, dest_crs,
                                         QgsProject.instance().transformContext(), opts)
-    if writer.hasError() != QgsVectorFileWriter.NoError:
+    if writer.hasError() != QgsVectorFileWriter.WriterError.NoError:
         raise OutputError(f"{path}: cannot write the regions ({writer.errorMessage()})")
     for k, f in enumerate(source.getFeatures(), start=1):
         geom = QgsGeometry(f.geometry())
@@ -312,7 +318,7 @@ def diverging_renderer(provider, limit, ramp_name="RdBu", stops=11):
     """Single-band pseudo-colour renderer, interpolated ``ramp_name`` from -limit to +limit."""
     ramp = QgsStyle.defaultStyle().colorRamp(ramp_name)
     shader_fn = QgsColorRampShader(-limit, limit)
-    shader_fn.setColorRampType(QgsColorRampShader.Interpolated)
+    shader_fn.setColorRampType(QgsColorRampShader.Type.Interpolated)
     shader_fn.setSourceColorRamp(ramp.clone())
     items = []
     digits = 0 if 200 * limit / (stops - 1) >= 1 - 1e-9 else 1  # cm labels: a decimal for fine steps

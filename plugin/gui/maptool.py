@@ -19,18 +19,18 @@ class RegionMapTool(QgsMapTool):
         super().__init__(canvas)
         self.setObjectName("StripCalRegionTool")
         self.points = []
-        self._band = QgsRubberBand(canvas, QgsWkbTypes.PolygonGeometry)
+        self._band = QgsRubberBand(canvas, QgsWkbTypes.GeometryType.PolygonGeometry)
         self._band.setColor(QColor(230, 120, 0, 200))
         self._band.setFillColor(QColor(230, 120, 0, 60))
         self._band.setWidth(2)
-        self.setCursor(Qt.CrossCursor)
+        self.setCursor(Qt.CursorShape.CrossCursor)
 
     # -- drawing ---------------------------------------------------------------------
     def _redraw(self, floating=None):
         if self._band is None:
             return
         pts = list(self.points) + ([floating] if floating is not None else [])
-        self._band.reset(QgsWkbTypes.PolygonGeometry)
+        self._band.reset(QgsWkbTypes.GeometryType.PolygonGeometry)
         for i, p in enumerate(pts):
             self._band.addPoint(p, i == len(pts) - 1)
 
@@ -46,7 +46,7 @@ class RegionMapTool(QgsMapTool):
     def reset(self):
         self.points = []
         if self._band is not None:
-            self._band.reset(QgsWkbTypes.PolygonGeometry)
+            self._band.reset(QgsWkbTypes.GeometryType.PolygonGeometry)
 
     def finish(self):
         """Close the polygon (>= 3 distinct corners) and emit it; returns the geometry or None."""
@@ -66,9 +66,9 @@ class RegionMapTool(QgsMapTool):
 
     # -- events ----------------------------------------------------------------------
     def canvasReleaseEvent(self, event):  # noqa: N802
-        if event.button() == Qt.LeftButton:
+        if event.button() == Qt.MouseButton.LeftButton:
             self.add_point(event.mapPoint())
-        elif event.button() == Qt.RightButton:
+        elif event.button() == Qt.MouseButton.RightButton:
             self.finish()
 
     def canvasMoveEvent(self, event):  # noqa: N802
@@ -76,11 +76,11 @@ class RegionMapTool(QgsMapTool):
             self._redraw(event.mapPoint())
 
     def keyPressEvent(self, event):  # noqa: N802
-        if event.key() == Qt.Key_Escape:
+        if event.key() == Qt.Key.Key_Escape:
             self.reset()
-        elif event.key() in (Qt.Key_Backspace, Qt.Key_Delete):
+        elif event.key() in (Qt.Key.Key_Backspace, Qt.Key.Key_Delete):
             self.undo_point()
-        elif event.key() in (Qt.Key_Return, Qt.Key_Enter):
+        elif event.key() in (Qt.Key.Key_Return, Qt.Key.Key_Enter):
             self.finish()
         else:
             event.ignore()

@@ -16,7 +16,7 @@ from . import installer
 try:  # Qt 6 (QGIS 4): QAction lives in QtGui
     from qgis.PyQt.QtGui import QAction
 except ImportError:  # Qt 5
-    from qgis.PyQt.QtWidgets import QAction
+    from qgis.PyQt.QtWidgets import QAction  # qt5-compat
 
 MENU = "&StripCal"
 ICON_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),

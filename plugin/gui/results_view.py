@@ -115,7 +115,7 @@ class ResultsPart:
                 item = QTableWidgetItem(text)
                 item.setToolTip(tip)
                 if col > 0:
-                    item.setTextAlignment(int(Qt.AlignRight | Qt.AlignVCenter))
+                    item.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
                 t.setItem(row, col, item)
         t.resizeColumnsToContents()
         parts = []

@@ -17,7 +17,7 @@ class StripsPart:
     """The strips list of the dock."""
 
     def strips(self):
-        return [self.stripsList.item(i).data(Qt.UserRole) for i in range(self.stripsList.count())]
+        return [self.stripsList.item(i).data(Qt.ItemDataRole.UserRole) for i in range(self.stripsList.count())]
 
     def set_strips(self, paths):
         self.stripsList.clear()
@@ -34,7 +34,7 @@ class StripsPart:
             if not p.lower().endswith(layers.LAS_SUFFIXES) or os.path.realpath(p) in have:
                 continue
             item = QListWidgetItem(os.path.basename(p))
-            item.setData(Qt.UserRole, p)
+            item.setData(Qt.ItemDataRole.UserRole, p)
             item.setToolTip(p)
             self.stripsList.addItem(item)
             have.add(os.path.realpath(p))

@@ -173,11 +173,11 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
     # -- parameters ------------------------------------------------------------------
     def _add(self, param, advanced=False):
         if advanced:
-            param.setFlags(param.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+            param.setFlags(param.flags() | QgsProcessingParameterDefinition.Flag.FlagAdvanced)
         self.addParameter(param)
 
     def _number(self, name, label, lo=None, hi=None, advanced=False, integer=False):
-        kind = QgsProcessingParameterNumber.Integer if integer else QgsProcessingParameterNumber.Double
+        kind = QgsProcessingParameterNumber.Type.Integer if integer else QgsProcessingParameterNumber.Type.Double
         p = QgsProcessingParameterNumber(name, self.tr(label), kind, None, True)
         if lo is not None:
             p.setMinimum(lo)
@@ -196,7 +196,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             self._add(QgsProcessingParameterFile(self.CALIBRATION, self.tr("Calibration (calibration.json)"),
                                                  extension="json", optional=True))
         self._add(QgsProcessingParameterMultipleLayers(self.STRIPS, self.tr("Strips (LAS/LAZ files)"),
-                                                       QgsProcessing.TypeFile, optional=True))
+                                                       QgsProcessing.SourceType.TypeFile, optional=True))
         self._add(QgsProcessingParameterBoolean(self.SPLIT, self.tr("Split files by point source ID"),
                                                 optional=True), advanced=True)
         self._add(QgsProcessingParameterCrs(self.CRS, self.tr("CRS of the strips (overrides the files')"),
@@ -231,7 +231,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
                        ("automatic", "regions", "automatic and regions", "control planes only"))
             self._add(QgsProcessingParameterFeatureSource(
                 self.REGIONS, self.tr("Candidate plane regions (polygons)"),
-                [QgsProcessing.TypeVectorPolygon], optional=True))
+                [QgsProcessing.SourceType.TypeVectorPolygon], optional=True))
             self._add(QgsProcessingParameterFile(self.CONTROL, self.tr("Control planes (JSON/CSV)"),
                                                  optional=True))
             self._enum(self.CONTROL_MODE, "Control planes are", self.CONTROL_MODES, advanced=True)
@@ -428,7 +428,7 @@ class CalibrateAlgorithm(StripCalAlgorithm):
         self.addOutput(QgsProcessingOutputFile("CALIBRATION", self.tr("Calibration (JSON)")))
         self.addOutput(QgsProcessingOutputFile("REPORT", self.tr("Report (PDF)")))
         self.addOutput(QgsProcessingOutputVectorLayer("PLANES", self.tr("Tie planes"),
-                                                      QgsProcessing.TypeVectorPolygon))
+                                                      QgsProcessing.SourceType.TypeVectorPolygon))
         self.addOutput(QgsProcessingOutputMultipleLayers("CORRECTED", self.tr("Corrected strips")))
         self._add_qc_outputs()
         self.addOutput(QgsProcessingOutputNumber("SIGMA0", self.tr("sigma0 (a posteriori)")))
@@ -491,7 +491,7 @@ class PlanesAlgorithm(StripCalAlgorithm):
 
     def init_outputs(self):
         self.addOutput(QgsProcessingOutputVectorLayer("PLANES", self.tr("Tie planes"),
-                                                      QgsProcessing.TypeVectorPolygon))
+                                                      QgsProcessing.SourceType.TypeVectorPolygon))
         self.addOutput(QgsProcessingOutputNumber("N_PLANES", self.tr("Number of tie planes")))
         self.addOutput(QgsProcessingOutputString("VERDICT", self.tr("Geometry check verdict")))
         self.addOutput(QgsProcessingOutputString("GEOMETRY_WARNINGS", self.tr("Geometry check warnings")))
