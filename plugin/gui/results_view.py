@@ -13,6 +13,7 @@ from qgis.PyQt.QtCore import Qt, QUrl
 from qgis.PyQt.QtGui import QDesktopServices
 from qgis.PyQt.QtWidgets import QTableWidgetItem
 
+from ..core.config import DEFAULT_ESTIMATE
 from ..core.errors import StripCalError
 from . import layers
 
@@ -50,13 +51,13 @@ def format_value(value, unit):
     return f"{value:+.{digits}f} {unit}".rstrip()
 
 
-def fixed_reason(reason):
+def fixed_reason(reason, mode=None, default=None):
     """Why a parameter was held fixed, in the Estimate tab's words (a default is not the user's)."""
     if not reason:
         return "held at its a priori value"
     if reason.startswith("fixed by the user"):
-        return reason.replace("fixed by the user", "fixed on the Estimate tab (the default for this parameter "
-                              "unless changed there)", 1)
+        who = "fixed by default (Estimate tab)" if mode == default == "fixed" else "fixed on the Estimate tab"
+        return who + reason[len("fixed by the user"):]
     return reason
 
 
@@ -102,7 +103,9 @@ class ResultsPart:
             sigma = p.get("sigma")
             if p.get("fixed"):
                 sigma_text, test = "fixed", "–"
-                tip = fixed_reason(p.get("reason"))
+                base = key.rsplit("_", 1)[0] if key.endswith(("_deg", "_m")) else key
+                mode = ((result.get("calibration") or {}).get("config") or {}).get("estimate", {}).get(base)
+                tip = fixed_reason(p.get("reason"), mode, DEFAULT_ESTIMATE.get(base))
             else:
                 sigma_text = format_value(None if sigma is None else sigma * factor, unit).lstrip("+")
                 tval, sig = p.get("t"), p.get("significant")

@@ -30,7 +30,19 @@ def _unit(key):
     return key, "" if key != "range_scale" else "ppm"
 
 
-def parameter_rows(params):
+def _fixed_reason(name, reason, estimate):
+    """A parameter held fixed because the set-up left it at its default is not "fixed by the user"."""
+    from ..core.config import DEFAULT_ESTIMATE
+
+    if reason.startswith("fixed by the user") and estimate is not None and \
+            estimate.get(name) == DEFAULT_ESTIMATE.get(name) == "fixed":
+        return "fixed by default" + reason[len("fixed by the user"):]
+    return reason
+
+
+def parameter_rows(params, estimate=None):
+    """The report's parameter rows; ``estimate``: the set-up's parameter modes (to tell a
+    default from the user's choice)."""
     rows = []
     for key, p in params.items():
         name, unit = _unit(key)
@@ -38,7 +50,8 @@ def parameter_rows(params):
         rows.append(ParameterRow(
             name=name.replace("_", " "), unit=unit, apriori=p["apriori"] * f, estimate=p["value"] * f,
             sigma=None if p["sigma"] is None else p["sigma"] * f, t_statistic=p.get("t"),
-            significant=p.get("significant"), fixed=bool(p.get("fixed")), reason=p.get("reason") or ""))
+            significant=p.get("significant"), fixed=bool(p.get("fixed")),
+            reason=_fixed_reason(name, p.get("reason") or "", estimate)))
     return rows
 
 
@@ -206,7 +219,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         software=library_versions(),
         inputs=files,
         settings=settings_rows(cfg),
-        parameters=parameter_rows(doc["parameters"]),
+        parameters=parameter_rows(doc["parameters"], cfg.get("estimate")),
         significance_note="two-sided t-test of (estimate - a priori) / sigma at alpha = 0.05",
         correlation=np.asarray(res.correlation), correlation_names=list(res.names),
         sigma0_apriori=1.0, sigma0_aposteriori=float(res.sigma0), dof=int(res.dof),
