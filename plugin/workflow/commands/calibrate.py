@@ -112,7 +112,8 @@ def run(cfg, progress):
         require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
-        outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
+        outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 0.98), timings)
+        progress.update(0.98, "writing calibration.json and moving the results into place")
         timings["total_s"] = time.time() - t0
         cal["json"]["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
         with open(st.path("calibration.json"), "w", encoding="utf-8") as fh:
