@@ -287,7 +287,10 @@ class InstallerPart:
         self.progressBar.setValue(100 if result.ok else 0)
         if result.ok:
             self.log(f"{result.message} (in {result.target}, put on Python's path at every start)")
-            self.message(result.message, Qgis.MessageLevel.Success)
+            from qgis.PyQt.QtCore import QTimer
+
+            # after QGIS's own "Task complete", so that this one is on top
+            QTimer.singleShot(300, lambda: self.message(result.message, Qgis.MessageLevel.Success))
             self.update_install_strip()
             self._run_outcome = None
             self.refresh_status()

@@ -194,7 +194,7 @@ class RegionsPart:
     def _update_regions_count(self, *_args):
         layer = self.regions_layer()
         if layer is None and self._missing_regions:
-            self.regionsCountLabel.setText("regions file missing")
+            self.regionsCountLabel.setText("file missing")
             self.regionsCountLabel.setToolTip(missing_regions_text(self._missing_regions))
             self.regionsCountLabel.setStyleSheet("color: #b00020; font-weight: bold")
         else:

@@ -188,22 +188,26 @@ class ResultsPart:
             QDesktopServices.openUrl(QUrl.fromLocalFile(self._result["out"]))
 
     def load_qc_layers(self):
-        """Before/after height-difference rasters with one symmetric diverging ramp."""
-        pairs = self._outputs().get("qc", [])
-        paths = [q[k] for q in pairs for k in ("before", "after") if q.get(k)]
-        if not paths:
+        """Before/after height-difference rasters, each pair's two on one symmetric diverging
+        ramp (the report's: from the pair's typical "before" differences, so a few centimetres
+        show even where another pair differs by decimetres)."""
+        pairs = [q for q in self._outputs().get("qc", []) if q.get("before") or q.get("after")]
+        if not pairs:
             return []
-        limit = layers.symmetric_limit([q["before"] for q in pairs if q.get("before")] or paths)
+        limits = {tuple(q["pair"]): layers.symmetric_limit([q["before"]] if q.get("before") else [q["after"]])
+                  for q in pairs}
         layers.remove_role("qc")
         added = []
         for k in ("before", "after"):  # one sub-group each, "after" on top: one checkbox compares
             for q in reversed(pairs):
                 if q.get(k):
                     a, b = q["pair"]
-                    lyr = layers.difference_layer(q[k], f"dz {k} {a} / {b}", limit)
+                    limit = limits[tuple(q["pair"])]
+                    lyr = layers.difference_layer(q[k], f"dz {k} {a} / {b} (±{100 * limit:g} cm)", limit)
                     added.append(layers.add_layer(lyr, "qc", subgroup=QC_GROUPS[k], replace=False))
                     layers.group().findLayer(lyr.id()).setExpanded(False)
-        self.log(f"overlap rasters: colour limit ±{limit:g} m")
+        self.log("overlap rasters: colour limits " + ", ".join(f"{a}/{b} ±{100 * v:g} cm"
+                                                                for (a, b), v in limits.items()))
         return added
 
     def load_planes_layer(self):

@@ -125,7 +125,7 @@ def test_a_setup_naming_missing_regions_says_so_and_still_previews(dock, tmp_pat
                                             "regions": "/home/someone/.local/share/QGIS/QGIS3/profiles/default/"
                                                        "stripcal/regions/regions-20261201.gpkg"}}))
     dock.load_setup(str(setup))
-    assert dock.regionsCountLabel.text() == "regions file missing"
+    assert dock.regionsCountLabel.text() == "file missing"
     assert "does not exist" in dock.regionsCountLabel.toolTip()
     dock.refresh_status()
     assert "regions-20261201.gpkg, which does not exist" in dock.statusLabel.text()

@@ -181,8 +181,12 @@ def test_the_task_calibrates_the_small_flight_and_shows_the_results(dock, sim_sm
     # the result layers
     rasters = dock.load_qc_layers()
     assert rasters and all(isinstance(r.renderer(), QgsSingleBandPseudoColorRenderer) for r in rasters)
-    lims = {(r.renderer().classificationMin(), r.renderer().classificationMax()) for r in rasters}
-    assert len(lims) == 1 and sum(next(iter(lims))) == 0.0  # one symmetric ramp for before and after
+    by_pair = {}
+    for r in rasters:  # each pair's before and after on one symmetric ramp
+        by_pair.setdefault(r.name().split(" ", 2)[2], set()).add(
+            (r.renderer().classificationMin(), r.renderer().classificationMax()))
+    assert len(by_pair) == len(rasters) // 2
+    assert all(len(lims) == 1 and sum(next(iter(lims))) == 0.0 for lims in by_pair.values())
     planes = dock.load_planes_layer()
     assert isinstance(planes.renderer(), QgsGraduatedSymbolRenderer)
     assert planes.featureCount() == cal["n_planes"]
