@@ -33,10 +33,10 @@ from ..core.errors import ConfigError, StripCalError
 from . import layers
 from .installer import InstallerPart, missing_packages
 from .maptool import RegionMapTool
-from .messages import operator_message
+from .messages import PARAMETER_LABELS, operator_message
 from .notices import NoticesPart
 from .regions import RegionsPart
-from .results_view import PARAMETER_LABELS, ResultsPart
+from .results_view import ResultsPart
 from .runs import RunsPart
 from .settings import Settings, read_project_setup, relative_setup, write_project_setup
 from .strips_list import StripsPart

@@ -85,18 +85,24 @@ VALUE_WORDS = {
 #: how a failed run is announced (the dock's buttons)
 COMMAND_WORDS = {"calibrate": "Calibration failed", "planes": "Detect planes failed", "check": "Check failed"}
 
-#: estimate.<parameter> keys -> the Estimate tab's row names
-PARAMETER_NAMES = {
-    "boresight_roll": "Bore-sight roll", "boresight_pitch": "Bore-sight pitch",
-    "boresight_heading": "Bore-sight heading", "range_bias": "Range bias", "scan_angle_bias": "Scan-angle offset",
-    "lever_x": "Lever arm x", "lever_y": "Lever arm y", "lever_z": "Lever arm z", "range_scale": "Range scale",
+#: the parameters as the Estimate and Results tabs name them: (label, unit of the config)
+PARAMETER_LABELS = {
+    "boresight_roll": ("Bore-sight roll", "°"),
+    "boresight_pitch": ("Bore-sight pitch", "°"),
+    "boresight_heading": ("Bore-sight heading", "°"),
+    "range_bias": ("Range bias", "m"),
+    "scan_angle_bias": ("Scan-angle offset", "°"),
+    "lever_x": ("Lever arm x", "m"),
+    "lever_y": ("Lever arm y", "m"),
+    "lever_z": ("Lever arm z", "m"),
+    "range_scale": ("Range scale", ""),
 }
 
 
 def dock_label(key):
     """(name, tab) the dock shows for a config key: the key itself, else its nearest section."""
-    if key.startswith("estimate.") and key.split(".")[1] in PARAMETER_NAMES:
-        return PARAMETER_NAMES[key.split(".")[1]], "Estimate"
+    if key.startswith("estimate.") and key.split(".")[1] in PARAMETER_LABELS:
+        return PARAMETER_LABELS[key.split(".")[1]][0], "Estimate"
     parts = key.split(".")
     for n in range(len(parts), 0, -1):
         hit = DOCK_LABELS.get(".".join(parts[:n]))

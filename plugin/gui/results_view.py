@@ -16,19 +16,8 @@ from qgis.PyQt.QtWidgets import QTableWidgetItem
 from ..core.config import DEFAULT_ESTIMATE
 from ..core.errors import StripCalError
 from . import layers
+from .messages import PARAMETER_LABELS
 
-#: how the parameters read in the estimate and results tables: (label, unit of the config)
-PARAMETER_LABELS = {
-    "boresight_roll": ("Bore-sight roll", "°"),
-    "boresight_pitch": ("Bore-sight pitch", "°"),
-    "boresight_heading": ("Bore-sight heading", "°"),
-    "range_bias": ("Range bias", "m"),
-    "scan_angle_bias": ("Scan-angle offset", "°"),
-    "lever_x": ("Lever arm x", "m"),
-    "lever_y": ("Lever arm y", "m"),
-    "lever_z": ("Lever arm z", "m"),
-    "range_scale": ("Range scale", ""),
-}
 MAX_WARNINGS_SHOWN = 3
 QC_GROUPS = {"before": "Overlap dz before calibration", "after": "Overlap dz after calibration"}
 

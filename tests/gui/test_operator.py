@@ -22,20 +22,6 @@ from plugin.core.errors import ConfigError, StripCalError
 pytestmark = pytest.mark.qgis
 
 
-@pytest.fixture
-def dock(qgis_iface, qgis_new_project):
-    from plugin.gui.dock import StripCalDock
-
-    QgsSettings().remove("StripCal")
-    qgis_iface.messageBar().clear_messages()
-    d = StripCalDock(qgis_iface)
-    yield d
-    d.cleanup()
-    d.deleteLater()
-    QgsSettings().remove("StripCal")
-    QgsProject.instance().clear()
-
-
 def touch(path, data=b"x"):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "wb") as fh:

@@ -6,7 +6,7 @@ import os
 import time
 
 import pytest
-from qgis.core import Qgis, QgsGraduatedSymbolRenderer, QgsSettings, QgsSingleBandPseudoColorRenderer
+from qgis.core import Qgis, QgsGraduatedSymbolRenderer, QgsSingleBandPseudoColorRenderer
 from qgis.PyQt.QtCore import QCoreApplication, QEventLoop
 
 from plugin.core.config import load_config
@@ -23,20 +23,6 @@ def wait_until(condition, limit_s=300):
         QCoreApplication.processEvents(QEventLoop.AllEvents, 50)
         time.sleep(0.005)
     QCoreApplication.processEvents()
-
-
-@pytest.fixture
-def dock(qgis_iface, qgis_new_project, tmp_path):
-    from plugin.gui.dock import StripCalDock
-
-    QgsSettings().remove("StripCal")
-    QgsSettings().setValue("StripCal/regions_dir", str(tmp_path / "regions"))
-    qgis_iface.messageBar().clear_messages()
-    d = StripCalDock(qgis_iface)
-    yield d
-    d.cleanup()
-    d.deleteLater()
-    QgsSettings().remove("StripCal")
 
 
 def sim_setup(sim, out):
