@@ -124,6 +124,10 @@ _FLAG = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)(?: (?!or\b|and\b|to\b|for\b|t
 _VERB_FLAG = re.compile(r"\b(use|give|rerun with|set) (?=--)")
 
 
+#: flags that take no value (a word after them belongs to the sentence)
+SWITCHES = ("--overwrite", "--laz", "--split-by-point-source")
+
+
 def _flag_words(match):
     flag, value = match.group(1), match.group(2)
     key = CLI_FLAGS.get(flag)
@@ -131,8 +135,8 @@ def _flag_words(match):
         return match.group(0)
     name, tab = dock_label(key)
     where = f" ({tab} tab)" if tab else ""
-    if flag == "--overwrite":
-        return f"tick “{name}”{where}" + (f" {value}" if value else "")
+    if flag in SWITCHES:
+        return f"“{name}”{where}" + (f" {value}" if value else "")
     if value is None or value.isupper() or key == "config":  # a placeholder such as EPSG:XXXX or DIR
         return f"“{name}”{where}" + (f", e.g. {value}" if value and ":" in value else "")
     if value.replace(".", "").replace("-", "").isdigit() and "_" not in value:
@@ -161,10 +165,9 @@ def dock_wording(text):
     text = _COLUMNS_DICT.sub(_columns_words, text)
     text = _CONFIG_FILE_NOTE.sub("", text)
     text = _KEY_NOTE.sub(lambda m: "" if "--" not in m.group(0) else m.group(0), text)
-    text = re.sub(r"use (?=--overwrite)", "", text)
+    text = re.sub(r"\b(?:use|give|set) (?=--(?:overwrite|laz|split-by-point-source)\b)", "tick ", text)
     text = _VERB_FLAG.sub(lambda m: "set " if m.group(1) in ("use", "rerun with") else "give ", text)
     text = _FLAG.sub(_flag_words, text)
-    text = re.sub(r"\bset tick\b", "tick", text)
     text = re.sub(r"(tick “[^”]*”(?: \([A-Za-z]+ tab\))?) or another folder", r"\1 or choose another output folder", text)
     return text
 
