@@ -15,6 +15,7 @@ from qgis.PyQt.QtCore import pyqtSignal
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
 from ..workflow import pipeline
+from .messages import operator_message
 
 LOG_TAG = "StripCal"
 
@@ -83,7 +84,8 @@ class StripCalTask(QgsTask):
             QgsMessageLog.logMessage(f"{self.description()}: cancelled", LOG_TAG, Qgis.MessageLevel.Warning)
         elif isinstance(self.error, StripCalError):  # the user's to fix: one line, the traceback only
             debug = QgsSettings().value("StripCal/debug", False, bool)  # with the debug setting
-            QgsMessageLog.logMessage(f"{self.description()}: {self.error}" + (f"\n{self.details}" if debug else ""),
+            text = operator_message(self.error).text  # in the dock's words, as the message bar says it
+            QgsMessageLog.logMessage(f"{self.description()}: {text}" + (f"\n{self.details}" if debug else ""),
                                      LOG_TAG, Qgis.MessageLevel.Info if debug else Qgis.MessageLevel.Warning)
         elif self.error is not None:  # a bug: the traceback is what a report needs
             QgsMessageLog.logMessage(f"{self.description()}: {self.error}\n{self.details}", LOG_TAG,

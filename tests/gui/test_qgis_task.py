@@ -88,6 +88,28 @@ def test_a_bug_in_the_worker_is_one_sentence_for_the_operator_and_a_traceback_in
     assert dock.runButton.isEnabled() and not dock.cancelButton.isEnabled()
 
 
+def test_a_user_error_in_the_worker_is_one_sentence_everywhere_and_no_traceback(dock, qgis_iface, tmp_path):
+    from plugin.core.io.staging import OutputStaging
+    from plugin.gui.task import StripCalTask, start
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "calibration.json").write_text("{}")
+
+    def refuse(cfg, progress):  # what calibrate does first in a folder holding results
+        OutputStaging(str(out)).refuse_existing(["calibration.json"])
+
+    panel = log_panel()
+    dock._task = start(StripCalTask({"command": "calibrate"}, dock._task_finished, job=refuse))
+    wait_until(lambda: dock._task is None)
+    (critical,) = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    lines = [text for tag, _level, text in panel if tag == "StripCal"] + [critical, dock.logText.toPlainText(),
+                                                                          dock.statusLabel.text()]
+    for text in lines:
+        assert "Traceback" not in text and "--overwrite" not in text and "overwrite: true" not in text, text
+    assert "Replace earlier results" in critical and "Replace earlier results" in lines[0]
+
+
 def test_a_bad_input_file_gives_its_name_and_no_output(dock, qgis_iface, tmp_path):
     bad = tmp_path / "inputs" / "broken.las"
     bad.parent.mkdir()
