@@ -19,6 +19,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import urllib.parse
 import urllib.request
 from dataclasses import dataclass, field
 
@@ -115,7 +116,8 @@ def fetch_pip_wheel(folder):
     """pip's own wheel from PyPI (for a Python without pip); returns its path."""
     with urllib.request.urlopen(PIP_WHEEL_INDEX, timeout=60) as fh:  # noqa: S310 - fixed https URL
         info = json.load(fh)
-    url = next(u["url"] for u in info["urls"] if u["filename"].endswith("-py3-none-any.whl"))
+    url = urllib.parse.urljoin(PIP_WHEEL_INDEX, next(u["url"] for u in info["urls"]
+                                                     if u["filename"].endswith("-py3-none-any.whl")))
     path = os.path.join(folder, url.rsplit("/", 1)[-1])
     with urllib.request.urlopen(url, timeout=120) as src, open(path, "wb") as dst:  # noqa: S310
         shutil.copyfileobj(src, dst)
