@@ -1,14 +1,6 @@
 """The Python packages StripCal needs beyond QGIS (laspy, lazrs), installed from the dock with
-pip ``--target`` into a folder the plugin owns in the QGIS profile, and put on ``sys.path`` at
-plugin start.
-
-``--target`` works where ``--user`` is refused (Debian 12's PEP 668 "externally managed"
-Python) and needs no administrator rights; ``--no-deps --only-binary :all:`` never replaces
-QGIS's own numpy nor compiles anything. The interpreter is QGIS's own Python (found from
-``sys.exec_prefix``: ``bin/python3.X`` on Linux and macOS, ``python.exe`` on Windows); when
-it has no pip (Debian without python3-pip), pip's own wheel from PyPI runs it. README
-"Installing the Python packages" says the same for the operator.
-"""
+pip ``--target`` into a folder of the plugin in the QGIS profile, put on ``sys.path`` at plugin
+start (docs/ARCHITECTURE.md, "The QGIS dock"; README, "In QGIS")."""
 
 import importlib
 import importlib.util

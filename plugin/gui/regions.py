@@ -1,15 +1,6 @@
 """Candidate plane regions in the dock: drawn on the map into a GeoPackage kept beside the
-user's data (the QGIS project's folder, else beside the output folder), or exported from a
-polygon layer; a set-up that names a missing regions file says so.
-
-Where the file goes (:func:`regions_folder`): ``stripcal-regions/`` beside the project file
-when the project is saved, else beside the output folder, else beside the strips' folder:
-never in the output folder (it must not hold inputs), in an input folder, or in the QGIS
-profile (a set-up pointing there is useless in another profile or on a colleague's machine). Set-up files and
-projects name it with a relative path (``settings.py``).
-
-A part of :class:`~.dock.StripCalDock` (the Planes tab's region widgets).
-"""
+user's data, or exported from a polygon layer; a set-up naming a missing file says so
+(docs/ARCHITECTURE.md, "The QGIS dock")."""
 
 import hashlib
 import os
