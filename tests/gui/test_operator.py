@@ -366,3 +366,19 @@ def test_the_installer_installs_into_its_folder_and_makes_it_importable(tmp_path
     finally:
         sys.path[:] = [p for p in sys.path if p != target]
         sys.modules.pop("stripcal_probe", None)
+
+
+def test_the_plugin_puts_the_profiles_package_folder_on_the_path_at_start(qgis_iface):
+    from qgis.core import QgsApplication
+
+    from plugin.gui import installer
+    from plugin.gui.plugin import StripCalPlugin
+
+    folder = installer.packages_dir(QgsApplication.qgisSettingsDirPath())
+    os.makedirs(folder, exist_ok=True)
+    try:
+        StripCalPlugin(qgis_iface)  # what classFactory builds: nothing of the GUI yet
+        assert sys.path[0] == folder
+    finally:
+        sys.path[:] = [p for p in sys.path if p != folder]
+        shutil.rmtree(os.path.dirname(folder), ignore_errors=True)
