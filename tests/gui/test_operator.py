@@ -261,8 +261,12 @@ def test_defaults_keep_the_data_and_the_installation_of_the_sensor(dock, tmp_pat
     assert cfg["mounting_deg"] == [0.0, 0.0, 180.0]
     assert cfg["sigmas"] == default["sigmas"] and cfg["strip_offsets"] == default["strip_offsets"]
     assert cfg["boresight_deg"] == default["boresight_deg"]
-    assert [dock.mountRollSpin.prefix(), dock.mountPitchSpin.prefix(), dock.mountHeadingSpin.prefix()] == \
-        ["roll ", "pitch ", "heading "]
+    grid = dock.anglesLayout  # the mounting and bore-sight spin boxes under roll / pitch / heading
+    assert [grid.itemAtPosition(0, c).widget().text() for c in (1, 2, 3)] == ["roll", "pitch", "heading"]
+    assert [grid.itemAtPosition(r, 0).widget().text() for r in (1, 2)] == ["Mounting", "Bore-sight"]
+    assert [grid.itemAtPosition(1, c).widget() for c in (1, 2, 3)] == [dock.mountRollSpin, dock.mountPitchSpin,
+                                                                      dock.mountHeadingSpin]
+    assert grid.itemAtPosition(2, 3).widget() is dock.boreHeadingSpin
 
 
 def test_the_log_tab_keeps_following_new_lines(dock):
