@@ -24,6 +24,8 @@ RESULT_FILES = ("calibration.json", "report.pdf", "planes.gpkg")
 class RunsPart:
     """Preview, runs and the readiness of the set-up."""
 
+    _preview_problem = None  # why the footprints of the chosen strips could not be drawn
+
     # ------------------------------------------------------------------ readiness
     def readiness(self, command="calibrate"):
         """The first thing that stops a run of ``command`` now (an OperatorMessage), or None."""
@@ -43,6 +45,8 @@ class RunsPart:
             return OperatorMessage(f"{len(gone)} strip file{'s' if len(gone) > 1 else ''} not found "
                                    f"({', '.join(gone[:3])}{' …' if len(gone) > 3 else ''}): remove "
                                    f"{'them' if len(gone) > 1 else 'it'} or add the files again (Data tab).")
+        if self._preview_problem:  # the strips' footprints could not be read: the run would fail the same way
+            return OperatorMessage(self._preview_problem)
         if command == "calibrate":
             if not cfg["trajectory"]:
                 return OperatorMessage("Choose the trajectory file of the flight, SBET or ASCII (Data tab).")
@@ -90,9 +94,11 @@ class RunsPart:
             self.log(f"footprints: {operator_message(exc).text}")
             return
         if not cfg["strips"] or not all(os.path.isfile(p) for p in cfg["strips"]):
+            self._preview_problem = None
             layers.remove_role("footprints")
             layers.remove_role("flight_lines")
             return
+        self._preview_problem = None
         self._preview_task = StripCalTask(cfg, self._preview_finished, job=pipeline.preview,
                                           description="StripCal footprints")
         start(self._preview_task)
@@ -102,7 +108,9 @@ class RunsPart:
             return
         self._preview_task = None
         if task.error is not None and not task.cancelled:
-            self.log(f"footprints: {operator_message(task.error).text}")
+            self._preview_problem = operator_message(task.error).text
+            self.log(f"footprints: {self._preview_problem}")
+            self.refresh_status()
         elif task.result is not None:
             self.show_preview(task.result)
             for w in task.result.get("warnings", []):

@@ -11,6 +11,7 @@ from qgis.PyQt.QtCore import QCoreApplication, QEventLoop
 
 from plugin.core.config import load_config
 from plugin.core.errors import Cancelled
+from tests.conftest import ROOT
 
 pytestmark = pytest.mark.qgis
 
@@ -108,6 +109,20 @@ def test_a_user_error_in_the_worker_is_one_sentence_everywhere_and_no_traceback(
     for text in lines:
         assert "Traceback" not in text and "--overwrite" not in text and "overwrite: true" not in text, text
     assert "Replace earlier results" in critical and "Replace earlier results" in lines[0]
+
+
+def test_a_strip_that_cannot_be_read_is_named_on_the_status_line_before_any_run(dock, tmp_path):
+    empty = os.path.join(ROOT, "..", "shared", "realdata", "las-corpus", "las", "no-points.las")  # beside the clone
+    if not os.path.isfile(empty):
+        pytest.skip("the shared LAS corpus is not here")
+    dock.show()
+    dock.add_strips([empty])
+    wait_until(lambda: dock._preview_problem is not None and dock._preview_task is None, 60)
+    dock.refresh_status()
+    assert "no-points.las: the file holds no points" in dock.statusLabel.text()
+    dock.set_strips([])  # gone with the strip
+    dock.refresh_status()
+    assert dock.statusLabel.text().startswith("Add the strips")
 
 
 def test_a_bad_input_file_gives_its_name_and_no_output(dock, qgis_iface, tmp_path):
