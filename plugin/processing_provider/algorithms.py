@@ -396,13 +396,15 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
 
     def _qc_outputs(self, pairs, context):
         rasters = [q[k] for q in pairs for k in ("before", "after") if q.get(k)]
-        if rasters:
-            limit = layers.symmetric_limit([q["before"] for q in pairs if q.get("before")])
-            for q in pairs:
-                for k in ("before", "after"):
-                    if q.get(k):
-                        self._load_on_completion(context, q[k], f"dz {k} {q['pair'][0]} / {q['pair'][1]}",
-                                                 "QC_RASTERS", _style_difference(limit))
+        for q in pairs:  # each pair's before and after on one ramp, as in the dock and the report
+            given = [q[k] for k in ("before", "after") if q.get(k)]
+            if not given:
+                continue
+            limit = layers.symmetric_limit(given[:1])
+            for k in ("before", "after"):
+                if q.get(k):
+                    self._load_on_completion(context, q[k], f"dz {k} {q['pair'][0]} / {q['pair'][1]}",
+                                             "QC_RASTERS", _style_difference(limit))
         stats = [{k: v for k, v in q.items() if k not in ("before", "after")} for q in pairs]
         return {"QC_RASTERS": rasters, "QC_STATISTICS": json.dumps(stats)}
 
