@@ -31,7 +31,7 @@ from qgis.PyQt.QtWidgets import (
 from ..core.config import DEFAULT_ESTIMATE, PARAMETERS, load_config, save_config
 from ..core.errors import ConfigError, StripCalError
 from . import layers
-from .installer import InstallerPart, missing_packages
+from .installer import InstallerPart
 from .maptool import RegionMapTool
 from .messages import PARAMETER_LABELS, operator_message
 from .notices import NoticesPart
