@@ -58,6 +58,7 @@ DOCK_LABELS = {
     "planes.max_points_per_plane_strip": ("Sample/plane", "Planes"),
     "planes": ("Tie planes", "Planes"),
     "config": ("Set-up file", None),
+    "calibration": ("Calibration file (calibration.json)", None),
 }
 
 #: command-line flag -> config key, for messages the core words for the command line
@@ -73,7 +74,7 @@ CLI_FLAGS = {
     "--control-mode": "planes.control_mode", "--height-range": "planes.height_range",
     "--max-sigma": "planes.max_sigma_m", "--min-points": "planes.min_points",
     "--min-extent": "planes.min_extent_m", "--strip-offsets": "strip_offsets", "--cell-size": "qc.cell_size_m",
-    "--config": "config",
+    "--config": "config", "--calibration": "calibration",
 }
 
 #: config values -> the dock's words for them (choices shown in the combo boxes)
