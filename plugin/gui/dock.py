@@ -426,7 +426,7 @@ class StripCalDock(StripsPart, RegionsPart, RunsPart, ResultsPart, InstallerPart
         try:
             write_project_setup(self.prepare(self.config()))
         except StripCalError as exc:
-            self.log(f"set-up not stored in the project: {operator_message(exc).text}")
+            self.log(f"set-up not stored in the project: {operator_message(exc, tab_of=self.tab_of).text}")
 
     def load_from_project(self, *_args):
         cfg = read_project_setup()

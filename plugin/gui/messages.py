@@ -5,86 +5,16 @@ import re
 import traceback
 from dataclasses import dataclass
 
+from ..core import options as schema
 from ..core.errors import Cancelled, ConfigError, StripCalError
+from ..core.schema import Boolean, Choice
 
-# --- the dock's names for the options --------------------------------------------------
-# OPERATOR-OPTIONS (until the option schema lands on main: then schema.label(key, "dock")
-# replaces DOCK_LABELS and schema's CLI flags replace CLI_FLAGS)
-#: config key (or section prefix) -> (the dock's name of the option, its tab)
-DOCK_LABELS = {
-    "strips": ("Strips", "Data"),
-    "split_by_point_source": ("Split files by point source ID", "Data"),
-    "crs": ("CRS", "Data"),
-    "trajectory": ("Trajectory file", "Data"),
-    "trajectory_format": ("Trajectory format", "Data"),
-    "trajectory_ascii": ("ASCII columns", "Data"),
-    "time_system": ("LAS time", "Data"),
-    "gps_week": ("GPS week", "Data"),
-    "time_offset_s": ("Time offset", "Data"),
-    "max_gap_s": ("Longest gap", "Data"),
-    "out": ("Output folder", "Data"),
-    "overwrite": ("Replace earlier results", "Data"),
-    "output.laz": ("Corrected as", "Data"),
-    "output.correction_method": ("Correction", "Data"),
-    "output": ("Output", "Data"),
-    "qc.cell_size_m": ("QC cell size", "Data"),
-    "lever_arm": ("Lever arm", "Sensor"),
-    "mounting_deg": ("Scanner mounting", "Sensor"),
-    "boresight_deg": ("Bore-sight, a priori", "Sensor"),
-    "range_bias_m": ("Range bias", "Sensor"),
-    "scan_angle_bias_deg": ("Scan-angle offset", "Sensor"),
-    "range_scale": ("Range scale", "Sensor"),
-    "sigmas.position_m": ("Position accuracy", "Sensor"),
-    "sigmas.position_vertical_m": ("Vertical position accuracy", "Sensor"),
-    "sigmas.attitude_deg": ("Roll, pitch accuracy", "Sensor"),
-    "sigmas.heading_deg": ("Heading accuracy", "Sensor"),
-    "sigmas.range_m": ("Range accuracy", "Sensor"),
-    "sigmas.scan_angle_deg": ("Scan-angle accuracy", "Sensor"),
-    "sigmas": ("Observation accuracies", "Sensor"),
-    "estimate": ("What to estimate", "Estimate"),
-    "strip_offsets": ("Per-strip offsets", "Estimate"),
-    "adjustment.max_iterations": ("Max. iterations", "Estimate"),
-    "adjustment.alpha": ("Test level α", "Estimate"),
-    "adjustment.snooping": ("Reject blunders", "Estimate"),
-    "adjustment": ("Adjustment", "Estimate"),
-    "planes.source": ("Tie-plane source", "Planes"),
-    "planes.regions": ("Candidate regions", "Planes"),
-    "planes.height_range": ("Height range", "Planes"),
-    "planes.control": ("Control planes", "Planes"),
-    "planes.control_mode": ("Control planes", "Planes"),
-    "planes.max_sigma_m": ("Max. σ0", "Planes"),
-    "planes.min_points": ("Min. points", "Planes"),
-    "planes.min_extent_m": ("Min. extent", "Planes"),
-    "planes.max_points_per_plane_strip": ("Sample/plane", "Planes"),
-    "planes": ("Tie planes", "Planes"),
-    "config": ("Set-up file", None),
-    "calibration": ("Calibration file (calibration.json)", None),
-}
-
-#: command-line flag -> config key, for messages the core words for the command line
-CLI_FLAGS = {
-    "--strips": "strips", "--split-by-point-source": "split_by_point_source", "--crs": "crs",
-    "--trajectory": "trajectory", "--trajectory-format": "trajectory_format", "--time-system": "time_system",
-    "--gps-week": "gps_week", "--time-offset": "time_offset_s", "--max-gap": "max_gap_s",
-    "--lever-arm": "lever_arm", "--mounting": "mounting_deg", "--boresight": "boresight_deg",
-    "--out": "out", "--overwrite": "overwrite", "--laz": "output.laz", "--estimate": "estimate",
-    "--sigma-position": "sigmas.position_m", "--sigma-attitude": "sigmas.attitude_deg",
-    "--sigma-range": "sigmas.range_m", "--sigma-scan-angle": "sigmas.scan_angle_deg",
-    "--planes": "planes.source", "--regions": "planes.regions", "--control": "planes.control",
-    "--control-mode": "planes.control_mode", "--height-range": "planes.height_range",
-    "--max-sigma": "planes.max_sigma_m", "--min-points": "planes.min_points",
-    "--min-extent": "planes.min_extent_m", "--strip-offsets": "strip_offsets", "--cell-size": "qc.cell_size_m",
-    "--config": "config", "--calibration": "calibration",
-}
-
-#: config values -> the dock's words for them (choices shown in the combo boxes)
-VALUE_WORDS = {
-    "week_seconds": "GPS seconds of week", "adjusted_standard": "Adjusted standard GPS time",
-}
-# END OPERATOR-OPTIONS
-
+# --- the dock's names for the options (the option schema's, core/options.py) -------------
 #: how a failed run is announced (the dock's buttons)
 COMMAND_WORDS = {"calibrate": "Calibration failed", "planes": "Detect planes failed", "check": "Check failed"}
+
+#: keys that are not options of the schema but appear in messages
+OTHER_NAMES = {"config": "Set-up file"}
 
 #: the parameters as the Estimate and Results tabs name them: (label, unit of the config)
 PARAMETER_LABELS = {
@@ -99,23 +29,57 @@ PARAMETER_LABELS = {
     "range_scale": ("Range scale", ""),
 }
 
+#: command-line flag -> option key, for messages the core words for the command line
+CLI_FLAGS = dict({o.cli: o.key for o in schema.OPTIONS if o.cli}, **{"--config": "config"})
+#: flags that take no value (a word after them belongs to the sentence)
+SWITCHES = tuple(o.cli for o in schema.OPTIONS if o.cli and isinstance(o.type, Boolean))
 
-def dock_label(key):
-    """(name, tab) the dock shows for a config key: the key itself, else its nearest section."""
-    if key.startswith("estimate.") and key.split(".")[1] in PARAMETER_LABELS:
-        return PARAMETER_LABELS[key.split(".")[1]][0], "Estimate"
+
+def _option_key(key):
+    """The nearest key the schema knows: the key itself or its section (estimate.lever_x ->
+    estimate), or None."""
     parts = key.split(".")
     for n in range(len(parts), 0, -1):
-        hit = DOCK_LABELS.get(".".join(parts[:n]))
-        if hit:
-            return hit
-    return key.replace("_", " "), None
+        k = ".".join(parts[:n])
+        try:
+            schema.option(k)
+            return k
+        except KeyError:
+            continue
+    return None
 
 
-def option_words(key):
+def dock_label(key, tab_of=None):
+    """(name, tab) the dock shows for a config key (``tab_of(option key)`` -> the tab's title,
+    or None: no tab named)."""
+    tab_of = tab_of or (lambda _k: None)
+    parts = key.split(".")
+    if parts[0] == "estimate" and len(parts) > 1 and parts[1] in PARAMETER_LABELS:
+        return PARAMETER_LABELS[parts[1]][0], tab_of("estimate")
+    if key in OTHER_NAMES:
+        return OTHER_NAMES[key], None
+    found = _option_key(key)
+    if found is None:
+        return key.replace("_", " "), None
+    return schema.label(found, "dock"), tab_of(found)
+
+
+def option_words(key, tab_of=None):
     """“Name” (Tab tab): how a message in the dock names an option."""
-    name, tab = dock_label(key)
+    name, tab = dock_label(key, tab_of)
     return f"“{name}” ({tab} tab)" if tab else f"“{name}”"
+
+
+def value_words(key, value):
+    """A value as the dock's combo box shows it (a choice's label), else as given."""
+    try:
+        t = schema.option(key).type
+    except KeyError:
+        return value
+    if isinstance(t, Choice) and value in t.values:
+        label = t.labels[list(t.values).index(value)]
+        return label[:1].upper() + label[1:]
+    return value
 
 
 # --- rewriting the core's command-line wording -------------------------------------------
@@ -125,16 +89,12 @@ _FLAG = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)(?: (?!or\b|and\b|to\b|for\b|t
 _VERB_FLAG = re.compile(r"\b(use|give|rerun with|set) (?=--)")
 
 
-#: flags that take no value (a word after them belongs to the sentence)
-SWITCHES = ("--overwrite", "--laz", "--split-by-point-source")
-
-
-def _flag_words(match):
+def _flag_words(match, tab_of=None):
     flag, value = match.group(1), match.group(2)
     key = CLI_FLAGS.get(flag)
     if key is None:
         return match.group(0)
-    name, tab = dock_label(key)
+    name, tab = dock_label(key, tab_of)
     where = f" ({tab} tab)" if tab else ""
     if flag in SWITCHES:
         return f"“{name}”{where}" + (f" {value}" if value else "")
@@ -142,7 +102,7 @@ def _flag_words(match):
         return f"“{name}”{where}" + (f", e.g. {value}" if value and ":" in value else "")
     if value.replace(".", "").replace("-", "").isdigit() and "_" not in value:
         return f"“{name}” = {value}{where}"
-    return f"“{name}” = “{VALUE_WORDS.get(value, value)}”{where}"
+    return f"“{name}” = “{value_words(key, value)}”{where}"
 
 
 _COLUMNS_DICT = re.compile(r"(?:\(columns=)?\{('[A-Za-z_]+': [^{}]+)\}\)?")
@@ -157,18 +117,19 @@ def _columns_words(match):
         text = ",".join(k for k, _v in sorted(pairs, key=lambda kv: int(kv[1])))
     else:
         text = ",".join(f"{k}={v.strip(chr(39))}" for k, v in pairs)
-    return f"(“ASCII columns”: {text})"
+    return f"(“{schema.label('trajectory_ascii', 'dock')}”: {text})"
 
 
-def dock_wording(text):
+def dock_wording(text, tab_of=None):
     """A core message worded for the command line, in the dock's words (flags -> option names,
     Python dicts of columns -> the ASCII columns field's text)."""
     text = _COLUMNS_DICT.sub(_columns_words, text)
     text = _CONFIG_FILE_NOTE.sub("", text)
     text = _KEY_NOTE.sub(lambda m: "" if "--" not in m.group(0) else m.group(0), text)
-    text = re.sub(r"\b(?:use|give|set) (?=--(?:overwrite|laz|split-by-point-source)\b)", "tick ", text)
+    switches = "|".join(re.escape(f) for f in SWITCHES)
+    text = re.sub(rf"\b(?:use|give|set) (?=(?:{switches})\b)", "tick ", text)
     text = _VERB_FLAG.sub(lambda m: "set " if m.group(1) in ("use", "rerun with") else "give ", text)
-    text = _FLAG.sub(_flag_words, text)
+    text = _FLAG.sub(lambda m: _flag_words(m, tab_of), text)
     text = re.sub(r"(tick “[^”]*”(?: \([A-Za-z]+ tab\))?) or another folder", r"\1 or choose another output folder", text)
     return text
 
@@ -193,8 +154,9 @@ class OperatorMessage:
     bug: bool = False
 
 
-def operator_message(exc, command=None, details=None):
-    """The operator's reading of an exception raised by StripCal (or by a bug in it)."""
+def operator_message(exc, command=None, details=None, tab_of=None):
+    """The operator's reading of an exception raised by StripCal (or by a bug in it);
+    ``tab_of(option key)``: the dock tab that shows an option (None: no tab named)."""
     prefix = f"{COMMAND_WORDS.get(command, command)}: " if command else ""
     if isinstance(exc, Cancelled):
         return OperatorMessage(_sentence(f"{prefix}cancelled; no partial output was kept"))
@@ -202,11 +164,11 @@ def operator_message(exc, command=None, details=None):
         raw = str(exc)
         head = f"config key '{exc.key}': "
         body = raw[len(head):] if raw.startswith(head) else raw
-        return OperatorMessage(_sentence(f"{prefix}{option_words(exc.key)}: {dock_wording(body)}"))
+        return OperatorMessage(_sentence(f"{prefix}{option_words(exc.key, tab_of)}: {dock_wording(body, tab_of)}"))
     if isinstance(exc, StripCalError):
-        text = dock_wording(str(exc))
+        text = dock_wording(str(exc), tab_of)
         if "no line with numbers" in text:  # most often a binary SBET read as text
-            text += f"; if it is a binary SBET file, set {option_words('trajectory_format')} to Automatic or SBET"
+            text += f"; if it is a binary SBET file, set {option_words('trajectory_format', tab_of)} to Automatic or SBET"
         return OperatorMessage(_sentence(prefix + text))
     if isinstance(exc, OSError):  # e.g. a set-up file that cannot be written
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
@@ -216,8 +178,3 @@ def operator_message(exc, command=None, details=None):
     return OperatorMessage(
         _sentence(f"{prefix}StripCal stopped on an unexpected error ({what}); the details are in QGIS's log "
                   "panel (StripCal tab): please send them with your report"), details=tb, bug=True)
-
-
-def setup_problem_text(key, what_to_do):
-    """One sentence for a set-up the dock refuses before starting: the option and what to do."""
-    return _sentence(f"{option_words(key)}: {what_to_do}")

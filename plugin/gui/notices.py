@@ -10,6 +10,7 @@ import datetime
 from qgis.core import Qgis, QgsMessageLog
 from qgis.PyQt.QtWidgets import QPushButton
 
+from ..core import options as schema
 from .messages import OperatorMessage, operator_message
 
 LOG_TAG = "StripCal"
@@ -21,6 +22,21 @@ class NoticesPart:
     """Status line, Log tab and message bar of the dock."""
 
     _run_outcome = None  # (text, is_error) of the last run, shown until the set-up changes
+
+    def tab_of(self, key):
+        """The title of the tab that shows option ``key`` (found from its widget), or None."""
+        try:
+            o = schema.option(key)
+        except KeyError:
+            return None
+        for name in o.dock_widgets + ((o.dock_check,) if o.dock_check else ()):
+            w = getattr(self, name, None)
+            while w is not None:
+                index = self.tabs.indexOf(w)
+                if index >= 0:
+                    return self.tabs.tabText(index)
+                w = w.parentWidget()
+        return None
 
     def set_status(self, text, error=False):
         self.statusLabel.setText(text)
@@ -71,7 +87,7 @@ class NoticesPart:
         Log tab; a traceback goes to QGIS's log panel only (see :data:`DEBUG_SETTING`)."""
         if isinstance(exc, str):
             exc = OperatorMessage(exc)
-        msg = exc if isinstance(exc, OperatorMessage) else operator_message(exc, command, details)
+        msg = exc if isinstance(exc, OperatorMessage) else operator_message(exc, command, details, self.tab_of)
         self.log(f"error: {msg.text}")
         self.message(msg.text, Qgis.MessageLevel.Critical, action=action)
         self.set_run_outcome(msg.text, error=True)

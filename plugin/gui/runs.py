@@ -36,7 +36,7 @@ class RunsPart:
         try:
             cfg = self.config(command)
         except StripCalError as exc:
-            return operator_message(exc)
+            return operator_message(exc, tab_of=self.tab_of)
         if not cfg["strips"]:
             return OperatorMessage("Add the strips: the LAS/LAZ files of the flight (Data tab: Add…, From layers, "
                                    "or drop them on the list).")
@@ -59,7 +59,7 @@ class RunsPart:
             held = [f for f in RESULT_FILES if os.path.exists(os.path.join(cfg["out"], f))]
             if held:
                 return OperatorMessage(f"The output folder {cfg['out']} already holds the results of an earlier run "
-                                       f"({', '.join(held)}): tick {option_words('overwrite')} or choose another "
+                                       f"({', '.join(held)}): tick {option_words('overwrite', self.tab_of)} or choose another "
                                        "output folder.")
         problem = self.regions_problem(cfg)
         if problem:
@@ -67,7 +67,7 @@ class RunsPart:
         control = cfg["planes"]["control"]
         if control and not os.path.isfile(control):
             return OperatorMessage(f"The control planes file {control} does not exist: choose it again or untick "
-                                   f"{option_words('planes.control')}.")
+                                   f"{option_words('planes.control', self.tab_of)}.")
         return None
 
     def ready_text(self):
@@ -91,7 +91,7 @@ class RunsPart:
         try:
             cfg = self.config("check")
         except StripCalError as exc:  # the status line says what is wrong; the strips still show
-            self.log(f"footprints: {operator_message(exc).text}")
+            self.log(f"footprints: {operator_message(exc, tab_of=self.tab_of).text}")
             return
         if not cfg["strips"] or not all(os.path.isfile(p) for p in cfg["strips"]):
             self._preview_problem = None
@@ -108,7 +108,7 @@ class RunsPart:
             return
         self._preview_task = None
         if task.error is not None and not task.cancelled:
-            self._preview_problem = operator_message(task.error).text
+            self._preview_problem = operator_message(task.error, tab_of=self.tab_of).text
             self.log(f"footprints: {self._preview_problem}")
             self.refresh_status()
         elif task.result is not None:

@@ -179,10 +179,10 @@ def user_errors(tmp_path):
     return errors
 
 
-def test_user_errors_read_as_one_sentence_in_the_docks_words(tmp_path):
+def test_user_errors_read_as_one_sentence_in_the_docks_words(dock, tmp_path):
     from plugin.gui.messages import operator_message
 
-    texts = [operator_message(e, "calibrate") for e in user_errors(tmp_path)]
+    texts = [operator_message(e, "calibrate", tab_of=dock.tab_of) for e in user_errors(tmp_path)]
     for msg in texts:
         t = msg.text
         assert not msg.bug and not msg.details
@@ -193,11 +193,11 @@ def test_user_errors_read_as_one_sentence_in_the_docks_words(tmp_path):
     assert "tick “Replace earlier results” (Data tab) or choose another output folder" in by_case[0]
     assert "(overwrite: true)" not in by_case[0]
     assert "“Trajectory format” (Data tab) to Automatic or SBET" in by_case[1]
-    assert "(“ASCII columns”: time,lat)" in by_case[2]
-    assert "“CRS” (Data tab), e.g. EPSG:XXXX" in by_case[3]
+    assert "(“ASCII trajectory”: time,lat)" in by_case[2]
+    assert "“CRS of the strips (overrides the files')” (Data tab), e.g. EPSG:XXXX" in by_case[3]
     assert "“GPS week” (Data tab)" in by_case[4]
     assert by_case[6].startswith("Calibration failed: “GPS week” (Data tab): expected a GPS week number")
-    assert "“Min. points” (Planes tab)" in by_case[7]
+    assert "“Plane acceptance: min. points” (Planes tab)" in by_case[7]
     assert "“Lever arm x” (Estimate tab)" in by_case[8]
 
 
