@@ -89,12 +89,12 @@ _FLAG = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)(?: (?!or\b|and\b|to\b|for\b|t
 _VERB_FLAG = re.compile(r"\b(use|give|rerun with|set) (?=--)")
 
 
-def _flag_words(match, tab_of=None):
+def _flag_words(match, tab_of=None, front="dock"):
     flag, value = match.group(1), match.group(2)
     key = CLI_FLAGS.get(flag)
     if key is None:
         return match.group(0)
-    name, tab = dock_label(key, tab_of)
+    name, tab = dock_label(key, tab_of) if front == "dock" else (schema.label(key, front), None)
     where = f" ({tab} tab)" if tab else ""
     if flag in SWITCHES:
         return f"“{name}”{where}" + (f" {value}" if value else "")
@@ -117,19 +117,20 @@ def _columns_words(match):
         text = ",".join(k for k, _v in sorted(pairs, key=lambda kv: int(kv[1])))
     else:
         text = ",".join(f"{k}={v.strip(chr(39))}" for k, v in pairs)
-    return f"(“{schema.label('trajectory_ascii', 'dock')}”: {text})"
+    return f"(“{schema.label('trajectory_ascii', 'report')}”: {text})"
 
 
-def dock_wording(text, tab_of=None):
+def dock_wording(text, tab_of=None, front="dock"):
     """A core message worded for the command line, in the dock's words (flags -> option names,
-    Python dicts of columns -> the ASCII columns field's text)."""
+    Python dicts of columns -> the ASCII columns field's text); ``front`` "processing": in the
+    Processing dialog's (the parameters' names)."""
     text = _COLUMNS_DICT.sub(_columns_words, text)
     text = _CONFIG_FILE_NOTE.sub("", text)
     text = _KEY_NOTE.sub(lambda m: "" if "--" not in m.group(0) else m.group(0), text)
     switches = "|".join(re.escape(f) for f in SWITCHES)
     text = re.sub(rf"\b(?:use|give|set) (?=(?:{switches})\b)", "tick ", text)
     text = _VERB_FLAG.sub(lambda m: "set " if m.group(1) in ("use", "rerun with") else "give ", text)
-    text = _FLAG.sub(lambda m: _flag_words(m, tab_of), text)
+    text = _FLAG.sub(lambda m: _flag_words(m, tab_of, front), text)
     text = re.sub(r"(tick “[^”]*”(?: \([A-Za-z]+ tab\))?) or another folder", r"\1 or choose another output folder", text)
     return text
 
@@ -178,3 +179,16 @@ def operator_message(exc, command=None, details=None, tab_of=None):
     return OperatorMessage(
         _sentence(f"{prefix}StripCal stopped on an unexpected error ({what}); the details are in QGIS's log "
                   "panel (StripCal tab): please send them with your report"), details=tb, bug=True)
+
+
+def processing_text(exc):
+    """A StripCalError in the Processing dialog's words (its parameters named, not flags)."""
+    if isinstance(exc, ConfigError):
+        raw = str(exc)
+        head = f"config key '{exc.key}': "
+        body = raw[len(head):] if raw.startswith(head) else raw
+        found = _option_key(exc.key)
+        name = schema.label(found, "processing") if found else exc.key
+        return _sentence(f"{name}: {dock_wording(body, front='processing')}")
+    return _sentence(dock_wording(str(exc), front="processing"))
+

@@ -42,6 +42,7 @@ from ..core.schema import Boolean, Choice, Integer, Number, Path, PathList, Vect
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
 from ..gui import layers
+from ..gui.messages import processing_text
 from ..workflow import pipeline
 
 ICON = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
@@ -284,7 +285,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             over = self.overrides(parameters, context, base, feedback)
             cfg = load_config(source, **{k: v for k, v in over.items() if v is not None})
         except StripCalError as exc:
-            raise QgsProcessingException(str(exc)) from exc
+            raise QgsProcessingException(processing_text(exc)) from exc
         if not cfg["strips"]:
             raise QgsProcessingException("STRIPS: give the strips (LAS/LAZ files) or a set-up file that lists them")
         if self.COMMAND in option("trajectory").commands and self.TRAJECTORY_REQUIRED and not cfg["trajectory"]:
@@ -302,7 +303,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         except Cancelled as exc:
             raise QgsProcessingException(f"{self.COMMAND}: cancelled; no partial output was kept") from exc
         except StripCalError as exc:
-            raise QgsProcessingException(f"{self.COMMAND}: {exc}") from exc
+            raise QgsProcessingException(f"{self.COMMAND}: {processing_text(exc)}") from exc
         for w in result.get("warnings", []):
             feedback.pushWarning(w)
         out = {self.OUTPUT: result.get("out", cfg["out"])}

@@ -201,6 +201,16 @@ def test_user_errors_read_as_one_sentence_in_the_docks_words(dock, tmp_path):
     assert "“Lever arm x” (Estimate tab)" in by_case[8]
 
 
+def test_processing_names_its_parameters_not_flags(tmp_path):
+    from plugin.gui.messages import processing_text
+
+    texts = [processing_text(e) for e in user_errors(tmp_path)]
+    assert "tick “Replace earlier results (OVERWRITE)” or choose another output folder" in texts[0]
+    assert texts[6].startswith("GPS week (GPS_WEEK): ")
+    for t in texts:
+        assert not re.search(r"(?<![\w-])--[a-z]", t) and "config key" not in t, t
+
+
 def test_a_bug_is_named_as_one_and_keeps_its_traceback_for_the_log_panel():
     from plugin.gui.messages import operator_message
 

@@ -128,8 +128,9 @@ def test_parameters_override_the_setup_file(provider, tmp_path):
     assert cfg == load_config(path, out=str(tmp_path / "out"))
     with pytest.raises(QgsProcessingException, match="STRIPS"):
         alg.build_config({"OUTPUT": str(tmp_path / "o")}, ctx, fb)
-    with pytest.raises(QgsProcessingException, match="boresight_deg"):  # the config's check, naming the key
+    with pytest.raises(QgsProcessingException, match="BORESIGHT_HEADING") as err:  # the parameter named
         alg.build_config({"CONFIG": path, "BORESIGHT_HEADING": 9.0, "OUTPUT": str(tmp_path / "o")}, ctx, fb)
+    assert "config key" not in str(err.value) and "--" not in str(err.value)
 
 
 def test_a_regions_layer_is_written_in_the_strips_crs(provider, tmp_path):
