@@ -46,8 +46,27 @@ def missing_packages(include_optional=False):
             if importlib.util.find_spec(module) is None]
 
 
+#: (numpy below this version, the SciPy releases that still run with it): --no-deps does not check
+SCIPY_FOR_NUMPY = (((1, 23, 5), "scipy>=1.9,<1.12"), ((1, 25, 2), "scipy>=1.10,<1.16"))
+
+
+def _version(text):
+    return tuple(int(x) for x in re.findall(r"\d+", text)[:3])
+
+
 def requirements(names):
+    """pip requirements for ``names``; SciPy pinned to a release that runs with QGIS's numpy."""
     table = dict((pip.split(">")[0].split("=")[0].split("<")[0], pip) for _m, pip in REQUIRED + OPTIONAL)
+    try:
+        from importlib import metadata
+
+        numpy = _version(metadata.version("numpy"))
+    except Exception:  # noqa: BLE001 - no numpy metadata: leave SciPy unpinned
+        numpy = None
+    for below, spec in SCIPY_FOR_NUMPY:
+        if numpy is not None and numpy < below:
+            table["scipy"] = spec
+            break
     return [table.get(n, n) for n in names]
 
 

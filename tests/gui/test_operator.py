@@ -336,6 +336,13 @@ def test_the_installer_uses_pip_target_never_user_and_keeps_qgiss_numpy(tmp_path
     assert cmd[cmd.index("--target") + 1] == folder and "--user" not in cmd
     assert "--no-deps" in cmd and ":all:" in cmd  # never a second numpy, never a compiler
     assert cmd[-2:] == ["laspy>=2.4,<3", "lazrs>=0.5,<1"]
+    import numpy
+
+    scipy = installer.requirements(["scipy"])[0]  # a SciPy that runs with this numpy (1.24 here)
+    if installer._version(numpy.__version__) < (1, 25, 2):
+        assert scipy in ("scipy>=1.9,<1.12", "scipy>=1.10,<1.16")
+    else:
+        assert scipy == "scipy"
     python, has_pip = installer.find_python()
     assert python is not None and has_pip  # this very Python, found from sys.exec_prefix
 
