@@ -9,12 +9,13 @@ as QGIS deletes a task whose wrapper was garbage-collected.
 import copy
 import traceback
 
-from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsTask
+from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsSettings, QgsTask
 from qgis.PyQt.QtCore import pyqtSignal
 
 from ..core.errors import Cancelled, StripCalError
 from ..core.progress import Progress
 from ..workflow import pipeline
+from .messages import operator_message
 
 LOG_TAG = "StripCal"
 
@@ -55,7 +56,7 @@ class StripCalTask(QgsTask):
 
     def __init__(self, config, on_finished=None, job=None, description=None):
         command = config.get("command", "calibrate")
-        super().__init__(description or f"StripCal {command}", QgsTask.CanCancel)
+        super().__init__(description or f"StripCal {command}", QgsTask.Flag.CanCancel)
         self.config = copy.deepcopy(config)
         self.job = job or pipeline.run
         self.on_finished = on_finished
@@ -80,10 +81,15 @@ class StripCalTask(QgsTask):
         if not ok and self.error is None:
             self.cancelled = True  # cancelled before run() started
         if self.cancelled:
-            QgsMessageLog.logMessage(f"{self.description()}: cancelled", LOG_TAG, Qgis.Warning)
-        elif self.error is not None:
-            level = Qgis.Critical
-            QgsMessageLog.logMessage(f"{self.description()}: {self.error}\n{self.details}", LOG_TAG, level)
+            QgsMessageLog.logMessage(f"{self.description()}: cancelled", LOG_TAG, Qgis.MessageLevel.Warning)
+        elif isinstance(self.error, StripCalError):  # the user's to fix: one line, the traceback only
+            debug = QgsSettings().value("StripCal/debug", False, bool)  # with the debug setting
+            text = operator_message(self.error).text  # in the dock's words, as the message bar says it
+            QgsMessageLog.logMessage(f"{self.description()}: {text}" + (f"\n{self.details}" if debug else ""),
+                                     LOG_TAG, Qgis.MessageLevel.Info if debug else Qgis.MessageLevel.Warning)
+        elif self.error is not None:  # a bug: the traceback is what a report needs
+            QgsMessageLog.logMessage(f"{self.description()}: {self.error}\n{self.details}", LOG_TAG,
+                                     Qgis.MessageLevel.Critical)
         try:
             if self.on_finished is not None:
                 self.on_finished(self)
