@@ -31,7 +31,19 @@ def _unit(key):
     return key, "" if key != "range_scale" else "ppm"
 
 
-def parameter_rows(params):
+def _fixed_reason(name, reason, estimate):
+    """A parameter held fixed because the set-up left it at its default is not "fixed by the user"."""
+    from ..core.config import DEFAULT_ESTIMATE
+
+    if reason.startswith("fixed by the user") and estimate is not None and \
+            estimate.get(name) == DEFAULT_ESTIMATE.get(name) == "fixed":
+        return "fixed by default" + reason[len("fixed by the user"):]
+    return reason
+
+
+def parameter_rows(params, estimate=None):
+    """The report's parameter rows; ``estimate``: the set-up's parameter modes (to tell a
+    default from the user's choice)."""
     rows = []
     for key, p in params.items():
         name, unit = _unit(key)
@@ -39,7 +51,8 @@ def parameter_rows(params):
         rows.append(ParameterRow(
             name=name.replace("_", " "), unit=unit, apriori=p["apriori"] * f, estimate=p["value"] * f,
             sigma=None if p["sigma"] is None else p["sigma"] * f, t_statistic=p.get("t"),
-            significant=p.get("significant"), fixed=bool(p.get("fixed")), reason=p.get("reason") or ""))
+            significant=p.get("significant"), fixed=bool(p.get("fixed")),
+            reason=_fixed_reason(name, p.get("reason") or "", estimate)))
     return rows
 
 
@@ -131,9 +144,12 @@ def flight_lines(cal, inputs):
 
 
 def blunders(cal, inputs, limit=200):
+    """The report's list of rejected observations: the ``limit`` largest |w| (all are in
+    calibration.json; the report states the total, ``n_rejected``)."""
     res = cal["result"]
     rows = []
-    for r in res.rejected_points()[:limit]:
+    points = sorted(res.rejected_points(), key=lambda r: -abs(r["w"]) if r["w"] is not None else 0.0)
+    for r in points[:limit]:
         k = int(r["strip"])
         rows.append(Blunder(strip=inputs.strips[k].name, point=int(r["point_id"] % 10 ** 10),
                                plane_id=int(r["plane_id"]), w_statistic=r["w"] if r["w"] is not None else float("nan"),
@@ -178,7 +194,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         software=library_versions(),
         inputs=files,
         settings=settings_rows(cfg),
-        parameters=parameter_rows(doc["parameters"]),
+        parameters=parameter_rows(doc["parameters"], cfg.get("estimate")),
         significance_note="two-sided t-test of (estimate - a priori) / sigma at alpha = 0.05",
         correlation=np.asarray(res.correlation), correlation_names=list(res.names),
         sigma0_apriori=1.0, sigma0_aposteriori=float(res.sigma0), dof=int(res.dof),
@@ -191,13 +207,20 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         cross_section=cs,
         planes=plane_footprints(cal, inputs), flight_lines=flight_lines(cal, inputs),
         crs_name=crs_name(inputs.crs.wkt),
-        blunders=blunders(cal, inputs), plane_flags=plane_flags,
+        blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")],
     )
 
 
-def write(path, cfg, inputs, cal, outputs, corrected):
-    write_report(path, build_context(cfg, inputs, cal, outputs, corrected))
+def write(path, cfg, inputs, cal, outputs, corrected, progress=None):
+    """Build the report's context and write the PDF, with progress per page."""
+    from ..core.progress import ensure
+
+    progress = ensure(progress)
+    progress.update(0.0, "report: collecting the results")
+    ctx = build_context(cfg, inputs, cal, outputs, corrected)
+    progress.check()
+    write_report(path, ctx, progress.sub(0.1, 1.0))
 
