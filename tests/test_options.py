@@ -74,6 +74,8 @@ def example(o):
     if o.key == "estimate":
         return ["range_bias=fixed", "lever_z=prior:0.1:0.02"], dict(
             options.DEFAULT_ESTIMATE, range_bias="fixed", lever_z={"prior": 0.1, "sigma": 0.02})
+    if o.cli_const is not None:          # a flag without a value
+        return [], o.cli_const
     if isinstance(t, Boolean):
         return [], True
     if isinstance(t, PathList):
@@ -88,8 +90,8 @@ def example(o):
         v = (t.lo or 0) + 7
         return [str(v)], v
     if isinstance(t, Number):
-        v = o.default + 0.5 * ((t.hi if t.hi is not None else 1.0) - o.default) if t.hi is not None \
-            else o.default + 0.125
+        base = o.default if o.default is not None else (t.lo or 0.0)
+        v = base + 0.5 * ((t.hi if t.hi is not None else 1.0) - base) if t.hi is not None else base + 0.125
         if o.key.endswith("attitude_deg"):
             v = 0.25
         return [repr(v)], v
@@ -107,7 +109,9 @@ def subparsers():
 @pytest.mark.parametrize("command", pipeline.COMMANDS)
 def test_the_cli_exposes_exactly_the_schemas_options(command):
     sub = subparsers()[command]
-    dests = {a.dest: a for a in sub._actions if a.dest not in ("help", "config", "quiet")}
+    # a command's own arguments that are no set-up option (info's FILE... and --json)
+    own = set(getattr(pipeline.command_module(command), "OWN_ARGUMENTS", ()))
+    dests = {a.dest: a for a in sub._actions if a.dest not in ("help", "config", "quiet") and a.dest not in own}
     shown = for_command(command, "cli")
     assert set(dests) == {o.key for o in shown}
     for o in shown:

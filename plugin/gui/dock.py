@@ -33,6 +33,7 @@ from ..core.options import get, put
 from ..core.errors import ConfigError, StripCalError
 from . import bindings, layers
 from .installer import InstallerPart
+from .strip_info import StripInfoPart
 from .maptool import RegionMapTool
 from .messages import PARAMETER_LABELS, operator_message
 from .notices import NoticesPart
@@ -86,7 +87,7 @@ def columns_to_text(columns):
     return ",".join(names)
 
 
-class StripCalDock(StripsPart, RegionsPart, RunsPart, ResultsPart, InstallerPart, NoticesPart,
+class StripCalDock(StripsPart, StripInfoPart, RegionsPart, RunsPart, ResultsPart, InstallerPart, NoticesPart,
                    QgsDockWidget, FORM_CLASS):
     """The dock widget. ``iface`` is QGIS's QgisInterface."""
 
@@ -118,6 +119,7 @@ class StripCalDock(StripsPart, RegionsPart, RunsPart, ResultsPart, InstallerPart
         self._status_timer.timeout.connect(self.refresh_status)
         self._init_widgets()
         self._connect()
+        self.init_info_button()
         self.setAcceptDrops(True)
         self._filling = False
         stored = self.settings.setup()  # layers follow in restore_layers(), once QGIS has started
