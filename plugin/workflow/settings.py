@@ -28,7 +28,7 @@ _USER_UNIT = {
 
 def param_specs(cfg):
     """config['estimate'] -> {name: adjustment.ParamSpec} in core units; a mode equal to the
-    default set-up's is marked by_default (the report says "held by default", not "by the user")."""
+    default set-up's is marked by_default (the reasons say "fixed by default", not "by the user")."""
     from ..core.adjustment.problem import ParamSpec
     from ..core.config import DEFAULT_ESTIMATE
 

@@ -171,7 +171,7 @@ def test_held_parameters_say_whether_the_user_or_the_default_held_them():
     params = F.default_params(lever_x=ParamSpec("fixed", by_default=True))
     res = adjust(dataclasses.replace(problem, params=params))
     pj = res.parameters_json()
-    assert "default set-up" in pj["lever_x_m"]["reason"] and "user" not in pj["lever_x_m"]["reason"]
+    assert pj["lever_x_m"]["reason"].startswith("fixed by default") and "user" not in pj["lever_x_m"]["reason"]
     assert "fixed by the user" in pj["lever_y_m"]["reason"]
     # no value in radians under a key that reads as degrees
     doc = res.to_dict()

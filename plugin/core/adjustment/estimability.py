@@ -32,7 +32,7 @@ def _estimability(D, st, options):
     for i, m in enumerate(D.cal.mode):
         if m == "fixed":
             name = PARAMETERS[i]
-            user_fixed[name] = (f"held at its a priori value {_fmt(name, st.x[i])} (the default set-up)"
+            user_fixed[name] = (f"fixed by default at {_fmt(name, st.x[i])}"
                                 if D.cal.by_default[i] else f"fixed by the user at {_fmt(name, st.x[i])}")
     lin = _linearize(D, st, tuple(cand_idx))
     q = np.einsum("kn,k->n", lin.A ** 2, D.var)
