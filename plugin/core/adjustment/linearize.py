@@ -30,6 +30,7 @@ class State:
     vce_group: np.ndarray      # per point: its variance-component group
     point_factor: np.ndarray   # per variance-component group of points
     prior_factor: np.ndarray   # (6,): trajectory.PRIOR_PARTS
+    pv: np.ndarray | None = None   # per point v^T P v of its observations (= W e^2), set by each iteration
 
     def point_scale(self):
         """Per point the variance factor of its group."""

@@ -41,10 +41,12 @@ class Iteration:
 
 
 # --- the iteration -----------------------------------------------------------------------
-def _omega(D, st, cal):
+def _omega(D, st, cal, apriori=False):
+    """v^T P v: the points' (W e^2 of the last iteration; apriori: with every variance factor 1),
+    the calibration priors, the trajectory priors and the weighted control planes."""
     act = st.active
-    scale = st.point_scale()
-    om = float(np.sum((st.v[:, act] ** 2) / (D.var[:, None] * scale[act])))
+    pv = st.pv[act] if st.pv is not None else np.zeros(0)
+    om = float(np.sum(pv * st.point_scale()[act]) if apriori else np.sum(pv))
     for i in cal:
         if D.cal.mode[i] == "prior":
             om += ((st.x[i] - D.cal.prior[i]) / D.cal.prior_sigma[i]) ** 2
@@ -137,6 +139,7 @@ def _iterate(D, st, cal, Ts, want_inverse, sx):
     np.multiply(lin.e2p, np.take(dy[:, 1], D.plane), out=tmp)
     e += tmp
     np.multiply(W, e, out=tmp)
+    st.pv = tmp * e                         # v^T P v per point: v = -Cvv A^T W e gives W e^2
     tmp *= -scale
     np.multiply(A, tmp, out=st.v)
     st.v *= D.var[:, None]
@@ -356,8 +359,8 @@ def adjust(problem, options=None, progress=None):
 
 def _omega_apriori(D, st, cal):
     """v^T P v with the a priori weights (every variance factor 1)."""
-    s = dataclasses.replace(st, point_factor=np.ones_like(st.point_factor), prior_factor=np.ones_like(st.prior_factor))
-    return _omega(D, s, cal)
+    s = dataclasses.replace(st, prior_factor=np.ones_like(st.prior_factor))
+    return _omega(D, s, cal, apriori=True)
 
 
 def _snoop(D, st, stats, options, rnd):
