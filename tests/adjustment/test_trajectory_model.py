@@ -178,3 +178,39 @@ def test_held_parameters_say_whether_the_user_or_the_default_held_them():
     assert set(doc["estimability"]["predicted_sigmas"]) <= set(pj)
     roll = pj["boresight_roll_effective_deg"]
     assert abs(doc["estimability"]["predicted_sigmas"]["boresight_roll_effective_deg"] - roll["sigma"]) < 0.5 * roll["sigma"]
+
+
+def test_the_trajectory_accuracy_file_scales_the_prior_over_time():
+    """An SBET's own accuracy (smrmsg: io.trajectory.TrajectoryAccuracy) scales the prior knot by
+    knot: twice the configured sigmas in the second half of the flight, four times the variance
+    there, and the bore-sight's sigma grows with it."""
+    from plugin.core.adjustment.prepare import _prepare
+    from plugin.core.io.trajectory import TrajectoryAccuracy
+
+    sig = dict(NOISY, position_wander=0.01, attitude_wander=math.radians(0.002))
+    model = TrajectoryModel(knot_spacing_s=4.0)
+    problem, _ = F.simulate(25, n_per_group=10, sigmas=sig, trajectory_model=model, errors=np.zeros((4, 6)))
+    t = np.linspace(problem.time.min() - 10, problem.time.max() + 10, 400)
+    mid = np.median(problem.time)
+    f = np.where(t > mid, 2.0, 1.0)[:, None]
+    total_pos = np.hypot([NOISY["position_h"], NOISY["position_h"], NOISY["position_v"]], 0.01)
+    total_att = np.hypot([NOISY["roll_pitch"], NOISY["roll_pitch"], NOISY["heading"]],
+                         [math.radians(0.002), math.radians(0.002), math.radians(0.002) * NOISY["heading"] / NOISY["roll_pitch"]])
+    acc = TrajectoryAccuracy(time=t, position=f * total_pos[[1, 0, 2]], attitude=f * total_att, source="test.smrmsg")
+    plain = _prepare(problem, AdjustOptions())
+    scaled = _prepare(dataclasses.replace(problem, trajectory=dataclasses.replace(model, accuracy=acc)), AdjustOptions())
+    for a, b in zip(plain.priors, scaled.priors):
+        times = np.concatenate([kn for kn in plain.layout.knots])
+        late = times > mid + 5.0
+        early = times < mid - 5.0
+        for pa, pb in zip(a.parts, b.parts):
+            d_a, d_b = np.diag(pa), np.diag(pb)
+            if not d_a.any():
+                continue
+            np.testing.assert_allclose(d_b[early], d_a[early], rtol=1e-9)
+            np.testing.assert_allclose(d_b[late], 4.0 * d_a[late], rtol=1e-9)
+    options = AdjustOptions(variance_components=False)
+    r0 = adjust(problem, options)
+    r1 = adjust(dataclasses.replace(problem, trajectory=dataclasses.replace(model, accuracy=acc)), options)
+    for name in ("boresight_roll", "boresight_pitch"):
+        assert r1.sigmas[name] > 1.2 * r0.sigmas[name], name
