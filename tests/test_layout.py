@@ -18,6 +18,7 @@ LAYERS = (
     ("plugin.core.adjustment",),
     ("plugin.core.correction",),
     ("plugin.core.qc",),
+    ("plugin.core.precision",),
     ("plugin.core.report",),
     ("plugin.core.sim",),
     ("plugin.core",),

@@ -94,6 +94,21 @@ DEFAULTS = {
     "output": {"laz": None, "chunk_size": 1_000_000, "apply_strip_offsets": True,
                "correction_method": "fast"},  # "fast": the shift model; "exact": the exact chain per point
     "calibration": None,                   # apply: path of calibration.json
+    # --- precision (issue 19): the laboratory analysis; ad hoc until the option schema lands ---
+    "precision": {
+        "inputs": [],                      # observation CSVs, per-target tables, or LAS/LAZ static scans
+        "targets": "auto",                 # auto | column | cluster | polygons
+        "polygons": None,                  # OGR vector file: one polygon around each target (LAS input)
+        "range_spec_m": 0.025,             # the specified range precision, 1 sigma (null: none stated)
+        "angle_spec_deg": None,            # the specified scan-angle precision, 1 sigma
+        "operating_range_m": None,         # range at which the scan-angle noise is judged (null: largest target's)
+        "outlier_alpha": 0.01,             # chance of a false outlier in a clean target
+        "min_samples": 30,                 # fewer samples: no target
+        "cluster_range_m": None,           # clustering cells (null: the noise from consecutive samples)
+        "cluster_angle_deg": None,
+        "setup": None,                     # a calibration set-up to carry the sigmas into
+    },
+    # --- end precision ---
     "out": None,
     "overwrite": False,
     "preset": "medium",
@@ -213,6 +228,29 @@ def _check_ascii(opts):
     return dict(opts)
 
 
+# --- precision (issue 19): ad hoc until the option schema lands ---
+def _check_precision(p):
+    key = "precision."
+    if not isinstance(p["inputs"], (list, tuple)) or not all(isinstance(f, str) for f in p["inputs"]):
+        raise ConfigError(key + "inputs", f"expected a list of file paths, got {p['inputs']!r}")
+    p["inputs"] = [os.fspath(f) for f in p["inputs"]]
+    _check_choice(key + "targets", p["targets"], ("auto", "column", "cluster", "polygons"))
+    for k in ("polygons", "setup"):
+        if p[k] is not None and not isinstance(p[k], str):
+            raise ConfigError(key + k, f"expected a file path (a string), got {p[k]!r}")
+    if p["targets"] == "polygons" and not p["polygons"]:
+        raise ConfigError(key + "polygons", "precision.targets is 'polygons' but no polygon file is given")
+    for k, lo, hi, unit in (("range_spec_m", 1e-6, 100.0, " m"), ("angle_spec_deg", 1e-9, 10.0, " deg"),
+                            ("operating_range_m", 0.1, 1e5, " m"), ("cluster_range_m", 1e-6, 1000.0, " m"),
+                            ("cluster_angle_deg", 1e-9, 90.0, " deg")):
+        p[k] = _check_number(key + k, p[k], lo, hi, allow_none=True, unit=unit)
+    p["outlier_alpha"] = _check_number(key + "outlier_alpha", p["outlier_alpha"], 1e-9, 0.5)
+    if not _is_int(p["min_samples"]) or not 3 <= p["min_samples"] <= 10_000_000:
+        raise ConfigError(key + "min_samples", f"expected an integer 3..10000000, got {p['min_samples']!r}")
+    return p
+# --- end precision ---
+
+
 def validate(cfg):
     """Check types, units and ranges of a merged config; returns a normalised copy."""
     c = copy.deepcopy(cfg)
@@ -296,6 +334,7 @@ def validate(cfg):
         raise ConfigError("output.correction_method",
                           f"expected \"fast\" (the shift model, within 15 micrometres of the exact chain) or "
                           f"\"exact\", got {o['correction_method']!r}")
+    c["precision"] = _check_precision(c["precision"])
     if not _is_int(c["seed"]):
         raise ConfigError("seed", f"expected an integer, got {c['seed']!r}")
     if not isinstance(c["preset"], str):
@@ -345,6 +384,11 @@ def _resolve_paths(c, base):
         c[k] = res(c[k])
     for k in ("regions", "control"):
         c["planes"][k] = res(c["planes"][k])
+    if isinstance(c.get("precision"), dict):          # precision (issue 19), ad hoc until the schema lands
+        if isinstance(c["precision"].get("inputs"), list):
+            c["precision"]["inputs"] = [res(f) for f in c["precision"]["inputs"]]
+        for k in ("polygons", "setup"):
+            c["precision"][k] = res(c["precision"].get(k))
 
 
 def save_config(cfg, path):

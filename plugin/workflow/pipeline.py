@@ -2,7 +2,7 @@
 
 The CLI (``plugin/cli.py``), the QGIS background task and the Processing algorithms all call
 :func:`run` with a config dict (see ``core/config.py``) whose ``command`` names the job:
-check, simulate, planes, calibrate, apply, qc or demo. Each job lives in
+check, simulate, planes, calibrate, apply, qc, demo or precision. Each job lives in
 ``plugin/commands/<command>.py``; results are JSON-able dicts.
 """
 
@@ -12,7 +12,7 @@ from ..core.config import load_config
 from ..core.errors import ConfigError
 from ..core.progress import ensure
 
-COMMANDS = ("check", "simulate", "planes", "calibrate", "apply", "qc", "demo")
+COMMANDS = ("check", "simulate", "planes", "calibrate", "apply", "qc", "demo", "precision")
 
 
 def command_module(name):

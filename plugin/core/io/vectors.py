@@ -124,7 +124,8 @@ def _rings(geom):
 
 def read_polygons(path, crs_wkt, progress=None):
     """The polygons of every layer of an OGR vector file, in the strip CRS: list of
-    {"label", "fid", "layer", "rings", "bbox"}; InputError naming the feature otherwise."""
+    {"label", "fid", "layer", "rings", "name" (the name/label/id field's value or None), "bbox"};
+    InputError naming the feature otherwise."""
     from osgeo import ogr, osr
 
     from ..geo.crs import CrsTransformer
@@ -172,6 +173,7 @@ def read_polygons(path, crs_wkt, progress=None):
                 raise InputError(f"{path}: polygon {label} has no ring of 3 or more vertices")
             allv = np.vstack(rings)
             out.append({"label": label, "fid": fid, "layer": lyr.GetName(), "rings": rings,
+                        "name": feat.GetField(name_field) if name_field else None,
                         "bbox": (*allv.min(0), *allv.max(0))})
     if not out:
         raise InputError(f"{path}: holds no polygons")

@@ -531,6 +531,19 @@ def write_report(path, ctx, progress=None):
     """Write the PDF report of ``ctx`` (a ReportContext) to ``path``; returns the page count.
 
     progress (optional): updated per page, and a cancel between pages removes the partial file."""
+    if not ctx.created:
+        ctx = _with_created(ctx)
+    doc = _Doc()
+    for section in (_title_page, _parameters, _correlations, _residuals, _qc, _cross_section, _planes_map,
+                    _blunders):
+        section(doc, ctx)
+    return render_pages(path, doc, ctx, progress)
+
+
+def render_pages(path, doc, ctx, progress=None):
+    """Draw the laid-out pages of ``doc`` (a layout._Doc) with the report's frame (``ctx.title``,
+    ``project``, ``created``) into the PDF ``path``, through a partial file renamed when complete;
+    returns the page count. A cancel between pages removes the partial file."""
     from matplotlib.backends.backend_pdf import PdfPages
     from matplotlib.figure import Figure
 
@@ -538,12 +551,6 @@ def write_report(path, ctx, progress=None):
 
     path = os.fspath(path)
     progress = ensure(progress)
-    if not ctx.created:
-        ctx = _with_created(ctx)
-    doc = _Doc()
-    for section in (_title_page, _parameters, _correlations, _residuals, _qc, _cross_section, _planes_map,
-                    _blunders):
-        section(doc, ctx)
     tmp = partial_path(path)
     n = len(doc.pages)
     pdf = None

@@ -5,6 +5,7 @@ import os
 from ...core.errors import ConfigError, OutputError
 from ...core.io.staging import OutputStaging
 from ...core.sim.simulator import PRESETS, existing_outputs, open_simulation, simulate
+from ...core.sim.static import STATIC_PRESETS, existing_static_outputs, open_static, simulate_static
 from ._common import add_out_arg
 
 NAME = "simulate"
@@ -15,8 +16,10 @@ HELP = ("simulate a calibration flight with known bore-sight, range and scan-ang
 def add_arguments(p):
     add_out_arg(p)
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0); same seed, same files")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="small (tests), medium (demo, default) or flat (flat terrain and roofs only)")
+    p.add_argument("--preset", choices=sorted(PRESETS) + sorted(STATIC_PRESETS), default=None,
+                   help="small (tests), medium (demo, default) or flat (flat terrain and roofs only); static: the "
+                        "seed's laboratory test (fixed mirror, its nine targets, 1,355 samples each), static-range: "
+                        "eight targets from 80 to 1,600 m (for the precision command)")
 
 
 def config_from_args(args):
@@ -31,8 +34,10 @@ def run(cfg, progress):
     if not out:
         raise ConfigError("out", "no output folder given: use --out DIR")
     preset = cfg.get("preset") or "medium"
+    if preset in STATIC_PRESETS:
+        return _run_static(cfg, out, preset, progress)
     if preset not in PRESETS:
-        raise ConfigError("preset", f"{preset!r} is not one of {', '.join(sorted(PRESETS))}")
+        raise ConfigError("preset", f"{preset!r} is not one of {', '.join(sorted(PRESETS) + sorted(STATIC_PRESETS))}")
     old = existing_outputs(out)
     if old and not cfg.get("overwrite"):
         raise OutputError(f"{out} already holds a simulation ({os.path.basename(old[0])}"
@@ -53,7 +58,40 @@ def run(cfg, progress):
     }
 
 
+def _run_static(cfg, out, preset, progress):
+    """The static mode: a fixed mirror ranging to targets (core/sim/static.py)."""
+    old = existing_static_outputs(out)
+    if old and not cfg.get("overwrite"):
+        raise OutputError(f"{out} already holds a static scan ({os.path.basename(old[0])}"
+                          f"{' and more' if len(old) > 1 else ''}): use --overwrite or another --out")
+    with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
+        name = os.path.basename(os.path.abspath(out))
+        simulate_static(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
+                        config_out=os.path.join("..", name + "_precision"))
+    sim = open_static(os.path.abspath(out))
+    truth = sim.truth_data
+    return {"command": NAME, "kind": "static", "out": sim.out_dir, "preset": preset, "seed": truth["seed"],
+            "observations": sim.observations, "las": sim.las, "trajectory": sim.trajectory, "truth": sim.truth,
+            "config": sim.config, "config_las": sim.config_las, "n_targets": len(truth["targets"]),
+            "n_samples": truth["n_samples"], "n_outliers": truth["n_outliers"], "mean": truth["mean"],
+            "notes": st.notes}
+
+
+def _static_summary(result):
+    m = result["mean"]
+    return "\n".join([
+        f"simulated static scan '{result['preset']}' (seed {result['seed']}) in {result['out']}:",
+        f"  {result['n_targets']} targets, {result['n_samples']:,} samples, {result['n_outliers']} outliers; expected "
+        f"mean STD_R {m['range_std_m']:.4f} m, mean STD_A {m['angle_std_deg']:.6f} deg",
+        f"  observations: {result['observations']}",
+        f"  LAS strip:    {result['las']} with {os.path.basename(result['trajectory'])}",
+        f"  precision:    python3 -m plugin.cli precision --config {result['config']}",
+        f"                python3 -m plugin.cli precision --config {result['config_las']}"])
+
+
 def summary(result):
+    if result.get("kind") == "static":
+        return _static_summary(result)
     t = result["true"]
     lines = [f"simulated preset '{result['preset']}' (seed {result['seed']}) in {result['out']}:",
              f"  {len(result['strips'])} strips, {sum(result['n_points'])} points "
