@@ -15,6 +15,8 @@ from .progress import ensure
 SIGMA_MAD = 1.482602218505602        # sigma of a normal distribution / its median absolute deviation
 TARGET_MODES = ("auto", "column", "cluster", "polygons")
 TREND_ALPHA = 0.05                   # significance level of STD_R's dependence on range / intensity
+RANGE_SPAN = 0.1                     # a trend against range needs ranges spanning 10 % of their mean
+INTENSITY_SPAN_DECADES = 0.1         # and against intensity a span of 0.1 decade (26 %)
 ANGLE_NEGLIGIBLE = 0.25              # scan-angle noise across the beam / range noise below this: negligible
 _MIN_CELL = 3                        # samples in a (range, angle) cell of one noise sigma that count as dense
 _REACH = 10.0                        # a sample between targets joins one within this many sigmas in range or angle
@@ -335,8 +337,8 @@ def assign_targets(obs, options):
 # --- the analysis --------------------------------------------------------------------------------
 @dataclass
 class Trend:
-    """STD_R of the targets as a straight line of x (their mean range or intensity): slope per
-    unit of x, its standard error, t, p (two-sided) and whether it differs from 0 at TREND_ALPHA."""
+    """STD_R of the targets as a straight line of x (their mean range, or log10 of their mean
+    intensity: echoes span decades): slope per unit of x, its standard error, t, p (two-sided) and whether it differs from 0 at TREND_ALPHA."""
 
     what: str
     n: int
@@ -380,19 +382,19 @@ def _line_fit(x, y):
     return slope, intercept, se, float(tval), float(2.0 * t_dist.sf(abs(tval), n - 2))
 
 
-def _spread_ok(x):
-    return x.size >= 3 and np.ptp(x) > 1e-6 * max(np.abs(x).max(), 1e-12)
+def _spread_ok(x, min_span):
+    return x.size >= 3 and np.ptp(x) > max(min_span, 1e-6 * max(np.abs(x).max(), 1e-12))
 
 
-def trend(what, x, y, ids=None):
-    """The Trend of y on x over targets, or None when fewer than 3 targets or no spread in x. A
-    significant trend is refitted without each target in turn (4 targets or more): ``rests_on``
-    names one without which it is no longer significant."""
+def trend(what, x, y, ids=None, min_span=0.0):
+    """The Trend of y on x over targets, or None when fewer than 3 targets or x spans no more than
+    ``min_span``. A significant trend is refitted without each target in turn (4 targets or more):
+    ``rests_on`` names one without which it is no longer significant."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     ids = list(ids) if ids is not None else list(range(1, x.size + 1))
     ok = np.isfinite(x) & np.isfinite(y)
     x, y, ids = x[ok], y[ok], [i for i, k in zip(ids, ok) if k]
-    if not _spread_ok(x):
+    if not _spread_ok(x, min_span):
         return None
     slope, intercept, se, tval, p = _line_fit(x, y)
     out = Trend(what=what, n=int(x.size), x=x.tolist(), y=y.tolist(), slope=slope, intercept=intercept,
@@ -402,7 +404,7 @@ def trend(what, x, y, ids=None):
         worst = None
         for k in range(x.size):
             keep = np.arange(x.size) != k
-            if not _spread_ok(x[keep]):
+            if not _spread_ok(x[keep], min_span):
                 worst = (k, 0.0, 1.0)
                 break
             fit = _line_fit(x[keep], y[keep])
@@ -574,9 +576,12 @@ def summarise(targets, options, targets_from, n_samples=0, n_unassigned=0, n_mis
     mad_r = _mean(t.range.sigma_mad for t in targets if t.range)
     mad_a = _mean(t.angle.sigma_mad for t in targets if t.angle)
     with_r = [t for t in targets if t.range]
-    rt = trend("range", [t.range.mean for t in with_r], [t.range.std for t in with_r], [t.id for t in with_r])
-    with_i = [t for t in with_r if _finite(t.intensity_mean)]
-    it = trend("intensity", [t.intensity_mean for t in with_i], [t.range.std for t in with_i], [t.id for t in with_i])
+    ranges = [t.range.mean for t in with_r]
+    rt = trend("range", ranges, [t.range.std for t in with_r], [t.id for t in with_r],
+               min_span=RANGE_SPAN * float(np.mean(ranges)) if ranges else 0.0)
+    with_i = [t for t in with_r if _finite(t.intensity_mean) and t.intensity_mean > 0]
+    it = trend("intensity", [math.log10(t.intensity_mean) for t in with_i], [t.range.std for t in with_i],
+               [t.id for t in with_i], min_span=INTENSITY_SPAN_DECADES)
     max_range = max((t.range.mean for t in with_r if _finite(t.range.mean)), default=None)
     conclusion = conclude(mean_r, mean_a, options, max_range, rt, it, n_targets=len(targets))
     fragment, frag_warn = setup_fragment(mean_r, mean_a)
@@ -596,6 +601,15 @@ def _len(v):
     if abs(v) < 1.0:
         return f"{v * 100:.1f} cm"
     return f"{v:.3f} m"
+
+
+def _range_noise_at(rng, mean_r, range_trend):
+    """The range noise at range rng: the line of a range trend that holds (significant, not resting
+    on one target; at least its smallest STD_R), else the mean STD_R."""
+    tr = range_trend
+    if rng and tr is not None and tr.significant and tr.rests_on is None:
+        return max(tr.intercept + tr.slope * rng, min(tr.y))
+    return mean_r
 
 
 def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensity_trend=None, n_targets=0):
@@ -628,7 +642,7 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
         atext = "No scan-angle statistics: the input gives no scan-angle precision."
     else:
         effect = math.radians(mean_a) * rng if rng else None
-        noise = mean_r if mean_r else spec
+        noise = _range_noise_at(rng, mean_r, range_trend) if mean_r else spec
         where = (f"at {rng:.0f} m ({'the operating range' if options.operating_range_m else 'the largest target range'})"
                  if rng else "")
         spec_a = options.angle_spec_deg
@@ -649,10 +663,13 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
         else:
             atext = f"Scan-angle precision: mean STD_A {mean_a:.3g}°{spec_txt}."
     texts = []
-    for tr, what, unit in ((range_trend, "range", "m"), (intensity_trend, "intensity", "")):
+    for tr, what in ((range_trend, "range"), (intensity_trend, "intensity")):
         if tr is None:
             continue
-        span = f"{min(tr.x):.0f}{' ' + unit if unit else ''} to {max(tr.x):.0f}{' ' + unit if unit else ''}"
+        if what == "range":
+            span = f"{min(tr.x):.0f} m to {max(tr.x):.0f} m"
+        else:
+            span = f"intensity {10 ** min(tr.x):.0f} to {10 ** max(tr.x):.0f}"
         head = (f"STD_R {'grows' if tr.change > 0 else 'falls'} with {what}: {'+' if tr.change > 0 else '−'}"
                 f"{_len(abs(tr.change))} from {span} ({tr.n} targets, t = {tr.t:.1f}, significant at "
                 f"{100 * TREND_ALPHA:.0f} %)")

@@ -265,8 +265,8 @@ def _trends(doc, rep):
                   "on the echo's strength (significant at 5 % when |t| exceeds the t-distribution's critical value).")
     panels = [(res.range_trend, "mean range (m)", [t.range.mean for t in res.targets if t.range],
                [t.range.std for t in res.targets if t.range]),
-              (res.intensity_trend, "mean intensity",
-               [t.intensity_mean for t in res.targets if t.range and t.intensity_mean is not None],
+              (res.intensity_trend, "mean intensity (log scale)",
+               [np.log10(t.intensity_mean) for t in res.targets if t.range and t.intensity_mean],
                [t.range.std for t in res.targets if t.range and t.intensity_mean is not None])]
     h = 3.9
     w = (CONTENT_W - 1.4) / 2
@@ -286,6 +286,10 @@ def _trends(doc, rep):
             else:
                 txt = "no intensity in the input"
             ax.grid(True, color="0.9", lw=0.5)
+            if k == 1 and xs:
+                from matplotlib.ticker import FuncFormatter
+
+                ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{10 ** v:.0f}"))
             _label(ax, xlabel, "STD_R (cm)" if k == 0 else None, "against range" if k == 0 else "against intensity")
             if tr is not None and tr.rests_on is not None:
                 txt += f"\nwithout target {tr.rests_on}: t = {tr.t_without:.1f}, not significant"
