@@ -1,6 +1,6 @@
 # Convenience targets; the README's two commands (scripts/demo.sh, scripts/test.sh) need no make.
 PY := .venv/bin/python
-.PHONY: setup test demo bench bench-quick package lint clean
+.PHONY: setup test demo bench bench-quick precision-accuracy package lint clean
 
 setup:
 	bash scripts/setup.sh
@@ -16,6 +16,9 @@ bench: setup
 
 bench-quick: setup
 	. scripts/env.sh && $(PY) -m bench.run --quick
+
+precision-accuracy: setup
+	. scripts/env.sh && $(PY) -m bench.precision_accuracy
 
 package: setup
 	$(PY) scripts/package.py

@@ -148,25 +148,74 @@ def outlier_k(n, alpha):
     return float(norm.isf(alpha / (2.0 * max(n, 1))))
 
 
-def _robust(values):
-    med = float(np.median(values))
-    return med, SIGMA_MAD * float(np.median(np.abs(values - med)))
+def _bisect(f, lo, hi, target, iterations=80):
+    """x in [lo, hi] with f(x) = target for a non-decreasing f."""
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if f(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def robust_centre_scale(values):
+    """(median, sigma-MAD) of values. Quantised values (a resolution step that is not negligible
+    against the MAD) are taken as spread evenly over their step, the median and MAD of grouped
+    data: a scan angle rounded to 0.0001 deg does not round its sigma-MAD to a multiple of the step."""
+    v = np.asarray(values, dtype=float)
+    med = float(np.median(v))
+    mad = float(np.median(np.abs(v - med)))
+    step = _resolution(v)
+    if step <= 0 or step < 1e-3 * mad:
+        return med, SIGMA_MAD * mad
+    u, c = np.unique(v, return_counts=True)
+    edges = np.empty(2 * u.size)
+    edges[0::2], edges[1::2] = u - step / 2, u + step / 2
+    cum = np.cumsum(c) / v.size
+    cdf = np.empty(2 * u.size)
+    cdf[0::2], cdf[1::2] = np.r_[0.0, cum[:-1]], cum
+
+    def big_f(x):
+        return float(np.interp(x, edges, cdf))
+
+    m = _bisect(big_f, edges[0], edges[-1], 0.5)
+    reach = max(m - edges[0], edges[-1] - m)
+    d = _bisect(lambda x: big_f(m + x) - big_f(m - x), 0.0, reach, 0.5)
+    return m, SIGMA_MAD * d
+
+
+def _outliers(v, k, centre, sigma_mad):
+    """Samples beyond k sigmas of the centre: sigma-MAD first, then the standard deviation of the
+    samples kept, until the set stops changing (the scale at least the values' resolution).
+    Returns the mask and the final threshold."""
+    floor = _resolution(v)
+    thr = k * max(sigma_mad, floor)
+    out = np.abs(v - centre) > thr
+    for _ in range(10):
+        kept = v[~out]
+        if kept.size < 3:
+            break
+        thr = k * max(float(kept.std(ddof=1)), floor)
+        new = np.abs(v - centre) > thr
+        if np.array_equal(new, out):
+            break
+        out = new
+    return out, thr
 
 
 def target_result(tid, range_m, angle_deg, options, time=None, intensity=None, range_floor=None, angle_floor=None):
-    """The statistics of one target's samples: outliers beyond k sigma-MAD of the median (k from
-    ``options.outlier_alpha`` and n; the scale at least the values' resolution) left out of
-    min/max/mean/std, in range or in angle alike."""
+    """The statistics of one target's samples: outliers beyond k sigmas of the median (k from
+    ``options.outlier_alpha`` and n; the sigma robust first, then that of the samples kept:
+    :func:`_outliers`) left out of min/max/mean/std, in range or in angle alike."""
     r = np.asarray(range_m, dtype=float)
     a = np.asarray(angle_deg, dtype=float)
     n = r.size
     k = outlier_k(n, options.outlier_alpha)
-    med_r, mad_r = _robust(r)
-    med_a, mad_a = _robust(a)
-    thr_r = k * max(mad_r, _resolution(r))
-    thr_a = k * max(mad_a, _resolution(a))
-    out_r = np.abs(r - med_r) > thr_r
-    out_a = np.abs(a - med_a) > thr_a
+    med_r, mad_r = robust_centre_scale(r)
+    med_a, mad_a = robust_centre_scale(a)
+    out_r, thr_r = _outliers(r, k, med_r, mad_r)
+    out_a, thr_a = _outliers(a, k, med_a, mad_a)
     bad = out_r | out_a
     good = ~bad
     if np.count_nonzero(good) < 2:
@@ -210,14 +259,15 @@ def _noise_scale(v):
 
 def cluster_targets(time, range_m, angle_deg, range_cell=None, angle_cell=None, min_samples=30):
     """Targets found as clusters in (range, scan angle): labels per sample (-1: none) numbered in
-    the order of their first sample in time, and notes.
+    the order of their median time, and notes.
 
     The plane is divided into cells of one noise sigma per axis (estimated from consecutive
     samples: the targets' samples follow one another, as with the seed's fixed mirror; or given);
     connected dense cells (3 samples or more) form a cluster, clusters of fewer than
     ``min_samples`` samples are dropped. A sample outside the dense cells (an outlier, a tail)
     joins the target of its neighbours in time when both are the same, else the nearer of them when
-    within 10 sigmas in range or in angle."""
+    within 10 sigmas in range or in angle; a short run inside another target's run joins it
+    (:func:`_runs_in_time`)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -266,16 +316,41 @@ def cluster_targets(time, range_m, angle_deg, range_cell=None, angle_cell=None, 
                          f"samples ({dropped} samples) are no target")
         lab[(lab >= 0) & small[np.maximum(lab, 0)]] = -1
     lab = _join_neighbours(lab, r, a, sr, sa)
-    # number the clusters by their first sample in time
-    first = {}
-    for i in np.flatnonzero(lab >= 0):
-        first.setdefault(int(lab[i]), i)
+    lab = _runs_in_time(lab)
+    # number the clusters by the median time of their samples
+    present = np.unique(lab[lab >= 0])
+    when = {int(c): float(np.median(np.flatnonzero(lab == c))) for c in present}
     renum = np.full(max(ncomp, 1), -1, dtype=np.int64)
-    for new, old in enumerate(sorted(first, key=first.get)):
+    for new, old in enumerate(sorted(when, key=when.get)):
         renum[old] = new
     out = np.full(n, -1, dtype=np.int64)
     out[order] = np.where(lab >= 0, renum[np.maximum(lab, 0)], -1)
     return out, notes
+
+
+RUN_FRACTION = 0.9                   # targets measured one after another: this share of neighbours agree
+SHORT_RUN = 5                        # a run of at most this many samples inside another target's run
+
+
+def _runs_in_time(lab):
+    """When the targets were measured one after another (RUN_FRACTION of consecutive samples in one
+    cluster), a short run of another cluster inside a target's run (an outlier that landed in a
+    neighbouring target's cells: same scan angle, range off by the distance between the two) is
+    that target's."""
+    ok = lab >= 0
+    pairs = ok[1:] & ok[:-1]
+    if not pairs.any() or np.mean(lab[1:][pairs] == lab[:-1][pairs]) < RUN_FRACTION:
+        return lab
+    idx = np.flatnonzero(ok)
+    seq = lab[idx]
+    starts = np.r_[0, np.flatnonzero(np.diff(seq)) + 1]
+    ends = np.r_[starts[1:], seq.size]
+    out = lab.copy()
+    for j in range(1, starts.size - 1):
+        if ends[j] - starts[j] <= SHORT_RUN and seq[starts[j - 1]] == seq[starts[j + 1]] \
+                and ends[j - 1] - starts[j - 1] > SHORT_RUN and ends[j + 1] - starts[j + 1] > SHORT_RUN:
+            out[idx[starts[j]:ends[j]]] = seq[starts[j - 1]]
+    return out
 
 
 def _join_neighbours(lab, r, a, sr, sa):
@@ -510,9 +585,8 @@ def analyse(obs, options=None, progress=None):
     for code, tid in enumerate(ids):
         m = np.flatnonzero(labels == code)
         if m.size < max(options.min_samples, 3):
-            if m.size:
-                warnings.append(f"target {tid!r} has {m.size} samples, fewer than precision.min_samples "
-                                f"({options.min_samples}): left out")
+            warnings.append(f"target {tid!r} has {m.size} samples{' with a return' if not m.size else ''}, fewer "
+                            f"than precision.min_samples ({options.min_samples}): left out")
             continue
         pick = lambda v: None if v is None else v[m]  # noqa: E731
         targets.append(target_result(tid, obs.range_m[m], obs.scan_angle_deg[m], options, time=obs.time[m],

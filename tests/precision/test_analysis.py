@@ -106,15 +106,32 @@ def test_outlier_threshold_and_quantised_values():
     assert outlier_k(1355, 0.01) == pytest.approx(4.48, abs=0.01)
     rng = np.random.default_rng(3)
     n = 2000
-    # a scan angle rounded to 0.001 deg with sigma 0.0003: most samples equal, sigma-MAD is 0;
-    # the resolution is the scale and only the glitch is an outlier
+    # a scan angle rounded to 0.001 deg with sigma 0.0003: most samples equal, the plain MAD is 0;
+    # taken as grouped data it is not, and only the glitch is an outlier
     a = np.round((2.0 + rng.normal(0, 0.0003, n)) / 0.001) * 0.001
     a[100] += 0.02
     r = 100.0 + rng.normal(0, 0.01, n)
     res = analyse(_obs(r, a, target=np.zeros(n, int), ids=["A"]))
     t = res.targets[0]
-    assert t.angle.sigma_mad == 0.0 and t.outliers == 1 and t.samples.outlier[100]
+    assert np.median(np.abs(a - np.median(a))) == 0.0
+    assert 0.0002 < t.angle.sigma_mad < 0.0005 and t.outliers == 1 and t.samples.outlier[100]
     assert 0.0 < t.angle.std < 0.0006
+
+
+def test_sigma_mad_of_quantised_values_is_not_rounded_to_the_step():
+    """sigma 0.00067 deg rounded to 0.0001 deg: the plain MAD moves in steps of 0.0001 (up to 11 %
+    off); as grouped data it is within its sampling error of the truth."""
+    from plugin.core.precision import SIGMA_MAD, robust_centre_scale
+
+    errs_plain, errs_grouped = [], []
+    for seed in range(40):
+        v = np.round(np.random.default_rng(seed).normal(1.4, 0.00067, 1355) / 1e-4) * 1e-4
+        plain = SIGMA_MAD * np.median(np.abs(v - np.median(v)))
+        errs_plain.append(plain / 0.00067 - 1)
+        errs_grouped.append(robust_centre_scale(v)[1] / np.hypot(0.00067, 1e-4 / np.sqrt(12)) - 1)
+    assert np.sqrt(np.mean(np.square(errs_grouped))) < 0.035        # sigma-MAD's own error at n = 1355: 2.9 %
+    assert abs(np.mean(errs_grouped)) < 0.01
+    assert np.max(np.abs(errs_plain)) > 0.06
 
 
 def test_too_few_samples_and_no_target():
