@@ -5,24 +5,19 @@ import os
 
 import numpy as np
 
-from ._common import add_out_arg
+from ...core.errors import ConfigError
+from ._common import add_options, options_from_args
 
 NAME = "demo"
 HELP = "simulate the built-in calibration flight, calibrate it, write everything and print where the report is"
 
 
 def add_arguments(p):
-    add_out_arg(p)
-    p.add_argument("--preset", choices=["small", "medium", "flat"], help="simulated data set (default medium)")
-    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = {"out": args.out or "demo_out"}
-    for k in ("preset", "seed", "overwrite"):
-        if getattr(args, k, None) is not None:
-            cfg[k] = getattr(args, k)
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
@@ -31,6 +26,9 @@ def run(cfg, progress):
     from ...core.sim.simulator import open_simulation, simulate
     from . import calibrate
 
+    if cfg["preset"] not in ("small", "medium", "flat"):   # the static presets: simulate, then precision
+        raise ConfigError("preset", f"{cfg['preset']!r} is a static scan, not a flight: the demo calibrates a flight "
+                                    "(small, medium or flat); for a static scan use simulate, then precision")
     out = os.path.abspath(cfg["out"] or "demo_out")
     data_dir = os.path.join(out, "data")
     cal_dir = os.path.join(out, "calibration")

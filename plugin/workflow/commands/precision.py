@@ -8,7 +8,7 @@ import numpy as np
 
 from ...core.errors import ConfigError, InputError
 from ...core.io.staging import OutputStaging, atomic_write_json
-from ._common import add_out_arg, add_sensor_args, add_trajectory_args, common_config
+from ._common import add_options, options_from_args
 
 NAME = "precision"
 HELP = ("range and scan-angle precision from repeated measurements of fixed targets (the seed's laboratory "
@@ -19,43 +19,11 @@ _LAS = (".las", ".laz")
 
 
 def add_arguments(p):
-    p.add_argument("--input", nargs="+", metavar="FILE", dest="precision_inputs",
-                   help="observation CSV (header: time, range_m, scan_angle_deg, optional intensity, target), a "
-                        "CSV table of per-target results (the seed's Table 1), or LAS/LAZ static scans (with "
-                        "--trajectory)")
-    p.add_argument("--targets", choices=["auto", "column", "cluster", "polygons"], default=None,
-                   help="how targets are found: auto (the target column, else clustering; default), column, "
-                        "cluster (in range and scan angle), polygons (--polygons, LAS input)")
-    p.add_argument("--polygons", metavar="FILE", help="vector file with one polygon around each target's points")
-    p.add_argument("--range-spec", type=float, metavar="M", help="specified range precision, 1 sigma, m (default 0.025)")
-    p.add_argument("--angle-spec", type=float, metavar="DEG", help="specified scan-angle precision, 1 sigma, degrees")
-    p.add_argument("--operating-range", type=float, metavar="M",
-                   help="range at which the scan-angle noise is judged, m (default: the largest target range)")
-    p.add_argument("--outlier-alpha", type=float, metavar="P",
-                   help="probability of a false outlier in a clean target (default 0.01)")
-    p.add_argument("--min-samples", type=int, metavar="N", help="fewer samples make no target (default 30)")
-    p.add_argument("--cluster-range", type=float, metavar="M", help="clustering cell in range, m (default: the noise)")
-    p.add_argument("--cluster-angle", type=float, metavar="DEG", help="clustering cell in scan angle, degrees")
-    p.add_argument("--setup", metavar="FILE",
-                   help=f"a calibration set-up (JSON): {SETUP_OUT} is it with the measured sigmas")
-    add_trajectory_args(p)
-    add_sensor_args(p)
-    p.add_argument("--crs", help="CRS of LAS inputs (EPSG:XXXX or WKT), overriding the files'")
-    add_out_arg(p)
-
-
-_FLAGS = {"precision_inputs": "inputs", "targets": "targets", "polygons": "polygons", "range_spec": "range_spec_m",
-          "angle_spec": "angle_spec_deg", "operating_range": "operating_range_m", "outlier_alpha": "outlier_alpha",
-          "min_samples": "min_samples", "cluster_range": "cluster_range_m", "cluster_angle": "cluster_angle_deg",
-          "setup": "setup"}
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = common_config(args)
-    section = {key: getattr(args, flag) for flag, key in _FLAGS.items() if getattr(args, flag, None) is not None}
-    if section:
-        cfg["precision"] = section
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def _kind(path):
