@@ -92,7 +92,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "precision_accuracy.json"))
     args = ap.parse_args(argv)
     t0 = time.time()
-    rows = [run_preset(p, range(args.seeds)) for p in ("static", "static-range")]
+    rows = [run_preset(p, range(k * 100_000, k * 100_000 + args.seeds)) for k, p in enumerate(("static", "static-range"))]
     las = [run_las(range(args.las_seeds), s) for s in (0.001, 0.01)] if args.las_seeds else []
     doc = {"date": now_iso(), "commit": git_commit(), "machine": machine(), "load": os.getloadavg()[0],
            "seconds": time.time() - t0, "presets": rows, "las": las}

@@ -40,6 +40,15 @@ def sim_small(tmp_path_factory):
     return simulate(str(out), preset="small", seed=1)
 
 
+@pytest.fixture(scope="session")
+def static_scan(tmp_path_factory):
+    """The seed's laboratory test simulated once per session (read-only!): preset static, its nine
+    targets with their Table 1 noise, 1,355 samples each, outliers; a StaticSimResult."""
+    from plugin.core.sim.static import simulate_static
+
+    return simulate_static(str(tmp_path_factory.mktemp("static_seed")), preset="static", seed=1)
+
+
 def sha256(path):
     import hashlib
 

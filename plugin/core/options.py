@@ -374,26 +374,29 @@ OPTIONS = (
     Option("precision.targets", Choice(("auto", "column", "polygons", "cluster"),
                                        ("target column, else clusters", "target column", "polygons",
                                         "clusters in range and scan angle")), "auto",
-           "Targets from", "how the targets are found", PRECISION, cli="--targets", processing="TARGETS", report=True),
+           "Targets from", "how the targets are found", PRECISION, cli="--targets", processing="TARGETS", report=True,
+           dock="precisionTargetsCombo"),
     Option("precision.polygons", Path("polygons"), None, "Target polygons",
            "one polygon around each target's points (LAS input; named by a name, label or id field)", PRECISION,
            cli="--polygons", metavar="FILE", processing="POLYGONS", none_text="none"),
     Option("precision.range_spec_m", Number(1e-6, 100.0, "m", nullable=True), 0.025,
            "Specified range precision (1 sigma)", "the instrument's specified range precision, 1 sigma, m",
-           PRECISION, cli="--range-spec", processing="RANGE_SPEC", report=True, none_text="none stated"),
+           PRECISION, cli="--range-spec", processing="RANGE_SPEC", report=True, none_text="none stated",
+           dock="precisionRangeSpecSpin"),
     Option("precision.angle_spec_deg", Number(1e-9, 10.0, "deg", nullable=True), None,
            "Specified scan-angle precision (1 sigma)", "the instrument's specified scan-angle precision, 1 sigma, "
            "degrees", PRECISION, cli="--angle-spec", processing="ANGLE_SPEC", advanced=True, report=True,
-           none_text="none stated"),
+           none_text="none stated", dock="precisionAngleSpecSpin"),
     Option("precision.operating_range_m", Number(0.1, 1e5, "m", nullable=True), None, "Operating range",
            "range at which the scan-angle noise is judged against the range noise, m", PRECISION,
            cli="--operating-range", processing="OPERATING_RANGE", advanced=True, report=True,
-           none_text="the largest target range"),
+           none_text="the largest target range", dock="precisionOperatingRangeSpin"),
     Option("precision.outlier_alpha", Number(1e-9, 0.5), 0.01, "Outlier test level",
            "probability that a target of clean noise shows a false outlier", PRECISION,
            cli="--outlier-alpha", processing="OUTLIER_ALPHA", advanced=True, report=True),
     Option("precision.min_samples", Integer(3, 10_000_000), 30, "Min. samples per target",
-           "fewer samples make no target", PRECISION, cli="--min-samples", processing="MIN_SAMPLES", advanced=True),
+           "fewer samples make no target", PRECISION, cli="--min-samples", processing="MIN_SAMPLES", advanced=True,
+           dock="precisionMinSamplesSpin"),
     Option("precision.cluster_range_m", Number(1e-6, 1000.0, "m", nullable=True), None, "Cluster cell in range",
            "the clustering's cell in range, m", PRECISION, cli="--cluster-range", processing="CLUSTER_RANGE",
            advanced=True, none_text="the noise of consecutive samples"),
@@ -494,15 +497,8 @@ def _regions_need_a_file(cfg):
     return None
 
 
-def _polygons_need_a_file(cfg):
-    p = cfg["precision"]
-    if p["targets"] == "polygons" and not p["polygons"]:
-        return "precision.polygons", "precision.targets is 'polygons' but no polygon file is given"
-    return None
-
-
 #: checks of a validated set-up that involve several options: (key, message) or None
-RULES = (_regions_need_a_file, _polygons_need_a_file)
+RULES = (_regions_need_a_file,)
 
 
 def _regions_join_the_sources(given, base):

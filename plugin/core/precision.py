@@ -345,11 +345,20 @@ def _runs_in_time(lab):
     seq = lab[idx]
     starts = np.r_[0, np.flatnonzero(np.diff(seq)) + 1]
     ends = np.r_[starts[1:], seq.size]
+    length = ends - starts
     out = lab.copy()
-    for j in range(1, starts.size - 1):
-        if ends[j] - starts[j] <= SHORT_RUN and seq[starts[j - 1]] == seq[starts[j + 1]] \
-                and ends[j - 1] - starts[j - 1] > SHORT_RUN and ends[j + 1] - starts[j + 1] > SHORT_RUN:
-            out[idx[starts[j]:ends[j]]] = seq[starts[j - 1]]
+    last = starts.size - 1
+    for j in range(starts.size):
+        if length[j] > SHORT_RUN or last == 0:
+            continue
+        before = seq[starts[j - 1]] if j > 0 else None
+        after = seq[starts[j + 1]] if j < last else None
+        if before is not None and before == after and length[j - 1] + length[j + 1] > SHORT_RUN:
+            out[idx[starts[j]:ends[j]]] = before                 # inside one target's run
+        elif j == 0 and length[1] > SHORT_RUN:
+            out[idx[starts[j]:ends[j]]] = after                  # before the first target's run
+        elif j == last and length[j - 1] > SHORT_RUN:
+            out[idx[starts[j]:ends[j]]] = before                 # after the last one's
     return out
 
 

@@ -31,7 +31,7 @@ from qgis.PyQt.QtWidgets import (
 from ..core.config import DEFAULT_ESTIMATE, PARAMETERS, load_config, save_config
 from ..core.options import get, put
 from ..core.errors import ConfigError, StripCalError
-from . import bindings, layers
+from . import bindings, layers, precision_tab
 from .installer import InstallerPart
 from .maptool import RegionMapTool
 from .messages import PARAMETER_LABELS, operator_message
@@ -96,6 +96,7 @@ class StripCalDock(StripsPart, RegionsPart, RunsPart, ResultsPart, InstallerPart
     def __init__(self, iface, parent=None):
         super().__init__(parent)
         self.setupUi(self)
+        precision_tab.attach(self)   # the Precision tab (its option widgets before the combos are filled)
         self.setObjectName("StripCalDock")
         self.iface = iface
         self.settings = Settings()
@@ -482,6 +483,7 @@ class StripCalDock(StripsPart, RegionsPart, RunsPart, ResultsPart, InstallerPart
             self._install_task.cancel()
             RUNNING.discard(self._install_task)
         self._task = self._preview_task = self._install_task = None
+        self.precisionTab.cleanup()
         canvas = self.iface.mapCanvas()
         if canvas.mapTool() is self.map_tool:
             canvas.unsetMapTool(self.map_tool)

@@ -230,9 +230,11 @@ def add_region(layer, geometry, crs):
     return f
 
 
-def export_regions(source, path, crs=None):
+def export_regions(source, path, crs=None, names=False):
     """Write the polygons of a layer or Processing feature source (pending edits included) to
-    a GeoPackage for the pipeline's ``planes.regions`` key, in ``crs`` when given (the strips')."""
+    a GeoPackage for the pipeline's ``planes.regions`` key, in ``crs`` when given (the strips').
+    ``names``: also a field ``name`` with each feature's name, label or id (the precision
+    command's target polygons)."""
     src_crs = source.crs() if hasattr(source, "crs") else source.sourceCrs()
     name = source.name() if hasattr(source, "name") else "regions"
     if source.featureCount() == 0:
@@ -247,6 +249,11 @@ def export_regions(source, path, crs=None):
     opts.layerName = "regions"
     fields = QgsFields()
     fields.append(QgsField("id", FIELD_INT))
+    src_names = [f.name() for f in source.fields()]
+    name_field = next((n for want in ("name", "label", "id") for n in src_names if n.lower() == want), None) \
+        if names else None
+    if names:
+        fields.append(QgsField("name", FIELD_STRING))
     writer = QgsVectorFileWriter.create(path, fields, QgsWkbTypes.Type.MultiPolygon, dest_crs,
                                         QgsProject.instance().transformContext(), opts)
     if writer.hasError() != QgsVectorFileWriter.WriterError.NoError:
@@ -261,6 +268,10 @@ def export_regions(source, path, crs=None):
         out = QgsFeature(fields)
         out.setGeometry(geom)
         out.setAttribute("id", k)
+        if names:
+            value = f.attribute(name_field) if name_field else None
+            empty = value is None or (hasattr(value, "isNull") and value.isNull()) or str(value) == ""
+            out.setAttribute("name", str(k) if empty else str(value))
         writer.addFeature(out)
     del writer  # closes the file
     return path

@@ -6,6 +6,7 @@ from qgis.core import QgsProcessingProvider
 from qgis.PyQt.QtGui import QIcon
 
 from .algorithms import ALGORITHMS
+from .precision import PrecisionAlgorithm
 
 ICON = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                     "resources", "icons", "stripcal.svg")
@@ -30,5 +31,5 @@ class StripCalProvider(QgsProcessingProvider):
         return ICON
 
     def loadAlgorithms(self):  # noqa: N802
-        for cls in ALGORITHMS:
+        for cls in ALGORITHMS + (PrecisionAlgorithm,):
             self.addAlgorithm(cls())

@@ -9,7 +9,7 @@ from qgis.PyQt.QtWidgets import QCheckBox, QComboBox, QDoubleSpinBox, QSpinBox
 from plugin.core import options
 from plugin.core.config import DEFAULTS, load_config
 from plugin.core.options import OPTIONS, get, put
-from plugin.core.schema import Boolean, Choice, Integer, Number, Path, Vector
+from plugin.core.schema import Boolean, Choice, Integer, Number, Path, PathList, Vector
 
 pytestmark = pytest.mark.qgis
 
@@ -106,7 +106,9 @@ def test_options_without_a_dock_widget_are_kept_from_the_loaded_setup(dock, tmp_
         elif isinstance(t, Integer):
             put(cfg, o.key, (o.default or 0) + 1)
         elif isinstance(t, Number):
-            put(cfg, o.key, o.default * 0.5)
+            put(cfg, o.key, (o.default if o.default is not None else (t.lo or 0.0) + 1.0) * 0.5)
+        elif isinstance(t, PathList):
+            put(cfg, o.key, [str(tmp_path / f"{o.key}.file")])
         elif isinstance(t, Choice):
             put(cfg, o.key, t.values[-1] if t.values[-1] != o.default else t.values[0])
         elif isinstance(t, Path):

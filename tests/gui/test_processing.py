@@ -51,13 +51,16 @@ def run(alg_id, params):
     return processing.run(alg_id, params, feedback=QgsProcessingFeedback())
 
 
-def test_provider_registers_four_algorithms_with_their_parameters(provider):
+def test_provider_registers_five_algorithms_with_their_parameters(provider):
     assert provider.name() == "StripCal"
     algs = {a.id(): a for a in provider.algorithms()}
-    assert sorted(algs) == ["stripcal:apply", "stripcal:calibrate", "stripcal:planes", "stripcal:qc"]
+    assert sorted(algs) == ["stripcal:apply", "stripcal:calibrate", "stripcal:planes", "stripcal:precision",
+                            "stripcal:qc"]
     assert {a.displayName() for a in algs.values()} == {"Calibrate strips", "Apply calibration", "Overlap QC",
-                                                        "Detect tie planes"}
+                                                        "Detect tie planes", "Range and scan-angle precision"}
     for alg in algs.values():
+        if alg.id() == "stripcal:precision":        # no strips: observations (tests/gui/test_precision_gui.py)
+            continue
         names = {p.name() for p in alg.parameterDefinitions()}
         assert {"CONFIG", "STRIPS", "OUTPUT", "OVERWRITE"} <= names
         assert "OUTPUT" in {o.name() for o in alg.outputDefinitions()}
@@ -290,7 +293,7 @@ def test_every_processing_parameter_reaches_its_key(algorithms, tmp_path):
     ctx, fb = QgsProcessingContext(), QgsProcessingFeedback()
     strips = [touch(tmp_path / "a.las")]
     base = {"STRIPS": strips, "TRAJECTORY": touch(tmp_path / "t.out"), "CALIBRATION": touch(tmp_path / "c.json"),
-            "OUTPUT": str(tmp_path / "out")}
+            "INPUT": [touch(tmp_path / "lab.csv")], "OUTPUT": str(tmp_path / "out")}
     for command, alg in algorithms.items():
         plain = alg.build_config({k: v for k, v in base.items() if alg.parameterDefinition(k)}, ctx, fb)
         for o in for_command(command, "processing"):

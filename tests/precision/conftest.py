@@ -1,4 +1,5 @@
-"""Static scans for the precision tests, simulated once per session (read-only!)."""
+"""The precision tests' data: the seed's Table 1 and a second static scan (the seed's own: tests/conftest.py's
+static_scan)."""
 
 import os
 
@@ -6,15 +7,6 @@ import pytest
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
 SEED_TABLE = os.path.join(DATA, "seed_table1.csv")
-
-
-@pytest.fixture(scope="session")
-def static_scan(tmp_path_factory):
-    """The seed's laboratory test simulated (preset static: its nine targets, their Table 1 noise,
-    1,355 samples each, outliers, 1 mm / 0.0001 deg resolution): a StaticSimResult."""
-    from plugin.core.sim.static import simulate_static
-
-    return simulate_static(str(tmp_path_factory.mktemp("static_seed")), preset="static", seed=1)
 
 
 @pytest.fixture(scope="session")

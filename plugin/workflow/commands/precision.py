@@ -140,6 +140,8 @@ def run(cfg, progress):
         raise ConfigError("precision.inputs", "missing: give --input FILE... (observation CSV, table or LAS/LAZ)")
     if not cfg.get("out"):
         raise ConfigError("out", "missing: give --out DIR (or 'out' in the --config file)")
+    if p["targets"] == "polygons" and not p["polygons"]:     # this command's only: the set-up stays valid
+        raise ConfigError("precision.polygons", "the targets are to come from polygons but no polygon file is given")
     extra = [cfg.get("trajectory"), p.get("polygons"), p.get("setup")]
     inputs = list(p["inputs"]) + [f for f in extra if f]
     names = list(OUTPUTS) + ([SETUP_OUT] if p.get("setup") else [])

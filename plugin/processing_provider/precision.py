@@ -1,0 +1,104 @@
+"""Processing algorithm: Range and scan-angle precision (the seed's laboratory test, issue 19)."""
+
+from qgis.core import (
+    QgsProcessingException,
+    QgsProcessingOutputFile,
+    QgsProcessingOutputNumber,
+    QgsProcessingOutputString,
+    QgsProcessingUtils,
+)
+
+from ..core.config import load_config
+from ..core.errors import Cancelled, StripCalError
+from ..core.options import option
+from ..gui import layers
+from ..gui.messages import processing_text
+from .algorithms import _NOT_GIVEN, StripCalAlgorithm
+
+
+class PrecisionAlgorithm(StripCalAlgorithm):
+    COMMAND = "precision"
+    DISPLAY = "Range and scan-angle precision"
+    HELP = ("The seed's laboratory test: the scanner's mirror fixed, repeated measurements of fixed targets. Per "
+            "target the maximum, minimum, mean and standard deviation of range and scan angle (with sigma-MAD and "
+            "outliers), the means over targets, STD_R against range and intensity, the comparison with the "
+            "specified precision and what follows for the calibration. Input: observation CSVs (header: time, "
+            "range_m, scan_angle_deg, optional intensity and target), a table of per-target results, or LAS/LAZ "
+            "static scans with the trajectory and the scanner's mounting. Writes OUTPUT/precision.json, "
+            "precision_report.pdf and precision_setup.json (the calibration's a priori sigmas).")
+
+    def group(self):
+        return self.tr("Sensor tests")
+
+    def groupId(self):  # noqa: N802
+        return "sensor_tests"
+
+    def init_outputs(self):
+        self.addOutput(QgsProcessingOutputFile("PRECISION", self.tr("Precision per target (JSON)")))
+        self.addOutput(QgsProcessingOutputFile("REPORT", self.tr("Report (PDF)")))
+        self.addOutput(QgsProcessingOutputFile("SETUP_FRAGMENT", self.tr("Set-up fragment: the a priori sigmas (JSON)")))
+        self.addOutput(QgsProcessingOutputNumber("MEAN_RANGE_STD_M", self.tr("Mean STD_R (m)")))
+        self.addOutput(QgsProcessingOutputNumber("MEAN_ANGLE_STD_DEG", self.tr("Mean STD_A (degrees)")))
+        self.addOutput(QgsProcessingOutputString("CONCLUSION", self.tr("What follows for the calibration")))
+        self.addOutput(QgsProcessingOutputString("WARNINGS", self.tr("Warnings")))
+
+    def _value(self, o, parameters, context, base, given):
+        if o.key == "precision.polygons":
+            return self._polygons_file(parameters, context, given, base)
+        return super()._value(o, parameters, context, base, given)
+
+    def _polygons_file(self, parameters, context, given, base):
+        """The target polygons written to a GeoPackage in the LAS inputs' CRS (or the CRS given)."""
+        from ..core.io import las as lasio
+
+        name = option("precision.polygons").processing
+        if not self._given(parameters, name):
+            return _NOT_GIVEN
+        layer = self.parameterAsSource(parameters, name, context)
+        if layer is None:
+            raise QgsProcessingException(self.invalidSourceError(parameters, name))
+        inputs = (given.get("precision") or {}).get("inputs") or base["precision"]["inputs"]
+        las = [p for p in inputs if p.lower().endswith((".las", ".laz"))]
+        wkt = given.get("crs") or base["crs"] or (lasio.read_info(las[0]).crs_wkt if las else None)
+        return layers.export_regions(layer, QgsProcessingUtils.generateTempFilename("targets.gpkg"),
+                                     layers.crs_from_setting(wkt), names=True)
+
+    def build_config(self, parameters, context, feedback):
+        try:
+            source = self.parameterAsFile(parameters, self.CONFIG, context) if self._given(parameters, self.CONFIG) \
+                else None
+            base = load_config(source)
+            over = self.overrides(parameters, context, base, feedback)
+            cfg = load_config(source, **{k: v for k, v in over.items() if v is not None})
+        except StripCalError as exc:
+            raise QgsProcessingException(processing_text(exc)) from exc
+        if not cfg["precision"]["inputs"]:
+            raise QgsProcessingException("INPUT: give the observation files (CSV, a table of per-target results, or "
+                                         "LAS/LAZ static scans) or a set-up file that lists them")
+        las = [p for p in cfg["precision"]["inputs"] if p.lower().endswith((".las", ".laz"))]
+        if las and not cfg["trajectory"]:
+            raise QgsProcessingException("TRAJECTORY: LAS/LAZ inputs need the trajectory (SBET or ASCII) to "
+                                         "reconstruct range and scan angle")
+        return cfg
+
+    def processAlgorithm(self, parameters, context, feedback):  # noqa: N802
+        from ..workflow import pipeline
+        from .algorithms import FeedbackProgress
+
+        cfg = self.build_config(parameters, context, feedback)
+        feedback.pushInfo(f"StripCal precision: {len(cfg['precision']['inputs'])} input file(s) -> {cfg['out']}")
+        try:
+            result = pipeline.run(cfg, FeedbackProgress(feedback))
+        except Cancelled as exc:
+            raise QgsProcessingException("precision: cancelled; no partial output was kept") from exc
+        except StripCalError as exc:
+            raise QgsProcessingException(f"precision: {processing_text(exc)}") from exc
+        for w in result.get("warnings", []):
+            feedback.pushWarning(w)
+        doc, outputs = result["precision"], result["outputs"]
+        c = doc["conclusion"]
+        return {self.OUTPUT: result["out"], "PRECISION": outputs["json"], "REPORT": outputs["report"],
+                "SETUP_FRAGMENT": outputs["setup_fragment"], "MEAN_RANGE_STD_M": doc["mean_range_std_m"],
+                "MEAN_ANGLE_STD_DEG": doc["mean_angle_std_deg"],
+                "CONCLUSION": "\n".join([c["range"], c["scan_angle"], *c["dependence"]]),
+                "WARNINGS": "\n".join(result.get("warnings", []))}
