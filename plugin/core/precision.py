@@ -489,7 +489,7 @@ def trend(what, x, y, ids=None, min_span=0.0):
         for k in range(x.size):
             keep = np.arange(x.size) != k
             if not _spread_ok(x[keep], min_span):
-                worst = (k, 0.0, 1.0)
+                worst = (k, None, 1.0)        # the others span too little to show a trend at all
                 break
             fit = _line_fit(x[keep], y[keep])
             if worst is None or fit[4] > worst[2]:
@@ -757,8 +757,10 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
                 f"{_len(abs(tr.change))} from {span} ({tr.n} targets, t = {tr.t:.1f}, significant at "
                 f"{100 * TREND_ALPHA:.0f} %)")
         if tr.significant and tr.rests_on is not None:
-            texts.append(f"{head}, but only with target {tr.rests_on}: without it t = {tr.t_without:.1f}, not "
-                         f"significant. One target decides, so the dependence on "
+            without = ("the others span too little to show a trend" if tr.t_without is None
+                       else f"t = {tr.t_without:.1f}, not significant")
+            texts.append(f"{head}, but only with target {tr.rests_on}: without it {without}. One target decides, so "
+                         f"the dependence on "
                          f"{'distance' if what == 'range' else 'signal strength'} is a hint, not a finding: "
                          "measure more targets over the span.")
         elif tr.significant:

@@ -9,7 +9,7 @@ import tempfile
 from qgis.core import Qgis, QgsMapLayerProxyModel
 from qgis.gui import QgsMapLayerComboBox
 from qgis.PyQt import sip
-from qgis.PyQt.QtCore import QUrl
+from qgis.PyQt.QtCore import Qt, QUrl
 from qgis.PyQt.QtGui import QDesktopServices
 from qgis.PyQt.QtWidgets import (
     QAbstractItemView,
@@ -17,6 +17,7 @@ from qgis.PyQt.QtWidgets import (
     QDoubleSpinBox,
     QFileDialog,
     QFormLayout,
+    QFrame,
     QGroupBox,
     QHBoxLayout,
     QHeaderView,
@@ -24,6 +25,7 @@ from qgis.PyQt.QtWidgets import (
     QListWidget,
     QProgressBar,
     QPushButton,
+    QScrollArea,
     QSpinBox,
     QTableWidget,
     QTableWidgetItem,
@@ -53,6 +55,11 @@ def _spin(name, decimals, hi, step, none_text, suffix):
     return w
 
 
+def _breakable(text):
+    """Text whose paths may wrap after a separator (a long path never widens the dock)."""
+    return str(text).replace("/", "/\u200b").replace("\\", "\\\u200b")
+
+
 class _Stop(Exception):
     """What stops a run, in the tab's words."""
 
@@ -69,7 +76,16 @@ class PrecisionTab(QWidget):
         self._task = None
         self._result = None
         self._tmp = None
-        v = QVBoxLayout(self)
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(0, 0, 0, 0)
+        scroll = QScrollArea()
+        scroll.setWidgetResizable(True)
+        scroll.setFrameShape(QFrame.Shape.NoFrame)
+        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)   # the width of the dock
+        outer.addWidget(scroll)
+        content = QWidget()
+        scroll.setWidget(content)
+        v = QVBoxLayout(content)
         v.addWidget(self._wrapping(QLabel(
             "The scanner's own test (seed section 4.1): mirror fixed, repeated ranges to a few targets. The spread "
             "per target is the instrument's precision; its mean becomes the calibration's range and scan-angle "
@@ -92,8 +108,11 @@ class PrecisionTab(QWidget):
         bl.addLayout(row)
         v.addWidget(box)
         form = QFormLayout()
+        form.setRowWrapPolicy(QFormLayout.RowWrapPolicy.WrapLongRows)
         self.targetsCombo = QComboBox()
         self.targetsCombo.setObjectName("precisionTargetsCombo")
+        self.targetsCombo.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+        self.targetsCombo.setMinimumContentsLength(12)
         form.addRow("Targets from", self.targetsCombo)
         self.polygonsCombo = QgsMapLayerComboBox()
         self.polygonsCombo.setObjectName("precisionPolygonsCombo")
@@ -130,6 +149,8 @@ class PrecisionTab(QWidget):
                                                      "Amean (°)", "STD_A (°)"])
         self.resultsTable.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
         self.resultsTable.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
+        self.resultsTable.verticalHeader().setVisible(False)
+        self.resultsTable.setMinimumHeight(230)
         v.addWidget(self.resultsTable, 1)
         self.conclusionLabel = self._wrapping(QLabel(""))
         v.addWidget(self.conclusionLabel)
@@ -272,7 +293,7 @@ class PrecisionTab(QWidget):
             self.progressBar.setValue(0)
 
     def _status(self, text, error=False):
-        self.statusLabel.setText(text)
+        self.statusLabel.setText(_breakable(text))
         self.statusLabel.setStyleSheet("color: #b00020" if error else "")
 
     def _finished(self, task):
@@ -314,7 +335,7 @@ class PrecisionTab(QWidget):
         t.setItem(last, 4, QTableWidgetItem(fmt(doc["mean_range_std_m"], ".4f")))
         t.setItem(last, 6, QTableWidgetItem(fmt(doc["mean_angle_std_deg"], ".5f")))
         c = doc["conclusion"]
-        self.conclusionLabel.setText("\n".join([c["range"], c["scan_angle"], *c["dependence"]]))
+        self.conclusionLabel.setText("\n".join(f"• {t}" for t in (c["range"], c["scan_angle"], *c["dependence"])))
         self.useButton.setEnabled(bool(doc["setup_fragment"].get("sigmas")))
         self.openReportButton.setEnabled(bool(result["outputs"].get("report")))
         self._status(f"precision of {doc['n_targets']} targets: mean STD_R {fmt(doc['mean_range_std_m'], '.4f')} m, "

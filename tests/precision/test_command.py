@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from plugin.cli import main
+from tests.conftest import ROOT
 from tests.precision.conftest import SEED_TABLE
 
 TARGET_KEYS = ("id", "n", "range_min_m", "range_max_m", "range_mean_m", "range_std_m", "angle_min_deg",
@@ -181,3 +182,18 @@ def test_polygons_drawn_around_the_targets(static_scan, tmp_path, capsys):
         # points of the target on the same beam 1.7 m further (targets 1 and 5, 4 and 8)
         assert t["n"] == want[t["id"]]["n"] - want[t["id"]]["range_outliers"]
     assert doc["n_unassigned"] > 2 * 1355
+
+
+@pytest.mark.parametrize("name, words", [
+    ("autzen_trim.las", "no time overlap with the trajectory"),      # a real strip: not this static scan
+    ("epsg_4326.las", "point format 0 has no GPS time"),
+    ("garbage_nVariableLength.las", "corrupt header"),
+])
+def test_real_las_files_that_are_no_static_scan_are_refused_in_words(static_scan, tmp_path, capsys, name, words):
+    path = os.path.join(ROOT, "..", "shared", "realdata", "las-corpus", "las", name)      # beside the clone
+    if not os.path.isfile(path):
+        pytest.skip("the LAS corpus is not on this machine")
+    code, _, err = _run(capsys, "--input", path, "--trajectory", static_scan.trajectory, "--mounting", "0", "90", "0",
+                        "--out", str(tmp_path / "out"))
+    assert code == 2 and words in err and name in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists() or not [f for f in os.listdir(tmp_path / "out") if not f.startswith(".")]

@@ -292,7 +292,8 @@ def _trends(doc, rep):
                 ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{10 ** v:.0f}"))
             _label(ax, xlabel, "STD_R (cm)" if k == 0 else None, "against range" if k == 0 else "against intensity")
             if tr is not None and tr.rests_on is not None:
-                txt += f"\nwithout target {tr.rests_on}: t = {tr.t_without:.1f}, not significant"
+                txt += (f"\nwithout target {tr.rests_on}: " + ("too little spread" if tr.t_without is None
+                                                                else f"t = {tr.t_without:.1f}, not significant"))
             _text(fig, MARGIN_L + 0.65 + k * (w + 0.75), y - h + 0.62, txt, SIZE_SMALL, va="top")
 
     doc.place(h, draw)
