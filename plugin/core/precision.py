@@ -510,11 +510,14 @@ class Conclusion:
     range_text: str
     angle_text: str
     trend_texts: list = field(default_factory=list)
+    fragment_basis: str = "the mean STD_R over the targets"     # what sigmas.range_m of the fragment is
+    range_sigma: Optional[float] = None                         # and its value
 
     def json(self):
         return {"model_range_bias": self.model_range_bias, "neglect_scan_angle_noise": self.neglect_scan_angle_noise,
                 "operating_range_m": _clean(self.operating_range_m), "angle_effect_m": _clean(self.angle_effect_m),
-                "range": self.range_text, "scan_angle": self.angle_text, "dependence": list(self.trend_texts)}
+                "range": self.range_text, "scan_angle": self.angle_text, "dependence": list(self.trend_texts),
+                "range_sigma_is": self.fragment_basis}
 
 
 @dataclass
@@ -667,7 +670,7 @@ def summarise(targets, options, targets_from, n_samples=0, n_unassigned=0, n_mis
                [t.id for t in with_i], min_span=INTENSITY_SPAN_DECADES)
     max_range = max((t.range.mean for t in with_r if _finite(t.range.mean)), default=None)
     conclusion = conclude(mean_r, mean_a, options, max_range, rt, it, n_targets=len(targets))
-    fragment, frag_warn = setup_fragment(mean_r, mean_a)
+    fragment, frag_warn = setup_fragment(conclusion.range_sigma, mean_a)
     return PrecisionResult(targets=list(targets), options=options, targets_from=targets_from, n_samples=int(n_samples),
                            n_unassigned=int(n_unassigned), n_missing=int(n_missing), mean_range_std_m=mean_r,
                            mean_angle_std_deg=mean_a, mean_range_sigma_mad_m=mad_r, mean_angle_sigma_mad_deg=mad_a,
@@ -691,7 +694,7 @@ def _range_noise_at(rng, mean_r, range_trend):
     on one target; at least its smallest STD_R), else the mean STD_R."""
     tr = range_trend
     if rng and tr is not None and tr.significant and tr.rests_on is None:
-        return max(tr.intercept + tr.slope * rng, min(tr.y))
+        return float(max(tr.intercept + tr.slope * rng, min(tr.y)))
     return mean_r
 
 
@@ -702,6 +705,13 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
     ANGLE_NEGLIGIBLE times the range noise (it adds less than 3 % to a point's error) is neglected."""
     spec = options.range_spec_m
     model = None
+    carried, basis = mean_r, "the mean STD_R over the targets"
+    if options.operating_range_m and mean_r is not None:
+        at = _range_noise_at(options.operating_range_m, None, range_trend)
+        if at is not None:           # a range trend that holds: the noise at the flight's range
+            carried = at
+            basis = f"STD_R at the operating range {options.operating_range_m:.0f} m (the range trend)"
+    carry_text = f"{_len(carried)}" + ("" if carried == mean_r else f", {basis},")
     if mean_r is None:
         rtext = "No range statistics: the input gives no range precision."
     elif spec is None:
@@ -712,7 +722,7 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
         rtext = (f"The range precision (mean STD_R {_len(mean_r)} over {n_targets} targets) is outside the "
                  f"specification (1σ = {_len(spec)}): the range errors are larger than specified, so the calibration "
                  "models a range bias as a systematic error (estimate.range_bias free, the default) and takes "
-                 f"{_len(mean_r)} as the range's a priori sigma.")
+                 f"{carry_text} as the range's a priori sigma.")
     else:
         model = False
         rtext = (f"The range precision (mean STD_R {_len(mean_r)} over {n_targets} targets) is within the "
@@ -769,7 +779,8 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
             texts.append(f"No significant dependence of STD_R on {what} ({span}, {tr.n} targets: "
                          f"{'+' if tr.change >= 0 else '−'}{_len(abs(tr.change))}, t = {tr.t:.1f}).")
     return Conclusion(model_range_bias=model, neglect_scan_angle_noise=neglect, operating_range_m=rng,
-                      angle_effect_m=effect, range_text=rtext, angle_text=atext, trend_texts=texts)
+                      angle_effect_m=effect, range_text=rtext, angle_text=atext, trend_texts=texts,
+                      fragment_basis=basis, range_sigma=carried)
 
 
 def _significant(v, digits=4):

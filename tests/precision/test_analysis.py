@@ -84,6 +84,12 @@ def test_range_dependent_noise_is_found_and_measured(static_range_scan):
     assert "grows with range" in res.conclusion.trend_texts[0]
     # 1 sigma 2.5 cm is exceeded by the mean: the far targets are noisy
     assert res.conclusion.model_range_bias is True
+    assert res.fragment["sigmas"]["range_m"] == pytest.approx(res.mean_range_std_m, rel=1e-3)
+    # flown at 1,000 m the calibration takes the range noise there (the trend holds), not the mean
+    at = analyse(read_observations(static_range_scan.observations), PrecisionOptions(operating_range_m=1000.0))
+    line = at.range_trend.intercept + at.range_trend.slope * 1000.0
+    assert at.fragment["sigmas"]["range_m"] == pytest.approx(line, rel=1e-3)
+    assert "operating range 1000 m" in at.conclusion.range_text and line > 1.3 * res.mean_range_std_m
 
 
 def test_a_trend_resting_on_one_target_says_so():

@@ -91,7 +91,8 @@ def _summary(doc, rep):
         rows.append(("Scan-angle noise", ("negligible" if c.neglect_scan_angle_noise else "NOT negligible")
                      + f": {_cm(c.angle_effect_m, 2)} cm across the beam at {c.operating_range_m:.0f} m"))
     sig = res.fragment.get("sigmas", {})
-    rows.append(("Set-up fragment", ", ".join(f"sigmas.{k} = {v:g}" for k, v in sig.items()) or "nothing to carry"))
+    rows.append(("Set-up fragment", (", ".join(f"sigmas.{k} = {v:g}" for k, v in sig.items())
+                                     + f" (range: {c.fragment_basis})") if sig else "nothing to carry"))
     if res.warnings:
         rows.append(("Warnings", f"{len(res.warnings)} (see the last section)"))
     doc.table([_Col("Item", 0.26), _Col("Result", 0.74)], rows, size=SIZE_BODY)
@@ -198,6 +199,10 @@ def _bars_panel(ax, targets, get, scale, unit_label, spec, mean):
     mad = [get(t).sigma_mad for t in targets]
     if all(m is not None for m in mad):
         ax.scatter(x, np.array(mad) * scale, marker="D", s=14, color="#e69f00", zorder=3, label="σMAD")
+    floor = [get(t).floor for t in targets]
+    if all(f is not None for f in floor):
+        ax.scatter(x, np.array(floor) * scale, marker="_", s=260, linewidths=2.0, color="0.25", zorder=3,
+                   label="the file's rounding alone")
     if mean is not None:
         ax.axhline(mean * scale, color="0.2", lw=0.9, ls=":", label=f"mean {mean * scale:.3g}")
     if spec:
@@ -218,7 +223,12 @@ def _figure(doc, rep, which):
     rng_fig = which == "range"
     title = ("Figure 8. Magnitude of range precision for the targets" if rng_fig else
              "Figure 9. Magnitude of scan angle precision for the targets")
-    doc.start_section(title)
+    if not rng_fig and any(t.samples is None for t in res.targets):
+        doc.section = title            # no samples: a bar chart each, both figures on one page
+        doc.gap(0.3)
+        doc.subheading(title)
+    else:
+        doc.start_section(title)
     targets = [t for t in res.targets if (t.range if rng_fig else t.angle) is not None]
     if not targets:
         doc.paragraph("No statistics to show.")
