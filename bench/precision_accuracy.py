@@ -92,7 +92,8 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "precision_accuracy.json"))
     args = ap.parse_args(argv)
     t0 = time.time()
-    rows = [run_preset(p, range(k * 100_000, k * 100_000 + args.seeds)) for k, p in enumerate(("static", "static-range"))]
+    rows = [run_preset(p, range(k * 100_000, k * 100_000 + args.seeds))      # distinct noise per preset
+            for k, p in enumerate(("static", "static-range"))]
     las = [run_las(range(args.las_seeds), s) for s in (0.001, 0.01)] if args.las_seeds else []
     doc = {"date": now_iso(), "commit": git_commit(), "machine": machine(), "load": os.getloadavg()[0],
            "seconds": time.time() - t0, "presets": rows, "las": las}
@@ -105,10 +106,12 @@ def main(argv=None):
                      f"{100 * r['range_rel_error_max']:.2f} % | {r['range_beyond_5pct']} | "
                      f"{100 * r['angle_rel_error_rms']:.2f} / {100 * r['angle_rel_error_max']:.2f} % | "
                      f"{r['angle_beyond_5pct']} | {r['expected_beyond_5pct_per_quantity']:.1f} | "
-                     f"{r['targets_outliers_exact']} of {r['targets']} | {r['scans_clustered_exactly']} of {r['seeds']} |")
+                     f"{r['targets_outliers_exact']} of {r['targets']} | "
+                     f"{r['scans_clustered_exactly']} of {r['seeds']} |")
     for r in las:
         lines.append(f"\nLAS route, scale {r['las_scale_m']} m ({r['seeds']} seeds): STD_A / simulated - 1 = "
-                     f"{100 * r['angle_std_over_simulated_mean']:+.1f} % (max {100 * r['angle_std_over_simulated_max']:+.1f} %),"
+                     f"{100 * r['angle_std_over_simulated_mean']:+.1f} % "
+                     f"(max {100 * r['angle_std_over_simulated_max']:+.1f} %),"
                      f" resolution alone {r['resolution_std_deg_median']:.2g} deg")
     lines.append(f"\n{doc['date']}, load {doc['load']:.1f}, {doc['seconds']:.0f} s")
     with open(os.path.splitext(args.out)[0] + ".md", "w", encoding="utf-8") as fh:

@@ -422,7 +422,8 @@ def assign_targets(obs, options):
 @dataclass
 class Trend:
     """STD_R of the targets as a straight line of x (their mean range, or log10 of their mean
-    intensity: echoes span decades): slope per unit of x, its standard error, t, p (two-sided) and whether it differs from 0 at TREND_ALPHA."""
+    intensity: echoes span decades): slope per unit of x, its standard error, t, p (two-sided) and
+    whether it differs from 0 at TREND_ALPHA."""
 
     what: str
     n: int
@@ -736,8 +737,8 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
     else:
         effect = math.radians(mean_a) * rng if rng else None
         noise = _range_noise_at(rng, mean_r, range_trend) if mean_r else spec
-        where = (f"at {rng:.0f} m ({'the operating range' if options.operating_range_m else 'the largest target range'})"
-                 if rng else "")
+        which = "the operating range" if options.operating_range_m else "the largest target range"
+        where = f"at {rng:.0f} m ({which})" if rng else ""
         spec_a = options.angle_spec_deg
         spec_ok = spec_a is None or mean_a <= spec_a
         spec_txt = "" if spec_a is None else (f", {'within' if spec_ok else 'outside'} the specified {spec_a:g}°")
@@ -746,8 +747,8 @@ def conclude(mean_r, mean_a, options, max_range=None, range_trend=None, intensit
             if neglect:
                 atext = (f"The scan angle is stable: mean STD_A {mean_a:.3g}°{spec_txt}, {_len(effect)} across the "
                          f"beam {where} against {_len(noise)} of range noise along it. Its random error can be "
-                         "neglected, and the scan-angle offset stays fixed in the calibration (estimate.scan_angle_bias "
-                         "fixed, the default).")
+                         "neglected, and the scan-angle offset stays fixed in the calibration "
+                         "(estimate.scan_angle_bias fixed, the default).")
             else:
                 atext = (f"The scan-angle noise is not negligible: mean STD_A {mean_a:.3g}°{spec_txt}, "
                          f"{_len(effect)} across the beam {where} against {_len(noise)} of range noise: keep its "

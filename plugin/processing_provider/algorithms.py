@@ -277,15 +277,19 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         return layers.export_regions(layer, QgsProcessingUtils.generateTempFilename("regions.gpkg"),
                                      layers.crs_from_setting(wkt))
 
-    def build_config(self, parameters, context, feedback):
+    def load_setup(self, parameters, context, feedback):
+        """The set-up file (CONFIG) with the parameters given over it, validated."""
         try:
             source = self.parameterAsFile(parameters, self.CONFIG, context) if self._given(parameters, self.CONFIG) \
                 else None
             base = load_config(source)
             over = self.overrides(parameters, context, base, feedback)
-            cfg = load_config(source, **{k: v for k, v in over.items() if v is not None})
+            return load_config(source, **{k: v for k, v in over.items() if v is not None})
         except StripCalError as exc:
             raise QgsProcessingException(processing_text(exc)) from exc
+
+    def build_config(self, parameters, context, feedback):
+        cfg = self.load_setup(parameters, context, feedback)
         if not cfg["strips"]:
             raise QgsProcessingException("STRIPS: give the strips (LAS/LAZ files) or a set-up file that lists them")
         if self.COMMAND in option("trajectory").commands and self.TRAJECTORY_REQUIRED and not cfg["trajectory"]:
@@ -297,7 +301,7 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
     # -- run -------------------------------------------------------------------------
     def processAlgorithm(self, parameters, context, feedback):  # noqa: N802
         cfg = self.build_config(parameters, context, feedback)
-        feedback.pushInfo(f"StripCal {self.COMMAND}: {len(cfg['strips'])} strips -> {cfg['out']}")
+        feedback.pushInfo(f"StripCal {self.COMMAND}: {self.describe(cfg)}")
         try:
             result = pipeline.run(cfg, FeedbackProgress(feedback))
         except Cancelled as exc:
@@ -309,6 +313,10 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
         out = {self.OUTPUT: result.get("out", cfg["out"])}
         out.update(self.results(result, cfg, context))
         return out
+
+    def describe(self, cfg):
+        """What the run reads and where it writes, for the log."""
+        return f"{len(cfg['strips'])} strips -> {cfg['out']}"
 
     def results(self, result, cfg, context):
         """The algorithm's outputs from the pipeline's result dict."""

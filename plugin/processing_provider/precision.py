@@ -8,11 +8,8 @@ from qgis.core import (
     QgsProcessingUtils,
 )
 
-from ..core.config import load_config
-from ..core.errors import Cancelled, StripCalError
 from ..core.options import option
 from ..gui import layers
-from ..gui.messages import processing_text
 from .algorithms import _NOT_GIVEN, StripCalAlgorithm
 
 
@@ -36,7 +33,8 @@ class PrecisionAlgorithm(StripCalAlgorithm):
     def init_outputs(self):
         self.addOutput(QgsProcessingOutputFile("PRECISION", self.tr("Precision per target (JSON)")))
         self.addOutput(QgsProcessingOutputFile("REPORT", self.tr("Report (PDF)")))
-        self.addOutput(QgsProcessingOutputFile("SETUP_FRAGMENT", self.tr("Set-up fragment: the a priori sigmas (JSON)")))
+        self.addOutput(QgsProcessingOutputFile("SETUP_FRAGMENT",
+                                               self.tr("Set-up fragment: the a priori sigmas (JSON)")))
         self.addOutput(QgsProcessingOutputNumber("MEAN_RANGE_STD_M", self.tr("Mean STD_R (m)")))
         self.addOutput(QgsProcessingOutputNumber("MEAN_ANGLE_STD_DEG", self.tr("Mean STD_A (degrees)")))
         self.addOutput(QgsProcessingOutputString("CONCLUSION", self.tr("What follows for the calibration")))
@@ -64,14 +62,7 @@ class PrecisionAlgorithm(StripCalAlgorithm):
                                      layers.crs_from_setting(wkt), names=True)
 
     def build_config(self, parameters, context, feedback):
-        try:
-            source = self.parameterAsFile(parameters, self.CONFIG, context) if self._given(parameters, self.CONFIG) \
-                else None
-            base = load_config(source)
-            over = self.overrides(parameters, context, base, feedback)
-            cfg = load_config(source, **{k: v for k, v in over.items() if v is not None})
-        except StripCalError as exc:
-            raise QgsProcessingException(processing_text(exc)) from exc
+        cfg = self.load_setup(parameters, context, feedback)
         if not cfg["precision"]["inputs"]:
             raise QgsProcessingException("INPUT: give the observation files (CSV, a table of per-target results, or "
                                          "LAS/LAZ static scans) or a set-up file that lists them")
@@ -81,24 +72,13 @@ class PrecisionAlgorithm(StripCalAlgorithm):
                                          "reconstruct range and scan angle")
         return cfg
 
-    def processAlgorithm(self, parameters, context, feedback):  # noqa: N802
-        from ..workflow import pipeline
-        from .algorithms import FeedbackProgress
+    def describe(self, cfg):
+        return f"{len(cfg['precision']['inputs'])} input file(s) -> {cfg['out']}"
 
-        cfg = self.build_config(parameters, context, feedback)
-        feedback.pushInfo(f"StripCal precision: {len(cfg['precision']['inputs'])} input file(s) -> {cfg['out']}")
-        try:
-            result = pipeline.run(cfg, FeedbackProgress(feedback))
-        except Cancelled as exc:
-            raise QgsProcessingException("precision: cancelled; no partial output was kept") from exc
-        except StripCalError as exc:
-            raise QgsProcessingException(f"precision: {processing_text(exc)}") from exc
-        for w in result.get("warnings", []):
-            feedback.pushWarning(w)
+    def results(self, result, cfg, context):
         doc, outputs = result["precision"], result["outputs"]
         c = doc["conclusion"]
-        return {self.OUTPUT: result["out"], "PRECISION": outputs["json"], "REPORT": outputs["report"],
-                "SETUP_FRAGMENT": outputs["setup_fragment"], "MEAN_RANGE_STD_M": doc["mean_range_std_m"],
-                "MEAN_ANGLE_STD_DEG": doc["mean_angle_std_deg"],
+        return {"PRECISION": outputs["json"], "REPORT": outputs["report"], "SETUP_FRAGMENT": outputs["setup_fragment"],
+                "MEAN_RANGE_STD_M": doc["mean_range_std_m"], "MEAN_ANGLE_STD_DEG": doc["mean_angle_std_deg"],
                 "CONCLUSION": "\n".join([c["range"], c["scan_angle"], *c["dependence"]]),
                 "WARNINGS": "\n".join(result.get("warnings", []))}

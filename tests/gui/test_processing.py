@@ -306,3 +306,43 @@ def test_every_processing_parameter_reaches_its_key(algorithms, tmp_path):
             assert get(cfg, o.key) == want, (command, o.key)
             changed = {p.key for p in OPTIONS if get(cfg, p.key) != get(plain, p.key)}
             assert changed == {o.key}, (command, o.key, changed)
+
+
+def test_processing_precision_with_polygons_of_a_layer(provider, static_scan, tmp_path):
+    """The LAS static scan, targets from a memory layer's polygons (named by its name field)."""
+    import laspy
+    from qgis.core import QgsField
+    from qgis.PyQt.QtCore import QVariant
+
+    las = laspy.read(static_scan.las)
+    truth = static_scan.truth_data["targets"]
+    layer = QgsVectorLayer("Polygon?crs=EPSG:32632", "targets", "memory")
+    layer.dataProvider().addAttributes([QgsField("name", QVariant.String)])
+    layer.updateFields()
+    start = 0
+    for t in truth:
+        sl = slice(start, start + t["n"])
+        start += t["n"]
+        if t["id"] not in (1, 9):
+            continue
+        cx, cy = float(np.median(las.x[sl])), float(np.median(las.y[sl]))
+        f = QgsFeature(layer.fields())
+        f.setGeometry(QgsGeometry.fromPolygonXY([[QgsPointXY(cx + dx, cy + dy) for dx, dy in
+                                                  ((-0.8, -0.8), (0.8, -0.8), (0.8, 0.8), (-0.8, 0.8))]]))
+        f.setAttribute("name", f"pillar {t['id']}")
+        layer.dataProvider().addFeature(f)
+    QgsProject.instance().addMapLayer(layer)
+    try:
+        res = run("stripcal:precision", {
+            "INPUT": [static_scan.las], "TRAJECTORY": static_scan.trajectory, "MOUNTING_ROLL": 0.0,
+            "MOUNTING_PITCH": 90.0, "MOUNTING_HEADING": 0.0, "LEVER_X": 0.12, "LEVER_Y": 0.0, "LEVER_Z": -0.25,
+            "TARGETS": 2, "POLYGONS": layer, "OUTPUT": str(tmp_path / "out")})
+    finally:
+        QgsProject.instance().removeMapLayer(layer.id())
+    with open(res["PRECISION"], encoding="utf-8") as fh:
+        doc = json.load(fh)
+    assert [t["id"] for t in doc["targets"]] == ["pillar 1", "pillar 9"]
+    assert doc["targets"][0]["range_std_m"] == pytest.approx(truth[0]["range_std_m"], rel=0.05)
+    assert res["MEAN_RANGE_STD_M"] == pytest.approx(doc["mean_range_std_m"])
+    assert os.path.isfile(res["REPORT"]) and os.path.isfile(res["SETUP_FRAGMENT"])
+    assert "outside the specification" in res["CONCLUSION"]

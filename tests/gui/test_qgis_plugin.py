@@ -145,7 +145,7 @@ def test_class_factory_load_and_unload_leave_nothing(qgis_iface, qgis_new_projec
     assert p.dock is None and registry.providerById("stripcal") is None  # classFactory builds nothing
     p.initGui()
     provider = registry.providerById("stripcal")
-    assert sorted(a.name() for a in provider.algorithms()) == ["apply", "calibrate", "planes", "qc"]
+    assert sorted(a.name() for a in provider.algorithms()) == ["apply", "calibrate", "planes", "precision", "qc"]
     names = stripcal_children(window)
     assert {"StripCalDock", "StripCalToolbar", "StripCalShowDock", "StripCalDrawRegions"} <= set(names)
     p.dock.outFolder.setFilePath(str(settings_sandbox / "out"))  # the drawn regions go beside it

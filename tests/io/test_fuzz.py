@@ -367,6 +367,11 @@ TYPES = {
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,
     "output.correction_method": str,
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
+    "precision.inputs": list, "precision.targets": str, "precision.polygons": (str, None),
+    "precision.range_spec_m": (NUMBER, None), "precision.angle_spec_deg": (NUMBER, None),
+    "precision.operating_range_m": (NUMBER, None), "precision.outlier_alpha": NUMBER, "precision.min_samples": int,
+    "precision.cluster_range_m": (NUMBER, None), "precision.cluster_angle_deg": (NUMBER, None),
+    "precision.setup": (str, None),
 }
 
 

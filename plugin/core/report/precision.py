@@ -250,7 +250,8 @@ def _figure(doc, rep, which):
 
         def draw_samples(fig, y):
             ax = _axes(fig, MARGIN_L + 0.75, y - h + 0.45, CONTENT_W - 0.85, h - 0.7)
-            _samples_panel(ax, targets, get, "range_m" if rng_fig else "angle_deg", scale, f"deviation from the mean ({unit})", spec)
+            _samples_panel(ax, targets, get, "range_m" if rng_fig else "angle_deg", scale,
+                           f"deviation from the mean ({unit})", spec)
             _label(ax, title="Samples per target")
 
         doc.place(h, draw_samples)

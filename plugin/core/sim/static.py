@@ -16,7 +16,6 @@ import numpy as np
 from ..atomic import atomic_write, atomic_write_json
 from ..errors import ConfigError
 from ..geo.crs import CrsTransformer
-from ..geo.ellipsoid import geodetic_to_ecef
 from ..geo.sensor import SensorModel, forward_ecef
 from ..io.las import write_las
 from ..io.trajectory import Trajectory, write_sbet
