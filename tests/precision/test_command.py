@@ -185,7 +185,7 @@ def test_polygons_drawn_around_the_targets(static_scan, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("name, words", [
-    ("autzen_trim.las", "no time overlap with the trajectory"),      # a real strip: not this static scan
+    ("autzen_trim.las", "from every position of the trajectory"),   # a real strip, far from this static scan
     ("epsg_4326.las", "point format 0 has no GPS time"),
     ("garbage_nVariableLength.las", "corrupt header"),
 ])

@@ -29,6 +29,14 @@ class LasInfo:
     generating_software: str = ""
     crs_wkt: Optional[str] = None
     compressed: bool = False
+    #: where the CRS came from: "WKT VLR", "GeoTIFF keys", "" (none); "--crs" when overridden
+    crs_source: str = ""
+    #: remarks on the file (a CRS fallback, records beyond the point count, a split...)
+    warnings: list = field(default_factory=list)
+    #: laspy's LAZ backend for this file ("lazrs", or "laszip" for what lazrs cannot decode)
+    laz_backend: str = ""
+    #: what read the points: "laspy" or "pdal" (empty until they are read)
+    reader: str = ""
 
     @property
     def adjusted_standard_time(self):
@@ -66,6 +74,8 @@ class Strip:
     number_of_returns: Optional[np.ndarray] = None
     classification: Optional[np.ndarray] = None
     point_source: Optional[np.ndarray] = None
+    #: 1, 2, ... when the strip is one of the flight lines of a file split at time gaps
+    line: Optional[int] = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -89,3 +99,20 @@ class Strip:
         if self.n == 0:
             return (np.nan,) * 4
         return (float(self.x.min()), float(self.y.min()), float(self.x.max()), float(self.y.max()))
+
+
+@dataclass
+class LasSummary:
+    """What :func:`~.las.summarize` finds in one file, reading every point (the facts of ``info``)."""
+
+    info: LasInfo
+    n_points: int = 0
+    gps_time: Optional[tuple] = None          # (min, max) of the finite times, as stored
+    time_system: Optional[str] = None         # "week_seconds" | "adjusted_standard" | None (no time)
+    non_finite_times: int = 0
+    point_source_ids: dict = field(default_factory=dict)   # id -> count
+    bounds: Optional[tuple] = None            # (minx, miny, minz, maxx, maxy, maxz) of the points
+    scan_angle_deg: Optional[tuple] = None    # (min, max)
+    density_per_m2: Optional[float] = None    # points per occupied square metre
+    density_cell_m: Optional[float] = None    # side of the occupancy cells it was counted on
+    outside_bounds: int = 0                   # points outside the header's bounds
