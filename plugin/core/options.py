@@ -198,12 +198,13 @@ class Option:
 
 
 READ = ("check", "planes", "calibrate", "apply", "qc")          # commands that read the strips
-TRAJECTORY = ("check", "planes", "calibrate", "apply")
-SENSOR = ("check", "planes", "calibrate")
+TRAJECTORY = ("check", "planes", "calibrate", "apply", "precision")
+SENSOR = ("check", "planes", "calibrate", "precision")
 PLANES = ("planes", "calibrate")
 CALIBRATE = ("calibrate",)
 CORRECT = ("calibrate", "apply")
-WRITE = ("planes", "calibrate", "apply", "qc", "simulate", "demo")
+PRECISION = ("precision",)
+WRITE = ("planes", "calibrate", "apply", "qc", "simulate", "demo", "precision")
 
 _DEG_ABOVE_360 = (360, "{value} has an angle beyond 360: angles are in degrees")
 _IMPLAUSIBLE_ATTITUDE = (1.0, "{value} deg is implausible for an attitude accuracy: the unit is degrees, "
@@ -213,7 +214,7 @@ _SIGMA_DEG = dict(lo=0.0, hi=100.0, unit="deg", positive=True)
 
 OPTIONS = (
     Option("command", Text(nullable=False, expected="the name of a command"), "calibrate",
-           "Command", "the job: info, check, simulate, planes, calibrate, apply, qc or demo (the sub-command)"),
+           "Command", "the job: info, check, simulate, planes, calibrate, apply, qc, demo or precision (the sub-command)"),
     Option("calibration", Path(extension="json"), None, "Calibration (calibration.json)",
            "calibration.json written by calibrate", ("apply",), cli="--calibration", metavar="JSON",
            processing="CALIBRATION"),
@@ -233,11 +234,11 @@ OPTIONS = (
            report=True, none_text="no"),
     Option("vertical_crs", Crs(), None, "Datum of the heights",
            "datum of the strips' heights when the files do not say it or say it wrong: a vertical CRS (EPSG:5703 "
-           "NAVD88, EPSG:6360 NAVD88 ftUS, EPSG:5773 EGM96...) or 'ellipsoidal'", READ + ("info",),
+           "NAVD88, EPSG:6360 NAVD88 ftUS, EPSG:5773 EGM96...) or 'ellipsoidal'", READ + ("info",) + PRECISION,
            cli="--vertical-crs", metavar="CRS", processing="VERTICAL_CRS", advanced=True, report=True,
            none_text="as the files' CRS says"),
     Option("crs", Crs(), None, "CRS of the strips (overrides the files')",
-           "CRS of the strips (EPSG:XXXX or WKT), overriding the files'", READ + ("info",),
+           "CRS of the strips (EPSG:XXXX or WKT), overriding the files'", READ + ("info",) + PRECISION,
            cli="--crs", processing="CRS", advanced=True, dock="crsWidget", dock_check="crsCheck",
            none_text="from the files"),
     Option("trajectory", Path(), None, "Trajectory (SBET, TerraScan TRJ or ASCII)",
@@ -412,14 +413,55 @@ OPTIONS = (
            "Point correction", "fast: the shift model (within 15 micrometres of the exact chain); exact: the "
            "exact chain per point", CORRECT, cli="--correction-method", processing="CORRECTION_METHOD",
            advanced=True, dock="methodCombo", report=True),
+    # the laboratory test of range and scan-angle precision (issue 19; the seed's section 4.1)
+    Option("precision.inputs", PathList(), [], "Static-scan observations",
+           "observation CSVs (time, range_m, scan_angle_deg, optional intensity and target), a table of "
+           "per-target results, or LAS/LAZ static scans (with the trajectory)", PRECISION,
+           cli="--input", metavar="FILE", processing="INPUT"),
+    Option("precision.targets", Choice(("auto", "column", "polygons", "cluster"),
+                                       ("target column, else clusters", "target column", "polygons",
+                                        "clusters in range and scan angle")), "auto",
+           "Targets from", "how the targets are found", PRECISION, cli="--targets", processing="TARGETS", report=True,
+           dock="precisionTargetsCombo"),
+    Option("precision.polygons", Path("polygons"), None, "Target polygons",
+           "one polygon around each target's points (LAS input; named by a name, label or id field)", PRECISION,
+           cli="--polygons", metavar="FILE", processing="POLYGONS", none_text="none"),
+    Option("precision.range_spec_m", Number(1e-6, 100.0, "m", nullable=True), 0.025,
+           "Specified range precision (1 sigma)", "the instrument's specified range precision, 1 sigma, m",
+           PRECISION, cli="--range-spec", processing="RANGE_SPEC", report=True, none_text="none stated",
+           dock="precisionRangeSpecSpin"),
+    Option("precision.angle_spec_deg", Number(1e-9, 10.0, "deg", nullable=True), None,
+           "Specified scan-angle precision (1 sigma)", "the instrument's specified scan-angle precision, 1 sigma, "
+           "degrees", PRECISION, cli="--angle-spec", processing="ANGLE_SPEC", advanced=True, report=True,
+           none_text="none stated", dock="precisionAngleSpecSpin"),
+    Option("precision.operating_range_m", Number(0.1, 1e5, "m", nullable=True), None, "Operating range",
+           "range at which the scan-angle noise is judged against the range noise, m", PRECISION,
+           cli="--operating-range", processing="OPERATING_RANGE", advanced=True, report=True,
+           none_text="the largest target range", dock="precisionOperatingRangeSpin"),
+    Option("precision.outlier_alpha", Number(1e-9, 0.5), 0.01, "Outlier test level",
+           "probability that a target of clean noise shows a false outlier", PRECISION,
+           cli="--outlier-alpha", processing="OUTLIER_ALPHA", advanced=True, report=True),
+    Option("precision.min_samples", Integer(3, 10_000_000), 30, "Min. samples per target",
+           "fewer samples make no target", PRECISION, cli="--min-samples", processing="MIN_SAMPLES", advanced=True,
+           dock="precisionMinSamplesSpin"),
+    Option("precision.cluster_range_m", Number(1e-6, 1000.0, "m", nullable=True), None, "Cluster cell in range",
+           "the clustering's cell in range, m", PRECISION, cli="--cluster-range", processing="CLUSTER_RANGE",
+           advanced=True, none_text="the noise of consecutive samples"),
+    Option("precision.cluster_angle_deg", Number(1e-9, 90.0, "deg", nullable=True), None,
+           "Cluster cell in scan angle", "the clustering's cell in scan angle, degrees", PRECISION,
+           cli="--cluster-angle", processing="CLUSTER_ANGLE", advanced=True, none_text="the noise of consecutive samples"),
+    Option("precision.setup", Path(extension="json"), None, "Calibration set-up to carry the sigmas into",
+           "a calibration set-up (JSON): written again with the measured range and scan-angle sigmas", PRECISION,
+           cli="--setup", metavar="JSON", processing="SETUP", none_text="none"),
     Option("out", Path("folder"), None, "Output folder", "output folder (must not contain inputs)", WRITE,
            cli="--out", metavar="DIR", processing="OUTPUT", dock="outFolder"),
     Option("overwrite", Boolean(), False, "Replace earlier results",
            "replace the results of an earlier run in the output folder", WRITE,
            cli="--overwrite", processing="OVERWRITE", dock="overwriteCheck"),
-    Option("preset", Choice(("small", "medium", "flat")), "medium", "Simulated data set",
-           "small (tests), medium (demo) or flat (flat terrain and roofs only)", ("simulate", "demo"),
-           cli="--preset"),
+    Option("preset", Choice(("small", "medium", "flat", "static", "static-range")), "medium", "Simulated data set",
+           "small (tests), medium (demo) or flat (flat terrain and roofs only); static: the seed's laboratory test "
+           "(fixed mirror, its nine targets, 1,355 samples each), static-range: eight targets from 80 to 1,600 m",
+           ("simulate", "demo"), cli="--preset"),
     Option("seed", Integer(0, 2 ** 32 - 1), 0, "Random seed", "random seed; same seed, same files",
            ("simulate", "demo"),
            cli="--seed"),

@@ -373,6 +373,11 @@ TYPES = {
     "trajectory_model.position_offset_share": NUMBER, "trajectory_model.attitude_offset_share": NUMBER,
     "adjustment.variance_components": bool,
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
+    "precision.inputs": list, "precision.targets": str, "precision.polygons": (str, None),
+    "precision.range_spec_m": (NUMBER, None), "precision.angle_spec_deg": (NUMBER, None),
+    "precision.operating_range_m": (NUMBER, None), "precision.outlier_alpha": NUMBER, "precision.min_samples": int,
+    "precision.cluster_range_m": (NUMBER, None), "precision.cluster_angle_deg": (NUMBER, None),
+    "precision.setup": (str, None),
 }
 
 
