@@ -105,7 +105,9 @@ def group_sums(D, W, cols, w=None, Bc=None):
 
 
 #: plane blocks per chunk of the Schur complement: chunk x l^2 entries
-_SCHUR_CHUNK = 4_000_000
+_SCHUR_CHUNK = 10_000_000
+#: the chunks' flat indices are kept (computed once) up to this many entries in all
+_KEEP_FLAT = 20_000_000
 
 
 @dataclass
@@ -122,11 +124,21 @@ class Scatter:
     ry: np.ndarray
     chunks: list          # [(plane indices, width)]: planes of similar width, few entries each
 
+    flat: list | None = None   # per chunk its flat indices, kept when they are few
+
     def plane_chunks(self, m):
         """(planes, width, flat indices into the (m + 1)^2 matrix) per chunk."""
-        for planes, width in self.chunks:
-            c = self.cols[planes, :width]
-            yield planes, width, (c[:, :, None] * (m + 1) + c[:, None, :]).ravel()
+        if self.flat is None:
+            flat = [self._flat(planes, width, m) for planes, width in self.chunks]
+            if sum(f.size for f in flat) <= _KEEP_FLAT:
+                self.flat = flat
+            else:
+                return ((planes, width, f) for (planes, width), f in zip(self.chunks, flat))
+        return ((planes, width, f) for (planes, width), f in zip(self.chunks, self.flat))
+
+    def _flat(self, planes, width, m):
+        c = self.cols[planes, :width].astype(np.int32 if (m + 1) ** 2 < 2 ** 31 else np.int64)
+        return (c[:, :, None] * (m + 1) + c[:, None, :]).ravel()
 
 
 def scatter(D, nc):

@@ -153,7 +153,7 @@ class AdjustOptions:
     min_plane_points: int = 4
     min_planes: int = 3
     variance_components: bool = True
-    vce_tolerance: float = 0.02
+    vce_tolerance: float = 0.05
     vce_max_iterations: int = 8
     vce_min_redundancy: float = 10.0
     vce_warn: tuple = (0.8, 1.25)

@@ -175,27 +175,37 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
     Gr = D.groups
     with np.errstate(invalid="ignore"):
         p_g = 2 * norm.sf(np.abs(stats.wg))
-    per_ps = {}
-    for g in range(Gr.n):
-        j, k = int(Gr.plane[g]), int(Gr.strip[g])
-        per_ps.setdefault((j, k), []).append(g)
+    # one row per (plane, strip): its groups (split only by a knot) summed, the interval with
+    # the largest |w| speaking for its test (vectorised: thousands of rows)
+    key = Gr.plane * D.n_strips + Gr.strip
+    ukey, inv = np.unique(key, return_inverse=True)
+    K = ukey.size
+    aw = np.where(np.isfinite(stats.wg), np.abs(stats.wg), -1.0)
+    order = np.lexsort((-aw, inv))
+    first = np.flatnonzero(np.r_[True, inv[order][1:] != inv[order][:-1]])
+    best = order[first]                                        # per row its group of largest |w|
+    n_rows = np.bincount(inv, weights=Gr.count, minlength=K)
+    used = np.bincount(inv, weights=stats.n_act, minlength=K)
+    wgt = np.where(stats.excl, Gr.count, stats.n_act).astype(float)
+    fin = np.isfinite(stats.gmean)
+    num = np.bincount(inv, weights=np.where(fin, stats.gmean * wgt, 0.0), minlength=K)
+    den = np.bincount(inv, weights=np.where(fin, wgt, 0.0), minlength=K)
+    all_excl = np.bincount(inv, weights=stats.excl.astype(float), minlength=K) == np.bincount(inv, minlength=K)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_res = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+    wg, shift, sshift, pv = (a[best].tolist() for a in (stats.wg, stats.shift, stats.sshift, p_g))
+    mean_res, n_rows, used = mean_res.tolist(), n_rows.astype(int).tolist(), used.astype(int).tolist()
     groups = []
     per_plane = {j: [] for j in range(D.n_planes)}
-    for (j, k), gl in sorted(per_ps.items()):
-        # one row per (plane, strip): the interval with the largest |w| speaks for it
-        g = max(gl, key=lambda q: abs(stats.wg[q]) if np.isfinite(stats.wg[q]) else -1.0)
-        wg = stats.wg[g]
-        flagged = bool(np.isfinite(wg) and abs(wg) > crit)
-        n = int(sum(Gr.count[q] for q in gl))
-        n_used = int(sum(stats.n_act[q] for q in gl))
-        num = sum(stats.gmean[q] * (stats.n_act[q] if not stats.excl[q] else Gr.count[q]) for q in gl
-                  if np.isfinite(stats.gmean[q]))
-        den = sum((stats.n_act[q] if not stats.excl[q] else Gr.count[q]) for q in gl if np.isfinite(stats.gmean[q]))
-        entry = {"plane_id": D.planes.ids[j], "strip": k, "strip_name": D.strip_names[k], "n": n,
-                 "n_used": n_used, "mean_residual_m": _finite_or_none(num / den) if den else None,
-                 "shift_m": _finite_or_none(stats.shift[g]), "shift_sigma_m": _finite_or_none(stats.sshift[g]),
-                 "w": _finite_or_none(wg), "p_value": _finite_or_none(p_g[g]) if np.isfinite(wg) else None,
-                 "flagged": flagged, "excluded": bool(all(stats.excl[q] for q in gl))}
+    for r, kk in enumerate(ukey.tolist()):
+        j, k = divmod(kk, D.n_strips)
+        w = wg[r]
+        ok = w == w and abs(w) != float("inf")
+        entry = {"plane_id": D.planes.ids[j], "strip": k, "strip_name": D.strip_names[k], "n": n_rows[r],
+                 "n_used": used[r], "mean_residual_m": _finite_or_none(mean_res[r]),
+                 "shift_m": _finite_or_none(shift[r]), "shift_sigma_m": _finite_or_none(sshift[r]),
+                 "w": w if ok else None, "p_value": _finite_or_none(pv[r]) if ok else None,
+                 "flagged": bool(ok and abs(w) > crit), "excluded": bool(all_excl[r])}
         groups.append(entry)
         per_plane[j].append(entry)
     planes = []
