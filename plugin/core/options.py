@@ -307,7 +307,8 @@ OPTIONS = (
            CALIBRATE, report=True),
     Option("trajectory_model.knot_spacing_s", Number(0.05, 3600.0, "s", nullable=True), 1.0,
            "Knot spacing of the trajectory corrections",
-           "seconds between the knots of the trajectory corrections (linear between; null: constant per strip)",
+           "seconds between the knots of the trajectory corrections, linear between (constant per strip: null "
+           "in a set-up file)",
            CALIBRATE, cli="--knot-spacing", metavar="S", report=True, none_text="constant per strip"),
     Option("trajectory_model.drift_time_s", Number(0.01, 1e6, "s"), 300.0, "Correlation time of the drift",
            "correlation time of the trajectory's slow drift (part of sigmas.position_m, attitude_deg), s", CALIBRATE),
