@@ -404,21 +404,77 @@ def direct_solution(problem, res):
     steps = np.concatenate([[1e-4 if PARAMETERS[i] == "range_bias" else 1e-8 for i in cal],
                             np.full(n_off, 1e-6), np.tile([1e-7, 1e-7, 1e-4], len(est_planes)), np.tile(1e-4 * s7, n)])
 
+    # the residual rows: 7 n observation residuals, n range residuals (nonlinear), the calibration
+    # priors, 3 per weighted control plane (nonlinear), the trajectory priors (linear)
+    n_cal_prior = len(priors)
+    ctrl_planes = [j for j, k in enumerate(kinds) if k == 1]
+    first_ctrl = 8 * n + n_cal_prior
+    first_traj = first_ctrl + 3 * len(ctrl_planes)
+    # column groups whose nonlinear rows are disjoint: one per calibration parameter; knots of one
+    # component and parity (a point depends on two neighbouring knots); a, b, d of every plane; the
+    # point residuals by kind
+    groups = [[c] for c in range(len(cal))]
+    if D.weighted and n_off:
+        knot_of = np.zeros(lay.size, int)
+        comp_of = np.zeros(lay.size, int)
+        for s_ in range(S):
+            for ci in range(lay.n_comp):
+                idx = lay.comp_index(s_, ci)
+                knot_of[idx], comp_of[idx] = np.arange(idx.size), ci
+        for ci in range(lay.n_comp):
+            for parity in (0, 1):
+                g = list(len(cal) + np.flatnonzero((comp_of == ci) & (knot_of % 2 == parity)))
+                if g:
+                    groups.append(g)
+    else:
+        groups += [[len(cal) + k] for k in range(n_off)]
+    groups += [list(len(cal) + n_off + 3 * np.arange(len(est_planes)) + a) for a in range(3)]
+    col_plane = {}
+    for q, j in enumerate(est_planes):
+        for a in range(3):
+            col_plane[len(cal) + n_off + 3 * q + a] = j
+
+    def owner_rows(col):
+        """The nonlinear rows column ``col`` can change."""
+        if col < len(cal):
+            return np.r_[7 * n + np.arange(n), first_ctrl + np.arange(3 * len(ctrl_planes))]
+        if col < len(cal) + n_off:
+            if not D.weighted:
+                return 7 * n + np.arange(n)
+            return 7 * n + np.flatnonzero((ia // lay.n_comp == (col - len(cal)) // lay.n_comp)
+                                          | (ib // lay.n_comp == (col - len(cal)) // lay.n_comp))
+        j = col_plane[col]
+        rows = 7 * n + np.flatnonzero(problem.plane == j)
+        if j in ctrl_planes:
+            rows = np.r_[rows, first_ctrl + 3 * ctrl_planes.index(j) + np.arange(3)]
+        return rows
+
     def jac(z):
-        """Central differences; the point residuals' columns in 7 groups that touch disjoint rows."""
+        """Central differences of the nonlinear rows by column groups; the linear rows (the
+        observation residuals and the priors) exactly."""
         r0 = residuals(z)
         jm = np.zeros((r0.size, z.size))
-        for k in range(nx):
+        for g in groups:
             dzp = np.zeros_like(z)
-            dzp[k] = steps[k]
-            jm[:, k] = (residuals(z + dzp) - residuals(z - dzp)) / (2 * steps[k])
-        for a in range(7):
+            dzp[g] = steps[g]
+            col = (residuals(z + dzp) - residuals(z - dzp)) / (2 * steps[g[0]])
+            for c in g:
+                rows = owner_rows(c)
+                jm[rows, c] = col[rows]
+        for a in range(7):                      # the point residuals: v / s7 and the range rows
             g = nx + 7 * np.arange(n) + a
             dzp = np.zeros_like(z)
             dzp[g] = steps[g]
             col = (residuals(z + dzp) - residuals(z - dzp)) / (2 * steps[g[0]])
-            for rows in (7 * np.arange(n) + a, 7 * n + np.arange(n)):
-                jm[rows, g] = col[rows]
+            jm[7 * n + np.arange(n), g] = col[7 * n + np.arange(n)]
+            jm[7 * np.arange(n) + a, g] = 1.0 / s7[a]
+        for r, (c, p) in enumerate(priors):
+            jm[8 * n + r, c] = 1.0 / p.sigma
+        if D.weighted:
+            row = first_traj
+            for idx, L in chol:
+                jm[row:row + idx.size, len(cal) + idx] = L.T
+                row += idx.size
         return jm
 
     sol = least_squares(residuals, zs, jac=jac, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-15, ftol=1e-15,
@@ -445,7 +501,7 @@ def test_same_estimates_as_a_direct_least_squares_solution(case):
                               errors=trajectory_errors(np.random.default_rng(3), 3))
     elif case.startswith("weighted time"):
         sig = dict(NOISY, position_wander=0.01, attitude_wander=math.radians(0.002))
-        problem, _ = simulate(19, n_per_group=4, planes=ROOFS[:8], strips=STRIPS[:3], sigmas=sig,
+        problem, _ = simulate(19, n_per_group=3, planes=ROOFS[:8], strips=STRIPS[:3], sigmas=sig,
                               trajectory_model=TrajectoryModel(components="full", knot_spacing_s=6.0,
                                                                min_planes_per_interval=2),
                               errors=trajectory_errors(np.random.default_rng(4), 3))
