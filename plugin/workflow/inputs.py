@@ -98,17 +98,26 @@ def time_converter(strip, traj, cfg):
 def covered_interpolator(traj, max_gap_s):
     """``traj.interpolate`` whose ``valid`` is also False inside gaps between records longer than
     ``max_gap_s`` (the rule of :meth:`Trajectory.coverage`): correction then leaves unchanged
-    exactly the points that reconstruction left out, instead of bridging the gap."""
+    exactly the points that reconstruction left out, instead of bridging the gap. Its
+    ``kinematics`` is ``traj.kinematics`` under the same rule."""
     long_gap = np.diff(traj.time) > max_gap_s
+
+    def in_gap(t):
+        t = np.asarray(t, dtype=float).ravel()
+        i = np.clip(np.searchsorted(traj.time, t, side="right") - 1, 0, traj.n - 2)
+        return long_gap[i]
 
     def interpolate(t):
         st = traj.interpolate(t)
         if long_gap.any():
-            t = np.asarray(t, dtype=float).ravel()
-            i = np.clip(np.searchsorted(traj.time, t, side="right") - 1, 0, traj.n - 2)
-            st.valid = st.valid & ~long_gap[i]
+            st.valid = st.valid & ~in_gap(t)
         return st
 
+    def kinematics(t):
+        pos, att, ok = traj.kinematics(t)
+        return pos, att, (ok & ~in_gap(t)) if long_gap.any() else ok
+
+    interpolate.kinematics = kinematics
     return interpolate
 
 

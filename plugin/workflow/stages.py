@@ -159,14 +159,16 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     ), idx
 
 
-def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=None, frame=None, reports=None):
+def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_corrections=None, frame=None,
+                reports=None):
     """Correct every input file once (all its strips) into st's corrected/ folder.
 
-    strip_offsets: optional [(position (3,) in frame L, attitude (3,) rad)] per strip of
-    ``inputs.strips`` (the calibration flight's own trajectory errors, as estimated). Points
-    outside the trajectory (beyond its ends or in gaps longer than max_gap_s) are copied
-    unchanged. ``reports`` (a list) receives per file correct_strip's result with "name",
-    "input_offsets" and "time_notes" (see :func:`correction_warnings`)."""
+    trajectory_corrections: optional TrajectoryCorrection per strip of ``inputs.strips`` (the
+    calibration flight's own trajectory errors, as estimated; positions in frame L of
+    ``frame``), applied per point. Points outside the trajectory (beyond its ends or in gaps
+    longer than max_gap_s) are copied unchanged. ``reports`` (a list) receives per file
+    correct_strip's result with "name", "input_offsets" and "time_notes" (see
+    :func:`correction_warnings`)."""
     from ..core.correction.engine import correct_strip
 
     new = sensor_from_json(sensor_estimated_json)
@@ -177,23 +179,21 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=
         in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]
         strip = in_file[0][1]
         conv = time_converter(strip, inputs.trajectory, cfg)
-        sensor_new, offset = new, None
-        if strip_offsets is not None:
-            per = {s.point_source_id: strip_offsets[i] for i, s in in_file}
+        sensor_new, corrections = new, None
+        apriori = inputs.sensor
+        if trajectory_corrections is not None:
+            per = {s.point_source_id: trajectory_corrections[i] for i, s in in_file}
             if strip.point_source_id is None:
-                pos, att = per[None]
-                sensor_new, offset = strip_sensor(new, att), np.asarray(pos, float)
+                corrections = per[None]
             else:
-                sensor_new = {psid: strip_sensor(new, att) for psid, (_pos, att) in per.items()}
-                offset = {psid: np.asarray(pos, float) for psid, (pos, _att) in per.items()}
+                corrections = per
+                sensor_new = {psid: new for psid in per}
+                apriori = {psid: inputs.sensor for psid in per}
         laz = cfg["output"]["laz"]
         dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
-        apriori = inputs.sensor
-        if isinstance(sensor_new, dict):
-            apriori = {psid: inputs.sensor for psid in sensor_new}
         interpolate = covered_interpolator(inputs.trajectory, cfg["max_gap_s"])
         res = correct_strip(path, dst, interpolate, conv, apriori, sensor_new, inputs.crs,
-                            offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
+                            corrections=corrections, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
                             method=cfg["output"]["correction_method"],
                             progress=progress.sub(k / len(files), (k + 1) / len(files)))
         if reports is not None:
@@ -216,18 +216,6 @@ def correction_warnings(report, cfg, outside=True):
                    f"{list(report['input_offsets'])}: written with the offsets {report['offsets']} (same scale, "
                    "same coordinates)")
     return out
-
-
-def strip_sensor(sensor, attitude_offset):
-    """The sensor model one strip needs to also take out its estimated attitude offset.
-
-    R_b^n(r + dr, p + dp, h + dh) = R_b^n(r, p, h) R(dr, dp, dh) up to second order in the
-    aircraft's roll/pitch, so a strip's attitude offset composes with the bore-sight
-    (its rotation of the lever arm, micrometres, is neglected)."""
-    from ..core.geo.rotations import rpy_from_matrix, rpy_matrix
-
-    r = rpy_matrix(*np.asarray(attitude_offset, float)) @ sensor.r_bore()
-    return sensor.replace(boresight=np.array(rpy_from_matrix(r), dtype=float))
 
 
 def corrected_name(path, cfg):

@@ -117,3 +117,31 @@ APRIORI_X = SensorModel.from_degrees(lever_arm=(0.1, -0.2, 0.3), mounting_deg=(0
 NEW_X = SensorModel.from_degrees(lever_arm=(0.15, -0.1, 0.25), mounting_deg=(0.2, -0.1, 0.3),
                                    boresight_deg=(0.3, -0.2, 0.5), range_bias=-0.07, range_scale=-2e-5,
                                    scan_angle_bias_deg=-0.05)
+
+
+# --- a trajectory as rough as a real 200 Hz SBET ------------------------------------------
+#: standard deviation of the second difference of roll, pitch, heading between 200 Hz records
+SBET_ROUGHNESS_DEG = (0.008, 0.002, 0.0009)
+
+
+def sbet_like(line, rate=200.0, roughness_deg=SBET_ROUGHNESS_DEG, seed=0):
+    """``line``'s flight as a :class:`~plugin.core.io.trajectory.Trajectory` of ``rate`` Hz records
+    whose attitude carries white noise with the second-difference standard deviations
+    ``roughness_deg`` (a white noise of std s has second differences of std s sqrt(6))."""
+    from plugin.core.io.trajectory import Trajectory
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(line.t0 - 1.0, line.t1 + 1.0, 1.0 / rate)
+    st = line.interpolate(t)
+    noise = [rng.normal(0.0, np.radians(r) / np.sqrt(6.0), t.size) for r in roughness_deg]
+    return Trajectory(time=t, lat=st.lat, lon=st.lon, h=st.h, roll=st.roll + noise[0], pitch=st.pitch + noise[1],
+                      heading=st.heading + noise[2], source="rough test flight")
+
+
+def rough_flight(rng, n=6000, heading=np.radians(30.0), seed=0):
+    """As :func:`flight`, with the trajectory as rough as a real SBET."""
+    line = Line(heading, 1000.0, 1000.0 + 20.0)
+    traj = sbet_like(line, seed=seed)
+    t = np.sort(rng.uniform(line.t0, line.t1, n))
+    rho, theta, st = observe(traj, t, rng)
+    return traj, t, georef(st, rho, theta, TRUE), georef(st, rho, theta, APRIORI)

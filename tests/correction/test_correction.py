@@ -12,6 +12,7 @@ from plugin.core.errors import Cancelled, OutputError, TrajectoryError
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.geo.rotations import r_b2n, r_n2e
 from plugin.core.geo.sensor import forward_ecef, inverse_ecef, reapply_shift
+from plugin.core.geo.trajectory_correction import TrajectoryCorrection
 from plugin.core.io.staging import partial_path
 from plugin.core.progress import Progress
 from tests.conftest import sha256
@@ -183,7 +184,7 @@ def test_point_source_subsets_and_per_source_models(tmp_path):
     both = tmp_path / "both_out.las"
     offset = np.array([0.0, 0.0, 0.25])
     res = correct_strip(src, both, interpolate, week_seconds, APRIORI, {1: TRUE, 2: TRUE2}, CRS,
-                        offset_l={2: offset}, frame=FRAME)
+                        corrections={2: TrajectoryCorrection.constant(position=offset)}, frame=FRAME)
     assert res["n_changed"] == 4000
     c = laspy.read(both)
     xyz = np.column_stack([c.x, c.y, c.z])
@@ -347,7 +348,8 @@ def test_reapply_shift_is_the_reference_model():
 
 @pytest.mark.parametrize("crs_def,scales", [("EPSG:32632", (0.001, 0.001, 0.001)), ("EPSG:4326", (1e-8, 1e-8, 0.001))])
 def test_fast_path_agrees_with_the_reference_path(tmp_path, crs_def, scales):
-    from plugin.core.correction.exact import _shifted
+    from plugin.core.correction.exact import shifted
+    from plugin.core.correction.localmodel import Change
 
     rng = np.random.default_rng(21)
     traj, t, _truth, las_xyz = flight(rng, n=5000)
@@ -355,7 +357,7 @@ def test_fast_path_agrees_with_the_reference_path(tmp_path, crs_def, scales):
     xyz = np.column_stack(crs.from_ecef(CRS.to_ecef(*las_xyz.T)))
     st = traj.interpolate(t)
     ref, ref_shift = reference_path(xyz, st, APRIORI_X, NEW_X, crs)
-    x, y, z, length = _shifted(xyz[:, 0], xyz[:, 1], xyz[:, 2], st, APRIORI_X, NEW_X, None, crs)
+    x, y, z, length = shifted(xyz[:, 0], xyz[:, 1], xyz[:, 2], st, Change(APRIORI_X, NEW_X), crs)
     assert np.abs(length - np.linalg.norm(ref_shift, axis=1)).max() < 1e-8
     # far below the 0.1 mm asked for (metres; a geographic CRS's x, y are degrees)
     assert np.hypot(x - ref[:, 0], y - ref[:, 1]).max() * crs.unit_m < 1e-7
@@ -365,14 +367,14 @@ def test_fast_path_agrees_with_the_reference_path(tmp_path, crs_def, scales):
     make_las(src, xyz, t, rng, scales=scales, crs_wkt=crs.wkt, offsets=np.floor(xyz.min(axis=0)))
     inp = laspy.read(src)
     ref, _ = reference_path(np.column_stack([inp.x, inp.y, inp.z]), st, APRIORI_X, NEW_X, crs)
-    for method, tol_m, share in (("exact", 1e-7, 0.999), ("fast", 1e-5, 0.99)):
+    for method, tol_m, share in (("exact", 1e-7, 0.999), ("fast", 1e-6, 0.998)):
         res = correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, crs, method=method)
         assert res["method"] == method
         cor = laspy.read(out)
         steps = (ref - cor.header.offsets) / cor.header.scales
         got = np.column_stack([np.asarray(cor.X), np.asarray(cor.Y), np.asarray(cor.Z)])
         # exact: every coordinate is the reference's, rounded (but within 1e-7 m of a tie);
-        # fast (the shift model): within 10 micrometres of the reference before rounding
+        # fast (the local model): within a micrometre of the reference before rounding
         tie = np.array([tol_m / crs.unit_m, tol_m / crs.unit_m, tol_m]) / cor.header.scales
         assert np.all(np.abs(got - steps) <= 0.5 + tie), method
         assert np.mean(got == np.round(steps)) > share, method

@@ -6,16 +6,18 @@ import copy
 import io
 import os
 from concurrent.futures import ThreadPoolExecutor
-from types import SimpleNamespace
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import Cancelled, LasError, OutputError, TrajectoryError
 from ..io.staging import partial_path, wrap_os_error
 from ..progress import ensure
-from .exact import INT32_MAX, INT32_MIN, _correct_block, _exact_ints, _Overflow
+from .exact import exact_ints
+from .localmodel import Change, LocalModel
 from .rawlas import _RawChunk, _RawLas, _RecordingFile
-from .shiftmodel import ShiftModel, StepOverflow, shift_run
+
+INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 
 #: room kept in the integer range for the correction's shifts when checking the offsets
 #: up front (CRS units: metres, or degrees horizontally for a geographic CRS)
@@ -25,6 +27,14 @@ MARGIN_GEOGRAPHIC = 0.01
 BLOCK = 1 << 17
 #: default number of threads computing blocks (at most the number of cores)
 MAX_THREADS = 4
+
+
+class _Overflow(Exception):
+    """Corrected coordinates left the int32 range of the current scale/offset."""
+
+    def __init__(self, axis, value):
+        super().__init__(axis, value)
+        self.axis, self.value = axis, value
 
 
 def _write_error(exc, raw, out_path):
@@ -46,23 +56,54 @@ def _same_file(a, b):
         return False
 
 
-def _groups(point_source_id, sensor_apriori, sensor_new):
-    """[(psid or None, a priori model, new model)]: which points get which models."""
+@dataclass
+class Group:
+    """The points of one source (``key`` a point source id, or None for all) and their change."""
+
+    key: object
+    change: Change
+
+
+@dataclass
+class BlockResult:
+    """What correcting one block did: points changed, sum of squared and largest shift length
+    (metres), the block's integer bounds (mins, maxs) after the correction."""
+
+    n_changed: int
+    sum_sq: float
+    max_shift: float
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+@dataclass
+class _Context:
+    interpolate: object
+    to_week_seconds: object
+    crs: object
+    in_off: np.ndarray
+    out_off: np.ndarray
+    scales: np.ndarray
+    models: dict        # group key -> LocalModel (the default method), or None (the exact chain)
+
+
+def _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame):
+    """[Group]: which points get which change."""
+    dicts = [d for d in (sensor_new, sensor_apriori, corrections) if isinstance(d, dict)]
     if point_source_id is not None:
         keys = [int(point_source_id)]
-    elif isinstance(sensor_new, dict):
-        keys = sorted(int(k) for k in sensor_new)
-    elif isinstance(sensor_apriori, dict):
-        keys = sorted(int(k) for k in sensor_apriori)
+    elif dicts:
+        keys = sorted(int(k) for k in dicts[0])
     else:
-        return [(None, sensor_apriori, sensor_new)]
+        return [Group(None, Change(sensor_apriori, sensor_new, corrections, frame))]
     out = []
     for k in keys:
         apri = sensor_apriori.get(k) if isinstance(sensor_apriori, dict) else sensor_apriori
         new = sensor_new.get(k) if isinstance(sensor_new, dict) else sensor_new
+        corr = corrections.get(k) if isinstance(corrections, dict) else corrections
         if apri is None or new is None:
             raise ValueError(f"point source {k}: no {'a priori' if apri is None else 'new'} sensor model given")
-        out.append((k, apri, new))
+        out.append(Group(k, Change(apri, new, corr, frame)))
     return out
 
 
@@ -95,64 +136,60 @@ def _centred_offsets(header):
     return offsets + steps * scales
 
 
-def _correct_block_fast(sel, arr, model, apri, new, offset, ctx):
-    """_correct_block through the shift model (plugin.core.shiftmodel): the points sorted by
-    time (when they are not), runs of servable segments shifted by the model in place, the
-    others (trajectory ends and gaps) through the exact chain."""
-    t = np.ascontiguousarray(ctx.to_week_seconds(np.ascontiguousarray(arr["gps_time"][sel], dtype=float)),
-                             dtype=float)
+def _correct_block(sel, arr, group, ctx):
+    """Correct the points ``sel`` (a slice or indices) of the chunk record ``arr`` in place:
+    sorted by time (when they are not), through the local model where it serves them (the
+    default method), the others (and every point with the exact method) through the exact
+    chain. _Overflow when a corrected coordinate leaves int32."""
+    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
     n = t.size
+    empty = BlockResult(0, 0.0, 0.0, np.full(3, INT32_MAX, dtype=np.int64), np.full(3, INT32_MIN, dtype=np.int64))
     if n == 0:
-        return 0, 0.0, 0.0
+        return empty
     order = None
     if not (n < 2 or bool(np.all(t[1:] >= t[:-1]))):
         order = np.argsort(t, kind="stable")     # NaN last
         t = t[order]
     n_fin = n if np.isfinite(t[-1]) else int(np.count_nonzero(np.isfinite(t)))
-    model.prepare(t[:n_fin], is_sorted=True)
-    ints = [arr[ax][sel] for ax in "XYZ"]       # views of the record when sel is a slice
-    copied = order is not None or not isinstance(sel, slice)
+    ints = [np.asarray(arr[ax][sel], dtype=np.int64) for ax in "XYZ"]
     if order is not None:
         ints = [v[order] for v in ints]
-    served, other = model.runs(t[:n_fin])
-    n_chg, sum2, smax = 0, 0.0, 0.0
-    lo = np.full(3, INT32_MAX, dtype=np.int64)
-    hi = np.full(3, INT32_MIN, dtype=np.int64)
-    covered = 0
-    for seg, a, e in served:
-        try:
-            s2, mx, (blo, bhi) = shift_run(seg, model.beta, model.kappa0, t[a:e], [v[a:e] for v in ints],
-                                           ctx.scales, ctx.out_off, ctx.margin)
-        except StepOverflow as ov:
-            raise _Overflow("XYZ"[ov.axis], float(ov.value) * ctx.scales[ov.axis] + ctx.out_off[ov.axis]) from None
-        n_chg, sum2, smax = n_chg + (e - a), sum2 + s2, max(smax, mx)
-        np.minimum(lo, blo, out=lo)
-        np.maximum(hi, bhi, out=hi)
-        covered += e - a
-    for a, e in other:
-        ok = model.valid(t[a:e])
-        if ok.any():
-            idx = np.flatnonzero(ok) + a
-            covers, new_ints, sh = _exact_ints(t[idx], [v[idx] for v in ints], apri, new, offset, None, ctx)
-            idx = idx[covers]
-            for i in range(3):
-                ints[i][idx] = new_ints[i]
-            if sh.size:
-                n_chg, sum2, smax = n_chg + sh.size, sum2 + float(np.dot(sh, sh)), max(smax, float(sh.max()))
-    if covered < n:   # the bounds of the points the runs did not hold
-        rest = np.ones(n, dtype=bool)
-        for _seg, a, e in served:
-            rest[a:e] = False
+    model = None if ctx.models is None else ctx.models[group.key]
+    sq = np.zeros(n)
+    changed = np.zeros(n, dtype=bool)
+    rest = np.arange(n_fin)
+    if model is not None:
+        model.prepare(t[:n_fin])
+        served, sq_m = model.apply(t[:n_fin], ints, ctx.scales, ctx.out_off)
+        changed[:n_fin] = served
+        sq[:n_fin] = sq_m
+        rest = np.flatnonzero(~served)
+    if rest.size:
+        ok, new_ints, lengths = exact_ints(t[rest], [v[rest] for v in ints], group.change, ctx)
+        idx = rest[ok]
         for i in range(3):
-            v = ints[i][rest]
-            lo[i], hi[i] = min(lo[i], int(v.min())), max(hi[i], int(v.max()))
-    if copied:
-        pos = (np.arange(len(arr))[sel] if isinstance(sel, slice) else np.asarray(sel))
-        if order is not None:
-            pos = pos[order]
+            ints[i][idx] = new_ints[i]
+        changed[idx] = True
+        sq[idx] = lengths * lengths
+    lo = np.array([v.min() for v in ints], dtype=np.int64)
+    hi = np.array([v.max() for v in ints], dtype=np.int64)
+    for i in range(3):
+        if lo[i] < INT32_MIN or hi[i] > INT32_MAX:
+            bad = lo[i] if lo[i] < INT32_MIN else hi[i]
+            raise _Overflow("XYZ"[i], float(bad) * ctx.scales[i] + ctx.out_off[i])
+    pos = np.arange(len(arr))[sel] if isinstance(sel, slice) else np.asarray(sel)
+    if order is not None:
+        pos = pos[order]
+    if isinstance(sel, slice) and order is None:
+        for i, ax in enumerate("XYZ"):
+            arr[ax][sel] = ints[i]
+    else:
         for i, ax in enumerate("XYZ"):
             arr[ax][pos] = ints[i]
-    return n_chg, sum2, smax, (lo, hi)
+    n_chg = int(np.count_nonzero(changed))
+    if not n_chg:
+        return BlockResult(0, 0.0, 0.0, lo, hi)
+    return BlockResult(n_chg, float(sq.sum()), float(np.sqrt(sq.max())), lo, hi)
 
 
 def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
@@ -172,30 +209,26 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
             arr[ax] = v.astype(np.int32)
     chunk.offsets = np.array(ctx.out_off, dtype=float)
     if ctx.models is not None and n:
-        # the shift models' segments for the whole chunk at once (one vectorised build) from
-        # every 64th point; a segment holding none of those is built by its block
+        # the cells of the whole chunk at once (one vectorised build) from every 64th point;
+        # a cell holding none of those is built by its block
         t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][::64], dtype=float)), dtype=float)
-        for model, _off in ctx.models.values():
+        for model in ctx.models.values():
             model.prepare(t)
-    psid = None if groups[0][0] is None else np.asarray(arr["point_source_id"]).astype(np.int64)
+    psid = None if groups[0].key is None else np.asarray(arr["point_source_id"]).astype(np.int64)
     n_sel = 0
     jobs = []
-    for key, apri, new in groups:
-        if key is None:
+    for group in groups:
+        if group.key is None:
             n_sel += n
             sels = [slice(a, min(a + BLOCK, n)) for a in range(0, n, BLOCK)]
         else:
-            idx = np.flatnonzero(psid == key)
+            idx = np.flatnonzero(psid == group.key)
             n_sel += idx.size
             sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
-        jobs += [(sel, apri, new, key) for sel in sels]
+        jobs += [(sel, group) for sel in sels]
 
     def run(job):
-        sel, apri, new, key = job
-        if ctx.models is not None:
-            model, offset = ctx.models[key]
-            return _correct_block_fast(sel, arr, model, apri, new, offset, ctx)
-        return _correct_block(sel, arr, apri, new, ctx)
+        return _correct_block(job[0], arr, job[1], ctx)
 
     k = len(jobs) if pool is None else int(inline_first)
     done = [run(j) for j in jobs[:k]]
@@ -203,11 +236,11 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
 
     def finish():
         results = done + [f.result() for f in futures]
-        # the chunk's integer bounds when the blocks hold all its points and report theirs
-        if isinstance(chunk, _RawChunk) and n_sel == n and results and all(len(r) > 3 for r in results):
-            chunk.bounds = (np.min([r[3][0] for r in results], axis=0), np.max([r[3][1] for r in results], axis=0))
-        return (n_sel, sum(r[0] for r in results), sum(r[1] for r in results),
-                max((r[2] for r in results), default=0.0))
+        # the chunk's integer bounds when the blocks hold all its points
+        if isinstance(chunk, _RawChunk) and n_sel == n and results:
+            chunk.bounds = (np.min([r.lo for r in results], axis=0), np.max([r.hi for r in results], axis=0))
+        return (n_sel, sum(r.n_changed for r in results), sum(r.sum_sq for r in results),
+                max((r.max_shift for r in results), default=0.0))
 
     return finish
 
@@ -224,29 +257,30 @@ def _keep_extra_bytes_vlr(hout, hin):
 
 
 def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_apriori, sensor_new, crs, *,
-                  point_source_id=None, offset_l=None, frame=None, chunk_size=1_000_000, laz=None,
+                  point_source_id=None, corrections=None, frame=None, chunk_size=1_000_000, laz=None,
                   progress=None, threads=None, method="fast"):
     """Write ``out_path``: ``in_path`` re-georeferenced from ``sensor_apriori`` to ``sensor_new``.
 
     interpolate(t_week) -> state with lat, lon, h, pos_ecef (N, 3), roll, pitch, heading and
     optionally valid (points with valid False or non-finite positions are copied unchanged and
-    counted in n_outside). to_week_seconds(gps_time) -> GPS seconds of week. crs: a
-    :class:`~.georeferencing.CrsTransformer` of the strip's CRS.
+    counted in n_outside); with a ``kinematics(t)`` attribute (pos_ecef, attitude, covered)
+    the default method uses that. to_week_seconds(gps_time) -> GPS seconds of week. crs: a
+    :class:`~.geo.crs.CrsTransformer` of the strip's CRS.
 
     point_source_id: only that source's points change (the others are copied). sensor_new /
     sensor_apriori may be dicts {psid: SensorModel}: then only the listed sources change, each
-    with its own model. offset_l: (3,) metres added to every corrected point in frame L
-    (east, north, up of ``frame``, a LocalFrame; without a frame the local east-north-up at
-    each trajectory position), or a dict {psid: (3,)}. laz: None keeps the input's
+    with its own model. corrections: the strip's trajectory correction for the new
+    georeferencing (a :class:`~.geo.trajectory_correction.TrajectoryCorrection`, position in
+    frame L of ``frame``, a LocalFrame; without a frame the local east-north-up at the
+    aircraft), or a dict {psid: TrajectoryCorrection}. laz: None keeps the input's
     compression. threads: how many threads compute the blocks of a chunk (default: the
     cores, at most MAX_THREADS); with more than one, chunk k is computed while chunk k - 1
     is written and k + 1 read. The output does not depend on chunk_size or threads.
     interpolate and to_week_seconds are then called from several threads at once.
 
-    method: "fast" (the default) computes the shifts from the shift model of
-    :mod:`~.shiftmodel` (within 15 micrometres of the exact chain, several times faster),
-    "exact" evaluates the exact chain per point; with a dict ``offset_l`` and no per-source
-    sensor models the exact chain is used.
+    method: "fast" (the default) evaluates the exact chain's model with the local models of
+    :mod:`~.localmodel` (within a micrometre of the exact chain on any trajectory), "exact"
+    the exact chain per point.
 
     Scale and offset are kept unless the corrected coordinates would not fit the int32
     range; then the offsets move by whole scale steps to the centre of the bounds
@@ -254,7 +288,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
 
     An existing ``out_path`` is replaced (the caller decides whether that is allowed).
     Returns {"n_points", "n_selected", "n_changed", "n_outside", "shift_rms_m",
-    "shift_max_m", "offset_changed", "offsets", "compressed", "out"}."""
+    "shift_max_m", "offset_changed", "offsets", "compressed", "out", "method", "kernel"}."""
     import laspy
 
     in_path, out_path = os.fspath(in_path), os.fspath(out_path)
@@ -266,15 +300,12 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     threads = min(os.cpu_count() or 1, MAX_THREADS) if threads is None else int(threads)
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
-    groups = _groups(point_source_id, sensor_apriori, sensor_new)
     if method not in ("fast", "exact"):
         raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
+    groups = _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame)
     models = None
-    if method == "fast" and not (isinstance(offset_l, dict) and groups[0][0] is None):
-        models = {}
-        for key, apri, new in groups:
-            off = offset_l.get(key) if isinstance(offset_l, dict) else offset_l
-            models[key] = (ShiftModel(interpolate, crs, apri, new, off, frame), off)
+    if method == "fast":
+        models = {g.key: LocalModel(interpolate, crs, g.change) for g in groups}
     try:
         reader = laspy.open(in_path)
     except (laspy.errors.LaspyException, OSError, ValueError) as exc:
@@ -287,9 +318,8 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
         out_off, changed = _check_offsets(header, crs)
     for _ in range(2):
         try:
-            result = _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs,
-                            chunk_size, laz, out_off, progress, threads, models,
-                            None if changed else _margin(crs))
+            result = _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_size, laz,
+                            out_off, progress, threads, models)
         except _Overflow as ov:
             if not changed:
                 with laspy.open(in_path) as r:
@@ -308,8 +338,8 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
         return result
 
 
-def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, frame, crs, chunk_size, laz,
-           out_off, progress, threads, models=None, margin=None):
+def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_size, laz, out_off, progress,
+           threads, models=None):
     import laspy
 
     tmp = partial_path(out_path)
@@ -340,9 +370,8 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
                 raise _write_error(exc, raw, out_path) from exc
             done = n_sel = n_chg = 0
             sum2, smax = 0.0, 0.0
-            ctx = SimpleNamespace(interpolate=interpolate, to_week_seconds=to_week_seconds, offset_l=offset_l,
-                                  frame=frame, crs=crs, in_off=in_off, out_off=np.asarray(out_off, dtype=float),
-                                  scales=scales, models=models, margin=margin)
+            ctx = _Context(interpolate=interpolate, to_week_seconds=to_week_seconds, crs=crs, in_off=in_off,
+                           out_off=np.asarray(out_off, dtype=float), scales=scales, models=models)
             it = iter((writer if use_raw else reader).chunk_iterator(chunk_size))
             pool = ThreadPoolExecutor(threads) if threads > 1 else None
             pending = None
@@ -427,4 +456,5 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, offset_l, fr
         "compressed": compress,
         "out": out_path,
         "method": "exact" if models is None else "fast",
+        "kernel": "numpy",
     }

@@ -1,99 +1,72 @@
-"""The exact chain: each point inverted and geo-referenced again with the new sensor model."""
+"""The exact chain: each point inverted and geo-referenced again with the new sensor model and
+the strip's trajectory correction."""
 
 import numpy as np
 
 from ..geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
 from ..geo.rotations import r_enu2e
 from ..geo.sensor import reapply_shift
-from .shiftmodel import covered_state
-
-INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
 
 
-class _Overflow(Exception):
-    """Corrected coordinates left the int32 range of the current scale/offset."""
+def covered_state(interpolate, t):
+    """(interpolate(t), mask of the times it covers: a finite position and ``valid`` when the
+    state has it)."""
+    st = interpolate(t)
+    ok = np.isfinite(np.asarray(st.pos_ecef, dtype=float).reshape(-1, 3)).all(axis=1)
+    valid = getattr(st, "valid", None)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool).reshape(-1)
+    return st, ok
 
-    def __init__(self, axis, value):
-        super().__init__(axis, value)
-        self.axis, self.value = axis, value
 
-
-def _offsets_ecef(offset_l, psid, lat, lon, frame):
-    """Per-point offset (N, 3) in ECEF from an offset in frame L (or per-psid dict: then
-    ``psid`` gives each point's source), or None."""
-    if offset_l is None:
+def corrected_trajectory(change, t, lat, lon):
+    """``reapply_shift``'s ``corrected`` for the times ``t`` (the trajectory at lat, lon), or None."""
+    corr = change.correction
+    if corr is None:
         return None
-    n = np.asarray(lat).size
-    if isinstance(offset_l, dict):
-        off = np.zeros((psid.size, 3))
-        for k, v in offset_l.items():
-            off[psid == int(k)] = np.asarray(v, dtype=float).reshape(3)
-        if not off.any():
-            return None
+    dpos, datt = corr.at(t)
+    if change.frame is not None:
+        dx = dpos @ change.frame.r_l2e.T
     else:
-        off = np.broadcast_to(np.asarray(offset_l, dtype=float).reshape(3), (n, 3))
-    if frame is not None:
-        return off @ frame.r_l2e.T
-    return np.einsum("nij,nj->ni", r_enu2e(lat, lon), off)
+        dx = np.einsum("nij,nj->ni", r_enu2e(lat, lon), dpos)
+    return dx, datt[:, 0], datt[:, 1], datt[:, 2]
 
 
-def _shifted(x, y, z, st, sensor_apriori, sensor_new, offset_ecef, crs):
+def shifted(x, y, z, st, change, crs, t=None):
     """Corrected CRS coordinates of points (x, y, z) and the lengths of their shifts (metres).
 
     The points' latitude/longitude come from the CRS's tile models (PROJ to 5e-8 m), the
-    shift from :func:`~.georeferencing.reapply_shift` (plus the offset), the corrected
-    points' CRS coordinates from ecef_to_geodetic and the same tiles' models back."""
+    shift from :func:`~.geo.sensor.reapply_shift`, the corrected points' CRS coordinates from
+    ecef_to_geodetic and the same tiles' models back. ``t``: the times (for a trajectory
+    correction)."""
     loc = crs.local(x, y)
     p = geodetic_to_ecef(loc.lat, loc.lon, z)
-    shift = reapply_shift(p, st.pos_ecef, st.lat, st.lon, st.roll, st.pitch, st.heading, sensor_apriori, sensor_new)
-    if offset_ecef is not None:
-        shift += offset_ecef
-    lat, lon, h = ecef_to_geodetic(p + shift)
-    xn, yn = loc.from_geodetic(lat, lon)
+    lat, lon = np.asarray(st.lat, dtype=float).ravel(), np.asarray(st.lon, dtype=float).ravel()
+    corrected = None if change.correction is None else corrected_trajectory(change, t, lat, lon)
+    shift = reapply_shift(p, st.pos_ecef, lat, lon, st.roll, st.pitch, st.heading, change.apriori, change.new,
+                          corrected=corrected)
+    lat2, lon2, h = ecef_to_geodetic(p + shift)
+    xn, yn = loc.from_geodetic(lat2, lon2)
     return xn, yn, h, np.sqrt(np.einsum("ij,ij->i", shift, shift))
 
 
-def _exact_ints(t, ints, apri, new, offset, psid, ctx):
+def exact_ints(t, ints, change, ctx):
     """The exact chain for points at times ``t`` with integer coordinates ``ints`` (relative to
     the output offsets): (mask of the points the trajectory covers, their new integers (3, m)
-    int64, their shift lengths). ``offset`` a vector or a per-psid dict (``psid`` per point).
-    _Overflow when a corrected coordinate leaves int32."""
+    int64, their shift lengths)."""
     st, ok = covered_state(ctx.interpolate, t)
     if not ok.any():
         return ok, np.zeros((3, 0), dtype=np.int64), np.zeros(0)
     if not ok.all():
         st = _Subset(st, ok)
     xyz = [np.asarray(ints[i])[ok].astype(np.float64) * ctx.scales[i] + ctx.out_off[i] for i in range(3)]
-    off = _offsets_ecef(offset, None if psid is None else psid[ok], np.asarray(st.lat, dtype=float),
-                        np.asarray(st.lon, dtype=float), ctx.frame)
-    new_xyz = _shifted(*xyz, st, apri, new, off, ctx.crs)
+    new_xyz = shifted(*xyz, st, change, ctx.crs, t=np.asarray(t)[ok])
     out = np.empty((3, xyz[0].size), dtype=np.int64)
     for i in range(3):
         v = np.round((new_xyz[i] - ctx.out_off[i]) / ctx.scales[i])
-        lo, hi = v.min(), v.max()
-        if not (lo >= INT32_MIN and hi <= INT32_MAX):  # also NaN
-            bad = lo if not lo >= INT32_MIN else hi
-            raise _Overflow("XYZ"[i], float(bad) * ctx.scales[i] + ctx.out_off[i])
+        v[~np.isfinite(v)] = 2.0 ** 62      # left to the engine's range check
         out[i] = v
     return ok, out, new_xyz[3]
-
-
-def _correct_block(sel, arr, apri, new, ctx):
-    """Correct the points ``sel`` (a slice or indices) of the chunk record ``arr`` in place by
-    the exact chain; returns (n corrected, sum of squared shifts, largest shift). _Overflow
-    when a corrected coordinate leaves int32."""
-    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
-    # the record's integers are relative to the output offsets already (_correct_chunk)
-    ints = [arr[ax][sel] for ax in "XYZ"]
-    psid = (np.asarray(arr["point_source_id"][sel]).astype(np.int64)
-            if isinstance(ctx.offset_l, dict) else None)
-    ok, new_ints, sh = _exact_ints(t, ints, apri, new, ctx.offset_l, psid, ctx)
-    if not sh.size:
-        return 0, 0.0, 0.0
-    sel = (np.arange(len(arr))[sel] if isinstance(sel, slice) else np.asarray(sel))[ok]
-    for i, ax in enumerate("XYZ"):
-        arr[ax][sel] = new_ints[i]
-    return sh.size, float(np.dot(sh, sh)), float(sh.max())
 
 
 class _Subset:

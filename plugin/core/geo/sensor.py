@@ -150,11 +150,17 @@ def _fms(a, x, b, y):
     return r
 
 
-def reapply_shift(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor_old, sensor_new):
+def reapply_shift(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor_old, sensor_new,
+                  corrected=None):
     """p_new - p (N, 3) for points p geo-referenced with ``sensor_old``: each point inverted
     into its measured range, scan angle and along-track residual (as :func:`inverse_ecef`)
     and geo-referenced again with ``sensor_new`` (as :func:`forward_ecef`), the residual
     kept along the new scanner x axis.
+
+    ``corrected``: None, or the corrected trajectory of the new geo-referencing as
+    (position offset (N, 3) ECEF metres, d_roll, d_pitch, d_heading (N,) radians) added to the
+    recorded trajectory (docs/CONVENTIONS.md, Trajectory corrections; R_n^e stays the
+    recorded position's).
 
     One pass over (N,) component arrays: R_b^e = R_n^e R_z R_y R_x is applied factor by
     factor, both ways, from ten sines/cosines per point; the new scanner vector comes from
@@ -199,6 +205,9 @@ def reapply_shift(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor_
         vy, vz = k * vy, k * vz
     # new body vector minus the old one, then body -> NED -> ECEF: R_n^e R_z R_y R_x
     nx, ny, nz = _rows(sensor_new.r_scanner_to_body(), vx, vy, vz)
+    if corrected is not None:
+        return _corrected_shift(d0, d1, d2, (sl, cl), (so, co), roll, pitch, heading, nx + ln[0], ny + ln[1],
+                                nz + ln[2], corrected)
     gx = nx - bx
     gx += ln[0]
     gy = ny - by
@@ -217,4 +226,28 @@ def reapply_shift(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor_
     np.subtract(co * r, so * e5, out=out[:, 0])
     np.add(so * r, co * e5, out=out[:, 1])
     np.subtract(cl * n5, sl * z4, out=out[:, 2])
+    return out
+
+
+def _corrected_shift(d0, d1, d2, lat_sc, lon_sc, roll, pitch, heading, gx, gy, gz, corrected):
+    """reapply_shift's last step with a corrected trajectory: p_new - p = dX + R_b^e(att + datt)
+    b_new - (p - X), b_new the new body vector (gx, gy, gz)."""
+    dpos, droll, dpitch, dheading = corrected
+    (sl, cl), (so, co) = lat_sc, lon_sc
+    (sh, ch), (sp, cp), (sr, cr) = (
+        (np.sin(a), np.cos(a)) for a in (np.asarray(v, dtype=float).ravel() + np.asarray(dv, dtype=float).ravel()
+                                         for v, dv in ((heading, dheading), (pitch, dpitch), (roll, droll))))
+    y3 = _fms(cr, gy, sr, gz)
+    z3 = _fma(sr, gy, cr, gz)
+    x4 = _fma(cp, gx, sp, z3)
+    z4 = _fms(cp, z3, sp, gx)
+    n5 = _fms(ch, x4, sh, y3)
+    e5 = _fma(sh, x4, ch, y3)
+    r = _fma(sl, n5, cl, z4)
+    r *= -1.0
+    dpos = np.asarray(dpos, dtype=float).reshape(-1, 3)
+    out = np.empty((d0.shape[0], 3))
+    out[:, 0] = co * r - so * e5 - d0 + dpos[:, 0]
+    out[:, 1] = so * r + co * e5 - d1 + dpos[:, 1]
+    out[:, 2] = cl * n5 - sl * z4 - d2 + dpos[:, 2]
     return out

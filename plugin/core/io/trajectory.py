@@ -238,6 +238,15 @@ class Trajectory:
         return TrajectoryState(lat=lat, lon=lon, h=h, pos_ecef=v[:3].T, roll=v[3], pitch=v[4], heading=heading,
                                valid=(t >= self.time[0]) & (t <= self.time[-1]))
 
+    def kinematics(self, t):
+        """(pos_ecef (N, 3), attitude (N, 3) roll, pitch, unwrapped heading, covered (N,)) at
+        times ``t``: :meth:`interpolate` without the geodetic coordinates (the correction's per
+        point need)."""
+        pp = self._interpolant()
+        t = np.asarray(t, dtype=float).ravel()
+        v = pp(t)
+        return v[:, :3], v[:, 3:6], (t >= self.time[0]) & (t <= self.time[-1])
+
     def velocity_ned(self):
         """The NED velocities: the stored ones, else the position spline's derivative."""
         if self.vel_ned is not None:

@@ -8,6 +8,7 @@ import numpy as np
 
 from ...core.geo.rotations import r_b2n
 from ...core.geo.sensor import body_vector
+from ...core.geo.trajectory_correction import TrajectoryCorrection
 from ...core.io.staging import OutputStaging
 from .. import stages
 from ..calibration_file import sensor_json, strip_json
@@ -256,10 +257,11 @@ def write_products(cfg, inputs, cal, st, progress, timings):
         att = getattr(res, "strip_attitude_offsets", None)
         if att is None:
             att = np.zeros((len(inputs.strips), 3))
-        offsets = [(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
+        # constant per-strip offsets until the adjustment gives time-varying corrections
+        offsets = [TrajectoryCorrection.constant(res.strip_offsets[k], att[k]) for k in range(len(inputs.strips))]
     reports = []
     outputs["corrected"] = stages.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
-                                                 progress.sub(0.0, 0.5), strip_offsets=offsets,
+                                                 progress.sub(0.0, 0.5), trajectory_corrections=offsets,
                                                  frame=cal["frame"], reports=reports)
     for r in reports:  # points outside and the time systems are already said by the reconstruction
         cal["json"]["warnings"] += [w for w in stages.correction_warnings(r, cfg, outside=False)

@@ -1,0 +1,174 @@
+"""The correction's default method (plugin.core.correction.localmodel) against the exact chain,
+on a smooth flight and on one as rough as a real 200 Hz SBET."""
+
+import laspy
+import numpy as np
+import pytest
+from plugin.core.correction import engine
+from plugin.core.correction import localmodel as L
+from plugin.core.correction.engine import correct_strip
+from plugin.core.correction.exact import shifted
+from plugin.core.geo.crs import CrsTransformer
+from plugin.core.geo.sensor import SensorModel
+from plugin.core.geo.trajectory_correction import TrajectoryCorrection
+from tests.conftest import sha256
+from tests.correction.conftest import (
+    APRIORI,
+    APRIORI_X,
+    CRS,
+    FRAME,
+    NEW_X,
+    SBET_ROUGHNESS_DEG,
+    TRUE,
+    flight,
+    make_las,
+    rough_flight,
+    week_seconds,
+)
+
+RECORD = np.dtype([("X", "<i4"), ("Y", "<i4"), ("Z", "<i4"), ("gps_time", "<f8")])
+#: 0.5 deg in every angle and 20 cm in every length, under an a priori model with decimetre
+#: along-track residuals
+BIG_NEW = SensorModel.from_degrees(lever_arm=(0.3, -0.4, 0.5), mounting_deg=(0.2, -0.1, 0.3),
+                                   boresight_deg=(0.51, -0.48, 0.5), range_bias=0.22, range_scale=-2e-5,
+                                   scan_angle_bias_deg=-0.5)
+
+
+def micrometre_records(xyz, t, crs):
+    """Points as LAS records at a 1 micrometre scale (so the rounding adds only 0.5 um)."""
+    scales = np.array([1e-6 / crs.unit_m] * 2 + [1e-6])
+    off = np.round(xyz.mean(axis=0), 2)
+    arr = np.zeros(t.size, RECORD)
+    for i, ax in enumerate("XYZ"):
+        arr[ax] = np.round((xyz[:, i] - off[i]) / scales[i])
+    arr["gps_time"] = t
+    return arr, scales, off
+
+
+def errors_um(traj, t, xyz, crs, apriori, new, correction=None, order=None):
+    """Largest distance (micrometres, 0.5 of it the records' rounding) between the local model's
+    and the exact chain's corrected points, and the model."""
+    arr, scales, off = micrometre_records(xyz, t, crs)
+    if order is not None:
+        arr = arr[order]
+    q = np.column_stack([arr[ax] * scales[i] + off[i] for i, ax in enumerate("XYZ")])
+    change = L.Change(apriori, new, correction, FRAME)
+    model = L.LocalModel(traj.interpolate, crs, change)
+    ctx = engine._Context(interpolate=traj.interpolate, to_week_seconds=week_seconds, crs=crs, in_off=off,
+                          out_off=off, scales=scales, models={None: model})
+    res = engine._correct_block(slice(0, t.size), arr, engine.Group(None, change), ctx)
+    assert res.n_changed == t.size
+    got = np.column_stack([arr[ax] * scales[i] + off[i] for i, ax in enumerate("XYZ")])
+    tw = week_seconds(arr["gps_time"])
+    x, y, z, _ = shifted(q[:, 0], q[:, 1], q[:, 2], traj.interpolate(tw), change, crs, t=tw)
+    err = (got - np.column_stack([x, y, z])) * np.array([crs.unit_m, crs.unit_m, 1.0])
+    return np.abs(err).max() * 1e6, model
+
+
+def test_the_flight_is_as_rough_as_a_real_sbet():
+    traj = rough_flight(np.random.default_rng(1), n=10)[0]
+    d2 = np.degrees(np.diff(np.column_stack([traj.roll, traj.pitch, traj.heading]), 2, axis=0)).std(axis=0)
+    assert np.allclose(d2, SBET_ROUGHNESS_DEG, rtol=0.1)
+
+
+@pytest.mark.parametrize("make_flight", [flight, rough_flight], ids=["smooth", "rough"])
+@pytest.mark.parametrize("crs_def", ["EPSG:32632", "EPSG:4326"])
+@pytest.mark.parametrize("apriori,new,bound_um", [(APRIORI, TRUE, 1.0), (APRIORI_X, NEW_X, 1.0),
+                                                   (APRIORI_X, BIG_NEW, 5.0)], ids=["typical", "every", "big"])
+def test_the_model_follows_the_exact_chain(make_flight, crs_def, apriori, new, bound_um):
+    """Typical changes (0.1 deg, 8 cm) within a micrometre of the exact chain, 0.5 deg / 20 cm in
+    every parameter within 5 (0.5 um of it the micrometre records' rounding), on the smooth and
+    the rough trajectory, in UTM and a geographic CRS."""
+    rng = np.random.default_rng(30)
+    traj, t, _truth, las_xyz = make_flight(rng, n=6000)
+    crs = CrsTransformer(crs_def)
+    xyz = np.column_stack(crs.from_ecef(CRS.to_ecef(*las_xyz.T)))
+    err, model = errors_um(traj, t, xyz, crs, apriori, new)
+    assert err < bound_um
+    assert model.levels.get(-1, 0) <= 2     # all served by the model but the two ends' cells
+
+
+@pytest.mark.parametrize("make_flight", [flight, rough_flight], ids=["smooth", "rough"])
+def test_trajectory_corrections_follow_the_exact_chain(make_flight):
+    """A time-varying trajectory correction (decimetres, 0.05 deg) applied per point."""
+    rng = np.random.default_rng(35)
+    traj, t, _truth, xyz = make_flight(rng, n=6000)
+    knots = np.linspace(t[0], t[-1], 5)
+    corr = TrajectoryCorrection(knots, rng.normal(0.0, 0.2, (5, 3)), np.radians(rng.normal(0.0, 0.05, (5, 3))))
+    err, _ = errors_um(traj, t, xyz, CRS, APRIORI, TRUE, corr)
+    assert err < 1.0
+
+
+def test_point_order_does_not_matter():
+    rng = np.random.default_rng(31)
+    traj, t, _truth, xyz = rough_flight(rng, n=4000)
+    order = rng.permutation(t.size)
+    e_sorted, _ = errors_um(traj, t, xyz, CRS, APRIORI, TRUE)
+    e_shuffled, _ = errors_um(traj, t, xyz, CRS, APRIORI, TRUE, order=order)
+    assert e_shuffled < 1.0 and e_sorted < 1.0
+
+
+def test_files_do_not_depend_on_threads_or_chunks(tmp_path, monkeypatch):
+    rng = np.random.default_rng(32)
+    traj, t, _truth, xyz = rough_flight(rng, n=6000)
+    src, ref = tmp_path / "in.las", tmp_path / "ref.las"
+    make_las(src, xyz, t, rng, "1.4", 6)
+    correct_strip(src, ref, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=1)
+    for k, threads in enumerate((2, 3)):     # the same blocks on more threads: the same bytes
+        out = tmp_path / f"out{k}.las"
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=threads)
+        assert sha256(out) == sha256(ref), threads
+    monkeypatch.setattr(engine, "BLOCK", 64)
+    monkeypatch.setattr(L, "PIECE", 16)
+    out = tmp_path / "small.las"
+    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=2, chunk_size=999)
+    a, b = laspy.read(ref), laspy.read(out)
+    for ax in "XYZ":   # another order of the matrix products' sums: at most a rare tie
+        assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
+        assert np.mean(np.asarray(a[ax]) != np.asarray(b[ax])) < 1e-3
+
+
+def test_trajectory_ends_and_gaps_go_to_the_exact_chain(tmp_path):
+    """Points near the ends of the trajectory and of a gap in it: the valid ones corrected (by
+    the exact chain where a cell or node is not covered), the others copied."""
+    rng = np.random.default_rng(33)
+    traj, t, _truth, xyz = rough_flight(rng, n=6000)
+    src = tmp_path / "in.las"
+    make_las(src, xyz, t, rng)
+    tw = week_seconds(t)
+    t0, t1 = np.quantile(tw, [0.05, 0.95])
+    g0, g1 = np.quantile(tw, [0.45, 0.5])
+
+    def interpolate(tt):
+        st = traj.interpolate(tt)
+        tt = np.asarray(tt, dtype=float)
+        st.valid = st.valid & (tt >= t0) & (tt <= t1) & ~((tt > g0) & (tt < g1))
+        return st
+
+    fast, exact = tmp_path / "fast.las", tmp_path / "exact.las"
+    rf = correct_strip(src, fast, interpolate, week_seconds, APRIORI, TRUE, CRS)
+    re = correct_strip(src, exact, interpolate, week_seconds, APRIORI, TRUE, CRS, method="exact")
+    assert rf["n_changed"] == re["n_changed"] and rf["n_outside"] == re["n_outside"] > 0
+    a, b, i = laspy.read(exact), laspy.read(fast), laspy.read(src)
+    outside = ~interpolate(tw).valid
+    for ax in "XYZ":
+        assert np.array_equal(np.asarray(b[ax])[outside], np.asarray(i[ax])[outside])
+        assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
+    assert np.abs(rf["shift_rms_m"] - re["shift_rms_m"]) < 1e-6 * re["shift_rms_m"]
+
+
+def test_a_rougher_attitude_gets_denser_nodes():
+    """Ten times the SBET's roughness: denser nodes (the exact chain where even the densest would
+    not do), still within a micrometre."""
+    rng = np.random.default_rng(34)
+    smooth, coarse = errors_um(*(lambda f: (f[0], f[1], f[3]))(flight(rng, n=3000)), CRS, APRIORI, TRUE)
+    from tests.correction.conftest import Line, georef, observe, sbet_like
+
+    line = Line(np.radians(30.0), 1000.0, 1020.0)
+    traj = sbet_like(line, roughness_deg=[10 * r for r in SBET_ROUGHNESS_DEG], seed=3)
+    t = np.sort(rng.uniform(line.t0, line.t1, 3000))
+    rho, theta, st = observe(traj, t, rng)
+    err, model = errors_um(traj, t, georef(st, rho, theta, APRIORI), CRS, APRIORI, TRUE)
+    assert err < 1.0 and smooth < 1.0
+    assert max(coarse.levels) == L.MIN_LEVEL
+    assert min(k for k in model.levels if k >= 0) > L.MIN_LEVEL + 3
