@@ -1,7 +1,7 @@
 """Synthetic inputs for the benchmarks: a flight line with its trajectory, a strip of any
 size written chunk by chunk, and a roof/terrain scene with known planes.
 
-Everything goes through the core's own model (plugin.core.georeferencing, Trajectory), so
+Everything goes through the core's own model (plugin.core.geo.sensor, Trajectory), so
 the strips are consistent with their trajectory: correcting with the a priori sensor model
 moves no point.
 """
@@ -28,6 +28,8 @@ PRF = 200_000.0              # pulses per second
 LINE_RATE = 100.0            # scan lines per second (zig-zag)
 FOV = np.radians(30.0)       # half field of view
 TRAJ_RATE = 200.0            # trajectory records per second
+#: std of the second difference of roll, pitch, heading between records of a real 200 Hz SBET, deg
+SBET_ROUGHNESS_DEG = (0.008, 0.002, 0.0009)
 
 SENSOR_APRIORI = SensorModel.from_degrees(lever_arm=(0.12, -0.05, 0.25))
 SENSOR_NEW = SensorModel.from_degrees(lever_arm=(0.12, -0.05, 0.25), boresight_deg=(0.01, -0.02, 0.015),
@@ -38,9 +40,11 @@ def frame():
     return LocalFrame(LAT0, LON0, 0.0)
 
 
-def flight_trajectory(duration_s):
-    """An analytic flight line sampled at TRAJ_RATE, one second beyond each end, with
-    velocities: east at SPEED with gentle roll/pitch/heading oscillations."""
+def flight_trajectory(duration_s, rough=True, seed=0):
+    """A flight line sampled at TRAJ_RATE, one second beyond each end, with velocities: east at
+    SPEED with gentle roll/pitch/heading oscillations and (``rough``) white noise on the angles
+    making the records as rough as a real SBET's (second differences of SBET_ROUGHNESS_DEG:
+    white noise of std s has second differences of std s sqrt(6))."""
     t = T0 - 1.0 + np.arange(int((duration_s + 2.0) * TRAJ_RATE) + 1) / TRAJ_RATE
     s = t - T0
     w = 2 * np.pi * 0.1
@@ -51,9 +55,14 @@ def flight_trajectory(duration_s):
     lat, lon, h = ecef_to_geodetic(fr.to_ecef(pos_l))
     vel_ned = np.einsum("nji,nj->ni", r_n2e(lat, lon), vel_l @ fr.r_l2e.T)
     heading = np.arctan2(vel_ned[:, 1], vel_ned[:, 0]) + np.radians(1.5) * np.sin(0.7 * w * s)
-    return Trajectory(time=t, lat=lat, lon=lon, h=h, roll=np.radians(2.0) * np.sin(w * s),
-                      pitch=np.radians(1.0) + np.radians(0.5) * np.cos(0.8 * w * s), heading=heading,
-                      vel_ned=vel_ned, source="synthetic flight")
+    roll = np.radians(2.0) * np.sin(w * s)
+    pitch = np.radians(1.0) + np.radians(0.5) * np.cos(0.8 * w * s)
+    if rough:
+        rng = np.random.default_rng(seed)
+        roll, pitch, heading = (a + rng.normal(0.0, np.radians(r) / np.sqrt(6.0), t.size)
+                                for a, r in zip((roll, pitch, heading), SBET_ROUGHNESS_DEG))
+    return Trajectory(time=t, lat=lat, lon=lon, h=h, roll=roll, pitch=pitch, heading=heading,
+                      vel_ned=vel_ned, source="synthetic flight" + (" (rough as an SBET)" if rough else ""))
 
 
 def _points(traj, crs, i0, i1, rng):
@@ -70,14 +79,15 @@ def _points(traj, crs, i0, i1, rng):
     return t, e, n, h, np.degrees(theta)
 
 
-def write_strip(path, n_points, chunk=1_000_000, seed=0):
+def write_strip(path, n_points, chunk=1_000_000, seed=0, rough=True):
     """Write a LAS (or LAZ, by extension) flight strip of ``n_points`` chunk by chunk (memory
-    bounded). Returns (path, trajectory). Point format 1, GPS week seconds, CRS as WKT VLR."""
+    bounded). Returns (path, trajectory). Point format 1, GPS week seconds, CRS as WKT VLR;
+    ``rough``: the trajectory as rough as a real SBET (:func:`flight_trajectory`)."""
     import laspy
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
     duration = n_points / PRF
-    traj = flight_trajectory(duration)
+    traj = flight_trajectory(duration, rough=rough, seed=seed)
     crs = CrsTransformer(CRS)
     rng = np.random.default_rng(seed)
     e0, n0 = crs.from_geodetic(np.array([LAT0]), np.array([LON0]))

@@ -172,3 +172,36 @@ def test_a_rougher_attitude_gets_denser_nodes():
     assert err < 1.0 and smooth < 1.0
     assert max(coarse.levels) == L.MIN_LEVEL
     assert min(k for k in model.levels if k >= 0) > L.MIN_LEVEL + 3
+
+
+def test_numba_and_numpy_kernels_write_the_same_file(tmp_path):
+    """The compiled chain is the numpy chain: the same bytes (numba optional: skipped without)."""
+    pytest.importorskip("numba")
+    from plugin.core.correction import kernel
+
+    rng = np.random.default_rng(36)
+    traj, t, _truth, xyz = rough_flight(rng, n=6000)
+    src = tmp_path / "in.las"
+    make_las(src, xyz, t, rng)
+    knots = np.linspace(t[0], t[-1], 4)
+    corr = TrajectoryCorrection(knots, rng.normal(0.0, 0.2, (4, 3)), np.radians(rng.normal(0.0, 0.05, (4, 3))))
+    for k, c in enumerate((None, corr)):
+        outs = {}
+        for name in ("numpy", "numba"):
+            outs[name] = tmp_path / f"{name}{k}.las"
+            res = correct_strip(src, outs[name], traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS,
+                                corrections=c, frame=FRAME, kernel=name)
+            assert res["kernel"] == name
+        assert sha256(outs["numpy"]) == sha256(outs["numba"])
+    assert kernel.choose("auto", 1000) == "numpy"
+    assert kernel.choose("auto", kernel.AUTO_MIN_POINTS) == "numba"
+
+
+def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
+    from plugin.core.correction import kernel
+
+    monkeypatch.setattr(kernel, "_loaded", {"error": "ModuleNotFoundError: No module named 'numba'"})
+    monkeypatch.setattr(kernel, "_installed", lambda: False)
+    assert kernel.choose("auto", 10 ** 9) == "numpy"
+    with pytest.raises(ImportError, match="pip install numba"):
+        kernel.choose("numba", 10)

@@ -14,6 +14,7 @@ from ..errors import Cancelled, LasError, OutputError, TrajectoryError
 from ..io.staging import partial_path, wrap_os_error
 from ..progress import ensure
 from .exact import exact_ints
+from .kernel import choose as choose_kernel
 from .localmodel import Change, LocalModel
 from .rawlas import _RawChunk, _RawLas, _RecordingFile
 
@@ -258,7 +259,7 @@ def _keep_extra_bytes_vlr(hout, hin):
 
 def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_apriori, sensor_new, crs, *,
                   point_source_id=None, corrections=None, frame=None, chunk_size=1_000_000, laz=None,
-                  progress=None, threads=None, method="fast"):
+                  progress=None, threads=None, method="fast", kernel="auto"):
     """Write ``out_path``: ``in_path`` re-georeferenced from ``sensor_apriori`` to ``sensor_new``.
 
     interpolate(t_week) -> state with lat, lon, h, pos_ecef (N, 3), roll, pitch, heading and
@@ -280,7 +281,9 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
 
     method: "fast" (the default) evaluates the exact chain's model with the local models of
     :mod:`~.localmodel` (within a micrometre of the exact chain on any trajectory), "exact"
-    the exact chain per point.
+    the exact chain per point. kernel: the default method's per-point chain in "numpy", or
+    compiled by "numba" (optional; "auto": numba when installed and the file is large enough,
+    :data:`~.kernel.AUTO_MIN_POINTS`); the result's "kernel" says which ran.
 
     Scale and offset are kept unless the corrected coordinates would not fit the int32
     range; then the offsets move by whole scale steps to the centre of the bounds
@@ -303,15 +306,16 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     if method not in ("fast", "exact"):
         raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
     groups = _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame)
-    models = None
-    if method == "fast":
-        models = {g.key: LocalModel(interpolate, crs, g.change) for g in groups}
     try:
         reader = laspy.open(in_path)
     except (laspy.errors.LaspyException, OSError, ValueError) as exc:
         raise LasError(f"{in_path}: cannot read as LAS/LAZ ({exc})") from exc
     with reader:
         header = reader.header
+        used_kernel = choose_kernel(kernel, int(header.point_count)) if method == "fast" else None
+        models = None
+        if method == "fast":
+            models = {g.key: LocalModel(interpolate, crs, g.change, used_kernel) for g in groups}
         if "gps_time" not in header.point_format.dimension_names:
             raise LasError(f"{in_path}: point format {header.point_format.id} has no GPS time; "
                            "the points cannot be matched to the trajectory")
@@ -332,6 +336,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
                 f"with offsets at the centre of the bounds (scale and offset {list(out_off)}): the correction moves "
                 "points too far (check the calibration) or the scale is too fine for the extent") from None
         result["offset_changed"] = changed
+        result["kernel"] = used_kernel
         if changed:
             progress.info(f"{os.path.basename(out_path)}: new LAS offsets {list(result['offsets'])} "
                           "(the input's do not leave room for the corrected coordinates)")
@@ -456,5 +461,4 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
         "compressed": compress,
         "out": out_path,
         "method": "exact" if models is None else "fast",
-        "kernel": "numpy",
     }

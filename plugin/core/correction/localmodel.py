@@ -109,9 +109,14 @@ class LocalModel:
     point from the cells' models (built when first needed and kept, under a lock: blocks may be
     computed on several threads)."""
 
-    def __init__(self, interpolate, crs, change):
+    def __init__(self, interpolate, crs, change, kernel="numpy"):
         self.kinematics = kinematics_of(interpolate)
         self.crs, self.change = crs, change
+        self._compiled = None
+        if kernel == "numba":
+            from .kernel import shift_points
+
+            self._compiled = shift_points()
         self._cells = {}
         self._lock = threading.Lock()
         self.levels = {}   # node level -> number of cells built at it (-1: no model, exact chain)
@@ -302,6 +307,13 @@ class LocalModel:
             j = np.floor(u).astype(np.int64)
             j0, j1 = int(j[0]), int(j[-1]) + 1
             table, diff, ok = self.nodes(cell, j0, j1, int(pieces[a]))
+            if self._compiled is not None:
+                ch = self.change
+                self._compiled(j - j0, u - j, np.ascontiguousarray(table.T), np.ascontiguousarray(diff.T), ok, ints[0], ints[1], ints[2], np.arange(a, e),
+                               np.asarray(offsets, dtype=float) - cell.origin, np.asarray(scales, dtype=float),
+                               cell.w1, cell.w2, ch.so, ch.sn, ch.m, ch.alpha, ch.beta, ch.cos_dth, ch.sin_dth,
+                               ch.moves_attitude, MAX_DISTANCE_M ** 2, served, sq)
+                continue
             for p in range(a, e, PIECE):
                 q = min(e, p + PIECE)
                 jj = j[p - a:q - a] - j0
