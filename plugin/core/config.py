@@ -92,7 +92,11 @@ DEFAULTS = {
     # apply_strip_offsets: the calibration flight's corrected strips also take out each strip's
     # estimated trajectory offsets (apply, on other flights, uses the sensor parameters only)
     "output": {"laz": None, "chunk_size": 1_000_000, "apply_strip_offsets": True,
-               "correction_method": "fast"},  # "fast": the shift model; "exact": the exact chain per point
+               "correction_method": "fast",  # "fast": the local model; "exact": the exact chain per point
+               # -- correction helper's options (to port into the option schema) --
+               "correction_kernel": "auto",  # the fast method's per-point chain: auto | numpy | numba
+               "workers": 0,                 # processes correcting files in parallel (0: the cores)
+               "scheduler": None},           # a Dask distributed scheduler tcp://host:port, or None
     "calibration": None,                   # apply: path of calibration.json
     "out": None,
     "overwrite": False,
@@ -294,8 +298,17 @@ def validate(cfg):
         raise ConfigError("output.apply_strip_offsets", f"expected true or false, got {o['apply_strip_offsets']!r}")
     if o["correction_method"] not in ("fast", "exact"):
         raise ConfigError("output.correction_method",
-                          f"expected \"fast\" (the shift model, within 15 micrometres of the exact chain) or "
+                          f"expected \"fast\" (the local model, within a micrometre of the exact chain) or "
                           f"\"exact\", got {o['correction_method']!r}")
+    # -- correction helper's options (to port into the option schema) --
+    if o["correction_kernel"] not in ("auto", "numpy", "numba"):
+        raise ConfigError("output.correction_kernel",
+                          f"expected \"auto\", \"numpy\" or \"numba\", got {o['correction_kernel']!r}")
+    if not _is_int(o["workers"]) or not 0 <= o["workers"] <= 256:
+        raise ConfigError("output.workers", f"expected an integer from 0 (the cores) to 256, got {o['workers']!r}")
+    if o["scheduler"] is not None and not (isinstance(o["scheduler"], str) and "://" in o["scheduler"]):
+        raise ConfigError("output.scheduler", f"expected a Dask scheduler address such as tcp://host:8786 or "
+                          f"null, got {o['scheduler']!r}")
     if not _is_int(c["seed"]):
         raise ConfigError("seed", f"expected an integer, got {c['seed']!r}")
     if not isinstance(c["preset"], str):

@@ -57,9 +57,10 @@ def describe_inputs(paths):
     return out
 
 
-def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
+def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=True):
     """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
-    header and time range (the streaming production step needs no points in memory)."""
+    header and time range (the streaming production step needs no points in memory);
+    ``describe=False`` leaves out the inputs' sizes and sha256 (``files``)."""
     from ..core.io import las as lasio
     from ..core.io.trajectory import read_trajectory
 
@@ -78,7 +79,7 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
     progress.update(1.0, f"read {len(strips)} strips")
     warnings = [crs.warning] if crs.warning else []
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
-                  files=describe_inputs(input_files(cfg)), warnings=warnings)
+                  files=describe_inputs(input_files(cfg)) if describe else [], warnings=warnings)
 
 
 def time_converter(strip, traj, cfg):

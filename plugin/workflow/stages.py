@@ -5,6 +5,7 @@ stage's result (the load stage is ``inputs.py``); the commands in ``commands/`` 
 """
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from ..core.errors import GeometryError
 from ..core.geo.frames import block_frame
 from ..core.progress import ensure
 from .calibration_file import sensor_from_json
-from .inputs import covered_interpolator, time_converter
+from .inputs import covered_interpolator
 from .settings import param_specs, plane_params, sigmas_from_config
 
 
@@ -159,9 +160,70 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     ), idx
 
 
+#: trajectory records kept beyond each end of a strip's time span: the attitude spline there
+#: equals the whole trajectory's to rounding (a not-a-knot end's influence falls 3.7x per record)
+SPAN_MARGIN_RECORDS = 64
+
+
+@dataclass
+class CorrectionJob:
+    """One file's correction, picklable for a worker process or a Dask worker (which reads the
+    input and writes the output by path: storage they share)."""
+
+    in_path: str
+    out_path: str
+    trajectory: object         # the Trajectory over the file's time span (and a margin)
+    max_gap_s: float
+    time_conversion: object    # core.io.timesystem.TimeConversion
+    time_offset_s: float
+    crs_wkt: str
+    apriori: object            # SensorModel, or {psid: SensorModel}
+    new: object
+    corrections: object        # TrajectoryCorrection, {psid: TrajectoryCorrection} or None
+    frame: object
+    chunk_size: int
+    laz: object
+    method: str
+    kernel: str
+    threads: int = None
+
+
+_CRS = {}
+
+
+def correct_file(job, progress=None):
+    """Run one :class:`CorrectionJob` (here, in a worker process or on a Dask worker): the
+    correct_strip result."""
+    from ..core.correction.engine import correct_strip
+    from ..core.geo.crs import CrsTransformer
+
+    crs = _CRS.get(job.crs_wkt)
+    if crs is None:
+        crs = _CRS[job.crs_wkt] = CrsTransformer(job.crs_wkt)
+    conv, off = job.time_conversion, job.time_offset_s
+
+    def to_week_seconds(t):
+        return conv.apply(np.asarray(t, dtype=float) + off)
+
+    interpolate = covered_interpolator(job.trajectory, job.max_gap_s)
+    return correct_strip(job.in_path, job.out_path, interpolate, to_week_seconds, job.apriori, job.new, crs,
+                         corrections=job.corrections, frame=job.frame, chunk_size=job.chunk_size, laz=job.laz,
+                         method=job.method, kernel=job.kernel, threads=job.threads, progress=progress)
+
+
+def _span_trajectory(traj, t0, t1):
+    """The records covering [t0, t1] and SPAN_MARGIN_RECORDS more each side."""
+    i0 = max(int(np.searchsorted(traj.time, t0, side="right")) - 1 - SPAN_MARGIN_RECORDS, 0)
+    i1 = min(int(np.searchsorted(traj.time, t1, side="left")) + SPAN_MARGIN_RECORDS, traj.n - 1)
+    if i1 - i0 < 1:
+        return traj
+    return traj.subset(float(traj.time[i0]), float(traj.time[i1]))
+
+
 def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_corrections=None, frame=None,
                 reports=None):
-    """Correct every input file once (all its strips) into st's corrected/ folder.
+    """Correct every input file once (all its strips) into st's corrected/ folder, the files on
+    ``output.workers`` local processes or the Dask cluster at ``output.scheduler``.
 
     trajectory_corrections: optional TrajectoryCorrection per strip of ``inputs.strips`` (the
     calibration flight's own trajectory errors, as estimated; positions in frame L of
@@ -169,18 +231,23 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
     longer than max_gap_s) are copied unchanged. ``reports`` (a list) receives per file
     correct_strip's result with "name", "input_offsets" and "time_notes" (see
     :func:`correction_warnings`)."""
-    from ..core.correction.engine import correct_strip
+    from ..core import parallel
+    from ..core.reconstruction import time_conversion
 
     new = sensor_from_json(sensor_estimated_json)
     files = list(dict.fromkeys(s.path for s in inputs.strips))
-    out = []
-    for k, path in enumerate(files):
-        progress.check()
+    out_cfg = cfg["output"]
+    plan = parallel.Plan(workers=1 if out_cfg["scheduler"] else min(parallel.local_workers(out_cfg["workers"]),
+                                                                    len(files)),
+                         scheduler=out_cfg["scheduler"])
+    threads = None if plan.workers <= 1 and not plan.scheduler else max(1, (os.cpu_count() or 1) // plan.workers)
+    jobs, notes, firsts = [], [], []
+    for path in files:
         in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]
         strip = in_file[0][1]
-        conv = time_converter(strip, inputs.trajectory, cfg)
-        sensor_new, corrections = new, None
-        apriori = inputs.sensor
+        conv, off = time_conversion(strip, inputs.trajectory, cfg["time_system"], cfg["gps_week"],
+                                    cfg["time_offset_s"])
+        sensor_new, corrections, apriori = new, None, inputs.sensor
         if trajectory_corrections is not None:
             per = {s.point_source_id: trajectory_corrections[i] for i, s in in_file}
             if strip.point_source_id is None:
@@ -189,18 +256,25 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
                 corrections = per
                 sensor_new = {psid: new for psid in per}
                 apriori = {psid: inputs.sensor for psid in per}
-        laz = cfg["output"]["laz"]
+        times = np.concatenate([np.asarray(s.gps_time, dtype=float)[[0, -1]] if s.gps_time.size else np.zeros(0)
+                                for _i, s in in_file])
+        span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size else None
+        traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)
         dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
-        interpolate = covered_interpolator(inputs.trajectory, cfg["max_gap_s"])
-        res = correct_strip(path, dst, interpolate, conv, apriori, sensor_new, inputs.crs,
-                            corrections=corrections, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
-                            method=cfg["output"]["correction_method"],
-                            progress=progress.sub(k / len(files), (k + 1) / len(files)))
-        if reports is not None:
-            reports.append(dict(res, name=os.path.basename(path), input_offsets=list(strip.info.offsets),
-                                time_notes=list(conv.notes)))
-        out.append(dst)
-    return out
+        jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.wkt, apriori, sensor_new,
+                                  corrections, frame, out_cfg["chunk_size"], out_cfg["laz"],
+                                  out_cfg["correction_method"], out_cfg["correction_kernel"], threads))
+        notes.append(list(conv.notes))
+        firsts.append(strip)
+    _CRS.setdefault(inputs.crs.wkt, inputs.crs)
+    if plan.workers > 1 or plan.scheduler:
+        progress.info(f"correcting {len(files)} files on {plan.where}")
+    results = parallel.run(correct_file, jobs, plan, progress, names=[os.path.basename(p) for p in files])
+    if reports is not None:
+        for res, strip, note in zip(results, firsts, notes):
+            reports.append(dict(res, name=os.path.basename(strip.path), input_offsets=list(strip.info.offsets),
+                                time_notes=note))
+    return [job.out_path for job in jobs]
 
 
 def correction_warnings(report, cfg, outside=True):

@@ -374,7 +374,8 @@ TYPES = {
     "adjustment.max_iterations": int, "adjustment.tolerance": NUMBER, "adjustment.snooping": bool,
     "adjustment.alpha": NUMBER, "adjustment.max_rejection_rounds": int, "qc.cell_size_m": NUMBER,
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,
-    "output.correction_method": str,
+    "output.correction_method": str, "output.correction_kernel": str, "output.workers": int,
+    "output.scheduler": (str, None),
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
 }
 

@@ -585,7 +585,8 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
                                                                unchanged):
     cal = calibration_json(tmp_path)
     setup = indir / "chunks.json"
-    setup.write_text(json.dumps({"output": {"chunk_size": 2000}}))
+    # one process: the counting write below sees every file's chunks
+    setup.write_text(json.dumps({"output": {"chunk_size": 2000, "workers": 1}}))
     out = tmp_path / "out"
     args = apply_args(tiny, cal, out, tiny.strips[:3], "--config", setup)
     assert run(capsys, *args)[0] == 0
@@ -645,7 +646,7 @@ class CancelWhileCorrecting(Progress):
 
 
 def test_cancel_in_the_middle_of_the_correction(tiny, tmp_path, unchanged):
-    cfg = dict(tiny.cfg, command="calibrate", out=str(tmp_path / "out"), output={"chunk_size": 1000},
+    cfg = dict(tiny.cfg, command="calibrate", out=str(tmp_path / "out"), output={"chunk_size": 1000, "workers": 1},
                strips=tiny.strips, trajectory=tiny.trajectory)
     prog = CancelWhileCorrecting()
     with pytest.raises(Cancelled, match="cancelled while correcting strip_02.las: the partial strip_02.las "

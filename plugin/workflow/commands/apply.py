@@ -19,14 +19,29 @@ def add_arguments(p):
     add_trajectory_args(p)
     add_out_arg(p)
     p.add_argument("--laz", action="store_true", default=None, help="write LAZ (default: as the input)")
+    # -- correction helper's options (to port into the option schema) --
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="processes correcting files in parallel (default 0: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the corrections on an existing Dask distributed cluster (tcp://host:8786); inputs "
+                        "and --out must be on storage its workers share")
+    p.add_argument("--kernel", choices=["auto", "numpy", "numba"], default=None,
+                   help="the per-point chain: numpy, numba (compiled, pip install numba) or auto (numba for "
+                        "large jobs when installed)")
 
 
 def config_from_args(args):
     cfg = common_config(args)
     if args.calibration:
         cfg["calibration"] = args.calibration
+    out = {}
     if args.laz:
-        cfg["output"] = {"laz": True}
+        out["laz"] = True
+    for key, value in (("workers", args.workers), ("scheduler", args.scheduler), ("correction_kernel", args.kernel)):
+        if value is not None:
+            out[key] = value
+    if out:
+        cfg["output"] = out
     return cfg
 
 
@@ -38,7 +53,7 @@ def run(cfg, progress):
         raise ConfigError("calibration", f"{cfg['calibration']}: no 'sensor_apriori' section")
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False, describe=False)
         inputs.sensor = sensor_from_json(apriori)
         st.refuse_existing([os.path.join("corrected", corrected_name(p, cfg))
                             for p in dict.fromkeys(s.path for s in inputs.strips)])   # before the work
@@ -49,7 +64,8 @@ def run(cfg, progress):
     for r in reports:
         warnings += correction_warnings(r, cfg)
     return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,
-            "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets")}
+            "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets",
+                                         "method", "kernel")}
                       for r in reports]}
 
 

@@ -1,0 +1,169 @@
+"""Independent tasks run here, in local processes or on a Dask distributed cluster: results in
+the tasks' order, progress and cancel from the futures (docs/ARCHITECTURE.md, Parallel work)."""
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+from .errors import StripCalError
+from .progress import ensure
+
+#: how often a wait for the tasks looks at the cancel flag, seconds
+POLL_S = 0.2
+#: a Dask task whose worker died is run again this many times before it is reported
+DASK_RETRIES = 2
+
+
+class ParallelError(StripCalError):
+    """The parallel machinery itself failed (a worker process died, the cluster went away)."""
+
+
+@dataclass
+class Plan:
+    """Where tasks run: ``workers`` local processes (1: here, in this process), or the Dask
+    scheduler at ``scheduler`` (tcp://host:port)."""
+
+    workers: int = 1
+    scheduler: str = None
+
+    @property
+    def where(self):
+        if self.scheduler:
+            return f"the Dask cluster at {self.scheduler}"
+        return "this process" if self.workers <= 1 else f"{self.workers} local processes"
+
+
+def local_workers(requested):
+    """The number of local processes for a set-up's ``workers`` (0: the cores)."""
+    n = int(requested) if requested else (os.cpu_count() or 1)
+    return max(1, n)
+
+
+def run(func, items, plan, progress=None, names=None):
+    """[func(item) for item in items] as ``plan`` says, in the items' order. ``func`` must be a
+    module-level function and the items picklable (for processes and clusters); names[i] is said
+    in the progress. Run here, func(item, progress) gets its share of ``progress`` (updates and
+    cancel within the item). An exception raised by a task is raised here (the first to arrive,
+    once the others are stopped)."""
+    progress = ensure(progress)
+    items = list(items)
+    names = list(names) if names is not None else [str(i) for i in range(len(items))]
+    if not items:
+        return []
+    if plan.scheduler:
+        return _run_dask(func, items, plan.scheduler, progress, names)
+    if plan.workers <= 1 or len(items) == 1:
+        out = []
+        for k, item in enumerate(items):
+            progress.check()
+            out.append(func(item, progress.sub(k / len(items), (k + 1) / len(items))))
+            progress.update((k + 1) / len(items), f"{names[k]} done ({k + 1} of {len(items)})")
+        return out
+    return _run_processes(func, items, min(plan.workers, len(items)), progress, names)
+
+
+def _context():
+    """fork where it is safe and cheap (Linux, outside QGIS), else spawn."""
+    import multiprocessing
+
+    inside_qgis = "qgis" in os.path.basename(sys.executable).lower()
+    if sys.platform.startswith("linux") and not inside_qgis:
+        return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
+def _run_processes(func, items, workers, progress, names):
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    from .errors import Cancelled
+
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context())
+    futures = [pool.submit(func, item) for item in items]
+    index = {f: k for k, f in enumerate(futures)}
+    pending, done_count = set(futures), 0
+    try:
+        while pending:
+            progress.check()
+            done, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+            for f in done:
+                exc = f.exception()
+                if exc is not None:
+                    if isinstance(exc, BrokenProcessPool):
+                        raise ParallelError(f"a worker process died while correcting {names[index[f]]} (killed, or "
+                                            f"out of memory); run again, or with fewer workers") from None
+                    raise exc
+                done_count += 1
+                progress.update(done_count / len(items), f"{names[index[f]]} done ({done_count} of {len(items)})")
+        return [f.result() for f in futures]
+    except BaseException as exc:
+        for f in futures:
+            f.cancel()
+        if isinstance(exc, (Cancelled, KeyboardInterrupt)):
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _client(address):
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ParallelError(f"--scheduler {address}: the Dask distributed package is not installed; install it with "
+                            "`python -m pip install \"dask[distributed]\"` (here and on every worker)") from None
+    try:
+        return Client(address, timeout=30, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise ParallelError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc}); start it with "
+                            "`dask scheduler` and its workers with `dask worker ADDRESS` (README, Dask)") from None
+
+
+def _run_dask(func, items, address, progress, names):
+    from distributed import as_completed
+    from distributed.client import FutureCancelledError
+
+    from .errors import Cancelled
+
+    client = _client(address)
+    tag = f"stripcal-{os.getpid()}-{time.time_ns()}"
+    try:
+        futures = [client.submit(func, item, key=f"{tag}-{k}", pure=False, retries=DASK_RETRIES)
+                   for k, item in enumerate(items)]
+        index = {f.key: k for k, f in enumerate(futures)}
+        results = [None] * len(items)
+        waiting = as_completed(futures, with_results=False)
+        done_count = 0
+        try:
+            while done_count < len(items):
+                progress.check()
+                batch = waiting.next_batch(block=False)
+                if not batch:
+                    time.sleep(POLL_S)
+                    continue
+                for f in batch:
+                    k = index[f.key]
+                    try:
+                        results[k] = f.result()
+                    except FutureCancelledError:
+                        raise ParallelError(f"the Dask cluster cancelled the task correcting {names[k]}") from None
+                    except StripCalError:
+                        raise
+                    except Exception as exc:  # noqa: BLE001 - say which task, keep the cause
+                        if type(exc).__name__ == "KilledWorker":
+                            raise ParallelError(f"Dask workers died {DASK_RETRIES + 1} times while correcting "
+                                                f"{names[k]} (killed, or out of memory): {exc}") from None
+                        raise
+                    done_count += 1
+                    progress.update(done_count / len(items), f"{names[k]} done on the cluster "
+                                    f"({done_count} of {len(items)})")
+        except BaseException as exc:
+            client.cancel(futures)
+            if isinstance(exc, KeyboardInterrupt):
+                raise Cancelled("interrupted: the cluster's tasks were cancelled") from None
+            raise
+        return results
+    finally:
+        client.close()
