@@ -13,6 +13,8 @@ from .progress import ensure
 POLL_S = 0.2
 #: a Dask task whose worker died is run again this many times before it is reported
 DASK_RETRIES = 2
+#: how long to try to reach a Dask scheduler, seconds
+CONNECT_TIMEOUT_S = 20
 
 
 class ParallelError(StripCalError):
@@ -115,14 +117,13 @@ def _client(address):
         raise ParallelError(f"--scheduler {address}: the Dask distributed package is not installed; install it with "
                             "`python -m pip install \"dask[distributed]\"` (here and on every worker)") from None
     try:
-        return Client(address, timeout=30, set_as_default=False)
+        return Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError) as exc:
         raise ParallelError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc}); start it with "
                             "`dask scheduler` and its workers with `dask worker ADDRESS` (README, Dask)") from None
 
 
 def _run_dask(func, items, address, progress, names):
-    from distributed import as_completed
     from distributed.client import FutureCancelledError
 
     from .errors import Cancelled
@@ -132,21 +133,20 @@ def _run_dask(func, items, address, progress, names):
     try:
         futures = [client.submit(func, item, key=f"{tag}-{k}", pure=False, retries=DASK_RETRIES)
                    for k, item in enumerate(items)]
-        index = {f.key: k for k, f in enumerate(futures)}
         results = [None] * len(items)
-        waiting = as_completed(futures, with_results=False)
+        pending = list(range(len(items)))
         done_count = 0
         try:
-            while done_count < len(items):
+            while pending:
                 progress.check()
-                batch = waiting.next_batch(block=False)
-                if not batch:
+                ready = [k for k in pending if futures[k].done()]
+                if not ready:
                     time.sleep(POLL_S)
                     continue
-                for f in batch:
-                    k = index[f.key]
+                for k in ready:
+                    pending.remove(k)
                     try:
-                        results[k] = f.result()
+                        results[k] = futures[k].result()
                     except FutureCancelledError:
                         raise ParallelError(f"the Dask cluster cancelled the task correcting {names[k]}") from None
                     except StripCalError:

@@ -1,0 +1,101 @@
+"""apply over several files: local processes and a Dask cluster write the bytes of a run in
+one process; a Dask worker killed mid-run is survived (its task runs again)."""
+
+import json
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+from plugin.core.io.trajectory import write_sbet
+from plugin.core.progress import Progress
+from plugin.workflow import pipeline
+from plugin.workflow.calibration_file import sensor_json
+from tests.conftest import sha256
+from tests.correction.conftest import APRIORI, TRUE, Line, georef, make_las, observe, sbet_like
+
+N_FILES = 6
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    """Six LAS strips of one rough flight (as a real SBET), its SBET and a calibration.json."""
+    d = tmp_path_factory.mktemp("parallel_apply")
+    rng = np.random.default_rng(50)
+    line = Line(np.radians(30.0), 300000.0, 300000.0 + 6 * 4.0)
+    traj = sbet_like(line, seed=5)
+    write_sbet(d / "trajectory.out", traj)
+    strips = []
+    for k in range(N_FILES):
+        t = np.sort(rng.uniform(line.t0 + 4.0 * k, line.t0 + 4.0 * (k + 1), 30000))
+        rho, theta, st = observe(traj, t, rng)
+        path = d / f"strip_{k}.las"
+        make_las(path, georef(st, rho, theta, APRIORI), t, rng)
+        strips.append(str(path))
+    cal = d / "calibration.json"
+    cal.write_text(json.dumps({"sensor_apriori": sensor_json(APRIORI), "sensor_estimated": sensor_json(TRUE)}))
+    return {"strips": strips, "trajectory": str(d / "trajectory.out"), "calibration": str(cal), "dir": d}
+
+
+def apply(project, out, progress=None, **output):
+    cfg = {"command": "apply", "strips": project["strips"], "trajectory": project["trajectory"],
+           "calibration": project["calibration"], "out": str(out), "gps_week": 2250, "output": output}
+    return pipeline.run(cfg, progress)
+
+
+def digests(result):
+    return [sha256(p) for p in result["outputs"]["corrected"]]
+
+
+@pytest.fixture(scope="module")
+def local(project, tmp_path_factory):
+    return digests(apply(project, tmp_path_factory.mktemp("one") / "out", workers=1))
+
+
+def test_local_processes_write_the_same_bytes(project, local, tmp_path):
+    res = apply(project, tmp_path / "out", workers=2)
+    assert digests(res) == local
+    assert all(f["kernel"] in ("numpy", "numba") and f["n_changed"] == f["n_points"] for f in res["files"])
+
+
+def test_a_dask_cluster_writes_the_same_bytes_and_survives_a_killed_worker(project, local, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, silence_logs=40) as cluster:
+        address = cluster.scheduler_address
+        assert digests(apply(project, tmp_path / "a", scheduler=address)) == local
+
+        with distributed.Client(address) as client:
+            pids = client.run(os.getpid)
+            killed = {}
+
+            class KillABusyWorker(Progress):
+                """At the first finished file, kill a worker that is correcting another one."""
+
+                def update(self, fraction, message=""):
+                    if "done on the cluster" in message and not killed:
+                        busy = [w for w, keys in client.processing().items() if keys and w in pids]
+                        if busy:
+                            killed["worker"], killed["tasks"] = busy[0], client.processing()[busy[0]]
+                            os.kill(pids[busy[0]], signal.SIGKILL)
+
+            timer = threading.Timer(120.0, lambda: None)
+            timer.start()
+            try:
+                res = apply(project, tmp_path / "b", progress=KillABusyWorker(), scheduler=address)
+            finally:
+                timer.cancel()
+        assert killed, "no worker was busy when the first file was done"
+        assert digests(res) == local     # the killed worker's file was corrected again, elsewhere
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(project, tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    from plugin.core import parallel
+    from plugin.core.parallel import ParallelError
+
+    monkeypatch.setattr(parallel, "CONNECT_TIMEOUT_S", 1)
+    with pytest.raises(ParallelError, match="cannot reach the Dask scheduler.*dask scheduler"):
+        apply(project, tmp_path / "out", scheduler="tcp://127.0.0.1:9")
+    assert not (tmp_path / "out").exists()
