@@ -15,13 +15,19 @@ from .core.progress import PrintProgress
 from .workflow import pipeline
 
 
-def build_parser():
+def build_parser(command=None):
+    """The parser; only ``command``'s module is imported (for its options): the others' help
+    lines are read from their sources (start-up: ``--help`` imports no scientific package)."""
     parser = argparse.ArgumentParser(
         prog="python3 -m plugin.cli",
         description="StripCal: calibrate airborne laser scanners from overlapping strips.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in pipeline.COMMANDS:
+        if name != command:
+            text = pipeline.command_help(name)
+            sub.add_parser(name, help=text, description=text)
+            continue
         mod = pipeline.command_module(name)
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         p.add_argument("--config", help="JSON set-up file; options given here override it")
@@ -33,11 +39,11 @@ def build_parser():
 def _reexec_in_venv():
     """``python3 -m plugin.cli`` from the project root works with any python3: when the
     scientific stack is missing (pyenv's python3), re-run under the project's .venv."""
-    try:
-        import laspy  # noqa: F401
-        import numpy  # noqa: F401
-        from osgeo import gdal  # noqa: F401
-    except ImportError as exc:
+    import importlib.util
+
+    missing = [m for m in ("laspy", "numpy", "osgeo") if importlib.util.find_spec(m) is None]
+    if missing:
+        exc = f"No module named {missing[0]!r}"
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         venv_py = os.path.join(root, ".venv", "bin", "python")
         if os.path.exists(venv_py) and os.path.realpath(sys.prefix) != os.path.realpath(os.path.join(root, ".venv")):
@@ -50,7 +56,8 @@ def main(argv=None):
     os.environ.setdefault("PROJ_DATA", "/usr/share/proj")
     if argv is None:
         _reexec_in_venv()
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(next((w for w in words if w in pipeline.COMMANDS), None))
     args = parser.parse_args(argv)
     mod = pipeline.command_module(args.command)
     progress = None if args.quiet else PrintProgress()

@@ -21,6 +21,27 @@ def command_module(name):
     return importlib.import_module(f".commands.{name}", __package__)
 
 
+def command_help(name):
+    """A command's HELP read from its module's source without importing it (start-up), or from
+    the module when the source is not at hand."""
+    import ast
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "commands", f"{name}.py")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            tree = ast.parse(fh.read(), path)
+    except (OSError, SyntaxError):
+        return command_module(name).HELP
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "HELP" for t in node.targets):
+            try:
+                return ast.literal_eval(node.value)
+            except ValueError:
+                break
+    return command_module(name).HELP
+
+
 def run(config, progress=None):
     """Validate ``config`` (dict or JSON path) and run its command; returns the result dict."""
     cfg = load_config(config)

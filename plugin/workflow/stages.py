@@ -261,12 +261,12 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
         span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size else None
         traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)
         dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
-        jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.wkt, apriori, sensor_new,
+        jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.source, apriori, sensor_new,
                                   corrections, frame, out_cfg["chunk_size"], out_cfg["laz"],
                                   out_cfg["correction_method"], out_cfg["correction_kernel"], threads))
         notes.append(list(conv.notes))
         firsts.append(strip)
-    _CRS.setdefault(inputs.crs.wkt, inputs.crs)
+    _CRS.setdefault(inputs.crs.source, inputs.crs)
     if plan.workers > 1 or plan.scheduler:
         progress.info(f"correcting {len(files)} files on {plan.where}")
     results = parallel.run(correct_file, jobs, plan, progress, names=[os.path.basename(p) for p in files])

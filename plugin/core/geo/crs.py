@@ -16,18 +16,30 @@ _TILE_MARGIN = 0.125    # the forward model's box extends the tile's image by th
 _TILE_SCAN_MAX = 64     # more tiles than this in one call: grouped with np.unique
 
 
-def _pyproj_transformers(src_wkt, geo_wkt):
-    """(to geographic, from geographic) pyproj Transformers built from the same WKT, or None
-    when pyproj is not importable or does not read the CRS."""
+def _osr():
+    from osgeo import osr
+
+    return osr
+
+
+def _pyproj_crs(source):
+    """(horizontal pyproj CRS, was compound, (to WGS84 geographic, from it) Transformers) of the
+    CRS given as ``source``, or None when pyproj is not importable or does not read it."""
     try:
         import pyproj
     except ImportError:
         return None
     try:
-        src, geo = pyproj.CRS.from_wkt(src_wkt), pyproj.CRS.from_wkt(geo_wkt)
-        return (pyproj.Transformer.from_crs(src, geo, always_xy=True),
-                pyproj.Transformer.from_crs(geo, src, always_xy=True))
-    except pyproj.exceptions.ProjError:
+        crs = pyproj.CRS.from_user_input(source)
+        compound = bool(crs.is_compound)
+        if compound:
+            crs = next(c for c in crs.sub_crs_list if not c.is_vertical)
+        if not (crs.is_projected or crs.is_geographic) or not crs.axis_info:
+            return None
+        geo = pyproj.CRS.from_epsg(4326)
+        return crs, compound, (pyproj.Transformer.from_crs(crs, geo, always_xy=True),
+                               pyproj.Transformer.from_crs(geo, crs, always_xy=True))
+    except (pyproj.exceptions.ProjError, pyproj.exceptions.CRSError, StopIteration):
         return None
 
 
@@ -57,44 +69,79 @@ class CrsTransformer:
     def __init__(self, crs_wkt, backend="auto"):
         import threading
 
-        from osgeo import osr
-
         from ..errors import CrsError
 
         if backend not in ("auto", "pyproj", "osr"):
             raise ValueError(f"backend must be 'auto', 'pyproj' or 'osr', got {backend!r}")
         if not crs_wkt:
             raise CrsError("no CRS: the strips carry none and none was given (use --crs EPSG:XXXX)")
+        #: the CRS as given (a worker process builds the same transformer from it)
+        self.source = str(crs_wkt)
+        self._srs = self._wkt = None
+        self._pyproj = None
+        self._lock = threading.Lock()   # osr transformations are not thread-safe
+        parsed = None if backend == "osr" else _pyproj_crs(self.source)
+        if parsed is not None:
+            # pyproj alone (laspy has imported it already): osgeo only when .srs / .wkt are asked for
+            horizontal, compound, self._pyproj = parsed
+            self.warning = "compound CRS: vertical part ignored, heights taken as ellipsoidal" if compound else None
+            self.is_geographic = bool(horizontal.is_geographic)
+            factor = float(horizontal.axis_info[0].unit_conversion_factor)
+            self.backend = "pyproj"
+        else:
+            if backend == "pyproj":
+                raise CrsError(f"pyproj is not importable or does not read the CRS {self.source[:80]!r}")
+            src, geo = self._osr_pair()
+            self._to_geo = _osr().CoordinateTransformation(src, geo)
+            self._from_geo = _osr().CoordinateTransformation(geo, src)
+            self.is_geographic = bool(src.IsGeographic())
+            factor = src.GetAngularUnits() if self.is_geographic else src.GetLinearUnits()
+            self.backend = "osr"
+        #: metres per horizontal CRS unit (for a geographic CRS: per angular unit on the equator)
+        self.unit_m = WGS84_A * factor if self.is_geographic else factor
+        self._tile_side = TILE_M / self.unit_m
+        self._tiles = {}
+
+    def _osr_pair(self):
+        """(the CRS as an osr SpatialReference, vertical part stripped; WGS84), GIS axis order;
+        sets ``warning``."""
+        from ..errors import CrsError
+
+        osr = _osr()
         src = osr.SpatialReference()
         try:
-            ok = src.SetFromUserInput(str(crs_wkt))
+            ok = src.SetFromUserInput(self.source)
         except RuntimeError as exc:  # osr raises when exceptions are enabled
-            raise CrsError(f"cannot understand the CRS {str(crs_wkt)[:80]!r}: {exc}") from exc
+            raise CrsError(f"cannot understand the CRS {self.source[:80]!r}: {exc}") from exc
         if ok != 0:
-            raise CrsError(f"cannot understand the CRS {str(crs_wkt)[:80]!r}")
-        self.warning = None
+            raise CrsError(f"cannot understand the CRS {self.source[:80]!r}")
         if src.IsCompound():
             self.warning = "compound CRS: vertical part ignored, heights taken as ellipsoidal"
             src = src.Clone()
             src.StripVertical()
+        elif self._pyproj is None:
+            self.warning = None
         src.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
         geo = osr.SpatialReference()
         geo.SetWellKnownGeogCS("WGS84")
         geo.SetAxisMappingStrategy(osr.OAMS_TRADITIONAL_GIS_ORDER)
-        self.srs = src
-        self.wkt = src.ExportToWkt()
-        self.is_geographic = bool(src.IsGeographic())
-        self._to_geo = osr.CoordinateTransformation(src, geo)
-        self._from_geo = osr.CoordinateTransformation(geo, src)
-        self._pyproj = None if backend == "osr" else _pyproj_transformers(self.wkt, geo.ExportToWkt())
-        if backend == "pyproj" and self._pyproj is None:
-            raise CrsError(f"pyproj is not importable or does not read the CRS {self.wkt[:80]!r}")
-        self.backend = "osr" if self._pyproj is None else "pyproj"
-        #: metres per horizontal CRS unit (for a geographic CRS: per angular unit on the equator)
-        self.unit_m = WGS84_A * src.GetAngularUnits() if self.is_geographic else src.GetLinearUnits()
-        self._tile_side = TILE_M / self.unit_m
-        self._tiles = {}
-        self._lock = threading.Lock()   # osr transformations are not thread-safe
+        self._srs = src
+        self._wkt = src.ExportToWkt()
+        return src, geo
+
+    @property
+    def srs(self):
+        """The CRS as an osr SpatialReference (horizontal part; GIS axis order)."""
+        if self._srs is None:
+            self._osr_pair()
+        return self._srs
+
+    @property
+    def wkt(self):
+        """The CRS's WKT as osr writes it (horizontal part)."""
+        if self._wkt is None:
+            self._osr_pair()
+        return self._wkt
 
     def _lonlat(self, x, y):
         """lon, lat (degrees) of CRS coordinates (float64 arrays)."""

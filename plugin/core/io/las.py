@@ -51,6 +51,20 @@ def _srs(text, what):
     return srs
 
 
+def _check_crs(text, what):
+    """CrsError naming ``what`` unless the CRS text is readable: by pyproj when laspy has brought
+    it (no osgeo import on the correction's path), else by osr."""
+    try:
+        import pyproj
+    except ImportError:
+        _srs(text, what)
+        return
+    try:
+        pyproj.CRS.from_user_input(str(text))
+    except pyproj.exceptions.CRSError:
+        _srs(text, what)
+
+
 def crs_to_wkt(crs, what="--crs"):
     """A user's CRS ('EPSG:25832', WKT, PROJ string) as WKT."""
     return _srs(crs, what).ExportToWkt()
@@ -79,7 +93,7 @@ def _header_crs(header, path):
         if isinstance(v, WktCoordinateSystemVlr) and v.string.strip("\0 \n"):
             wkt = v.string.strip("\0 \n")
             try:
-                _srs(wkt, f"{path}: WKT VLR")
+                _check_crs(wkt, f"{path}: WKT VLR")
             except CrsError as exc:
                 raise CrsError(f"{exc}{hint}") from None
             return wkt

@@ -5,7 +5,7 @@ true north). Interpolation (:meth:`Trajectory.interpolate`):
 
 * position: cubic Hermite in ECEF using the velocities (NED rotated to ECEF) when the
   trajectory has them and they agree with the positions, else a not-a-knot cubic spline
-  per ECEF coordinate; lat/lon/h from :func:`~.georeferencing.ecef_to_geodetic`. At
+  per ECEF coordinate (both in numpy, ``spline.py``: scipy's definitions); lat/lon/h from :func:`~.georeferencing.ecef_to_geodetic`. At
   200 Hz and 60 m/s in a 1 km-radius turn with climbing, both are within a few
   micrometres of the truth (tests/io/test_trajectory.py).
 * attitude: not-a-knot cubic spline on roll, pitch and the unwrapped heading. Its error
@@ -197,17 +197,14 @@ class Trajectory:
 
     def _interpolant(self):
         if self._pp is None:
-            from scipy.interpolate import CubicHermiteSpline, CubicSpline, PPoly
+            from .spline import Cubic, hermite, not_a_knot
 
             pos = self.pos_ecef()
             vel = self._velocities_usable(pos)
-            if vel is not None:
-                p = CubicHermiteSpline(self.time, pos, vel, axis=0)
-            else:
-                p = CubicSpline(self.time, pos, axis=0)
+            p = hermite(self.time, pos, vel) if vel is not None else not_a_knot(self.time, pos)
             att = np.column_stack([self.roll, self.pitch, np.unwrap(self.heading)])
-            a = CubicSpline(self.time, att, axis=0)
-            self._pp = PPoly(np.concatenate([p.c, a.c], axis=2), self.time, extrapolate=False)
+            a = not_a_knot(self.time, att)
+            self._pp = Cubic(self.time, np.concatenate([p.c, a.c], axis=2))
             self._uses_velocities = vel is not None
         return self._pp
 
@@ -251,7 +248,7 @@ class Trajectory:
         """The NED velocities: the stored ones, else the position spline's derivative."""
         if self.vel_ned is not None:
             return self.vel_ned
-        d = self._interpolant().derivative()(self.time)[:, :3]
+        d = self._interpolant().derivative_at_breakpoints()[:, :3]
         return np.einsum("nji,nj->ni", r_n2e(self.lat, self.lon), d)
 
     # -- coverage ----------------------------------------------------------------------
