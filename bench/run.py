@@ -23,10 +23,14 @@ BENCHMARKS = ("correction", "adjustment", "planes", "end_to_end")
 SIZES = {
     "quick": {"correction_points": 300_000, "adjust_obs": [10_000, 100_000], "plane_points": [250_000],
               "rss_points": [1_000_000], "rss_apply": False, "demo_preset": "small", "repeats": 1,
-              "chunk_size": 1_000_000},
+              "chunk_size": 1_000_000,
+              "correction_whole": {"sizes": [300_000, 1_500_000], "laz_size": 300_000, "workers": (300_000, 8)}},
     "full": {"correction_points": 3_000_000, "adjust_obs": [10_000, 100_000, 1_000_000],
              "plane_points": [1_000_000], "rss_points": [1_000_000, 10_000_000], "rss_apply": True,
-             "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000},
+             "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000,
+             # whole-process apply (issue 15): 1.5 M and 6 M point LAS, 10 x 6 M, LAZ, 8 files on 2 workers
+             "correction_whole": {"sizes": [1_500_000, 6_000_000, 60_000_000], "laz_size": 1_500_000,
+                                  "workers": (1_500_000, 8)}},
 }
 REQUIREMENTS = os.path.join(ROOT, "bench", "requirements.txt")
 #: Debian 12 packages of the shared libraries open3d 0.20's wheel links to but does not ship
@@ -139,7 +143,8 @@ def run_all(sizes, work, only=None, progress=print):
     def correction():
         from . import correction as b
 
-        return b.run(work, sizes["correction_points"], sizes["chunk_size"], sizes["repeats"], progress)
+        return b.run(work, sizes["correction_points"], sizes["chunk_size"], sizes["repeats"], progress,
+                     sizes.get("correction_whole"))
 
     def adjustment():
         from . import adjustment as b
@@ -205,13 +210,23 @@ def _rows(results):
     b = results.get("correction", {})
     if b.get("status") == "ok":
         for r in b["rows"]:
-            out.append([f"Correction {r['format']}", f"{_n(r['n_points'])} points",
-                        f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s, "
-                        f"shift model); exact chain {_f(r['exact_s'])} s (ratio {_f(r['exact_ratio'])})"
-                        if "exact_s" in r else
-                        f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s)",
+            numba = (f"; numba {_f(r['numba_s'])} s (ratio {_f(r['numba_ratio'])})" if "numba_s" in r else "")
+            out.append([f"Correction {r['format']}, {r.get('trajectory', 'smooth')} trajectory",
+                        f"{_n(r['n_points'])} points",
+                        f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s, local model, "
+                        f"numpy){numba}; exact chain {_f(r['exact_s'])} s (ratio {_f(r['exact_ratio'])})",
                         f"laspy copy {_f(r['floor_s'])} s ({_f(r['floor_points_per_s'] / 1e6)} M pts/s)",
                         _f(r["ratio"]), ">= 0.7", _met(r["ratio"] >= 0.7)])
+        for r in b.get("whole_process", []):
+            out.append([f"apply, whole process, {r['format']}", f"{_n(r['n_points'])} points, rough",
+                        f"{_f(r['apply_wall_s'])} s wall, {_f(r['apply_cpu_s'])} s CPU (CPU ratio {_f(r['cpu_ratio'])})",
+                        f"laspy copy process {_f(r['floor_wall_s'])} s wall, {_f(r['floor_cpu_s'])} s CPU",
+                        _f(r["ratio"]), f">= {r.get('target', '')}", _met(r.get("meets_target"))])
+        w = b.get("workers")
+        if w:
+            out.append([f"apply, {w['files']} files", f"{_n(w['n_points_each'])} points each",
+                        f"--workers 2 {_f(w['workers_2_s'])} s", f"--workers 1 {_f(w['workers_1_s'])} s",
+                        _f(w["speedup"]), f">= {w['target']}x on {w['cores']} cores", _met(w["meets_target"])])
     elif b:
         out.append(["Correction", "", b.get("status"), "", "", "", ""])
     b = results.get("adjustment", {})

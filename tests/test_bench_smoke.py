@@ -32,7 +32,8 @@ def test_every_benchmark_ran(results):
 
 def test_correction_rows(results):
     rows = results["correction"]["rows"]
-    assert [r["format"] for r in rows] == ["LAS", "LAZ"]
+    assert [(r["format"], r["trajectory"]) for r in rows] == [("LAS", "rough"), ("LAZ", "rough"), ("LAS", "smooth"),
+                                                               ("LAZ", "smooth")]
     for r in rows:
         assert r["n_points"] == TINY["correction_points"]
         assert _positive(r["floor_s"], r["correction_s"], r["correction_points_per_s"], r["floor_points_per_s"])

@@ -66,9 +66,12 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=
 
     progress = ensure(progress)
     require(cfg, "strips")
-    read = lasio.read_strips if points else lasio.read_time_ranges
-    strips = read(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                  crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    if points:
+        strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                                   crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    else:
+        strips = lasio.read_time_ranges(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                                        crs=cfg["crs"], progress=progress.sub(0.0, 0.8), quick=not describe)
     crs_wkt = lasio.require_crs(strips, cfg["crs"])
     crs = CrsTransformer(crs_wkt)
     traj = None

@@ -258,7 +258,9 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
                 apriori = {psid: inputs.sensor for psid in per}
         times = np.concatenate([np.asarray(s.gps_time, dtype=float)[[0, -1]] if s.gps_time.size else np.zeros(0)
                                 for _i, s in in_file])
-        span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size else None
+        # a LAZ file's quick time range is a sample: keep the whole trajectory for it
+        span = (conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off)
+                if times.size and not strip.info.compressed else None)
         traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)
         dst = st.path(os.path.join("corrected", corrected_name(path, cfg)))
         jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.source, apriori, sensor_new,

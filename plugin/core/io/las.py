@@ -442,12 +442,49 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     return strips
 
 
-def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000):
+class _Done(Exception):
+    """The quick time range was found: no streamed scan."""
+
+
+def _quick_range(info, sample=65536):
+    """{0: (min, max)} of the file's GPS times without decoding it: an uncompressed file's time
+    field read in place (exact); a LAZ file's first and last ``sample`` points (a sample, for the
+    time system: the correction then keeps the whole trajectory). None when that cannot be done."""
+    import laspy
+
+    try:
+        with laspy.open(info.path) as reader:
+            h = reader.header
+            n = int(h.point_count)
+            if n == 0:
+                return None
+            if not h.are_points_compressed:
+                rec = h.point_format.dtype()
+                if h.offset_to_point_data + n * rec.itemsize > os.path.getsize(info.path):
+                    return None
+                t = np.memmap(info.path, dtype=rec, mode="r", offset=h.offset_to_point_data, shape=(n,))["gps_time"]
+                lo, hi = np.inf, -np.inf
+                for a in range(0, n, 1 << 22):
+                    v = np.ascontiguousarray(t[a:a + (1 << 22)])
+                    lo, hi = min(lo, float(v.min())), max(hi, float(v.max()))
+                return {0: (lo, hi)}
+            first = reader.read_points(min(sample, n)).gps_time
+            reader.seek(max(n - sample, 0))
+            last = reader.read_points(sample).gps_time
+            t = np.concatenate([np.asarray(first), np.asarray(last)])
+            return {0: (float(t.min()), float(t.max()))}
+    except Exception:  # noqa: BLE001 - the streamed scan then reads the file and says what is wrong
+        return None
+
+
+def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000,
+                     quick=False):
     """Strips that hold only their header facts and GPS-time range, streamed in chunks.
 
     For the production step (`apply`), which needs each strip's time system and CRS but not
     its points in memory: each Strip's gps_time is [min, max] and its x/y/z/index are empty.
-    The same header checks as :func:`read_strips` run first."""
+    The same header checks as :func:`read_strips` run first. ``quick`` (without
+    split_by_point_source): see :func:`_quick_range`."""
     progress = ensure(progress)
     paths, crs_wkt, infos = _checked(paths, crs)
     out = []
@@ -455,7 +492,13 @@ def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None
     for k, (info, name) in enumerate(zip(infos, _names(paths))):
         ranges = {}
         pos = 0
+        quick_ranges = _quick_range(info) if quick and not split_by_point_source else None
+        if quick_ranges is not None:
+            ranges = quick_ranges
+            progress.update((k + 1) / len(infos), f"scanned {os.path.basename(info.path)}")
         try:
+            if quick_ranges is not None:
+                raise _Done
             with _open(info.path) as reader:
                 for chunk in reader.chunk_iterator(chunk_size):
                     if len(chunk) == 0:
@@ -470,6 +513,8 @@ def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None
                     progress.update((k + pos / max(info.point_count, 1)) / len(infos),
                                     f"scanning {os.path.basename(info.path)}")
                     progress.check()
+        except _Done:
+            pass
         except BaseException as exc:
             if _fatal(exc):
                 raise
