@@ -27,6 +27,9 @@ STENCIL_M = 100.0
 MAX_DISTANCE_M = 6000.0
 #: points computed in one pass (the temporaries stay in the caches)
 PIECE = 16384
+#: columns per matrix product: under OpenBLAS's threading threshold, whose helper threads would
+#: otherwise spin against the correction's own
+_GEMM_COLUMNS = 1536
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
@@ -161,7 +164,7 @@ class LocalModel:
         e0, n0 = self.crs.from_geodetic(lat0, lon0)
         origin = np.column_stack([e0, n0, h0])
         phi0, jinv, hess = self._jacobians(origin)
-        jc = np.linalg.inv(jinv)
+        jc = _inv3(jinv)
         levels = self._levels(ks[good])
         for g, b in enumerate(good):
             w1 = np.empty((3, 10))
@@ -171,8 +174,8 @@ class LocalModel:
                 w1[:, 4 + m] = 0.5 * hess[g][:, j, j] if j == k else hess[g][:, j, k]
             w2 = np.empty((3, 18))
             w2[:, 0:3] = jc[g]
-            for j in range(3):   # d Jc / d x_j = -Jc (d Jinv / d x_j) Jc
-                w2[:, 3 + 3 * j:6 + 3 * j] = -jc[g] @ hess[g][:, :, j] @ jc[g]
+            for j in range(3):   # d Jc / d x_j = -Jc (d Jinv / d x_j) Jc (einsum: no BLAS threads)
+                w2[:, 3 + 3 * j:6 + 3 * j] = -np.einsum("ia,ab,bm->im", jc[g], hess[g][:, :, j], jc[g])
             # second order: -1/2 Jc H(Jc D, Jc D)
             t3 = -0.5 * np.einsum("ia,abc,bm,cn->imn", jc[g], hess[g], jc[g], jc[g])
             for m, (j, k) in enumerate(_PAIRS):
@@ -330,13 +333,17 @@ class LocalModel:
                     rows = s
                 v = np.take(table, jj, axis=1)
                 v += w * np.take(diff, jj, axis=1)
-                d = [np.asarray(ints[i][rows], dtype=float) * scales[i] + (offsets[i] - cell.origin[i])
-                     for i in range(3)]
+                d = []
+                for i in range(3):
+                    di = ints[i][rows].astype(float)
+                    di *= scales[i]
+                    di += offsets[i] - cell.origin[i]
+                    d.append(di)
                 steps, sq_p, far = _shift(v, d, cell, self.change, scales)
-                keep = ~far
-                if isinstance(rows, slice):
-                    rows = np.arange(p, q)
-                rows, steps, sq_p = rows[keep], steps[:, keep], sq_p[keep]
+                if far.any():
+                    keep = ~far
+                    rows = (np.arange(p, q) if isinstance(rows, slice) else rows)[keep]
+                    steps, sq_p = steps[:, keep], sq_p[keep]
                 for i in range(3):
                     ints[i][rows] += steps[i]
                 served[rows] = True
@@ -384,6 +391,27 @@ def _linear_piece(corr, piece, t):
             corr.attitude[piece - 1] + w * (corr.attitude[piece] - corr.attitude[piece - 1]))
 
 
+def _inv3(m):
+    """Inverses of (n, 3, 3) matrices by cofactors (no LAPACK: its first call costs a tenth of a
+    second)."""
+    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    d, e, f = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
+    g, h, i = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    co = np.stack([np.stack([e * i - f * h, c * h - b * i, b * f - c * e], axis=-1),
+                   np.stack([f * g - d * i, a * i - c * g, c * d - a * f], axis=-1),
+                   np.stack([d * h - e * g, b * g - a * h, a * e - b * d], axis=-1)], axis=-2)
+    det = a * co[:, 0, 0] + b * co[:, 1, 0] + c * co[:, 2, 0]
+    return co / det[:, None, None]
+
+
+def _matmul(w, d):
+    """w @ d in pieces of _GEMM_COLUMNS columns."""
+    out = np.empty((w.shape[0], d.shape[1]))
+    for a in range(0, d.shape[1], _GEMM_COLUMNS):
+        np.matmul(w, d[:, a:a + _GEMM_COLUMNS], out=out[:, a:a + _GEMM_COLUMNS])
+    return out
+
+
 def _wrap(a):
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
@@ -394,7 +422,7 @@ def _shift(v, d, cell, ch, scales):
     the points' CRS offsets ``d`` from the origin."""
     d0, d1, d2 = d
     dd = np.stack([np.ones_like(d0), d0, d1, d2, d0 * d0, d1 * d1, d2 * d2, d0 * d1, d0 * d2, d1 * d2])
-    r = cell.w1 @ dd
+    r = _matmul(cell.w1, dd)
     r -= v[-3:]                                    # p - X
     far = r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > MAX_DISTANCE_M ** 2
     q = v[0:9]
@@ -425,7 +453,7 @@ def _shift(v, d, cell, ch, scales):
         np.multiply(delta[0:3], dj, out=delta[3 + 3 * j:6 + 3 * j])
     for m_, (a, b) in enumerate(_PAIRS):
         np.multiply(delta[a], delta[b], out=delta[12 + m_])
-    shift = cell.w2 @ delta
+    shift = _matmul(cell.w2, delta)
     steps = np.empty((3, d0.size), dtype=np.int64)
     for i in range(3):
         steps[i] = np.rint(shift[i] * (1.0 / scales[i]))
