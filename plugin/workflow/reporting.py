@@ -147,7 +147,7 @@ def _g(v):
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def settings_rows(cfg):
+def settings_rows(cfg, correction=None):
     s = {k: _g(v) if v is not None else None for k, v in cfg["sigmas"].items()}
     cfg = dict(cfg, **{k: _g(cfg[k]) for k in ("lever_arm", "mounting_deg", "boresight_deg", "range_bias_m",
                                                 "scan_angle_bias_deg")})
@@ -165,10 +165,20 @@ def settings_rows(cfg):
                          f"min {cfg['planes']['min_points']} points)"),
         ("time system / GPS week", f"{cfg['time_system']} / {cfg['gps_week'] or 'from the LAS header'}"),
         ("data snooping", f"{'on' if cfg['adjustment']['snooping'] else 'off'}, alpha {cfg['adjustment']['alpha']}"),
-        ("point correction", "shift model (within 15 micrometres of the exact chain)"
-         if cfg["output"].get("correction_method", "fast") == "fast" else "exact chain, point by point"),
+        ("point correction", _correction_text(cfg, correction)),
     ]
     return rows
+
+
+def _correction_text(cfg, correction=None):
+    """The settings row of the point correction: the method and the kernel that ran."""
+    fast = cfg["output"].get("correction_method", "fast") == "fast"
+    text = ("local model (within a micrometre of the exact chain)" if fast else "exact chain, point by point")
+    if fast and correction and correction.get("kernel"):
+        text += f", {correction['kernel']} kernel"
+    if correction and correction.get("ran_on"):
+        text += f", on {correction['ran_on']}"
+    return text
 
 
 def build_context(cfg, inputs, cal, outputs, corrected):
@@ -202,7 +212,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         software=library_versions(),
         inputs=files,
-        settings=settings_rows(cfg),
+        settings=settings_rows(cfg, doc.get("correction")),
         parameters=parameter_rows(doc["parameters"]),
         significance_note="two-sided t-test of (estimate - a priori) / sigma at alpha = 0.05",
         correlation=np.asarray(res.correlation), correlation_names=list(res.names),

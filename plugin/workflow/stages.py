@@ -279,6 +279,17 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
     return [job.out_path for job in jobs]
 
 
+def correction_summary(reports, cfg):
+    """How the points were corrected (calibration.json's "correction", the report's settings):
+    the method, the kernel(s) that ran and where."""
+    kernels = sorted({r.get("kernel") for r in reports if r.get("kernel")})
+    out = cfg["output"]
+    return {"method": out["correction_method"], "kernel": ", ".join(kernels) or None,
+            "kernel_setting": out["correction_kernel"],
+            "ran_on": (f"Dask cluster {out['scheduler']}" if out["scheduler"] else
+                       f"{min(out['workers'] or (os.cpu_count() or 1), max(len(reports), 1))} local process(es)")}
+
+
 def correction_warnings(report, cfg, outside=True):
     """What a correction did beyond the plain (time system decided from the values, points left
     out, new LAS offsets), as sentences naming the file."""

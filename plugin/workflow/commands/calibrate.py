@@ -266,6 +266,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     for r in reports:  # points outside and the time systems are already said by the reconstruction
         cal["json"]["warnings"] += [w for w in stages.correction_warnings(r, cfg, outside=False)
                                     if w not in cal["json"]["warnings"]]
+    cal["json"]["correction"] = stages.correction_summary(reports, cfg)
     timings["correct_s"] = time.time() - t
     write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
                          [s.name for s in inputs.strips])
