@@ -149,12 +149,19 @@ def _has(module):
     return importlib.util.find_spec(module) is not None
 
 
+def _env():
+    """The children's environment: bytecode cached as in an installed plugin (scripts/env.sh
+    turns that off for the tests)."""
+    env = dict(os.environ, PYTHONPATH=ROOT, PROJ_DATA=os.environ.get("PROJ_DATA", "/usr/share/proj"))
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
 def _timed_process(args, cwd):
     """(wall s, CPU s of the child) of one new process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    proc = subprocess.run(args, cwd=cwd, capture_output=True, text=True,
-                          env=dict(os.environ, PYTHONPATH=ROOT, PROJ_DATA=os.environ.get("PROJ_DATA", "/usr/share/proj")))
+    proc = subprocess.run(args, cwd=cwd, capture_output=True, text=True, env=_env())
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
@@ -207,6 +214,7 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
         floor = [sys.executable, "-c", FLOOR_SCRIPT, inputs[0], os.path.join(work, f"floor.{fmt.lower()}")]
         apply = _apply_args(inputs, sbet, cal, out_dir)
         t = {"floor": [], "apply": []}
+        _fresh(lambda: _timed_process(apply, ROOT), out_dir)    # warm-up (bytecode, page cache), untimed
         for _ in range(max(int(repeats), 2)):
             t["floor"].append(_fresh(lambda: _timed_process(floor, ROOT), floor[-1])[1])
             t["apply"].append(_fresh(lambda: _timed_process(apply, ROOT), out_dir)[1])
