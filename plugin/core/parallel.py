@@ -36,8 +36,21 @@ class Plan:
         return "this process" if self.workers <= 1 else f"{self.workers} local processes"
 
 
+def processes_allowed():
+    """False where worker processes would misbehave: in a background thread (a QGIS task:
+    forking a Qt application from it hangs) and under a QGIS executable (spawning would start
+    QGIS again). The blocks of each file still run on the cores' threads there."""
+    import threading
+
+    return (threading.current_thread() is threading.main_thread()
+            and "qgis" not in os.path.basename(sys.executable).lower())
+
+
 def local_workers(requested):
-    """The number of local processes for a set-up's ``workers`` (0: the cores)."""
+    """The number of local processes for a set-up's ``workers`` (0: the cores; 1 where
+    :func:`processes_allowed` says no)."""
+    if not processes_allowed():
+        return 1
     n = int(requested) if requested else (os.cpu_count() or 1)
     return max(1, n)
 
@@ -69,8 +82,7 @@ def _context():
     """fork where it is safe and cheap (Linux, outside QGIS), else spawn."""
     import multiprocessing
 
-    inside_qgis = "qgis" in os.path.basename(sys.executable).lower()
-    if sys.platform.startswith("linux") and not inside_qgis:
+    if sys.platform.startswith("linux"):
         return multiprocessing.get_context("fork")
     return multiprocessing.get_context("spawn")
 

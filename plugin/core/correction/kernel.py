@@ -82,13 +82,14 @@ def _cache_ok():
 
 def _chain(jj, frac, table, diff, ok, ints0, ints1, ints2, rows, base, scales, w1, w2, so, sn, m, alpha, beta,
            cos_dth, sin_dth, moves_attitude, max_r2, served, sq):
-    """Per point p (rows[p] its index in ints*/served/sq): the node rows interpolated (table and
-    diff node-major, (n, m)), then localmodel._shift's chain; ints* shifted in place."""
+    """Per point p (rows[p] its index in ints*/served/sq): its node pair jj[p] (ok[jj[p]]: both
+    covered) interpolated (table and diff node-major, (n, m)), then localmodel._shift's chain;
+    ints* shifted in place."""
     nrow = table.shape[1]
     v = np.empty(24)
     for p in range(jj.size):
         g = jj[p]
-        if not (ok[g] and ok[g + 1]):
+        if not ok[g]:
             continue
         w = frac[p]
         for k in range(nrow):

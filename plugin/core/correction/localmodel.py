@@ -247,14 +247,14 @@ class LocalModel:
     def cell(self, k):
         return self._cells.get(int(k))
 
-    def nodes(self, cell, j0, j1, piece=0):
+    def nodes(self, cell, jn, piece=0):
         """The node table of nodes j0..j1 of ``cell``: (values (m, n), differences to the next
         (m, n - 1), covered (n,)); rows: Q_o (R_b^e R_o, 9), Q_n (9, only with an attitude
         correction), L (3: R_b^e' l_n + the position correction), X - x0 (3). The trajectory
         correction is the linear ``piece`` between its knots (extended over the nodes: no kink
         between two nodes)."""
         ch = self.change
-        tn = cell.t0 + np.arange(j0, j1 + 1) / cell.inv_h
+        tn = cell.t0 + np.asarray(jn) / cell.inv_h
         pos, att, ok = self.kinematics(tn)
         rel = np.where(ok, np.asarray(pos, dtype=float).T - cell.x0[:, None], 0.0)   # (3, n)
         att = np.where(ok, np.asarray(att, dtype=float).T, 0.0)
@@ -281,8 +281,21 @@ class LocalModel:
         if not ch.moves_attitude:
             rows.append(np.zeros((3, tn.size)) if dx is None else dx)
         rows.append(rel)
-        table = np.ascontiguousarray(np.vstack(rows))
-        return table, np.ascontiguousarray(np.diff(table, axis=1)), ok
+        return np.ascontiguousarray(np.vstack(rows)), ok
+
+    def node_pairs(self, cell, j, piece=0):
+        """For the points of nodes ``j`` (sorted): (their column in the tables, the tables of their
+        first nodes (m, k) and the differences to their second (m, k), both nodes covered (k,)).
+        All nodes from the first to the last point's where points are dense, only the points'
+        own where they are sparse (at most two nodes per point: never dearer than the exact chain)."""
+        j0, j1 = int(j[0]), int(j[-1]) + 1
+        if j1 - j0 + 1 <= 2 * j.size:
+            table, ok = self.nodes(cell, np.arange(j0, j1 + 1), piece)
+            return j - j0, table[:, :-1], np.diff(table, axis=1), ok[:-1] & ok[1:]
+        uj = np.unique(j)
+        table, ok = self.nodes(cell, np.concatenate([uj, uj + 1]), piece)
+        k = uj.size
+        return (np.searchsorted(uj, j), table[:, :k], table[:, k:] - table[:, :k], ok[:k] & ok[k:])
 
     def apply(self, t, ints, scales, offsets):
         """Shift the points (sorted finite GPS week seconds ``t``, three int64 arrays ``ints`` of
@@ -308,19 +321,18 @@ class LocalModel:
                 continue
             u = (t[a:e] - cell.t0) * cell.inv_h
             j = np.floor(u).astype(np.int64)
-            j0, j1 = int(j[0]), int(j[-1]) + 1
-            table, diff, ok = self.nodes(cell, j0, j1, int(pieces[a]))
+            col, table, diff, ok = self.node_pairs(cell, j, int(pieces[a]))
             if self._compiled is not None:
                 ch = self.change
-                self._compiled(j - j0, u - j, np.ascontiguousarray(table.T), np.ascontiguousarray(diff.T), ok, ints[0], ints[1], ints[2], np.arange(a, e),
+                self._compiled(col, u - j, np.ascontiguousarray(table.T), np.ascontiguousarray(diff.T), ok, ints[0], ints[1], ints[2], np.arange(a, e),
                                np.asarray(offsets, dtype=float) - cell.origin, np.asarray(scales, dtype=float),
                                cell.w1, cell.w2, ch.so, ch.sn, ch.m, ch.alpha, ch.beta, ch.cos_dth, ch.sin_dth,
                                ch.moves_attitude, MAX_DISTANCE_M ** 2, served, sq)
                 continue
             for p in range(a, e, PIECE):
                 q = min(e, p + PIECE)
-                jj = j[p - a:q - a] - j0
-                good = ok[jj] & ok[jj + 1]
+                jj = col[p - a:q - a]
+                good = ok[jj]
                 w = u[p - a:q - a] - j[p - a:q - a]
                 s = slice(p, q)
                 if not good.all():
