@@ -14,7 +14,7 @@ from ..geo.rotations import r_enu2e
 #: depends only on its own time and coordinates
 CELL_S = 0.25
 #: error allowed per point for interpolating the rotations between nodes, metres
-NODE_TOLERANCE_M = 2e-7
+NODE_TOLERANCE_M = 1e-6
 #: the farthest a point is taken to be from the aircraft when choosing the node spacing, metres
 RANGE_M = 3000.0
 #: node spacing CELL_S / 2**level, level in [MIN_LEVEL, MAX_LEVEL] (0.98 ms .. 15 us)
