@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import Cancelled, LasError, OutputError, TrajectoryError
-from ..io.staging import partial_path, wrap_os_error
+from ..io.staging import finish_partial, partial_path, wrap_os_error
 from ..progress import ensure
 from .exact import exact_ints
 from .kernel import choose as choose_kernel
@@ -428,7 +428,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                         writer.write_evlrs(evlrs)
                     writer.close()
                     writer = None
-                os.replace(tmp, out_path)
+                finish_partial(tmp, out_path)
             except Exception as exc:  # noqa: BLE001
                 raise _write_error(exc, raw, out_path) from exc
     except BaseException as exc:
