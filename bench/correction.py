@@ -235,6 +235,7 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
             q = os.path.join(work, f"w_{k}.las")
             if not os.path.exists(q):
                 shutil.copyfile(files["las"], q)
+                _mark(q, k)     # eight different files (apply refuses a strip given twice)
             copies.append(q)
         inputs, sbet, cal = _project(work, "in_workers", copies, traj)
         t = {1: [], 2: []}
@@ -249,6 +250,17 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
     if os.path.isdir(out_dir):
         shutil.rmtree(out_dir)
     return rows, workers
+
+
+def _mark(path, k):
+    """Make the copy ``path`` differ from the others: the first point's intensity set to k."""
+    import laspy
+
+    with laspy.open(path) as r:
+        at = int(r.header.offset_to_point_data) + 12     # X, Y, Z (3 x int32), then the intensity
+    with open(path, "r+b") as fh:
+        fh.seek(at)
+        fh.write(int(k).to_bytes(2, "little"))
 
 
 def run(work, n_points, chunk_size=1_000_000, repeats=1, progress=print, whole=None):

@@ -197,6 +197,29 @@ def test_numba_and_numpy_kernels_write_the_same_file(tmp_path):
     assert kernel.choose("auto", kernel.AUTO_MIN_POINTS) == "numba"
 
 
+def test_the_compiled_block_pass_writes_the_numpy_bytes(tmp_path):
+    """Points denser than the nodes (a real scanner's): the compiled whole-block pass, which
+    shifts the record in place without sorting, writes the numpy chain's bytes; points beyond
+    the trajectory's end go to the exact chain in both."""
+    pytest.importorskip("numba")
+    from tests.correction.conftest import Line, georef, observe, sbet_like
+
+    rng = np.random.default_rng(37)
+    line = Line(np.radians(30.0), 1000.0, 1001.5)
+    traj = sbet_like(line, seed=7)
+    t = np.sort(rng.uniform(line.t0 - 0.5, line.t1 + 1.3, 60000))   # the trajectory ends at t1 + 1
+    t[::7] = t[::7][::-1]                                   # not in time order
+    rho, theta, st = observe(traj, np.clip(t, line.t0 - 0.9, line.t1 + 0.9), rng)
+    src = tmp_path / "in.las"
+    make_las(src, georef(st, rho, theta, APRIORI), t, rng)
+    outs = {}
+    for name in ("numpy", "numba"):
+        outs[name] = tmp_path / f"{name}.las"
+        res = correct_strip(src, outs[name], traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel=name)
+        assert res["n_outside"] > 0 and res["n_changed"] > 50000
+    assert sha256(outs["numpy"]) == sha256(outs["numba"])
+
+
 def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
     from plugin.core.correction import kernel
 

@@ -147,6 +147,11 @@ def _correct_block(sel, arr, group, ctx):
     empty = BlockResult(0, 0.0, 0.0, np.full(3, INT32_MAX, dtype=np.int64), np.full(3, INT32_MIN, dtype=np.int64))
     if n == 0:
         return empty
+    model = None if ctx.models is None else ctx.models[group.key]
+    if model is not None and isinstance(sel, slice):
+        done = _compiled_block(sel, arr, t, group, model, ctx)
+        if done is not None:
+            return done
     order = None
     if not (n < 2 or bool(np.all(t[1:] >= t[:-1]))):
         order = np.argsort(t, kind="stable")     # NaN last
@@ -155,7 +160,6 @@ def _correct_block(sel, arr, group, ctx):
     ints = [np.asarray(arr[ax][sel], dtype=np.int64) for ax in "XYZ"]
     if order is not None:
         ints = [v[order] for v in ints]
-    model = None if ctx.models is None else ctx.models[group.key]
     sq = np.zeros(n)
     changed = np.zeros(n, dtype=bool)
     rest = np.arange(n_fin)
@@ -191,6 +195,40 @@ def _correct_block(sel, arr, group, ctx):
     if not n_chg:
         return BlockResult(0, 0.0, 0.0, lo, hi)
     return BlockResult(n_chg, float(sq.sum()), float(np.sqrt(sq.max())), lo, hi)
+
+
+def _compiled_block(sel, arr, t, group, model, ctx):
+    """_correct_block through the compiled whole-block pass (the record's X/Y/Z in place, no
+    sorting), the points it does not serve through the exact chain; None where the pass does not
+    apply."""
+    model.prepare(t)
+    views = [arr[ax][sel] for ax in "XYZ"]
+    done = model.apply_block(t, views, ctx.scales, ctx.out_off)
+    if done is None:
+        return None
+    served, sum_sq, max_sq, lo, hi = done
+    n_chg = int(np.count_nonzero(served))
+    lo, hi = np.where(np.isfinite(lo), lo, INT32_MAX).astype(np.int64), np.where(np.isfinite(hi), hi, INT32_MIN).astype(np.int64)
+    rest = np.flatnonzero(~served & np.isfinite(t))
+    if rest.size:
+        ints = [np.asarray(v[rest], dtype=np.int64) for v in views]
+        ok, new_ints, lengths = exact_ints(t[rest], ints, group.change, ctx)
+        for i in range(3):
+            ints[i][ok] = new_ints[i]
+            if ints[i].min() < INT32_MIN or ints[i].max() > INT32_MAX:
+                bad = ints[i].min() if ints[i].min() < INT32_MIN else ints[i].max()
+                raise _Overflow("XYZ"[i], float(bad) * ctx.scales[i] + ctx.out_off[i])
+            views[i][rest] = ints[i]
+        if lengths.size:
+            n_chg += lengths.size
+            sum_sq += float(np.dot(lengths, lengths))
+            max_sq = max(max_sq, float(lengths.max()) ** 2)
+    untouched = ~served
+    if untouched.any():   # the bounds of the points the pass did not shift (the exact chain's included)
+        for i in range(3):
+            v = views[i][untouched]
+            lo[i], hi[i] = min(lo[i], int(v.min())), max(hi[i], int(v.max()))
+    return BlockResult(n_chg, float(sum_sq), float(np.sqrt(max_sq)), lo, hi)
 
 
 def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):

@@ -115,11 +115,11 @@ class LocalModel:
     def __init__(self, interpolate, crs, change, kernel="numpy"):
         self.kinematics = kinematics_of(interpolate)
         self.crs, self.change = crs, change
-        self._compiled = None
+        self._compiled = self._block = None
         if kernel == "numba":
             from .kernel import shift_points
 
-            self._compiled = shift_points()
+            self._compiled, self._block = shift_points()
         self._cells = {}
         self._lock = threading.Lock()
         self.levels = {}   # node level -> number of cells built at it (-1: no model, exact chain)
@@ -237,9 +237,10 @@ class LocalModel:
         rate = np.abs(np.diff(att, axis=1)).sum(axis=2).max(axis=1) / dt
         curv = 2.0 * second + rate ** 2          # bound of |R''| with a margin for the sampling
         per_h2 = curv / 8.0 * self.change.lever_m + rate ** 2 / 4.0 * RANGE_M
+        ok &= np.isfinite(per_h2)
         with np.errstate(divide="ignore"):
-            h = np.sqrt(NODE_TOLERANCE_M / np.maximum(per_h2, 1e-300))
-        level = np.ceil(np.log2(CELL_S / np.minimum(h, CELL_S))).astype(np.int64)
+            h = np.sqrt(NODE_TOLERANCE_M / np.maximum(np.where(ok, per_h2, 1.0), 1e-300))
+        level = np.ceil(np.log2(CELL_S / np.clip(h, CELL_S / 2.0 ** 62, CELL_S))).astype(np.int64)
         level = np.clip(level, MIN_LEVEL, None)
         return np.where(ok & (level <= MAX_LEVEL), level, -1)
 
@@ -297,6 +298,54 @@ class LocalModel:
         k = uj.size
         return (np.searchsorted(uj, j), table[:, :k], table[:, k:] - table[:, :k], ok[:k] & ok[k:])
 
+    def apply_block(self, t, xyz, scales, offsets):
+        """The compiled whole-block pass: the points at GPS week seconds ``t`` (any order), their
+        record's X, Y, Z (int32 views, shifted in place where served). (served (n,) bool, sum of
+        squared shifts, largest squared shift, integer mins (3,), maxs (3,) of the served), or
+        None where it does not apply (no numba, a correction with knots, points sparser than the
+        nodes): then :meth:`apply`."""
+        ch = self.change
+        if self._block is None or (ch.correction is not None and ch.correction.knots.size > 1):
+            return None
+        fin = t[np.isfinite(t)]
+        if not fin.size:
+            return None
+        ks = np.floor(fin * (1.0 / CELL_S)).astype(np.int64)
+        k0, k1 = int(ks.min()), int(ks.max())
+        if k1 - k0 > 64:
+            return None
+        counts = np.bincount(ks - k0, minlength=k1 - k0 + 1)
+        nk = counts.size
+        cell_ok = np.zeros(nk, dtype=bool)
+        t0, inv_h = np.zeros(nk), np.ones(nk)
+        start, count = np.zeros(nk, dtype=np.int64), np.zeros(nk, dtype=np.int64)
+        base, w1, w2 = np.zeros((nk, 3)), np.zeros((nk, 3, 10)), np.zeros((nk, 3, 18))
+        tables, diffs, oks = [], [], []
+        at = 0
+        for c in range(nk):
+            cell = self.cell(k0 + c)
+            if cell is None or not counts[c]:
+                continue
+            nn = int(round(cell.inv_h * CELL_S))
+            if 2 * counts[c] < nn:
+                return None
+            table, ok = self.nodes(cell, np.arange(nn + 1))
+            tables.append(table[:, :-1].T)
+            diffs.append(np.diff(table, axis=1).T)
+            oks.append(ok[:-1] & ok[1:])
+            cell_ok[c], t0[c], inv_h[c], start[c], count[c] = True, cell.t0, cell.inv_h, at, nn
+            base[c], w1[c], w2[c] = np.asarray(offsets, dtype=float) - cell.origin, cell.w1, cell.w2
+            at += nn
+        if not tables:
+            return None
+        served = np.zeros(t.size, dtype=bool)
+        out = np.array([0.0, 0.0, np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf])
+        self._block(t, xyz[0], xyz[1], xyz[2], k0, cell_ok, t0, inv_h, start, count, base, w1, w2,
+                    np.ascontiguousarray(np.vstack(tables)), np.ascontiguousarray(np.vstack(diffs)),
+                    np.concatenate(oks), np.asarray(scales, dtype=float), ch.so, ch.sn, ch.m, ch.alpha, ch.beta,
+                    ch.cos_dth, ch.sin_dth, ch.moves_attitude, MAX_DISTANCE_M ** 2, served, out)
+        return served, out[0], out[1], out[2:5], out[5:8]
+
     def apply(self, t, ints, scales, offsets):
         """Shift the points (sorted finite GPS week seconds ``t``, three int64 arrays ``ints`` of
         coordinates relative to ``offsets`` with ``scales``) in place where the model serves them.
@@ -326,7 +375,7 @@ class LocalModel:
                 ch = self.change
                 self._compiled(col, u - j, np.ascontiguousarray(table.T), np.ascontiguousarray(diff.T), ok, ints[0], ints[1], ints[2], np.arange(a, e),
                                np.asarray(offsets, dtype=float) - cell.origin, np.asarray(scales, dtype=float),
-                               cell.w1, cell.w2, ch.so, ch.sn, ch.m, ch.alpha, ch.beta, ch.cos_dth, ch.sin_dth,
+                               cell.w1[None], cell.w2[None], ch.so, ch.sn, ch.m, ch.alpha, ch.beta, ch.cos_dth, ch.sin_dth,
                                ch.moves_attitude, MAX_DISTANCE_M ** 2, served, sq)
                 continue
             for p in range(a, e, PIECE):
