@@ -214,6 +214,14 @@ def reapply_shift(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor_
     gy += ln[1]
     gz = nz - bz
     gz += ln[2]
+    out = np.empty((p.shape[0], 3))
+    out[:, 0], out[:, 1], out[:, 2] = _body_to_ecef(gx, gy, gz, (sr, cr), (sp, cp), (sh, ch), (sl, cl), (so, co))
+    return out
+
+
+def _body_to_ecef(gx, gy, gz, roll_sc, pitch_sc, heading_sc, lat_sc, lon_sc):
+    """R_n^e R_z R_y R_x (gx, gy, gz), factor by factor from the (sin, cos) pairs."""
+    (sr, cr), (sp, cp), (sh, ch), (sl, cl), (so, co) = roll_sc, pitch_sc, heading_sc, lat_sc, lon_sc
     y3 = _fms(cr, gy, sr, gz)
     z3 = _fma(sr, gy, cr, gz)
     x4 = _fma(cp, gx, sp, z3)
@@ -222,32 +230,20 @@ def reapply_shift(points_ecef, pos_ecef, lat, lon, roll, pitch, heading, sensor_
     e5 = _fma(sh, x4, ch, y3)
     r = _fma(sl, n5, cl, z4)
     r *= -1.0
-    out = np.empty((p.shape[0], 3))
-    np.subtract(co * r, so * e5, out=out[:, 0])
-    np.add(so * r, co * e5, out=out[:, 1])
-    np.subtract(cl * n5, sl * z4, out=out[:, 2])
-    return out
+    return co * r - so * e5, so * r + co * e5, cl * n5 - sl * z4
 
 
 def _corrected_shift(d0, d1, d2, lat_sc, lon_sc, roll, pitch, heading, gx, gy, gz, corrected):
     """reapply_shift's last step with a corrected trajectory: p_new - p = dX + R_b^e(att + datt)
     b_new - (p - X), b_new the new body vector (gx, gy, gz)."""
     dpos, droll, dpitch, dheading = corrected
-    (sl, cl), (so, co) = lat_sc, lon_sc
     (sh, ch), (sp, cp), (sr, cr) = (
         (np.sin(a), np.cos(a)) for a in (np.asarray(v, dtype=float).ravel() + np.asarray(dv, dtype=float).ravel()
                                          for v, dv in ((heading, dheading), (pitch, dpitch), (roll, droll))))
-    y3 = _fms(cr, gy, sr, gz)
-    z3 = _fma(sr, gy, cr, gz)
-    x4 = _fma(cp, gx, sp, z3)
-    z4 = _fms(cp, z3, sp, gx)
-    n5 = _fms(ch, x4, sh, y3)
-    e5 = _fma(sh, x4, ch, y3)
-    r = _fma(sl, n5, cl, z4)
-    r *= -1.0
+    ex, ey, ez = _body_to_ecef(gx, gy, gz, (sr, cr), (sp, cp), (sh, ch), lat_sc, lon_sc)
     dpos = np.asarray(dpos, dtype=float).reshape(-1, 3)
     out = np.empty((d0.shape[0], 3))
-    out[:, 0] = co * r - so * e5 - d0 + dpos[:, 0]
-    out[:, 1] = so * r + co * e5 - d1 + dpos[:, 1]
-    out[:, 2] = cl * n5 - sl * z4 - d2 + dpos[:, 2]
+    out[:, 0] = ex - d0 + dpos[:, 0]
+    out[:, 1] = ey - d1 + dpos[:, 1]
+    out[:, 2] = ez - d2 + dpos[:, 2]
     return out
