@@ -88,6 +88,15 @@ def _outputs_note(committed):
     return "nothing of this run was written: the output folder holds what it held before"
 
 
+def _in_cli_words(exc, args):
+    """A set-up error about an option given on this command line names its flag too."""
+    from .core.errors import ConfigError
+    from .workflow.commands._common import given_flag
+
+    flag = given_flag(args, exc.key) if isinstance(exc, ConfigError) else None
+    return f"{flag} (config key '{exc.key}'): {exc.detail}" if flag else str(exc)
+
+
 def main(argv=None):
     os.environ.setdefault("PROJ_DATA", "/usr/share/proj")
     if argv is None:
@@ -111,7 +120,7 @@ def main(argv=None):
     except StripCalError as exc:
         committed = staging.committed_folders()[done_before:]
         note = f" ({_outputs_note(committed)})" if committed else ""
-        sys.stderr.write(f"stripcal {args.command}: error: {exc}{note}\n")
+        sys.stderr.write(f"stripcal {args.command}: error: {_in_cli_words(exc, args)}{note}\n")
         return exc.exit_code
     except KeyboardInterrupt as exc:
         how = f" ({exc.args[0]})" if isinstance(exc, Interrupted) and exc.args else ""
