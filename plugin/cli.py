@@ -19,16 +19,20 @@ from .core.progress import PrintProgress
 from .workflow import pipeline
 
 
-def build_parser(command=None):
-    """The parser; only ``command``'s module is imported (for its options): the others' help
-    lines are read from their sources (start-up: ``--help`` imports no scientific package)."""
+ALL = "*"
+
+
+def build_parser(command=ALL):
+    """The parser with every command's options, or (``command`` a command's name, or None for
+    none) only that command's: the others' help lines are then read from their sources without
+    importing them (start-up: ``--help`` imports no scientific package)."""
     parser = argparse.ArgumentParser(
         prog="python3 -m plugin.cli",
         description="StripCal: calibrate airborne laser scanners from overlapping strips.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in pipeline.COMMANDS:
-        if name != command:
+        if command != ALL and name != command:
             text = pipeline.command_help(name)
             sub.add_parser(name, help=text, description=text)
             continue

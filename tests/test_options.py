@@ -93,6 +93,8 @@ def example(o):
         if o.key.endswith("attitude_deg"):
             v = 0.25
         return [repr(v)], v
+    if isinstance(t, options.Scheduler):
+        return ["tcp://127.0.0.1:8786"], "tcp://127.0.0.1:8786"
     return ["somewhere"], "somewhere"
 
 

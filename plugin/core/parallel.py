@@ -37,9 +37,9 @@ class Plan:
 
 
 def processes_allowed():
-    """False where worker processes would misbehave: in a background thread (a QGIS task:
-    forking a Qt application from it hangs) and under a QGIS executable (spawning would start
-    QGIS again). The blocks of each file still run on the cores' threads there."""
+    """False where worker processes would misbehave: in a background thread (a QGIS task) and
+    under a QGIS executable (spawning would start QGIS again). The blocks of each file still run
+    on the cores' threads there."""
     import threading
 
     return (threading.current_thread() is threading.main_thread()
@@ -78,12 +78,15 @@ def run(func, items, plan, progress=None, names=None):
     return _run_processes(func, items, min(plan.workers, len(items)), progress, names)
 
 
-def _context():
-    """fork where it is safe and cheap (Linux, outside QGIS), else spawn."""
+def _context(func):
+    """forkserver on Linux (workers forked from a clean process that imported ``func``'s module
+    once: no lock held by another thread of this one is inherited), spawn elsewhere."""
     import multiprocessing
 
     if sys.platform.startswith("linux"):
-        return multiprocessing.get_context("fork")
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload([func.__module__])
+        return ctx
     return multiprocessing.get_context("spawn")
 
 
@@ -93,7 +96,7 @@ def _run_processes(func, items, workers, progress, names):
 
     from .errors import Cancelled
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context())
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context(func))
     futures = [pool.submit(func, item) for item in items]
     index = {f: k for k, f in enumerate(futures)}
     pending, done_count = set(futures), 0

@@ -237,9 +237,12 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
     new = sensor_from_json(sensor_estimated_json)
     files = list(dict.fromkeys(s.path for s in inputs.strips))
     out_cfg = cfg["output"]
-    plan = parallel.Plan(workers=1 if out_cfg["scheduler"] else min(parallel.local_workers(out_cfg["workers"]),
-                                                                    len(files)),
-                         scheduler=out_cfg["scheduler"])
+    # apply spreads its files (output.workers, output.scheduler); calibrate corrects here, on threads
+    producing = cfg.get("command") == "apply"
+    scheduler = out_cfg["scheduler"] if producing else None
+    plan = parallel.Plan(workers=1 if scheduler or not producing else min(parallel.local_workers(out_cfg["workers"]),
+                                                                          len(files)),
+                         scheduler=scheduler)
     threads = None if plan.workers <= 1 and not plan.scheduler else max(1, (os.cpu_count() or 1) // plan.workers)
     jobs, notes, firsts = [], [], []
     for path in files:
@@ -286,7 +289,8 @@ def correction_summary(reports, cfg):
     out = cfg["output"]
     return {"method": out["correction_method"], "kernel": ", ".join(kernels) or None,
             "kernel_setting": out["correction_kernel"],
-            "ran_on": (f"Dask cluster {out['scheduler']}" if out["scheduler"] else
+            "ran_on": (f"Dask cluster {out['scheduler']}" if out["scheduler"] and cfg.get("command") == "apply" else
+                       "this process" if cfg.get("command") != "apply" else
                        f"{min(out['workers'] or (os.cpu_count() or 1), max(len(reports), 1))} local process(es)")}
 
 
