@@ -674,7 +674,8 @@ def test_interrupt_at_the_command_line_exits_130(tiny, tmp_path, indir, capsys, 
     monkeypatch.setattr(engine, "_correct_chunk", interrupted)
     cal = calibration_json(tmp_path)
     setup = indir / "chunks.json"
-    setup.write_text(json.dumps({"output": {"chunk_size": 2000}}))
+    # one process: the interrupting chunk function is this process's
+    setup.write_text(json.dumps({"output": {"chunk_size": 2000, "workers": 1}}))
     out = tmp_path / "out"
     code, err, _ = run(capsys, *apply_args(tiny, cal, out, tiny.strips[:2], "--config", setup))
     assert code == 130
