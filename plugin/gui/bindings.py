@@ -57,6 +57,8 @@ def _spin_value(spin, base):
 
 def _read_one(w, o, base):
     if isinstance(w, QCheckBox):
+        if isinstance(o.type, Choice):   # a choice of true and others: ticked true, else the set-up's other or the default
+            return True if w.isChecked() else (base if base is not None and base is not True else o.default)
         return w.isChecked()
     if isinstance(w, QComboBox):
         return w.currentData()
@@ -76,7 +78,7 @@ def _read_one(w, o, base):
 
 def _write_one(w, o, value):
     if isinstance(w, QCheckBox):
-        w.setChecked(bool(value))
+        w.setChecked(value is True if isinstance(o.type, Choice) else bool(value))
     elif isinstance(w, QComboBox):
         set_combo(w, value)
     elif isinstance(w, QgsFileWidget):

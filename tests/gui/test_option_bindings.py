@@ -106,13 +106,15 @@ def test_options_without_a_dock_widget_are_kept_from_the_loaded_setup(dock, tmp_
         elif isinstance(t, Integer):
             put(cfg, o.key, (o.default or 0) + 1)
         elif isinstance(t, Number):
-            put(cfg, o.key, o.default * 0.5)
+            put(cfg, o.key, o.default * 0.5 if o.default is not None else 7.0)
         elif isinstance(t, Choice):
             put(cfg, o.key, t.values[-1] if t.values[-1] != o.default else t.values[0])
         elif isinstance(t, Path):
             put(cfg, o.key, str(tmp_path / o.key))
         elif isinstance(t, Scheduler):
             put(cfg, o.key, "tcp://127.0.0.1:8786")
+        elif o.key == "vertical_crs":
+            put(cfg, o.key, "ellipsoidal")
     cfg = load_config(cfg)
     dock.set_config(cfg, restore_layers=False)
     assert dock.config() == cfg

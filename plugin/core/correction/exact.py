@@ -37,17 +37,18 @@ def shifted(x, y, z, st, change, crs, t=None):
 
     The points' latitude/longitude come from the CRS's tile models (PROJ to 5e-8 m), the
     shift from :func:`~.geo.sensor.reapply_shift`, the corrected points' CRS coordinates from
-    ecef_to_geodetic and the same tiles' models back. ``t``: the times (for a trajectory
+    ecef_to_geodetic and the same tiles' models back. Heights go through the CRS's vertical unit
+    and datum (``loc.h``; unchanged for ellipsoidal metres). ``t``: the times (for a trajectory
     correction)."""
-    loc = crs.local(x, y)
-    p = geodetic_to_ecef(loc.lat, loc.lon, z)
+    loc = crs.local(x, y, z)
+    p = geodetic_to_ecef(loc.lat, loc.lon, loc.h)
     lat, lon = np.asarray(st.lat, dtype=float).ravel(), np.asarray(st.lon, dtype=float).ravel()
     corrected = None if change.correction is None else corrected_trajectory(change, t, lat, lon)
     shift = reapply_shift(p, st.pos_ecef, lat, lon, st.roll, st.pitch, st.heading, change.apriori, change.new,
                           corrected=corrected)
     lat2, lon2, h = ecef_to_geodetic(p + shift)
-    xn, yn = loc.from_geodetic(lat2, lon2)
-    return xn, yn, h, np.sqrt(np.einsum("ij,ij->i", shift, shift))
+    xn, yn, zn = loc.from_geodetic(lat2, lon2, h)
+    return xn, yn, zn, np.sqrt(np.einsum("ij,ij->i", shift, shift))
 
 
 def exact_ints(t, ints, change, ctx):

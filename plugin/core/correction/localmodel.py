@@ -161,8 +161,8 @@ class LocalModel:
             la_m, lo_m, _ = ecef_to_geodetic(x0 - e)
             grad[:, 0, i] = (la_p - la_m) / (2.0 * step)
             grad[:, 1, i] = _wrap(lo_p - lo_m) / (2.0 * step)
-        e0, n0 = self.crs.from_geodetic(lat0, lon0)
-        origin = np.column_stack([e0, n0, h0])
+        e0, n0, z0 = self.crs.from_geodetic(lat0, lon0, h0)     # z in the CRS's vertical unit and datum
+        origin = np.column_stack([e0, n0, z0])
         phi0, jinv, hess = self._jacobians(origin)
         jc = _inv3(jinv)
         levels = self._levels(ks[good])
@@ -190,7 +190,7 @@ class LocalModel:
         """Phi(O) (n, 3), Jinv (n, 3, 3) and the second derivatives H (n, 3, 3, 3) of the CRS ->
         ECEF map Phi at the CRS points ``origin``, by central differences."""
         n = origin.shape[0]
-        step = np.array([STENCIL_M / self.crs.unit_m] * 2 + [STENCIL_M])
+        step = np.array([STENCIL_M / self.crs.unit_m] * 2 + [STENCIL_M / getattr(self.crs, "vertical_unit_m", 1.0)])
         offs = [np.zeros(3)]
         for j in range(3):
             e = np.zeros(3)
