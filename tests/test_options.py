@@ -57,8 +57,9 @@ def test_processing_names_are_unique_within_each_command():
 
 def test_the_simulator_presets_are_the_schemas_choices():
     from plugin.core.sim.simulator import PRESETS
+    from plugin.core.sim.static import STATIC_PRESETS
 
-    assert set(option("preset").type.values) == set(PRESETS)
+    assert set(option("preset").type.values) == set(PRESETS) | set(STATIC_PRESETS)
 
 
 def test_defaults_are_made_from_the_schema():

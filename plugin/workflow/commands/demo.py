@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 
+from ...core.errors import ConfigError
 from ._common import add_options, options_from_args
 
 NAME = "demo"
@@ -25,6 +26,9 @@ def run(cfg, progress):
     from ...core.sim.simulator import open_simulation, simulate
     from . import calibrate
 
+    if cfg["preset"] not in ("small", "medium", "flat"):   # the static presets: simulate, then precision
+        raise ConfigError("preset", f"{cfg['preset']!r} is a static scan, not a flight: the demo calibrates a flight "
+                                    "(small, medium or flat); for a static scan use simulate, then precision")
     out = os.path.abspath(cfg["out"] or "demo_out")
     data_dir = os.path.join(out, "data")
     cal_dir = os.path.join(out, "calibration")
