@@ -157,9 +157,16 @@ def blunders(cal, inputs, limit=200):
     return rows
 
 
-def settings_rows(cfg):
-    """The report's set-up table: (label, value in words) of every option the schema marks for it."""
-    return [(o.label, o.text(get(cfg, o.key))) for o in OPTIONS if o.report]
+def settings_rows(cfg, correction=None):
+    """The report's set-up table: (label, value in words) of every option the schema marks for it,
+    and how the points were corrected (``correction``: calibration.json's "correction")."""
+    rows = [(o.label, o.text(get(cfg, o.key))) for o in OPTIONS if o.report]
+    if correction:
+        ran = correction.get("kernel") or "exact chain"
+        rows.append(("Point correction ran", f"{ran}{' kernel' if correction.get('kernel') else ''}"
+                                             f", on {correction.get('ran_on')}"))
+    return rows
+
 
 
 def build_context(cfg, inputs, cal, outputs, corrected):
@@ -193,7 +200,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         software=library_versions(),
         inputs=files,
-        settings=settings_rows(cfg),
+        settings=settings_rows(cfg, doc.get("correction")),
         parameters=parameter_rows(doc["parameters"], cfg.get("estimate")),
         significance_note="two-sided t-test of (estimate - a priori) / sigma at alpha = 0.05",
         correlation=np.asarray(res.correlation), correlation_names=list(res.names),

@@ -5,6 +5,7 @@ stage's result (the load stage is ``inputs.py``); the commands in ``commands/`` 
 """
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from ..core.errors import GeometryError
 from ..core.geo.frames import block_frame
 from ..core.progress import ensure
 from .calibration_file import sensor_from_json
-from .inputs import covered_interpolator, time_converter
+from .inputs import covered_interpolator
 from .settings import param_specs, plane_params, sigmas_from_config
 
 
@@ -159,57 +160,146 @@ def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
     ), idx
 
 
-def correct_all(cfg, inputs, sensor_estimated_json, st, progress, strip_offsets=None, frame=None, reports=None):
-    """Correct every input file once (all its strips) into st's corrected/ folder.
+#: trajectory records kept beyond each end of a strip's time span: the attitude spline there
+#: equals the whole trajectory's to rounding (a not-a-knot end's influence falls 3.7x per record)
+SPAN_MARGIN_RECORDS = 64
 
-    strip_offsets: optional [(position (3,) in frame L, attitude (3,) rad)] per strip of
-    ``inputs.strips`` (the calibration flight's own trajectory errors, as estimated). Points
-    outside the trajectory (beyond its ends or in gaps longer than max_gap_s) are copied
-    unchanged. ``reports`` (a list) receives per file correct_strip's result with "name",
-    "input_offsets" and "time_notes" (see :func:`correction_warnings`)."""
+
+@dataclass
+class CorrectionJob:
+    """One file's correction, picklable for a worker process or a Dask worker (which reads the
+    input and writes the output by path: storage they share)."""
+
+    in_path: str
+    out_path: str
+    trajectory: object         # the Trajectory over the file's time span (and a margin)
+    max_gap_s: float
+    time_conversion: object    # core.io.timesystem.TimeConversion
+    time_offset_s: float
+    crs: tuple                 # CrsTransformer.source: (the CRS text, the vertical CRS set-up)
+    apriori: object            # SensorModel, or {psid: SensorModel}
+    new: object
+    corrections: object        # TrajectoryCorrection, {psid: TrajectoryCorrection} or None
+    frame: object
+    chunk_size: int
+    laz: object
+    method: str
+    kernel: str
+    threads: int = None
+
+
+_CRS = {}
+
+
+def correct_file(job, progress=None):
+    """Run one :class:`CorrectionJob` (here, in a worker process or on a Dask worker): the
+    correct_strip result."""
     from ..core.correction.engine import correct_strip
+    from ..core.geo.crs import CrsTransformer
+
+    crs = _CRS.get(job.crs)
+    if crs is None:
+        crs = _CRS[job.crs] = CrsTransformer(job.crs[0], vertical=job.crs[1])
+    conv, off = job.time_conversion, job.time_offset_s
+
+    def to_week_seconds(t):
+        return conv.apply(np.asarray(t, dtype=float) + off)
+
+    interpolate = covered_interpolator(job.trajectory, job.max_gap_s)
+    return correct_strip(job.in_path, job.out_path, interpolate, to_week_seconds, job.apriori, job.new, crs,
+                         corrections=job.corrections, frame=job.frame, chunk_size=job.chunk_size, laz=job.laz,
+                         method=job.method, kernel=job.kernel, threads=job.threads, progress=progress)
+
+
+def _span_trajectory(traj, t0, t1):
+    """The records covering [t0, t1] and SPAN_MARGIN_RECORDS more each side."""
+    i0 = max(int(np.searchsorted(traj.time, t0, side="right")) - 1 - SPAN_MARGIN_RECORDS, 0)
+    i1 = min(int(np.searchsorted(traj.time, t1, side="left")) + SPAN_MARGIN_RECORDS, traj.n - 1)
+    if i1 - i0 < 1:
+        return traj
+    return traj.subset(float(traj.time[i0]), float(traj.time[i1]))
+
+
+def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_corrections=None, frame=None,
+                reports=None):
+    """Correct every input file once (all its strips) into st's corrected/ folder, the files on
+    ``output.workers`` local processes or the Dask cluster at ``output.scheduler``.
+
+    trajectory_corrections: optional TrajectoryCorrection per strip of ``inputs.strips`` (the
+    calibration flight's own trajectory errors, as estimated; positions in frame L of
+    ``frame``), applied per point. Points outside the trajectory (beyond its ends or in gaps
+    longer than max_gap_s) are copied unchanged. ``reports`` (a list) receives per file
+    correct_strip's result with "name", "input_offsets" and "time_notes" (see
+    :func:`correction_warnings`)."""
+    from ..core import parallel
+    from ..core.reconstruction import time_conversion
 
     new = sensor_from_json(sensor_estimated_json)
     files = list(dict.fromkeys(s.path for s in inputs.strips))
     names = corrected_names(files, cfg)
-    out = []
-    for k, path in enumerate(files):
-        progress.check()
+    out_cfg = cfg["output"]
+    # apply spreads its files (output.workers, output.scheduler); calibrate corrects here, on threads
+    producing = cfg.get("command") == "apply"
+    scheduler = out_cfg["scheduler"] if producing else None
+    plan = parallel.Plan(workers=1 if scheduler or not producing else min(parallel.local_workers(out_cfg["workers"]),
+                                                                          len(files)),
+                         scheduler=scheduler)
+    threads = None if plan.workers <= 1 and not plan.scheduler else max(1, (os.cpu_count() or 1) // plan.workers)
+    jobs, notes, file_notes, firsts = [], [], [], []
+    for path in files:
         in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]
         strip = in_file[0][1]
-        conv = time_converter(strip, inputs.trajectory, cfg)
-        sensor_new, offset = new, None
-        notes = []
+        conv, off = time_conversion(strip, inputs.trajectory, cfg["time_system"], cfg["gps_week"],
+                                    cfg["time_offset_s"])
+        sensor_new, corrections, apriori = new, None, inputs.sensor
+        said = []
         if names[path] != os.path.basename(path) and names[path] != corrected_name(path, cfg):
-            notes.append(f"{path}: written as corrected/{names[path]} (another input has the same name)")
-        lines = strip_offsets is not None and any(s.line is not None for _i, s in in_file)
+            said.append(f"{path}: written as corrected/{names[path]} (another input has the same name)")
+        lines = trajectory_corrections is not None and any(s.line is not None for _i, s in in_file)
         if lines:   # the engine selects points by point source id: lines cut at time gaps share one
-            notes.append(f"{os.path.basename(path)}: its flight lines were cut at time gaps (no point source ids): "
-                         "corrected with the calibrated sensor model only, without each line's own trajectory "
-                         "offsets")
-        elif strip_offsets is not None:
-            per = {s.point_source_id: strip_offsets[i] for i, s in in_file}
+            said.append(f"{os.path.basename(path)}: its flight lines were cut at time gaps (no point source ids): "
+                        "corrected with the calibrated sensor model only, without each line's own trajectory "
+                        "offsets")
+        elif trajectory_corrections is not None:
+            per = {s.point_source_id: trajectory_corrections[i] for i, s in in_file}
             if strip.point_source_id is None:
-                pos, att = per[None]
-                sensor_new, offset = strip_sensor(new, att), np.asarray(pos, float)
+                corrections = per[None]
             else:
-                sensor_new = {psid: strip_sensor(new, att) for psid, (_pos, att) in per.items()}
-                offset = {psid: np.asarray(pos, float) for psid, (pos, _att) in per.items()}
-        laz = cfg["output"]["laz"]
+                corrections = per
+                sensor_new = {psid: new for psid in per}
+                apriori = {psid: inputs.sensor for psid in per}
+        times = np.concatenate([np.asarray(s.gps_time, dtype=float)[[0, -1]] if s.gps_time.size else np.zeros(0)
+                                for _i, s in in_file])
+        span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size else None
+        traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)
         dst = st.path(os.path.join("corrected", names[path]))
-        apriori = inputs.sensor
-        if isinstance(sensor_new, dict):
-            apriori = {psid: inputs.sensor for psid in sensor_new}
-        interpolate = covered_interpolator(inputs.trajectory, cfg["max_gap_s"])
-        res = correct_strip(path, dst, interpolate, conv, apriori, sensor_new, inputs.crs,
-                            offset_l=offset, frame=frame, chunk_size=cfg["output"]["chunk_size"], laz=laz,
-                            method=cfg["output"]["correction_method"],
-                            progress=progress.sub(k / len(files), (k + 1) / len(files)))
-        if reports is not None:
-            reports.append(dict(res, name=os.path.basename(path), input_offsets=list(strip.info.offsets),
-                                time_notes=list(conv.notes), notes=notes))
-        out.append(dst)
-    return out
+        jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.source, apriori, sensor_new,
+                                  corrections, frame, out_cfg["chunk_size"], out_cfg["laz"],
+                                  out_cfg["correction_method"], out_cfg["correction_kernel"], threads))
+        notes.append(list(conv.notes))
+        file_notes.append(said)
+        firsts.append(strip)
+    _CRS.setdefault(inputs.crs.source, inputs.crs)
+    if plan.workers > 1 or plan.scheduler:
+        progress.info(f"correcting {len(files)} files on {plan.where}")
+    results = parallel.run(correct_file, jobs, plan, progress, names=[os.path.basename(p) for p in files])
+    if reports is not None:
+        for res, strip, note, said in zip(results, firsts, notes, file_notes):
+            reports.append(dict(res, name=os.path.basename(strip.path), input_offsets=list(strip.info.offsets),
+                                time_notes=note, notes=said))
+    return [job.out_path for job in jobs]
+
+
+def correction_summary(reports, cfg):
+    """How the points were corrected (calibration.json's "correction", the report's settings):
+    the method, the kernel(s) that ran and where."""
+    kernels = sorted({r.get("kernel") for r in reports if r.get("kernel")})
+    out = cfg["output"]
+    return {"method": out["correction_method"], "kernel": ", ".join(kernels) or None,
+            "kernel_setting": out["correction_kernel"],
+            "ran_on": (f"Dask cluster {out['scheduler']}" if out["scheduler"] and cfg.get("command") == "apply" else
+                       "this process" if cfg.get("command") != "apply" else
+                       f"{min(out['workers'] or (os.cpu_count() or 1), max(len(reports), 1))} local process(es)")}
 
 
 def correction_warnings(report, cfg, outside=True):
@@ -225,18 +315,6 @@ def correction_warnings(report, cfg, outside=True):
                    f"{list(report['input_offsets'])}: written with the offsets {report['offsets']} (same scale, "
                    "same coordinates)")
     return out
-
-
-def strip_sensor(sensor, attitude_offset):
-    """The sensor model one strip needs to also take out its estimated attitude offset.
-
-    R_b^n(r + dr, p + dp, h + dh) = R_b^n(r, p, h) R(dr, dp, dh) up to second order in the
-    aircraft's roll/pitch, so a strip's attitude offset composes with the bore-sight
-    (its rotation of the lever arm, micrometres, is neglected)."""
-    from ..core.geo.rotations import rpy_from_matrix, rpy_matrix
-
-    r = rpy_matrix(*np.asarray(attitude_offset, float)) @ sensor.r_bore()
-    return sensor.replace(boresight=np.array(rpy_from_matrix(r), dtype=float))
 
 
 def corrected_name(path, cfg):

@@ -8,7 +8,7 @@ from qgis.PyQt.QtWidgets import QCheckBox, QComboBox, QDoubleSpinBox, QSpinBox
 
 from plugin.core import options
 from plugin.core.config import DEFAULTS, load_config
-from plugin.core.options import OPTIONS, get, put
+from plugin.core.options import OPTIONS, Scheduler, get, put
 from plugin.core.schema import Boolean, Choice, Integer, Number, Path, PathList, Vector
 
 pytestmark = pytest.mark.qgis
@@ -113,6 +113,8 @@ def test_options_without_a_dock_widget_are_kept_from_the_loaded_setup(dock, tmp_
             put(cfg, o.key, t.values[-1] if t.values[-1] != o.default else t.values[0])
         elif isinstance(t, Path):
             put(cfg, o.key, str(tmp_path / o.key))
+        elif isinstance(t, Scheduler):
+            put(cfg, o.key, "tcp://127.0.0.1:8786")
         elif o.key == "vertical_crs":
             put(cfg, o.key, "ellipsoidal")
     cfg = load_config(cfg)
