@@ -144,6 +144,19 @@ class AsciiOptions(Type):
         return ", ".join(f"{k} {v}" for k, v in value.items()) or "–"
 
 
+class Scheduler(Text):
+    """A Dask distributed scheduler's address (tcp://host:port), or null."""
+
+    def __init__(self):
+        super().__init__(nullable=True, expected="a Dask scheduler address such as tcp://host:8786, or null")
+
+    def check(self, key, value):
+        value = super().check(key, value)
+        if value is not None and "://" not in value:
+            raise Invalid(key, f"expected a Dask scheduler address such as tcp://host:8786, got {show(value)}")
+        return value
+
+
 # --- the option ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Option:
@@ -409,11 +422,24 @@ OPTIONS = (
     Option("output.apply_strip_offsets", Boolean(), True, "Corrected strips without the trajectory errors",
            "the corrected strips of calibrate also take out each strip's estimated trajectory corrections",
            CALIBRATE),
-    Option("output.correction_method", Choice(("fast", "exact"), ("shift model (fast)", "exact chain"), expected=(
-               "\"fast\" (the shift model, within 15 micrometres of the exact chain) or \"exact\"")), "fast",
-           "Point correction", "fast: the shift model (within 15 micrometres of the exact chain); exact: the "
+    Option("output.correction_method", Choice(("fast", "exact"), ("local model (fast)", "exact chain"), expected=(
+               "\"fast\" (the local model, within a micrometre of the exact chain) or \"exact\"")), "fast",
+           "Point correction", "fast: the local model (within a micrometre of the exact chain); exact: the "
            "exact chain per point", CORRECT, cli="--correction-method", processing="CORRECTION_METHOD",
            advanced=True, dock="methodCombo", report=True),
+    Option("output.correction_kernel", Choice(("auto", "numpy", "numba"),
+                                              ("auto (numba for large jobs when installed)", "numpy",
+                                               "numba (compiled)")), "auto",
+           "Point correction kernel", "the fast method's per-point chain: numpy, numba (compiled: pip install "
+           "numba) or auto (numba from 10 M points when it is installed); the same points either way", CORRECT,
+           cli="--kernel", advanced=True, report=True),
+    Option("output.workers", Integer(0, 256), 0, "Worker processes",
+           "processes correcting files in parallel (0: one per core; inside QGIS one, on the cores' threads)",
+           ("apply",), cli="--workers", metavar="N"),
+    Option("output.scheduler", Scheduler(), None, "Dask scheduler",
+           "run the corrections on an existing Dask distributed cluster (tcp://host:8786); the inputs and the "
+           "output folder on storage its workers share", ("apply",), cli="--scheduler", metavar="ADDRESS",
+           none_text="none (this machine)"),
     # the laboratory test of range and scan-angle precision (issue 19; the seed's section 4.1)
     Option("precision.inputs", PathList(), [], "Static-scan observations",
            "observation CSVs (time, range_m, scan_angle_deg, optional intensity and target), a table of "

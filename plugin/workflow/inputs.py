@@ -90,9 +90,10 @@ def strips_crs(strips, cfg):
         raise CrsError(f"{strips[0].path}: {exc}") from None
 
 
-def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
+def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=True):
     """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
-    header and time range (the streaming production step needs no points in memory)."""
+    header and time range (the streaming production step needs no points in memory);
+    ``describe=False`` leaves out the inputs' sizes and sha256 (``files``)."""
     from ..core.io.trajectory import read_trajectory
 
     progress = ensure(progress)
@@ -109,7 +110,8 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
             require_near_trajectory(strips, traj, crs)
     progress.update(1.0, f"read {len(strips)} strips")
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
-                  files=describe_inputs(input_files(cfg)), warnings=list(crs.warnings) + file_warnings(strips))
+                  files=describe_inputs(input_files(cfg)) if describe else [],
+                  warnings=list(crs.warnings) + file_warnings(strips))
 
 
 #: farther than this from every trajectory position a point cannot have been scanned from it
@@ -166,17 +168,26 @@ def time_converter(strip, traj, cfg):
 def covered_interpolator(traj, max_gap_s):
     """``traj.interpolate`` whose ``valid`` is also False inside gaps between records longer than
     ``max_gap_s`` (the rule of :meth:`Trajectory.coverage`): correction then leaves unchanged
-    exactly the points that reconstruction left out, instead of bridging the gap."""
+    exactly the points that reconstruction left out, instead of bridging the gap. Its
+    ``kinematics`` is ``traj.kinematics`` under the same rule."""
     long_gap = np.diff(traj.time) > max_gap_s
+
+    def in_gap(t):
+        t = np.asarray(t, dtype=float).ravel()
+        i = np.clip(np.searchsorted(traj.time, t, side="right") - 1, 0, traj.n - 2)
+        return long_gap[i]
 
     def interpolate(t):
         st = traj.interpolate(t)
         if long_gap.any():
-            t = np.asarray(t, dtype=float).ravel()
-            i = np.clip(np.searchsorted(traj.time, t, side="right") - 1, 0, traj.n - 2)
-            st.valid = st.valid & ~long_gap[i]
+            st.valid = st.valid & ~in_gap(t)
         return st
 
+    def kinematics(t):
+        pos, att, ok = traj.kinematics(t)
+        return pos, att, (ok & ~in_gap(t)) if long_gap.any() else ok
+
+    interpolate.kinematics = kinematics
     return interpolate
 
 

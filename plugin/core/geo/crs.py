@@ -232,6 +232,8 @@ class CrsTransformer:
         if not crs_wkt:
             raise CrsError("no CRS: the strips carry none and none was given (use --crs EPSG:XXXX)")
         full = parse_srs(crs_wkt, "CRS")
+        #: what it was made from (a worker process makes the same transformer from it)
+        self.source = (str(crs_wkt), vertical)
         self.warnings = []
         src = full.Clone()
         if src.IsCompound():

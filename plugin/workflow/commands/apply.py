@@ -28,7 +28,7 @@ def run(cfg, progress):
     names = corrected_names(cfg["strips"], cfg)    # two inputs onto one output: refused before any work
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False)
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False, describe=False)
         inputs.sensor = sensor_from_json(apriori)
         st.refuse_existing([os.path.join("corrected", names[p])
                             for p in dict.fromkeys(s.path for s in inputs.strips)])   # before the work
@@ -40,7 +40,8 @@ def run(cfg, progress):
         warnings += correction_warnings(r, cfg)
     return {"command": NAME, "out": st.out_dir, "outputs": {"corrected": final}, "warnings": warnings,
             "notes": notes + list(st.notes),
-            "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets")}
+            "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets",
+                                         "method", "kernel")}
                       for r in reports]}
 
 

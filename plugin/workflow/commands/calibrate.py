@@ -205,17 +205,20 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     res = cal["result"]
     applied = "none: the calibration only (output.apply_strip_offsets is false)"
     if cfg["output"]["apply_strip_offsets"] and cfg["strip_offsets"] != "none":
-        # the correction engine takes a constant offset per strip: each strip's mean correction
-        offsets = [(res.strip_offsets[k], res.strip_attitude_offsets[k]) for k in range(len(inputs.strips))]
-        applied = "each strip's mean trajectory correction, as a constant offset"
+        # the time-varying corrections, per point (core/correction applies TrajectoryCorrection)
+        offsets = list(res.trajectory_corrections)
+        applied = ("each strip's estimated trajectory correction, per point at its time" if
+                   res.trajectory_corrections and not all(tc.is_constant for tc in res.trajectory_corrections)
+                   else "each strip's estimated trajectory correction (constant per strip)")
     cal["json"]["trajectory_applied"] = applied
     reports = []
     outputs["corrected"] = stages.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
-                                                 progress.sub(0.0, 0.5), strip_offsets=offsets,
+                                                 progress.sub(0.0, 0.5), trajectory_corrections=offsets,
                                                  frame=cal["frame"], reports=reports)
     for r in reports:  # points outside and the time systems are already said by the reconstruction
         cal["json"]["warnings"] += [w for w in stages.correction_warnings(r, cfg, outside=False)
                                     if w not in cal["json"]["warnings"]]
+    cal["json"]["correction"] = stages.correction_summary(reports, cfg)
     timings["correct_s"] = time.time() - t
     write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
                          [s.name for s in inputs.strips])
