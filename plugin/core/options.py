@@ -308,25 +308,53 @@ OPTIONS = (
            "parameter modes, e.g. scan_angle_bias=prior:0:0.001 lever_z=free range_bias=fixed "
            "(prior:VALUE:SIGMA in degrees/metres)", CALIBRATE, cli="--estimate", metavar="PARAM=MODE",
            processing="ESTIMATE", dock="paramTable", report=True),
+    # the trajectory's errors, estimated per strip as functions of time (docs/ARCHITECTURE.md, Adjustment)
     Option("strip_offsets", Choice(("none", "z", "xyz", "full"), ("none", "height (z)", "x, y, z",
                                                                   "x, y, z and attitude")), "full",
-           "Per-strip trajectory offsets",
-           "per-strip trajectory errors as nuisance parameters (full: position and attitude)", CALIBRATE,
-           cli="--strip-offsets", processing="STRIP_OFFSETS", advanced=True, dock="stripOffsetsCombo", report=True),
-    Option("strip_offsets_free", Boolean(), False, "Per-strip offsets without priors",
-           "the per-strip offsets free (no priors from the trajectory accuracy)", CALIBRATE, report=True),
-    # trajectory accuracy (GNSS/INS, e.g. POSPAC): errors that stay nearly constant over a strip;
-    # the priors of the per-strip offsets
-    Option("sigmas.position_m", Number(**_SIGMA_M), 0.05, "Position accuracy",
-           "GNSS position std, m", PLANES, cli="--sigma-position", processing="SIGMA_POSITION", advanced=True,
-           dock="sigPosSpin", report=True),
+           "Per-strip trajectory corrections",
+           "per-strip trajectory corrections, functions of time (full: position and attitude; xyz, z: position "
+           "only)", CALIBRATE, cli="--strip-offsets", processing="STRIP_OFFSETS", advanced=True,
+           dock="stripOffsetsCombo", report=True),
+    Option("strip_offsets_free", Boolean(), False, "Trajectory corrections without priors",
+           "the trajectory corrections free (no priors from the trajectory accuracy; minimal constraints)",
+           CALIBRATE, report=True),
+    Option("trajectory_model.knot_spacing_s", Number(0.05, 3600.0, "s", nullable=True), 1.0,
+           "Knot spacing of the trajectory corrections",
+           "seconds between the knots of the trajectory corrections, linear between (constant per strip: null "
+           "in a set-up file)",
+           CALIBRATE, cli="--knot-spacing", metavar="S", report=True, none_text="constant per strip"),
+    Option("trajectory_model.drift_time_s", Number(0.01, 1e6, "s"), 300.0, "Correlation time of the drift",
+           "correlation time of the trajectory's slow drift (part of sigmas.position_m, attitude_deg), s", CALIBRATE),
+    Option("trajectory_model.wander_time_s", Number(0.01, 1e6, "s"), 10.0, "Correlation time of the wander",
+           "correlation time of the trajectory's wander (sigmas.position_wander_m, attitude_wander_deg), s",
+           CALIBRATE),
+    Option("trajectory_model.position_offset_share", Number(0.0, 0.99), 0.5, "Position: offset share",
+           "share of the slow position error's variance that is a constant offset per strip (the rest drifts)",
+           CALIBRATE),
+    Option("trajectory_model.attitude_offset_share", Number(0.0, 0.99), 0.1, "Attitude: offset share",
+           "share of the slow attitude error's variance that is a constant offset per strip (the rest drifts)",
+           CALIBRATE),
+    Option("trajectory_model.min_planes_per_interval", Integer(1, 1000), 3, "Planes between two knots",
+           "fewest planes between two knots (else the interval grows)", CALIBRATE),
+    Option("trajectory_model.max_parameters", Integer(10, 100000), 4000, "Most trajectory parameters",
+           "most trajectory-correction parameters (above: the knot spacing grows)", CALIBRATE),
+    # trajectory accuracy (GNSS/INS, e.g. POSPAC): the slow error (offset and drift over minutes)
+    # and the wander within a strip, the priors of the trajectory corrections
+    Option("sigmas.position_m", Number(**_SIGMA_M), 0.02, "Position accuracy",
+           "GNSS/INS position error, offset and slow drift, m", PLANES, cli="--sigma-position",
+           processing="SIGMA_POSITION", advanced=True, dock="sigPosSpin", report=True),
     Option("sigmas.position_vertical_m", Number(0.0, 100.0, "m", nullable=True), None, "Position accuracy, vertical",
            "GNSS vertical position std, m", PLANES, dock="sigPosVSpin", report=True, none_text="same as position"),
-    Option("sigmas.attitude_deg", Number(**_SIGMA_DEG, limits=(_IMPLAUSIBLE_ATTITUDE,)), 0.005,
-           "Attitude accuracy (roll, pitch)", "attitude std, deg", PLANES, cli="--sigma-attitude",
-           processing="SIGMA_ATTITUDE", advanced=True, dock="sigAttSpin", report=True),
+    Option("sigmas.attitude_deg", Number(**_SIGMA_DEG, limits=(_IMPLAUSIBLE_ATTITUDE,)), 0.002,
+           "Attitude accuracy (roll, pitch)", "attitude error, offset and slow drift, deg", PLANES,
+           cli="--sigma-attitude", processing="SIGMA_ATTITUDE", advanced=True, dock="sigAttSpin", report=True),
     Option("sigmas.heading_deg", Number(0.0, 100.0, "deg", nullable=True), None, "Heading accuracy",
            "heading std, deg", PLANES, dock="sigHeadSpin", report=True, none_text="same as roll, pitch"),
+    Option("sigmas.position_wander_m", Number(0.0, 100.0, "m"), 0.0125, "Position wander",
+           "trajectory position error wandering within a strip (seconds), m", CALIBRATE, report=True),
+    Option("sigmas.attitude_wander_deg", Number(0.0, 100.0, "deg", limits=(_IMPLAUSIBLE_ATTITUDE,)), 0.002,
+           "Attitude wander", "trajectory attitude error wandering within a strip (seconds), deg; the heading's "
+           "is scaled as heading / attitude accuracy", CALIBRATE, report=True),
     # per-pulse random errors (white noise)
     Option("sigmas.range_m", Number(**_SIGMA_M), 0.025, "Range accuracy", "range std, m", PLANES,
            cli="--sigma-range", processing="SIGMA_RANGE", advanced=True, dock="sigRangeSpin", report=True),
@@ -377,6 +405,9 @@ OPTIONS = (
            CALIBRATE, dock="alphaSpin", report=True),
     Option("adjustment.max_rejection_rounds", Integer(0, 1000), 10, "Max. rejection rounds",
            "most rounds of data snooping", CALIBRATE),
+    Option("adjustment.variance_components", Boolean(), True, "Variance components",
+           "a variance factor per observation group (each strip's points, the trajectory priors): the sigmas "
+           "are the data's", CALIBRATE, report=True),
     Option("qc.cell_size_m", Number(0.05, 1000.0, "m"), 2.0, "QC raster cell size",
            "raster cell size, m (metres whatever the CRS unit)",
            ("qc", "calibrate"), cli="--cell-size", processing="CELL_SIZE", dock="qcCellSpin", report=True),
@@ -387,9 +418,10 @@ OPTIONS = (
     Option("output.chunk_size", Integer(1000, 10 ** 9), 1_000_000, "Points per chunk",
            "points read, corrected and written at a time", CORRECT),
     # the calibration flight's corrected strips also take out each strip's estimated trajectory
-    # offsets (apply, on other flights, uses the sensor parameters only)
-    Option("output.apply_strip_offsets", Boolean(), True, "Corrected strips without the strip offsets",
-           "the corrected strips of calibrate also take out each strip's estimated offsets", CALIBRATE),
+    # corrections (apply, on other flights, uses the sensor parameters only)
+    Option("output.apply_strip_offsets", Boolean(), True, "Corrected strips without the trajectory errors",
+           "the corrected strips of calibrate also take out each strip's estimated trajectory corrections",
+           CALIBRATE),
     Option("output.correction_method", Choice(("fast", "exact"), ("local model (fast)", "exact chain"), expected=(
                "\"fast\" (the local model, within a micrometre of the exact chain) or \"exact\"")), "fast",
            "Point correction", "fast: the local model (within a micrometre of the exact chain); exact: the "

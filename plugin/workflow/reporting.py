@@ -17,6 +17,8 @@ from ..core.report.context import (
     QcPair,
     ReportContext,
     SectionProfile,
+    TrajectorySeries,
+    VarianceRow,
     library_versions,
 )
 from ..core.report.pages import write_report
@@ -47,6 +49,8 @@ def parameter_rows(params, estimate=None):
     rows = []
     for key, p in params.items():
         name, unit = _unit(key)
+        if name == "boresight_roll_effective":          # only roll - scan-angle offset is determined
+            name = "effective bore-sight roll (roll - scan-angle offset)"
         f = 1e6 if key == "range_scale" else 1.0
         rows.append(ParameterRow(
             name=name.replace("_", " "), unit=unit, apriori=p["apriori"] * f, estimate=p["value"] * f,
@@ -169,6 +173,42 @@ def settings_rows(cfg, correction=None):
 
 
 
+def trajectory_series(res):
+    """The report's TrajectorySeries of an AdjustmentResult (times from each strip's first knot)."""
+    from ..core.adjustment.problem import COMPONENT_NAMES
+
+    names = [COMPONENT_NAMES[c] for c in res.trajectory_components]
+    out = []
+    for name, tc in zip(res.strip_names, res.trajectory_corrections):
+        zero = np.zeros_like(tc.position)
+        out.append(TrajectorySeries(
+            strip=name, time_s=tc.knots - tc.knots[0], position_m=tc.position,
+            position_sigma_m=tc.position_sigma if tc.position_sigma is not None else zero,
+            attitude_deg=np.degrees(tc.attitude),
+            attitude_sigma_deg=np.degrees(tc.attitude_sigma) if tc.attitude_sigma is not None else zero,
+            components=names))
+    return out if names else []
+
+
+def stochastic_notes(res):
+    """Sentences on the a priori sigmas' chi-square test, the datum and the range bias."""
+    chi = res.chi2
+    lo, hi = chi.get("interval", [float("nan"), float("nan")])
+    s0 = res.sigma0_apriori_model
+    notes = []
+    if s0 is not None:
+        notes.append(f"The a priori sigmas: sigma0 = {s0:.3f} with every variance factor 1; chi-square test "
+                     f"{chi['statistic']:.0f} in [{lo:.0f}, {hi:.0f}] at alpha {chi.get('alpha', 0.05):g}: "
+                     f"{'passed' if chi['passed'] else 'failed'} (p = {chi['p_value']:.2g}). After the variance "
+                     f"components sigma0 = {res.sigma0:.3f}; a warning is given only when a factor leaves "
+                     "0.8-1.25 or one group disagrees with the rest.")
+    if res.datum is not None:
+        notes.append(res.datum.summary)
+    if res.range_bias_note:
+        notes.append(res.range_bias_note[0].upper() + res.range_bias_note[1:] + ".")
+    return notes
+
+
 def build_context(cfg, inputs, cal, outputs, corrected):
     from ..core.io.las import crs_name
 
@@ -216,6 +256,11 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         crs_name=crs_name(inputs.crs.wkt),
         blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
+        trajectory_corrections=trajectory_series(res),
+        variance_components=[VarianceRow(name=v.name, n=v.n, redundancy=v.redundancy, sigma_factor=v.sigma_factor,
+                                         estimated=v.estimated, p_value=v.p_value) for v in res.variance_components],
+        stochastic_notes=stochastic_notes(res) + ([f"The corrected strips take out: {doc['trajectory_applied']}."]
+                                                  if doc.get("trajectory_applied") else []),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")],
     )

@@ -1,0 +1,216 @@
+"""The time-varying trajectory corrections, the variance components and what the result says
+(datum, range bias, held parameters), on synthetic flights (tests/adjustment/flights.py)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from plugin.core.adjustment.linearize import points_local
+from plugin.core.adjustment.problem import AdjustOptions, ParamSpec, PlaneInit, TrajectoryModel
+from plugin.core.adjustment.solve import adjust
+from plugin.core.adjustment.trajectory import place_knots
+from plugin.core.geo.sensor import forward
+from plugin.core.geo.trajectory_correction import TrajectoryCorrection
+from plugin.workflow.commands.calibrate import corrected_local
+
+from . import flights as F
+
+TRUE_EFFECTIVE = {"boresight_roll": F.TRUE.boresight[0] - F.TRUE.scan_angle_bias, "boresight_pitch": F.TRUE.boresight[1],
+                  "boresight_heading": F.TRUE.boresight[2], "range_bias": F.TRUE.range_bias}
+NOISY = {**F.SIGMAS, "position_h": 0.03, "position_v": 0.05, "roll_pitch": math.radians(0.003),
+         "heading": math.radians(0.005), "position_noise": 0.01, "attitude_noise": math.radians(0.0007)}
+CONSTANT = TrajectoryModel(components="full", knot_spacing_s=None)
+
+
+def test_knots_are_placed_where_the_strip_has_planes():
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0.0, 20.0, 4000))
+    planes = (t * 3).astype(int)                       # a new plane every third of a second
+    gap = (t > 8.0) & (t < 12.0)
+    planes[gap] = 999                                  # one plane only for four seconds
+    knots = place_knots(t, planes, 1.0, 3)
+    assert knots[0] == t[0] and knots[-1] == t[-1] and np.all(np.diff(knots) > 0)
+    steps = np.diff(knots)
+    assert np.all(steps[(knots[:-1] < 7.0)] < 1.2)     # one second apart where planes are dense
+    across = steps[(knots[:-1] <= 8.5) & (knots[1:] >= 11.5)]
+    assert across.size == 1 and across[0] > 3.0        # the interval grows over the gap to hold 3 planes
+    assert place_knots(t, planes, None, 3).tolist() == [0.5 * (t[0] + t[-1])]
+
+
+def test_the_adjustment_puts_the_points_where_the_forward_model_does():
+    """linearize's component-wise model equals geo.sensor's forward model, with trajectory corrections."""
+    problem, _ = F.simulate(3, n_per_group=6, strips=F.STRIPS[:2], planes=F.ROOFS[:5])
+    rng = np.random.default_rng(1)
+    sensor = F.TRUE.replace(range_scale=1e-4)
+    corr = []
+    for k in range(2):
+        t = problem.time[problem.strip == k]
+        kn = np.linspace(t.min(), t.max(), 4)
+        corr.append(TrajectoryCorrection(kn, rng.normal(0, 0.05, (4, 3)), rng.normal(0, 1e-4, (4, 3))))
+    got = points_local(problem, sensor=sensor, trajectory=corr)
+    want = corrected_local(problem, sensor, corr)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    plain = forward(problem.pos, problem.r_nl, problem.roll, problem.pitch, problem.heading, problem.rho,
+                    problem.theta, sensor)
+    np.testing.assert_allclose(points_local(problem, sensor=sensor), plain, rtol=0, atol=1e-9)
+    assert np.abs(got - plain).max() > 0.01
+
+
+@pytest.fixture(scope="module")
+def wandering():
+    """Four strips (an opposite pair, a higher line, a cross line) over a town, the trajectory
+    errors of issue 13's realistic profile (offsets per strip, Gauss-Markov wanders of 3-30 s and
+    60-600 s continuous over the flight, white noise)."""
+    rng = np.random.default_rng(7)
+    planes = F.town(rng, half=450.0, step=50.0)
+    strips = F.long_strips(length=1100.0)[:4]
+    errors = F.gauss_markov_errors(rng, strips)
+    problem, truth = F.simulate(7, n_per_group=12, planes=planes, strips=strips, errors=errors,
+                                sigmas=F.gauss_markov_sigmas(), trajectory_model=TrajectoryModel(),
+                                noise={"range": 0.02})
+    return problem, truth, adjust(problem)
+
+
+def test_time_varying_corrections_follow_wandering_trajectory_errors(wandering):
+    problem, truth, res = wandering
+    assert res.converged and res.strip_offsets_weighted
+    # a slow attitude error shared by the strips is a bore-sight: the bore-sight takes the
+    # trajectory's mean attitude error over the points, and its sigma says so
+    true_err = np.vstack([truth["errors"](k, problem.time[problem.strip == k]) for k in range(problem.n_strips)])
+    for name, true in TRUE_EFFECTIVE.items():
+        err, sig = res.values[name] - true, res.sigmas[name]
+        assert abs(err) <= 4 * sig, (name, err, sig)
+        if name != "range_bias":
+            axis = 3 + ("boresight_roll", "boresight_pitch", "boresight_heading").index(name)
+            common = true_err[:, axis].mean()
+            assert abs(err - common) <= math.radians(0.0015) and sig < math.radians(0.004), (name, err, common, sig)
+    # the corrections: functions of time with knots about a second apart, with sigmas
+    for tc in res.trajectory_corrections:
+        assert tc.knots.size >= 10 and np.all(np.diff(tc.knots) < 3.0)
+        assert tc.position_sigma is not None and np.all(tc.attitude_sigma > 0)
+        back = TrajectoryCorrection.from_json(tc.to_json())
+        np.testing.assert_allclose(back.attitude, tc.attitude, rtol=1e-12, atol=1e-15)
+    # the corrected points are much nearer the truth than the true calibration alone puts them
+    # (the common shift of all strips is invisible to tie planes: compared with it removed)
+    keep = ~res.rejected
+    est = corrected_local(problem, res.sensor, res.trajectory_corrections) - truth["x"]
+    alone = corrected_local(problem, F.TRUE) - truth["x"]
+    rms = [np.sqrt(np.mean(np.sum((d[keep] - d[keep].mean(0)) ** 2, 1))) for d in (est, alone)]
+    assert rms[0] < 0.6 * rms[1], rms
+    # the variance components: every strip's points near 1; the trajectory's drift and wander of
+    # position and attitude each its own (the wander at least is seen by the data)
+    groups = {v.name: v for v in res.variance_components}
+    assert {f"trajectory {k} {p} prior" for k in ("position", "attitude") for p in ("offset", "drift", "wander")} \
+        == {v.name for v in groups.values() if v.kind == "trajectory prior"}
+    assert all(0.8 < v.factor < 1.25 for v in groups.values() if v.kind == "points" and v.estimated)
+    for name in ("trajectory position wander prior", "trajectory attitude wander prior"):
+        assert groups[name].estimated and 0.2 < groups[name].factor < 5.0, groups[name]
+    # and the datum: the priors hold what the tie planes cannot see
+    assert all("trajectory priors" in d["fixed_by"] for d in res.datum.directions)
+    assert "one surveyed plane" in res.range_bias_note
+
+
+def test_variance_components_make_the_sigmas_the_datas():
+    """The noise is twice the configured sigmas: the factors say so, sigma0 and the parameters'
+    sigmas are the same as with the right sigmas, and the report warns once."""
+    double = {k: 2 * v for k, v in F.SIGMAS.items()}
+    wrong, _ = F.simulate(21, n_per_group=60, noise=double)
+    right = dataclasses.replace(wrong, sigmas=double)
+    res_w, res_r = adjust(wrong), adjust(right)
+    assert 1.8 < res_w.sigma0_apriori_model < 2.2 and not res_w.chi2["passed"]
+    assert 0.9 < res_r.sigma0_apriori_model < 1.1
+    assert 0.95 < res_w.sigma0 < 1.05
+    f = [v.factor for v in res_w.variance_components if v.kind == "points"]
+    assert all(3.4 < x < 4.6 for x in f), f
+    for name in res_r.names:
+        assert 0.97 < res_w.sigmas[name] / res_r.sigmas[name] < 1.03, name
+        assert abs(res_w.values[name] - res_r.values[name]) < 0.05 * res_r.sigmas[name], name
+    said = [w for w in res_w.warnings if "too optimistic" in w]
+    assert len(said) == 1 and "multiply the range" in said[0]
+    assert not any("sigmas are too" in w for w in res_r.warnings)
+    # without the variance components the sigmas stay the a priori ones scaled by sigma0 only
+    plain = adjust(wrong, AdjustOptions(variance_components=False))
+    assert plain.variance_components and all(v.factor == 1.0 for v in plain.variance_components)
+
+
+def test_a_strip_that_disagrees_with_the_others_is_named():
+    problem, _ = F.simulate(22, n_per_group=60)
+    rng = np.random.default_rng(5)
+    m = problem.strip == 2
+    rho = problem.rho.copy()
+    rho[m] += rng.normal(0, 2.0 * F.SIGMAS["range"], m.sum())        # strip 2 scatters more
+    res = adjust(dataclasses.replace(problem, rho=rho))
+    comps = {v.strip: v for v in res.variance_components if v.kind == "points"}
+    assert comps[2].factor > 1.6 and all(0.8 < comps[k].factor < 1.25 for k in (0, 1, 3))
+    said = [w for w in res.warnings if "strip 2" in w and "other strips" in w]
+    assert len(said) == 1 and comps[2].p_value < 1e-6
+    assert not any("strip 0" in w or "strip 1" in w for w in res.warnings)
+
+
+def test_control_planes_fix_the_height_and_the_result_says_what_fixes_what():
+    problem, _ = F.simulate(23, n_per_group=40, sigmas=NOISY, trajectory_model=CONSTANT,
+                            errors=np.zeros((4, 6)), params=F.default_params())
+    res = adjust(problem)
+    assert {d["fixed_by"].split(" ")[0] for d in res.datum.directions} == {"trajectory"}
+    assert "one surveyed plane" in res.range_bias_note and "cm" in res.range_bias_note
+    # the flat plane (index 12, at the origin) surveyed: height fixed by control
+    planes = list(problem.planes)
+    planes[12] = PlaneInit(np.array([0.0, 0.0, 1.0]), 0.0, {"fixed": False, "sigma_angle": math.radians(0.01),
+                                                          "sigma_d": 0.01}, planes[12].plane_id)
+    res_c = adjust(dataclasses.replace(problem, planes=planes))
+    by = {d["direction"]: d["fixed_by"] for d in res_c.datum.directions}
+    assert by["shift up"] == "control planes" and "trajectory priors" in by["shift east"]
+    assert res_c.range_bias_note.startswith("control planes fix the height datum")
+    assert res_c.sigmas["range_bias"] < res.sigmas["range_bias"]
+
+
+def test_held_parameters_say_whether_the_user_or_the_default_held_them():
+    problem, _ = F.simulate(24, n_per_group=20)
+    params = F.default_params(lever_x=ParamSpec("fixed", by_default=True))
+    res = adjust(dataclasses.replace(problem, params=params))
+    pj = res.parameters_json()
+    assert pj["lever_x_m"]["reason"].startswith("fixed by default") and "user" not in pj["lever_x_m"]["reason"]
+    assert "fixed by the user" in pj["lever_y_m"]["reason"]
+    # no value in radians under a key that reads as degrees
+    doc = res.to_dict()
+    assert set(doc["estimability"]["predicted_sigmas"]) <= set(pj)
+    roll = pj["boresight_roll_effective_deg"]
+    assert abs(doc["estimability"]["predicted_sigmas"]["boresight_roll_effective_deg"] - roll["sigma"]) < 0.5 * roll["sigma"]
+
+
+def test_the_trajectory_accuracy_file_scales_the_prior_over_time():
+    """An SBET's own accuracy (smrmsg: io.trajectory.TrajectoryAccuracy) scales the prior knot by
+    knot: twice the configured sigmas in the second half of the flight, four times the variance
+    there, and the bore-sight's sigma grows with it."""
+    from plugin.core.adjustment.prepare import _prepare
+    from plugin.core.io.trajectory import TrajectoryAccuracy
+
+    sig = dict(NOISY, position_wander=0.01, attitude_wander=math.radians(0.002))
+    model = TrajectoryModel(knot_spacing_s=4.0)
+    problem, _ = F.simulate(25, n_per_group=10, sigmas=sig, trajectory_model=model, errors=np.zeros((4, 6)))
+    t = np.linspace(problem.time.min() - 10, problem.time.max() + 10, 400)
+    mid = np.median(problem.time)
+    f = np.where(t > mid, 2.0, 1.0)[:, None]
+    total_pos = np.hypot([NOISY["position_h"], NOISY["position_h"], NOISY["position_v"]], 0.01)
+    total_att = np.hypot([NOISY["roll_pitch"], NOISY["roll_pitch"], NOISY["heading"]],
+                         [math.radians(0.002), math.radians(0.002), math.radians(0.002) * NOISY["heading"] / NOISY["roll_pitch"]])
+    acc = TrajectoryAccuracy(time=t, position=f * total_pos[[1, 0, 2]], attitude=f * total_att, source="test.smrmsg")
+    plain = _prepare(problem, AdjustOptions())
+    scaled = _prepare(dataclasses.replace(problem, trajectory=dataclasses.replace(model, accuracy=acc)), AdjustOptions())
+    for a, b in zip(plain.priors, scaled.priors):
+        times = np.concatenate([kn for kn in plain.layout.knots])
+        late = times > mid + 5.0
+        early = times < mid - 5.0
+        for pa, pb in zip(a.parts, b.parts):
+            d_a, d_b = np.diag(pa), np.diag(pb)
+            if not d_a.any():
+                continue
+            np.testing.assert_allclose(d_b[early], d_a[early], rtol=1e-9)
+            np.testing.assert_allclose(d_b[late], 4.0 * d_a[late], rtol=1e-9)
+    options = AdjustOptions(variance_components=False)
+    r0 = adjust(problem, options)
+    r1 = adjust(dataclasses.replace(problem, trajectory=dataclasses.replace(model, accuracy=acc)), options)
+    for name in ("boresight_roll", "boresight_pitch"):
+        assert r1.sigmas[name] > 1.2 * r0.sigmas[name], name
