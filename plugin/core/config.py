@@ -98,6 +98,9 @@ DEFAULTS = {
     "overwrite": False,
     "preset": "medium",
     "seed": 0,
+    # --- simulate's error options (simreal; to be ported into the option schema) ---
+    "sim_trajectory_errors": None,         # None: the preset's; drift | realistic | constant | none
+    "sim_control_planes": None,            # None: the preset's; number of surveyed control planes
 }
 
 _NUMBER = (int, float)
@@ -300,6 +303,12 @@ def validate(cfg):
         raise ConfigError("seed", f"expected an integer, got {c['seed']!r}")
     if not isinstance(c["preset"], str):
         raise ConfigError("preset", f"expected the name of a simulator preset, got {c['preset']!r}")
+    # --- simulate's error options (simreal; to be ported into the option schema) ---
+    if c["sim_trajectory_errors"] is not None:
+        _check_choice("sim_trajectory_errors", c["sim_trajectory_errors"], ("drift", "realistic", "constant", "none"))
+    if c["sim_control_planes"] is not None and (not _is_int(c["sim_control_planes"])
+                                                or not 0 <= c["sim_control_planes"] <= 50):
+        raise ConfigError("sim_control_planes", f"expected an integer 0..50, got {c['sim_control_planes']!r}")
     return c
 
 

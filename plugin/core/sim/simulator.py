@@ -18,15 +18,23 @@ from ..geo.sensor import SensorModel
 from ..progress import ensure
 from .flight import (
     DRIFT_RMS,
+    ERROR_PROFILES,
     FIRST_LINE_S,
     TRAJECTORY_NOISE,
     _make_lines,
+    _realistic_errors,
+    _roughen,
     _sbet_records,
+    _smrmsg_records,
     flight_states,
     frame_from_truth,
+    true_trajectory_correction,
 )
 from .scan import _simulate_strip
 from .scene import _KIND_TERRAIN, _add_patches, _make_buildings, _make_terrain, _Terrain
+from .survey import CONTROL_FILE, choose_control_planes, survey_points, write_control_csv
+
+SMRMSG_FILE = "smrmsg_trajectory.out"     # the SBET's accuracy file (not for the "drift" profile)
 
 ORIGIN_DEG = (47.4, 8.5, 400.0)          # lat, lon (deg), ellipsoidal height (m) of frame L
 EPSG = 32632                              # WGS 84 / UTM zone 32N
@@ -64,7 +72,30 @@ _BASE = {
     "trajectory_height_offset_m": 0.02,         # sigma of the constant height offset
     "trajectory_drift_deg": 0.002,              # roll, pitch amplitude (heading 1.5 times)
     "trajectory_drift_period_s": (120.0, 600.0),
+    # the trajectory-error profile (flight.ERROR_PROFILES); the error_* keys are the "realistic"
+    # and "constant" profiles' (a pair is a range: each flight draws its value in it)
+    "trajectory_errors": "drift",
+    "error_constant_m": (0.01, 0.02),           # sigma of the per-line constant offsets (east, north, up)
+    "error_constant_deg": (0.0003, 0.0005),     # roll, pitch; heading times error_heading_factor
+    "error_wander_m": (0.01, 0.015),            # RMS of each of the two Gauss-Markov wanders
+    "error_wander_deg": (0.0015, 0.0025),
+    "error_wander_periods_s": ((3.0, 30.0), (60.0, 600.0)),   # their correlation times
+    "error_white_m": 0.002,                     # white noise per SBET epoch ("realistic" only)
+    "error_white_deg": 0.0003,
+    "error_heading_factor": 1.5,
+    # std of the second difference of the recorded 200 Hz roll, pitch, heading (deg): the true
+    # motion's turbulence and vibration, which the points follow; None: the smooth motion only
+    "attitude_roughness_deg": None,
+    "n_control_planes": 0,                      # surveyed roofs/terrain facets written to control.csv
+    "control_sigma_m": 0.01,                    # their survey points' accuracy
 }
+
+#: a flight as hard as a real one: 5 strips of 5-10 s (an opposite pair, a higher line and two
+#: opposite cross lines), attitude as rough as a real 200 Hz SBET, GNSS/INS errors that wander
+_REALISTIC_LINES = ((90.0, 0.0, 70.0, 600.0, 2.5), (270.0, 0.0, -70.0, 600.0, -1.8),
+                    (90.0, 0.0, 0.0, 900.0, 3.0), (0.0, -140.0, 0.0, 650.0, 0.1),
+                    (180.0, 140.0, 0.0, 650.0, -1.2))
+REAL_SBET_ROUGHNESS_DEG = (0.008, 0.002, 0.0009)
 
 PRESETS = {
     "small": dict(_BASE),
@@ -73,6 +104,9 @@ PRESETS = {
                           (90.0, 0.0, 0.0, 850.0, 3.0), (180.0, -60.0, 0.0, 550.0, 0.1),
                           (0.0, 60.0, 0.0, 550.0, -2.2))),
     "flat": dict(_BASE, flat=True, n_patches=0),
+    "realistic": dict(_BASE, pulse_rate_hz=15000.0, block_half_m=(280.0, 120.0), n_buildings=80, n_patches=4,
+                      lines=_REALISTIC_LINES, trajectory_errors="realistic",
+                      attitude_roughness_deg=REAL_SBET_ROUGHNESS_DEG),
 }
 
 
@@ -126,6 +160,8 @@ class SimResult:
     config: str
     frame: LocalFrame
     truth_data: dict
+    control: str | None = None              # the surveyed control planes (n_control_planes > 0)
+    trajectory_accuracy: str | None = None  # the SBET's smrmsg accuracy file (not for "drift")
 
     def sensor(self, which="true"):
         """The "true" or "apriori" SensorModel."""
@@ -141,6 +177,19 @@ class SimResult:
         """True (or measured) trajectory states at times t; see :func:`flight_states`."""
         return flight_states(self.truth_data, strip, t, measured)
 
+    def true_correction(self, strip):
+        """The TrajectoryCorrection that takes strip ``strip``'s (0-based) recorded trajectory to the
+        true one (truth.json's "true_correction"; the white noise is no part of it)."""
+        from ..geo.trajectory_correction import TrajectoryCorrection
+
+        return TrajectoryCorrection.from_json(self.truth_data["flight_lines"][strip]["true_correction"])
+
+    @property
+    def files(self):
+        """Every file of the simulation."""
+        return [*self.strips, self.trajectory, self.truth, self.truth_points, self.config,
+                *(f for f in (self.control, self.trajectory_accuracy) if f)]
+
 
 def open_simulation(out_dir):
     """The SimResult of a simulation already written to out_dir."""
@@ -150,21 +199,34 @@ def open_simulation(out_dir):
     j = lambda name: os.path.join(out_dir, name)  # noqa: E731
     return SimResult(out_dir=out_dir, strips=[j(f) for f in truth["strips"]], trajectory=j(truth["trajectory"]),
                      truth=path, truth_points=j(truth["truth_points"]), config=j(truth["config"]),
-                     frame=frame_from_truth(truth), truth_data=truth)
+                     frame=frame_from_truth(truth), truth_data=truth,
+                     control=j(truth["control"]["file"]) if "control" in truth else None,
+                     trajectory_accuracy=j(truth["trajectory_accuracy"]) if "trajectory_accuracy" in truth else None)
 
 
-def config_sigmas(p):
-    """config.json's sigmas for preset parameters p: the simulated pulse noise, the drift's RMS as
-    the trajectory accuracy (nearly constant over a strip) and the small per-pulse remainder.
+def config_sigmas(p, trajectory_errors=None):
+    """config.json's sigmas for preset parameters p: the simulated pulse noise, the trajectory
+    accuracy and the per-pulse remainder. "drift": the drift's RMS (nearly constant over a strip)
+    and a small remainder; the other profiles: the RMS of their slow errors (constant and
+    wandering: ``trajectory_errors``, truth.json's) and their white noise.
 
     Only keys the configuration schema knows are given (the schema decides what the adjustment
     models)."""
-    pos = DRIFT_RMS * p["trajectory_drift_m"]
-    att = DRIFT_RMS * p["trajectory_drift_deg"]
-    vertical = np.hypot(pos, p["trajectory_height_offset_m"])
+    if trajectory_errors is None or trajectory_errors["profile"] in ("drift", "none"):
+        pos = DRIFT_RMS * p["trajectory_drift_m"]
+        att = DRIFT_RMS * p["trajectory_drift_deg"]
+        vertical = np.hypot(pos, p["trajectory_height_offset_m"])
+        noise = dict(TRAJECTORY_NOISE)
+    else:
+        slow = np.sqrt(np.square(trajectory_errors["total_sigma"]) - np.square(trajectory_errors["white_sigma"]))
+        pos, vertical, att, head = float(np.hypot(slow[0], slow[1]) / np.sqrt(2.0)), slow[2], slow[3], slow[5]
+        white = trajectory_errors["white_sigma"]
+        noise = {"position_noise_m": max(white[0], 1e-4), "attitude_noise_deg": max(white[3], 1e-5)}
     values = {"position_m": max(pos, 1e-4), "position_vertical_m": max(vertical, 1e-4),
-              "attitude_deg": max(att, 1e-5), "heading_deg": max(1.5 * att, 1e-5),
-              "range_m": p["range_noise_m"], "scan_angle_deg": p["scan_angle_noise_deg"], **TRAJECTORY_NOISE}
+              "attitude_deg": max(att, 1e-5),
+              "heading_deg": max(1.5 * att if trajectory_errors is None or trajectory_errors["profile"]
+                                 in ("drift", "none") else head, 1e-5),
+              "range_m": p["range_noise_m"], "scan_angle_deg": p["scan_angle_noise_deg"], **noise}
     return {k: float(v) for k, v in values.items() if k in CONFIG_DEFAULTS["sigmas"]}
 
 
@@ -176,6 +238,16 @@ def _preset(preset, overrides):
         if k not in p:
             raise ConfigError(f"overrides.{k}", f"unknown simulator parameter; known: {', '.join(sorted(p))}")
         p[k] = v
+    if p["trajectory_errors"] not in ERROR_PROFILES:
+        raise ConfigError("overrides.trajectory_errors",
+                          f"{p['trajectory_errors']!r} is not one of {', '.join(ERROR_PROFILES)}")
+    rough = p["attitude_roughness_deg"]
+    if rough is not None and (len(rough) != 3 or not all(0.0 <= float(r) < 1.0 for r in rough)):
+        raise ConfigError("overrides.attitude_roughness_deg",
+                          f"{rough!r}: expected null or three second-difference stds in degrees (0 to 1), "
+                          "e.g. [0.008, 0.002, 0.0009]")
+    if not isinstance(p["n_control_planes"], int) or not 0 <= p["n_control_planes"] <= 50:
+        raise ConfigError("overrides.n_control_planes", f"{p['n_control_planes']!r}: expected an integer 0..50")
     return p
 
 
@@ -219,6 +291,11 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
     buildings, bplanes, solids = _make_buildings(rng, p, terrain, taken, len(planes))
     planes += bplanes
     lines = _make_lines(np.random.default_rng([seed, 2]), p, frame, ct)
+    profile = p["trajectory_errors"]
+    _roughen(np.random.default_rng([seed, 5]), p, lines, p["error_white_deg"] if profile == "realistic" else 0.0)
+    trajectory_errors = {"profile": profile}
+    if profile in ("realistic", "constant"):
+        trajectory_errors = _realistic_errors(np.random.default_rng([seed, 7]), p, lines, seed)
     date = datetime.date(1980, 1, 6) + datetime.timedelta(days=7 * GPS_WEEK + int(FIRST_LINE_S // 86400))
     q_true = {"boresight_roll_deg": p["boresight_deg"][0], "boresight_pitch_deg": p["boresight_deg"][1],
               "boresight_heading_deg": p["boresight_deg"][2], "range_bias_m": p["range_bias_m"],
@@ -236,10 +313,14 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
         "scanner": {"pulse_rate_hz": p["pulse_rate_hz"], "scan_rate_hz": p["scan_rate_hz"],
                     "half_fov_deg": p["half_fov_deg"], "pattern": "triangle"},
         "scene": {"terrain": terrain_spec, "buildings": buildings, "walls_absorb": bool(p["flat"])},
-        "planes": planes, "flight_lines": lines,
+        "planes": planes, "flight_lines": lines, "trajectory_errors": trajectory_errors,
         "strips": [ln["file"] for ln in lines], "trajectory": "trajectory.out",
         "truth_points": "truth_points.npz", "config": "config.json",
     }
+    for line in lines:
+        line["true_correction"] = true_trajectory_correction(line).to_json()
+    if profile not in ("drift", "none"):
+        truth["trajectory_accuracy"] = SMRMSG_FILE
     true_sensor = sensor_from_truth(truth, "true")
     apriori = sensor_from_truth(truth, "apriori")
     arrays = {}
@@ -260,17 +341,40 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
     progress.update(0.96, "writing trajectory, truth and config")
     files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config")}
     files["truth"] = os.path.join(out_dir, "truth.json")
+    if "trajectory_accuracy" in truth:
+        files["trajectory_accuracy"] = os.path.join(out_dir, truth["trajectory_accuracy"])
+    control_ids = choose_control_planes(planes, [arrays[f"{ln['name']}_plane_id"] for ln in lines],
+                                        p["n_control_planes"])
+    if control_ids:
+        files["control"] = os.path.join(out_dir, CONTROL_FILE)
+        truth["control"] = {"file": CONTROL_FILE, "plane_ids": control_ids, "sigma_m": p["control_sigma_m"],
+                            "points_per_plane": 0}
     written.extend(files.values())
     np.concatenate(sbet).astype("<f8").tofile(files["trajectory"])
+    if "trajectory_accuracy" in files:
+        np.concatenate([_smrmsg_records(ln, trajectory_errors) for ln in lines]).astype("<f8").tofile(
+            files["trajectory_accuracy"])
+    if control_ids:
+        srng = np.random.default_rng([seed, 8])
+        by_id = {q["id"]: q for q in planes}
+        rows = []
+        for i in control_ids:
+            pts = survey_points(srng, by_id[i], p["control_sigma_m"])
+            xs, ys, zs = ct.from_ecef(frame.to_ecef(pts))
+            rows += [(f"CP{i}", x, y, z, p["control_sigma_m"]) for x, y, z in zip(xs, ys, zs)]
+        truth["control"]["points_per_plane"] = len(rows) // len(control_ids)
+        write_control_csv(files["control"], rows)
     np.savez(files["truth_points"], **arrays)
     config = {
         "command": "calibrate", "strips": list(truth["strips"]), "trajectory": truth["trajectory"],
         "trajectory_format": "sbet", "time_system": "week_seconds", "gps_week": GPS_WEEK,
         "lever_arm": list(p["lever_arm_m"]), "mounting_deg": list(p["mounting_deg"]),
         "boresight_deg": [0.0, 0.0, 0.0], "range_bias_m": 0.0, "scan_angle_bias_deg": 0.0,
-        "sigmas": config_sigmas(p),
+        "sigmas": config_sigmas(p, trajectory_errors),
         "out": config_out, "seed": seed, "preset": preset,
     }
+    if control_ids:
+        config["planes"] = {"control": CONTROL_FILE}
     with open(files["config"], "w", encoding="utf-8") as fh:
         json.dump(config, fh, indent=2)
     with open(files["truth"], "w", encoding="utf-8") as fh:
@@ -281,6 +385,6 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
 
 def existing_outputs(out_dir):
     """Simulator outputs already present in out_dir."""
-    names = ["truth.json", "trajectory.out", "truth_points.npz", "config.json"]
+    names = ["truth.json", "trajectory.out", SMRMSG_FILE, CONTROL_FILE, "truth_points.npz", "config.json"]
     found = [os.path.join(out_dir, n) for n in names if os.path.exists(os.path.join(out_dir, n))]
     return found + sorted(glob.glob(os.path.join(out_dir, "strip_*.las")))

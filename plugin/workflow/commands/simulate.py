@@ -16,11 +16,22 @@ def add_arguments(p):
     add_out_arg(p)
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0); same seed, same files")
     p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="small (tests), medium (demo, default) or flat (flat terrain and roofs only)")
+                   help="small (tests), medium (demo, default), flat (flat terrain and roofs only) or realistic "
+                        "(5 strips as hard as a real flight: attitude as rough as a 200 Hz SBET, GNSS/INS errors "
+                        "that wander within and between strips)")
+    p.add_argument("--trajectory-errors", choices=["drift", "realistic", "constant", "none"], default=None,
+                   help="the trajectory-error profile (default: the preset's; realistic: constant offsets per "
+                        "strip, wanders of 3-30 s and 60-600 s, white noise; writes an smrmsg accuracy file)")
+    p.add_argument("--control-planes", type=int, default=None, metavar="N",
+                   help="write N surveyed control planes to control.csv and point config.json at it (default 0)")
 
 
 def config_from_args(args):
     cfg = {"out": args.out, "seed": args.seed, "preset": args.preset}
+    for key, value in (("sim_trajectory_errors", getattr(args, "trajectory_errors", None)),
+                       ("sim_control_planes", getattr(args, "control_planes", None))):
+        if value is not None:
+            cfg[key] = value
     if getattr(args, "overwrite", None):
         cfg["overwrite"] = True
     return cfg
@@ -38,18 +49,21 @@ def run(cfg, progress):
         raise OutputError(f"{out} already holds a simulation ({os.path.basename(old[0])}"
                           f"{' and more' if len(old) > 1 else ''}): use --overwrite or another --out")
     name = os.path.basename(os.path.abspath(out))
+    overrides = {k: cfg[c] for k, c in (("trajectory_errors", "sim_trajectory_errors"),
+                                        ("n_control_planes", "sim_control_planes")) if cfg.get(c) is not None}
     with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
         simulate(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
-                 config_out=os.path.join("..", name + "_calibration"))
+                 overrides=overrides, config_out=os.path.join("..", name + "_calibration"))
     sim = open_simulation(os.path.abspath(out))
-    kept = set(sim.strips) | {sim.trajectory, sim.truth, sim.truth_points, sim.config}
+    kept = set(sim.files)
     for stale in set(map(os.path.abspath, old)) - kept:
         os.unlink(stale)       # strips of an overwritten simulation that had more lines
     truth = sim.truth_data
     return {
         "command": NAME, "out": sim.out_dir, "preset": preset, "seed": truth["seed"],
         "strips": sim.strips, "trajectory": sim.trajectory, "truth": sim.truth,
-        "truth_points": sim.truth_points, "config": sim.config,
+        "truth_points": sim.truth_points, "config": sim.config, "control": sim.control,
+        "trajectory_accuracy": sim.trajectory_accuracy, "trajectory_errors": truth["trajectory_errors"]["profile"],
         "n_points": [ln["n_points"] for ln in truth["flight_lines"]],
         "n_planes": len(truth["planes"]), "n_buildings": len(truth["scene"]["buildings"]),
         "true": truth["true"],
@@ -66,7 +80,10 @@ def summary(result):
              "scan-angle offset {:+.4f} deg".format(t["boresight_roll_deg"], t["boresight_pitch_deg"],
                                                    t["boresight_heading_deg"], t["range_bias_m"],
                                                    t["scan_angle_bias_deg"]),
-             f"  trajectory: {result['trajectory']}",
+             f"  trajectory: {result['trajectory']} (errors: {result.get('trajectory_errors', 'drift')}"
+             + (f"; accuracy: {os.path.basename(result['trajectory_accuracy'])})" if result.get("trajectory_accuracy")
+                else ")"),
+             *([f"  control:    {result['control']}"] if result.get("control") else []),
              f"  truth:      {result['truth']} and {os.path.basename(result['truth_points'])}",
              f"  calibrate:  python3 -m plugin.cli calibrate --config {result['config']}"]
     return "\n".join(lines)
