@@ -1,6 +1,6 @@
 # Convenience targets; the README's two commands (scripts/demo.sh, scripts/test.sh) need no make.
 PY := .venv/bin/python
-.PHONY: setup test demo bench bench-quick package lint clean
+.PHONY: setup test demo bench bench-quick accuracy accuracy-quick package lint clean
 
 setup:
 	bash scripts/setup.sh
@@ -16,6 +16,13 @@ bench: setup
 
 bench-quick: setup
 	. scripts/env.sh && $(PY) -m bench.run --quick
+
+# the accuracy run: 24 realistic + 8 constant-error flights, two at a time (README's accuracy table)
+accuracy: setup
+	. scripts/env.sh && $(PY) -m bench.accuracy --jobs 2 --readme
+
+accuracy-quick: setup
+	. scripts/env.sh && $(PY) -m bench.accuracy --quick
 
 package: setup
 	$(PY) scripts/package.py

@@ -1,0 +1,87 @@
+"""The contract of `make accuracy` (bench/accuracy.py) on two small flights: it runs, its table has
+every column, and its point-to-plane reference recovers a known bore-sight exactly."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bench import accuracy
+
+SMALL = accuracy.SIZES["quick"]
+
+
+@pytest.fixture(scope="module")
+def rows(tmp_path_factory):
+    work = str(tmp_path_factory.mktemp("accuracy"))
+    # seed 1001 is odd: the realistic flight has control planes
+    return [accuracy.run_seed(work, 1001, "realistic", SMALL), accuracy.run_seed(work, 1500, "constant", SMALL)]
+
+
+def test_a_seed_is_simulated_calibrated_and_compared(rows):
+    real, const = rows
+    for r in rows:
+        assert r["status"] == "ok", (r["status"], r.get("traceback"))
+        assert r["n_strips"] == 5 and r["n_points"] > 10_000 and r["n_planes"] >= 10
+        # the default set-up estimates the bore-sight and the range bias; the roll is the effective one
+        assert set(accuracy.BORESIGHT) | {"range_bias_m"} <= set(r["estimates"])
+        for e in r["estimates"].values():
+            assert e["error"] == pytest.approx(e["value"] - e["truth"])
+            if e["fixed"]:         # StripCal may fix what a small flight cannot determine, and says why
+                assert e["sigma"] is None and e["z"] is None and "determinable" in e["reason"]
+            else:
+                assert e["sigma"] > 0 and e["z"] == pytest.approx(e["error"] / e["sigma"])
+        roll = r["estimates"]["boresight_roll_deg"]
+        assert roll["truth"] == pytest.approx(r["true"]["boresight_roll_deg"] - r["true"]["scan_angle_bias_deg"])
+        rms = r["rms"]
+        assert rms["true_parameters"] < rms["delivered"] and rms["corrected"] < rms["delivered"]
+        assert rms["ratio"] == pytest.approx(rms["corrected"] / rms["true_parameters"])
+        assert len(r["trajectory"]["true_rms"]) == 6 and len(r["trajectory"]["residual_rms"]) == 6
+    assert real["control_planes"] == accuracy.CONTROL_PLANES
+    assert const["control_planes"] == 0 and "reference" not in real
+    ref = const["reference"]
+    assert ref["n_planes"] >= 5 and set(ref["errors"]) == set(accuracy.BORESIGHT) | {"range_bias_m"}
+    # both solvers land near the truth on the same planes (their errors: milli-degrees)
+    for p in accuracy.BORESIGHT:
+        assert abs(ref["errors"][p]) < 0.05
+        assert abs(const["estimates"][p]["error"]) < 0.05 or const["estimates"][p]["fixed"]
+
+
+def test_the_table_has_every_column(rows, tmp_path):
+    summary = accuracy.summarize(rows)
+    doc = {"meta": {"date": "today", "command": "test", "duration_s": 1.0, "commit": None, "jobs": 1,
+                    "machine": {"cores": 2, "cpu": "cpu"}, "loadavg_start": [0.0], "loadavg_end": [0.0],
+                    "n_realistic": 1, "n_with_control": 1, "n_constant": 1, "flight": "5 strips"},
+           "summary": summary, "rows": rows}
+    text = accuracy.markdown(doc)
+    for col in ("RMS error", "Max abs error", "Median sigma", "RMS error/sigma", "Max abs error/sigma",
+                "Within 4 sigma", "Target met"):
+        assert col in text
+    for row in ("boresight_roll_deg", "boresight_pitch_deg", "boresight_heading_deg", "range_bias_m with 4 control",
+                "True calibration alone", "StripCal's corrected strips", "Left after StripCal's correction",
+                "Point-to-plane RMS error", "Targets met"):
+        assert row in text
+    assert set(summary["met"]) == {"boresight_within_0.002deg", "boresight_within_4sigma", "rms_z_0.65_to_1.5",
+                                   "range_bias_1cm_with_control", "corrected_no_further_than_truth",
+                                   "constant_errors_no_worse_than_reference"}
+    json.dumps(doc, default=float)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"a\n{accuracy.TABLE_START}\nold\n{accuracy.TABLE_END}\nb\n")
+    assert accuracy.write_readme(text, str(readme))
+    assert readme.read_text() == f"a\n{accuracy.TABLE_START}\n{text}{accuracy.TABLE_END}\nb\n"
+
+
+def test_reference_recovers_a_known_boresight_on_a_noise_free_flight(tmp_path):
+    from plugin.core.sim.simulator import simulate
+
+    truth = accuracy.true_calibration(5)
+    sim = simulate(str(tmp_path / "exact"), preset="realistic", seed=5,
+                   overrides=dict(truth, pulse_rate_hz=1500.0, n_buildings=30, trajectory_errors="none",
+                                  range_noise_m=0.0, scan_angle_noise_deg=0.0))
+    ids = [p["id"] for p in sim.truth_data["planes"] if p["kind"] != "wall"]
+    ref = accuracy.reference_solution(sim, ids, 5)
+    assert ref["n_planes"] >= 5
+    for p in accuracy.BORESIGHT:
+        assert abs(ref["errors"][p]) < 1e-6                  # degrees
+    assert abs(ref["errors"]["range_bias_m"]) < 1e-6 and ref["rms_m"] < 1e-6
+    assert np.isfinite(list(ref["sigma"].values())).all()
