@@ -29,6 +29,7 @@ import traceback
 import numpy as np
 
 from .common import ROOT, error_summary, git_commit, machine, now_iso
+from .run import _f
 
 PRESET = "realistic"
 SIZES = {
@@ -407,17 +408,6 @@ def summarize(rows):
     failed = [{"seed": r["seed"], "kind": r["kind"], "status": r["status"]} for r in rows if r["status"] != "ok"]
     return {"parameters": table, "strips": strips, "trajectory": traj, "constant_comparison": comparison,
             "met": met, "failed": failed}
-
-
-def _f(v, digits=3):
-    if v is None:
-        return "-"
-    a = abs(v)
-    if a == 0:
-        return "0"
-    if a < 1e-3 or a >= 1e4:
-        return f"{v:.2e}"
-    return f"{v:.{digits}g}"
 
 
 def _yes(ok):
