@@ -17,7 +17,7 @@ bench: setup
 bench-quick: setup
 	. scripts/env.sh && $(PY) -m bench.run --quick
 
-# the accuracy run: 24 realistic + 8 constant-error flights, two at a time (README's accuracy table)
+# the accuracy run: 24 realistic + 2 x 8 constant-error flights, two at a time (README's accuracy table)
 accuracy: setup
 	. scripts/env.sh && $(PY) -m bench.accuracy --jobs 2 --readme
 

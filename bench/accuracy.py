@@ -10,9 +10,10 @@ would (the simulator's config.json: the defaults plus the flight's files, lever 
 accuracies). Then it compares, per estimated parameter, the error with its sigma; the 3D RMS
 of the corrected strips against the true points with the RMS the true calibration alone gives
 on the same recorded trajectory; and the estimated trajectory corrections with the true ones.
-A second set of seeds has constant trajectory errors only: there StripCal's bore-sight errors
-stand beside those of a plain point-to-plane Gauss-Newton (bench/point_to_plane.py) on the
-tie planes StripCal found. Results: bench/accuracy-results.json and .md (the README's table,
+Two more sets of seeds have constant trajectory errors only (every component per strip; a
+height offset per strip only): there StripCal's bore-sight errors stand beside those of a plain
+point-to-plane Gauss-Newton with per-strip height offsets (bench/point_to_plane.py) on the tie
+planes StripCal found. Results: bench/accuracy-results.json and .md (the README's table,
 between the accuracy-table markers, with --readme).
 """
 
@@ -29,13 +30,18 @@ import traceback
 import numpy as np
 
 from .common import ROOT, error_summary, git_commit, machine, now_iso
-from .run import _f
+from .run import _cpu_seconds, _f, _other_cores
 
 PRESET = "realistic"
 SIZES = {
-    "full": {"seeds": 24, "constant_seeds": 8, "overrides": {}},
-    "quick": {"seeds": 2, "constant_seeds": 1, "overrides": {"pulse_rate_hz": 4000.0, "n_buildings": 50}},
+    "full": {"seeds": 24, "constant_seeds": 8, "height_seeds": 8, "overrides": {}},
+    "quick": {"seeds": 2, "constant_seeds": 1, "height_seeds": 0,
+              "overrides": {"pulse_rate_hz": 4000.0, "n_buildings": 50}},
 }
+#: the two comparisons with the point-to-plane reference: every component of the trajectory
+#: errors constant per strip, and only a height offset per strip (the reference's own model)
+COMPARISONS = {"constant": "constant offsets (east, north, up, roll, pitch, heading) per strip",
+               "height": "a constant height offset per strip only (the reference's model)"}
 CONTROL_PLANES = 4                       # on the odd seeds
 FIRST_SEED = 1000                        # seeds no test or demo uses
 MAX_POINTS_PER_PLANE_STRIP = 400         # the reference solver's sample (calibrate's default cap)
@@ -60,6 +66,8 @@ def flight_overrides(seed, kind, sizes):
     over = dict(sizes["overrides"], **true_calibration(seed))
     if kind == "constant":
         over["trajectory_errors"] = "constant"
+    elif kind == "height":
+        over.update(trajectory_errors="constant", error_constant_horizontal_factor=0.0, error_constant_deg=(0.0, 0.0))
     else:
         over["n_control_planes"] = CONTROL_PLANES if seed % 2 else 0
     return over
@@ -317,7 +325,7 @@ def run_seed(work, seed, kind, sizes, keep=False):
                     "n_obs": doc.get("n_points"), "converged": doc.get("converged"),
                     "warnings": list(doc.get("warnings", [])), "rms": strip_rms(sim, out),
                     "trajectory": trajectory_residuals(sim, doc)})
-        if kind == "constant":
+        if kind in COMPARISONS:
             matched = match_planes(doc, sim)
             row["reference"] = reference_solution(sim, matched, seed)
             row["reference"]["stripcal_planes_matched"] = [len(matched), len(doc["adjustment"]["planes"])]
@@ -385,15 +393,17 @@ def summarize(rows):
         traj = {"source": ok[0]["trajectory"]["source"],
                 "true_rms": np.sqrt(np.mean([np.square(r["trajectory"]["true_rms"]) for r in ok], axis=0)).tolist(),
                 "residual_rms": np.sqrt(np.mean([np.square(r["trajectory"]["residual_rms"]) for r in ok], axis=0)).tolist()}
-    const = [r for r in rows if r["status"] == "ok" and r["kind"] == "constant" and "reference" in r]
     comparison = {}
-    for p in BORESIGHT + ("range_bias_m",):
-        s = [r["estimates"][p]["error"] for r in const if p in r["estimates"]]
-        f = [r["reference"]["errors"][p] for r in const]
-        if s:
-            comparison[p] = {"n": len(s), "stripcal_rms": _rms(s), "reference_rms": _rms(f),
-                             "stripcal_max": float(np.max(np.abs(s))), "reference_max": float(np.max(np.abs(f))),
-                             "stripcal": s, "reference": f}
+    for kind in COMPARISONS:
+        const = [r for r in rows if r["status"] == "ok" and r["kind"] == kind and "reference" in r]
+        for p in BORESIGHT + ("range_bias_m",):
+            s = [r["estimates"][p]["error"] for r in const if p in r["estimates"]]
+            f = [r["reference"]["errors"][p] for r in const]
+            if s:
+                comparison.setdefault(kind, {})[p] = {
+                    "n": len(s), "stripcal_rms": _rms(s), "reference_rms": _rms(f),
+                    "stripcal_max": float(np.max(np.abs(s))), "reference_max": float(np.max(np.abs(f))),
+                    "stripcal": s, "reference": f}
     met = {
         "boresight_within_0.002deg": all(table[p].get("within_target") == table[p]["n"] for p in BORESIGHT if p in table),
         "boresight_within_4sigma": all(table[p]["within_4_sigma"] == table[p]["n"] for p in BORESIGHT if p in table),
@@ -403,7 +413,8 @@ def summarize(rows):
                                         == table["range_bias_m"]["with_control"]["n"]),
         "corrected_no_further_than_truth": strips["seeds_further_than_truth"] == 0 and bool(ok),
         "constant_errors_no_worse_than_reference": bool(comparison) and all(
-            c["stripcal_rms"] <= c["reference_rms"] for p, c in comparison.items() if p in BORESIGHT),
+            c["stripcal_rms"] <= c["reference_rms"] for table in comparison.values() for p, c in table.items()
+            if p in BORESIGHT),
     }
     failed = [{"seed": r["seed"], "kind": r["kind"], "status": r["status"]} for r in rows if r["status"] != "ok"]
     return {"parameters": table, "strips": strips, "trajectory": traj, "constant_comparison": comparison,
@@ -423,7 +434,9 @@ def markdown(doc):
     mc = m["machine"]
     lines = [f"Measured {m['date']} with `{m['command']}` ({m['duration_s'] / 60:.1f} min, commit {m['commit'] or '?'}, "
              f"{m['jobs']} job(s)) on {mc['cores']} cores {mc['cpu']}; load average {_f(m['loadavg_start'][0])} at "
-             f"the start, {_f(m['loadavg_end'][0])} at the end. {m['n_realistic']} flights of the realistic profile "
+             f"the start, {_f(m['loadavg_end'][0])} at the end"
+             + (f", other processes kept {_f(m['other_cores'])} cores busy on average" if m.get("other_cores") is not None
+                else "") + f". {m['n_realistic']} flights of the realistic profile "
              f"({m['n_with_control']} with {CONTROL_PLANES} control planes), {m['n_constant']} with constant "
              f"trajectory errors; {m['flight']}.", ""]
     if s["failed"]:
@@ -471,12 +484,35 @@ def markdown(doc):
     if cc:
         lines += ["", "| Constant trajectory errors only | Seeds | StripCal RMS error | Point-to-plane RMS error "
                   "| StripCal max | Point-to-plane max | StripCal no worse |", "|---|---|---|---|---|---|---|"]
-        for p, c in cc.items():
-            u = _unit(p)
-            lines.append(f"| {p} | {c['n']} | {_f(c['stripcal_rms'])} {u} | {_f(c['reference_rms'])} {u} | "
-                         f"{_f(c['stripcal_max'])} {u} | {_f(c['reference_max'])} {u} | "
-                         f"{_yes(c['stripcal_rms'] <= c['reference_rms']) if p in BORESIGHT else '-'} |")
+        for kind, table in cc.items():
+            for p, c in table.items():
+                u = _unit(p)
+                lines.append(f"| {p}, {COMPARISONS[kind]} | {c['n']} | {_f(c['stripcal_rms'])} {u} | "
+                             f"{_f(c['reference_rms'])} {u} | {_f(c['stripcal_max'])} {u} | {_f(c['reference_max'])} {u} | "
+                             f"{_yes(c['stripcal_rms'] <= c['reference_rms']) if p in BORESIGHT else '-'} |")
     lines += ["", "Targets met: " + "; ".join(f"{k.replace('_', ' ')}: {_yes(v)}" for k, v in s["met"].items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def seed_table(doc):
+    """One line per seed: errors (error/sigma) of the bore-sight and the range bias, RMS ratio."""
+    cols = BORESIGHT + ("range_bias_m",)
+    lines = ["| Flight | Seed | Control planes | " + " | ".join(f"{c} (error/sigma)" for c in cols)
+             + " | 3D RMS corrected / true calibration | Reference (point-to-plane) bore-sight errors |",
+             "|---|---|---|" + "---|" * len(cols) + "---|---|"]
+    for r in doc["rows"]:
+        if r["status"] != "ok":
+            lines.append(f"| {r['kind']} | {r['seed']} | | {r['status']} |" + " |" * (len(cols) + 1))
+            continue
+        cells = []
+        for c in cols:
+            e = r["estimates"].get(c)
+            cells.append("-" if e is None else (f"{e['error']:+.4f} (fixed)" if e["fixed"] else
+                                                 f"{e['error']:+.4f} ({e['z']:+.1f})"))
+        ref = r.get("reference", {}).get("errors")
+        ref_text = ", ".join(f"{ref[c]:+.4f}" for c in BORESIGHT) if ref else ""
+        lines.append(f"| {r['kind']} | {r['seed']} | {r['control_planes']} | " + " | ".join(cells)
+                     + f" | {r['rms']['ratio']:.3f} | {ref_text} |")
     return "\n".join(lines) + "\n"
 
 
@@ -494,11 +530,13 @@ def write_readme(text, path=os.path.join(ROOT, "README.md")):
 
 
 def run(work, sizes, seeds=None, constant_seeds=None, jobs=1, keep=False, progress=print):
-    """The rows of every seed (realistic first, then constant)."""
+    """The rows of every seed (realistic first, then the two constant-error kinds)."""
     n_real = sizes["seeds"] if seeds is None else seeds
     n_const = sizes["constant_seeds"] if constant_seeds is None else constant_seeds
+    n_height = sizes["height_seeds"] if constant_seeds is None else constant_seeds
     tasks = [(work, FIRST_SEED + i, "realistic", sizes, keep) for i in range(n_real)]
     tasks += [(work, FIRST_SEED + 500 + i, "constant", sizes, keep) for i in range(n_const)]
+    tasks += [(work, FIRST_SEED + 700 + i, "height", sizes, keep) for i in range(n_height)]
     rows = []
 
     def report(r):
@@ -527,16 +565,22 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.accuracy", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="2 + 1 small flights (about a minute)")
     p.add_argument("--seeds", type=int, help="realistic flights (default 24; quick 2)")
-    p.add_argument("--constant-seeds", type=int, help="flights with constant trajectory errors (default 8; quick 1)")
+    p.add_argument("--constant-seeds", type=int,
+                   help="flights of each constant-error kind (default 8 + 8: all components, heights only; quick 1 + 0)")
     p.add_argument("--jobs", type=int, default=1, help="flights at once (each calibrate is a process of its own)")
     p.add_argument("--keep", metavar="DIR", help="keep the flights and calibrations in DIR")
     p.add_argument("--out", help="results JSON (the Markdown beside it); default bench/accuracy-results.json "
                                  "(bench/accuracy-results-quick.json with --quick)")
     p.add_argument("--readme", action="store_true", help="write the table into README.md between its markers")
+    p.add_argument("--render", metavar="JSON", help="only write the Markdown (and README) again from a results JSON")
     args = p.parse_args(argv)
+    if args.render:
+        with open(args.render, encoding="utf-8") as fh:
+            doc = json.load(fh)
+        return _write(doc, args.render, args.readme)
     sizes = SIZES["quick" if args.quick else "full"]
     t0 = time.perf_counter()
-    date, load0 = now_iso(), os.getloadavg()
+    date, load0, cpu0 = now_iso(), os.getloadavg(), _cpu_seconds()
     if args.keep:
         os.makedirs(args.keep, exist_ok=True)
         rows = run(args.keep, sizes, args.seeds, args.constant_seeds, args.jobs, keep=True)
@@ -552,23 +596,29 @@ def main(argv=None):
     doc = {"meta": {"date": date, "command": "python -m bench.accuracy" + "".join(f" {a}" for a in (argv or sys.argv[1:])),
                     "quick": bool(args.quick), "duration_s": time.perf_counter() - t0, "commit": git_commit(),
                     "machine": machine(), "jobs": args.jobs, "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                    "other_cores": _other_cores(cpu0, time.perf_counter() - t0),
                     "n_realistic": sum(r["kind"] == "realistic" for r in rows),
                     "n_with_control": sum(r["kind"] == "realistic" and r.get("control_planes", 0) > 0 for r in rows),
-                    "n_constant": sum(r["kind"] == "constant" for r in rows), "flight": flight,
+                    "n_constant": sum(r["kind"] in COMPARISONS for r in rows), "flight": flight,
                     "targets": TARGETS, "preset": PRESET, "overrides": sizes["overrides"]},
            "summary": summarize(rows), "rows": rows}
     out = args.out or os.path.join(ROOT, "bench", "accuracy-results-quick.json" if args.quick else "accuracy-results.json")
-    text = markdown(doc)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out, "w", encoding="utf-8") as fh:
         json.dump(doc, fh, indent=1, default=float)
+    return _write(doc, out, args.readme)
+
+
+def _write(doc, out, readme):
+    """The Markdown beside the results JSON (summary, then one line per seed); the README's table."""
+    text = markdown(doc)
     md = os.path.splitext(out)[0] + ".md"
     with open(md, "w", encoding="utf-8") as fh:
-        fh.write(text)
+        fh.write(text + "\n## Per flight\n\n" + seed_table(doc))
     print()
     print(text)
     print(f"written: {out}, {md}")
-    if args.readme:
+    if readme:
         print("README.md table updated" if write_readme(text) else "README.md has no accuracy-table markers")
     return 0
 

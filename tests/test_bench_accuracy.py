@@ -65,6 +65,8 @@ def test_the_table_has_every_column(rows, tmp_path):
                                    "range_bias_1cm_with_control", "corrected_no_further_than_truth",
                                    "constant_errors_no_worse_than_reference"}
     json.dumps(doc, default=float)
+    per_seed = accuracy.seed_table(doc)
+    assert per_seed.count("\n") == 2 + len(rows) and "| realistic | 1001 | 4 |" in per_seed
     readme = tmp_path / "README.md"
     readme.write_text(f"a\n{accuracy.TABLE_START}\nold\n{accuracy.TABLE_END}\nb\n")
     assert accuracy.write_readme(text, str(readme))

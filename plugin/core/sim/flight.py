@@ -187,7 +187,8 @@ def _realistic_errors(rng, p, lines, seed):
     hf = p["error_heading_factor"]
     factor = np.array([1.0, 1.0, 1.0, 1.0, 1.0, hf])
     c_m, c_deg = rng.uniform(*p["error_constant_m"]), rng.uniform(*p["error_constant_deg"])
-    const_sigma = np.array([c_m] * 3 + [c_deg] * 3) * factor
+    hz = p["error_constant_horizontal_factor"]
+    const_sigma = np.array([hz * c_m, hz * c_m, c_m] + [c_deg] * 3) * factor
     bands = []
     if profile == "realistic":
         for k, periods in enumerate(p["error_wander_periods_s"]):

@@ -77,6 +77,7 @@ _BASE = {
     "trajectory_errors": "drift",
     "error_constant_m": (0.01, 0.02),           # sigma of the per-line constant offsets (east, north, up)
     "error_constant_deg": (0.0003, 0.0005),     # roll, pitch; heading times error_heading_factor
+    "error_constant_horizontal_factor": 1.0,    # east, north constants: this times the up one's sigma
     "error_wander_m": (0.01, 0.015),            # RMS of each of the two Gauss-Markov wanders
     "error_wander_deg": (0.0015, 0.0025),
     "error_wander_periods_s": ((3.0, 30.0), (60.0, 600.0)),   # their correlation times
