@@ -5,6 +5,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
+from ..core.options import OPTIONS, get
 from ..core.report.context import (
     Blunder,
     CrossSection,
@@ -30,7 +31,19 @@ def _unit(key):
     return key, "" if key != "range_scale" else "ppm"
 
 
-def parameter_rows(params):
+def _fixed_reason(name, reason, estimate):
+    """A parameter held fixed because the set-up left it at its default is not "fixed by the user"."""
+    from ..core.config import DEFAULT_ESTIMATE
+
+    if reason.startswith("fixed by the user") and estimate is not None and \
+            estimate.get(name) == DEFAULT_ESTIMATE.get(name) == "fixed":
+        return "fixed by default" + reason[len("fixed by the user"):]
+    return reason
+
+
+def parameter_rows(params, estimate=None):
+    """The report's parameter rows; ``estimate``: the set-up's parameter modes (to tell a
+    default from the user's choice)."""
     rows = []
     for key, p in params.items():
         name, unit = _unit(key)
@@ -38,7 +51,8 @@ def parameter_rows(params):
         rows.append(ParameterRow(
             name=name.replace("_", " "), unit=unit, apriori=p["apriori"] * f, estimate=p["value"] * f,
             sigma=None if p["sigma"] is None else p["sigma"] * f, t_statistic=p.get("t"),
-            significant=p.get("significant"), fixed=bool(p.get("fixed")), reason=p.get("reason") or ""))
+            significant=p.get("significant"), fixed=bool(p.get("fixed")),
+            reason=_fixed_reason(name, p.get("reason") or "", estimate)))
     return rows
 
 
@@ -130,9 +144,12 @@ def flight_lines(cal, inputs):
 
 
 def blunders(cal, inputs, limit=200):
+    """The report's list of rejected observations: the ``limit`` largest |w| (all are in
+    calibration.json; the report states the total, ``n_rejected``)."""
     res = cal["result"]
     rows = []
-    for r in res.rejected_points()[:limit]:
+    points = sorted(res.rejected_points(), key=lambda r: -abs(r["w"]) if r["w"] is not None else 0.0)
+    for r in points[:limit]:
         k = int(r["strip"])
         rows.append(Blunder(strip=inputs.strips[k].name, point=int(r["point_id"] % 10 ** 10),
                                plane_id=int(r["plane_id"]), w_statistic=r["w"] if r["w"] is not None else float("nan"),
@@ -140,35 +157,9 @@ def blunders(cal, inputs, limit=200):
     return rows
 
 
-def _g(v):
-    """Short display of a number or a list of numbers (4 significant digits)."""
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_g(x) for x in v) + "]"
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-
 def settings_rows(cfg):
-    s = {k: _g(v) if v is not None else None for k, v in cfg["sigmas"].items()}
-    cfg = dict(cfg, **{k: _g(cfg[k]) for k in ("lever_arm", "mounting_deg", "boresight_deg", "range_bias_m",
-                                                "scan_angle_bias_deg")})
-    rows = [
-        ("lever arm (x fwd, y right, z down)", f"{cfg['lever_arm']} m"),
-        ("mounting roll/pitch/heading", f"{cfg['mounting_deg']} deg"),
-        ("a priori bore-sight roll/pitch/heading", f"{cfg['boresight_deg']} deg"),
-        ("a priori range bias / scan-angle offset", f"{cfg['range_bias_m']} m / {cfg['scan_angle_bias_deg']} deg"),
-        ("sigma position (h / v)", f"{s['position_m']} / {s['position_vertical_m'] or s['position_m']} m"),
-        ("sigma attitude (roll, pitch / heading)", f"{s['attitude_deg']} / {s['heading_deg'] or s['attitude_deg']} deg"),
-        ("sigma range / scan angle", f"{s['range_m']} m / {s['scan_angle_deg']} deg"),
-        ("estimated", ", ".join(f"{k}: {v if isinstance(v, str) else 'prior'}" for k, v in cfg["estimate"].items())),
-        ("per-strip trajectory offsets", cfg["strip_offsets"]),
-        ("plane source", f"{cfg['planes']['source']} (max sigma {cfg['planes']['max_sigma_m']} m, "
-                         f"min {cfg['planes']['min_points']} points)"),
-        ("time system / GPS week", f"{cfg['time_system']} / {cfg['gps_week'] or 'from the LAS header'}"),
-        ("data snooping", f"{'on' if cfg['adjustment']['snooping'] else 'off'}, alpha {cfg['adjustment']['alpha']}"),
-        ("point correction", "shift model (within 15 micrometres of the exact chain)"
-         if cfg["output"].get("correction_method", "fast") == "fast" else "exact chain, point by point"),
-    ]
-    return rows
+    """The report's set-up table: (label, value in words) of every option the schema marks for it."""
+    return [(o.label, o.text(get(cfg, o.key))) for o in OPTIONS if o.report]
 
 
 def build_context(cfg, inputs, cal, outputs, corrected):
@@ -203,7 +194,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         software=library_versions(),
         inputs=files,
         settings=settings_rows(cfg),
-        parameters=parameter_rows(doc["parameters"]),
+        parameters=parameter_rows(doc["parameters"], cfg.get("estimate")),
         significance_note="two-sided t-test of (estimate - a priori) / sigma at alpha = 0.05",
         correlation=np.asarray(res.correlation), correlation_names=list(res.names),
         sigma0_apriori=1.0, sigma0_aposteriori=float(res.sigma0), dof=int(res.dof),
@@ -216,13 +207,20 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         cross_section=cs,
         planes=plane_footprints(cal, inputs), flight_lines=flight_lines(cal, inputs),
         crs_name=crs_name(inputs.crs.wkt),
-        blunders=blunders(cal, inputs), plane_flags=plane_flags,
+        blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")],
     )
 
 
-def write(path, cfg, inputs, cal, outputs, corrected):
-    write_report(path, build_context(cfg, inputs, cal, outputs, corrected))
+def write(path, cfg, inputs, cal, outputs, corrected, progress=None):
+    """Build the report's context and write the PDF, with progress per page."""
+    from ..core.progress import ensure
+
+    progress = ensure(progress)
+    progress.update(0.0, "report: collecting the results")
+    ctx = build_context(cfg, inputs, cal, outputs, corrected)
+    progress.check()
+    write_report(path, ctx, progress.sub(0.1, 1.0))
 

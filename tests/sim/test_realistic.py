@@ -250,8 +250,7 @@ def test_simulate_command_takes_the_profile_and_control(tmp_path, monkeypatch):
     out = str(tmp_path / "s")
     args = p.parse_args(["--out", out, "--preset", "small", "--trajectory-errors", "realistic", "--control-planes", "3"])
     over = cmd.config_from_args(args)
-    assert over == {"out": out, "seed": None, "preset": "small", "sim_trajectory_errors": "realistic",
-                    "sim_control_planes": 3}
+    assert over == {"out": out, "preset": "small", "sim_trajectory_errors": "realistic", "sim_control_planes": 3}
     cfg = load_config(None, command="simulate", **over)
     monkeypatch.setitem(PRESETS, "small", dict(PRESETS["small"], pulse_rate_hz=3000.0, n_buildings=10))
     res = cmd.run(cfg, ensure(None))

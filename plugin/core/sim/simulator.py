@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import DEFAULTS as CONFIG_DEFAULTS
+from ..atomic import atomic_write, atomic_write_json
 from ..errors import ConfigError
 from ..geo.crs import CrsTransformer
 from ..geo.frames import LocalFrame
@@ -32,7 +33,7 @@ from .flight import (
 )
 from .scan import _simulate_strip
 from .scene import _KIND_TERRAIN, _add_patches, _make_buildings, _make_terrain, _Terrain
-from .survey import CONTROL_FILE, choose_control_planes, survey_points, write_control_csv
+from .survey import CONTROL_FILE, choose_control_planes, control_csv, survey_points
 
 SMRMSG_FILE = "smrmsg_trajectory.out"     # the SBET's accuracy file (not for the "drift" profile)
 
@@ -145,7 +146,7 @@ def _write_las(path, pts, psid, wkt, date):
     las.classification = np.where(pts["kind"] == _KIND_TERRAIN, 2, 6).astype(np.uint8)
     las.point_source_id = np.full(pts["time"].size, psid, dtype=np.uint16)
     las.update_header()
-    las.write(path)
+    atomic_write(path, lambda fh: las.write(fh, do_compress=path.lower().endswith(".laz")))
 
 
 # --- the result ----------------------------------------------------------------------------------
@@ -351,10 +352,11 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
         truth["control"] = {"file": CONTROL_FILE, "plane_ids": control_ids, "sigma_m": p["control_sigma_m"],
                             "points_per_plane": 0}
     written.extend(files.values())
-    np.concatenate(sbet).astype("<f8").tofile(files["trajectory"])
+    records = np.concatenate(sbet).astype("<f8")
+    atomic_write(files["trajectory"], lambda fh: fh.write(records.tobytes()))
     if "trajectory_accuracy" in files:
-        np.concatenate([_smrmsg_records(ln, trajectory_errors) for ln in lines]).astype("<f8").tofile(
-            files["trajectory_accuracy"])
+        accuracy = np.concatenate([_smrmsg_records(ln, trajectory_errors) for ln in lines]).astype("<f8")
+        atomic_write(files["trajectory_accuracy"], lambda fh: fh.write(accuracy.tobytes()))
     if control_ids:
         srng = np.random.default_rng([seed, 8])
         by_id = {q["id"]: q for q in planes}
@@ -364,8 +366,9 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
             xs, ys, zs = ct.from_ecef(frame.to_ecef(pts))
             rows += [(f"CP{i}", x, y, z, p["control_sigma_m"]) for x, y, z in zip(xs, ys, zs)]
         truth["control"]["points_per_plane"] = len(rows) // len(control_ids)
-        write_control_csv(files["control"], rows)
-    np.savez(files["truth_points"], **arrays)
+        text = control_csv(rows)
+        atomic_write(files["control"], lambda fh: fh.write(text.encode("utf-8")))
+    atomic_write(files["truth_points"], lambda fh: np.savez(fh, **arrays))
     config = {
         "command": "calibrate", "strips": list(truth["strips"]), "trajectory": truth["trajectory"],
         "trajectory_format": "sbet", "time_system": "week_seconds", "gps_week": GPS_WEEK,
@@ -376,10 +379,8 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
     }
     if control_ids:
         config["planes"] = {"control": CONTROL_FILE}
-    with open(files["config"], "w", encoding="utf-8") as fh:
-        json.dump(config, fh, indent=2)
-    with open(files["truth"], "w", encoding="utf-8") as fh:
-        json.dump(truth, fh, indent=1)
+    atomic_write_json(files["config"], config, indent=2)
+    atomic_write_json(files["truth"], truth, indent=1)
     progress.update(1.0, f"simulated {n_lines} strips, {sum(ln['n_points'] for ln in lines)} points")
     return open_simulation(out_dir)
 

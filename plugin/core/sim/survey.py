@@ -61,9 +61,6 @@ def survey_points(rng, plane, sigma_m):
     return pts + rng.normal(0.0, sigma_m, pts.shape)
 
 
-def write_control_csv(path, rows):
+def control_csv(rows):
     """The surveyor's file: id,x,y,z,sigma_m (strip CRS, ellipsoidal heights), one row a point."""
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write("id,x,y,z,sigma_m\n")
-        for pid, x, y, z, s in rows:
-            fh.write(f"{pid},{x:.4f},{y:.4f},{z:.4f},{s:g}\n")
+    return "id,x,y,z,sigma_m\n" + "".join(f"{pid},{x:.4f},{y:.4f},{z:.4f},{s:g}\n" for pid, x, y, z, s in rows)

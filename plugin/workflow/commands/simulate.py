@@ -5,7 +5,7 @@ import os
 from ...core.errors import ConfigError, OutputError
 from ...core.io.staging import OutputStaging
 from ...core.sim.simulator import PRESETS, existing_outputs, open_simulation, simulate
-from ._common import add_out_arg
+from ._common import add_options, options_from_args
 
 NAME = "simulate"
 HELP = ("simulate a calibration flight with known bore-sight, range and scan-angle errors: LAS strips, "
@@ -13,28 +13,11 @@ HELP = ("simulate a calibration flight with known bore-sight, range and scan-ang
 
 
 def add_arguments(p):
-    add_out_arg(p)
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0); same seed, same files")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="small (tests), medium (demo, default), flat (flat terrain and roofs only) or realistic "
-                        "(5 strips as hard as a real flight: attitude as rough as a 200 Hz SBET, GNSS/INS errors "
-                        "that wander within and between strips)")
-    p.add_argument("--trajectory-errors", choices=["drift", "realistic", "constant", "none"], default=None,
-                   help="the trajectory-error profile (default: the preset's; realistic: constant offsets per "
-                        "strip, wanders of 3-30 s and 60-600 s, white noise; writes an smrmsg accuracy file)")
-    p.add_argument("--control-planes", type=int, default=None, metavar="N",
-                   help="write N surveyed control planes to control.csv and point config.json at it (default 0)")
+    add_options(p, NAME)
 
 
 def config_from_args(args):
-    cfg = {"out": args.out, "seed": args.seed, "preset": args.preset}
-    for key, value in (("sim_trajectory_errors", getattr(args, "trajectory_errors", None)),
-                       ("sim_control_planes", getattr(args, "control_planes", None))):
-        if value is not None:
-            cfg[key] = value
-    if getattr(args, "overwrite", None):
-        cfg["overwrite"] = True
-    return cfg
+    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
@@ -49,15 +32,15 @@ def run(cfg, progress):
         raise OutputError(f"{out} already holds a simulation ({os.path.basename(old[0])}"
                           f"{' and more' if len(old) > 1 else ''}): use --overwrite or another --out")
     name = os.path.basename(os.path.abspath(out))
-    overrides = {k: cfg[c] for k, c in (("trajectory_errors", "sim_trajectory_errors"),
-                                        ("n_control_planes", "sim_control_planes")) if cfg.get(c) is not None}
+    overrides = {}
+    if cfg.get("sim_trajectory_errors", "preset") != "preset":
+        overrides["trajectory_errors"] = cfg["sim_trajectory_errors"]
+    if cfg.get("sim_control_planes") is not None:
+        overrides["n_control_planes"] = cfg["sim_control_planes"]
     with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
         simulate(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
                  overrides=overrides, config_out=os.path.join("..", name + "_calibration"))
-    sim = open_simulation(os.path.abspath(out))
-    kept = set(sim.files)
-    for stale in set(map(os.path.abspath, old)) - kept:
-        os.unlink(stale)       # strips of an overwritten simulation that had more lines
+    sim = open_simulation(os.path.abspath(out))   # a previous simulation's extra files: removed by the commit
     truth = sim.truth_data
     return {
         "command": NAME, "out": sim.out_dir, "preset": preset, "seed": truth["seed"],
@@ -66,7 +49,7 @@ def run(cfg, progress):
         "trajectory_accuracy": sim.trajectory_accuracy, "trajectory_errors": truth["trajectory_errors"]["profile"],
         "n_points": [ln["n_points"] for ln in truth["flight_lines"]],
         "n_planes": len(truth["planes"]), "n_buildings": len(truth["scene"]["buildings"]),
-        "true": truth["true"],
+        "true": truth["true"], "notes": st.notes,
     }
 
 
