@@ -367,6 +367,7 @@ TYPES = {
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,
     "output.correction_method": str,
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
+    "sim_trajectory_errors": str, "sim_control_planes": (int, None),
 }
 
 
