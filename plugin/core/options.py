@@ -485,10 +485,19 @@ OPTIONS = (
     Option("overwrite", Boolean(), False, "Replace earlier results",
            "replace the results of an earlier run in the output folder", WRITE,
            cli="--overwrite", processing="OVERWRITE", dock="overwriteCheck"),
-    Option("preset", Choice(("small", "medium", "flat", "static", "static-range")), "medium", "Simulated data set",
-           "small (tests), medium (demo) or flat (flat terrain and roofs only); static: the seed's laboratory test "
-           "(fixed mirror, its nine targets, 1,355 samples each), static-range: eight targets from 80 to 1,600 m",
-           ("simulate", "demo"), cli="--preset"),
+    Option("preset", Choice(("small", "medium", "flat", "realistic", "static", "static-range")), "medium", "Simulated data set",
+           "small (tests), medium (demo), flat (flat terrain and roofs only) or realistic (5 strips as hard as a "
+           "real flight: attitude as rough as a 200 Hz SBET, GNSS/INS errors that wander within and between "
+           "strips); static: the seed's laboratory test (fixed mirror, its nine targets, 1,355 samples each), "
+           "static-range: eight targets from 80 to 1,600 m", ("simulate", "demo"), cli="--preset"),
+    Option("sim_trajectory_errors", Choice(("preset", "drift", "realistic", "constant", "none")), "preset",
+           "Simulated trajectory errors",
+           "the trajectory-error profile: preset (the preset's), drift, realistic (constant offsets per strip, "
+           "wanders of 3-30 s and 60-600 s, white noise; with an smrmsg accuracy file), constant or none",
+           ("simulate",), cli="--trajectory-errors"),
+    Option("sim_control_planes", Integer(0, 50, nullable=True), None, "Simulated control planes",
+           "surveyed control planes written to control.csv, which config.json then names", ("simulate",),
+           cli="--control-planes", metavar="N", none_text="the preset's (0)"),
     Option("seed", Integer(0, 2 ** 32 - 1), 0, "Random seed", "random seed; same seed, same files",
            ("simulate", "demo"),
            cli="--seed"),

@@ -35,15 +35,21 @@ def run(cfg, progress):
         raise OutputError(f"{out} already holds a simulation ({os.path.basename(old[0])}"
                           f"{' and more' if len(old) > 1 else ''}): use --overwrite or another --out")
     name = os.path.basename(os.path.abspath(out))
+    overrides = {}
+    if cfg.get("sim_trajectory_errors", "preset") != "preset":
+        overrides["trajectory_errors"] = cfg["sim_trajectory_errors"]
+    if cfg.get("sim_control_planes") is not None:
+        overrides["n_control_planes"] = cfg["sim_control_planes"]
     with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
         simulate(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
-                 config_out=os.path.join("..", name + "_calibration"))
-    sim = open_simulation(os.path.abspath(out))   # a previous simulation's extra strips: removed by the commit
+                 overrides=overrides, config_out=os.path.join("..", name + "_calibration"))
+    sim = open_simulation(os.path.abspath(out))   # a previous simulation's extra files: removed by the commit
     truth = sim.truth_data
     return {
         "command": NAME, "out": sim.out_dir, "preset": preset, "seed": truth["seed"],
         "strips": sim.strips, "trajectory": sim.trajectory, "truth": sim.truth,
-        "truth_points": sim.truth_points, "config": sim.config,
+        "truth_points": sim.truth_points, "config": sim.config, "control": sim.control,
+        "trajectory_accuracy": sim.trajectory_accuracy, "trajectory_errors": truth["trajectory_errors"]["profile"],
         "n_points": [ln["n_points"] for ln in truth["flight_lines"]],
         "n_planes": len(truth["planes"]), "n_buildings": len(truth["scene"]["buildings"]),
         "true": truth["true"], "notes": st.notes,
@@ -93,7 +99,10 @@ def summary(result):
              "scan-angle offset {:+.4f} deg".format(t["boresight_roll_deg"], t["boresight_pitch_deg"],
                                                    t["boresight_heading_deg"], t["range_bias_m"],
                                                    t["scan_angle_bias_deg"]),
-             f"  trajectory: {result['trajectory']}",
+             f"  trajectory: {result['trajectory']} (errors: {result.get('trajectory_errors', 'drift')}"
+             + (f"; accuracy: {os.path.basename(result['trajectory_accuracy'])})" if result.get("trajectory_accuracy")
+                else ")"),
+             *([f"  control:    {result['control']}"] if result.get("control") else []),
              f"  truth:      {result['truth']} and {os.path.basename(result['truth_points'])}",
              f"  calibrate:  python3 -m plugin.cli calibrate --config {result['config']}"]
     return "\n".join(lines)
