@@ -111,22 +111,26 @@ class _Terrain:
 
     def intersect(self, o, d):
         """Ray parameter of the terrain hit: bracketed Newton on f(s) = z_ray - z_terrain, which
-        falls monotonically since the rays are steeper than the terrain (one root)."""
+        falls monotonically since the rays are steeper than the terrain (one root); each ray
+        stops once its step is below 1e-9 m."""
         lo = (o[:, 2] - self.zmax) / -d[:, 2]
         hi = (o[:, 2] - self.zmin) / -d[:, 2]
         s = 0.5 * (lo + hi)
+        act = np.arange(s.size)
         for _ in range(60):
-            x, y = o[:, 0] + s * d[:, 0], o[:, 1] + s * d[:, 1]
+            oa, da, sa = o[act], d[act], s[act]
+            x, y = oa[:, 0] + sa * da[:, 0], oa[:, 1] + sa * da[:, 1]
             z, gx, gy, _ = self.height(x, y)
-            fs = o[:, 2] + s * d[:, 2] - z
-            lo = np.where(fs > 0, s, lo)
-            hi = np.where(fs <= 0, s, hi)
-            step = fs / (d[:, 2] - gx * d[:, 0] - gy * d[:, 1])
-            new = s - step
-            out = (new < lo) | (new > hi)
-            new[out] = 0.5 * (lo[out] + hi[out])
-            s = new
-            if (np.abs(step) < 1e-9).all() and not out.any():
+            fs = oa[:, 2] + sa * da[:, 2] - z
+            la = np.where(fs > 0, sa, lo[act])
+            ha = np.where(fs <= 0, sa, hi[act])
+            step = fs / (da[:, 2] - gx * da[:, 0] - gy * da[:, 1])
+            new = sa - step
+            out = (new < la) | (new > ha)
+            new[out] = 0.5 * (la[out] + ha[out])
+            s[act], lo[act], hi[act] = new, la, ha
+            act = act[(np.abs(step) >= 1e-9) | out]
+            if act.size == 0:
                 break
         resid = np.abs(o[:, 2] + s * d[:, 2] - self.height(o[:, 0] + s * d[:, 0], o[:, 1] + s * d[:, 1])[0])
         if resid.max() > 1e-6:

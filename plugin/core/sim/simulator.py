@@ -25,7 +25,7 @@ from .flight import (
     flight_states,
     frame_from_truth,
 )
-from .scan import _simulate_strip
+from .scan import _simulate_strip, scan_chunks
 from .scene import _KIND_TERRAIN, _add_patches, _make_buildings, _make_terrain, _Terrain
 
 ORIGIN_DEG = (47.4, 8.5, 400.0)          # lat, lon (deg), ellipsoidal height (m) of frame L
@@ -86,31 +86,64 @@ def sensor_from_truth(truth, which="true"):
         scan_angle_bias_deg=q["scan_angle_bias_deg"])
 
 
-def _write_las(path, pts, psid, wkt, date):
+def _las_header(wkt, date, offsets):
     """LAS 1.2, point format 1, scale 1 mm, GPS seconds of week, OGC WKT VLR."""
     import laspy
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
     header = laspy.LasHeader(point_format=1, version="1.2")
-    xyz = np.column_stack([pts["x_las"], pts["y_las"], pts["z_las"]])
     header.scales = np.array([0.001, 0.001, 0.001])
-    header.offsets = np.r_[np.floor(xyz[:, :2].min(axis=0) / 1000.0) * 1000.0, 0.0]
+    header.offsets = np.asarray(offsets, dtype=float)
     header.creation_date = date
     header.system_identifier = "StripCal simulator"
     header.generating_software = "StripCal simulate"
     header.vlrs.append(WktCoordinateSystemVlr(wkt))
-    las = laspy.LasData(header)
+    return header
+
+
+def _fill(rec, pts, psid, header):
+    """The point record fields of the simulated pulses ``pts``."""
+    xyz = np.column_stack([pts["x_las"], pts["y_las"], pts["z_las"]])
     ints = np.round((xyz - header.offsets) / header.scales).astype(np.int32)
-    las.X, las.Y, las.Z = ints[:, 0], ints[:, 1], ints[:, 2]
-    las.gps_time = pts["time"]
-    las.intensity = pts["intensity"]
-    las.return_number = np.ones(pts["time"].size, dtype=np.uint8)
-    las.number_of_returns = np.ones(pts["time"].size, dtype=np.uint8)
-    las.scan_angle_rank = np.clip(np.round(np.degrees(pts["theta_measured"])), -90, 90).astype(np.int8)
-    las.classification = np.where(pts["kind"] == _KIND_TERRAIN, 2, 6).astype(np.uint8)
-    las.point_source_id = np.full(pts["time"].size, psid, dtype=np.uint16)
+    rec.X, rec.Y, rec.Z = ints[:, 0], ints[:, 1], ints[:, 2]
+    n = pts["time"].size
+    rec.gps_time = pts["time"]
+    rec.intensity = pts["intensity"]
+    rec.return_number = np.ones(n, dtype=np.uint8)
+    rec.number_of_returns = np.ones(n, dtype=np.uint8)
+    rec.scan_angle_rank = np.clip(np.round(np.degrees(pts["theta_measured"])), -90, 90).astype(np.int8)
+    rec.classification = np.where(pts["kind"] == _KIND_TERRAIN, 2, 6).astype(np.uint8)
+    rec.point_source_id = np.full(n, psid, dtype=np.uint16)
+
+
+def _write_las(path, pts, psid, wkt, date):
+    """One strip's points in one piece; offsets from the coordinates' minima."""
+    import laspy
+
+    xy = np.column_stack([pts["x_las"], pts["y_las"]])
+    header = _las_header(wkt, date, np.r_[np.floor(xy.min(axis=0) / 1000.0) * 1000.0, 0.0])
+    las = laspy.LasData(header)
+    _fill(las, pts, psid, header)
     las.update_header()
     las.write(path)
+
+
+def _write_las_chunks(path, chunks, psid, wkt, date, line, p):
+    """One strip written chunk by chunk (memory bounded); offsets from the flight line's ends
+    less a swath's width. Returns the number of points."""
+    import laspy
+
+    swath = line["altitude_l_m"] * np.tan(np.radians(p["half_fov_deg"])) + 500.0
+    ends = np.array([line["start_utm"][:2], line["end_utm"][:2]])
+    header = _las_header(wkt, date, np.r_[np.floor((ends.min(axis=0) - swath) / 1000.0) * 1000.0, 0.0])
+    count = 0
+    with laspy.open(path, mode="w", header=header) as writer:
+        for pts in chunks:
+            rec = laspy.ScaleAwarePointRecord.zeros(pts["time"].size, header=header)
+            _fill(rec, pts, psid, header)
+            writer.write_points(rec)
+            count += pts["time"].size
+    return count
 
 
 # --- the result ----------------------------------------------------------------------------------
@@ -133,6 +166,9 @@ class SimResult:
 
     def points(self, strip):
         """The truth_points arrays of strip ``strip`` (0-based), keys without the prefix."""
+        if self.truth_points is None:
+            raise ConfigError("truth_points", f"{self.out_dir} was simulated without truth_points.npz "
+                              "(simulate(..., truth_points=False))")
         name = self.truth_data["flight_lines"][strip]["name"] + "_"
         with np.load(self.truth_points) as z:
             return {k[len(name):]: z[k] for k in z.files if k.startswith(name)}
@@ -149,7 +185,7 @@ def open_simulation(out_dir):
         truth = json.load(fh)
     j = lambda name: os.path.join(out_dir, name)  # noqa: E731
     return SimResult(out_dir=out_dir, strips=[j(f) for f in truth["strips"]], trajectory=j(truth["trajectory"]),
-                     truth=path, truth_points=j(truth["truth_points"]), config=j(truth["config"]),
+                     truth=path, truth_points=j(truth["truth_points"]) if truth["truth_points"] else None, config=j(truth["config"]),
                      frame=frame_from_truth(truth), truth_data=truth)
 
 
@@ -179,13 +215,16 @@ def _preset(preset, overrides):
     return p
 
 
-def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, config_out=None):
+def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, config_out=None, truth_points=True):
     """Simulate a calibration flight into out_dir (see the module docstring); returns SimResult.
 
     ``overrides`` replaces preset parameters (keys of PRESETS[preset]). ``config_out`` is the
     calibration output folder written into config.json, relative to out_dir (default: the
     sibling ``../<out_dir name>_calibration``, since calibrate never writes into an input
-    folder). Deterministic for a seed. On cancel or error the files written so far are removed."""
+    folder). Deterministic for a seed. On cancel or error the files written so far are removed.
+    ``truth_points=False`` writes no truth_points.npz and streams each strip to its file chunk
+    by chunk (memory bounded: for big flights; the same points, LAS offsets from the flight
+    line instead of the points' minima)."""
     progress = ensure(progress)
     p = _preset(preset, overrides)
     if config_out is None:
@@ -193,7 +232,7 @@ def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, con
     os.makedirs(out_dir, exist_ok=True)
     written = []
     try:
-        return _simulate(out_dir, preset, p, int(seed), progress, written, config_out)
+        return _simulate(out_dir, preset, p, int(seed), progress, written, config_out, truth_points)
     except BaseException:
         for f in written:
             if os.path.exists(f):
@@ -201,7 +240,7 @@ def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, con
         raise
 
 
-def _simulate(out_dir, preset, p, seed, progress, written, config_out):
+def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_truth_points=True):
     from osgeo import osr
 
     srs = osr.SpatialReference()
@@ -238,7 +277,7 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
         "scene": {"terrain": terrain_spec, "buildings": buildings, "walls_absorb": bool(p["flat"])},
         "planes": planes, "flight_lines": lines,
         "strips": [ln["file"] for ln in lines], "trajectory": "trajectory.out",
-        "truth_points": "truth_points.npz", "config": "config.json",
+        "truth_points": "truth_points.npz" if with_truth_points else None, "config": "config.json",
     }
     true_sensor = sensor_from_truth(truth, "true")
     apriori = sensor_from_truth(truth, "apriori")
@@ -247,9 +286,14 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
     n_lines = len(lines)
     for k, line in enumerate(lines):
         sub = progress.sub(0.95 * k / n_lines, 0.95 * (k + 1) / n_lines)
-        pts = _simulate_strip(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, sub)
         path = os.path.join(out_dir, line["file"])
         written.append(path)
+        if not with_truth_points:
+            chunks = scan_chunks(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, sub)
+            line["n_points"] = _write_las_chunks(path, chunks, line["point_source_id"], wkt, date, line, p)
+            sbet.append(_sbet_records(line, frame))
+            continue
+        pts = _simulate_strip(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, sub)
         _write_las(path, pts, line["point_source_id"], wkt, date)
         line["n_points"] = int(pts["time"].size)
         for key in ("x", "y", "z", "x_las", "y_las", "z_las", "time", "rho_true", "theta_true",
@@ -258,11 +302,12 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out):
         sbet.append(_sbet_records(line, frame))
         progress.check()
     progress.update(0.96, "writing trajectory, truth and config")
-    files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config")}
+    files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config") if truth[k]}
     files["truth"] = os.path.join(out_dir, "truth.json")
     written.extend(files.values())
     np.concatenate(sbet).astype("<f8").tofile(files["trajectory"])
-    np.savez(files["truth_points"], **arrays)
+    if with_truth_points:
+        np.savez(files["truth_points"], **arrays)
     config = {
         "command": "calibrate", "strips": list(truth["strips"]), "trajectory": truth["trajectory"],
         "trajectory_format": "sbet", "time_system": "week_seconds", "gps_week": GPS_WEEK,
