@@ -80,6 +80,10 @@ DEFAULTS = {
         "min_points": 30,
         "min_extent_m": 2.0,
         "max_points_per_plane_strip": 400,
+        # --- scale helper (issue 14): to be ported into the option schema ---
+        # calibrate reads each strip thinned to one point per cube of this size (m; 0: every
+        # point): the plane search then sees about the same density from 1 to 500 pts/m2
+        "thin_cell_m": 0.5,
     },
     "adjustment": {
         "max_iterations": 20,
@@ -272,6 +276,8 @@ def validate(cfg):
         if not isinstance(p[k], int) or isinstance(p[k], bool) or p[k] < 3:
             raise ConfigError(f"planes.{k}", f"expected an integer >= 3, got {p[k]!r}")
     p["min_extent_m"] = _check_number("planes.min_extent_m", p["min_extent_m"], 0.0, 1000.0, unit=" m")
+    # --- scale helper (issue 14) ---
+    p["thin_cell_m"] = _check_number("planes.thin_cell_m", p["thin_cell_m"], 0.0, 10.0, unit=" m")
     if p["height_range"] is not None:
         hr = p["height_range"]
         if not isinstance(hr, (list, tuple)) or len(hr) != 2 or not all(_is_number(v) for v in hr) or hr[0] >= hr[1]:

@@ -159,6 +159,32 @@ def reconstruct(strip, traj, sensor, crs=None, time_system="auto", gps_week=None
     are counted (``n_outside``, ``coverage`` report); no time overlap raises
     :class:`TimeSystemError` (both ranges and the likely cause), no point inside
     :class:`TrajectoryError`."""
+    head, chunks = reconstruct_chunks(strip, traj, sensor, crs, time_system, gps_week, time_offset_s,
+                                      max_gap_s, progress, strip_id, chunk)
+    n = head.n
+    nan3 = np.full((n, 3), np.nan)
+    obs = Observations(
+        strip=head.strip, name=head.name, time=head.time, pos_ecef=nan3.copy(),
+        lat=np.full(n, np.nan), lon=np.full(n, np.nan), h=np.full(n, np.nan), roll=np.full(n, np.nan),
+        pitch=np.full(n, np.nan), heading=np.full(n, np.nan), rho=np.full(n, np.nan),
+        theta=np.full(n, np.nan), along=np.full(n, np.nan), point_ecef=nan3, valid=head.valid.copy(),
+        index=head.index, time_info=head.time_info, coverage=head.coverage, crs_wkt=head.crs_wkt,
+        scan_angle_las=head.scan_angle_las, scan_angle_step=head.scan_angle_step)
+    for sl, part in chunks:
+        for f in fields(Observations):
+            if f.name in _ARRAYS and f.name not in ("time", "index", "scan_angle_las"):
+                getattr(obs, f.name)[sl] = getattr(part, f.name)
+    obs.n_outside = int(n - obs.n_valid)
+    return obs
+
+
+def reconstruct_chunks(strip, traj, sensor, crs=None, time_system="auto", gps_week=None, time_offset_s=0.0,
+                       max_gap_s=1.0, progress=None, strip_id=None, chunk=CHUNK):
+    """:func:`reconstruct` piece by piece, for callers that keep only part of it: returns
+    ``(head, chunks)``. ``head`` is an Observations holding the per-point ``time``, ``index``,
+    ``valid`` (the trajectory's coverage; the chunks refine it) and ``scan_angle_las`` and the
+    strip's time and coverage reports, its other arrays empty; ``chunks`` yields ``(slice,
+    Observations of those points)`` in order."""
     progress = ensure(progress)
     name = strip.name
     if strip.n == 0:
@@ -168,38 +194,47 @@ def reconstruct(strip, traj, sensor, crs=None, time_system="auto", gps_week=None
     inside, cov = traj.coverage(t, max_gap_s, name=f"{strip.path} ({name})")
     inside = np.asarray(inside, dtype=bool)
     n = strip.n
-
-    nan3 = np.full((n, 3), np.nan)
-    obs = Observations(
-        strip=name if strip_id is None else strip_id, name=name, time=t, pos_ecef=nan3.copy(),
-        lat=np.full(n, np.nan), lon=np.full(n, np.nan), h=np.full(n, np.nan), roll=np.full(n, np.nan),
-        pitch=np.full(n, np.nan), heading=np.full(n, np.nan), rho=np.full(n, np.nan),
-        theta=np.full(n, np.nan), along=np.full(n, np.nan), point_ecef=nan3, valid=inside.copy(),
-        index=np.asarray(strip.index), time_info=tinfo, coverage=cov, crs_wkt=tr.wkt)
+    empty, empty3 = np.empty(0), np.empty((0, 3))
+    head = Observations(
+        strip=name if strip_id is None else strip_id, name=name, time=t, pos_ecef=empty3, lat=empty, lon=empty,
+        h=empty, roll=empty, pitch=empty, heading=empty, rho=empty, theta=empty, along=empty, point_ecef=empty3,
+        valid=inside, index=np.asarray(strip.index), time_info=tinfo, coverage=cov, crs_wkt=tr.wkt)
     if strip.scan_angle_deg is not None:
-        obs.scan_angle_las = np.radians(np.asarray(strip.scan_angle_deg, dtype=float))
-        obs.scan_angle_step = np.radians(SCAN_ANGLE_UNIT_DEG if strip.info.point_format >= 6 else 1.0)
+        head.scan_angle_las = np.radians(np.asarray(strip.scan_angle_deg, dtype=float))
+        head.scan_angle_step = np.radians(SCAN_ANGLE_UNIT_DEG if strip.info.point_format >= 6 else 1.0)
 
-    for s in range(0, n, chunk):
-        progress.check()
-        e = min(n, s + chunk)
-        sl = slice(s, e)
-        m = np.flatnonzero(inside[sl]) + s
-        if m.size:
-            st = traj.interpolate(t[m])
-            ok = np.asarray(st.valid, dtype=bool)
-            obs.valid[m[~ok]] = False
-            m, sel = m[ok], np.flatnonzero(ok)
-            obs.point_ecef[m] = tr.to_ecef(strip.x[m], strip.y[m], strip.z[m])
-            for k in ("lat", "lon", "h", "roll", "pitch", "heading"):
-                getattr(obs, k)[m] = np.asarray(getattr(st, k))[sel]
-            obs.pos_ecef[m] = np.asarray(st.pos_ecef)[sel]
-            rho, theta, along = inverse_ecef(obs.point_ecef[m], obs.pos_ecef[m], obs.lat[m], obs.lon[m],
-                                             obs.roll[m], obs.pitch[m], obs.heading[m], sensor)
-            obs.rho[m], obs.theta[m], obs.along[m] = rho, theta, along
-        progress.update(e / n, f"{name}: reconstructing range and scan angle")
-    obs.n_outside = int(n - obs.n_valid)
-    return obs
+    def chunks():
+        for s in range(0, n, chunk):
+            progress.check()
+            e = min(n, s + chunk)
+            sl = slice(s, e)
+            k = e - s
+            nan3 = np.full((k, 3), np.nan)
+            part = Observations(
+                strip=head.strip, name=name, time=t[sl], pos_ecef=nan3.copy(), lat=np.full(k, np.nan),
+                lon=np.full(k, np.nan), h=np.full(k, np.nan), roll=np.full(k, np.nan), pitch=np.full(k, np.nan),
+                heading=np.full(k, np.nan), rho=np.full(k, np.nan), theta=np.full(k, np.nan),
+                along=np.full(k, np.nan), point_ecef=nan3, valid=inside[sl].copy(), index=head.index[sl],
+                crs_wkt=tr.wkt)
+            m = np.flatnonzero(inside[sl])
+            if m.size:
+                st = traj.interpolate(t[sl][m])
+                ok = np.asarray(st.valid, dtype=bool)
+                part.valid[m[~ok]] = False
+                m, sel = m[ok], np.flatnonzero(ok)
+                part.point_ecef[m] = tr.to_ecef(strip.x[sl][m], strip.y[sl][m], strip.z[sl][m])
+                for key in ("lat", "lon", "h", "roll", "pitch", "heading"):
+                    getattr(part, key)[m] = np.asarray(getattr(st, key))[sel]
+                part.pos_ecef[m] = np.asarray(st.pos_ecef)[sel]
+                rho, theta, along = inverse_ecef(part.point_ecef[m], part.pos_ecef[m], part.lat[m], part.lon[m],
+                                                 part.roll[m], part.pitch[m], part.heading[m], sensor)
+                part.rho[m], part.theta[m], part.along[m] = rho, theta, along
+            head.valid[sl] = part.valid
+            part.n_outside = int(k - part.n_valid)
+            progress.update(e / n, f"{name}: reconstructing range and scan angle")
+            yield sl, part
+
+    return head, chunks()
 
 
 # --- consistency ---------------------------------------------------------------------------------

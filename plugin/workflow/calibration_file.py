@@ -20,7 +20,8 @@ def sensor_from_json(d):
 
 
 def strip_json(s, o):
-    return {"name": s.name, "path": s.path, "point_source_id": s.point_source_id, "n_points": s.n,
+    return {"name": s.name, "path": s.path, "point_source_id": s.point_source_id,
+            "n_points": int(s.extra.get("points_read", s.n)), "n_points_kept": s.n,
             "n_outside_trajectory": int(getattr(o, "n_outside", 0)),
             "time_range": [float(np.min(s.gps_time)), float(np.max(s.gps_time))] if s.n else None}
 

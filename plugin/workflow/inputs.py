@@ -57,17 +57,25 @@ def describe_inputs(paths):
     return out
 
 
-def load_inputs(cfg, progress=None, need_trajectory=True, points=True):
+def load_inputs(cfg, progress=None, need_trajectory=True, points=True, thin=None):
     """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
-    header and time range (the streaming production step needs no points in memory)."""
+    header and time range (the streaming production step needs no points in memory); ``thin``
+    (metres, > 0) keeps one point per cube of that size of each chunk read
+    (:class:`~..core.io.thin.VoxelThinner`)."""
     from ..core.io import las as lasio
     from ..core.io.trajectory import read_trajectory
 
     progress = ensure(progress)
     require(cfg, "strips")
-    read = lasio.read_strips if points else lasio.read_time_ranges
-    strips = read(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
-                  crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    if not points:
+        strips = lasio.read_time_ranges(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                                        crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
+    else:
+        from ..core.io.thin import VoxelThinner
+
+        strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
+                                   crs=cfg["crs"], progress=progress.sub(0.0, 0.8),
+                                   thin=VoxelThinner(float(thin)) if thin else None)
     crs_wkt = lasio.require_crs(strips, cfg["crs"])
     crs = CrsTransformer(crs_wkt)
     traj = None

@@ -42,9 +42,10 @@ def parameter_rows(params):
     return rows
 
 
-def _headings(obs):
+def _headings(points):
     out = []
-    for o in obs:
+    for p in points:
+        o = p.sample
         h = o.heading[o.valid]
         out.append(float(np.degrees(np.arctan2(np.nanmean(np.sin(h)), np.nanmean(np.cos(h)))) % 360) if h.size else None)
     return out
@@ -52,8 +53,8 @@ def _headings(obs):
 
 def cross_section(cal, inputs, corrected, half_length=20.0, half_width=1.5):
     """A profile across a sloped roof seen by two strips of the most different directions."""
-    frame, obs, planes = cal["frame"], cal["obs"], cal["planes"]
-    heads = _headings(obs)
+    frame, points, planes = cal["frame"], cal["points"], cal["planes"]
+    heads = _headings(points)
     best = None
     for p in planes:
         n = np.asarray(p.normal, float)
@@ -74,25 +75,26 @@ def cross_section(cal, inputs, corrected, half_length=20.0, half_width=1.5):
         return None
     _, p, i, j = best
     n = np.asarray(p.normal, float)
-    xyz_i = frame.from_ecef(obs[i].point_ecef[p.members[i]])
+    xyz_i = points[i].xyz[p.members[i]].astype(float)
     centre = np.nanmean(xyz_i, axis=0)
     a = n[:2] / max(np.hypot(*n[:2]), 1e-12)          # downhill azimuth: across the ridge
     perp = np.array([-a[1], a[0]])
     profiles = []
     for k in (i, j):
-        before = frame.from_ecef(obs[k].point_ecef)
-        s_after = corrected[k]
-        after = frame.from_ecef(inputs.crs.to_ecef(s_after.x, s_after.y, s_after.z))
-        sel = np.flatnonzero(np.isfinite(before[:, 0]))
-        rel = before[sel, :2] - centre[:2]
+        xyz = points[k].xyz
+        sel = np.flatnonzero(np.isfinite(xyz[:, 0]))
+        rel = xyz[sel, :2].astype(float) - centre[:2]
         along, across = rel @ a, rel @ perp
         m = sel[(np.abs(along) < half_length) & (np.abs(across) < half_width)]
-        along_b = (before[m, :2] - centre[:2]) @ a
-        along_a = (after[m, :2] - centre[:2]) @ a
+        before = xyz[m].astype(float)
+        s_after = corrected[k]
+        after = frame.from_ecef(inputs.crs.to_ecef(s_after.x[m], s_after.y[m], s_after.z[m]))
+        along_b = (before[:, :2] - centre[:2]) @ a
+        along_a = (after[:, :2] - centre[:2]) @ a
         profiles.append(SectionProfile(
             strip=inputs.strips[k].name,
-            before=np.column_stack([along_b, before[m, 2] + frame.h0]),
-            after=np.column_stack([along_a, after[m, 2] + frame.h0]),
+            before=np.column_stack([along_b, before[:, 2] + frame.h0]),
+            after=np.column_stack([along_a, after[:, 2] + frame.h0]),
             heading_deg=heads[k]))
     e, nn, _ = inputs.crs.from_ecef(frame.to_ecef(centre[None]))
     desc = (f"plane {p.plane_id} (slope {np.degrees(np.arccos(n[2])):.0f} deg) at E {e[0]:.0f} N {nn[0]:.0f}: "
@@ -119,7 +121,8 @@ def plane_footprints(cal, inputs):
 
 def flight_lines(cal, inputs):
     out = []
-    for s, o in zip(inputs.strips, cal["obs"]):
+    for s, p in zip(inputs.strips, cal["points"]):
+        o = p.sample
         m = np.flatnonzero(o.valid)
         if m.size < 2:
             continue
@@ -182,7 +185,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
     files = []
     strip_counts = {s.path: 0 for s in inputs.strips}
     for s in inputs.strips:
-        strip_counts[s.path] += s.n
+        strip_counts[s.path] += int(s.extra.get("points_read", s.n))
     for f in inputs.files:
         role = "strip" if f["path"] in {os.path.abspath(p) for p in strip_counts} else "trajectory"
         if f["path"] == os.path.abspath(cfg["planes"].get("regions") or "-"):

@@ -5,6 +5,7 @@ stage's result (the load stage is ``inputs.py``); the commands in ``commands/`` 
 """
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,21 +18,92 @@ from .settings import param_specs, plane_params, sigmas_from_config
 
 
 # --- reconstruct -------------------------------------------------------------------
-def reconstruct_all(cfg, inputs, progress=None):
-    from ..core.reconstruction import reconstruct
+#: points per strip of the full observations kept for consistency() and the report
+OBS_SAMPLE = 200_000
 
+
+@dataclass
+class StripPoints:
+    """What the later stages keep of one strip's reconstruction, per point of the (thinned)
+    strip: its position in frame L (float32, NaN outside the trajectory), its random standard
+    deviations (E, N, U, float32: :func:`point_sigmas`) and whether the trajectory covers it;
+    the strip's time and coverage reports, the consistency() of a spread sample and that sample
+    (every k-th point's full Observations, for the report's flight lines and headings)."""
+
+    name: str
+    xyz: np.ndarray
+    sigma: np.ndarray
+    valid: np.ndarray
+    n_outside: int
+    time_info: dict
+    coverage: dict
+    consistency: dict
+    sample: object
+
+    @property
+    def n(self):
+        return int(self.valid.size)
+
+
+def reconstruct_all(cfg, inputs, frame, progress=None):
+    """Each strip reconstructed chunk by chunk into :class:`StripPoints` (the full
+    Observations of a chunk live only while it is worked on)."""
     progress = ensure(progress)
-    obs = []
     n = len(inputs.strips)
+    sig = sigmas_from_config(cfg)
+    sizes = np.array([max(s.n, 1) for s in inputs.strips], float)
+    edges = np.r_[0.0, np.cumsum(sizes)] / sizes.sum()
+    out = []
     for k, strip in enumerate(inputs.strips):
         progress.check()
-        o = reconstruct(strip, inputs.trajectory, inputs.sensor, inputs.crs,
-                        time_system=cfg["time_system"], gps_week=cfg["gps_week"],
-                        time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"],
-                        progress=progress.sub(k / n, (k + 1) / n))
-        obs.append(o)
-        progress.update((k + 1) / n, f"reconstructed {strip.name}")
-    return obs
+        out.append(_reconstruct_strip(cfg, inputs, strip, frame, sig, progress.sub(edges[k], edges[k + 1])))
+        progress.update(edges[k + 1], f"reconstructed {strip.name} ({k + 1}/{n})")
+    return out
+
+
+def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress):
+    from ..core.reconstruction import consistency, reconstruct_chunks
+
+    head, chunks = reconstruct_chunks(strip, inputs.trajectory, inputs.sensor, inputs.crs,
+                                      time_system=cfg["time_system"], gps_week=cfg["gps_week"],
+                                      time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"],
+                                      progress=progress)
+    n = strip.n
+    step = max(1, -(-n // OBS_SAMPLE))
+    xyz = np.full((n, 3), np.nan, np.float32)
+    sigma = np.zeros((n, 3), np.float32)
+    samples, where = [], []
+    for sl, part in chunks:
+        ok = part.valid
+        xyz[sl][ok] = frame.from_ecef(part.point_ecef[ok])
+        sigma[sl][ok] = point_sigmas(part.subset(ok), frame, sig)
+        pick = np.arange((-sl.start) % step, sl.stop - sl.start, step)
+        samples.append(part.subset(pick))
+        where.append(pick + sl.start)
+    sample = _concat_observations(samples, head, np.concatenate(where))
+    cons = consistency(sample)
+    n_outside = int(n - np.count_nonzero(head.valid))
+    return StripPoints(name=strip.name, xyz=xyz, sigma=sigma, valid=head.valid, n_outside=n_outside,
+                       time_info=head.time_info, coverage=head.coverage, consistency=cons, sample=sample)
+
+
+def _concat_observations(parts, head, where):
+    """One Observations of the pieces ``parts`` (the points at positions ``where`` of the
+    strip), with the strip's reports and scan-angle field from ``head``."""
+    from dataclasses import fields
+
+    from ..core.reconstruction import Observations
+
+    kw = {}
+    for f in fields(Observations):
+        v = getattr(parts[0], f.name)
+        kw[f.name] = np.concatenate([getattr(p, f.name) for p in parts]) if isinstance(v, np.ndarray) \
+            else getattr(head, f.name)
+    if head.scan_angle_las is not None:
+        kw["scan_angle_las"] = head.scan_angle_las[where]
+    out = Observations(**kw)
+    out.n_outside = int(out.n - out.n_valid)
+    return out
 
 
 def observations_frame(obs_list):
@@ -41,7 +113,7 @@ def observations_frame(obs_list):
 
 
 def strips_frame(strips, crs):
-    """Frame L at the centre of the strips' own coordinates (no trajectory)."""
+    """Frame L at the centre of the strips' own coordinates."""
     return block_frame([crs.to_ecef([s.x.mean()], [s.y.mean()], [s.z.mean()]) for s in strips if s.n],
                        "the strips hold no points")
 
@@ -62,13 +134,14 @@ def point_sigmas(o, frame, sig):
     return np.column_stack([horiz, horiz, vert])
 
 
-def find_planes(cfg, inputs, obs_list, frame, progress=None):
+def find_planes(cfg, inputs, points, frame, progress=None):
     """Tie planes from the configured source(s) plus control planes, joined with priority
     control > regions > auto (no point in two planes); GeometryError when none is found.
 
-    With observations (``obs_list``, the reconstruction) the points are the reconstructed ones
-    inside the trajectory, with per-point accuracies propagated from the configured sigmas;
-    without (``None``) the strips' own coordinates with PlaneParams' default accuracies."""
+    With the reconstruction (``points``, :class:`StripPoints` per strip) the points are the
+    reconstructed ones inside the trajectory, with per-point accuracies propagated from the
+    configured sigmas; without (``None``) the strips' own coordinates with PlaneParams' default
+    accuracies. Plane members index the points of ``inputs.strips``."""
     from ..core.planes.control import attach_control, read_control_planes
     from ..core.planes.match import combine_planes, extract_planes
     from ..core.planes.regions import planes_from_regions
@@ -78,23 +151,20 @@ def find_planes(cfg, inputs, obs_list, frame, progress=None):
     src = cfg["planes"]["source"]
     strips = inputs.strips
     names = [s.name for s in strips]
-    xy_crs = [np.column_stack([s.x, s.y]) for s in strips]
-    if obs_list is None:
+    if points is None:
         xyz = [frame.from_ecef(inputs.crs.to_ecef(s.x, s.y, s.z)) for s in strips]
         valid = [np.ones(s.n, bool) for s in strips]
         sigma = None
     else:   # NaN rows for the points outside the trajectory
-        xyz = [frame.from_ecef(o.point_ecef) for o in obs_list]
-        valid = [o.valid for o in obs_list]
-        sig = sigmas_from_config(cfg)
-        sigma = [point_sigmas(o.subset(o.valid), frame, sig) for o in obs_list]
+        xyz = [p.xyz for p in points]
+        valid = [p.valid for p in points]
+        sigma = [p.sigma for p in points]
     auto, drawn, control = [], [], []
     if src in ("auto", "both"):
-        auto = extract_planes([x[v] for x, v in zip(xyz, valid)], sigma, params, progress=progress.sub(0.0, 0.9))
-        # member indices refer to the valid subset: map back to strip indices
-        idx = [np.flatnonzero(v) for v in valid]
-        for p in auto:
-            p.members = {k: idx[k][m] for k, m in p.members.items()}
+        auto = extract_planes(xyz, sigma, params, progress=progress.sub(0.0, 0.9), valid=valid)
+    xy_crs = None
+    if src in ("regions", "both") or cfg["planes"]["control"]:
+        xy_crs = [np.column_stack([s.x, s.y]) for s in strips]
     if src in ("regions", "both"):
         drawn = planes_from_regions(cfg["planes"]["regions"], xyz, xy_crs, inputs.crs.wkt,
                                     height_range=cfg["planes"]["height_range"], params=params,
@@ -113,6 +183,51 @@ def find_planes(cfg, inputs, obs_list, frame, progress=None):
             "no tie planes found in the strip overlaps: the strips may not overlap, or the scene has no planar "
             f"surfaces within planes.max_sigma_m = {cfg['planes']['max_sigma_m']} m; draw regions or relax it")
     return found
+
+
+def sample_observations(cfg, inputs, planes, seed=0, points=None):
+    """The adjustment's sample of each plane's points per strip (Plane.sample, at most
+    planes.max_points_per_plane_strip) reconstructed in full: (Observations per strip of its
+    sampled points, ascending in the strip, and the planes with members renumbered into
+    them). :func:`build_problem` takes both as it would the whole strips and planes. With
+    ``points`` (the :class:`StripPoints`) each strip's time system is the one decided there."""
+    import copy
+
+    from ..core.reconstruction import reconstruct
+
+    rng = np.random.default_rng(seed)
+    maxp = cfg["planes"]["max_points_per_plane_strip"]
+    picked = [dict() for _ in inputs.strips]
+    for j, p in enumerate(planes):
+        for k in sorted(p.members):
+            picked[k][j] = p.sample(k, maxp, rng)
+    obs, where = [], []
+    for k, strip in enumerate(inputs.strips):
+        idx = np.unique(np.concatenate(list(picked[k].values()))) if picked[k] else np.empty(0, np.int64)
+        where.append(idx)
+        system, week = cfg["time_system"], cfg["gps_week"]
+        if points is not None:
+            system, week = points[k].time_info["system"], points[k].time_info["gps_week"]
+        if idx.size == 0:
+            obs.append(_no_observations(strip.name))
+            continue
+        obs.append(reconstruct(strip.subset(idx), inputs.trajectory, inputs.sensor, inputs.crs, time_system=system,
+                               gps_week=week, time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"]))
+    out = []
+    for j, p in enumerate(planes):
+        q = copy.copy(p)
+        q.members = {k: np.searchsorted(where[k], picked[k][j]) for k in sorted(p.members)}
+        q.uv = {}
+        out.append(q)
+    return obs, out
+
+
+def _no_observations(name):
+    from ..core.reconstruction import Observations
+
+    e, e3 = np.empty(0), np.empty((0, 3))
+    return Observations(strip=name, name=name, time=e, pos_ecef=e3, lat=e, lon=e, h=e, roll=e, pitch=e, heading=e,
+                        rho=e, theta=e, along=e, point_ecef=e3, valid=np.empty(0, bool), index=np.empty(0, np.int64))
 
 
 def build_problem(cfg, inputs, obs_list, planes, frame, seed=0):
@@ -238,11 +353,25 @@ def corrected_name(path, cfg):
     return name
 
 
-def read_for_qc(paths, cfg, inputs):
-    """Re-read corrected files as strips (same splitting and CRS as the inputs)."""
+def read_for_qc(paths, cfg, inputs, progress=None):
+    """The corrected files (``paths``, as correct_all returned them) at the points of
+    ``inputs.strips``: one Strip per input strip, the same points in the same order (streamed;
+    the whole file is never held)."""
     from ..core.io import las as lasio
 
-    return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=inputs.crs.wkt)
+    progress = ensure(progress)
+    files = list(dict.fromkeys(s.path for s in inputs.strips))
+    out = [None] * len(inputs.strips)
+    for f, (src, dst) in enumerate(zip(files, paths)):
+        mine = [k for k, s in enumerate(inputs.strips) if s.path == src]
+        index = np.unique(np.concatenate([inputs.strips[k].index for k in mine]))
+        xyz = lasio.read_points_at(dst, index, progress.sub(f / len(files), (f + 1) / len(files)))
+        for k in mine:
+            s = inputs.strips[k]
+            at = np.searchsorted(index, s.index)
+            out[k] = s.subset(np.arange(s.n))
+            out[k].path, out[k].x, out[k].y, out[k].z = dst, xyz["x"][at], xyz["y"][at], xyz["z"][at]
+    return out
 
 
 def qc_pairs(cfg, strips, corrected, st, progress):

@@ -244,8 +244,8 @@ def test_planes_and_calibrate_read_one_control_file_the_same_way(sim_small, tmp_
     cfg = load_config(sim_small.config, planes={"control": str(path)})
     assert cfg["planes"]["control_mode"] == "weighted"
     inputs = load_inputs(cfg)
-    obs = stages.reconstruct_all(cfg, inputs)
-    frame = stages.observations_frame(obs)
+    frame = stages.strips_frame(inputs.strips, inputs.crs)
+    obs = stages.reconstruct_all(cfg, inputs, frame)
 
     def control(found):
         return {p.name: (p.control["fixed"], round(p.control["sigma_angle"], 12), round(p.control["sigma_d"], 12),

@@ -294,9 +294,9 @@ def _alloc_for(info):
                        "memory holds; the header is corrupt or the strip must be split") from exc
 
 
-def _read_laspy(info, progress, chunk_size):
+def _chunks_laspy(info, progress, chunk_size):
+    """The file's points chunk by chunk: (first point index, dict of the Strip arrays)."""
     n = info.point_count
-    out = _alloc_for(info)
     pos = 0
     try:
         with _open(info.path) as reader:
@@ -305,22 +305,20 @@ def _read_laspy(info, progress, chunk_size):
                 k = len(chunk)
                 if k == 0:
                     break
-                s = slice(pos, pos + k)
-                out["x"][s] = chunk.x
-                out["y"][s] = chunk.y
-                out["z"][s] = chunk.z
-                out["gps_time"][s] = chunk.gps_time
                 if scaled:
-                    out["scan_angle_deg"][s] = np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG
+                    angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
                 else:
-                    out["scan_angle_deg"][s] = chunk.scan_angle_rank
-                out["intensity"][s] = chunk.intensity
-                out["return_number"][s] = chunk.return_number
-                out["number_of_returns"][s] = chunk.number_of_returns
-                out["classification"][s] = chunk.classification
-                out["point_source"][s] = chunk.point_source_id
+                    angle = np.asarray(chunk.scan_angle_rank, dtype=np.float32)
+                arrays = {"x": np.asarray(chunk.x, dtype=float), "y": np.asarray(chunk.y, dtype=float),
+                          "z": np.asarray(chunk.z, dtype=float), "gps_time": np.asarray(chunk.gps_time, dtype=float),
+                          "scan_angle_deg": angle, "intensity": np.asarray(chunk.intensity, np.uint16),
+                          "return_number": np.asarray(chunk.return_number, np.uint8),
+                          "number_of_returns": np.asarray(chunk.number_of_returns, np.uint8),
+                          "classification": np.asarray(chunk.classification, np.uint8),
+                          "point_source": np.asarray(chunk.point_source_id, np.uint16)}
+                yield pos, arrays
                 pos += k
-                progress.update(pos / n, f"reading {os.path.basename(info.path)}")
+                progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")
                 progress.check()
     except BaseException as exc:  # lazrs.LazrsError, pyo3 panics, laspy errors, short reads
         if _fatal(exc):
@@ -329,7 +327,32 @@ def _read_laspy(info, progress, chunk_size):
                        f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
     if pos != n:
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
+
+
+def _read_laspy(info, progress, chunk_size):
+    out = _alloc_for(info)
+    for pos, arrays in _chunks_laspy(info, progress, chunk_size):
+        s = slice(pos, pos + arrays["x"].size)
+        for key, v in arrays.items():
+            out[key][s] = v
+    out["index"] = np.arange(info.point_count, dtype=np.int64)
     return out
+
+
+def _read_thinned(info, progress, chunk_size, thin):
+    """Only the points ``thin.select`` keeps of each chunk (their file indices in "index"), and
+    the number of points read per point_source_id."""
+    parts = []
+    sources = np.zeros(1 << 16, np.int64)
+    for pos, arrays in _chunks_laspy(info, progress, chunk_size):
+        keep = thin.select(arrays["x"], arrays["y"], arrays["z"])
+        part = {key: v[keep] for key, v in arrays.items()}
+        part["index"] = keep.astype(np.int64) + pos
+        parts.append(part)
+        sources += np.bincount(arrays["point_source"], minlength=1 << 16)
+    ids = np.flatnonzero(sources)
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, dict(zip(ids.tolist(),
+                                                                                     sources[ids].tolist()))
 
 
 def _read_pdal(info, progress):
@@ -397,12 +420,17 @@ def _checked(paths, crs):
 
 
 def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
-                chunk_size=1_000_000):
+                chunk_size=1_000_000, thin=None):
     """Read LAS/LAZ files into Strips (one per file, or per point_source_id).
 
     ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
     CRSs are refused (CrsError) and strips without a CRS keep ``crs_wkt=None`` (see
-    :func:`require_crs`). Every check runs on the headers before the points are read."""
+    :func:`require_crs`). Every check runs on the headers before the points are read.
+
+    ``thin`` (e.g. :class:`~.thin.VoxelThinner`; its ``select(x, y, z)`` gives the indices to
+    keep of each chunk) thins every chunk as it is read (laspy, whatever ``backend``): only the
+    kept points are held, ``Strip.index`` gives their indices in the file and
+    ``Strip.extra["points_read"]`` the strip's number of points before thinning."""
     progress = ensure(progress)
     paths, crs_wkt, infos = _checked(paths, crs)
     if crs_wkt is not None:
@@ -417,15 +445,40 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     strips = []
     for info, name in zip(infos, names):
         sub = progress.sub(done / total, (done + info.point_count) / total)
-        arrays = _read_pdal(info, sub) if use == "pdal" else _read_laspy(info, sub, chunk_size)
+        read = {"points_read": info.point_count}
+        if thin is not None:
+            arrays, by_source = _read_thinned(info, sub, chunk_size, thin)
+            if split_by_point_source:
+                read["points_read_by_source"] = by_source
+        elif use == "pdal":
+            arrays = _read_pdal(info, sub)
+            arrays["index"] = np.arange(info.point_count, dtype=np.int64)
+        else:
+            arrays = _read_laspy(info, sub, chunk_size)
         done += info.point_count
-        base = Strip(name=name, path=info.path, index=np.arange(info.point_count, dtype=np.int64),
-                     info=info, crs_wkt=crs_wkt or info.crs_wkt, **arrays)
+        base = Strip(name=name, path=info.path, info=info, crs_wkt=crs_wkt or info.crs_wkt, extra=read, **arrays)
         if split_by_point_source:
             strips.extend(_split(base))
         else:
             strips.append(base)
     return strips
+
+
+def read_points_at(path, index, progress=None, chunk_size=1_000_000):
+    """x, y, z (float arrays) of the points of a LAS/LAZ file at the given ascending file
+    indices, streamed chunk by chunk (e.g. a corrected file at the points kept of its input)."""
+    progress = ensure(progress)
+    info = _info(os.fspath(path), need_crs=False)
+    index = np.asarray(index, dtype=np.int64)
+    if index.size and (index[0] < 0 or index[-1] >= info.point_count or np.any(np.diff(index) < 0)):
+        raise LasError(f"{path}: point indices must be ascending within 0..{info.point_count - 1}")
+    out = {k: np.empty(index.size) for k in ("x", "y", "z")}
+    for pos, arrays in _chunks_laspy(info, progress, chunk_size):
+        lo, hi = np.searchsorted(index, [pos, pos + arrays["x"].size])
+        if hi > lo:
+            for k in out:
+                out[k][lo:hi] = arrays[k][index[lo:hi] - pos]
+    return out
 
 
 def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000):
@@ -488,10 +541,12 @@ def _split(strip):
     ids, starts = np.unique(psid[order], return_index=True)
     ends = np.append(starts[1:], len(order))
     out = []
+    by_source = strip.extra.get("points_read_by_source")
     for pid, a, b in zip(ids, starts, ends):
         s = strip.subset(order[a:b])
         s.name = f"{strip.name}#{int(pid)}"
         s.point_source_id = int(pid)
+        s.extra = {"points_read": int(by_source.get(int(pid), b - a)) if by_source else int(b - a)}
         out.append(s)
     return out
 

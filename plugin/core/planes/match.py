@@ -13,10 +13,10 @@ def _cells(xyz, label, cell, grid):
     """Unique (cell key, segment) pairs of one strip (sorted by key) and the number of cells
     per segment; ``grid`` = (x0, y0, n_rows) common to all strips."""
     sel = label >= 0
-    ij = np.floor((xyz[sel, :2] - grid[:2]) / cell).astype(np.int64)
+    ij = np.floor((xyz[sel, :2].astype(float) - np.asarray(grid[:2])) / cell).astype(np.int64)
     key = ij[:, 0] * grid[2] + ij[:, 1]
     nseg = int(label.max()) + 1
-    u = np.unique(key * nseg + label[sel])
+    u = np.unique(key * nseg + label[sel].astype(np.int64))
     pair = np.stack([u // nseg, u % nseg], axis=1)
     return pair, np.bincount(pair[:, 1], minlength=nseg)
 
@@ -123,55 +123,65 @@ def _tie_groups(segs, edges, params):
     return out
 
 
-def overlap_mask(xyz, cell=10.0):
+def overlap_mask(xyz, cell=10.0, valid=None):
     """Per strip, the points in ``cell`` cells (L east/north) that another strip also covers,
     grown by one cell for the strips' relative offsets: only there can tie planes be. Also the
-    largest of the strips' typical point spacings (from the median count per occupied cell)."""
+    largest of the strips' typical point spacings (from the median count per occupied cell).
+    Rows with NaN (or ``valid[k]`` False) are never in the overlap."""
     keys = []
-    for x in xyz:
-        x = np.asarray(x, dtype=float)
-        ok = np.isfinite(x[:, :2]).all(axis=1)
+    for k, x in enumerate(xyz):
+        ok = np.isfinite(x[:, 0]) & np.isfinite(x[:, 1])
+        if valid is not None:
+            ok &= valid[k]
         ij = np.floor(np.where(ok[:, None], x[:, :2], 0.0) / cell).astype(np.int64)
-        k = (ij[:, 0] + (1 << 30)) * (1 << 31) + (ij[:, 1] + (1 << 30))
-        keys.append(np.where(ok, k, -1))
+        kk = (ij[:, 0] + (1 << 30)) * (1 << 31) + (ij[:, 1] + (1 << 30))
+        keys.append(np.where(ok, kk, -1))
     per_strip = [np.unique(k[k >= 0], return_counts=True) for k in keys]
     u, c = np.unique(np.concatenate([ku for ku, _ in per_strip]), return_counts=True)
     shared = u[c >= 2]
     grown = np.unique((shared[:, None] + np.array([dx * (1 << 31) + dy for dx in (-1, 0, 1)
                                                   for dy in (-1, 0, 1)])[None, :]).ravel())
     spacing = max([cell / np.sqrt(np.median(kc)) for _, kc in per_strip if kc.size] or [cell])
-    return [np.isin(k, grown) for k in keys], float(spacing)
+    return [np.isin(k, grown) & (k >= 0) for k in keys], float(spacing)
 
 
-def extract_planes(xyz, sigma=None, params=None, progress=None):
-    """Tie planes found automatically in strips ``xyz[k]`` ((N_k, 3) points in frame L, metres);
-    ``sigma[k]`` (N_k, 3) per-point standard deviations (E, N, U) or None for the defaults."""
+def extract_planes(xyz, sigma=None, params=None, progress=None, valid=None):
+    """Tie planes found automatically in strips ``xyz[k]`` ((N_k, 3) points in frame L, metres,
+    float32 or float64; rows with NaN, or where ``valid[k]`` is False, take no part);
+    ``sigma[k]`` (N_k, 3) per-point standard deviations (E, N, U) or None for the defaults.
+    Plane members are row indices of ``xyz[k]``. Each strip is copied (float64) only while it
+    is segmented."""
     params = params or PlaneParams()
     progress = ensure(progress)
     if not len(xyz):
         raise GeometryError("no strips to extract planes from")
-    xyz = [np.asarray(x, dtype=float) for x in xyz]
-    sig = [None if sigma is None or sigma[k] is None else np.asarray(sigma[k], dtype=float) for k in range(len(xyz))]
+    xyz = [x if isinstance(x, np.ndarray) and x.dtype in (np.float32, np.float64) else np.asarray(x, dtype=float)
+           for x in xyz]
+    sig = [None if sigma is None or sigma[k] is None else np.asarray(sigma[k]) for k in range(len(xyz))]
     for k, x in enumerate(xyz):
         if x.ndim != 2 or x.shape[1] != 3:
             raise InputError(f"strip {k}: expected (N, 3) points, got shape {x.shape}")
         if sig[k] is not None and sig[k].shape != x.shape:
             raise InputError(f"strip {k}: sigma has shape {sig[k].shape}, points {x.shape}")
-    in_overlap, spacing = overlap_mask(xyz)
-    ok = [np.isfinite(x).all(axis=1) & m for x, m in zip(xyz, in_overlap)]
-    jobs = [k for k in range(len(xyz)) if ok[k].sum() >= max(params.knn, params.min_points)]
-    results = _segment_strips([(xyz[k][ok[k]], None if sig[k] is None else sig[k][ok[k]]) for k in jobs],
-                              params, progress.sub(0.0, 0.9))
+        if valid is not None and np.shape(valid[k]) != (x.shape[0],):
+            raise InputError(f"strip {k}: valid has shape {np.shape(valid[k])}, points {x.shape}")
+    in_overlap, spacing = overlap_mask(xyz, valid=valid)
+    use = [np.flatnonzero(m & np.isfinite(x[:, 2])) for x, m in zip(xyz, in_overlap)]
+    del in_overlap
+    jobs = [k for k in range(len(xyz)) if use[k].size >= max(params.knn, params.min_points)]
+    results = _segment_strips([(lambda k=k: (xyz[k][use[k]], None if sig[k] is None else sig[k][use[k]]),
+                                use[k].size) for k in jobs], params, progress.sub(0.0, 0.9))
     segs, labels = [None] * len(xyz), []
     for k, x in enumerate(xyz):
-        labels.append(np.full(x.shape[0], -1, np.int64))
+        labels.append(np.full(x.shape[0], -1, np.int32))
     for k, (sub_lab, seg, noise) in zip(jobs, results):
-        labels[k][np.flatnonzero(ok[k])] = sub_lab
+        labels[k][use[k]] = sub_lab
         segs[k] = seg
         if noise is not None and noise > 1.0:
             progress.info(f"strip {k}: even the smoothest local plane fits scatter {noise:.1f} times the given "
                           "point accuracy: the accuracies are optimistic, so planes are missed or split; "
                           "give larger ones")
+    del use, results
     progress.update(0.92, "matching planes across strips")
     # footprint cells: at least overlap_cell_m, and large enough to hold a few points of each strip
     cell = max(params.overlap_cell_m, 2.5 * spacing)
@@ -179,12 +189,17 @@ def extract_planes(xyz, sigma=None, params=None, progress=None):
                 or [np.zeros(2)], axis=0) - cell
     hi = np.max([x[lab >= 0, :2].max(axis=0) for x, lab, s in zip(xyz, labels, segs) if s is not None]
                 or [np.zeros(2)], axis=0)
-    grid = (lo[0], lo[1], int((hi[1] - lo[1]) / cell) + 2)
+    grid = (float(lo[0]), float(lo[1]), int((hi[1] - lo[1]) / cell) + 2)
     cells = [(_cells(x, lab, cell, grid) if s is not None else None) for x, lab, s in zip(xyz, labels, segs)]
     groups = _tie_groups(segs, _match(segs, cells, params), params)
-    order = [np.argsort(lab, kind="stable") for lab in labels]
-    starts = [np.searchsorted(lab[o], np.arange(0 if s is None else s["cnt"].size + 1)) for lab, o, s in
-              zip(labels, order, segs)]
+    del cells
+    # the labelled points of each strip, by segment
+    order, starts = [], []
+    for lab, s in zip(labels, segs):
+        lab_idx = np.flatnonzero(lab >= 0)
+        o = lab_idx[np.argsort(lab[lab_idx], kind="stable")]
+        order.append(o)
+        starts.append(np.searchsorted(lab[o], np.arange(0 if s is None else s["cnt"].size + 1)))
     planes = []
     for grp in groups:
         members, moments = _shared_members(grp, xyz, segs, order, starts, cell, params)

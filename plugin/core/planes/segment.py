@@ -553,25 +553,35 @@ class _ThreadProgress(Progress):
 
 
 def _segment_strips(jobs, params, progress):
-    """segment_strip on each (xyz, sigma) job; strips run in parallel threads (numpy releases
-    the GIL in its heavy loops) when there are several strips and cores."""
+    """Segment each strip of ``jobs`` ((make, n_points) with make() -> (xyz, sigma), called
+    when the strip's turn comes, so only the strips being segmented are copied); strips run in
+    parallel threads (numpy releases the GIL in its heavy loops) when there are several strips
+    and cores."""
     import threading
     from concurrent.futures import ThreadPoolExecutor, wait
 
-    sizes = np.array([len(x) for x, _ in jobs], dtype=float)
+    sizes = np.array([n for _, n in jobs], dtype=float)
     weight = sizes / max(sizes.sum(), 1.0)
     workers = min(len(jobs), os.cpu_count() or 1, 4)
     if workers <= 1:
         out, done = [], 0.0
-        for (x, sg), w in zip(jobs, weight):
+        for (make, _), w in zip(jobs, weight):
+            x, sg = make()
             out.append(_StripSegmenter(x, sg, params, progress.sub(done, done + w)).run())
             done += w
         return out
     cancel = threading.Event()
     sinks = [_ThreadProgress(cancel) for _ in jobs]
+
+    def one(make, sink):
+        x, sg = make()
+        return _StripSegmenter(x, sg, params, sink, knn_workers=1).run()
+
+    # the largest strips first: the pool's last job is then a short one
     with ThreadPoolExecutor(workers) as ex:
-        futs = [ex.submit(_StripSegmenter(x, sg, params, sink, knn_workers=1).run)
-                for (x, sg), sink in zip(jobs, sinks)]
+        futs = [None] * len(jobs)
+        for i in np.argsort(-sizes, kind="stable"):
+            futs[i] = ex.submit(one, jobs[i][0], sinks[i])
         pending = futs
         while pending:
             _, pending = wait(futs, timeout=0.25)

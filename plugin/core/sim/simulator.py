@@ -215,7 +215,8 @@ def _preset(preset, overrides):
     return p
 
 
-def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, config_out=None, truth_points=True):
+def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, config_out=None, truth_points=True,
+             workers=1):
     """Simulate a calibration flight into out_dir (see the module docstring); returns SimResult.
 
     ``overrides`` replaces preset parameters (keys of PRESETS[preset]). ``config_out`` is the
@@ -224,7 +225,9 @@ def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, con
     folder). Deterministic for a seed. On cancel or error the files written so far are removed.
     ``truth_points=False`` writes no truth_points.npz and streams each strip to its file chunk
     by chunk (memory bounded: for big flights; the same points, LAS offsets from the flight
-    line instead of the points' minima)."""
+    line instead of the points' minima); a tuple of field names streams too and keeps only
+    those fields in truth_points.npz (e.g. ("plane_id",)). ``workers`` > 1 simulates the strips
+    in that many processes (the same files)."""
     progress = ensure(progress)
     p = _preset(preset, overrides)
     if config_out is None:
@@ -232,7 +235,7 @@ def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, con
     os.makedirs(out_dir, exist_ok=True)
     written = []
     try:
-        return _simulate(out_dir, preset, p, int(seed), progress, written, config_out, truth_points)
+        return _simulate(out_dir, preset, p, int(seed), progress, written, config_out, truth_points, int(workers))
     except BaseException:
         for f in written:
             if os.path.exists(f):
@@ -240,7 +243,32 @@ def simulate(out_dir, preset="small", seed=0, progress=None, overrides=None, con
         raise
 
 
-def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_truth_points=True):
+_TRUTH_FIELDS = ("x", "y", "z", "x_las", "y_las", "z_las", "time", "rho_true", "theta_true",
+                 "rho_measured", "theta_measured", "plane_id")
+
+
+def _strip_job(k, line, path, scan, progress=None, ct=None):
+    """Simulate strip k into ``path``: (number of points, its truth arrays of the kept fields).
+    A function of picklable arguments, so strips can run in parallel processes."""
+    wkt, date, p, seed, frame, terrain, solids, true_sensor, apriori, streamed, keep = scan
+    progress = ensure(progress)
+    ct = ct or CrsTransformer(wkt)
+    if streamed:
+        parts = []
+
+        def chunks():
+            for c in scan_chunks(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, progress):
+                parts.append({f: c[f] for f in keep})
+                yield c
+
+        count = _write_las_chunks(path, chunks(), line["point_source_id"], wkt, date, line, p)
+        return count, {f: np.concatenate([c[f] for c in parts]) for f in keep} if parts else {}
+    pts = _simulate_strip(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, progress)
+    _write_las(path, pts, line["point_source_id"], wkt, date)
+    return int(pts["time"].size), {f: pts[f] for f in keep}
+
+
+def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_truth_points=True, workers=1):
     from osgeo import osr
 
     srs = osr.SpatialReference()
@@ -284,23 +312,30 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
     arrays = {}
     sbet = []
     n_lines = len(lines)
-    for k, line in enumerate(lines):
-        sub = progress.sub(0.95 * k / n_lines, 0.95 * (k + 1) / n_lines)
-        path = os.path.join(out_dir, line["file"])
-        written.append(path)
-        if not with_truth_points:
-            chunks = scan_chunks(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, sub)
-            line["n_points"] = _write_las_chunks(path, chunks, line["point_source_id"], wkt, date, line, p)
-            sbet.append(_sbet_records(line, frame))
-            continue
-        pts = _simulate_strip(k, line, p, seed, frame, ct, terrain, solids, true_sensor, apriori, sub)
-        _write_las(path, pts, line["point_source_id"], wkt, date)
-        line["n_points"] = int(pts["time"].size)
-        for key in ("x", "y", "z", "x_las", "y_las", "z_las", "time", "rho_true", "theta_true",
-                    "rho_measured", "theta_measured", "plane_id"):
-            arrays[f"{line['name']}_{key}"] = pts[key]
+    keep = _TRUTH_FIELDS if with_truth_points is True else tuple(with_truth_points or ())
+    streamed = with_truth_points is not True
+    scan = (wkt, date, p, seed, frame, terrain, solids, true_sensor, apriori, streamed, keep)
+    if workers > 1 and n_lines > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        progress.update(0.0, f"ray casting {n_lines} strips on {workers} processes")
+        with ProcessPoolExecutor(min(workers, n_lines)) as ex:
+            futs = [ex.submit(_strip_job, k, line, os.path.join(out_dir, line["file"]), scan)
+                    for k, line in enumerate(lines)]
+            written.extend(os.path.join(out_dir, line["file"]) for line in lines)
+            results = [f.result() for f in futs]
+    else:
+        results = []
+        for k, line in enumerate(lines):
+            path = os.path.join(out_dir, line["file"])
+            written.append(path)
+            results.append(_strip_job(k, line, path, scan, progress.sub(0.95 * k / n_lines,
+                                                                         0.95 * (k + 1) / n_lines), ct))
+            progress.check()
+    for line, (count, kept) in zip(lines, results):
+        line["n_points"] = count
+        arrays.update({f"{line['name']}_{key}": v for key, v in kept.items()})
         sbet.append(_sbet_records(line, frame))
-        progress.check()
     progress.update(0.96, "writing trajectory, truth and config")
     files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config") if truth[k]}
     files["truth"] = os.path.join(out_dir, "truth.json")

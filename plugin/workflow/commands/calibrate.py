@@ -108,7 +108,7 @@ def run(cfg, progress):
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.15))
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.15), thin=cfg["planes"]["thin_cell_m"])
         require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
@@ -151,29 +151,31 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     from ...core.planes.check import geometry_check
 
     t = time.time()
-    obs = stages.reconstruct_all(cfg, inputs, progress.sub(0.0, 0.3))
+    frame = stages.strips_frame(inputs.strips, inputs.crs)
+    points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(0.0, 0.3))
     timings["reconstruct_s"] = time.time() - t
     warnings = list(inputs.warnings)
     consistency = []
-    for s, o in zip(inputs.strips, obs):
-        c = rec.consistency(o)
-        c["strip"] = s.name
+    for s, o in zip(inputs.strips, points):
+        c = dict(o.consistency, strip=s.name)
         consistency.append(c)
         if not c.get("consistent", True):
             warnings.append(f"{s.name}: along-track residual {c.get('angle_rms_deg', float('nan')):.4f} deg RMS: "
                             "the data are not consistent with the trajectory/mounting; run `check`")
-        if getattr(o, "n_outside", 0):
-            warnings.append(f"{s.name}: {o.n_outside:,} of {o.n:,} points lie outside the trajectory (beyond its "
-                            f"ends or in gaps longer than {cfg['max_gap_s']:g} s): left out of the calibration "
-                            "and copied unchanged")
+        if o.n_outside:
+            read = int(s.extra.get("points_read", s.n))
+            count = (f"{o.n_outside:,} of {read:,}" if read == s.n else
+                     f"about {round(o.n_outside * read / max(s.n, 1)):,} of {read:,} ({o.n_outside / max(s.n, 1):.1%})")
+            warnings.append(f"{s.name}: {count} points lie outside the trajectory (beyond its ends or in gaps longer "
+                            f"than {cfg['max_gap_s']:g} s): left out of the calibration and copied unchanged")
         warnings += [n for n in o.time_info.get("notes", []) if n not in warnings]
-    frame = stages.observations_frame(obs)
     t = time.time()
-    planes = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.3, 0.6))
+    planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.3, 0.6))
     timings["planes_s"] = time.time() - t
     geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
     warnings += list(geometry.get("warnings", []))
-    problem, sample_idx = stages.build_problem(cfg, inputs, obs, planes, frame, seed=cfg["seed"])
+    obs, planes_sample = stages.sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points)
+    problem, _ = stages.build_problem(cfg, inputs, obs, planes_sample, frame, seed=cfg["seed"])
     a = cfg["adjustment"]
     options = AdjustOptions(max_iterations=a["max_iterations"], tolerance=a["tolerance"],
                                 snooping=a["snooping"], alpha=a["alpha"],
@@ -196,14 +198,14 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "sensor_apriori": sensor_json(inputs.sensor),
         "sensor_estimated": sensor_json(result.sensor),
         "strip_offsets_m": {n: list(map(float, v)) for n, v in zip([s.name for s in inputs.strips], result.strip_offsets)},
-        "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, obs)],
+        "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, points)],
                    "crs_wkt": inputs.crs.wkt},
         "config": cfg,
         "versions": versions(),
         "residuals_m": {"before_rms": _rms(before), "after_rms": _rms(after[~result.rejected]) if after.size else None},
         "warnings": warnings,
     }
-    return {"json": doc, "obs": obs, "frame": frame, "planes": planes, "problem": problem,
+    return {"json": doc, "points": points, "frame": frame, "planes": planes, "problem": problem,
             "result": result, "residuals": (before, after), "geometry": geometry}
 
 
@@ -269,8 +271,8 @@ def write_products(cfg, inputs, cal, st, progress, timings):
                          [s.name for s in inputs.strips])
     outputs["planes"] = st.path("planes.gpkg")
     t = time.time()
-    corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs)
-    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.8))
+    corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs, progress.sub(0.5, 0.6))
+    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.6, 0.8))
     cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
                           for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t

@@ -59,14 +59,14 @@ def run(cfg, progress):
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips")
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), need_trajectory=bool(cfg["trajectory"]))
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), need_trajectory=bool(cfg["trajectory"]),
+                             thin=cfg["planes"]["thin_cell_m"])
+        frame = stages.strips_frame(inputs.strips, inputs.crs)
         if cfg["trajectory"]:
-            obs = stages.reconstruct_all(cfg, inputs, progress.sub(0.2, 0.35))
-            frame = stages.observations_frame(obs)
-            found = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.35, 0.95))
+            points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(0.2, 0.35))
+            found = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.35, 0.95))
             accuracy = "per point, propagated from the trajectory and the configured sigmas"
         else:
-            frame = stages.strips_frame(inputs.strips, inputs.crs)
             found = stages.find_planes(cfg, inputs, None, frame, progress.sub(0.2, 0.95))
             params = PlaneParams()
             accuracy = (f"default for every point ({params.default_sigma_xy_m} m horizontal, "
