@@ -222,7 +222,9 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         blunders=blunders(cal, inputs), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
-                                                       f"{doc['residuals_m']['after_rms']:.3f} m")],
+                                                       f"{doc['residuals_m']['after_rms']:.3f} m")]
+        + ([("Tie-plane geometry", doc["geometry_check"]["sufficiency"]["summary"])]
+           if doc.get("geometry_check", {}).get("sufficiency") else []),
     )
 
 

@@ -6,6 +6,18 @@ SLOPE_CLASSES_DEG = (("flat", 0.0, 5.0), ("gentle", 5.0, 15.0), ("moderate", 15.
                      ("steep", 30.0, 60.0), ("near-vertical", 60.0, 90.01))
 FLAT_SLOPE_DEG = 5.0
 FLAT_ONLY_WARNING = "flat ground only: pitch and heading bore-sight angles cannot be determined"
+#: tie planes per free calibration parameter below which a result is not to be trusted: with
+#: fewer, one wrong plane (a mismatch, a curved face) pulls the solution and the tests cannot
+#: single it out
+PLANES_PER_PARAMETER = 5
+#: the fewest tie planes that calibrate works with at all
+MIN_TIE_PLANES = 4
+#: tie planes each strip must share with the others so that its trajectory offsets are determined
+MIN_PLANES_PER_STRIP = 3
+#: sloped planes per free bore-sight pitch or heading, and the aspect sectors they must face
+MIN_SLOPED_PER_ANGLE = 3
+MIN_SLOPED_SECTORS = 3
+SLOPED_PARAMETERS = ("boresight_pitch", "boresight_heading", "lever_x", "lever_y")
 
 
 # --- geometry check ---------------------------------------------------------------------------
@@ -103,3 +115,47 @@ def format_geometry_check(check):
     lines.append("verdict: " + check["verdict"])
     lines += [f"warning: {w}" for w in check["warnings"][1:]]
     return "\n".join(lines)
+
+
+def sufficiency(check, free, strip_offsets="full"):
+    """Are the tie planes enough for the parameters asked? ``check`` is geometry_check()'s
+    result, ``free`` the names of the calibration parameters to estimate (free or with a
+    prior). Returns {"refuse": reason or None, "warnings": [...], "summary": one line}: refuse
+    when the planes cannot determine the parameters at all, warnings (naming what is missing and
+    what to do) when the result would rest on too few or too alike planes."""
+    free = list(free)
+    n = int(check["n_planes"])
+    ties = [s for s in check["per_strip"]]
+    warnings, refuse = [], None
+    need = PLANES_PER_PARAMETER * max(len(free), 1)
+    names = ", ".join(free) or "none"
+    if n < max(MIN_TIE_PLANES, len(free) + 1):
+        refuse = (f"only {n} tie plane{'s' if n != 1 else ''} for {len(free)} free parameters ({names}): "
+                  f"at least {max(MIN_TIE_PLANES, len(free) + 1)} are needed to determine them and {need} "
+                  f"({PLANES_PER_PARAMETER} per parameter) for a result one can trust; give the strips' whole "
+                  "overlaps, draw regions around more roofs, or fix parameters (--estimate NAME=fixed)")
+    elif n < need:
+        warnings.append(f"weak geometry: only {n} tie planes for {len(free)} free parameters ({names}); with fewer "
+                        f"than {need} ({PLANES_PER_PARAMETER} per parameter) one wrong plane can pull the result "
+                        "unnoticed and the sigmas are optimistic: add planes (regions) or fix parameters")
+    sloped = int(sum(v for k, v in check["slope_classes"].items() if k != "flat"))
+    angles = [p for p in free if p in SLOPED_PARAMETERS]
+    if angles and sloped and n >= MIN_TIE_PLANES:
+        if sloped < MIN_SLOPED_PER_ANGLE * len(angles):
+            warnings.append(f"weak geometry: {sloped} sloped tie planes for {', '.join(angles)} "
+                            f"(at least {MIN_SLOPED_PER_ANGLE * len(angles)} wanted): these are weakly determined; "
+                            "add sloped roofs or terrain facing several directions")
+        elif check["n_aspect_sectors"] < MIN_SLOPED_SECTORS:
+            warnings.append(f"weak geometry: the sloped tie planes face only {check['n_aspect_sectors']} of 8 "
+                            f"directions (at least {MIN_SLOPED_SECTORS} wanted): {', '.join(angles)} and the "
+                            "strips' horizontal offsets are hard to tell apart; add planes sloping in other directions")
+    if strip_offsets != "none" and len(ties) > 1:
+        few = [f"{s['strip']} ({s['n_planes']})" for s in ties if 0 < s["n_planes"] < MIN_PLANES_PER_STRIP]
+        if few:
+            warnings.append(f"weak geometry: {', '.join(few)} share{'s' if len(few) == 1 else ''} fewer than "
+                            f"{MIN_PLANES_PER_STRIP} tie planes with the other strips: "
+                            f"{'its' if len(few) == 1 else 'their'} trajectory offsets rest on too little")
+    summary = ("refused: " + refuse if refuse else
+               ("weak: " + warnings[0][len("weak geometry: "):]) if warnings else
+               f"sufficient: {n} tie planes for {len(free)} free parameters")
+    return {"refuse": refuse, "warnings": warnings, "summary": summary}

@@ -148,7 +148,8 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     from ...core import reconstruction as rec
     from ...core.adjustment.problem import AdjustOptions
     from ...core.adjustment.solve import adjust
-    from ...core.planes.check import geometry_check
+    from ...core.errors import GeometryError
+    from ...core.planes.check import geometry_check, sufficiency
 
     t = time.time()
     frame = stages.strips_frame(inputs.strips, inputs.crs)
@@ -173,7 +174,12 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.3, 0.6))
     timings["planes_s"] = time.time() - t
     geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
-    warnings += list(geometry.get("warnings", []))
+    free = [k for k, v in cfg["estimate"].items() if v != "fixed"]
+    geometry["sufficiency"] = sufficiency(geometry, free, cfg["strip_offsets"])
+    if geometry["sufficiency"]["refuse"]:
+        raise GeometryError(f"calibration refused: {geometry['sufficiency']['refuse']}")
+    # first, so that the dock's short list shows them
+    warnings = list(geometry["sufficiency"]["warnings"]) + warnings + list(geometry.get("warnings", []))
     obs, planes_sample = stages.sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points)
     problem, _ = stages.build_problem(cfg, inputs, obs, planes_sample, frame, seed=cfg["seed"])
     a = cfg["adjustment"]
