@@ -3,8 +3,11 @@
 Core code receives a :class:`Progress` (or None) and calls ``progress.update(fraction,
 message)`` in its loops and ``progress.check()`` between chunks; ``check`` raises
 :class:`~.errors.Cancelled` once the front end asked to cancel. ``progress.sub(a, b)``
-maps a sub-step's 0..1 onto a..b of the parent.
+maps a sub-step's 0..1 onto a..b of the parent. :class:`TimeLeft` estimates the time left;
+:func:`threaded` runs jobs on threads with one progress.
 """
+
+import time
 
 from .errors import Cancelled
 
@@ -60,8 +63,49 @@ class NullProgress(Progress):
     """Silent, never cancelled."""
 
 
+class TimeLeft:
+    """The time left from the progress so far: the rate of the last ``window_s`` seconds (the
+    stages run at different speeds, so the whole run's average misleads), smoothed, and only
+    after ``min_s`` seconds and 1 % of the work (before that, None)."""
+
+    def __init__(self, window_s=30.0, min_s=3.0, clock=time.monotonic):
+        self.window_s, self.min_s, self.clock = float(window_s), float(min_s), clock
+        self.t0 = clock()
+        self.samples = []          # (time, fraction)
+        self.estimate = None
+
+    def update(self, fraction):
+        """Record the overall fraction done; returns the seconds left (None: not known yet)."""
+        now = self.clock()
+        f = min(max(float(fraction), 0.0), 1.0)
+        if self.samples and f < self.samples[-1][1]:
+            self.samples = []      # progress went back (a new run): start again
+        self.samples.append((now, f))
+        while len(self.samples) > 2 and now - self.samples[1][0] >= self.window_s:
+            self.samples.pop(0)
+        t_first, f_first = self.samples[0]
+        if now - self.t0 < self.min_s or f < 0.01 or now <= t_first or f <= f_first:
+            return self.estimate
+        left = (1.0 - f) * (now - t_first) / (f - f_first)
+        self.estimate = left if self.estimate is None else 0.7 * self.estimate + 0.3 * left
+        return self.estimate
+
+
+def format_seconds(s):
+    """'about 40 s', 'about 3 min', 'about 1 h 20 min'."""
+    if s is None:
+        return ""
+    s = max(0.0, float(s))
+    if s < 60:
+        return f"about {max(5, int(round(s / 5.0)) * 5)} s"
+    if s < 3600:
+        return f"about {int(round(s / 60.0))} min"
+    return f"about {int(s // 3600)} h {int(round((s % 3600) / 60.0))} min"
+
+
 class PrintProgress(Progress):
-    """Console progress for the CLI: prints a line whenever the message changes or every 10 %."""
+    """Console progress for the CLI: prints a line whenever the message changes or every 10 %,
+    with the time left once it can be estimated."""
 
     def __init__(self, stream=None):
         super().__init__()
@@ -69,11 +113,14 @@ class PrintProgress(Progress):
 
         self._stream = stream or sys.stderr
         self._last = (None, -1)
+        self._left = TimeLeft()
 
     def report(self, fraction, message):
         step = int(fraction * 10)
+        left = self._left.update(fraction)
         if message != self._last[0] or step != self._last[1]:
-            self._stream.write(f"[{fraction * 100:5.1f} %] {message}\n")
+            tail = f" ({format_seconds(left)} left)" if left is not None and fraction < 1.0 else ""
+            self._stream.write(f"[{fraction * 100:5.1f} %] {message}{tail}\n")
             self._stream.flush()
             self._last = (message, step)
 
@@ -85,3 +132,67 @@ class PrintProgress(Progress):
 def ensure(progress):
     """Return progress or a NullProgress."""
     return progress if progress is not None else NullProgress()
+
+
+class _Sink(Progress):
+    """A worker thread's progress: records its fraction, stops when the caller cancels (the
+    front end's progress is only ever called from the calling thread)."""
+
+    def __init__(self, cancel):
+        super().__init__()
+        self.fraction, self.message, self.cancel = 0.0, "", cancel
+
+    def update(self, fraction, message=""):
+        self.fraction = min(max(float(fraction), 0.0), 1.0)
+        self.message = message or self.message
+
+    def info(self, message):
+        pass
+
+    def canceled(self):
+        return self.cancel.is_set()
+
+
+def threaded(jobs, progress, weights=None, workers=None, message="working", poll_s=0.25):
+    """Run ``jobs`` (callables taking a Progress) on up to ``workers`` threads (default the
+    cores, at most 4), the heaviest first; the calling thread forwards their progress (weighted
+    by ``weights``) and the user's cancel. Returns the results in the jobs' order; the first
+    error is raised once the others stopped. One worker: plain calls, in order."""
+    import os
+    import threading
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    progress = ensure(progress)
+    n = len(jobs)
+    w = [1.0] * n if weights is None else [max(float(x), 0.0) for x in weights]
+    total = sum(w) or 1.0
+    share = [x / total for x in w]
+    workers = min(n, workers or min(os.cpu_count() or 1, 4))
+    if workers <= 1:
+        out, done = [], 0.0
+        for job, sh in zip(jobs, share):
+            out.append(job(progress.sub(done, done + sh)))
+            done += sh
+        return out
+    cancel = threading.Event()
+    sinks = [_Sink(cancel) for _ in jobs]
+    futs = [None] * n
+    with ThreadPoolExecutor(workers) as ex:
+        for i in sorted(range(n), key=lambda i: -w[i]):
+            futs[i] = ex.submit(jobs[i], sinks[i])
+        pending = futs
+        while pending:
+            _, pending = wait(futs, timeout=poll_s)
+            busy = [s.message for s, f in zip(sinks, futs) if not f.done() and s.message]
+            progress.update(sum(sh * s.fraction for sh, s in zip(share, sinks)),
+                            f"{message}: {n - len(pending)}/{n} done" + (f"; {busy[0]}" if busy else ""))
+            failed = [f for f in futs if f.done() and f.exception() is not None]
+            try:
+                progress.check()
+                if failed:
+                    raise failed[0].exception()
+            except BaseException:
+                cancel.set()
+                wait(futs)
+                raise
+    return [f.result() for f in futs]

@@ -47,24 +47,30 @@ class StripPoints:
 
 def reconstruct_all(cfg, inputs, frame, progress=None):
     """Each strip reconstructed chunk by chunk into :class:`StripPoints` (the full
-    Observations of a chunk live only while it is worked on)."""
-    progress = ensure(progress)
-    n = len(inputs.strips)
+    Observations of a chunk live only while it is worked on); strips on parallel threads,
+    each with its own CRS transformer (PROJ's are not shared between threads)."""
+    from ..core.geo.crs import CrsTransformer
+    from ..core.progress import threaded
+
     sig = sigmas_from_config(cfg)
-    sizes = np.array([max(s.n, 1) for s in inputs.strips], float)
-    edges = np.r_[0.0, np.cumsum(sizes)] / sizes.sum()
-    out = []
-    for k, strip in enumerate(inputs.strips):
-        progress.check()
-        out.append(_reconstruct_strip(cfg, inputs, strip, frame, sig, progress.sub(edges[k], edges[k + 1])))
-        progress.update(edges[k + 1], f"reconstructed {strip.name} ({k + 1}/{n})")
-    return out
+    several = len(inputs.strips) > 1
+    traj = inputs.trajectory
+    traj.interpolate(traj.time[:1])     # its interpolant built once, before the threads share it
+
+    def job(strip):
+        def run(sink):
+            crs = CrsTransformer(inputs.crs.wkt) if several else inputs.crs
+            return _reconstruct_strip(cfg, inputs, strip, frame, sig, sink, crs)
+        return run
+
+    return threaded([job(s) for s in inputs.strips], progress, weights=[max(s.n, 1) for s in inputs.strips],
+                    message="reconstructing the strips")
 
 
-def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress):
+def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress, crs):
     from ..core.reconstruction import consistency, reconstruct_chunks
 
-    head, chunks = reconstruct_chunks(strip, inputs.trajectory, inputs.sensor, inputs.crs,
+    head, chunks = reconstruct_chunks(strip, inputs.trajectory, inputs.sensor, crs,
                                       time_system=cfg["time_system"], gps_week=cfg["gps_week"],
                                       time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"],
                                       progress=progress)

@@ -19,7 +19,7 @@ import struct
 import numpy as np
 
 from ..errors import Cancelled, CrsError, LasError
-from ..progress import ensure
+from ..progress import ensure, threaded
 from .pointcloud import LasInfo, Strip
 from .staging import atomic_write
 
@@ -294,17 +294,27 @@ def _alloc_for(info):
                        "memory holds; the header is corrupt or the strip must be split") from exc
 
 
-def _chunks_laspy(info, progress, chunk_size):
-    """The file's points chunk by chunk: (first point index, dict of the Strip arrays)."""
+def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None):
+    """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
+    of the chunk they are). With ``thin`` (:class:`~.thin.VoxelThinner`) only the rows it keeps,
+    chosen on the raw integer coordinates before any field is converted; ``sources`` (an int64
+    array of 65536) counts every point read per point_source_id."""
     n = info.point_count
     pos = 0
     try:
         with _open(info.path) as reader:
             scaled = reader.header.point_format.id >= 6
+            scales, offsets = tuple(reader.header.scales), tuple(reader.header.offsets)
             for chunk in reader.chunk_iterator(chunk_size):
                 k = len(chunk)
                 if k == 0:
                     break
+                rows = None
+                if sources is not None:
+                    sources += np.bincount(np.asarray(chunk.point_source_id), minlength=1 << 16)
+                if thin is not None:
+                    rows = thin.select_raw(chunk.X, chunk.Y, chunk.Z, scales, offsets)
+                    chunk = chunk[rows]
                 if scaled:
                     angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
                 else:
@@ -316,7 +326,7 @@ def _chunks_laspy(info, progress, chunk_size):
                           "number_of_returns": np.asarray(chunk.number_of_returns, np.uint8),
                           "classification": np.asarray(chunk.classification, np.uint8),
                           "point_source": np.asarray(chunk.point_source_id, np.uint16)}
-                yield pos, arrays
+                yield pos, arrays, rows
                 pos += k
                 progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")
                 progress.check()
@@ -331,7 +341,7 @@ def _chunks_laspy(info, progress, chunk_size):
 
 def _read_laspy(info, progress, chunk_size):
     out = _alloc_for(info)
-    for pos, arrays in _chunks_laspy(info, progress, chunk_size):
+    for pos, arrays, _ in _chunks_laspy(info, progress, chunk_size):
         s = slice(pos, pos + arrays["x"].size)
         for key, v in arrays.items():
             out[key][s] = v
@@ -340,16 +350,13 @@ def _read_laspy(info, progress, chunk_size):
 
 
 def _read_thinned(info, progress, chunk_size, thin):
-    """Only the points ``thin.select`` keeps of each chunk (their file indices in "index"), and
-    the number of points read per point_source_id."""
+    """Only the points ``thin`` keeps of each chunk (their file indices in "index"), and the
+    number of points read per point_source_id."""
     parts = []
     sources = np.zeros(1 << 16, np.int64)
-    for pos, arrays in _chunks_laspy(info, progress, chunk_size):
-        keep = thin.select(arrays["x"], arrays["y"], arrays["z"])
-        part = {key: v[keep] for key, v in arrays.items()}
-        part["index"] = keep.astype(np.int64) + pos
-        parts.append(part)
-        sources += np.bincount(arrays["point_source"], minlength=1 << 16)
+    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources):
+        arrays["index"] = rows.astype(np.int64) + pos
+        parts.append(arrays)
     ids = np.flatnonzero(sources)
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, dict(zip(ids.tolist(),
                                                                                      sources[ids].tolist()))
@@ -440,28 +447,29 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
                               f"{crs_name(crs_wkt)}")
     use = _backend(backend)
     names = _names(paths)
-    total = float(sum(i.point_count for i in infos))
-    done = 0.0
-    strips = []
-    for info, name in zip(infos, names):
-        sub = progress.sub(done / total, (done + info.point_count) / total)
-        read = {"points_read": info.point_count}
-        if thin is not None:
-            arrays, by_source = _read_thinned(info, sub, chunk_size, thin)
-            if split_by_point_source:
-                read["points_read_by_source"] = by_source
-        elif use == "pdal":
-            arrays = _read_pdal(info, sub)
-            arrays["index"] = np.arange(info.point_count, dtype=np.int64)
-        else:
-            arrays = _read_laspy(info, sub, chunk_size)
-        done += info.point_count
-        base = Strip(name=name, path=info.path, info=info, crs_wkt=crs_wkt or info.crs_wkt, extra=read, **arrays)
-        if split_by_point_source:
-            strips.extend(_split(base))
-        else:
-            strips.append(base)
-    return strips
+
+    def job(info, name):
+        def run(sub):
+            read = {"points_read": info.point_count}
+            if thin is not None:
+                arrays, by_source = _read_thinned(info, sub, chunk_size, thin)
+                if split_by_point_source:
+                    read["points_read_by_source"] = by_source
+            elif use == "pdal":
+                arrays = _read_pdal(info, sub)
+                arrays["index"] = np.arange(info.point_count, dtype=np.int64)
+            else:
+                arrays = _read_laspy(info, sub, chunk_size)
+            base = Strip(name=name, path=info.path, info=info, crs_wkt=crs_wkt or info.crs_wkt, extra=read,
+                         **arrays)
+            return _split(base) if split_by_point_source else [base]
+        return run
+
+    # files on parallel threads (decoding and thinning release the GIL) when thinned: each
+    # file's memory is then its kept points only
+    parts = threaded([job(i, n) for i, n in zip(infos, names)], progress, weights=[i.point_count for i in infos],
+                     workers=None if thin is not None and use != "pdal" else 1, message="reading the strips")
+    return [s for part in parts for s in part]
 
 
 def read_points_at(path, index, progress=None, chunk_size=1_000_000):
@@ -473,7 +481,7 @@ def read_points_at(path, index, progress=None, chunk_size=1_000_000):
     if index.size and (index[0] < 0 or index[-1] >= info.point_count or np.any(np.diff(index) < 0)):
         raise LasError(f"{path}: point indices must be ascending within 0..{info.point_count - 1}")
     out = {k: np.empty(index.size) for k in ("x", "y", "z")}
-    for pos, arrays in _chunks_laspy(info, progress, chunk_size):
+    for pos, arrays, _ in _chunks_laspy(info, progress, chunk_size):
         lo, hi = np.searchsorted(index, [pos, pos + arrays["x"].size])
         if hi > lo:
             for k in out:

@@ -28,22 +28,39 @@ class VoxelThinner:
         n = int(np.size(x))
         if n == 0 or not self.cell_m > 0:
             return np.arange(n)
-        c = float(self.cell_m)
-        ix = np.floor(np.asarray(x) / c).astype(np.int64)
-        iy = np.floor(np.asarray(y) / c).astype(np.int64)
-        iz = np.floor(np.asarray(z) / c).astype(np.int64)
-        ix -= ix.min()
-        iy -= iy.min()
-        nx, ny = int(ix.max()) + 1, int(iy.max()) + 1
-        if nx * ny * Z_LEVELS <= MAX_TABLE_PER_POINT * n:
-            key = (ix * ny + iy) * Z_LEVELS + (iz & (Z_LEVELS - 1))
-            owner = np.empty(nx * ny * Z_LEVELS, np.int64)
-            idx = np.arange(n)
-            owner[key] = idx                 # the last point of each cell owns it
-            return np.flatnonzero(owner[key] == idx)
-        # sparse or diagonal chunks: the owner table would be large, sort the cells instead
-        iz -= iz.min()
-        key = (ix * ny + iy) * (int(iz.max()) + 1) + iz
-        rev = key[::-1]
-        _, first = np.unique(rev, return_index=True)
-        return np.sort(n - 1 - first)
+        inv = 1.0 / float(self.cell_m)
+        cells = []
+        for v in (x, y, z):
+            f = np.floor(np.asarray(v, dtype=float) * inv)
+            lo = f.min()
+            f -= lo
+            cells.append((f, lo))
+        return _one_per_cell(cells)
+
+    def select_raw(self, xi, yi, zi, scales, offsets):
+        """:meth:`select` on a LAS chunk's integer coordinates (coordinate = integer * scale +
+        offset), before any other field of the chunk is decoded."""
+        return self.select(*(np.asarray(v) * sc + off for v, sc, off in zip((xi, yi, zi), scales, offsets)))
+
+
+def _one_per_cell(cells):
+    """Indices of the last point of each cell, ascending; ``cells`` are per axis (cell number
+    minus the chunk's smallest, as floats; the smallest): z levels are taken modulo Z_LEVELS of
+    the absolute cell number."""
+    (fx, _), (fy, _), (fz, zlo) = cells
+    n = fx.size
+    nx, ny = int(fx.max()) + 1, int(fy.max()) + 1
+    if nx * ny * Z_LEVELS <= MAX_TABLE_PER_POINT * n and nx * ny * Z_LEVELS < 2 ** 31:
+        key = fx.astype(np.int32)
+        key *= ny
+        key += fy.astype(np.int32)
+        key *= Z_LEVELS
+        key += (fz.astype(np.int64) + int(zlo)).astype(np.int32) & (Z_LEVELS - 1)
+        owner = np.empty(nx * ny * Z_LEVELS, np.int32)
+        idx = np.arange(n, dtype=np.int32)
+        owner[key] = idx                 # the last point of each cell owns it
+        return np.flatnonzero(owner[key] == idx)
+    # sparse or diagonal chunks: the owner table would be large, sort the cells instead
+    key = (fx.astype(np.int64) * ny + fy.astype(np.int64)) * (int(fz.max()) + 1) + fz.astype(np.int64)
+    _, first = np.unique(key[::-1], return_index=True)
+    return np.sort(n - 1 - first)

@@ -1,11 +1,8 @@
 """Region growing of planar segments in one strip (seed section 3.3)."""
 
-import os
-
 import numpy as np
 
-from ..errors import Cancelled
-from ..progress import Progress
+from ..progress import threaded
 from .model import (
     _PAIRS,
     _combine,
@@ -536,61 +533,18 @@ class _StripSegmenter:
         return out, seg, self.noise_ratio
 
 
-class _ThreadProgress(Progress):
-    """A worker thread's progress: records its fraction, stops when the caller cancels (the
-    front end's progress is only ever called from the calling thread)."""
-
-    def __init__(self, cancel):
-        super().__init__()
-        self.fraction, self.cancel = 0.0, cancel
-
-    def update(self, fraction, message=""):
-        self.fraction = min(max(float(fraction), 0.0), 1.0)
-
-    def check(self):
-        if self.cancel.is_set():
-            raise Cancelled("cancelled by the user")
-
-
 def _segment_strips(jobs, params, progress):
     """Segment each strip of ``jobs`` ((make, n_points) with make() -> (xyz, sigma), called
     when the strip's turn comes, so only the strips being segmented are copied); strips run in
     parallel threads (numpy releases the GIL in its heavy loops) when there are several strips
     and cores."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor, wait
+    several = len(jobs) > 1
 
-    sizes = np.array([n for _, n in jobs], dtype=float)
-    weight = sizes / max(sizes.sum(), 1.0)
-    workers = min(len(jobs), os.cpu_count() or 1, 4)
-    if workers <= 1:
-        out, done = [], 0.0
-        for (make, _), w in zip(jobs, weight):
+    def job(make):
+        def run(sink):
             x, sg = make()
-            out.append(_StripSegmenter(x, sg, params, progress.sub(done, done + w)).run())
-            done += w
-        return out
-    cancel = threading.Event()
-    sinks = [_ThreadProgress(cancel) for _ in jobs]
+            return _StripSegmenter(x, sg, params, sink, knn_workers=1 if several else -1).run()
+        return run
 
-    def one(make, sink):
-        x, sg = make()
-        return _StripSegmenter(x, sg, params, sink, knn_workers=1).run()
-
-    # the largest strips first: the pool's last job is then a short one
-    with ThreadPoolExecutor(workers) as ex:
-        futs = [None] * len(jobs)
-        for i in np.argsort(-sizes, kind="stable"):
-            futs[i] = ex.submit(one, jobs[i][0], sinks[i])
-        pending = futs
-        while pending:
-            _, pending = wait(futs, timeout=0.25)
-            progress.update(float(sum(w * s.fraction for w, s in zip(weight, sinks))),
-                            f"planes of {len(jobs) - len(pending)}/{len(jobs)} strips found")
-            try:
-                progress.check()
-            except Cancelled:
-                cancel.set()
-                wait(futs)
-                raise
-    return [f.result() for f in futs]
+    return threaded([job(make) for make, _ in jobs], progress, weights=[n for _, n in jobs],
+                    message="planes of the strips")
