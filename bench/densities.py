@@ -12,10 +12,14 @@ face in truth_points.npz):
   every density;
 - a face is recovered when a tie plane's members are at least PURE of its points and every
   strip's fit of its (uncorrected) points is within RECOVER_ANGLE_DEG of the true normal;
-- accuracy: the RMS over recovered faces and strips of the angle between the strip's fit and
-  the true normal, and the median plane sigma0.
+- accuracy: per recovered face and strip, the formal standard deviation of the fitted normal
+  (sigma0 / sqrt(the middle eigenvalue of the points' scatter): what the noise and the
+  points' extent leave), its median; also the median plane sigma0 and, for information, the
+  RMS angle between the strips' fits and the true normal (dominated by the uncorrected
+  strips' tilts, the same at every density).
 
-The target: recall and accuracy at every density above 4 pts/m2 no worse than at 4 pts/m2.
+The target: recall and normal accuracy at every density above 4 pts/m2 no worse than at
+4 pts/m2.
 """
 
 import os
@@ -71,10 +75,18 @@ def _search(sim, thin_cell_m=None):
     t = time.perf_counter()
     planes = stages.find_planes(cfg, inputs, points, frame)
     times["planes_s"] = time.perf_counter() - t
-    return inputs, planes, times
+    return inputs, planes, times, points
 
 
-def score(sim, inputs, planes, density):
+def _normal_sigma_deg(xyz):
+    """Formal standard deviation of the normal of a plane fitted to points (N, 3), degrees."""
+    q = xyz - xyz.mean(axis=0)
+    lam = np.linalg.eigvalsh(q.T @ q)
+    s0 = np.sqrt(max(lam[0], 0.0) / max(len(xyz) - 3, 1))
+    return float(np.degrees(s0 / np.sqrt(max(lam[1], 1e-12))))
+
+
+def score(sim, inputs, planes, density, points):
     """Recall and accuracy of the tie planes against the truth (see the module docstring)."""
     truth = sim.truth_data
     faces = {p["id"]: p for p in truth["planes"]}
@@ -88,7 +100,7 @@ def score(sim, inputs, planes, density):
             if int(v) in roofs and c / density >= SEEN_M2:
                 seen[int(v)] = seen.get(int(v), 0) + 1
     candidates = {v for v, n in seen.items() if n >= 2}
-    recovered, angles, sigma0, mixed = set(), [], [], 0
+    recovered, angles, sigma0, mixed, formal = set(), [], [], 0, []
     for p in planes:
         ids = np.concatenate([pid[k][inputs.strips[k].index[m]] for k, m in p.members.items()])
         vals, cnt = np.unique(ids, return_counts=True)
@@ -104,8 +116,10 @@ def score(sim, inputs, planes, density):
         if max(ang) <= RECOVER_ANGLE_DEG and major in candidates:
             recovered.add(major)
             angles += ang
+            formal += [_normal_sigma_deg(points[k].xyz[m].astype(float)) for k, m in p.members.items()]
     return {"n_planes": len(planes), "roof_faces_seen": len(candidates), "recovered": len(recovered & candidates),
             "recall": len(recovered & candidates) / max(len(candidates), 1), "mixed_planes": mixed,
+            "normal_sigma_deg": float(np.median(formal)) if formal else None,
             "normal_rms_deg": float(np.sqrt(np.mean(np.square(angles)))) if angles else None,
             "median_sigma0_m": float(np.median(sigma0)) if sigma0 else None}
 
@@ -118,18 +132,19 @@ def run(work, densities, progress=print, thin_cell_m=None, workers=2):
         sim = _flight(work, d, workers)
         sim_s = time.perf_counter() - t
         n_points = sum(ln["n_points"] for ln in sim.truth_data["flight_lines"])
-        inputs, planes, times = _search(sim, thin_cell_m)
+        inputs, planes, times, points = _search(sim, thin_cell_m)
         row = {"density_pts_m2": d, "n_points": n_points, "n_kept": int(sum(s.n for s in inputs.strips)),
-               "simulate_s": sim_s, **times, **score(sim, inputs, planes, d)}
+               "simulate_s": sim_s, **times, **score(sim, inputs, planes, d, points)}
+        del inputs, points
         rows.append(row)
         progress(f"  density {d:g} pts/m2: {n_points:,} points ({row['n_kept']:,} kept), "
                  f"{row['n_planes']} planes, recall {row['recovered']}/{row['roof_faces_seen']}, "
-                 f"normal RMS {row['normal_rms_deg']}, planes {times['planes_s']:.1f} s")
+                 f"normal sigma {row['normal_sigma_deg']:.4f} deg, planes {times['planes_s']:.1f} s")
     ref = next((r for r in rows if r["density_pts_m2"] == 4), None)
     ok = None
     if ref is not None:
         ok = all(r["recall"] >= ref["recall"] - 0.02
-                 and (r["normal_rms_deg"] or 9) <= 1.1 * (ref["normal_rms_deg"] or 9)
+                 and (r["normal_sigma_deg"] or 9) <= 1.1 * (ref["normal_sigma_deg"] or 9)
                  for r in rows if r["density_pts_m2"] > 4)
     return {"reference": "the same scene at 4 pts/m2", "rows": rows, "meets_target": ok,
-            "target": "recall and normal RMS at every density above 4 pts/m2 no worse than at 4 pts/m2"}
+            "target": "recall and normal sigma at every density above 4 pts/m2 no worse than at 4 pts/m2"}

@@ -64,9 +64,9 @@ class NullProgress(Progress):
 
 
 class TimeLeft:
-    """The time left from the progress so far: the rate of the last ``window_s`` seconds (the
-    stages run at different speeds, so the whole run's average misleads), smoothed, and only
-    after ``min_s`` seconds and 1 % of the work (before that, None)."""
+    """The time left from the progress so far: the rate over the last ``window_s`` seconds (the
+    stages run at different speeds, so the whole run's average misleads), only after ``min_s``
+    seconds and 1 % of the work (before that, None)."""
 
     def __init__(self, window_s=30.0, min_s=3.0, clock=time.monotonic):
         self.window_s, self.min_s, self.clock = float(window_s), float(min_s), clock
@@ -86,8 +86,7 @@ class TimeLeft:
         t_first, f_first = self.samples[0]
         if now - self.t0 < self.min_s or f < 0.01 or now <= t_first or f <= f_first:
             return self.estimate
-        left = (1.0 - f) * (now - t_first) / (f - f_first)
-        self.estimate = left if self.estimate is None else 0.7 * self.estimate + 0.3 * left
+        self.estimate = (1.0 - f) * (now - t_first) / (f - f_first)
         return self.estimate
 
 

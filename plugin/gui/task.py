@@ -13,7 +13,7 @@ from qgis.core import Qgis, QgsApplication, QgsMessageLog, QgsTask
 from qgis.PyQt.QtCore import pyqtSignal
 
 from ..core.errors import Cancelled, StripCalError
-from ..core.progress import Progress
+from ..core.progress import Progress, TimeLeft, format_seconds
 from ..workflow import pipeline
 
 LOG_TAG = "StripCal"
@@ -29,12 +29,16 @@ class TaskProgress(Progress):
         super().__init__()
         self._task = task
         self._message = None
+        self._left = TimeLeft()
+        self._said = None
 
     def report(self, fraction, message):
         self._task.setProgress(100.0 * fraction)
-        if message and message != self._message:
-            self._message = message
-            self._task.status.emit(message)
+        left = self._left.update(fraction)
+        said = format_seconds(left) if left is not None and fraction < 1.0 else ""
+        if message and (message != self._message or said != self._said):
+            self._message, self._said = message, said
+            self._task.status.emit(f"{message} ({said} left)" if said else message)
 
     def log(self, message):
         self._task.logged.emit(message)

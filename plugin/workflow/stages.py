@@ -381,8 +381,10 @@ def read_for_qc(paths, cfg, inputs, progress=None):
 
 
 def qc_pairs(cfg, strips, corrected, st, progress):
-    """Height differences for every overlapping pair; ``corrected`` (same order) adds 'after'."""
+    """Height differences for every overlapping pair; ``corrected`` (same order) adds 'after'.
+    Pairs on parallel threads."""
     from ..core import qc
+    from ..core.progress import threaded
 
     names = [s.name for s in strips]
     step = [max(1, s.n // 200000) for s in strips]
@@ -390,17 +392,21 @@ def qc_pairs(cfg, strips, corrected, st, progress):
     pairs = [(p.i, p.j) for p in qc.overlap_pairs(xy, names)]
     crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
     cell = cfg["qc"]["cell_size_m"]
-    out = []
-    for k, (i, j) in enumerate(pairs):
-        progress.check()
-        tag = f"{names[i]}__{names[j]}".replace("#", "_")
-        item = {"pair": [names[i], names[j]]}
-        item["before"] = st.path(os.path.join("qc", f"dz_before_{tag}.tif"))
-        item["stats_before"] = qc.height_difference(strips[i].xyz(), strips[j].xyz(), cell, item["before"], crs_wkt)
-        if corrected is not None:
-            item["after"] = st.path(os.path.join("qc", f"dz_after_{tag}.tif"))
-            item["stats_after"] = qc.height_difference(corrected[i].xyz(), corrected[j].xyz(), cell,
-                                                       item["after"], crs_wkt)
-        out.append(item)
-        progress.update((k + 1) / max(len(pairs), 1), f"QC {names[i]} / {names[j]}")
-    return out
+
+    def job(i, j):
+        def run(sink):
+            tag = f"{names[i]}__{names[j]}".replace("#", "_")
+            item = {"pair": [names[i], names[j]]}
+            item["before"] = st.path(os.path.join("qc", f"dz_before_{tag}.tif"))
+            item["stats_before"] = qc.height_difference(strips[i].xyz(), strips[j].xyz(), cell, item["before"],
+                                                        crs_wkt, progress=sink.sub(0.0, 0.5))
+            if corrected is not None:
+                item["after"] = st.path(os.path.join("qc", f"dz_after_{tag}.tif"))
+                item["stats_after"] = qc.height_difference(corrected[i].xyz(), corrected[j].xyz(), cell,
+                                                           item["after"], crs_wkt, progress=sink.sub(0.5, 1.0))
+            sink.update(1.0, f"QC {names[i]} / {names[j]}")
+            return item
+        return run
+
+    return threaded([job(i, j) for i, j in pairs], progress, weights=[strips[i].n + strips[j].n for i, j in pairs],
+                    message="overlap height differences")

@@ -201,10 +201,13 @@ def extract_planes(xyz, sigma=None, params=None, progress=None, valid=None):
         order.append(o)
         starts.append(np.searchsorted(lab[o], np.arange(0 if s is None else s["cnt"].size + 1)))
     planes = []
-    for grp in groups:
+    for g, grp in enumerate(groups):
         members, moments = _shared_members(grp, xyz, segs, order, starts, cell, params)
         if len(members) >= 2:
             planes.append(make_plane(0, "auto", xyz, members, moments=moments))
+        if g % 25 == 0:
+            progress.update(0.94 + 0.06 * g / len(groups), f"tie planes: {g} of {len(groups)} matched groups")
+            progress.check()
     planes.sort(key=lambda p: -p.n_points)
     for i, p in enumerate(planes):
         p.plane_id = i + 1

@@ -1,0 +1,141 @@
+"""Benchmark: calibrate's peak memory and time as the points grow.
+
+Two series of simulated flights (the simulator, streamed to disk: bench flights are too big
+for truth_points):
+
+- density: the "medium" scene flown by 4 lines, 0.5 M, 2 M and 8 M points per strip (4, 16
+  and 62 pts/m2): the same area, so peak RSS should hardly grow (target below x1.5 for 16x
+  the points);
+- block: ``n_strips`` parallel lines with 30 % side overlap over a larger scene, ``points``
+  per strip (the issue's 8 x 20 M points is the target size; the largest the machine allows
+  is measured): peak RSS under 2 GB.
+
+Each flight is calibrated by ``python -m plugin.cli calibrate`` in a fresh process (peak RSS =
+its VmHWM); beside it a plain laspy read of the same files (laspy.read and the x, y, z, GPS
+time arrays: the floor of any reader) for the read ratio, and the stage times from
+calibration.json. Wall time should grow linearly with the points.
+"""
+
+import json
+import os
+import shutil
+import time
+
+import numpy as np
+
+from .common import run_child
+
+RSS_TARGET_GROWTH = 1.5
+RSS_LIMIT_MB = 2048.0
+DENSITY_LINES = 4
+
+
+def _medium_flight(work, points_per_strip, workers=2):
+    """The medium scene by its first four lines at the pulse rate giving ``points_per_strip``."""
+    from plugin.core.sim.simulator import PRESETS, open_simulation, simulate
+
+    p = PRESETS["medium"]
+    lines = p["lines"][:DENSITY_LINES]
+    u = 2.0 * (max(p["block_half_m"]) + p["line_extra_m"])          # every line's length
+    rate = points_per_strip / (u / p["speed_m_s"])
+    out = os.path.join(work, f"medium_{points_per_strip}")
+    if os.path.isfile(os.path.join(out, "truth.json")):
+        return open_simulation(out)
+    return simulate(out, "medium", seed=11, overrides={"pulse_rate_hz": rate, "lines": lines},
+                    truth_points=False, workers=workers)
+
+
+def block_lines(n_strips, length_m, altitude_m=700.0, half_fov_deg=20.0, side_overlap=0.3):
+    """Parallel east-west lines (alternating directions) with ``side_overlap``, centred on 0."""
+    swath = 2.0 * altitude_m * np.tan(np.radians(half_fov_deg))
+    step = swath * (1.0 - side_overlap)
+    ys = (np.arange(n_strips) - (n_strips - 1) / 2.0) * step
+    return tuple((90.0 if k % 2 == 0 else 270.0, 0.0, float(y), altitude_m, 0.0) for k, y in enumerate(ys)), swath
+
+
+def _block_flight(work, n_strips, points_per_strip, density=20.0, workers=2):
+    """``n_strips`` lines of ``points_per_strip`` points at about ``density`` pts/m2 over a block
+    of buildings as long as the lines need."""
+    from plugin.core.sim.simulator import PRESETS, open_simulation, simulate
+
+    p = PRESETS["medium"]
+    lines, swath = block_lines(n_strips, 0.0)
+    rate = density * p["speed_m_s"] * swath
+    length = points_per_strip / rate * p["speed_m_s"]
+    half_x = max(length / 2.0 - p["line_extra_m"], 50.0)
+    half_y = abs(lines[-1][2]) + 0.3 * swath
+    out = os.path.join(work, f"block_{n_strips}x{points_per_strip}")
+    if os.path.isfile(os.path.join(out, "truth.json")):
+        return open_simulation(out)
+    area = 4 * half_x * half_y
+    return simulate(out, "medium", seed=12, truth_points=False, workers=workers,
+                    overrides={"pulse_rate_hz": rate, "lines": lines, "block_half_m": (half_x, half_y),
+                               "n_buildings": int(area / 2500.0), "n_patches": int(area / 40000.0) + 2})
+
+
+def laspy_read_s(paths):
+    """Seconds of a plain laspy read of the files (the points and their scaled coordinates)."""
+    import laspy
+
+    t = time.perf_counter()
+    for path in paths:
+        las = laspy.read(path)
+        for a in (las.x, las.y, las.z, las.gps_time):
+            np.asarray(a)
+        del las
+    return time.perf_counter() - t
+
+
+def _calibrate(sim, work, tag):
+    out = os.path.join(work, f"cal_{tag}")
+    shutil.rmtree(out, ignore_errors=True)
+    res = run_child(["cli", "calibrate", "--config", sim.config, "--out", out, "--quiet"], timeout=6 * 3600)
+    with open(os.path.join(out, "calibration.json"), encoding="utf-8") as fh:
+        cal = json.load(fh)
+    shutil.rmtree(out, ignore_errors=True)
+    return res, cal
+
+
+def _row(sim, work, tag, progress):
+    n = sum(ln["n_points"] for ln in sim.truth_data["flight_lines"])
+    floor = laspy_read_s(sim.strips)
+    res, cal = _calibrate(sim, work, tag)
+    t = cal.get("timings_s", {})
+    row = {"flight": tag, "n_strips": len(sim.strips), "n_points": n, "peak_rss_mb": res["peak_rss_kb"] / 1024,
+           "baseline_rss_mb": res["baseline_rss_kb"] / 1024, "seconds": res["seconds"], "stages_s": t,
+           "laspy_read_s": floor, "read_ratio": floor / t["read_s"] if t.get("read_s") else None,
+           "n_planes": cal.get("n_planes"), "kept_points": sum(s.get("n_points_kept", 0)
+                                                               for s in cal["inputs"]["strips"]),
+           "parameters": {k: [v["value"], v["sigma"]] for k, v in cal["parameters"].items()}}
+    progress(f"  calibrate {tag}: {n:,} points, peak {row['peak_rss_mb']:.0f} MB, {row['seconds']:.0f} s "
+             f"(read {t.get('read_s', 0):.1f} s, laspy {floor:.1f} s), {row['n_planes']} planes")
+    return row
+
+
+def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False):
+    """Rows of the density series (``sizes`` points per strip) and, with ``block`` =
+    (n_strips, points per strip), the block flight. Flight files are deleted unless ``keep``."""
+    rows = []
+    for n in sizes:
+        sim = _medium_flight(work, n)
+        rows.append(_row(sim, work, f"4 x {n / 1e6:g} M", progress))
+        if not keep:
+            shutil.rmtree(sim.out_dir, ignore_errors=True)
+    out = {"rows": rows, "target": f"peak RSS growth < x{RSS_TARGET_GROWTH} for 16x the points; "
+                                   f"< {RSS_LIMIT_MB:.0f} MB at 8 x 20 M points; time linear"}
+    if len(rows) > 1:
+        a, b = rows[0], rows[-1]
+        out["growth"] = {"size_ratio": b["n_points"] / a["n_points"],
+                         "rss_ratio": b["peak_rss_mb"] / a["peak_rss_mb"],
+                         "work_rss_ratio": (b["peak_rss_mb"] - b["baseline_rss_mb"])
+                         / max(a["peak_rss_mb"] - a["baseline_rss_mb"], 1.0),
+                         "time_ratio": b["seconds"] / a["seconds"]}
+    if block:
+        sim = _block_flight(work, *block)
+        out["block"] = _row(sim, work, f"{block[0]} x {block[1] / 1e6:g} M", progress)
+        if not keep:
+            shutil.rmtree(sim.out_dir, ignore_errors=True)
+    g = out.get("growth")
+    out["meets_target"] = bool((g is None or g["rss_ratio"] < RSS_TARGET_GROWTH)
+                               and all(r["peak_rss_mb"] < RSS_LIMIT_MB for r in rows + [out.get("block") or rows[0]]))
+    return out
