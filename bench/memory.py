@@ -103,13 +103,27 @@ def _row(sim, work, tag, progress):
     t = cal.get("timings_s", {})
     row = {"flight": tag, "n_strips": len(sim.strips), "n_points": n, "peak_rss_mb": res["peak_rss_kb"] / 1024,
            "baseline_rss_mb": res["baseline_rss_kb"] / 1024, "seconds": res["seconds"], "stages_s": t,
-           "laspy_read_s": floor, "read_ratio": floor / t["read_s"] if t.get("read_s") else None,
+           "laspy_read_s": floor, "read_ratio": floor / t["read_strips_s"] if t.get("read_strips_s") else None,
            "n_planes": cal.get("n_planes"), "kept_points": sum(s.get("n_points_kept", 0)
                                                                for s in cal["inputs"]["strips"]),
            "parameters": {k: [v["value"], v["sigma"]] for k, v in cal["parameters"].items()}}
     progress(f"  calibrate {tag}: {n:,} points, peak {row['peak_rss_mb']:.0f} MB, {row['seconds']:.0f} s "
-             f"(read {t.get('read_s', 0):.1f} s, laspy {floor:.1f} s), {row['n_planes']} planes")
+             f"(reading the strips {t.get('read_strips_s', 0):.1f} s, laspy {floor:.1f} s), {row['n_planes']} planes")
     return row
+
+
+def compare_parameters(a, b, k=2.0):
+    """The free parameters of two calibrations of the same scene: agree when every difference is
+    within ``k`` times the two sigmas combined."""
+    parts, agree = [], True
+    for name, (va, sa) in a["parameters"].items():
+        vb, sb = b["parameters"][name]
+        if sa is None or sb is None:
+            continue
+        z = abs(vb - va) / max(np.hypot(sa, sb), 1e-15)
+        agree &= z <= k
+        parts.append(f"{name} {va:.5f}/{vb:.5f} ({z:.1f} sigma)")
+    return {"what": f"{a['flight']} vs {b['flight']}", "text": "; ".join(parts), "agree": bool(agree)}
 
 
 def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False):
@@ -130,6 +144,8 @@ def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print,
                          "work_rss_ratio": (b["peak_rss_mb"] - b["baseline_rss_mb"])
                          / max(a["peak_rss_mb"] - a["baseline_rss_mb"], 1.0),
                          "time_ratio": b["seconds"] / a["seconds"]}
+    if len(rows) > 1:
+        out["parameters"] = compare_parameters(rows[0], rows[-1])
     if block:
         sim = _block_flight(work, *block)
         out["block"] = _row(sim, work, f"{block[0]} x {block[1] / 1e6:g} M", progress)

@@ -18,15 +18,18 @@ import traceback
 
 from .common import ROOT, error_summary, git_commit, machine, now_iso
 
-BENCHMARKS = ("correction", "adjustment", "planes", "end_to_end")
+BENCHMARKS = ("correction", "adjustment", "planes", "end_to_end", "densities", "memory")
 
 SIZES = {
     "quick": {"correction_points": 300_000, "adjust_obs": [10_000, 100_000], "plane_points": [250_000],
               "rss_points": [1_000_000], "rss_apply": False, "demo_preset": "small", "repeats": 1,
-              "chunk_size": 1_000_000},
+              "chunk_size": 1_000_000, "densities": [1, 4, 17], "calibrate_points": [250_000, 1_000_000],
+              "calibrate_block": None},
     "full": {"correction_points": 3_000_000, "adjust_obs": [10_000, 100_000, 1_000_000],
              "plane_points": [1_000_000], "rss_points": [1_000_000, 10_000_000], "rss_apply": True,
-             "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000},
+             "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000,
+             "densities": [1, 4, 17, 50, 200], "calibrate_points": [500_000, 2_000_000, 8_000_000],
+             "calibrate_block": None},
 }
 REQUIREMENTS = os.path.join(ROOT, "bench", "requirements.txt")
 #: Debian 12 packages of the shared libraries open3d 0.20's wheel links to but does not ship
@@ -166,7 +169,18 @@ def run_all(sizes, work, only=None, progress=print):
         out["meets_target"] = out["rss"]["meets_target"]
         return out
 
-    funcs = {"correction": correction, "adjustment": adjustment, "planes": planes, "end_to_end": end_to_end}
+    def densities():
+        from . import densities as b
+
+        return b.run(work, sizes["densities"], progress)
+
+    def memory():
+        from . import memory as b
+
+        return b.run(work, sizes["calibrate_points"], sizes.get("calibrate_block"), progress)
+
+    funcs = {"correction": correction, "adjustment": adjustment, "planes": planes, "end_to_end": end_to_end,
+             "densities": densities, "memory": memory}
     for name in BENCHMARKS:
         if name in only:
             res[name] = _guarded(name, funcs[name], progress)
@@ -273,6 +287,42 @@ def _rows(results):
                         "", "< x2", _met(gr["work_rss_ratio"] < 2.0)])
     elif b:
         out.append(["End to end", "", b.get("status"), "", "", "", ""])
+    b = results.get("densities", {})
+    if b.get("status") == "ok":
+        ref = next((r for r in b["rows"] if r["density_pts_m2"] == 4), None)
+        for r in b["rows"]:
+            ok = None if ref is None or r["density_pts_m2"] <= 4 else (
+                r["recall"] >= ref["recall"] - 0.02 and (r["normal_sigma_deg"] or 9) <= 1.1 * (ref["normal_sigma_deg"] or 9))
+            out.append([f"Planes at {_f(r['density_pts_m2'])} pts/m2", f"{_n(r['n_points'])} points "
+                        f"({_n(r['n_kept'])} kept)", f"{r['recovered']}/{r['roof_faces_seen']} roof faces, "
+                        f"normal sigma {_f(r['normal_sigma_deg'])} deg, {r['n_planes']} planes, {r['mixed_planes']} mixed; "
+                        f"read {_f(r['read_s'])} s, reconstruct {_f(r['reconstruct_s'])} s, planes {_f(r['planes_s'])} s",
+                        "4 pts/m2" if ref else "-", _f(r["recall"] / ref["recall"]) if ref and ref["recall"] else "",
+                        "recall, sigma no worse than at 4", _met(ok)])
+    elif b:
+        out.append(["Planes by density", "", b.get("status"), "", "", "", ""])
+    b = results.get("memory", {})
+    if b.get("status") == "ok":
+        rows = b["rows"] + ([b["block"]] if b.get("block") else [])
+        for r in rows:
+            st = r["stages_s"]
+            out.append([f"calibrate {r['flight']}", f"{_n(r['n_points'])} points ({_n(r['kept_points'])} kept)",
+                        f"peak {_f(r['peak_rss_mb'])} MB, {_f(r['seconds'])} s (read {_f(st.get('read_strips_s'))}, "
+                        f"reconstruct {_f(st.get('reconstruct_s'))}, planes {_f(st.get('planes_s'))}, "
+                        f"adjust {_f(st.get('adjust_s'))}, correct {_f(st.get('correct_s'))}, qc {_f(st.get('qc_s'))}), "
+                        f"{r['n_planes']} planes", f"laspy read {_f(r['laspy_read_s'])} s",
+                        _f(r.get("read_ratio")), "read >= 0.7, < 2048 MB",
+                        _met((r.get("read_ratio") or 0) >= 0.7 and r["peak_rss_mb"] < 2048)])
+        g = b.get("growth")
+        if g:
+            out.append(["calibrate growth", f"{_f(g['size_ratio'])}x points", f"peak RSS x{_f(g['rss_ratio'])}, "
+                        f"time x{_f(g['time_ratio'])}", "bounded: ~x1", "", "RSS < x1.5", _met(g["rss_ratio"] < 1.5)])
+        if b.get("parameters"):
+            c = b["parameters"]
+            out.append(["calibrate: parameters vs density", c["what"], c["text"], "smallest", "", "within 2 sigma",
+                        _met(c["agree"])])
+    elif b:
+        out.append(["calibrate memory", "", b.get("status"), "", "", "", ""])
     return out
 
 
@@ -336,7 +386,9 @@ def markdown(doc):
     for r in _rows(doc["results"]):
         lines.append("| " + " | ".join(str(c).replace("|", "/") for c in r) + " |")
     lines += ["", "Ratios: correction = copy time / correction time; adjustment = time linearly extrapolated "
-              "from the smallest size / measured; planes = Open3D time / StripCal time; RSS = limit / peak."]
+              "from the smallest size / measured; planes = Open3D time / StripCal time; RSS = limit / peak; "
+              "planes by density = recall / recall at 4 pts/m2; calibrate = laspy read time / calibrate's "
+              "reading of the strips (thinning included)."]
     return "\n".join(lines) + "\n"
 
 

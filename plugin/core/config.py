@@ -84,6 +84,10 @@ DEFAULTS = {
         # calibrate reads each strip thinned to one point per cube of this size (m; 0: every
         # point): the plane search then sees about the same density from 1 to 500 pts/m2
         "thin_cell_m": 0.5,
+        # at most this many points reach the adjustment: with more planes than that allows at
+        # max_points_per_plane_strip, each plane's sample per strip gets smaller (memory and
+        # time of the adjustment grow with the points)
+        "max_adjustment_points": 600_000,
     },
     "adjustment": {
         "max_iterations": 20,
@@ -278,6 +282,9 @@ def validate(cfg):
     p["min_extent_m"] = _check_number("planes.min_extent_m", p["min_extent_m"], 0.0, 1000.0, unit=" m")
     # --- scale helper (issue 14) ---
     p["thin_cell_m"] = _check_number("planes.thin_cell_m", p["thin_cell_m"], 0.0, 10.0, unit=" m")
+    if not _is_int(p["max_adjustment_points"]) or p["max_adjustment_points"] < 1000:
+        raise ConfigError("planes.max_adjustment_points",
+                          f"expected an integer >= 1000, got {p['max_adjustment_points']!r}")
     if p["height_range"] is not None:
         hr = p["height_range"]
         if not isinstance(hr, (list, tuple)) or len(hr) != 2 or not all(_is_number(v) for v in hr) or hr[0] >= hr[1]:

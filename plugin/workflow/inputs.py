@@ -38,6 +38,7 @@ class Inputs:
     sensor: object        # a priori SensorModel
     files: list = field(default_factory=list)   # [{"path", "sha256", "size"}]
     warnings: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)  # seconds: strips_s, trajectory_s, checksums_s
 
 
 def input_files(cfg):
@@ -65,28 +66,42 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True, thin=None
     from ..core.io import las as lasio
     from ..core.io.trajectory import read_trajectory
 
+    import time
+
     progress = ensure(progress)
     require(cfg, "strips")
+    timings = {}
+    t = time.perf_counter()
     if not points:
         strips = lasio.read_time_ranges(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
                                         crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
     else:
         from ..core.io.thin import VoxelThinner
 
+        # thinned reads keep only where another file can overlap, unless control planes (which
+        # one strip may see alone) are given
+        near = bool(thin) and not cfg["split_by_point_source"] and not cfg["planes"].get("control")
         strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
                                    crs=cfg["crs"], progress=progress.sub(0.0, 0.8),
-                                   thin=VoxelThinner(float(thin)) if thin else None)
+                                   thin=VoxelThinner(float(thin)) if thin else None, near_others=near)
+    timings["strips_s"] = time.perf_counter() - t
     crs_wkt = lasio.require_crs(strips, cfg["crs"])
     crs = CrsTransformer(crs_wkt)
     traj = None
     if need_trajectory:
         require(cfg, "trajectory")
         progress.update(0.85, "reading the trajectory")
+        t = time.perf_counter()
         traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], **(cfg["trajectory_ascii"] or {}))
+        timings["trajectory_s"] = time.perf_counter() - t
+    progress.update(0.9, "checksums of the inputs")
+    t = time.perf_counter()
+    files = describe_inputs(input_files(cfg))
+    timings["checksums_s"] = time.perf_counter() - t
     progress.update(1.0, f"read {len(strips)} strips")
     warnings = [crs.warning] if crs.warning else []
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
-                  files=describe_inputs(input_files(cfg)), warnings=warnings)
+                  files=files, warnings=warnings, timings=timings)
 
 
 def time_converter(strip, traj, cfg):

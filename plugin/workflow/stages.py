@@ -70,6 +70,12 @@ def reconstruct_all(cfg, inputs, frame, progress=None):
 def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress, crs):
     from ..core.reconstruction import consistency, reconstruct_chunks
 
+    if strip.n == 0:   # no point where another strip can overlap (thinned reads keep only those)
+        e = _no_observations(strip.name)
+        return StripPoints(name=strip.name, xyz=np.empty((0, 3), np.float32), sigma=np.empty((0, 3), np.float32),
+                           valid=np.empty(0, bool), n_outside=0, time_info={"notes": [], "system": cfg["time_system"],
+                                                                             "gps_week": cfg["gps_week"]},
+                           coverage={}, consistency={"consistent": True, "n_points": 0}, sample=e)
     head, chunks = reconstruct_chunks(strip, inputs.trajectory, inputs.sensor, crs,
                                       time_system=cfg["time_system"], gps_week=cfg["gps_week"],
                                       time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"],
@@ -191,9 +197,26 @@ def find_planes(cfg, inputs, points, frame, progress=None):
     return found
 
 
+def sample_cap(planes, per_plane_strip, budget):
+    """The largest sample per plane and strip (at most ``per_plane_strip``, at least 30) that
+    keeps the adjustment's points within ``budget``."""
+    sizes = np.array([len(m) for p in planes for m in p.members.values()], dtype=np.int64)
+    cap = int(per_plane_strip)
+    if sizes.size == 0 or np.minimum(sizes, cap).sum() <= budget:
+        return cap
+    lo, hi = 30, cap
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if np.minimum(sizes, mid).sum() <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
 def sample_observations(cfg, inputs, planes, seed=0, points=None):
     """The adjustment's sample of each plane's points per strip (Plane.sample, at most
-    planes.max_points_per_plane_strip) reconstructed in full: (Observations per strip of its
+    planes.max_points_per_plane_strip, less when planes.max_adjustment_points asks) reconstructed in full: (Observations per strip of its
     sampled points, ascending in the strip, and the planes with members renumbered into
     them). :func:`build_problem` takes both as it would the whole strips and planes. With
     ``points`` (the :class:`StripPoints`) each strip's time system is the one decided there."""
@@ -202,7 +225,7 @@ def sample_observations(cfg, inputs, planes, seed=0, points=None):
     from ..core.reconstruction import reconstruct
 
     rng = np.random.default_rng(seed)
-    maxp = cfg["planes"]["max_points_per_plane_strip"]
+    maxp = sample_cap(planes, cfg["planes"]["max_points_per_plane_strip"], cfg["planes"]["max_adjustment_points"])
     picked = [dict() for _ in inputs.strips]
     for j, p in enumerate(planes):
         for k in sorted(p.members):

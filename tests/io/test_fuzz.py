@@ -370,7 +370,7 @@ TYPES = {
     "sigmas.position_vertical_m": (NUMBER, None), "sigmas.heading_deg": (NUMBER, None),
     "planes.source": str, "planes.regions": (str, None), "planes.height_range": (list, None),
     "planes.control": (str, None), "planes.control_mode": str, "planes.max_sigma_m": NUMBER,
-    "planes.min_points": int, "planes.min_extent_m": NUMBER, "planes.max_points_per_plane_strip": int, "planes.thin_cell_m": NUMBER,
+    "planes.min_points": int, "planes.min_extent_m": NUMBER, "planes.max_points_per_plane_strip": int, "planes.thin_cell_m": NUMBER, "planes.max_adjustment_points": int,
     "adjustment.max_iterations": int, "adjustment.tolerance": NUMBER, "adjustment.snooping": bool,
     "adjustment.alpha": NUMBER, "adjustment.max_rejection_rounds": int, "qc.cell_size_m": NUMBER,
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,

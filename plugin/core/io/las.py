@@ -349,13 +349,20 @@ def _read_laspy(info, progress, chunk_size):
     return out
 
 
-def _read_thinned(info, progress, chunk_size, thin):
-    """Only the points ``thin`` keeps of each chunk (their file indices in "index"), and the
-    number of points read per point_source_id."""
+def _read_thinned(info, progress, chunk_size, thin, boxes=None):
+    """Only the points ``thin`` keeps of each chunk (their file indices in "index"; with
+    ``boxes`` (K, 4: xmin, ymin, xmax, ymax) only those inside one), and the number of points
+    read per point_source_id."""
     parts = []
     sources = np.zeros(1 << 16, np.int64)
     for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources):
         arrays["index"] = rows.astype(np.int64) + pos
+        if boxes is not None:
+            x, y = arrays["x"], arrays["y"]
+            inside = np.zeros(x.size, bool)
+            for x0, y0, x1, y1 in boxes:
+                inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+            arrays = {k: v[inside] for k, v in arrays.items()}
         parts.append(arrays)
     ids = np.flatnonzero(sources)
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, dict(zip(ids.tolist(),
@@ -426,8 +433,12 @@ def _checked(paths, crs):
     return paths, crs_wkt, infos
 
 
+#: with ``near_others``, a file's points are kept within this distance of another file's header box
+NEAR_OTHERS_MARGIN_M = 25.0
+
+
 def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
-                chunk_size=1_000_000, thin=None):
+                chunk_size=1_000_000, thin=None, near_others=False):
     """Read LAS/LAZ files into Strips (one per file, or per point_source_id).
 
     ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
@@ -437,7 +448,9 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     ``thin`` (e.g. :class:`~.thin.VoxelThinner`; its ``select(x, y, z)`` gives the indices to
     keep of each chunk) thins every chunk as it is read (laspy, whatever ``backend``): only the
     kept points are held, ``Strip.index`` gives their indices in the file and
-    ``Strip.extra["points_read"]`` the strip's number of points before thinning."""
+    ``Strip.extra["points_read"]`` the strip's number of points before thinning. With
+    ``near_others`` too, only the points within NEAR_OTHERS_MARGIN_M of another file's header
+    bounding box are kept (where two strips can overlap)."""
     progress = ensure(progress)
     paths, crs_wkt, infos = _checked(paths, crs)
     if crs_wkt is not None:
@@ -452,7 +465,12 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
         def run(sub):
             read = {"points_read": info.point_count}
             if thin is not None:
-                arrays, by_source = _read_thinned(info, sub, chunk_size, thin)
+                boxes = None
+                if near_others:
+                    m = NEAR_OTHERS_MARGIN_M
+                    boxes = np.array([(o.mins[0] - m, o.mins[1] - m, o.maxs[0] + m, o.maxs[1] + m)
+                                      for o in infos if o is not info])
+                arrays, by_source = _read_thinned(info, sub, chunk_size, thin, boxes)
                 if split_by_point_source:
                     read["points_read_by_source"] = by_source
             elif use == "pdal":

@@ -17,6 +17,11 @@ from .model import (
 )
 
 
+#: points per block of the neighbour query and of the growth test (bounded temporaries)
+NB_BLOCK = 131072
+TEST_BLOCK = 262144
+
+
 # --- per-strip segmentation ------------------------------------------------------------------
 class _Regions:
     """Growing regions: moments (count, mean, scatter) and the plane each defines."""
@@ -108,7 +113,13 @@ class _StripSegmenter:
 
         p, n = self.p, self.P.shape[0]
         k = int(min(p.knn, n))
-        self.nb = cKDTree(self.P).query(self.P, k=k, workers=self.knn_workers)[1].astype(np.int32)
+        tree = cKDTree(self.P)
+        self.nb = np.empty((n, k), np.int32)
+        for s in range(0, n, NB_BLOCK):     # in blocks: the int64 result of one query would be large
+            self.nb[s:s + NB_BLOCK] = tree.query(self.P[s:s + NB_BLOCK], k=k, workers=self.knn_workers)[1]
+            self.progress.update(0.3 * min(1.0, (s + NB_BLOCK) / n), "neighbours of the points")
+            self.progress.check()
+        del tree
         self.progress.update(0.3, "local plane fits")
         self.progress.check()
         cx, cy, cz = (np.ascontiguousarray(self.P[:, i], dtype=np.float32) for i in range(3))
@@ -163,7 +174,16 @@ class _StripSegmenter:
         return seeds[np.argsort(self.score[seeds], kind="stable")]
 
     def _test(self, j, r, reg):
-        """Growth statistic t of points j against regions r, and whether they pass."""
+        """Growth statistic t of points j against regions r, and whether they pass (in blocks of
+        TEST_BLOCK points: the temporaries stay bounded)."""
+        if j.size <= TEST_BLOCK:
+            return self._test_block(j, r, reg)
+        t, ok = np.empty(j.size), np.empty(j.size, bool)
+        for s in range(0, j.size, TEST_BLOCK):
+            t[s:s + TEST_BLOCK], ok[s:s + TEST_BLOCK] = self._test_block(j[s:s + TEST_BLOCK], r[s:s + TEST_BLOCK], reg)
+        return t, ok
+
+    def _test_block(self, j, r, reg):
         q = self.P[j] - reg.mu[r]
         nr = reg.n[r]
         dist = np.einsum("ij,ij->i", q, nr)
@@ -269,25 +289,34 @@ class _StripSegmenter:
 
     # -- 3. merge, clean up --------------------------------------------------------------------
     def _neighbour_pairs(self, label):
-        """(point i, label of a neighbour) where both are labelled and the labels differ; in
-        chunks of points to bound the memory."""
+        """Distinct (point i, label of a neighbour) where both are labelled and the labels
+        differ, by ascending i; in chunks of points to bound the memory."""
         out_i, out_b = [], []
         lab32 = label.astype(np.int32)
+        R = max(int(label.max()) + 1, 1)
         for s in range(0, label.size, 262144):
             lab = lab32[s:s + 262144]
             b = lab32[self.nb[s:s + 262144, 1:]]
             ok = (lab[:, None] >= 0) & (b >= 0) & (b != lab[:, None])
             rows, _ = np.nonzero(ok)
-            out_i.append(rows + s)
-            out_b.append(b[ok].astype(np.int64))
+            key = np.unique((rows + s).astype(np.int64) * R + b[ok])
+            out_i.append(key // R)
+            out_b.append(key % R)
         return np.concatenate(out_i), np.concatenate(out_b)
 
     def adjacency(self, label):
-        i, b = self._neighbour_pairs(label)
-        a = label[i]
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        """Pairs of adjacent labels as keys lo * R + hi (unique), and R; in chunks of points."""
         R = max(int(label.max()) + 1, 1)
-        return np.unique(lo * R + hi), R
+        lab32 = label.astype(np.int32)
+        keys = []
+        for s in range(0, label.size, 262144):
+            lab = lab32[s:s + 262144, None]
+            b = lab32[self.nb[s:s + 262144, 1:]]
+            ok = (lab >= 0) & (b >= 0) & (b != lab)
+            a = np.broadcast_to(lab, b.shape)[ok].astype(np.int64)
+            b = b[ok].astype(np.int64)
+            keys.append(np.unique(np.minimum(a, b) * R + np.maximum(a, b)))
+        return (np.unique(np.concatenate(keys)) if keys else np.empty(0, np.int64)), R
 
     def merge(self, reg, label):
         """Merge adjacent coplanar regions (mutual best pairs, repeated); relabels in place."""
@@ -366,8 +395,6 @@ class _StripSegmenter:
         i, b = self._neighbour_pairs(label)
         if i.size == 0:
             return label
-        key = np.unique(i * reg.cnt.size + b)
-        i, b = key // reg.cnt.size, key % reg.cnt.size
         tb, okb = self._test(i, b, reg)
         i, b, tb = i[okb], b[okb], tb[okb]
         if i.size == 0:

@@ -111,6 +111,7 @@ def run(cfg, progress):
         inputs = load_inputs(cfg, progress.sub(0.0, 0.15), thin=cfg["planes"]["thin_cell_m"])
         require_overlap(inputs.strips)
         timings["read_s"] = time.time() - t0
+        timings.update({f"read_{k}": v for k, v in inputs.timings.items()})
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 1.0), timings)
         timings["total_s"] = time.time() - t0
@@ -181,6 +182,11 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     # first, so that the dock's short list shows them
     warnings = list(geometry["sufficiency"]["warnings"]) + warnings + list(geometry.get("warnings", []))
     obs, planes_sample = stages.sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points)
+    pc = cfg["planes"]
+    cap = stages.sample_cap(planes, pc["max_points_per_plane_strip"], pc["max_adjustment_points"])
+    if cap < pc["max_points_per_plane_strip"]:
+        progress.info(f"{len(planes)} tie planes: the adjustment takes at most {cap} points per plane and strip "
+                      f"(planes.max_adjustment_points = {pc['max_adjustment_points']:,})")
     problem, _ = stages.build_problem(cfg, inputs, obs, planes_sample, frame, seed=cfg["seed"])
     a = cfg["adjustment"]
     options = AdjustOptions(max_iterations=a["max_iterations"], tolerance=a["tolerance"],
