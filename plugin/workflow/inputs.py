@@ -62,7 +62,7 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True, thin=None
     """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
     header and time range (the streaming production step needs no points in memory); ``thin``
     (metres, > 0) keeps one point per cube of that size of each chunk read
-    (:class:`~..core.io.thin.VoxelThinner`)."""
+    (:class:`~..core.io.thin.GridThinner`)."""
     from ..core.io import las as lasio
     from ..core.io.trajectory import read_trajectory
 
@@ -76,14 +76,14 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True, thin=None
         strips = lasio.read_time_ranges(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
                                         crs=cfg["crs"], progress=progress.sub(0.0, 0.8))
     else:
-        from ..core.io.thin import VoxelThinner
+        from ..core.io.thin import GridThinner
 
         # thinned reads keep only where another file can overlap, unless control planes (which
         # one strip may see alone) are given
         near = bool(thin) and not cfg["split_by_point_source"] and not cfg["planes"].get("control")
         strips = lasio.read_strips(cfg["strips"], split_by_point_source=cfg["split_by_point_source"],
                                    crs=cfg["crs"], progress=progress.sub(0.0, 0.8),
-                                   thin=VoxelThinner(float(thin)) if thin else None, near_others=near)
+                                   thin=GridThinner(float(thin)) if thin else None, near_others=near)
     timings["strips_s"] = time.perf_counter() - t
     crs_wkt = lasio.require_crs(strips, cfg["crs"])
     crs = CrsTransformer(crs_wkt)

@@ -1,4 +1,4 @@
-"""Dense and long strips: voxel thinning at reading, streamed reads, the same planes at any
+"""Dense and long strips: grid thinning at reading, streamed reads, the same planes at any
 density, and calibrate's verdict on too few or too alike tie planes."""
 
 import json
@@ -6,42 +6,47 @@ import json
 import numpy as np
 import pytest
 
-from plugin.core.io.thin import VoxelThinner
+from plugin.core.io.thin import GridThinner
 
 
 # --- thinning ----------------------------------------------------------------------------------
-def _cells(x, y, z, c):
-    return {tuple(v) for v in np.floor(np.column_stack([x, y, z]) / c).astype(np.int64)}
-
-
 @pytest.mark.parametrize("spread", [20.0, 2000.0])      # dense chunk (owner table) and sparse (sorted)
-def test_voxel_thinner_keeps_one_point_per_occupied_cell(spread):
+def test_grid_thinner_keeps_one_point_per_occupied_column(spread):
     rng = np.random.default_rng(3)
     n = 50_000
     x, y = rng.uniform(0, spread, n), rng.uniform(0, spread / 4, n)
     z = 0.3 * x + rng.normal(0, 0.03, n)
-    th = VoxelThinner(0.5)
-    keep = th.select(x, y, z)
+    keep = GridThinner(0.5).select(x, y, z)
     assert np.all(np.diff(keep) > 0)
-    cells = np.floor(np.column_stack([x, y, z])[keep] / 0.5).astype(np.int64)
-    # no two kept points share a cell (levels Z_LEVELS apart may share an entry: none here within 4 m)
-    assert np.unique(cells, axis=0).shape[0] == keep.size
-    assert _cells(x[keep], y[keep], z[keep], 0.5) == _cells(x, y, z, 0.5)
-    assert np.array_equal(VoxelThinner(0.0).select(x, y, z), np.arange(n))
+    cells = np.floor(np.column_stack([x, y]) / 0.5).astype(np.int64)
+    assert np.unique(cells[keep], axis=0).shape[0] == keep.size == np.unique(cells, axis=0).shape[0]
+    assert np.array_equal(GridThinner(0.0).select(x, y, z), np.arange(n))
+
+
+def test_grid_thinning_does_not_bias_a_flat_roof():
+    """At 400 points per square metre, a flat roof 1 cm above a cell boundary keeps points whose
+    height noise averages zero (cubes would keep the noise's lower tail below the boundary)."""
+    rng = np.random.default_rng(5)
+    n = 1_000_000
+    x, y = rng.uniform(0, 50, n), rng.uniform(0, 50, n)
+    z = 10.01 + rng.normal(0, 0.025, n)
+    keep = GridThinner(0.5).select(x, y, z)
+    assert keep.size == 100 * 100
+    assert abs(np.mean(z[keep]) - 10.01) < 3 * 0.025 / np.sqrt(keep.size)
 
 
 def test_read_strips_thinned_keeps_file_indices(sim_small, tmp_path):
     from plugin.core.io import las as lasio
 
     full = lasio.read_strips(sim_small.strips[:1])[0]
-    thin = lasio.read_strips(sim_small.strips[:1], thin=VoxelThinner(2.0), chunk_size=10_000)[0]
+    thin = lasio.read_strips(sim_small.strips[:1], thin=GridThinner(2.0), chunk_size=10_000)[0]
     assert thin.extra["points_read"] == full.n and 0 < thin.n < full.n
     assert np.all(np.diff(thin.index) > 0)
     for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "intensity", "classification"):
         assert np.array_equal(getattr(thin, f), getattr(full, f)[thin.index]), f
     at = lasio.read_points_at(sim_small.strips[0], thin.index, chunk_size=7_000)
     assert np.array_equal(at["x"], thin.x) and np.array_equal(at["z"], thin.z)
-    split = lasio.read_strips(sim_small.strips[:1], split_by_point_source=True, thin=VoxelThinner(2.0))
+    split = lasio.read_strips(sim_small.strips[:1], split_by_point_source=True, thin=GridThinner(2.0))
     assert [s.extra["points_read"] for s in split] == [full.n]
 
 
@@ -88,7 +93,7 @@ def test_plane_search_after_thinning_does_not_depend_on_the_density():
     found = {}
     for density in (4, 80):
         xyz, face, truth = _scene(density)
-        kept = [VoxelThinner(0.5).select(*x.T) for x in xyz]
+        kept = [GridThinner(0.5).select(*x.T) for x in xyz]
         planes = extract_planes([x[k] for x, k in zip(xyz, kept)],
                                 [np.tile([0.015, 0.015, 0.03], (k.size, 1)) for k in kept])
         faces = {}

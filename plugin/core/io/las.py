@@ -296,7 +296,7 @@ def _alloc_for(info):
 
 def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None):
     """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
-    of the chunk they are). With ``thin`` (:class:`~.thin.VoxelThinner`) only the rows it keeps,
+    of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps,
     chosen on the raw integer coordinates before any field is converted; ``sources`` (an int64
     array of 65536) counts every point read per point_source_id."""
     n = info.point_count
@@ -445,7 +445,7 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     CRSs are refused (CrsError) and strips without a CRS keep ``crs_wkt=None`` (see
     :func:`require_crs`). Every check runs on the headers before the points are read.
 
-    ``thin`` (e.g. :class:`~.thin.VoxelThinner`; its ``select(x, y, z)`` gives the indices to
+    ``thin`` (e.g. :class:`~.thin.GridThinner`; its ``select(x, y, z)`` gives the indices to
     keep of each chunk) thins every chunk as it is read (laspy, whatever ``backend``): only the
     kept points are held, ``Strip.index`` gives their indices in the file and
     ``Strip.extra["points_read"]`` the strip's number of points before thinning. With
