@@ -30,18 +30,18 @@ RSS_LIMIT_MB = 2048.0
 DENSITY_LINES = 4
 
 
-def _medium_flight(work, points_per_strip, workers=2):
-    """The medium scene by its first four lines at the pulse rate giving ``points_per_strip``."""
+def _density_flight(work, points_per_strip, preset="medium", workers=2):
+    """The preset's scene by its first four lines at the pulse rate giving ``points_per_strip``."""
     from plugin.core.sim.simulator import PRESETS, open_simulation, simulate
 
-    p = PRESETS["medium"]
+    p = PRESETS[preset]
     lines = p["lines"][:DENSITY_LINES]
-    u = 2.0 * (max(p["block_half_m"]) + p["line_extra_m"])          # every line's length
+    u = 2.0 * (max(p["block_half_m"]) + p["line_extra_m"])          # the longest line's length
     rate = points_per_strip / (u / p["speed_m_s"])
-    out = os.path.join(work, f"medium_{points_per_strip}")
+    out = os.path.join(work, f"{preset}_{points_per_strip}")
     if os.path.isfile(os.path.join(out, "truth.json")):
         return open_simulation(out)
-    return simulate(out, "medium", seed=11, overrides={"pulse_rate_hz": rate, "lines": lines},
+    return simulate(out, preset, seed=11, overrides={"pulse_rate_hz": rate, "lines": lines},
                     truth_points=False, workers=workers)
 
 
@@ -126,12 +126,13 @@ def compare_parameters(a, b, k=2.0):
     return {"what": f"{a['flight']} vs {b['flight']}", "text": "; ".join(parts), "agree": bool(agree)}
 
 
-def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False):
-    """Rows of the density series (``sizes`` points per strip) and, with ``block`` =
-    (n_strips, points per strip), the block flight. Flight files are deleted unless ``keep``."""
+def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False, preset="medium"):
+    """Rows of the density series (``sizes`` points per strip of the ``preset``'s scene) and, with
+    ``block`` = (n_strips, points per strip), the block flight. Flight files are deleted unless
+    ``keep``."""
     rows = []
     for n in sizes:
-        sim = _medium_flight(work, n)
+        sim = _density_flight(work, n, preset)
         rows.append(_row(sim, work, f"4 x {n / 1e6:g} M", progress))
         if not keep:
             shutil.rmtree(sim.out_dir, ignore_errors=True)

@@ -177,7 +177,8 @@ def run_all(sizes, work, only=None, progress=print):
     def memory():
         from . import memory as b
 
-        return b.run(work, sizes["calibrate_points"], sizes.get("calibrate_block"), progress)
+        return b.run(work, sizes["calibrate_points"], sizes.get("calibrate_block"), progress,
+                     preset=sizes.get("calibrate_preset", "medium"))
 
     funcs = {"correction": correction, "adjustment": adjustment, "planes": planes, "end_to_end": end_to_end,
              "densities": densities, "memory": memory}

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..core.errors import ConfigError, GeometryError
 from ..core.geo.crs import CrsTransformer
+from ..core.options import option
 from ..core.progress import ensure
 from .settings import sensor_from_config
 
@@ -16,8 +17,7 @@ def require(cfg, *keys):
     for k in keys:
         v = cfg.get(k)
         if v is None or v == [] or v == "":
-            flag = {"strips": "--strips", "trajectory": "--trajectory", "out": "--out",
-                    "calibration": "--calibration"}.get(k, k)
+            flag = option(k).cli or k
             raise ConfigError(k, f"missing: give {flag} (or '{k}' in the --config file)")
 
 
@@ -147,8 +147,12 @@ def require_overlap(strips, cell_m=10.0, max_points=200_000):
     xy = [np.column_stack([s.x[::max(1, s.n // max_points)], s.y[::max(1, s.n // max_points)]]) for s in strips]
     if overlap_pairs(xy, [s.name for s in strips], cell_size=cell_m, min_overlap_m2=cell_m * cell_m):
         return
+    def bounds(s):   # a thinned strip holds only the points near the others: its file's header box then
+        thinned = s.extra.get("points_read", s.n) != s.n or not s.n
+        return (s.info.mins[0], s.info.mins[1], s.info.maxs[0], s.info.maxs[1]) if thinned else s.bounds()
+
     extents = "; ".join(f"{s.name} x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}"
-                        for s in strips for b in [s.bounds()])
+                        for s in strips for b in [bounds(s)])
     raise GeometryError(f"the strips do not overlap ({extents} in their CRS): no surface is seen by two "
                         "strips, so there can be no tie plane; give strips of the same area")
 

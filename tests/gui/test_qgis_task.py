@@ -6,11 +6,12 @@ import os
 import time
 
 import pytest
-from qgis.core import Qgis, QgsGraduatedSymbolRenderer, QgsSettings, QgsSingleBandPseudoColorRenderer
+from qgis.core import Qgis, QgsGraduatedSymbolRenderer, QgsSingleBandPseudoColorRenderer
 from qgis.PyQt.QtCore import QCoreApplication, QEventLoop
 
 from plugin.core.config import load_config
 from plugin.core.errors import Cancelled
+from tests.conftest import ROOT
 
 pytestmark = pytest.mark.qgis
 
@@ -23,20 +24,6 @@ def wait_until(condition, limit_s=300):
         QCoreApplication.processEvents(QEventLoop.AllEvents, 50)
         time.sleep(0.005)
     QCoreApplication.processEvents()
-
-
-@pytest.fixture
-def dock(qgis_iface, qgis_new_project, tmp_path):
-    from plugin.gui.dock import StripCalDock
-
-    QgsSettings().remove("StripCal")
-    QgsSettings().setValue("StripCal/regions_dir", str(tmp_path / "regions"))
-    qgis_iface.messageBar().clear_messages()
-    d = StripCalDock(qgis_iface)
-    yield d
-    d.cleanup()
-    d.deleteLater()
-    QgsSettings().remove("StripCal")
 
 
 def sim_setup(sim, out):
@@ -70,23 +57,72 @@ def test_progress_and_cancel_are_forwarded_to_the_task():
         sub.check()
 
 
-def test_an_exception_in_the_worker_reaches_the_message_bar_and_the_log(dock, qgis_iface):
+def log_panel():
+    """Messages that reach QGIS's log panel: [(tag, level, text)]."""
+    from qgis.core import QgsApplication
+
+    seen = []
+    QgsApplication.messageLog().messageReceived.connect(lambda text, tag, level: seen.append((tag, level, text)))
+    return seen
+
+
+def test_a_bug_in_the_worker_is_one_sentence_for_the_operator_and_a_traceback_in_the_log_panel(dock, qgis_iface):
     from plugin.gui.task import RUNNING, StripCalTask, start
 
     def boom(cfg, progress):
         progress.update(0.3, "about to fail")
         return 1 / 0
 
+    panel = log_panel()
     task = start(StripCalTask({"command": "calibrate"}, dock._task_finished, job=boom))
     dock._task = task
     assert task in RUNNING
     wait_until(lambda: dock._task is None)
     assert task not in RUNNING
-    critical = qgis_iface.messageBar().get_messages(Qgis.Critical)
-    assert len(critical) == 1 and "ZeroDivisionError" in critical[0]
+    (critical,) = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    assert "ZeroDivisionError" in critical and "log panel" in critical and "Traceback" not in critical
     log = dock.logText.toPlainText()
-    assert "Traceback" in log and "1 / 0" in log and "ZeroDivisionError" in log
+    assert "ZeroDivisionError" in log and "Traceback" not in log and "log panel" in log
+    assert "failed" in dock.statusLabel.text() and "Traceback" not in dock.statusLabel.text()
+    tracebacks = [text for tag, _level, text in panel if tag == "StripCal" and "Traceback" in text]
+    assert tracebacks and "1 / 0" in tracebacks[0]
     assert dock.runButton.isEnabled() and not dock.cancelButton.isEnabled()
+
+
+def test_a_user_error_in_the_worker_is_one_sentence_everywhere_and_no_traceback(dock, qgis_iface, tmp_path):
+    from plugin.core.io.staging import OutputStaging
+    from plugin.gui.task import StripCalTask, start
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "calibration.json").write_text("{}")
+
+    def refuse(cfg, progress):  # what calibrate does first in a folder holding results
+        OutputStaging(str(out)).refuse_existing(["calibration.json"])
+
+    panel = log_panel()
+    dock._task = start(StripCalTask({"command": "calibrate"}, dock._task_finished, job=refuse))
+    wait_until(lambda: dock._task is None)
+    (critical,) = qgis_iface.messageBar().get_messages(Qgis.Critical)
+    lines = [text for tag, _level, text in panel if tag == "StripCal"] + [critical, dock.logText.toPlainText(),
+                                                                          dock.statusLabel.text()]
+    for text in lines:
+        assert "Traceback" not in text and "--overwrite" not in text and "overwrite: true" not in text, text
+    assert "Replace earlier results" in critical and "Replace earlier results" in lines[0]
+
+
+def test_a_strip_that_cannot_be_read_is_named_on_the_status_line_before_any_run(dock, tmp_path):
+    empty = os.path.join(ROOT, "..", "shared", "realdata", "las-corpus", "las", "no-points.las")  # beside the clone
+    if not os.path.isfile(empty):
+        pytest.skip("the shared LAS corpus is not here")
+    dock.show()
+    dock.add_strips([empty])
+    wait_until(lambda: dock._preview_problem is not None and dock._preview_task is None, 60)
+    dock.refresh_status()
+    assert "no-points.las: the file holds no points" in dock.statusLabel.text()
+    dock.set_strips([])  # gone with the strip
+    dock.refresh_status()
+    assert dock.statusLabel.text().startswith("Add the strips")
 
 
 def test_a_bad_input_file_gives_its_name_and_no_output(dock, qgis_iface, tmp_path):
@@ -168,8 +204,12 @@ def test_the_task_calibrates_the_small_flight_and_shows_the_results(dock, sim_sm
     # the result layers
     rasters = dock.load_qc_layers()
     assert rasters and all(isinstance(r.renderer(), QgsSingleBandPseudoColorRenderer) for r in rasters)
-    lims = {(r.renderer().classificationMin(), r.renderer().classificationMax()) for r in rasters}
-    assert len(lims) == 1 and sum(next(iter(lims))) == 0.0  # one symmetric ramp for before and after
+    by_pair = {}
+    for r in rasters:  # each pair's before and after on one symmetric ramp
+        by_pair.setdefault(r.name().split(" ", 2)[2], set()).add(
+            (r.renderer().classificationMin(), r.renderer().classificationMax()))
+    assert len(by_pair) == len(rasters) // 2
+    assert all(len(lims) == 1 and sum(next(iter(lims))) == 0.0 for lims in by_pair.values())
     planes = dock.load_planes_layer()
     assert isinstance(planes.renderer(), QgsGraduatedSymbolRenderer)
     assert planes.featureCount() == cal["n_planes"]

@@ -18,25 +18,16 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from plugin.core.config import ASCII_OPTIONS, DEFAULTS, PARAMETERS, load_config
 from plugin.core.errors import ConfigError, StripCalError, TrajectoryError
 from plugin.core.io import las as lasio
 from plugin.core.io.trajectory import SBET_FIELDS, Trajectory, read_sbet, read_trajectory, write_sbet
-from tests.conftest import ROOT
+from tests.conftest import ROOT, fuzz_settings
 
-EXAMPLES = int(os.environ.get("STRIPCAL_FUZZ_EXAMPLES", "0"))
 WORKER_TIMEOUT_S = 10.0
-
-
-def fuzz_settings(n):
-    """n examples in the suite (STRIPCAL_FUZZ_EXAMPLES overrides), no deadline, no example
-    database in the project folder."""
-    return settings(max_examples=EXAMPLES or n, deadline=None, database=None, print_blob=True,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
-                                           HealthCheck.data_too_large])
 
 
 # --- mutations of bytes ---------------------------------------------------------------------------
@@ -370,7 +361,8 @@ TYPES = {
     "sigmas.position_vertical_m": (NUMBER, None), "sigmas.heading_deg": (NUMBER, None),
     "planes.source": str, "planes.regions": (str, None), "planes.height_range": (list, None),
     "planes.control": (str, None), "planes.control_mode": str, "planes.max_sigma_m": NUMBER,
-    "planes.min_points": int, "planes.min_extent_m": NUMBER, "planes.max_points_per_plane_strip": int, "planes.thin_cell_m": NUMBER, "planes.max_adjustment_points": int,
+    "planes.min_points": int, "planes.min_extent_m": NUMBER, "planes.max_points_per_plane_strip": int,
+    "planes.thin_cell_m": NUMBER, "planes.max_adjustment_points": int,
     "adjustment.max_iterations": int, "adjustment.tolerance": NUMBER, "adjustment.snooping": bool,
     "adjustment.alpha": NUMBER, "adjustment.max_rejection_rounds": int, "qc.cell_size_m": NUMBER,
     "output.laz": (bool, None), "output.chunk_size": int, "output.apply_strip_offsets": bool,

@@ -294,11 +294,13 @@ def _alloc_for(info):
                        "memory holds; the header is corrupt or the strip must be split") from exc
 
 
-def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None):
+def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None):
     """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
     of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps,
-    chosen on the raw integer coordinates before any field is converted; ``sources`` (an int64
-    array of 65536) counts every point read per point_source_id."""
+    chosen on the raw integer coordinates before any field is converted, with ``boxes`` (K, 4:
+    xmin, ymin, xmax, ymax) only those inside one, and always each chunk's first and last point
+    in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
+    every point read per point_source_id."""
     n = info.point_count
     pos = 0
     try:
@@ -314,6 +316,15 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None):
                     sources += np.bincount(np.asarray(chunk.point_source_id), minlength=1 << 16)
                 if thin is not None:
                     rows = thin.select_raw(chunk.X, chunk.Y, chunk.Z, scales, offsets)
+                    if boxes is not None:
+                        x = np.asarray(chunk.X[rows]) * scales[0] + offsets[0]
+                        y = np.asarray(chunk.Y[rows]) * scales[1] + offsets[1]
+                        inside = np.zeros(rows.size, bool)
+                        for x0, y0, x1, y1 in boxes:
+                            inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+                        rows = rows[inside]
+                    t = np.asarray(chunk.gps_time)
+                    rows = np.union1d(rows, [int(np.argmin(t)), int(np.argmax(t))])
                     chunk = chunk[rows]
                 if scaled:
                     angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
@@ -350,19 +361,12 @@ def _read_laspy(info, progress, chunk_size):
 
 
 def _read_thinned(info, progress, chunk_size, thin, boxes=None):
-    """Only the points ``thin`` keeps of each chunk (their file indices in "index"; with
-    ``boxes`` (K, 4: xmin, ymin, xmax, ymax) only those inside one), and the number of points
-    read per point_source_id."""
+    """Only the points ``thin`` keeps of each chunk (their file indices in "index"; see
+    :func:`_chunks_laspy` for ``boxes``), and the number of points read per point_source_id."""
     parts = []
     sources = np.zeros(1 << 16, np.int64)
-    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources):
+    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources, boxes):
         arrays["index"] = rows.astype(np.int64) + pos
-        if boxes is not None:
-            x, y = arrays["x"], arrays["y"]
-            inside = np.zeros(x.size, bool)
-            for x0, y0, x1, y1 in boxes:
-                inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
-            arrays = {k: v[inside] for k, v in arrays.items()}
         parts.append(arrays)
     ids = np.flatnonzero(sources)
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, dict(zip(ids.tolist(),

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import DEFAULTS as CONFIG_DEFAULTS
+from ..atomic import atomic_write, atomic_write_json
 from ..errors import ConfigError
 from ..geo.crs import CrsTransformer
 from ..geo.frames import LocalFrame
@@ -125,7 +126,7 @@ def _write_las(path, pts, psid, wkt, date):
     las = laspy.LasData(header)
     _fill(las, pts, psid, header)
     las.update_header()
-    las.write(path)
+    atomic_write(path, lambda fh: las.write(fh, do_compress=path.lower().endswith(".laz")))
 
 
 def _write_las_chunks(path, chunks, psid, wkt, date, line, p):
@@ -136,14 +137,18 @@ def _write_las_chunks(path, chunks, psid, wkt, date, line, p):
     swath = line["altitude_l_m"] * np.tan(np.radians(p["half_fov_deg"])) + 500.0
     ends = np.array([line["start_utm"][:2], line["end_utm"][:2]])
     header = _las_header(wkt, date, np.r_[np.floor((ends.min(axis=0) - swath) / 1000.0) * 1000.0, 0.0])
-    count = 0
-    with laspy.open(path, mode="w", header=header) as writer:
-        for pts in chunks:
-            rec = laspy.ScaleAwarePointRecord.zeros(pts["time"].size, header=header)
-            _fill(rec, pts, psid, header)
-            writer.write_points(rec)
-            count += pts["time"].size
-    return count
+    count = [0]
+
+    def write(fh):
+        with laspy.open(fh, mode="w", header=header, closefd=False) as writer:
+            for pts in chunks:
+                rec = laspy.ScaleAwarePointRecord.zeros(pts["time"].size, header=header)
+                _fill(rec, pts, psid, header)
+                writer.write_points(rec)
+                count[0] += pts["time"].size
+
+    atomic_write(path, write)
+    return count[0]
 
 
 # --- the result ----------------------------------------------------------------------------------
@@ -340,9 +345,10 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
     files = {k: os.path.join(out_dir, truth[k]) for k in ("trajectory", "truth_points", "config") if truth[k]}
     files["truth"] = os.path.join(out_dir, "truth.json")
     written.extend(files.values())
-    np.concatenate(sbet).astype("<f8").tofile(files["trajectory"])
+    records = np.concatenate(sbet).astype("<f8")
+    atomic_write(files["trajectory"], lambda fh: fh.write(records.tobytes()))
     if with_truth_points:
-        np.savez(files["truth_points"], **arrays)
+        atomic_write(files["truth_points"], lambda fh: np.savez(fh, **arrays))
     config = {
         "command": "calibrate", "strips": list(truth["strips"]), "trajectory": truth["trajectory"],
         "trajectory_format": "sbet", "time_system": "week_seconds", "gps_week": GPS_WEEK,
@@ -351,10 +357,8 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
         "sigmas": config_sigmas(p),
         "out": config_out, "seed": seed, "preset": preset,
     }
-    with open(files["config"], "w", encoding="utf-8") as fh:
-        json.dump(config, fh, indent=2)
-    with open(files["truth"], "w", encoding="utf-8") as fh:
-        json.dump(truth, fh, indent=1)
+    atomic_write_json(files["config"], config, indent=2)
+    atomic_write_json(files["truth"], truth, indent=1)
     progress.update(1.0, f"simulated {n_lines} strips, {sum(ln['n_points'] for ln in lines)} points")
     return open_simulation(out_dir)
 
