@@ -407,14 +407,18 @@ def qc_pairs(cfg, strips, corrected, st, progress):
     """Height differences for every overlapping pair; ``corrected`` (same order) adds 'after'.
     Pairs on parallel threads."""
     from ..core import qc
+    from ..core.io.thin import GridThinner
     from ..core.progress import threaded
 
+    cell = cfg["qc"]["cell_size_m"]
+    # four points per raster cell are plenty for its 3 x 3 window's plane: the same points of
+    # each strip before and after
+    strips, corrected = _qc_points(strips, corrected, GridThinner(0.5 * cell))
     names = [s.name for s in strips]
     step = [max(1, s.n // 200000) for s in strips]
     xy = [np.column_stack([s.x[::k], s.y[::k]]) for s, k in zip(strips, step)]
     pairs = [(p.i, p.j) for p in qc.overlap_pairs(xy, names)]
     crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
-    cell = cfg["qc"]["cell_size_m"]
 
     def job(i, j):
         def run(sink):
@@ -433,3 +437,14 @@ def qc_pairs(cfg, strips, corrected, st, progress):
 
     return threaded([job(i, j) for i, j in pairs], progress, weights=[strips[i].n + strips[j].n for i, j in pairs],
                     message="overlap height differences")
+
+
+def _qc_points(strips, corrected, thin):
+    """The strips (and the corrected strips, at the same positions) thinned by ``thin``."""
+    out_s, out_c = [], [] if corrected is not None else None
+    for k, s in enumerate(strips):
+        keep = thin.select(s.x, s.y) if s.n else np.arange(0)
+        out_s.append(s.subset(keep))
+        if corrected is not None:
+            out_c.append(corrected[k].subset(keep))
+    return out_s, out_c

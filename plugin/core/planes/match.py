@@ -266,8 +266,8 @@ def _shared_members(grp, xyz, segs, order, starts, cell, params):
 def combine_planes(xyz, *lists):
     """Join plane lists in priority order (e.g. control, regions, auto): a plane sharing more
     than 10 % of a strip's points with an earlier one is dropped, smaller overlaps leave that
-    plane; ids are renumbered from 1."""
-    taken = [dict() for _ in range(len(xyz))]
+    plane; ids are renumbered from 1. (One mask of the points taken per strip.)"""
+    taken = [None] * len(xyz)
     out = []
     for lst in lists:
         for p in lst:
@@ -276,8 +276,8 @@ def combine_planes(xyz, *lists):
                 continue
             members, drop = {}, False
             for k, idx in p.members.items():
-                t = taken[k].get("idx")
-                shared = np.isin(idx, t) if t is not None else np.zeros(len(idx), bool)
+                idx = np.asarray(idx, dtype=np.int64)
+                shared = taken[k][idx] if taken[k] is not None else np.zeros(idx.size, bool)
                 if shared.mean() > 0.1:
                     drop = True
                     break
@@ -290,8 +290,9 @@ def combine_planes(xyz, *lists):
                     q.normal, q.d = p.normal, p.d
                 p = q
             for k, idx in p.members.items():
-                t = taken[k].get("idx")
-                taken[k]["idx"] = idx if t is None else np.union1d(t, idx)
+                if taken[k] is None:
+                    taken[k] = np.zeros(len(xyz[k]), bool)
+                taken[k][np.asarray(idx, dtype=np.int64)] = True
             out.append(p)
     for i, p in enumerate(out):
         p.plane_id = i + 1
