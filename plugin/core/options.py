@@ -395,6 +395,14 @@ OPTIONS = (
            dock="minExtentSpin"),
     Option("planes.max_points_per_plane_strip", Integer(3), 400, "Points per plane and strip",
            "points of each plane and strip used in the adjustment", CALIBRATE, dock="maxPointsSpin"),
+    Option("planes.thin_cell_m", Number(0.0, 10.0, "m"), 0.5, "Thinning cell",
+           "the strips are read thinned to one point per square cell of this size, m (0: every point): the "
+           "plane search then sees about the same density from 1 to 500 points per square metre",
+           PLANES + ("qc",), cli="--thin-cell", advanced=True),
+    Option("planes.max_adjustment_points", Integer(1000), 600_000, "Points in the adjustment (at most)",
+           "most points that reach the adjustment: with more tie planes than that allows at the points per "
+           "plane and strip, each plane's sample gets smaller", CALIBRATE, cli="--max-adjustment-points",
+           advanced=True),
     Option("adjustment.max_iterations", Integer(1, 1000), 20, "Max. iterations",
            "most Gauss-Helmert iterations", CALIBRATE, dock="maxIterSpin"),
     Option("adjustment.tolerance", Number(0.0, 1.0), 1e-10, "Convergence tolerance",

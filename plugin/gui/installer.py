@@ -17,8 +17,10 @@ from dataclasses import dataclass, field
 
 #: (module, pip requirement) StripCal cannot run without
 REQUIRED = (("laspy", "laspy>=2.4,<3"), ("lazrs", "lazrs>=0.5,<1"), ("scipy", "scipy"))
-#: (module, pip requirement) that make it faster when present (none yet; numba or dask here)
-OPTIONAL = ()
+#: (module, pip requirement) that make it faster or read more when present, installed with the
+#: required ones: numba (the correction's compiled kernel; llvmlite is its compiler, listed because
+#: pip runs with --no-deps) and laszip (LASzip 1.x point-wise LAZ, which lazrs cannot decode)
+OPTIONAL = (("numba", "numba"), ("llvmlite", "llvmlite"), ("laszip", "laszip"))
 #: modules QGIS itself must bring (a numpy from pip would not match QGIS's GDAL)
 FROM_QGIS = ("numpy",)
 
@@ -228,9 +230,28 @@ def profile_packages_dir():
     return packages_dir(QgsApplication.qgisSettingsDirPath())
 
 
+def install_with_optional(names, target, on_line=None, is_cancelled=None):
+    """Install the required ``names``, then, best effort, the OPTIONAL packages still missing
+    (a platform without their wheels keeps StripCal working, a little slower: the message says so)."""
+    result = install(names, target, on_line, is_cancelled)
+    extra = [n for n in missing_packages(include_optional=True) if n not in names]
+    if not result.ok or not extra:
+        return result
+    more = install(extra, target, None, is_cancelled)
+    if more.ok:
+        result.installed += more.installed
+        result.message = f"Installed {' and '.join(result.installed)}: StripCal is ready."
+    else:
+        result.message += (f" The optional {', '.join(extra)} could not be installed ({more.message}): StripCal "
+                           "works without them (the correction runs a little slower).")
+    result.output += "\n" + more.output
+    return result
+
+
 def install_task(names, on_finished):
-    """A QgsTask that installs ``names`` into the profile's package folder; ``on_finished(result)``
-    is called on the main thread with the InstallResult."""
+    """A QgsTask that installs ``names`` (and the optional packages: install_with_optional) into
+    the profile's package folder; ``on_finished(result)`` is called on the main thread with the
+    InstallResult."""
     from qgis.core import QgsTask
 
     class InstallTask(QgsTask):
@@ -240,7 +261,7 @@ def install_task(names, on_finished):
             self.target = profile_packages_dir()
 
         def run(self):
-            self.result = install(names, self.target, on_line=lambda f, _line: self.setProgress(100.0 * f),
+            self.result = install_with_optional(names, self.target, on_line=lambda f, _line: self.setProgress(100.0 * f),
                                   is_cancelled=self.isCanceled)
             return self.result.ok
 

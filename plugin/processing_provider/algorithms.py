@@ -310,6 +310,8 @@ class StripCalAlgorithm(QgsProcessingAlgorithm):
             raise QgsProcessingException(f"{self.COMMAND}: {processing_text(exc)}") from exc
         for w in result.get("warnings", []):
             feedback.pushWarning(w)
+        for note in result.get("notes", []):     # what happened to the output folder (staging, recovery)
+            feedback.pushInfo(note)
         out = {self.OUTPUT: result.get("out", cfg["out"])}
         out.update(self.results(result, cfg, context))
         return out

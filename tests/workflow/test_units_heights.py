@@ -77,12 +77,12 @@ def _calibrate(cfg):
 def test_feet_and_orthometric_heights_reconstruct_the_same_pulses(flights):
     """Each pulse's range, scan angle and along-track residual from the feet file are those of
     the metre file, to the feet file's 10 micrometre steps."""
-    from plugin.workflow.stages import reconstruct_all
+    from plugin.workflow.stages import reconstruct_observations
 
     got = {}
     for kind in ("metric", "feet"):
         cfg = dict(flights[kind], strips=flights[kind]["strips"][:2])
-        got[kind] = reconstruct_all(cfg, load_inputs(cfg))
+        got[kind] = reconstruct_observations(cfg, load_inputs(cfg))
     for m, f in zip(got["metric"], got["feet"]):
         assert np.array_equal(m.valid, f.valid) and m.n_valid > 1000
         v = m.valid
@@ -106,7 +106,9 @@ def test_feet_and_orthometric_heights_calibrate_like_metres(flights):
         if not m["fixed"]:
             print(f"{name}: metres {m['value']:+.6f}, feet {f['value']:+.6f} (sigma {m['sigma']:.6f})")
             assert abs(f["value"] - m["value"]) <= 0.5 * m["sigma"], name
-            assert f["sigma"] == pytest.approx(m["sigma"], rel=0.1), name
+            # the 0.5 m thinning grid falls on other points in feet (its cells on multiples of 1.64 ft):
+            # other plane samples, sigmas within 15 %
+            assert f["sigma"] == pytest.approx(m["sigma"], rel=0.15), name
     assert feet["sigma0"] == pytest.approx(metric["sigma0"], rel=0.05)
 
 

@@ -20,8 +20,8 @@ import struct
 import numpy as np
 
 from ..errors import Cancelled, CrsError, LasError
-from ..geo.crs import crs_from_geotiff_keys, parse_srs, read_srs, srs_name
-from ..progress import ensure
+from ..geo.crs import crs_facts, crs_from_geotiff_keys, parse_srs, read_srs, srs_name
+from ..progress import ensure, threaded
 from .pointcloud import LasInfo, LasSummary, Strip
 from .staging import atomic_write
 
@@ -555,33 +555,52 @@ def _alloc_for(info):
                        "memory holds; the header is corrupt or the strip must be split") from exc
 
 
-def _read_laspy(info, progress, chunk_size):
+def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None):
+    """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
+    of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps,
+    chosen on the raw integer coordinates before any field is converted, with ``boxes`` (K, 4:
+    xmin, ymin, xmax, ymax) only those inside one, and always each chunk's first and last point
+    in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
+    every point read per point_source_id."""
     n = info.point_count
-    out = _alloc_for(info)
     pos = 0
     try:
         with _open(info.path, info.laz_backend) as reader:
             scaled = reader.header.point_format.id >= 6
+            scales, offsets = tuple(reader.header.scales), tuple(reader.header.offsets)
             for chunk in reader.chunk_iterator(chunk_size):
                 k = len(chunk)
                 if k == 0:
                     break
-                s = slice(pos, pos + k)
-                out["x"][s] = chunk.x
-                out["y"][s] = chunk.y
-                out["z"][s] = chunk.z
-                out["gps_time"][s] = chunk.gps_time
+                rows = None
+                if sources is not None:
+                    sources += np.bincount(np.asarray(chunk.point_source_id), minlength=1 << 16)
+                if thin is not None:
+                    rows = thin.select_raw(chunk.X, chunk.Y, chunk.Z, scales, offsets)
+                    if boxes is not None:
+                        x = np.asarray(chunk.X[rows]) * scales[0] + offsets[0]
+                        y = np.asarray(chunk.Y[rows]) * scales[1] + offsets[1]
+                        inside = np.zeros(rows.size, bool)
+                        for x0, y0, x1, y1 in boxes:
+                            inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+                        rows = rows[inside]
+                    t = np.asarray(chunk.gps_time)
+                    rows = np.union1d(rows, [int(np.argmin(t)), int(np.argmax(t))])
+                    chunk = chunk[rows]
                 if scaled:
-                    out["scan_angle_deg"][s] = np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG
+                    angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
                 else:
-                    out["scan_angle_deg"][s] = chunk.scan_angle_rank
-                out["intensity"][s] = chunk.intensity
-                out["return_number"][s] = chunk.return_number
-                out["number_of_returns"][s] = chunk.number_of_returns
-                out["classification"][s] = chunk.classification
-                out["point_source"][s] = chunk.point_source_id
+                    angle = np.asarray(chunk.scan_angle_rank, dtype=np.float32)
+                arrays = {"x": np.asarray(chunk.x, dtype=float), "y": np.asarray(chunk.y, dtype=float),
+                          "z": np.asarray(chunk.z, dtype=float), "gps_time": np.asarray(chunk.gps_time, dtype=float),
+                          "scan_angle_deg": angle, "intensity": np.asarray(chunk.intensity, np.uint16),
+                          "return_number": np.asarray(chunk.return_number, np.uint8),
+                          "number_of_returns": np.asarray(chunk.number_of_returns, np.uint8),
+                          "classification": np.asarray(chunk.classification, np.uint8),
+                          "point_source": np.asarray(chunk.point_source_id, np.uint16)}
+                yield pos, arrays, rows
                 pos += k
-                progress.update(pos / n, f"reading {os.path.basename(info.path)}")
+                progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")
                 progress.check()
     except BaseException as exc:  # lazrs.LazrsError, pyo3 panics, laspy errors, short reads
         if _fatal(exc):
@@ -590,7 +609,29 @@ def _read_laspy(info, progress, chunk_size):
                        f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
     if pos != n:
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
+
+
+def _read_laspy(info, progress, chunk_size):
+    out = _alloc_for(info)
+    for pos, arrays, _ in _chunks_laspy(info, progress, chunk_size):
+        s = slice(pos, pos + arrays["x"].size)
+        for key, v in arrays.items():
+            out[key][s] = v
+    out["index"] = np.arange(info.point_count, dtype=np.int64)
     return out
+
+
+def _read_thinned(info, progress, chunk_size, thin, boxes=None):
+    """Only the points ``thin`` keeps of each chunk (their file indices in "index"; see
+    :func:`_chunks_laspy` for ``boxes``), and the number of points read per point_source_id."""
+    parts = []
+    sources = np.zeros(1 << 16, np.int64)
+    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources, boxes):
+        arrays["index"] = rows.astype(np.int64) + pos
+        parts.append(arrays)
+    ids = np.flatnonzero(sources)
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, dict(zip(ids.tolist(),
+                                                                                     sources[ids].tolist()))
 
 
 def _read_pdal(info, progress):
@@ -657,8 +698,12 @@ def _checked(paths, crs):
     return paths, crs_wkt, infos
 
 
+#: with ``near_others``, a file's points are kept within this distance of another file's header box
+NEAR_OTHERS_MARGIN_M = 25.0
+
+
 def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
-                chunk_size=1_000_000, split_by_time_gap_s=None):
+                chunk_size=1_000_000, split_by_time_gap_s=None, thin=None, near_others=False):
     """Read LAS/LAZ files into Strips (one per file, per point_source_id, or per flight line).
 
     ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
@@ -668,7 +713,14 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     returned. ``split_by_point_source``: True (each id a strip), False (each file a strip)
     or "auto" (files holding several flight lines, i.e. ids, are split, and their
     ``info.warnings`` say so). ``split_by_time_gap_s``: files whose point source ids are all
-    0 are split into flight lines where the sorted times jump by more than this (seconds)."""
+    0 are split into flight lines where the sorted times jump by more than this (seconds).
+
+    ``thin`` (a :class:`~.thin.GridThinner` in metres, taken into each file's CRS units) thins
+    every chunk as it is read (laspy, whatever ``backend``): only the
+    kept points are held, ``Strip.index`` gives their indices in the file and
+    ``Strip.extra["points_read"]`` the strip's number of points before thinning. With
+    ``near_others`` too, only the points within NEAR_OTHERS_MARGIN_M of another file's header
+    bounding box are kept (where two strips can overlap)."""
     progress = ensure(progress)
     paths, crs_wkt, infos = _checked(paths, crs)
     if crs_wkt is not None:
@@ -678,31 +730,80 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
                               f"{crs_name(crs_wkt)}")
     use = _backend(backend)
     names = unique_names(paths)
-    total = float(sum(i.point_count for i in infos))
-    done = 0.0
-    strips = []
-    for info, name in zip(infos, names):
-        sub = progress.sub(done / total, (done + info.point_count) / total)
-        arrays = _read_points(info, sub, chunk_size, use)
-        keep = _check_points(info, arrays)
-        done += info.point_count
-        base = Strip(name=name, path=info.path, index=np.arange(info.point_count, dtype=np.int64),
-                     info=info, crs_wkt=crs_wkt or info.crs_wkt, **arrays)
-        if keep is not None:
-            base = base.subset(keep)
-        strips.extend(divide(base, split_by_point_source, split_by_time_gap_s))
-    return strips
+
+    def job(info, name):
+        def run(sub):
+            boxes, grid = None, None
+            if thin is not None:                   # metres, in the file's CRS units (feet, degrees)
+                unit_m = _unit_m(crs_wkt or info.crs_wkt)
+                grid = thin.in_units(unit_m)
+                if near_others:
+                    m = NEAR_OTHERS_MARGIN_M / unit_m
+                    boxes = np.array([(o.mins[0] - m, o.mins[1] - m, o.maxs[0] + m, o.maxs[1] + m)
+                                      for o in infos if o is not info])
+            arrays, by_source = _read_points(info, sub, chunk_size, use, grid, boxes)
+            read = {"points_read": info.point_count}
+            if by_source is not None:
+                read["points_read_by_source"] = by_source
+            keep = _check_points(info, arrays)
+            base = Strip(name=name, path=info.path, info=info, crs_wkt=crs_wkt or info.crs_wkt, extra=read,
+                         **arrays)
+            if keep is not None:
+                base = base.subset(keep)
+            return divide(base, split_by_point_source, split_by_time_gap_s)
+        return run
+
+    # files on parallel threads (decoding and thinning release the GIL) when thinned: each
+    # file's memory is then its kept points only
+    parts = threaded([job(i, n) for i, n in zip(infos, names)], progress, weights=[i.point_count for i in infos],
+                     workers=None if thin is not None and use != "pdal" else 1, message="reading the strips")
+    return [s for part in parts for s in part]
 
 
-def _read_points(info, progress, chunk_size, use):
-    """The arrays of one file through PDAL or laspy; a LAZ that lazrs fails to decode is read
-    again with laszip when it is installed (a warning says so)."""
-    if use == "pdal":
-        arrays = _read_pdal(info, progress)
-        info.reader = "pdal"
-        return arrays
+def _unit_m(crs_wkt):
+    """Metres per horizontal unit of a CRS (1 without one, or one osr cannot read)."""
+    if not crs_wkt:
+        return 1.0
     try:
-        arrays = _read_laspy(info, progress, chunk_size)
+        return float(crs_facts(crs_wkt)["horizontal_unit_m"]) or 1.0
+    except CrsError:
+        return 1.0
+
+
+def read_points_at(path, index, progress=None, chunk_size=1_000_000):
+    """x, y, z (float arrays) of the points of a LAS/LAZ file at the given ascending file
+    indices, streamed chunk by chunk (e.g. a corrected file at the points kept of its input)."""
+    progress = ensure(progress)
+    info = _info(os.fspath(path), need_crs=False)
+    index = np.asarray(index, dtype=np.int64)
+    if index.size and (index[0] < 0 or index[-1] >= info.point_count or np.any(np.diff(index) < 0)):
+        raise LasError(f"{path}: point indices must be ascending within 0..{info.point_count - 1}")
+    out = {k: np.empty(index.size) for k in ("x", "y", "z")}
+    for pos, arrays, _ in _chunks_laspy(info, progress, chunk_size):
+        lo, hi = np.searchsorted(index, [pos, pos + arrays["x"].size])
+        if hi > lo:
+            for k in out:
+                out[k][lo:hi] = arrays[k][index[lo:hi] - pos]
+    return out
+
+
+def _read_points(info, progress, chunk_size, use, thin=None, boxes=None):
+    """(arrays, points read per point_source_id or None) of one file through PDAL or laspy
+    (thinned reads always laspy: see :func:`_read_thinned`); a LAZ that lazrs fails to decode
+    is read again with laszip when it is installed (a warning says so)."""
+    if use == "pdal" and thin is None:
+        arrays = _read_pdal(info, progress)
+        arrays["index"] = np.arange(info.point_count, dtype=np.int64)
+        info.reader = "pdal"
+        return arrays, None
+
+    def once():
+        if thin is not None:
+            return _read_thinned(info, progress, chunk_size, thin, boxes)
+        return _read_laspy(info, progress, chunk_size), None
+
+    try:
+        result = once()
     except LasError as exc:
         if not (info.compressed and info.laz_backend == "lazrs"):
             raise
@@ -711,12 +812,12 @@ def _read_points(info, progress, chunk_size, use):
                            "laszip) lets StripCal try LASzip itself") from None
         info.laz_backend = "laszip"
         try:
-            arrays = _read_laspy(info, progress, chunk_size)
+            result = once()
         except LasError:
             raise exc from None
         info.warnings.append(f"{info.path}: lazrs could not decode the points ({exc}); read with LASzip instead")
     info.reader = "laspy"
-    return arrays
+    return result
 
 
 def _check_times(info, t, first=0):
@@ -817,11 +918,13 @@ def _id_list(ids, most=8):
 
 
 def _split(strip, keep=None):
-    """One Strip per point source id (only those in ``keep`` when given)."""
+    """One Strip per point source id (only those in ``keep`` when given); each one's
+    ``extra["points_read"]`` is its count before thinning when the read counted it."""
     psid = strip.point_source
     order = np.argsort(psid, kind="stable")
     ids, starts = np.unique(psid[order], return_index=True)
     ends = np.append(starts[1:], len(order))
+    by_source = strip.extra.get("points_read_by_source")
     out = []
     for pid, a, b in zip(ids, starts, ends):
         if keep is not None and pid not in keep:
@@ -829,6 +932,7 @@ def _split(strip, keep=None):
         s = strip.subset(order[a:b])
         s.name = f"{strip.name}#{int(pid)}"
         s.point_source_id = int(pid)
+        s.extra = {"points_read": int(by_source.get(int(pid), b - a)) if by_source else int(b - a)}
         out.append(s)
     return out
 
@@ -850,6 +954,7 @@ def _split_time(strip, gap):
         s = strip.subset(np.sort(order[a:b]))
         s.line = len(out) + 1
         s.name = f"{strip.name}#line{s.line}"
+        s.extra = {"points_read": int(round(s.n * strip.extra.get("points_read", strip.n) / max(strip.n, 1)))}
         out.append(s)
     if len(out) < 2:
         return [strip]

@@ -46,11 +46,12 @@ def run(cfg, progress):
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
         progress.update(0.0, "reading strips and trajectory")
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.15))
+        inputs = load_inputs(cfg, progress.sub(0.0, 0.15), thin=cfg["planes"]["thin_cell_m"])
         names = stages.corrected_names(list(dict.fromkeys(s.path for s in inputs.strips)), cfg)
         st.refuse_existing([os.path.join("corrected", n) for n in names.values()])   # before the adjustment
         require_overlap(inputs.strips, unit_m=inputs.crs.unit_m)
         timings["read_s"] = time.time() - t0
+        timings.update({f"read_{k}": v for k, v in inputs.timings.items()})
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 0.98), timings)
         progress.update(0.98, "writing calibration.json and moving the results into place")
@@ -88,32 +89,45 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     from ...core import reconstruction as rec
     from ...core.adjustment.problem import AdjustOptions
     from ...core.adjustment.solve import adjust
-    from ...core.planes.check import geometry_check
+    from ...core.errors import GeometryError
+    from ...core.planes.check import geometry_check, sufficiency
 
     t = time.time()
-    obs = stages.reconstruct_all(cfg, inputs, progress.sub(0.0, 0.3))
+    frame = stages.strips_frame(inputs.strips, inputs.crs)
+    points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(0.0, 0.3))
     timings["reconstruct_s"] = time.time() - t
     warnings = list(inputs.warnings)
     consistency = []
-    for s, o in zip(inputs.strips, obs):
-        c = rec.consistency(o)
-        c["strip"] = s.name
+    for s, o in zip(inputs.strips, points):
+        c = dict(o.consistency, strip=s.name)
         consistency.append(c)
         if not c.get("consistent", True):
             warnings.append(f"{s.name}: along-track residual {c.get('angle_rms_deg', float('nan')):.4f} deg RMS: "
                             "the data are not consistent with the trajectory/mounting; run `check`")
-        if getattr(o, "n_outside", 0):
-            warnings.append(f"{s.name}: {o.n_outside:,} of {o.n:,} points lie outside the trajectory (beyond its "
-                            f"ends or in gaps longer than {cfg['max_gap_s']:g} s): left out of the calibration "
-                            "and copied unchanged")
+        if o.n_outside:
+            read = int(s.extra.get("points_read", s.n))
+            count = (f"{o.n_outside:,} of {read:,}" if read == s.n else
+                     f"about {round(o.n_outside * read / max(s.n, 1)):,} of {read:,}")
+            warnings.append(f"{s.name}: {count} points lie outside the trajectory (beyond its ends or in gaps longer "
+                            f"than {cfg['max_gap_s']:g} s): left out of the calibration and copied unchanged")
         warnings += [n for n in o.time_info.get("notes", []) if n not in warnings]
-    frame = stages.observations_frame(obs)
     t = time.time()
-    planes = stages.find_planes(cfg, inputs, obs, frame, progress.sub(0.3, 0.6))
+    planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.3, 0.6))
     timings["planes_s"] = time.time() - t
     geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
-    warnings += list(geometry.get("warnings", []))
-    problem, sample_idx = stages.build_problem(cfg, inputs, obs, planes, frame, seed=cfg["seed"])
+    free = [k for k, v in cfg["estimate"].items() if v != "fixed"]
+    geometry["sufficiency"] = sufficiency(geometry, free, cfg["strip_offsets"])
+    if geometry["sufficiency"]["refuse"]:
+        raise GeometryError(f"calibration refused: {geometry['sufficiency']['refuse']}")
+    # first, so that the dock's short list shows them
+    warnings = list(geometry["sufficiency"]["warnings"]) + warnings + list(geometry.get("warnings", []))
+    obs, planes_sample = stages.sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points)
+    pc = cfg["planes"]
+    cap = stages.sample_cap(planes, pc["max_points_per_plane_strip"], pc["max_adjustment_points"])
+    if cap < pc["max_points_per_plane_strip"]:
+        progress.info(f"{len(planes)} tie planes: the adjustment takes at most {cap} points per plane and strip "
+                      f"(planes.max_adjustment_points = {pc['max_adjustment_points']:,})")
+    problem, _ = stages.build_problem(cfg, inputs, obs, planes_sample, frame, seed=cfg["seed"])
     a = cfg["adjustment"]
     options = AdjustOptions(max_iterations=a["max_iterations"], tolerance=a["tolerance"],
                             snooping=a["snooping"], alpha=a["alpha"], max_rejection_rounds=a["max_rejection_rounds"],
@@ -143,7 +157,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "datum": result.datum.to_dict() if result.datum else None,
         "variance_components": [v.to_dict() for v in result.variance_components],
         "range_bias_note": result.range_bias_note,
-        "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, obs)],
+        "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, points)],
                    "crs_wkt": inputs.crs.wkt},
         "config": cfg,
         "versions": versions(),
@@ -154,7 +168,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         check_document(doc)
     except DocumentError as exc:
         warnings.append(f"calibration.json {exc.key}: {exc.detail}: apply will refuse this calibration")
-    return {"json": doc, "obs": obs, "frame": frame, "planes": planes, "problem": problem,
+    return {"json": doc, "points": points, "frame": frame, "planes": planes, "problem": problem,
             "result": result, "residuals": (before, after), "geometry": geometry}
 
 
@@ -224,8 +238,8 @@ def write_products(cfg, inputs, cal, st, progress, timings):
                          [s.name for s in inputs.strips])
     outputs["planes"] = st.path("planes.gpkg")
     t = time.time()
-    corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs)
-    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.5, 0.75))
+    corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs, progress.sub(0.5, 0.58))
+    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.58, 0.75))
     cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
                           for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t

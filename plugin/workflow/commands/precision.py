@@ -79,7 +79,7 @@ def _scales_m(strip, crs):
 def _from_las(cfg, paths, progress):
     from ...core.precision import from_reconstruction
     from ..inputs import load_inputs
-    from ..stages import reconstruct_all
+    from ..stages import reconstruct_observations
 
     if not cfg.get("trajectory"):
         raise ConfigError("trajectory", f"{os.path.basename(paths[0])} is a LAS/LAZ file: its range and scan angle "
@@ -87,7 +87,7 @@ def _from_las(cfg, paths, progress):
                                         "scanner's --mounting and --lever-arm)")
     las_cfg = dict(cfg, strips=list(paths), split_by_point_source=False)
     inputs = load_inputs(las_cfg, progress.sub(0.0, 0.3))
-    obs = reconstruct_all(las_cfg, inputs, progress.sub(0.3, 0.8))
+    obs = reconstruct_observations(las_cfg, inputs, progress.sub(0.3, 0.8))
     labels, ids = None, None
     if cfg["precision"]["targets"] == "polygons":
         labels, ids = _polygon_labels(cfg["precision"]["polygons"], inputs, progress)

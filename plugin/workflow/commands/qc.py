@@ -25,7 +25,8 @@ def run(cfg, progress):
 
     require(cfg, "strips", "out")
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        strips = read_strips(cfg, progress=progress.sub(0.0, 0.3))
+        # thinned as calibrate reads them (the same "before" statistics; memory bounded for any size)
+        strips = read_strips(cfg, progress=progress.sub(0.0, 0.3), thin=cfg["planes"]["thin_cell_m"])
         warnings = file_warnings(strips)
         if not (cfg["crs"] or any(s.crs_wkt for s in strips)):
             warnings.append("the strips carry no CRS: heights compared in the files' own coordinates, "
