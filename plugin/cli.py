@@ -17,6 +17,7 @@ import threading
 from .core.errors import StripCalError
 from .core.progress import PrintProgress
 from .workflow import pipeline
+from .workflow.commands._common import add_arguments, config_from_args
 
 
 ALL = "*"
@@ -40,7 +41,7 @@ def build_parser(command=ALL):
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         p.add_argument("--config", help="JSON set-up file; options given here override it")
         p.add_argument("--quiet", action="store_true", help="no progress lines")
-        mod.add_arguments(p)
+        add_arguments(mod, p)
     return parser
 
 
@@ -117,7 +118,7 @@ def main(argv=None):
         with _signals_interrupt():
             from .core.config import load_config
 
-            overrides = mod.config_from_args(args)
+            overrides = config_from_args(mod, args)
             overrides["command"] = args.command
             cfg = load_config(args.config, **overrides)
             result = mod.run(cfg, progress or PrintProgress(open(os.devnull, "w")))

@@ -12,6 +12,7 @@ from plugin.core.errors import ConfigError
 from plugin.core.options import OPTIONS, for_command, label, option
 from plugin.core.schema import Boolean, Choice, Integer, Number, Path, PathList, Type, Vector
 from plugin.workflow import pipeline
+from plugin.workflow.commands._common import config_from_args
 
 FRONT_ENDS = ("cli", "processing", "dock")
 
@@ -129,7 +130,7 @@ def test_every_flag_reaches_its_key(command):
     for o in for_command(command, "cli"):
         words, want = example(o)
         args = sub.parse_args([o.cli, *words])
-        cfg = load_config(None, **mod.config_from_args(args))
+        cfg = load_config(None, **config_from_args(mod, args))
         assert options.get(cfg, o.key) == want, o.key
         changed = {p.key for p in OPTIONS if options.get(cfg, p.key) != options.get(DEFAULTS, p.key)}
         implied = {"planes.source"} if o.key == "planes.regions" else set()

@@ -11,6 +11,7 @@ from plugin.core.geo.sensor import forward_ecef
 from plugin.core.io.trajectory import read_sbet
 from plugin.core.sim.flight import ERROR_COMPONENTS, SBET_RATE_HZ, line_errors
 from plugin.core.sim.simulator import PRESETS, REAL_SBET_ROUGHNESS_DEG, open_simulation, simulate
+from plugin.workflow.commands._common import add_arguments, config_from_args
 
 #: small and quick, but the realistic preset's lines, motion and errors
 QUICK = {"pulse_rate_hz": 1500.0, "n_buildings": 30, "n_control_planes": 4}
@@ -246,10 +247,10 @@ def test_simulate_command_takes_the_profile_and_control(tmp_path, monkeypatch):
     from plugin.workflow.commands import simulate as cmd
 
     p = argparse.ArgumentParser()
-    cmd.add_arguments(p)
+    add_arguments(cmd, p)
     out = str(tmp_path / "s")
     args = p.parse_args(["--out", out, "--preset", "small", "--trajectory-errors", "realistic", "--control-planes", "3"])
-    over = cmd.config_from_args(args)
+    over = config_from_args(cmd, args)
     assert over == {"out": out, "preset": "small", "sim_trajectory_errors": "realistic", "sim_control_planes": 3}
     cfg = load_config(None, command="simulate", **over)
     monkeypatch.setitem(PRESETS, "small", dict(PRESETS["small"], pulse_rate_hz=3000.0, n_buildings=10))

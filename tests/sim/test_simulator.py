@@ -19,6 +19,7 @@ from plugin.core.progress import Progress, ensure
 from plugin.core.sim.flight import DRIFT_RMS, NO_TRAJECTORY_ERRORS, flight_states
 from plugin.core.sim.scene import _axes
 from plugin.core.sim.simulator import PRESETS, existing_outputs, simulate
+from plugin.workflow.commands._common import add_arguments, config_from_args
 
 TINY = {"pulse_rate_hz": 2000.0, "n_buildings": 6}
 
@@ -365,10 +366,10 @@ def test_simulate_command(tmp_path, monkeypatch):
     from plugin.workflow.commands import simulate as cmd
 
     p = argparse.ArgumentParser()
-    cmd.add_arguments(p)
+    add_arguments(cmd, p)
     out = str(tmp_path / "s")
     args = p.parse_args(["--out", out, "--seed", "4", "--preset", "small"])
-    over = cmd.config_from_args(args)
+    over = config_from_args(cmd, args)
     assert over == {"out": out, "seed": 4, "preset": "small"}
     cfg = load_config(None, command="simulate", **over)
     monkeypatch.setitem(PRESETS, "small", dict(PRESETS["small"], **TINY))

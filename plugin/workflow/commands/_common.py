@@ -79,3 +79,20 @@ def given_flag(args, key):
     except KeyError:
         return None
     return o.cli if o.cli and getattr(args, o.key, None) is not None else None
+
+
+def add_arguments(mod, parser):
+    """A command's flags: its own ``add_arguments(parser)`` when it has one (extra positional
+    arguments), else every option the schema gives the command."""
+    if hasattr(mod, "add_arguments"):
+        mod.add_arguments(parser)
+    else:
+        add_options(parser, mod.NAME)
+
+
+def config_from_args(mod, args):
+    """A command's set-up overrides from its parsed flags (its own ``config_from_args`` when it
+    has one)."""
+    if hasattr(mod, "config_from_args"):
+        return mod.config_from_args(args)
+    return options_from_args(args, mod.NAME)

@@ -6,18 +6,10 @@ from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
 from ..inputs import input_files, load_inputs, require
 from ..stages import correct_all, corrected_names, correction_warnings
-from ._common import add_options, options_from_args
+
 
 NAME = "apply"
 HELP = "apply a calibration.json to strips: re-georeference every point, write corrected LAS/LAZ"
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

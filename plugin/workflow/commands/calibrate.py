@@ -11,17 +11,10 @@ from ...core.io.staging import OutputStaging, atomic_write_json
 from .. import stages
 from ..calibration_file import FORMAT_VERSION, check_document, sensor_json, strip_json
 from ..inputs import input_files, load_inputs, require, require_overlap
-from ._common import add_options, options_from_args
+
 
 NAME = "calibrate"
 HELP = "estimate bore-sight, range bias and scan-angle offset from overlapping strips; write corrected strips and a report"
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def versions():

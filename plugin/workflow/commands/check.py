@@ -11,7 +11,7 @@ import numpy as np
 
 from ...core.errors import TimeSystemError, TrajectoryError
 from ..inputs import load_inputs, require
-from ._common import add_options, options_from_args
+
 
 NAME = "check"
 HELP = ("preflight: time systems, trajectory overlap, CRS, point counts, range/scan-angle statistics and "
@@ -19,14 +19,6 @@ HELP = ("preflight: time systems, trajectory overlap, CRS, point counts, range/s
 
 #: Footprint grid cell, strip CRS units (coarse: only whether and how much strips overlap).
 OVERLAP_CELL_M = 10.0
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 # --- pieces of the report --------------------------------------------------------------------------

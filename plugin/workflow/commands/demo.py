@@ -7,18 +7,10 @@ import numpy as np
 
 from ...core.errors import ConfigError
 from ..calibration_file import EFFECTIVE_ROLL_KEY
-from ._common import add_options, options_from_args
+
 
 NAME = "demo"
 HELP = "simulate the built-in calibration flight, calibrate it, write everything and print where the report is"
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

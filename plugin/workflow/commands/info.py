@@ -6,6 +6,7 @@ import os
 from ...core.errors import StripCalError
 from ._common import add_options, options_from_args
 
+
 NAME = "info"
 #: arguments of this command that are no set-up option: the files (positional) and the output format
 OWN_ARGUMENTS = ("files", "json")

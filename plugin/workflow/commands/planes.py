@@ -12,19 +12,11 @@ import numpy as np
 from ...core.io.staging import OutputStaging
 from .. import stages
 from ..inputs import input_files, load_inputs, require
-from ._common import add_options, options_from_args
+
 
 NAME = "planes"
 HELP = ("find tie planes (automatic, regions, control) in the strip overlaps; write planes.gpkg and print "
         "the geometry check")
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

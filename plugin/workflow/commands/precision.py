@@ -8,7 +8,7 @@ import numpy as np
 
 from ...core.errors import ConfigError, InputError
 from ...core.io.staging import OutputStaging, atomic_write_json
-from ._common import add_options, options_from_args
+
 
 NAME = "precision"
 HELP = ("range and scan-angle precision from repeated measurements of fixed targets (the seed's laboratory "
@@ -16,14 +16,6 @@ HELP = ("range and scan-angle precision from repeated measurements of fixed targ
 OUTPUTS = ("precision.json", "precision_report.pdf", "precision_setup.json")
 SETUP_OUT = "setup_with_precision.json"
 _LAS = (".las", ".laz")
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def _kind(path):

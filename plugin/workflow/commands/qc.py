@@ -5,18 +5,10 @@ import os
 from ...core.io.staging import OutputStaging
 from ..inputs import file_warnings, input_files, read_strips, require
 from ..stages import no_pair_reason, overlap_sample, qc_pairs
-from ._common import add_options, options_from_args
+
 
 NAME = "qc"
 HELP = "overlap QC: height-difference GeoTIFFs and statistics for every overlapping strip pair"
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):

@@ -6,19 +6,11 @@ from ...core.errors import ConfigError, OutputError
 from ...core.io.staging import OutputStaging
 from ...core.sim.simulator import PRESETS, existing_outputs, open_simulation, simulate
 from ...core.sim.static import STATIC_PRESETS, existing_static_outputs, open_static, simulate_static
-from ._common import add_options, options_from_args
+
 
 NAME = "simulate"
 HELP = ("simulate a calibration flight with known bore-sight, range and scan-angle errors: LAS strips, "
         "SBET trajectory, truth.json, truth_points.npz and a config.json ready for calibrate --config")
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
