@@ -59,20 +59,66 @@ def sha256(path):
     return h.hexdigest()
 
 
-def recording_progress(stop_after=None):
-    """A Progress that records the fractions it is given and asks to cancel after
-    ``stop_after`` of them (never when None)."""
+def recording_progress(stop_after=None, stop_when=None):
+    """A Progress that records the fractions and messages it is given and asks to cancel after
+    ``stop_after`` of them, or once ``stop_when(progress)`` is true (never when both are None)."""
     from plugin.core.progress import Progress
 
     class RecordingProgress(Progress):
         def __init__(self):
             super().__init__()
             self.fractions = []
+            self.messages = []
 
         def report(self, fraction, message):
             self.fractions.append(fraction)
+            self.messages.append(message)
 
         def is_canceled(self):
+            if stop_when is not None:
+                return bool(stop_when(self))
             return stop_after is not None and len(self.fractions) >= stop_after
 
     return RecordingProgress()
+
+
+# --- SBET files (17 little-endian doubles a record) ---------------------------------------------
+SBET_FIELDS = 17
+
+
+def sbet_records(path):
+    """The (N, 17) records of an SBET file."""
+    import numpy as np
+
+    return np.fromfile(path, dtype="<f8").reshape(-1, SBET_FIELDS)
+
+
+def write_sbet_records(rec, dst):
+    """Records written as an SBET file; returns its path as a string."""
+    rec.astype("<f8").tofile(dst)
+    return str(dst)
+
+
+def bad_sbet(src, dst, kind):
+    """A copy of the SBET ``src`` spoilt one way: "truncated" (40 bytes short), "nan" (h of
+    record 501), "inf" (roll of record 901), "non_monotonic" (records 701/702 swapped) or
+    "degrees" (the angles in degrees); returns its path as a string."""
+    import numpy as np
+
+    rec = sbet_records(src)
+    if kind == "truncated":
+        write_sbet_records(rec, dst)
+        with open(dst, "r+b") as fh:
+            fh.truncate(os.path.getsize(dst) - 40)
+        return str(dst)
+    if kind == "nan":
+        rec[500, 3] = np.nan
+    elif kind == "inf":
+        rec[900, 7] = np.inf
+    elif kind == "non_monotonic":
+        rec[[700, 701], 0] = rec[[701, 700], 0]
+    elif kind == "degrees":
+        rec[:, 7:10] = np.degrees(rec[:, 7:10])
+    else:
+        raise ValueError(f"bad_sbet: unknown kind {kind!r}")
+    return write_sbet_records(rec, dst)

@@ -9,9 +9,8 @@ import pytest
 from plugin import cli
 from plugin.workflow import pipeline
 from plugin.workflow.commands import check
-from tests.conftest import sha256
+from tests.conftest import bad_sbet, sbet_records, sha256, write_sbet_records
 
-SBET_FIELDS = 17
 WEEK = 604800
 
 
@@ -31,12 +30,11 @@ def _run(cfg):
 
 
 def _sbet(src, dst, dt=0.0, keep=None):
-    rec = np.fromfile(src, dtype="<f8").reshape(-1, SBET_FIELDS)
+    rec = sbet_records(src)
     rec[:, 0] += dt
     if keep is not None:
         rec = rec[keep(rec[:, 0])]
-    rec.astype("<f8").tofile(dst)
-    return str(dst)
+    return write_sbet_records(rec, dst)
 
 
 def _las(src, dst, to_adjusted=False, bit=None):
@@ -198,7 +196,7 @@ def test_trajectory_covering_part_of_a_strip_and_a_gap(sim_small, tmp_path):
     gap = (t_mid - 1.2, t_mid - 0.2)                 # a 1 s hole, then the trajectory ends at t_mid
     traj = _sbet(sim_small.trajectory, tmp_path / "part.out",
                  keep=lambda tt: (tt < t_mid) & ~((tt > gap[0]) & (tt < gap[1])))
-    rec = np.fromfile(traj, dtype="<f8").reshape(-1, SBET_FIELDS)[:, 0]
+    rec = sbet_records(traj)[:, 0]
     k = int(np.searchsorted(rec, gap[0]))            # first record after the hole
     hole = (t >= rec[k - 1]) & (t < rec[k])          # a gap owns the record time it starts at
     after = t > rec[rec < t_mid + 1][-1]
@@ -217,7 +215,7 @@ def test_no_overlap_at_all_is_a_time_system_problem_with_both_ranges(sim_small, 
     msg = result["problems"][0]
     t = sim_small.points(0)["time"]
     assert "no time overlap" in msg and f"{t.min():.3f}" in msg and "day" in msg
-    rec = np.fromfile(traj, dtype="<f8").reshape(-1, SBET_FIELDS)[:, 0]
+    rec = sbet_records(traj)[:, 0]
     assert f"{rec[0]:.3f}" in msg
 
 
@@ -241,22 +239,6 @@ def test_footprint_overlap_on_a_coarse_grid():
     assert p["grid_overlap_fraction"] == pytest.approx(0.5, abs=0.05)
 
 
-def _bad_sbet(src, dst, kind):
-    rec = np.fromfile(src, dtype="<f8").reshape(-1, SBET_FIELDS)
-    if kind == "truncated":
-        rec.tofile(dst)
-        with open(dst, "r+b") as fh:
-            fh.truncate(os.path.getsize(dst) - 40)
-        return
-    if kind == "nan":
-        rec[500, 3] = np.nan
-    elif kind == "non_monotonic":
-        rec[[700, 701], 0] = rec[[701, 700], 0]
-    elif kind == "degrees":
-        rec[:, 7:10] = np.degrees(rec[:, 7:10])
-    rec.tofile(dst)
-
-
 @pytest.mark.parametrize("kind, words", [
     ("truncated", ["not a multiple of the 136-byte"]),
     ("nan", ["record 501", "non-finite"]),
@@ -265,7 +247,7 @@ def _bad_sbet(src, dst, kind):
 ])
 def test_bad_trajectory_files_stop_check_with_exit_2_and_the_reason(sim_small, tmp_path, capsys, kind, words):
     traj = str(tmp_path / f"{kind}.out")
-    _bad_sbet(sim_small.trajectory, traj, kind)
+    bad_sbet(sim_small.trajectory, traj, kind)
     before = sha256(traj)
     code = cli.main(["check", "--quiet", "--strips", sim_small.strips[0], "--trajectory", traj,
                      "--lever-arm", "0.2", "0", "-0.3"])

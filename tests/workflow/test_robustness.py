@@ -20,11 +20,9 @@ import pytest
 from plugin import cli
 from plugin.core.errors import Cancelled
 from plugin.core.io import las as lasio
-from plugin.core.progress import Progress
 from plugin.workflow import pipeline
-from tests.conftest import sha256
+from tests.conftest import bad_sbet, recording_progress, sbet_records, sha256, write_sbet_records
 
-SBET_FIELDS = 17
 WEEK = 604800
 PARTIAL_MARKS = (".stripcal-staging-", ".stripcal-partial-", ".partial", ".part", ".tmp-")
 
@@ -46,15 +44,6 @@ def rewrite(src, dst, every=1, crs="keep", offsets=None, dx=0.0, point_format=1,
                     s.scan_angle_deg[sel], point_format=point_format, extra=extra, offsets=offsets,
                     crs_wkt=s.crs_wkt if crs == "keep" else crs, global_encoding=int(adjusted),
                     creation=(s.info.creation_year, s.info.creation_doy))
-    return str(dst)
-
-
-def sbet_records(path):
-    return np.fromfile(path, dtype="<f8").reshape(-1, SBET_FIELDS)
-
-
-def write_records(rec, dst):
-    rec.astype("<f8").tofile(dst)
     return str(dst)
 
 
@@ -292,24 +281,6 @@ def test_coordinates_overflowing_the_offsets_after_correction_are_re_offset(tiny
 
 
 # --- trajectory -----------------------------------------------------------------------------------
-def _bad_sbet(tiny, dst, kind):
-    rec = sbet_records(tiny.trajectory)
-    if kind == "truncated":
-        write_records(rec, dst)
-        with open(dst, "r+b") as fh:
-            fh.truncate(os.path.getsize(dst) - 40)
-        return str(dst)
-    if kind == "nan":
-        rec[500, 3] = np.nan
-    elif kind == "inf":
-        rec[900, 7] = np.inf
-    elif kind == "non_monotonic":
-        rec[[700, 701], 0] = rec[[701, 700], 0]
-    elif kind == "degrees":
-        rec[:, 7:10] = np.degrees(rec[:, 7:10])
-    return write_records(rec, dst)
-
-
 @pytest.mark.parametrize("kind, words", [
     ("truncated", ["is not a multiple of the 136-byte SBET record", "96 bytes left over",
                    "the file is truncated or not an SBET"]),
@@ -319,7 +290,7 @@ def _bad_sbet(tiny, dst, kind):
     ("degrees", ["looks like degrees where radians are expected", "SBET angles are radians"]),
 ])
 def test_bad_sbet(tiny, tmp_path, indir, capsys, unchanged, kind, words):
-    traj = _bad_sbet(tiny, indir / f"{kind}.out", kind)
+    traj = bad_sbet(tiny.trajectory, indir / f"{kind}.out", kind)
     before = sha256(traj)
     out = tmp_path / "out"
     code, err, _ = run(capsys, *calibrate(tiny, out, "--trajectory", traj))
@@ -358,7 +329,7 @@ def partly_covered(tiny, tmp_path_factory):
     t_mid1, t_mid4 = float(np.median(s1.gps_time)), float(np.median(s4.gps_time))
     hole = (rec[:, 0] > t_mid1 - 1.2) & (rec[:, 0] < t_mid1 - 0.2)
     (d / "in").mkdir()
-    traj = write_records(rec[~hole & (rec[:, 0] < t_mid4)], d / "in" / "partial.out")
+    traj = write_sbet_records(rec[~hole & (rec[:, 0] < t_mid4)], d / "in" / "partial.out")
     kept = sbet_records(traj)[:, 0]
     gaps = np.flatnonzero(np.diff(kept) > 0.5)
     (k,) = [i for i in gaps if s1.gps_time.min() < kept[i + 1] and kept[i] < s1.gps_time.max()]
@@ -412,7 +383,7 @@ def test_trajectory_covering_part_of_a_strip(tiny, partly_covered, capsys, uncha
     assert np.mean(same[~p.outside[3]]) < 0.01
     # a strip entirely outside it is an error naming the strip and both time ranges
     rec = sbet_records(p.traj)
-    only_01 = write_records(rec[rec[:, 0] < p.s[0].gps_time.max() + 2], p.root / "in" / "only_01.out")
+    only_01 = write_sbet_records(rec[rec[:, 0] < p.s[0].gps_time.max() + 2], p.root / "in" / "only_01.out")
     out = p.root / "none"
     code, err, _ = run(capsys, *calibrate(tiny, out, "--trajectory", only_01, "--strips", tiny.strips[0],
                                            tiny.strips[3]))
@@ -638,24 +609,15 @@ def test_disk_full_while_writing_qc_rasters(tiny, tmp_path, capsys, monkeypatch,
     assert_no_output(out, tmp_path)
 
 
-class CancelWhileCorrecting(Progress):
-    """Cancels once the correction has written a chunk of the second file."""
-
-    def __init__(self):
-        super().__init__()
-        self.messages = []
-
-    def report(self, fraction, message):
-        self.messages.append(message)
-
-    def is_canceled(self):
-        return sum(m.startswith("correcting strip_02.las") for m in self.messages) >= 2
+def cancel_while_correcting():
+    """A recording progress that cancels once the correction has written a chunk of the second file."""
+    return recording_progress(stop_when=lambda p: sum(m.startswith("correcting strip_02.las") for m in p.messages) >= 2)
 
 
 def test_cancel_in_the_middle_of_the_correction(tiny, tmp_path, unchanged):
     cfg = dict(tiny.cfg, command="calibrate", out=str(tmp_path / "out"), output={"chunk_size": 1000, "workers": 1},
                strips=tiny.strips, trajectory=tiny.trajectory)
-    prog = CancelWhileCorrecting()
+    prog = cancel_while_correcting()
     with pytest.raises(Cancelled, match="cancelled while correcting strip_02.las: the partial strip_02.las "
                                         "was removed"):
         pipeline.run(cfg, prog)
