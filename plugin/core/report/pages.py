@@ -279,8 +279,8 @@ def _residuals(doc, ctx):
     doc.place(h, panel(ctx.residuals_after, "After calibration (estimated parameters)"))
 
 
-def _read_raster(path, max_px=500):
-    """(array in cm, extent) of a QC GeoTIFF, averaged down to at most max_px per side."""
+def _open_raster(path):
+    """The GDAL dataset of a QC GeoTIFF; OutputError when it cannot be read."""
     from osgeo import gdal
 
     try:
@@ -289,6 +289,14 @@ def _read_raster(path, max_px=500):
         ds = None
     if ds is None:
         raise OutputError(f"report: cannot read the QC raster {path}; run the QC again")
+    return ds
+
+
+def _read_raster(path, max_px=500):
+    """(array in cm, extent) of a QC GeoTIFF, averaged down to at most max_px per side."""
+    from osgeo import gdal
+
+    ds = _open_raster(path)
     w, h = ds.RasterXSize, ds.RasterYSize
     f = max(1, math.ceil(max(w, h) / max_px))
     band = ds.GetRasterBand(1)
@@ -330,14 +338,7 @@ def _qc(doc, ctx):
 
 def _raster_size(path):
     """(width, height) in CRS units of a GeoTIFF's extent."""
-    from osgeo import gdal
-
-    try:
-        ds = gdal.Open(os.fspath(path))
-    except RuntimeError:
-        ds = None
-    if ds is None:
-        raise OutputError(f"report: cannot read the QC raster {path}; run the QC again")
+    ds = _open_raster(path)
     gt = ds.GetGeoTransform()
     return abs(ds.RasterXSize * gt[1]), abs(ds.RasterYSize * gt[5])
 

@@ -118,37 +118,36 @@ def _tables(doc, rep):
                   "standard deviation of the others; σMAD is the robust standard deviation (1.4826 × the median "
                   "absolute deviation) of all the target's samples."
                   + (f" Marked *: STD_R outside the specification ({_cm(spec, 1)} cm)." if spec else ""))
-    doc.subheading("Table 1. Range results")
-    rows = []
-    for t in res.targets:
-        r = t.range
-        if r is None:
-            continue
-        flag = " *" if spec and r.std > spec else ""
-        rows.append((str(t.id), _count(t.n), _count(t.outliers), _m(r.max), _m(r.min), _m(r.mean),
-                     _m(r.std, 4) + flag, _m(r.sigma_mad, 4)))
-    if rows:
-        rows.append(("mean", "", "", "", "", "", _m(res.mean_range_std_m, 4), _m(res.mean_range_sigma_mad_m, 4)))
-    doc.table([_Col("Target", 0.11), _Col("n", 0.1, "right"), _Col("Outliers", 0.1, "right"),
-               _Col("Rmax (m)", 0.13, "right"), _Col("Rmin (m)", 0.13, "right"), _Col("Rmean (m)", 0.13, "right"),
-               _Col("STD_R (m)", 0.15, "right"), _Col("σMAD (m)", 0.15, "right")], rows)
+    _spread_table(doc, res, "Table 1. Range results", "range", "R", "m", (3, 4), "Outliers",
+                  (res.mean_range_std_m, res.mean_range_sigma_mad_m), spec=spec)
     doc.gap()
-    doc.subheading("Table 2. Scan angle results")
-    rows = []
-    for t in res.targets:
-        a = t.angle
-        if a is None:
-            continue
-        rows.append((str(t.id), _count(t.n), _count(None if a.outliers is None else a.outliers), _deg(a.max, 4),
-                     _deg(a.min, 4), _deg(a.mean, 4), _deg(a.std), _deg(a.sigma_mad)))
-    if rows:
-        rows.append(("mean", "", "", "", "", "", _deg(res.mean_angle_std_deg), _deg(res.mean_angle_sigma_mad_deg)))
-    doc.table([_Col("Target", 0.11), _Col("n", 0.1, "right"), _Col("Angle outliers", 0.1, "right"),
-               _Col("Amax (°)", 0.13, "right"), _Col("Amin (°)", 0.13, "right"), _Col("Amean (°)", 0.13, "right"),
-               _Col("STD_A (°)", 0.15, "right"), _Col("σMAD (°)", 0.15, "right")], rows)
+    _spread_table(doc, res, "Table 2. Scan angle results", "angle", "A", "°", (4, 5), "Angle outliers",
+                  (res.mean_angle_std_deg, res.mean_angle_sigma_mad_deg))
     if res.targets_from != "table":
         doc.paragraph("'Outliers' counts the samples left out for their range or their scan angle; 'Angle outliers' "
                       "those for the scan angle.", size=SIZE_SMALL)
+
+
+def _spread_table(doc, res, title, quantity, letter, unit, digits, outliers_label, means, spec=None):
+    """Table 1 or 2: per target the n, the outliers and the Spread of ``quantity`` ("range": the
+    target's outliers in range or angle, "angle": those in angle), then the mean STD and σMAD.
+    digits: (of max, min and mean; of STD and σMAD); spec marks an STD above it with *."""
+    rows = []
+    for t in res.targets:
+        q = getattr(t, quantity)
+        if q is None:
+            continue
+        flag = " *" if spec and q.std > spec else ""
+        outliers = t.outliers if quantity == "range" else q.outliers
+        rows.append((str(t.id), _count(t.n), _count(outliers), _m(q.max, digits[0]), _m(q.min, digits[0]),
+                     _m(q.mean, digits[0]), _m(q.std, digits[1]) + flag, _m(q.sigma_mad, digits[1])))
+    if rows:
+        rows.append(("mean", "", "", "", "", "", _m(means[0], digits[1]), _m(means[1], digits[1])))
+    doc.subheading(title)
+    doc.table([_Col("Target", 0.11), _Col("n", 0.1, "right"), _Col(outliers_label, 0.1, "right"),
+               _Col(f"{letter}max ({unit})", 0.13, "right"), _Col(f"{letter}min ({unit})", 0.13, "right"),
+               _Col(f"{letter}mean ({unit})", 0.13, "right"), _Col(f"STD_{letter} ({unit})", 0.15, "right"),
+               _Col(f"σMAD ({unit})", 0.15, "right")], rows)
 
 
 def _thin(a, n_max, rng):
