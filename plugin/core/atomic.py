@@ -60,32 +60,30 @@ def atomic_write_json(path, doc, **dump_options):
     return atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
 
 
-def fsync_file(path):
-    """Flush a written file's data to the disk."""
+def _fsync(path, flags, passed_over):
+    """fsync ``path`` opened with ``flags``; the errors of the ``passed_over`` type are no failure."""
     try:
-        fd = os.open(path, os.O_RDWR)
-    except IsADirectoryError:
+        fd = os.open(path, flags)
+    except passed_over:
         return
     try:
         os.fsync(fd)
+    except passed_over:
+        pass
     finally:
         os.close(fd)
+
+
+def fsync_file(path):
+    """Flush a written file's data to the disk (opened for writing: Windows needs it)."""
+    _fsync(path, os.O_RDWR, IsADirectoryError)
 
 
 def fsync_folder(path):
     """Flush a folder's entries (renames into it) to the disk, where the system allows it."""
     if os.name == "nt":       # directories cannot be opened for fsync there
         return
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    _fsync(path, os.O_RDONLY, OSError)
 
 
 def remove_quietly(path):

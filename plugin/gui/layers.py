@@ -123,21 +123,29 @@ def _strip_categories(names, make_symbol):
     return QgsCategorizedSymbolRenderer("name", cats)
 
 
-def footprints_layer(preview):
-    """Polygon memory layer of the strips' footprints (``pipeline.preview()['footprints']``)."""
+def _strip_shapes_layer(preview, key, coords, kind, title, min_vertices, geometry, make_symbol):
+    """A memory layer of one named shape per strip (``preview[key]``: dicts with "name" and the
+    vertices under ``coords``), those with fewer than ``min_vertices`` left out; each strip in its
+    colour from ``make_symbol(colour)``."""
     crs = crs_from_wkt(preview.get("crs_wkt"))
-    layer = _memory_layer("Polygon", "Strip footprints", crs, [QgsField("name", FIELD_STRING)])
+    layer = _memory_layer(kind, title, crs, [QgsField("name", FIELD_STRING)])
     feats = []
-    for fp in preview.get("footprints", []):
-        ring = [QgsPointXY(float(x), float(y)) for x, y in fp["polygon"]]
-        if len(ring) < 3:
+    for item in preview.get(key, []):
+        vertices = [QgsPointXY(float(x), float(y)) for x, y in item[coords]]
+        if len(vertices) < min_vertices:
             continue
         f = QgsFeature(layer.fields())
-        f.setGeometry(QgsGeometry.fromPolygonXY([ring]))
-        f.setAttribute("name", fp["name"])
+        f.setGeometry(geometry(vertices))
+        f.setAttribute("name", item["name"])
         feats.append(f)
     layer.dataProvider().addFeatures(feats)
     layer.updateExtents()
+    layer.setRenderer(_strip_categories([f["name"] for f in feats], make_symbol))
+    return layer
+
+
+def footprints_layer(preview):
+    """Polygon memory layer of the strips' footprints (``pipeline.preview()['footprints']``)."""
 
     def symbol(colour):
         fill = QColor(colour)
@@ -145,25 +153,12 @@ def footprints_layer(preview):
         return QgsFillSymbol.createSimple({"color": fill.name(QColor.NameFormat.HexArgb), "outline_color": colour.name(),
                                            "outline_width": "0.5"})
 
-    layer.setRenderer(_strip_categories([f["name"] for f in feats], symbol))
-    return layer
+    return _strip_shapes_layer(preview, "footprints", "polygon", "Polygon", "Strip footprints", 3,
+                               lambda ring: QgsGeometry.fromPolygonXY([ring]), symbol)
 
 
 def flight_lines_layer(preview):
     """Line memory layer of the flight lines, with arrows in the flight direction."""
-    crs = crs_from_wkt(preview.get("crs_wkt"))
-    layer = _memory_layer("LineString", "Flight lines", crs, [QgsField("name", FIELD_STRING)])
-    feats = []
-    for fl in preview.get("flight_lines", []):
-        line = [QgsPointXY(float(x), float(y)) for x, y in fl["line"]]
-        if len(line) < 2:
-            continue
-        f = QgsFeature(layer.fields())
-        f.setGeometry(QgsGeometry.fromPolylineXY(line))
-        f.setAttribute("name", fl["name"])
-        feats.append(f)
-    layer.dataProvider().addFeatures(feats)
-    layer.updateExtents()
 
     def symbol(colour):
         sym = QgsLineSymbol.createSimple({"line_color": colour.name(), "line_width": "0.6"})
@@ -175,8 +170,8 @@ def flight_lines_layer(preview):
         sym.appendSymbolLayer(marker_line)
         return sym
 
-    layer.setRenderer(_strip_categories([f["name"] for f in feats], symbol))
-    return layer
+    return _strip_shapes_layer(preview, "flight_lines", "line", "LineString", "Flight lines", 2,
+                               QgsGeometry.fromPolylineXY, symbol)
 
 
 # -- regions -------------------------------------------------------------------------
