@@ -19,6 +19,7 @@ from .geo.crs import CrsTransformer
 from .geo.rotations import rpy_from_matrix, rpy_matrix
 from .geo.sensor import inverse_ecef, true_range_angle
 from .io.las import SCAN_ANGLE_UNIT_DEG
+from .io.pointcloud import select_points
 from .progress import ensure
 
 #: Consistency limit on RMS(along / rho), degrees. The along-track residual of a consistent
@@ -87,13 +88,7 @@ class Observations:
     def subset(self, mask):
         """A new Observations with the points of a boolean mask or index array
         (``n_outside`` counts the invalid points kept)."""
-        kw = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name in _ARRAYS and v is not None:
-                v = v[mask]
-            kw[f.name] = v
-        out = Observations(**kw)
+        out = select_points(self, mask, _ARRAYS)
         out.n_outside = int(out.n - out.n_valid)
         return out
 

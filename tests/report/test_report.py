@@ -12,19 +12,7 @@ from osgeo import osr
 from plugin.core.errors import OutputError
 from plugin.core.io.staging import partial_path
 from plugin.core.qc import height_difference
-from plugin.core.report.context import (
-    Blunder,
-    CrossSection,
-    FlightLine,
-    GlobalTest,
-    InputFile,
-    ParameterRow,
-    PlaneFootprint,
-    QcPair,
-    ReportContext,
-    SectionProfile,
-    library_versions,
-)
+from plugin.core.report import context as rc
 from plugin.core.report.pages import write_report
 from tests.conftest import sha256
 
@@ -76,13 +64,13 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         p = os.path.join(tmpdir, f"strip_{k + 1:02d}.laz")
         with open(p, "wb") as fh:
             fh.write(rng.bytes(256))
-        inputs.append(InputFile(p, "strip", sha256(p), int(rng.integers(800_000, 3_000_000)),
+        inputs.append(rc.InputFile(p, "strip", sha256(p), int(rng.integers(800_000, 3_000_000)),
                                    "WGS 84 / UTM zone 32N (EPSG:32632)",
                                    "LAS 1.4 format 6, adjusted standard GPS time"))
     tp = os.path.join(tmpdir, "trajectory_2023-06-14_flight_block_north_processed_final.out")
     with open(tp, "wb") as fh:
         fh.write(rng.bytes(136 * 10))
-    inputs.append(InputFile(tp, "trajectory", sha256(tp), note="SBET, 200 Hz, GPS week 2266"))
+    inputs.append(rc.InputFile(tp, "trajectory", sha256(tp), note="SBET, 200 Hz, GPS week 2266"))
 
     qc = []
     for k in range(n_pairs):
@@ -97,19 +85,19 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         a2, b2 = _strip_pair(rng, E0, E0 + 700.0, y0, y0 + 150.0, lambda x, y: 0.002 + 0 * x)
         ta = os.path.join(tmpdir, f"qc_{k}_after.tif")
         sa = height_difference(a2, b2, 4.0, ta, wkt)
-        qc.append(QcPair(f"strip_{k + 1:02d}", f"strip_{k + 2:02d}", tb, ta, sb, sa))
+        qc.append(rc.QcPair(f"strip_{k + 1:02d}", f"strip_{k + 2:02d}", tb, ta, sb, sa))
 
     params = [
-        ParameterRow("bore-sight roll", "deg", 0.0, 0.04215, 0.00041, 102.8, True),
-        ParameterRow("bore-sight pitch", "deg", 0.0, -0.02877, 0.00063, -45.7, True),
-        ParameterRow("bore-sight heading", "deg", 0.0, 0.00412, 0.00390, 1.1, False),
-        ParameterRow("range bias", "m", 0.0, 0.0512, 0.0021, 24.4, True),
-        ParameterRow("scan-angle offset", "deg", 0.0, 0.0, fixed=True,
+        rc.ParameterRow("bore-sight roll", "deg", 0.0, 0.04215, 0.00041, 102.8, True),
+        rc.ParameterRow("bore-sight pitch", "deg", 0.0, -0.02877, 0.00063, -45.7, True),
+        rc.ParameterRow("bore-sight heading", "deg", 0.0, 0.00412, 0.00390, 1.1, False),
+        rc.ParameterRow("range bias", "m", 0.0, 0.0512, 0.0021, 24.4, True),
+        rc.ParameterRow("scan-angle offset", "deg", 0.0, 0.0, fixed=True,
                         reason="one degree of freedom with the bore-sight roll; held at its a priori value"),
-        ParameterRow("lever arm x", "m", 0.12, 0.12, fixed=True, reason="by the user"),
-        ParameterRow("lever arm y", "m", -0.05, -0.05, fixed=True, reason="by the user"),
-        ParameterRow("lever arm z", "m", -0.31, -0.31, fixed=True, reason="by the user"),
-        ParameterRow("range scale", "ppm", 0.0, 0.0, fixed=True, reason="by the user"),
+        rc.ParameterRow("lever arm x", "m", 0.12, 0.12, fixed=True, reason="by the user"),
+        rc.ParameterRow("lever arm y", "m", -0.05, -0.05, fixed=True, reason="by the user"),
+        rc.ParameterRow("lever arm z", "m", -0.31, -0.31, fixed=True, reason="by the user"),
+        rc.ParameterRow("range scale", "ppm", 0.0, 0.0, fixed=True, reason="by the user"),
     ]
     names = ["boresight_roll", "boresight_pitch", "boresight_heading", "range_bias",
              "strip_dz[1]", "strip_dz[2]", "strip_dz[3]", "strip_dz[4]"]
@@ -125,30 +113,30 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
     for k in range(n_planes):
         cx, cy = E0 + rng.uniform(50, 650), N0 + rng.uniform(20, 300 * n_pairs + 100)
         slope = float(rng.choice([0.0, 2.0, 25.0, 35.0, 42.0])) + float(rng.uniform(0, 3))
-        planes.append(PlaneFootprint(k + 1, _rect(cx, cy, rng.uniform(8, 20), rng.uniform(6, 14),
+        planes.append(rc.PlaneFootprint(k + 1, _rect(cx, cy, rng.uniform(8, 20), rng.uniform(6, 14),
                                                      rng.uniform(0, np.pi)),
                                         slope, float(rng.uniform(0.01, 0.05)), int(rng.integers(60, 900)),
                                         flagged=k in (3, 17)))
     t = np.linspace(0.0, 1.0, 50)[:, None]
-    lines = [FlightLine(f"strip_{k + 1:02d}", np.column_stack([E0 - 50 + 800 * t[:, 0] if k % 2 == 0
+    lines = [rc.FlightLine(f"strip_{k + 1:02d}", np.column_stack([E0 - 50 + 800 * t[:, 0] if k % 2 == 0
                                                                  else E0 + 750 - 800 * t[:, 0],
                                                                  np.full(50, N0 + 75 + 150 * k)]))
              for k in range(4)]
-    lines.append(FlightLine("cross_01", np.column_stack([np.full(50, E0 + 350), N0 - 50 + 800 * t[:, 0]])))
+    lines.append(rc.FlightLine("cross_01", np.column_stack([np.full(50, E0 + 350), N0 - 50 + 800 * t[:, 0]])))
 
-    profiles = [SectionProfile("strip_01", _profile(rng, 0.35, 0.06), _profile(rng, 0.0, 0.0), 90.0),
-                SectionProfile("strip_02", _profile(rng, -0.35, -0.06), _profile(rng, 0.0, 0.0), 270.0)]
+    profiles = [rc.SectionProfile("strip_01", _profile(rng, 0.35, 0.06), _profile(rng, 0.0, 0.0), 90.0),
+                rc.SectionProfile("strip_02", _profile(rng, -0.35, -0.06), _profile(rng, 0.0, 0.0), 270.0)]
     dref = np.linspace(0, 24, 400)
-    blunders = [Blunder(f"strip_{1 + k % 4:02d}", int(rng.integers(0, 2_000_000)), int(rng.integers(1, 45)),
+    blunders = [rc.Blunder(f"strip_{1 + k % 4:02d}", int(rng.integers(0, 2_000_000)), int(rng.integers(1, 45)),
                            float(rng.uniform(3.4, 9.0)) * (1 if k % 3 else -1), float(rng.uniform(0.12, 0.6)))
                 for k in range(n_blunders)]
-    return ReportContext(
+    return rc.ReportContext(
         title="Laser scanner calibration report",
         project="Block Nord 2023 — in-flight bore-sight calibration of the RIEGL-type scanner on D-ABCD",
         description="Calibration flight of 14 June 2023: four parallel strips flown in opposite directions at "
                     "1000 m above ground plus one cross strip, over the town centre and the industrial area.",
         created="2023-06-20 14:02:11",
-        software=library_versions(),
+        software=rc.library_versions(),
         inputs=inputs,
         settings=[("lever arm x, y, z (body frame)", "0.120, −0.050, −0.310 m"),
                   ("mounting roll, pitch, heading", "0.000, 0.000, 180.000 deg"),
@@ -162,7 +150,7 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         significance_note="two-sided t-test, α = 0.05, critical |t| = 1.96",
         correlation=corr, correlation_names=names,
         sigma0_apriori=1.0, sigma0_aposteriori=1.08, dof=18_412,
-        global_test=GlobalTest(21_476.0, 18_035.0, 18_793.0, 0.05, False,
+        global_test=rc.GlobalTest(21_476.0, 18_035.0, 18_793.0, 0.05, False,
                                   "σ0 slightly above 1: the observation standard deviations are somewhat "
                                   "optimistic (likely the range noise on dark roofs); the estimates are "
                                   "unaffected, their σ are scaled by σ0."),
@@ -170,7 +158,7 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         residuals_before=np.concatenate([rng.normal(0.0, 0.12, 9000), rng.normal(0.18, 0.05, 9600)]),
         residuals_after=rng.standard_t(6, 18_600) * 0.018,
         qc=qc, qc_cell_size_m=4.0,
-        cross_section=CrossSection(
+        cross_section=rc.CrossSection(
             "Section across the ridge of the building at E 512 310, N 5 231 120 (1 m wide, across strips "
             "strip_01 and strip_02).", profiles, np.column_stack([dref, _roof(dref)])),
         planes=planes, flight_lines=lines, plane_colour="slope",
@@ -239,7 +227,7 @@ def test_long_tables_continue_on_further_pages(tmp_path):
 
 
 def test_sparse_context_still_gives_every_section(tmp_path):
-    ctx = ReportContext(project="empty", software={"StripCal": "0.1.0"})
+    ctx = rc.ReportContext(project="empty", software={"StripCal": "0.1.0"})
     out = tmp_path / "sparse.pdf"
     assert write_report(out, ctx) == 8
     if shutil.which("pdftotext"):
@@ -252,7 +240,7 @@ def test_disk_full_leaves_no_partial_report(tmp_path):
     out.mkdir()
     os.symlink("/dev/full", partial_path(out / "report.pdf"))  # every write fails with ENOSPC
     with pytest.raises(OutputError, match="disk full"):
-        write_report(out / "report.pdf", ReportContext())
+        write_report(out / "report.pdf", rc.ReportContext())
     assert os.listdir(out) == []
 
 
@@ -271,7 +259,7 @@ def test_cancel_leaves_no_partial_report(tmp_path):
 
     prog = StopAfterTwoPages()
     with pytest.raises(Cancelled):
-        write_report(tmp_path / "r.pdf", ReportContext(), progress=prog)
+        write_report(tmp_path / "r.pdf", rc.ReportContext(), progress=prog)
     assert prog.pages == 2 and os.listdir(tmp_path) == []
 
 

@@ -54,6 +54,19 @@ ARRAY_FIELDS = (
 )
 
 
+def select_points(record, mask, array_fields):
+    """A new record of the same dataclass with only the points selected by a boolean mask or
+    index array in its per-point arrays (the fields named in ``array_fields`` that are not None);
+    the other fields are shared."""
+    kw = {}
+    for f in fields(record):
+        v = getattr(record, f.name)
+        if f.name in array_fields and v is not None:
+            v = v[mask]
+        kw[f.name] = v
+    return type(record)(**kw)
+
+
 @dataclass
 class Strip:
     """One calibration strip: a file, or the points of one point_source_id in a file."""
@@ -87,13 +100,7 @@ class Strip:
 
     def subset(self, mask):
         """A new Strip with only the points selected by a boolean mask or index array."""
-        kw = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name in ARRAY_FIELDS and v is not None:
-                v = v[mask]
-            kw[f.name] = v
-        return Strip(**kw)
+        return select_points(self, mask, ARRAY_FIELDS)
 
     def bounds(self):
         if self.n == 0:
