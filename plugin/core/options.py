@@ -61,7 +61,7 @@ class Modes(Type):
 
     expected = "an object of parameter modes"
 
-    def check(self, key, value):
+    def convert(self, key, value):
         out = dict(DEFAULT_ESTIMATE)
         if not isinstance(value, dict):
             raise Invalid(key, f"expected an object of parameter modes, got {show(value)}")
@@ -115,7 +115,7 @@ class AsciiOptions(Type):
 
     expected = "an object of ASCII trajectory options"
 
-    def check(self, key, value):
+    def convert(self, key, value):
         if value is None:
             return {}
         if not isinstance(value, dict):
@@ -150,8 +150,8 @@ class Scheduler(Text):
     def __init__(self):
         super().__init__(nullable=True, expected="a Dask scheduler address such as tcp://host:8786, or null")
 
-    def check(self, key, value):
-        value = super().check(key, value)
+    def convert(self, key, value):
+        value = super().convert(key, value)
         if value is not None and "://" not in value:
             raise Invalid(key, f"expected a Dask scheduler address such as tcp://host:8786, got {show(value)}")
         return value

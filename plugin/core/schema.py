@@ -122,6 +122,14 @@ class Type:
     nullable = False
 
     def check(self, key, value):
+        """The value checked and normalised: null where ``nullable``, else :meth:`convert`'s;
+        raises :class:`Invalid`."""
+        if value is None and self.nullable:
+            return None
+        return self.convert(key, value)
+
+    def convert(self, key, value):
+        """A value that is not the allowed null, checked and normalised (subclasses)."""
         raise NotImplementedError
 
     def fail(self, key, value):
@@ -145,9 +153,7 @@ class Number(Type):
         self.nullable, self.limits = nullable, limits
         self.expected = expected or f"a finite number{_with_unit(unit)}"
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if not is_number(value):
             self.fail(key, value)
         if self.lo is not None and value < self.lo:
@@ -180,9 +186,7 @@ class Integer(Type):
                                         f" >= {lo}" if lo is not None else f" <= {hi}" if hi is not None else ""))
         self.expected = expected
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if not is_int(value) or (self.lo is not None and value < self.lo) or (self.hi is not None and value > self.hi):
             self.fail(key, value)
         if abs(value) > MAX_JSON_INT:
@@ -200,9 +204,7 @@ class Boolean(Type):
         self.labels = tuple(labels) if labels else tuple(show(v) for v in self.values)
         self.expected = expected or ("true, false or null" if nullable else "true or false")
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if not isinstance(value, bool):
             self.fail(key, value)
         return value
@@ -222,7 +224,7 @@ class Choice(Type):
         assert len(self.labels) == len(self.values)
         self.expected = expected
 
-    def check(self, key, value):
+    def convert(self, key, value):
         if self.index(value) is not None:
             return value
         if self.expected:
@@ -246,9 +248,7 @@ class Text(Type):
     def __init__(self, *, nullable=True, expected="a string"):
         self.nullable, self.expected = nullable, expected
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if not isinstance(value, str):
             self.fail(key, value)
         return value
@@ -269,7 +269,7 @@ class Path(Text):
 class PathList(Type):
     expected = "a list of file paths"
 
-    def check(self, key, value):
+    def convert(self, key, value):
         if not isinstance(value, (list, tuple)) or not all(isinstance(s, str) for s in value):
             self.fail(key, value)
         return [str(s) for s in value]
@@ -289,9 +289,7 @@ class Vector(Type):
         self.components = tuple(components) if components else tuple(str(i) for i in range(n))
         self.expected = expected or f"{self._COUNT.get(n, n)} finite numbers"
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if (not isinstance(value, (list, tuple)) or len(value) != self.n or not all(is_number(a) for a in value)
                 or (self.increasing and any(b <= a for a, b in zip(value, value[1:])))):
             self.fail(key, value)
@@ -312,7 +310,7 @@ class Rows(Type):
         self.n, self.unit, self.min_rows, self.limit = n, unit, min_rows, limit
         self.expected = f"a list of rows of {n} finite numbers"
 
-    def check(self, key, value):
+    def convert(self, key, value):
         if not isinstance(value, (list, tuple)) or len(value) < self.min_rows:
             raise Invalid(key, f"expected {self.expected} (at least {self.min_rows}), got {show(value)}")
         row = Vector(self.n, self.unit)
@@ -331,7 +329,7 @@ class Numbers(Type):
         self.unit, self.min_len, self.increasing = unit, min_len, increasing
         self.expected = "a list of finite numbers" + (" that increase" if increasing else "")
 
-    def check(self, key, value):
+    def convert(self, key, value):
         if not isinstance(value, (list, tuple)) or len(value) < self.min_len:
             raise Invalid(key, f"expected {self.expected} (at least {self.min_len}), got {show(value)}")
         for i, v in enumerate(value):
@@ -361,9 +359,7 @@ class Object(Type):
         self.fields = {k: f if isinstance(f, Field) else Field(f) for k, f in fields.items()}
         self.open, self.rules, self.nullable = open, tuple(rules), nullable
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if not isinstance(value, dict):
             self.fail(key, value)
         prefix = f"{key}." if key else ""
@@ -394,9 +390,7 @@ class MapOf(Type):
     def __init__(self, value_type, *, nullable=False):
         self.value_type, self.nullable = value_type, nullable
 
-    def check(self, key, value):
-        if value is None and self.nullable:
-            return None
+    def convert(self, key, value):
         if not isinstance(value, dict):
             self.fail(key, value)
         return {k: self.value_type.check(f"{key}.{k}", v) for k, v in value.items()}
