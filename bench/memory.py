@@ -106,10 +106,29 @@ def _row(sim, work, tag, progress):
            "laspy_read_s": floor, "read_ratio": floor / t["read_strips_s"] if t.get("read_strips_s") else None,
            "n_planes": cal.get("n_planes"), "kept_points": sum(s.get("n_points_kept", 0)
                                                                for s in cal["inputs"]["strips"]),
-           "parameters": {k: [v["value"], v["sigma"]] for k, v in cal["parameters"].items()}}
+           "parameters": {k: [v["value"], v["sigma"]] for k, v in cal["parameters"].items()},
+           "error_sigmas": errors_in_sigmas(sim, cal)}
     progress(f"  calibrate {tag}: {n:,} points, peak {row['peak_rss_mb']:.0f} MB, {row['seconds']:.0f} s "
              f"(reading the strips {t.get('read_strips_s', 0):.1f} s, laspy {floor:.1f} s), {row['n_planes']} planes")
     return row
+
+
+def errors_in_sigmas(sim, cal):
+    """(estimate - truth) / sigma of each free parameter (the simulator's truth; the effective
+    roll against the true roll minus the true scan-angle offset)."""
+    true = sim.truth_data.get("true", {})
+    out = {}
+    for name, v in cal["parameters"].items():
+        if v.get("sigma") is None:
+            continue
+        if name == "boresight_roll_effective_deg":
+            t = true.get("boresight_roll_deg", 0.0) - true.get("scan_angle_bias_deg", 0.0)
+        elif name in true:
+            t = true[name]
+        else:
+            continue
+        out[name] = (v["value"] - t) / v["sigma"]
+    return out
 
 
 def compare_parameters(a, b, k=2.0):
@@ -123,7 +142,10 @@ def compare_parameters(a, b, k=2.0):
         z = abs(vb - va) / max(np.hypot(sa, sb), 1e-15)
         agree &= z <= k
         parts.append(f"{name} {va:.5f}/{vb:.5f} ({z:.1f} sigma)")
-    return {"what": f"{a['flight']} vs {b['flight']}", "text": "; ".join(parts), "agree": bool(agree)}
+    truth = "; ".join(f"{r['flight']}: " + ", ".join(f"{n} {z:+.1f}" for n, z in r.get("error_sigmas", {}).items())
+                      for r in (a, b) if r.get("error_sigmas"))
+    text = "; ".join(parts) + (f"; error / sigma against the truth: {truth}" if truth else "")
+    return {"what": f"{a['flight']} vs {b['flight']}", "text": text, "agree": bool(agree)}
 
 
 def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False, preset="medium"):

@@ -214,3 +214,20 @@ def test_the_trajectory_accuracy_file_scales_the_prior_over_time():
     r1 = adjust(dataclasses.replace(problem, trajectory=dataclasses.replace(model, accuracy=acc)), options)
     for name in ("boresight_roll", "boresight_pitch"):
         assert r1.sigmas[name] > 1.2 * r0.sigmas[name], name
+
+
+def test_a_trajectory_priors_factor_is_warned_about_only_when_significant():
+    """A prior seen by a few strips (redundancy 8) scatters by tens of percent: a factor of 0.5
+    there is chance, not news; the same factor on a redundancy of 400 is the data's word."""
+    from plugin.core.adjustment.problem import AdjustOptions, VarianceComponent
+    from plugin.core.adjustment.vce import messages
+
+    def said(redundancy, factor=0.5):
+        c = VarianceComponent(name="trajectory position drift prior", kind="trajectory prior", n=40,
+                              redundancy=redundancy, factor=factor, estimated=True)
+        return [m for m in messages([c], 1.0, AdjustOptions()) if "position drift" in m]
+
+    assert said(8) == []
+    (text,) = said(400)
+    assert "0.71 times the configured sigma" in text and "sigmas.position_m" in text
+    assert said(400, factor=1.1) == []          # inside the 0.8-1.25 range: never warned

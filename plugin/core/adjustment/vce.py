@@ -114,9 +114,23 @@ def disagreement(comps, alpha):
     return bad
 
 
+def _significant(c, alpha):
+    """Whether a group's variance factor differs from 1 beyond what its redundancy r leaves to
+    chance (r * factor against chi-square with r degrees of freedom, two-sided): a trajectory
+    prior seen by a few strips (r ~ 5-10) has a factor that scatters by tens of percent."""
+    from scipy.stats import chi2
+
+    r = float(c.redundancy)
+    if not r > 0:
+        return False
+    cdf = float(chi2.cdf(r * c.factor, r))
+    return 2 * min(cdf, 1 - cdf) < alpha
+
+
 def messages(comps, sigma0_apriori, options):
-    """Warnings that matter: the a priori sigmas off by more than options.vce_warn, or one
-    group disagreeing with the rest (significant and outside the same range)."""
+    """Warnings that matter: the a priori sigmas off by more than options.vce_warn, one group
+    disagreeing with the rest, or a trajectory prior's factor off by more than that range (each
+    significant as well as outside the range)."""
     lo, hi = options.vce_warn
     out = []
     f0 = sigma0_apriori ** 2
@@ -132,7 +146,8 @@ def messages(comps, sigma0_apriori, options):
                        "this strip's points scatter differently (another scanner setting, a worse trajectory, "
                        "vegetation on the planes?); check it in the report's residual plots")
     for c in comps:
-        if c.kind == "trajectory prior" and c.estimated and not lo <= c.factor <= hi:
+        if c.kind == "trajectory prior" and c.estimated and not lo <= c.factor <= hi \
+                and _significant(c, options.alpha_global):
             what = "position" if "position" in c.name else "attitude"
             part = next(p for p in ("offset", "drift", "wander") if p in c.name)
             key = {"position": "sigmas.position_wander_m", "attitude": "sigmas.attitude_wander_deg"}[what] \

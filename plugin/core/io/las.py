@@ -576,7 +576,7 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                 if sources is not None:
                     sources += np.bincount(np.asarray(chunk.point_source_id), minlength=1 << 16)
                 if thin is not None:
-                    rows = thin.select_raw(chunk.X, chunk.Y, chunk.Z, scales, offsets)
+                    rows = thin.select_raw(chunk.X, chunk.Y, scales, offsets)
                     if boxes is not None:
                         x = np.asarray(chunk.X[rows]) * scales[0] + offsets[0]
                         y = np.asarray(chunk.Y[rows]) * scales[1] + offsets[1]

@@ -41,9 +41,10 @@ class GridThinner:
             cells.append(f)
         return _one_per_cell(*cells)
 
-    def select_raw(self, xi, yi, zi, scales, offsets):
+    def select_raw(self, xi, yi, scales, offsets):
         """:meth:`select` on a LAS chunk's integer coordinates (coordinate = integer * scale +
-        offset), before any other field of the chunk is decoded."""
+        offset), before any other field of the chunk is decoded (the heights are not needed:
+        columns)."""
         return self.select(*(np.asarray(v) * sc + off for v, sc, off in zip((xi, yi), scales, offsets)))
 
 

@@ -248,8 +248,8 @@ def open_simulation(out_dir):
 
 def config_sigmas(p, trajectory_errors=None):
     """config.json's sigmas for preset parameters p: the simulated pulse noise, the trajectory
-    accuracy and the per-pulse remainder. "drift": the drift's RMS (nearly constant over a strip)
-    and a small remainder; the other profiles: the RMS of their slow errors (constant and
+    accuracy and the per-pulse remainder. "drift": the drift's RMS (nearly constant over a strip),
+    a small wander and a small remainder; the other profiles: the RMS of their slow errors (constant and
     wandering: ``trajectory_errors``, truth.json's) and their white noise.
 
     Only keys the configuration schema knows are given (the schema decides what the adjustment
@@ -258,7 +258,9 @@ def config_sigmas(p, trajectory_errors=None):
         pos = DRIFT_RMS * p["trajectory_drift_m"]
         att = DRIFT_RMS * p["trajectory_drift_deg"]
         vertical = np.hypot(pos, p["trajectory_height_offset_m"])
-        noise = dict(TRAJECTORY_NOISE)
+        # periods of 120-600 s: within a strip the drift hardly wanders (what the variance
+        # components of the demo's flights find: about 0.2 and 0.25 of the drift's RMS)
+        noise = dict(TRAJECTORY_NOISE, position_wander_m=0.2 * pos, attitude_wander_deg=0.25 * att)
     else:
         slow = np.sqrt(np.square(trajectory_errors["total_sigma"]) - np.square(trajectory_errors["white_sigma"]))
         pos, vertical, att, head = float(np.hypot(slow[0], slow[1]) / np.sqrt(2.0)), slow[2], slow[3], slow[5]
