@@ -5,7 +5,7 @@ stage's result (the load stage is ``inputs.py``); the commands in ``commands/`` 
 """
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -205,7 +205,10 @@ def correct_file(job, progress=None):
     def to_week_seconds(t):
         return conv.apply(np.asarray(t, dtype=float) + off)
 
-    interpolate = covered_interpolator(job.trajectory, job.max_gap_s)
+    from ..core.correction.windows import WindowedTrajectory
+
+    windows = WindowedTrajectory(job.trajectory, lambda sub: covered_interpolator(sub, job.max_gap_s))
+    interpolate = windows.interpolate
     return correct_strip(job.in_path, job.out_path, interpolate, to_week_seconds, job.apriori, job.new, crs,
                          corrections=job.corrections, frame=job.frame, chunk_size=job.chunk_size, laz=job.laz,
                          method=job.method, kernel=job.kernel, threads=job.threads, progress=progress)
@@ -249,6 +252,12 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
     for path in files:
         in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]
         strip = in_file[0][1]
+        exact = all(s.gps_time.size for _i, s in in_file)
+        if not exact:   # header-only strips (apply): the time system from the file's first and last points
+            from ..core.correction.engine import time_probe
+
+            strip = replace(strip, gps_time=time_probe(path))
+            in_file = [(i, strip) for i, _s in in_file]
         conv, off = time_conversion(strip, inputs.trajectory, cfg["time_system"], cfg["gps_week"],
                                     cfg["time_offset_s"])
         sensor_new, corrections, apriori = new, None, inputs.sensor
@@ -270,7 +279,9 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
                 apriori = {psid: inputs.sensor for psid in per}
         times = np.concatenate([np.asarray(s.gps_time, dtype=float)[[0, -1]] if s.gps_time.size else np.zeros(0)
                                 for _i, s in in_file])
-        span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size else None
+        span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size and exact else None
+        # the span's records when the strips' times are known; else the whole trajectory (its windows
+        # are interpolated only where points fall: correct_file)
         traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)
         dst = st.path(os.path.join("corrected", names[path]))
         jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.source, apriori, sensor_new,

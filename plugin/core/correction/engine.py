@@ -5,6 +5,7 @@ renamed when complete (docs/ARCHITECTURE.md, Correction)."""
 import copy
 import io
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -46,6 +47,60 @@ def _write_error(exc, raw, out_path):
     if err is not None:
         return wrap_os_error(err, out_path)
     return OutputError(f"writing {out_path} failed ({exc}); nothing partial was kept")
+
+
+class _Writeback:
+    """The written file's data sent to the disk in the background after each chunk (one flush
+    at a time), so that the final fsync of the commit finds little left to write."""
+
+    def __init__(self, fd):
+        self.fd = fd
+        self.thread = None
+
+    def kick(self):
+        if self.thread is not None and self.thread.is_alive():
+            return
+        self.thread = threading.Thread(target=self._sync, name="stripcal-writeback", daemon=True)
+        self.thread.start()
+
+    def _sync(self):
+        try:
+            getattr(os, "fdatasync", os.fsync)(self.fd)
+        except OSError:     # the final fsync reports what matters
+            pass
+
+    def wait(self):
+        """Before the file is closed (the descriptor must outlive the flush)."""
+        if self.thread is not None:
+            self.thread.join()
+            self.thread = None
+
+
+class _TimeCheck:
+    """GPS times that are not finite numbers, counted over the chunks as they are read (the
+    file is refused at its end, as reading refuses it: the points cannot meet the trajectory)."""
+
+    def __init__(self):
+        self.seen = self.bad = self.nan = 0
+        self.first = None
+
+    def count(self, gps_time):
+        t = np.asarray(gps_time)
+        bad = ~np.isfinite(t)
+        k = int(np.count_nonzero(bad))
+        if k:
+            if self.first is None:
+                self.first = self.seen + int(np.argmax(bad))
+            self.bad += k
+            self.nan += int(np.count_nonzero(np.isnan(t)))
+        self.seen += t.size
+
+    def check(self, path):
+        if self.bad:
+            raise LasError(f"{path}: {self.bad:,} of {self.seen:,} points have a GPS time that is not a finite number "
+                           f"({self.nan:,} NaN, {self.bad - self.nan:,} infinite; the first is point {self.first:,}): "
+                           "they cannot be matched to the trajectory; the file is corrupt or was exported wrongly: "
+                           "re-export it, or remove those points")
 
 
 def _same_file(a, b):
@@ -284,6 +339,34 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
     return finish
 
 
+#: points read at each end of a file to decide its time system before correcting it
+PROBE_POINTS = 65536
+
+
+def time_probe(path, n=PROBE_POINTS):
+    """The finite GPS times of the first and last ``n`` points of ``path`` (a seek for LAZ: its
+    chunk table): what deciding the time system needs, without reading every point first."""
+    import laspy
+
+    try:
+        with laspy.open(path) as reader:
+            total = int(reader.header.point_count)
+            head = np.asarray(reader.read_points(min(n, total)).gps_time, dtype=float)
+            tail = np.empty(0)
+            if total > n:
+                reader.seek(max(total - n, n))
+                tail = np.asarray(reader.read_points(total - max(total - n, n)).gps_time, dtype=float)
+    except (laspy.errors.LaspyException, OSError, ValueError) as exc:
+        raise LasError(f"{path}: cannot read its first and last points ({exc}); the file is truncated or "
+                       "corrupt") from exc
+    t = np.concatenate([head, tail])
+    t = t[np.isfinite(t)]
+    if not t.size:
+        raise LasError(f"{path}: none of its first and last {min(n, total):,} points has a finite GPS time; "
+                       "re-export the file with the pulses' times")
+    return np.array([t.min(), t.max()])
+
+
 def _keep_extra_bytes_vlr(hout, hin):
     """Put the input's extra-bytes VLR back: those dimensions are copied, so are their statistics
     (laspy 2.7 recomputes them per chunk, wrongly for one-element dimensions)."""
@@ -387,7 +470,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
 
     tmp = partial_path(out_path)
     name = os.path.basename(in_path)
-    writer = raw = None
+    writer = raw = flusher = None
     try:
         with laspy.open(in_path) as reader:
             hin = reader.header
@@ -402,6 +485,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                 raw = _RecordingFile(tmp, "w+")
             except OSError as exc:
                 raise wrap_os_error(exc, os.path.dirname(os.path.abspath(out_path))) from exc
+            flusher = _Writeback(raw.fileno())
             use_raw = not hin.are_points_compressed and not compress
             try:
                 if use_raw:
@@ -418,6 +502,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
             it = iter((writer if use_raw else reader).chunk_iterator(chunk_size))
             pool = ThreadPoolExecutor(threads) if threads > 1 else None
             pending = None
+            times = _TimeCheck()
             try:
                 # chunk k is computed on the pool while chunk k - 1 is written and k + 1 read
                 while True:
@@ -431,6 +516,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                                        f"({exc})") from exc
                     started = None
                     if chunk is not None and len(chunk):
+                        times.count(chunk.array["gps_time"])
                         started = (chunk, _correct_chunk(chunk, groups, ctx, pool,
                                                          inline_first=pending is None and done == 0))
                     if pending is not None:
@@ -441,6 +527,7 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                         except Exception as exc:  # noqa: BLE001
                             raise _write_error(exc, raw, out_path) from exc
                         done += len(pending[0])
+                        flusher.kick()
                         progress.update(done / max(total, 1),
                                         f"correcting {name}: {done:,} of {total:,} points written")
                     if started is None:
@@ -452,10 +539,12 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
             if done < total:
                 raise LasError(f"{in_path}: truncated: the header claims {total} points but only {done} could be "
                                "read; re-export the file")
+            times.check(in_path)
             if n_sel and not n_chg:
                 raise TrajectoryError(f"{in_path}: none of its {n_sel} points lies inside the trajectory "
                                       "coverage (check the trajectory file and the time system)")
             try:
+                flusher.wait()
                 if use_raw:
                     writer.close(scales, out_off)
                     writer = None
@@ -470,6 +559,8 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
             except Exception as exc:  # noqa: BLE001
                 raise _write_error(exc, raw, out_path) from exc
     except BaseException as exc:
+        if flusher is not None:
+            flusher.wait()
         if isinstance(writer, _RawLas):
             writer.abort()
             writer = None

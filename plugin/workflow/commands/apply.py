@@ -4,7 +4,7 @@ import os
 
 from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
-from ..inputs import input_files, load_inputs, require
+from ..inputs import input_files, require
 from ..stages import correct_all, corrected_names, correction_warnings
 from ._common import add_options, options_from_args
 
@@ -28,7 +28,7 @@ def run(cfg, progress):
     names = corrected_names(cfg["strips"], cfg)    # two inputs onto one output: refused before any work
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.2), points=False, describe=False)
+        inputs = load_headers(cfg, progress.sub(0.0, 0.2))
         inputs.sensor = sensor_from_json(apriori)
         st.refuse_existing([os.path.join("corrected", names[p])
                             for p in dict.fromkeys(s.path for s in inputs.strips)])   # before the work
@@ -43,6 +43,32 @@ def run(cfg, progress):
             "files": [{k: r[k] for k in ("name", "n_points", "n_changed", "n_outside", "offset_changed", "offsets",
                                          "method", "kernel")}
                       for r in reports]}
+
+
+def load_headers(cfg, progress):
+    """The load stage without reading points (apply streams them once, chunk by chunk): the
+    strips' header checks, CRS and trajectory; one header-only Strip per file (no times: each
+    file's time system is decided from its first and last points by correct_all)."""
+    import numpy as np
+
+    from ...core.io import las as lasio
+    from ...core.io.pointcloud import Strip
+    from ...core.io.trajectory import read_trajectory
+    from ..inputs import Inputs, file_warnings, strips_crs
+
+    progress.update(0.0, "reading the strips' headers")
+    paths, crs_wkt, infos = lasio._checked(cfg["strips"], cfg["crs"])
+    empty = np.empty(0)
+    strips = [Strip(name=name, path=info.path, x=empty, y=empty, z=empty, gps_time=empty,
+                    index=np.empty(0, np.int64), info=info, crs_wkt=crs_wkt or info.crs_wkt)
+              for info, name in zip(infos, lasio.unique_names(paths))]
+    crs = strips_crs(strips, cfg)
+    progress.update(0.5, "reading the trajectory")
+    traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], strip_crs=crs,
+                           **(cfg["trajectory_ascii"] or {}))
+    progress.update(1.0, f"read {len(strips)} strip headers")
+    return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=None,
+                  warnings=list(crs.warnings) + file_warnings(strips))
 
 
 def summary(result):
