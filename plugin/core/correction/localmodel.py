@@ -128,6 +128,12 @@ class LocalModel:
     def prepare(self, t):
         """Build the cells holding the finite times ``t`` (GPS week seconds)."""
         t = np.asarray(t, dtype=float)
+        if t.size:      # most calls: every cell from the first to the last time is built already
+            lo, hi = float(t.min()), float(t.max())
+            if np.isfinite(lo) and np.isfinite(hi):
+                k0, k1 = int(np.floor(lo * (1.0 / CELL_S))), int(np.floor(hi * (1.0 / CELL_S)))
+                if k1 - k0 < 64 and all(k in self._cells for k in range(k0, k1 + 1)):
+                    return
         t = t[np.isfinite(t)]
         if not t.size:
             return
