@@ -10,7 +10,8 @@ from bench import run as bench_run
 from bench import synth
 
 TINY = {"correction_points": 20_000, "adjust_obs": [2_000, 4_000], "plane_points": [40_000], "plane_scene_scale": 0.5,
-        "rss_points": [30_000], "rss_apply": False, "demo_preset": None, "repeats": 1, "chunk_size": 8_000}
+        "rss_points": [30_000], "rss_apply": False, "demo_preset": None, "repeats": 1, "chunk_size": 8_000,
+        "densities": [1], "calibrate_points": [25_000], "calibrate_preset": "small", "calibrate_block": None}
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +111,21 @@ def test_plane_scoring_against_truth():
     q2 = bench_planes.quality(xyz, label, true_planes, found[:roof_a] + [(true_planes[roof_a, :3],
                                                                           true_planes[roof_a, 3], glued)])
     assert q2["mixed_planes"] == 1 and q2["true_planes_recovered"] == q["true_planes"] - 2
+
+
+def test_density_and_calibrate_memory_rows(results):
+    (d,) = results["densities"]["rows"]
+    assert d["density_pts_m2"] == 1 and d["n_points"] >= d["n_kept"] > 0
+    assert 0 < d["recall"] <= 1 and d["roof_faces_seen"] > 0 and d["n_planes"] > 0
+    assert _positive(d["read_s"], d["reconstruct_s"], d["planes_s"], d["normal_sigma_deg"])
+    (m,) = results["memory"]["rows"]
+    assert m["n_strips"] == 4 and m["n_points"] > 0 and m["kept_points"] > 0
+    assert _positive(m["peak_rss_mb"], m["seconds"], m["laspy_read_s"], m["read_ratio"])
+    assert m["peak_rss_mb"] >= m["baseline_rss_mb"] and m["n_planes"] > 0
+    assert {"boresight_roll_deg", "boresight_roll_effective_deg"} & set(m["parameters"])
+    text = bench_run.markdown({"meta": {"date": "now", "command": "x", "quick": True, "duration_s": 1.0, "commit": "c",
+                                        "machine": {"cpu": "c", "cores": 2, "memory_gb": 1,
+                                                    "versions": {"numpy": "1"}, "blas": []},
+                                        "loadavg_start": [0, 0, 0], "loadavg_end": [0, 0, 0]},
+                               "results": results})
+    assert "Planes at 1 pts/m2" in text and "calibrate 4 x 0.025 M" in text

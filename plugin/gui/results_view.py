@@ -133,6 +133,8 @@ class ResultsPart:
                 text += f"<br>… and {more} more warnings (Log tab, report)"
             for w in warnings:
                 self.log(f"warning: {w}")
+        for note in result.get("notes", []):     # what happened to the output folder (staging, recovery)
+            self.log(note)
         self.summaryLabel.setText(text)
         if cal.get("geometry_check"):
             self.show_verdict(cal["geometry_check"], cal.get("n_planes"))

@@ -93,9 +93,14 @@ def parameter_entry(params, key):
 
 
 def strip_json(s, o):
-    return {"name": s.name, "path": s.path, "point_source_id": s.point_source_id, "line": s.line, "n_points": s.n,
+    """A strip's entry of calibration.json's inputs; with thinned reads the number outside the
+    trajectory is the kept points' share of the points read (exact when all were kept)."""
+    read = int(s.extra.get("points_read", s.n))
+    outside = int(getattr(o, "n_outside", 0))
+    return {"name": s.name, "path": s.path, "point_source_id": s.point_source_id, "line": s.line,
+            "n_points": read, "n_points_kept": s.n,
             "reader": s.info.reader or "laspy", "laz_backend": s.info.laz_backend or None,
-            "n_outside_trajectory": int(getattr(o, "n_outside", 0)),
+            "n_outside_trajectory": outside if read == s.n else int(round(outside * read / max(s.n, 1))),
             "time_range": [float(np.min(s.gps_time)), float(np.max(s.gps_time))] if s.n else None}
 
 

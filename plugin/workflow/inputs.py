@@ -38,6 +38,7 @@ class Inputs:
     sensor: object        # a priori SensorModel
     files: list = field(default_factory=list)   # [{"path", "sha256", "size"}]
     warnings: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)  # seconds: strips_s, trajectory_s, checksums_s
 
 
 def input_files(cfg):
@@ -57,17 +58,29 @@ def describe_inputs(paths):
     return out
 
 
-def read_strips(cfg, paths=None, progress=None, points=True, crs=None):
+def read_strips(cfg, paths=None, progress=None, points=True, crs=None, thin=None, near_others=None):
     """The configured strips (or ``paths``) read with the set-up's splitting and CRS override:
-    Strips with their points, or (``points=False``) only their header and time range."""
+    Strips with their points, or (``points=False``) only their header and time range.
+    ``thin`` (metres, > 0) keeps one point per square column of that size of each chunk read
+    (:class:`~..core.io.thin.GridThinner`); thinned reads keep only where another file can
+    overlap (``near_others``, by default unless the strips are split by point source or
+    control planes, which one strip may see alone, are given)."""
     from ..core.io import las as lasio
 
     paths = cfg["strips"] if paths is None else paths
-    if points:
-        return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=crs or cfg["crs"],
-                                 progress=progress, split_by_time_gap_s=cfg["split_by_time_gap_s"])
-    return lasio.read_time_ranges(paths, split_by_point_source=cfg["split_by_point_source"], crs=crs or cfg["crs"],
-                                  progress=progress)
+    if not points:
+        return lasio.read_time_ranges(paths, split_by_point_source=cfg["split_by_point_source"],
+                                      crs=crs or cfg["crs"], progress=progress)
+    grid = None
+    if thin:
+        from ..core.io.thin import GridThinner
+
+        grid = GridThinner(float(thin))
+        if near_others is None:
+            near_others = not cfg["split_by_point_source"] and not cfg["planes"].get("control")
+    return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=crs or cfg["crs"],
+                             progress=progress, split_by_time_gap_s=cfg["split_by_time_gap_s"], thin=grid,
+                             near_others=bool(grid) and bool(near_others))
 
 
 def file_warnings(strips):
@@ -90,28 +103,41 @@ def strips_crs(strips, cfg):
         raise CrsError(f"{strips[0].path}: {exc}") from None
 
 
-def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=True):
+def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=True, thin=None):
     """Strips, trajectory, CRS and the a priori sensor. ``points=False`` keeps only each strip's
     header and time range (the streaming production step needs no points in memory);
-    ``describe=False`` leaves out the inputs' sizes and sha256 (``files``)."""
+    ``describe=False`` leaves out the inputs' sizes and sha256 (``files``); ``thin`` as in
+    :func:`read_strips`."""
     from ..core.io.trajectory import read_trajectory
+
+    import time
 
     progress = ensure(progress)
     require(cfg, "strips")
-    strips = read_strips(cfg, progress=progress.sub(0.0, 0.8), points=points)
+    timings = {}
+    t = time.perf_counter()
+    strips = read_strips(cfg, progress=progress.sub(0.0, 0.8), points=points, thin=thin)
+    timings["strips_s"] = time.perf_counter() - t
     crs = strips_crs(strips, cfg)
     traj = None
     if need_trajectory:
         require(cfg, "trajectory")
         progress.update(0.85, "reading the trajectory")
+        t = time.perf_counter()
         traj = read_trajectory(cfg["trajectory"], fmt=cfg["trajectory_format"], strip_crs=crs,
                                **(cfg["trajectory_ascii"] or {}))
+        timings["trajectory_s"] = time.perf_counter() - t
         if points:
             require_near_trajectory(strips, traj, crs)
+    files = []
+    if describe:
+        progress.update(0.9, "checksums of the inputs")
+        t = time.perf_counter()
+        files = describe_inputs(input_files(cfg))
+        timings["checksums_s"] = time.perf_counter() - t
     progress.update(1.0, f"read {len(strips)} strips")
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
-                  files=describe_inputs(input_files(cfg)) if describe else [],
-                  warnings=list(crs.warnings) + file_warnings(strips))
+                  files=files, warnings=list(crs.warnings) + file_warnings(strips), timings=timings)
 
 
 #: farther than this from every trajectory position a point cannot have been scanned from it
@@ -220,8 +246,12 @@ def require_overlap(strips, cell_m=10.0, max_points=200_000, unit_m=1.0):
     xy = [np.column_stack([s.x[::max(1, s.n // max_points)], s.y[::max(1, s.n // max_points)]]) for s in strips]
     if overlap_pairs(xy, [s.name for s in strips], cell_size=cell, min_overlap_m2=cell * cell):
         return
+    def bounds(s):   # a thinned strip holds only the points near the others: its file's header box then
+        thinned = s.extra.get("points_read", s.n) != s.n or not s.n
+        return (s.info.mins[0], s.info.mins[1], s.info.maxs[0], s.info.maxs[1]) if thinned else s.bounds()
+
     extents = "; ".join(f"{s.name} x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}"
-                        for s in strips for b in [s.bounds()])
+                        for s in strips for b in [bounds(s)])
     raise GeometryError(f"the strips do not overlap ({extents} in their CRS): no surface is seen by two "
                         "strips, so there can be no tie plane; give strips of the same area")
 

@@ -389,6 +389,35 @@ def test_the_installer_installs_into_its_folder_and_makes_it_importable(tmp_path
         sys.modules.pop("stripcal_probe", None)
 
 
+def test_the_installer_adds_the_optional_packages_and_survives_their_absence(tmp_path, monkeypatch):
+    from plugin.gui import installer
+
+    wheels = tmp_path / "wheels"
+    wheels.mkdir()
+    write_wheel(str(wheels), "stripcal_needed")
+    write_wheel(str(wheels), "stripcal_faster")
+    monkeypatch.setenv("PIP_NO_INDEX", "1")
+    monkeypatch.setenv("PIP_FIND_LINKS", str(wheels))
+    monkeypatch.setattr(installer, "REQUIRED", (("stripcal_needed", "stripcal_needed"),))
+    monkeypatch.setattr(installer, "OPTIONAL", (("stripcal_faster", "stripcal_faster"),))
+    target = installer.packages_dir(str(tmp_path / "profile"))
+    try:
+        result = installer.install_with_optional(["stripcal_needed"], target)
+        assert result.ok, result.output
+        assert result.installed == ["stripcal_needed 1.0", "stripcal_faster 1.0"], result.installed
+        assert installer.missing_packages(include_optional=True) == []
+        # an optional package without a wheel for this platform: the required ones still land
+        monkeypatch.setattr(installer, "OPTIONAL", (("stripcal_faster", "stripcal_faster"),
+                                                    ("stripcal_nowheel", "stripcal_nowheel")))
+        again = installer.install_with_optional(["stripcal_needed"], target)
+        assert again.ok and "stripcal_nowheel could not be installed" in again.message, again.message
+        assert "works without them" in again.message and "Traceback" not in again.message
+    finally:
+        sys.path[:] = [p for p in sys.path if p != target]
+        for m in ("stripcal_needed", "stripcal_faster"):
+            sys.modules.pop(m, None)
+
+
 def test_the_plugin_puts_the_profiles_package_folder_on_the_path_at_start(qgis_iface):
     from qgis.core import QgsApplication
 

@@ -11,10 +11,11 @@ from plugin.cli import main
 from plugin.core.adjustment.solve import adjust
 from plugin.core.config import load_config
 from plugin.core.io.observations import read_observations, read_target_table
+from plugin.core.options import option
 from plugin.core.precision import analyse, carry_into, from_table
 from plugin.core.sim.static import StaticInstrument, range_targets, simulate_static
 from plugin.workflow.inputs import load_inputs
-from plugin.workflow.stages import build_problem, find_planes, observations_frame, reconstruct_all
+from plugin.workflow.stages import build_problem, find_planes, reconstruct_all, sample_observations, strips_frame
 from tests.precision.conftest import SEED_TABLE
 
 
@@ -23,14 +24,15 @@ def flight(sim_small):
     """The small flight reconstructed and its planes found once, with the default set-up's sigmas."""
     cfg = load_config(sim_small.config)
     inputs = load_inputs(cfg)
-    obs = reconstruct_all(cfg, inputs)
-    frame = observations_frame(obs)
-    return cfg, inputs, obs, frame, find_planes(cfg, inputs, obs, frame)
+    frame = strips_frame(inputs.strips, inputs.crs)
+    points = reconstruct_all(cfg, inputs, frame)
+    return cfg, inputs, points, frame, find_planes(cfg, inputs, points, frame)
 
 
 def _adjusted(flight, cfg):
-    _, inputs, obs, frame, planes = flight
-    problem, _ = build_problem(cfg, inputs, obs, planes, frame, seed=cfg["seed"])
+    _, inputs, points, frame, planes = flight
+    obs, sample = sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points)
+    problem, _ = build_problem(cfg, inputs, obs, sample, frame, seed=cfg["seed"])
     return problem, adjust(problem)
 
 
@@ -60,13 +62,16 @@ def test_the_flights_instrument_measured_on_the_stand_keeps_sigma0(flight, sim_s
         assert {k: v for k, v in cfg.items() if k != "sigmas"} == {k: v for k, v in base_cfg.items() if k != "sigmas"}
         results[name] = res
     assert base.sigma0 == pytest.approx(1.0, abs=0.05) and base.chi2["passed"]
-    assert results["stand"].sigma0 == pytest.approx(base.sigma0, rel=0.03) and results["stand"].chi2["passed"]
-    # the seed's lab noise is 7.5 times this flight's: sigma0 about 2.5 / 18.7 = 0.134 (a little more:
-    # the scan-angle and trajectory noise are part of the flight's point variance too); the test of
-    # sigma0 fails, and blunder detection goes blind (nothing rejected) - a lab value is no flight's noise
-    assert 0.12 < results["seed"].sigma0 < 0.16
+    assert results["stand"].sigma0_apriori_model == pytest.approx(base.sigma0_apriori_model, rel=0.03)
+    assert results["stand"].chi2["passed"]
+    # the seed's lab noise is 7.5 times this flight's: the a priori sigmas' sigma0 about 2.5 / 18.7 = 0.134
+    # (a little more: the scan-angle and trajectory noise are part of the flight's point variance too) and
+    # their chi-square test fails: a lab value is no flight's noise. The variance components then take the
+    # points' sigmas from the data (sigma0 1 again), so blunder detection keeps working.
+    assert 0.12 < results["seed"].sigma0_apriori_model < 0.16
     assert not results["seed"].chi2["passed"]
-    assert results["seed"].n_rejected < base.n_rejected
+    assert results["seed"].sigma0 == pytest.approx(1.0, abs=0.05)
+    assert abs(results["seed"].n_rejected - base.n_rejected) <= max(2, base.n_rejected // 5)
 
 
 def test_precision_setup_writes_the_set_up_with_the_sigmas(sim_small, tmp_path, capsys):
@@ -83,4 +88,4 @@ def test_precision_setup_writes_the_set_up_with_the_sigmas(sim_small, tmp_path, 
     assert merged["strips"] == base["strips"]
     # the fragment alone is a set-up too: the defaults with the two sigmas
     frag = load_config(str(out / "precision_setup.json"))
-    assert frag["sigmas"]["range_m"] == 0.187 and frag["sigmas"]["position_m"] == 0.05
+    assert frag["sigmas"]["range_m"] == 0.187 and frag["sigmas"]["position_m"] == option("sigmas.position_m").default

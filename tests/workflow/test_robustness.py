@@ -378,9 +378,11 @@ def test_trajectory_gap_longer_than_max_gap_inside_a_strip(tiny, partly_covered,
     n1 = int(p.outside[0].sum())
     duration = np.ptp(p.s[0].gps_time)
     assert n1 == pytest.approx(p.s[0].n / duration, rel=0.1)    # the 1 s hole
-    assert cal["inputs"]["strips"][0]["n_outside_trajectory"] == n1
-    assert any(w.startswith(f"strip_01: {n1:,} of {p.s[0].n:,} points lie outside the trajectory") and
-               "gaps longer than 0.5 s" in w for w in cal["warnings"])
+    # the strips are read thinned: the count is the kept points' share of the points read
+    assert cal["inputs"]["strips"][0]["n_outside_trajectory"] == pytest.approx(n1, rel=0.05)
+    said = [w for w in cal["warnings"] if w.startswith("strip_01: about ") and "gaps longer than 0.5 s" in w]
+    assert said and f" of {p.s[0].n:,} points lie outside the trajectory" in said[0]
+    assert int(said[0].split()[2].replace(",", "")) == pytest.approx(n1, rel=0.05)
     # the points in the gap are copied unchanged, the others corrected
     a, _ = ints(tiny.strips[0])
     b, _ = ints(p.out / "corrected" / "strip_01.las")
@@ -396,9 +398,13 @@ def test_trajectory_covering_part_of_a_strip(tiny, partly_covered, capsys, uncha
     cal = json.load(open(p.out / "calibration.json"))
     n4 = int(p.outside[3].sum())
     assert 0.4 < n4 / p.s[3].n < 0.6
-    assert cal["inputs"]["strips"][3]["n_outside_trajectory"] == n4
-    assert any(w.startswith(f"strip_04: {n4:,} of {p.s[3].n:,} points lie outside the trajectory")
-               for w in cal["warnings"])
+    assert cal["inputs"]["strips"][3]["n_outside_trajectory"] == pytest.approx(n4, rel=0.05)
+    # exact when every point was kept, "about" (scaled from the kept points) when the read thinned
+    said = [w for w in cal["warnings"] if w.startswith("strip_04: ") and "lie outside the trajectory" in w]
+    assert said and f" of {p.s[3].n:,} points lie outside the trajectory" in said[0]
+    count = said[0].split()[2 if said[0].startswith("strip_04: about ") else 1]
+    assert int(count.replace(",", "")) == pytest.approx(n4, rel=0.05)
+    assert any(w.startswith("strip_01: about ") for w in cal["warnings"])     # strip_01 is thinned
     a, _ = ints(tiny.strips[3])
     b, _ = ints(p.out / "corrected" / "strip_04.las")
     same = np.all(a == b, axis=1)
@@ -617,17 +623,17 @@ def test_disk_full_while_writing_qc_rasters(tiny, tmp_path, capsys, monkeypatch,
     real = qc.height_difference
     calls = {"n": 0}
 
-    def full(a, b, cell, path, crs_wkt):
+    def full(a, b, cell, path, crs_wkt, **kw):
         calls["n"] += 1
         if calls["n"] == 2:
             open(path, "wb").write(b"II*\0half a GeoTIFF")
             raise OSError(errno.ENOSPC, "No space left on device", path)
-        return real(a, b, cell, path, crs_wkt)
+        return real(a, b, cell, path, crs_wkt, **kw)
 
     monkeypatch.setattr(qc, "height_difference", full)
     out = tmp_path / "out"
     code, err, _ = run(capsys, "qc", "--quiet", "--strips", *tiny.strips[:3], "--out", out)
-    assert calls["n"] == 2 and code == 2
+    assert 2 <= calls["n"] <= 3 and code == 2       # pairs run on threads: one more may be under way
     words_in(err, f"disk full while writing in {out}", "free space and run again")
     assert_no_output(out, tmp_path)
 

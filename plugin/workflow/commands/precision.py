@@ -8,7 +8,7 @@ import numpy as np
 
 from ...core.errors import ConfigError, InputError
 from ...core.io.staging import OutputStaging, atomic_write_json
-from ._common import add_options, options_from_args
+
 
 NAME = "precision"
 HELP = ("range and scan-angle precision from repeated measurements of fixed targets (the seed's laboratory "
@@ -16,14 +16,6 @@ HELP = ("range and scan-angle precision from repeated measurements of fixed targ
 OUTPUTS = ("precision.json", "precision_report.pdf", "precision_setup.json")
 SETUP_OUT = "setup_with_precision.json"
 _LAS = (".las", ".laz")
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def _kind(path):
@@ -79,7 +71,7 @@ def _scales_m(strip, crs):
 def _from_las(cfg, paths, progress):
     from ...core.precision import from_reconstruction
     from ..inputs import load_inputs
-    from ..stages import reconstruct_all
+    from ..stages import reconstruct_observations
 
     if not cfg.get("trajectory"):
         raise ConfigError("trajectory", f"{os.path.basename(paths[0])} is a LAS/LAZ file: its range and scan angle "
@@ -87,7 +79,7 @@ def _from_las(cfg, paths, progress):
                                         "scanner's --mounting and --lever-arm)")
     las_cfg = dict(cfg, strips=list(paths), split_by_point_source=False)
     inputs = load_inputs(las_cfg, progress.sub(0.0, 0.3))
-    obs = reconstruct_all(las_cfg, inputs, progress.sub(0.3, 0.8))
+    obs = reconstruct_observations(las_cfg, inputs, progress.sub(0.3, 0.8))
     labels, ids = None, None
     if cfg["precision"]["targets"] == "polygons":
         labels, ids = _polygon_labels(cfg["precision"]["polygons"], inputs, progress)

@@ -5,18 +5,10 @@ import os
 from ...core.io.staging import OutputStaging
 from ..inputs import file_warnings, input_files, read_strips, require
 from ..stages import no_pair_reason, overlap_sample, qc_pairs
-from ._common import add_options, options_from_args
+
 
 NAME = "qc"
 HELP = "overlap QC: height-difference GeoTIFFs and statistics for every overlapping strip pair"
-
-
-def add_arguments(p):
-    add_options(p, NAME)
-
-
-def config_from_args(args):
-    return options_from_args(args, NAME)
 
 
 def run(cfg, progress):
@@ -25,7 +17,8 @@ def run(cfg, progress):
 
     require(cfg, "strips", "out")
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        strips = read_strips(cfg, progress=progress.sub(0.0, 0.3))
+        # thinned as calibrate reads them (the same "before" statistics; memory bounded for any size)
+        strips = read_strips(cfg, progress=progress.sub(0.0, 0.3), thin=cfg["planes"]["thin_cell_m"])
         warnings = file_warnings(strips)
         if not (cfg["crs"] or any(s.crs_wkt for s in strips)):
             warnings.append("the strips carry no CRS: heights compared in the files' own coordinates, "
