@@ -439,9 +439,8 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
                 corrections = per
                 sensor_new = {psid: new for psid in per}
                 apriori = {psid: inputs.sensor for psid in per}
-        times = np.concatenate([np.asarray(s.gps_time, dtype=float)[[0, -1]] if s.gps_time.size else np.zeros(0)
-                                for _i, s in in_file])
-        span = conv.apply(np.array([np.nanmin(times), np.nanmax(times)]) + off) if times.size and exact else None
+        times = np.array([f(s.gps_time) for _i, s in in_file for f in (np.nanmin, np.nanmax)]) if exact else None
+        span = conv.apply(np.array([times.min(), times.max()]) + off) if exact else None
         # the span's records when the strips' times are known; else the whole trajectory (its windows
         # are interpolated only where points fall: correct_file)
         traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)

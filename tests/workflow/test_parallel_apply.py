@@ -99,3 +99,27 @@ def test_an_unreachable_scheduler_is_a_clear_error(project, tmp_path, monkeypatc
     with pytest.raises(ParallelError, match="cannot reach the Dask scheduler.*dask scheduler"):
         apply(project, tmp_path / "out", scheduler="tcp://127.0.0.1:9")
     assert not (tmp_path / "out").exists()
+
+
+def test_apply_reads_the_points_once_in_any_order(project, tmp_path, monkeypatch):
+    """apply streams each file once (no scan of its times first): a strip whose points are out of
+    time order, its extreme times in the middle of the file, is corrected whole, as the same
+    points in time order are."""
+    import laspy
+    from plugin.core.io import las as lasio
+
+    src = laspy.read(project["strips"][2])
+    order = np.random.default_rng(3).permutation(len(src.points))
+    t = np.asarray(src.gps_time)[order]
+    order = np.concatenate([order[t > t.min() + 0.5], order[t <= t.min() + 0.5]])     # earliest last
+    order = np.concatenate([order[:100], order[100:][::-1]])
+    shuffled = laspy.LasData(src.header, src.points[order])
+    (tmp_path / "in").mkdir()
+    path = str(tmp_path / "in" / "shuffled.las")
+    shuffled.write(path)
+    monkeypatch.setattr(lasio, "read_time_ranges", lambda *a, **k: pytest.fail("apply scanned the file's times"))
+    res = apply(dict(project, strips=[path, project["strips"][2]]), tmp_path / "out", workers=1)
+    assert [f["n_changed"] for f in res["files"]] == [len(order)] * 2
+    a, b = (laspy.read(p) for p in res["outputs"]["corrected"])
+    assert np.array_equal(np.asarray(a.X), np.asarray(b.X)[order])
+    assert np.array_equal(np.asarray(a.Z), np.asarray(b.Z)[order])
