@@ -241,14 +241,24 @@ def test_cancel_in_the_middle_leaves_nothing(tmp_path):
     assert sha256(src) == before
 
 
-def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
-    rng = np.random.default_rng(11)
+def _disk_full(tmp_path, seed, name, fill, **make):
+    """correct_strip into a folder where ``fill(partial path)`` makes the writes fail: an
+    OutputError saying the disk is full, nothing left beside, the input untouched."""
+    rng = np.random.default_rng(seed)
     traj, t, _truth, las_xyz = flight(rng, n=3000)
-    src = tmp_path / "in.las"
-    make_las(src, las_xyz, t, rng)
+    src = tmp_path / name
+    make_las(src, las_xyz, t, rng, **make)
     before = sha256(src)
-    out = tmp_path / "out" / "in.las"
+    out = tmp_path / "out" / name
     out.parent.mkdir()
+    fill(partial_path(out))
+    with pytest.raises(OutputError, match="disk full"):
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
+    assert os.listdir(out.parent) == []
+    assert sha256(src) == before
+
+
+def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
     from plugin.core.correction.rawlas import _RecordingFile
 
     calls = {"n": 0}
@@ -261,25 +271,13 @@ def test_disk_full_is_an_output_error_and_leaves_nothing(tmp_path, monkeypatch):
         return real(self, b)
 
     monkeypatch.setattr(_RecordingFile, "write", full)
-    with pytest.raises(OutputError, match="disk full"):
-        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
-    assert os.listdir(out.parent) == []
-    assert sha256(src) == before
+    _disk_full(tmp_path, 11, "in.las", lambda partial: None)
 
 
 def test_a_really_full_disk(tmp_path):
-    rng = np.random.default_rng(14)
-    traj, t, _truth, las_xyz = flight(rng, n=3000)
-    src = tmp_path / "in.laz"
-    make_las(src, las_xyz, t, rng, "1.4", 6, compress=True)
-    before = sha256(src)
-    out = tmp_path / "out" / "in.laz"
-    out.parent.mkdir()
-    os.symlink("/dev/full", partial_path(out))  # every write fails with ENOSPC
-    with pytest.raises(OutputError, match="disk full"):
-        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, chunk_size=1000)
-    assert os.listdir(out.parent) == []
-    assert sha256(src) == before
+    # every write fails with ENOSPC
+    _disk_full(tmp_path, 14, "in.laz", lambda partial: os.symlink("/dev/full", partial),
+               version="1.4", fmt=6, compress=True)
 
 
 def test_refuses_to_write_into_the_input(tmp_path):
