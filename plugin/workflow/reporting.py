@@ -267,8 +267,20 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")]
         + ([("Tie-plane geometry", doc["geometry_check"]["sufficiency"]["summary"])]
-           if doc.get("geometry_check", {}).get("sufficiency") else []),
+           if doc.get("geometry_check", {}).get("sufficiency") else [])
+        + range_bias_rows(res),
     )
+
+
+def range_bias_rows(res):
+    """The title page's line when the range bias rests on the trajectory priors (see the warning)."""
+    from ..core.adjustment.solve import range_bias_rests_on_priors
+
+    s_data, s_now = res.range_bias_sigma_tie_planes, res.sigmas.get("range_bias")
+    if not range_bias_rests_on_priors(s_data, s_now):
+        return []
+    return [("Range bias", f"rests on the trajectory priors: ±{100 * s_now:.2f} cm with them, "
+                           f"±{100 * s_data:.2f} cm from the tie planes alone (see the warnings)")]
 
 
 def write(path, cfg, inputs, cal, outputs, corrected, progress=None):

@@ -231,3 +231,32 @@ def test_a_trajectory_priors_factor_is_warned_about_only_when_significant():
     (text,) = said(400)
     assert "0.71 times the configured sigma" in text and "sigmas.position_m" in text
     assert said(400, factor=1.1) == []          # inside the 0.8-1.25 range: never warned
+
+
+def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajectory_priors(wandering):
+    """Parallel lines at one height, no control: a range bias shows only as a tilt between
+    neighbouring strips, which the strips' roll errors make too. The tie planes alone hardly
+    determine it, and the result says so in a warning and on the report's title page; the
+    flight with an opposite pair, a higher line and a cross line (the fixture) does not."""
+    from plugin.core.adjustment.solve import RANGE_BIAS_TIE_PLANES_LIMIT_M, range_bias_rests_on_priors
+    from plugin.workflow.reporting import range_bias_rows
+
+    rng = np.random.default_rng(8)
+    planes = F.town(rng, half=450.0, step=50.0)
+    strips = [(-450.0, -550.0, 0, 700.0, 1100.0), (0.0, 550.0, 180, 700.0, 1100.0), (450.0, -550.0, 0, 700.0, 1100.0)]
+    problem, _ = F.simulate(8, n_per_group=12, planes=planes, strips=strips, fov_deg=30,
+                            errors=F.gauss_markov_errors(rng, strips), sigmas=F.gauss_markov_sigmas(),
+                            trajectory_model=TrajectoryModel(), noise={"range": 0.02})
+    res = adjust(problem)
+    s_now, s_data = res.sigmas["range_bias"], res.range_bias_sigma_tie_planes
+    assert range_bias_rests_on_priors(s_data, s_now) and s_data > 2 * RANGE_BIAS_TIE_PLANES_LIMIT_M, (s_data, s_now)
+    (warning,) = [w for w in res.warnings if w.startswith("range_bias rests on the trajectory priors")]
+    assert f"{100 * s_data:.2f} cm (a range bias of 3 cm would not show)" in warning
+    assert "control planes, a cross line" in warning
+    assert f"the tie planes alone: {100 * s_data:.2f} cm" in res.range_bias_note
+    (row,) = range_bias_rows(res)
+    assert row[0] == "Range bias" and "tie planes alone" in row[1]
+    # the fixture's flight: the tie planes carry the range bias themselves, nothing to warn
+    _, _, good = wandering
+    assert not range_bias_rests_on_priors(good.range_bias_sigma_tie_planes, good.sigmas["range_bias"])
+    assert not [w for w in good.warnings if w.startswith("range_bias rests")] and range_bias_rows(good) == []

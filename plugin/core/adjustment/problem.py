@@ -306,6 +306,7 @@ class AdjustmentResult:
     sigma0_apriori_model: float | None = None
     datum: Datum | None = None
     range_bias_note: str | None = None
+    range_bias_sigma_tie_planes: float | None = None   # m: its sigma with the trajectory priors ten times looser
     notes: list = field(default_factory=list)
 
     @property
@@ -369,6 +370,7 @@ class AdjustmentResult:
             "variance_components": [v.to_dict() for v in self.variance_components],
             "datum": self.datum.to_dict() if self.datum else None,
             "range_bias_note": self.range_bias_note,
+            "range_bias_sigma_tie_planes_m": _finite_or_none(self.range_bias_sigma_tie_planes),
             "correlation": {"names": list(self.names), "matrix": np.round(self.correlation, 6).tolist()},
             "high_correlations": _high_correlations(self.names, self.correlation, 0.9),
             "iterations": int(self.iterations), "converged": bool(self.converged), "rounds": int(self.rounds),

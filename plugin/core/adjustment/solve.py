@@ -332,7 +332,9 @@ def adjust(problem, options=None, progress=None):
         if pt_["flagged"]:
             warnings.append(f"plane {pt_['plane_id']}: {pt_['flag_reason']}")
     datum = _datum_report(D, st, it, Ts, sigma0)
-    rb_note = _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options)
+    rb_note, rb_warning, rb_data = _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options)
+    if rb_warning:
+        warnings.append(rb_warning)
     rejected = ~st.active
     sensor = _vector_sensor(st.x, D.cal.mounting)
     res = AdjustmentResult(
@@ -351,7 +353,7 @@ def adjust(problem, options=None, progress=None):
         n_points=int(st.active.sum()), n_planes=int(np.sum(np.bincount(D.plane[st.active], minlength=D.n_planes) > 0)),
         n_rejected=int(rejected.sum()), rounds=rnd, strip_names=list(D.strip_names), point_plane=_unsort(D, D.plane),
         point_strip=_unsort(D, D.strip), variance_components=comps, sigma0_apriori_model=sigma0_apriori,
-        datum=datum, range_bias_note=rb_note,
+        datum=datum, range_bias_note=rb_note, range_bias_sigma_tie_planes=rb_data,
         notes=est.messages + [n for n in dnotes + lay.notes if n not in est.messages])
     progress.update(1.0, f"adjustment done: sigma0 {sigma0:.3f}, {res.n_rejected} points rejected")
     return res
@@ -475,31 +477,28 @@ def _datum_report(D, st, it, Ts, sigma0):
     return Datum(directions=rows, summary=summary)
 
 
-def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
-    """How well the range bias is determined, and without control what one surveyed plane would bring."""
-    if "range_bias" not in sigmas:
-        return None
-    have = bool(np.any(D.planes.kind != 0))
-    s_now = sigmas["range_bias"]
-    if have:
-        return (f"control planes fix the height datum: the range bias is determined to {100 * s_now:.2f} cm "
-                "(it also rests on the trajectory's height prior)")
-    live = np.bincount(D.plane[st.active], minlength=D.n_planes)
-    flat = np.flatnonzero((np.abs(st.n[:, 2]) > math.cos(math.radians(5.0))) & (live > 0))
-    if flat.size == 0:
-        return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm by the tie planes "
-                "alone; a surveyed flat plane (a sports ground, a flat roof) would fix the height datum")
-    j = int(flat[np.argmax(live[flat])])
-    kind = D.planes.kind.copy()
-    kind[j] = 1
-    sig = D.planes.ctrl_sigma.copy()
-    sig[j] = (math.radians(0.01), 0.02)
-    Dh = dataclasses.replace(D, planes=dataclasses.replace(D.planes, kind=kind, ctrl_sigma=sig))
-    lin = _linearize(Dh, st, cal)
+#: the range bias rests on the trajectory priors, not on the tie planes, when its sigma from the
+#: planes alone (the priors ten times looser) is more than PRIOR_RELIANCE times its sigma and
+#: so large that the planes could not tell a range bias of that size from none: warned about
+PRIOR_RELIANCE = 2.0
+RANGE_BIAS_TIE_PLANES_LIMIT_M = 0.03
+
+
+def range_bias_rests_on_priors(sigma_tie_planes, sigma):
+    """True when a range bias of sigma (m) would be +-sigma_tie_planes (m) from the tie planes alone
+    and that is beyond what they must show (PRIOR_RELIANCE, RANGE_BIAS_TIE_PLANES_LIMIT_M)."""
+    return (sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > PRIOR_RELIANCE * sigma
+            and sigma_tie_planes > RANGE_BIAS_TIE_PLANES_LIMIT_M)
+
+
+def _sigma_of(D, st, cal, Ts, it, sigma0, name):
+    """sigma of calibration parameter ``name`` for the problem D at the state st (its priors and
+    variance factors), with the last iteration's weights."""
+    lin = _linearize(D, st, cal)
     lin.w = lin.f
-    ne = _normals(Dh, st, lin, cal, it.W)
+    ne = _normals(D, st, lin, cal, it.W)
     N, r = ne.N, np.zeros(ne.m)
-    _add_priors(Dh, cal, st, N, r)
+    _add_priors(D, cal, st, N, r)
     T = _expand(len(cal), Ts)
     if T is not None:
         N = T.T @ N @ T
@@ -507,12 +506,53 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
         Q = np.linalg.inv(N)
     except np.linalg.LinAlgError:
         return None
-    c = [PARAMETERS[i] for i in cal].index("range_bias")
-    s_ctrl = sigma0 * math.sqrt(max(Q[c, c], 0.0))
-    return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm by the tie planes alone "
-            f"(through the different scan angles on flat surfaces); one surveyed plane of +-2 cm, e.g. plane "
-            f"{D.planes.ids[j]} ({int(live[j])} points), would bring it to {100 * s_ctrl:.2f} cm and fix the "
-            "height datum")
+    c = [PARAMETERS[i] for i in cal].index(name)
+    return sigma0 * math.sqrt(max(Q[c, c], 0.0))
+
+
+def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
+    """How well the range bias is determined (by the tie planes alone and with the trajectory
+    priors), without control what one surveyed plane would bring; and a warning when it rests
+    on the trajectory priors. Returns (note or None, warning or None, the tie planes' sigma or
+    None)."""
+    if "range_bias" not in sigmas:
+        return None, None, None
+    have = bool(np.any(D.planes.kind != 0))
+    s_now = sigmas["range_bias"]
+    s_data, warning = None, None
+    if D.priors:
+        loose = dataclasses.replace(st, prior_factor=st.prior_factor * 100.0)
+        s_data = _sigma_of(D, loose, cal, Ts, it, sigma0, "range_bias")
+    alone = "" if s_data is None else f" (the tie planes alone: {100 * s_data:.2f} cm; the rest from the trajectory priors)"
+    if range_bias_rests_on_priors(s_data, s_now):
+        warning = (f"range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it "
+                   f"to {100 * s_data:.2f} cm (a range bias of {100 * RANGE_BIAS_TIE_PLANES_LIMIT_M:.0f} cm would not "
+                   f"show), the trajectory's priors bring it to {100 * s_now:.2f} cm, so its value "
+                   "and sigma hold only if the trajectory is as accurate as those priors say (lines flown side by "
+                   "side at one height see a range bias only as a tilt between neighbouring strips, which a roll "
+                   "error of the trajectory makes too); add "
+                   + ("" if have else "control planes, ")
+                   + "a cross line or a line at another height, or hold it at a known value (estimate range_bias=fixed)")
+    if have:
+        return (f"control planes fix the height datum: the range bias is determined to {100 * s_now:.2f} cm{alone}",
+                warning, s_data)
+    live = np.bincount(D.plane[st.active], minlength=D.n_planes)
+    flat = np.flatnonzero((np.abs(st.n[:, 2]) > math.cos(math.radians(5.0))) & (live > 0))
+    if flat.size == 0:
+        return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm{alone}; a surveyed "
+                "flat plane (a sports ground, a flat roof) would fix the height datum", warning, s_data)
+    j = int(flat[np.argmax(live[flat])])
+    kind = D.planes.kind.copy()
+    kind[j] = 1
+    sig = D.planes.ctrl_sigma.copy()
+    sig[j] = (math.radians(0.01), 0.02)
+    Dh = dataclasses.replace(D, planes=dataclasses.replace(D.planes, kind=kind, ctrl_sigma=sig))
+    s_ctrl = _sigma_of(Dh, st, cal, Ts, it, sigma0, "range_bias")
+    if s_ctrl is None:
+        return None, warning, s_data
+    return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm{alone}; one surveyed "
+            f"plane of +-2 cm, e.g. plane {D.planes.ids[j]} ({int(live[j])} points), would bring it to "
+            f"{100 * s_ctrl:.2f} cm and fix the height datum", warning, s_data)
 
 
 def component_names(lay):

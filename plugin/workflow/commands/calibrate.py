@@ -150,6 +150,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "datum": result.datum.to_dict() if result.datum else None,
         "variance_components": [v.to_dict() for v in result.variance_components],
         "range_bias_note": result.range_bias_note,
+        "range_bias_sigma_tie_planes_m": result.range_bias_sigma_tie_planes,
         "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, points)],
                    "crs_wkt": inputs.crs.wkt},
         "config": cfg,
