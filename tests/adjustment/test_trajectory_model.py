@@ -238,20 +238,21 @@ def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajec
     neighbouring strips, which the strips' roll errors make too. The tie planes alone hardly
     determine it, and the result says so in a warning and on the report's title page; the
     flight with an opposite pair, a higher line and a cross line (the fixture) does not."""
-    from plugin.core.adjustment.solve import RANGE_BIAS_TIE_PLANES_LIMIT_M, range_bias_rests_on_priors
+    from plugin.core.adjustment.solve import PRIOR_RELIANCE, range_bias_rests_on_priors
     from plugin.workflow.reporting import range_bias_rows
 
     rng = np.random.default_rng(8)
-    planes = F.town(rng, half=450.0, step=50.0)
-    strips = [(-450.0, -550.0, 0, 700.0, 1100.0), (0.0, 550.0, 180, 700.0, 1100.0), (450.0, -550.0, 0, 700.0, 1100.0)]
-    problem, _ = F.simulate(8, n_per_group=12, planes=planes, strips=strips, fov_deg=30,
+    planes = F.town(rng, half=500.0, step=50.0)
+    strips = [(280.0 * (k - 2), -550.0 if k % 2 == 0 else 550.0, 0 if k % 2 == 0 else 180, 700.0, 1100.0)
+              for k in range(5)]          # 5 lines 280 m apart, alternating, +-20 deg: 45 % side lap
+    problem, _ = F.simulate(8, n_per_group=12, planes=planes, strips=strips, fov_deg=20,
                             errors=F.gauss_markov_errors(rng, strips), sigmas=F.gauss_markov_sigmas(),
                             trajectory_model=TrajectoryModel(), noise={"range": 0.02})
     res = adjust(problem)
     s_now, s_data = res.sigmas["range_bias"], res.range_bias_sigma_tie_planes
-    assert range_bias_rests_on_priors(s_data, s_now) and s_data > 2 * RANGE_BIAS_TIE_PLANES_LIMIT_M, (s_data, s_now)
+    assert range_bias_rests_on_priors(s_data, s_now) and s_data > 1.25 * PRIOR_RELIANCE * s_now, (s_data, s_now)
     (warning,) = [w for w in res.warnings if w.startswith("range_bias rests on the trajectory priors")]
-    assert f"{100 * s_data:.2f} cm (a range bias of 3 cm would not show)" in warning
+    assert f"determine it to {100 * s_data:.2f} cm" in warning
     assert "control planes, a cross line" in warning
     assert f"the tie planes alone: {100 * s_data:.2f} cm" in res.range_bias_note
     (row,) = range_bias_rows(res)

@@ -478,17 +478,15 @@ def _datum_report(D, st, it, Ts, sigma0):
 
 
 #: the range bias rests on the trajectory priors, not on the tie planes, when its sigma from the
-#: planes alone (the priors ten times looser) is more than PRIOR_RELIANCE times its sigma and
-#: so large that the planes could not tell a range bias of that size from none: warned about
-PRIOR_RELIANCE = 2.0
-RANGE_BIAS_TIE_PLANES_LIMIT_M = 0.03
+#: planes alone (the priors ten times looser) is more than PRIOR_RELIANCE times its sigma: the
+#: priors then carry more than 1 - 1/PRIOR_RELIANCE**2 (94 %) of what is known of it
+PRIOR_RELIANCE = 4.0
 
 
 def range_bias_rests_on_priors(sigma_tie_planes, sigma):
-    """True when a range bias of sigma (m) would be +-sigma_tie_planes (m) from the tie planes alone
-    and that is beyond what they must show (PRIOR_RELIANCE, RANGE_BIAS_TIE_PLANES_LIMIT_M)."""
-    return (sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > PRIOR_RELIANCE * sigma
-            and sigma_tie_planes > RANGE_BIAS_TIE_PLANES_LIMIT_M)
+    """True when a range bias of sigma (m) would be +-sigma_tie_planes (m) from the tie planes alone,
+    more than PRIOR_RELIANCE times as uncertain."""
+    return sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > PRIOR_RELIANCE * sigma
 
 
 def _sigma_of(D, st, cal, Ts, it, sigma0, name):
@@ -526,8 +524,7 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
     alone = "" if s_data is None else f" (the tie planes alone: {100 * s_data:.2f} cm; the rest from the trajectory priors)"
     if range_bias_rests_on_priors(s_data, s_now):
         warning = (f"range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it "
-                   f"to {100 * s_data:.2f} cm (a range bias of {100 * RANGE_BIAS_TIE_PLANES_LIMIT_M:.0f} cm would not "
-                   f"show), the trajectory's priors bring it to {100 * s_now:.2f} cm, so its value "
+                   f"to {100 * s_data:.2f} cm, the trajectory's priors bring it to {100 * s_now:.2f} cm, so its value "
                    "and sigma hold only if the trajectory is as accurate as those priors say (lines flown side by "
                    "side at one height see a range bias only as a tilt between neighbouring strips, which a roll "
                    "error of the trajectory makes too); add "
