@@ -252,6 +252,7 @@ def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajec
     s_now, s_data = res.sigmas["range_bias"], res.range_bias_sigma_tie_planes
     assert range_bias_rests_on_priors(s_data, s_now) and s_data > 1.25 * PRIOR_RELIANCE * s_now, (s_data, s_now)
     (warning,) = [w for w in res.warnings if w.startswith("range_bias rests on the trajectory priors")]
+    assert res.warnings[0] == warning       # first: the dock shows the first three
     assert f"determine it to {100 * s_data:.2f} cm" in warning
     assert "control planes, a cross line" in warning
     assert f"the tie planes alone: {100 * s_data:.2f} cm" in res.range_bias_note

@@ -227,6 +227,7 @@ def adjust(problem, options=None, progress=None):
         if est.degeneracy is not None and name == "scan_angle_bias":
             continue   # the expected resolution of the roll / scan-angle degree of freedom: a note
         warnings.append(f"{name} {why}")
+    lead = len(warnings)       # what cannot be determined first, then what rests on the priors
     history = []
     rnd_max = options.max_rejection_rounds if options.snooping else 0
     vce_max = options.vce_max_iterations if options.variance_components else 0
@@ -334,7 +335,7 @@ def adjust(problem, options=None, progress=None):
     datum = _datum_report(D, st, it, Ts, sigma0)
     rb_note, rb_warning, rb_data = _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options)
     if rb_warning:
-        warnings.append(rb_warning)
+        warnings.insert(lead, rb_warning)
     rejected = ~st.active
     sensor = _vector_sensor(st.x, D.cal.mounting)
     res = AdjustmentResult(
