@@ -1,5 +1,5 @@
 """Shared fixtures. pytest-qgis starts one session-wide QGIS application (headless: see
-pytest.ini's qgis_gui_enabled = false and QT_QPA_PLATFORM=offscreen from scripts/env.sh)."""
+pyproject.toml's qgis_gui_enabled = false and QT_QPA_PLATFORM=offscreen from scripts/env.sh)."""
 
 import os
 import sys

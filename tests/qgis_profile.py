@@ -1,4 +1,4 @@
-"""pytest plugin (pytest.ini: ``-p tests.qgis_profile``): the tests' QGIS profile in a temporary
+"""pytest plugin (pyproject.toml: ``-p tests.qgis_profile``): the tests' QGIS profile in a temporary
 folder, never in the repository.
 
 pytest-qgis puts the profile in ``<rootdir>/.qgis-settings`` (QGIS_CUSTOM_CONFIG_PATH) before
