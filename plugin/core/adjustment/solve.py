@@ -526,9 +526,9 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
     if range_bias_rests_on_priors(s_data, s_now):
         warning = (f"range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it "
                    f"to {100 * s_data:.2f} cm, the trajectory's priors bring it to {100 * s_now:.2f} cm, so its value "
-                   "and sigma hold only if the trajectory is as accurate as those priors say (lines flown side by "
-                   "side at one height see a range bias only as a tilt between neighbouring strips, which a roll "
-                   "error of the trajectory makes too); add "
+                   "and sigma hold only if the trajectory is as accurate as those priors say (a range bias moves "
+                   "the points much as the strips' height and roll errors do: lines flown side by side at one "
+                   "height, for one, see it only as a tilt between neighbouring strips); add "
                    + ("" if have else "control planes, ")
                    + "a cross line or a line at another height, or hold it at a known value (estimate range_bias=fixed)")
     if have:
