@@ -19,7 +19,17 @@ from . import layers
 from .messages import PARAMETER_LABELS
 
 MAX_WARNINGS_SHOWN = 3
+#: a warning longer than this is cut at a word in the summary (whole in its tooltip and the Log tab)
+MAX_WARNING_CHARS = 160
 QC_GROUPS = {"before": "Overlap dz before calibration", "after": "Overlap dz after calibration"}
+
+
+def short_warning(text, limit=MAX_WARNING_CHARS):
+    """``text`` cut at the last word boundary before ``limit`` characters, with an ellipsis."""
+    if len(text) <= limit:
+        return text
+    cut = text.rfind(" ", 0, limit)
+    return text[:cut if cut > 0 else limit].rstrip(" ,;:(") + " …"
 
 
 def result_label(key):
@@ -128,14 +138,17 @@ class ResultsPart:
         if warnings:
             shown = warnings[:MAX_WARNINGS_SHOWN]
             more = len(warnings) - len(shown)
-            text += "<br>" + "<br>".join(f"⚠ {html.escape(w)}" for w in shown)
+            text += "<br>" + "<br>".join(f"⚠ {html.escape(short_warning(w))}" for w in shown)
             if more:
-                text += f"<br>… and {more} more warnings (Log tab, report)"
+                text += f"<br>… and {more} more warnings (all in full: the tooltip, the Log tab, the report)"
+            elif any(short_warning(w) != w for w in shown):
+                text += "<br>(in full: the tooltip, the Log tab, the report)"
             for w in warnings:
                 self.log(f"warning: {w}")
         for note in result.get("notes", []):     # what happened to the output folder (staging, recovery)
             self.log(note)
         self.summaryLabel.setText(text)
+        self.summaryLabel.setToolTip("\n\n".join(warnings))
         if cal.get("geometry_check"):
             self.show_verdict(cal["geometry_check"], cal.get("n_planes"))
         outputs = result.get("outputs", {})

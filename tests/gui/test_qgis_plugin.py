@@ -474,6 +474,14 @@ def test_results_table_shows_values_sigmas_and_tests(plugin, tmp_path):
     text = dock.summaryLabel.text()
     assert "plane 2: excluded &lt;w = 5&gt;" in text and "plane 3" not in text and "4 more warnings" in text
     assert all(w in dock.logText.toPlainText() for w in many)
+    # a long warning is cut at a word in the summary, whole in its tooltip and the Log tab
+    long = ("range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it to "
+            "11.77 cm, the trajectory's priors bring it to 1.64 cm, so its value and sigma hold only if ...")
+    dock.show_results({"out": str(tmp_path), "calibration": cal, "warnings": [long, "strip_3: few planes"],
+                       "outputs": {"report": None, "planes": planes, "qc": [], "corrected": []}})
+    text = dock.summaryLabel.text()
+    assert "priors bring it to 1.64 cm, so …" in text and "its value" not in text and "in full: the tooltip" in text and "strip_3: few planes" in text
+    assert long in dock.summaryLabel.toolTip() and long in dock.logText.toPlainText()
     lyr = dock.load_planes_layer()
     assert isinstance(lyr.renderer(), QgsGraduatedSymbolRenderer)
     assert lyr.id() in QgsProject.instance().mapLayers()
