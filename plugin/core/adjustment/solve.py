@@ -490,12 +490,10 @@ def range_bias_rests_on_priors(sigma_tie_planes, sigma):
     return sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > PRIOR_RELIANCE * sigma
 
 
-def _sigma_of(D, st, cal, Ts, it, sigma0, name):
+def _sigma_of(D, st, cal, Ts, lin, W, sigma0, name):
     """sigma of calibration parameter ``name`` for the problem D at the state st (its priors and
-    variance factors), with the last iteration's weights."""
-    lin = _linearize(D, st, cal)
-    lin.w = lin.f
-    ne = _normals(D, st, lin, cal, it.W)
+    variance factors) from the linearisation ``lin`` at st and the weights W."""
+    ne = _normals(D, st, lin, cal, W)
     N, r = ne.N, np.zeros(ne.m)
     _add_priors(D, cal, st, N, r)
     T = _expand(len(cal), Ts)
@@ -519,9 +517,11 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
     have = bool(np.any(D.planes.kind != 0))
     s_now = sigmas["range_bias"]
     s_data, warning = None, None
+    lin = _linearize(D, st, cal)      # neither the priors' factors nor the planes' kinds enter it
+    lin.w = lin.f
     if D.priors:
         loose = dataclasses.replace(st, prior_factor=st.prior_factor * 100.0)
-        s_data = _sigma_of(D, loose, cal, Ts, it, sigma0, "range_bias")
+        s_data = _sigma_of(D, loose, cal, Ts, lin, it.W, sigma0, "range_bias")
     alone = "" if s_data is None else f" (the tie planes alone: {100 * s_data:.2f} cm; the rest from the trajectory priors)"
     if range_bias_rests_on_priors(s_data, s_now):
         warning = (f"range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it "
@@ -545,7 +545,7 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
     sig = D.planes.ctrl_sigma.copy()
     sig[j] = (math.radians(0.01), 0.02)
     Dh = dataclasses.replace(D, planes=dataclasses.replace(D.planes, kind=kind, ctrl_sigma=sig))
-    s_ctrl = _sigma_of(Dh, st, cal, Ts, it, sigma0, "range_bias")
+    s_ctrl = _sigma_of(Dh, st, cal, Ts, lin, it.W, sigma0, "range_bias")
     if s_ctrl is None:
         return None, warning, s_data
     return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm{alone}; one surveyed "
