@@ -233,18 +233,23 @@ def sample_cap(planes, per_plane_strip, budget):
     return lo
 
 
-def sample_observations(cfg, inputs, planes, seed=0, points=None):
+def sample_observations(cfg, inputs, planes, seed=0, points=None, progress=None):
     """The adjustment's sample of each plane's points per strip (Plane.sample, at most
-    planes.max_points_per_plane_strip, less when planes.max_adjustment_points asks) reconstructed in full: (Observations per strip of its
-    sampled points, ascending in the strip, and the planes with members renumbered into
-    them). :func:`build_problem` takes both as it would the whole strips and planes. With
-    ``points`` (the :class:`StripPoints`) each strip's time system is the one decided there."""
+    planes.max_points_per_plane_strip, less when planes.max_adjustment_points asks: said on
+    ``progress``) reconstructed in full: (Observations per strip of its sampled points,
+    ascending in the strip, and the planes with members renumbered into them).
+    :func:`build_problem` takes both as it would the whole strips and planes. With ``points``
+    (the :class:`StripPoints`) each strip's time system is the one decided there."""
     import copy
 
     from ..core.reconstruction import reconstruct
 
     rng = np.random.default_rng(seed)
-    maxp = sample_cap(planes, cfg["planes"]["max_points_per_plane_strip"], cfg["planes"]["max_adjustment_points"])
+    pc = cfg["planes"]
+    maxp = sample_cap(planes, pc["max_points_per_plane_strip"], pc["max_adjustment_points"])
+    if maxp < pc["max_points_per_plane_strip"]:
+        ensure(progress).info(f"{len(planes)} tie planes: the adjustment takes at most {maxp} points per plane and "
+                              f"strip (planes.max_adjustment_points = {pc['max_adjustment_points']:,})")
     picked = [dict() for _ in inputs.strips]
     for j, p in enumerate(planes):
         for k in sorted(p.members):

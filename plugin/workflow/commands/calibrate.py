@@ -114,12 +114,8 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         raise GeometryError(f"calibration refused: {geometry['sufficiency']['refuse']}")
     # first, so that the dock's short list shows them
     warnings = list(geometry["sufficiency"]["warnings"]) + warnings + list(geometry.get("warnings", []))
-    obs, planes_sample = stages.sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points)
-    pc = cfg["planes"]
-    cap = stages.sample_cap(planes, pc["max_points_per_plane_strip"], pc["max_adjustment_points"])
-    if cap < pc["max_points_per_plane_strip"]:
-        progress.info(f"{len(planes)} tie planes: the adjustment takes at most {cap} points per plane and strip "
-                      f"(planes.max_adjustment_points = {pc['max_adjustment_points']:,})")
+    obs, planes_sample = stages.sample_observations(cfg, inputs, planes, seed=cfg["seed"], points=points,
+                                                    progress=progress)
     problem, _ = stages.build_problem(cfg, inputs, obs, planes_sample, frame, seed=cfg["seed"])
     a = cfg["adjustment"]
     options = AdjustOptions(max_iterations=a["max_iterations"], tolerance=a["tolerance"],
