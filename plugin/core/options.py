@@ -439,7 +439,7 @@ OPTIONS = (
                                               ("auto (numba for large jobs when installed)", "numpy",
                                                "numba (compiled)")), "auto",
            "Point correction kernel", "the fast method's per-point chain: numpy, numba (compiled: pip install "
-           "numba) or auto (numba from 10 M points when it is installed); the same points either way", CORRECT,
+           "numba) or auto (numba from 4 M points when it is installed); the same points either way", CORRECT,
            cli="--kernel", advanced=True, report=True),
     Option("output.workers", Integer(0, 256), 0, "Worker processes",
            "processes correcting files in parallel (0: one per core; inside QGIS one, on the cores' threads)",
