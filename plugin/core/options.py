@@ -441,8 +441,9 @@ OPTIONS = (
            "Point correction kernel", "the fast method's per-point chain: numpy, numba (compiled: pip install "
            "numba) or auto (numba from 4 M points when it is installed); the same points either way", CORRECT,
            cli="--kernel", advanced=True, report=True),
-    Option("output.workers", Integer(0, 256), 0, "Worker processes",
-           "processes correcting files in parallel (0: one per core; inside QGIS one, on the cores' threads)",
+    Option("output.workers", Integer(0, 256), 0, "Cores",
+           "cores correcting the files: that many processes, one file each at a time (with fewer files than "
+           "cores, each file's blocks on threads; 0: every core; inside QGIS one process on that many threads)",
            ("apply",), cli="--workers", metavar="N"),
     Option("output.scheduler", Scheduler(), None, "Dask scheduler",
            "run the corrections on an existing Dask distributed cluster (tcp://host:8786); the inputs and the "

@@ -78,6 +78,18 @@ def run(func, items, plan, progress=None, names=None):
     return _run_processes(func, items, min(plan.workers, len(items)), progress, names)
 
 
+def prestart(plan, func, n_items):
+    """Start the machinery of :func:`run`'s local processes now, when it will use them: on
+    Linux the forkserver, which imports ``func``'s module while this process goes on reading
+    its inputs (otherwise that import would wait for the first task)."""
+    if plan.scheduler or plan.workers <= 1 or n_items <= 1 or not sys.platform.startswith("linux"):
+        return
+    from multiprocessing import forkserver
+
+    _context(func)
+    forkserver.ensure_running()
+
+
 def _context(func):
     """forkserver on Linux (workers forked from a clean process that imported ``func``'s module
     once: no lock held by another thread of this one is inherited), spawn elsewhere."""

@@ -390,6 +390,22 @@ def _span_trajectory(traj, t0, t1):
     return traj.subset(float(traj.time[i0]), float(traj.time[i1]))
 
 
+def correction_plan(cfg, n_files):
+    """(parallel.Plan, threads per file) of correcting ``n_files`` files. apply spreads them
+    (output.workers, output.scheduler); calibrate corrects here, on threads. output.workers is
+    the cores apply uses: that many processes (at most one per file), each computing its file's
+    blocks on its share of them as threads (None: the cores)."""
+    from ..core import parallel
+
+    out_cfg = cfg["output"]
+    producing = cfg.get("command") == "apply"
+    scheduler = out_cfg["scheduler"] if producing else None
+    cores = (int(out_cfg["workers"]) or (os.cpu_count() or 1)) if producing else None
+    plan = parallel.Plan(workers=1 if scheduler or not producing else min(parallel.local_workers(cores), n_files),
+                         scheduler=scheduler)
+    return plan, (None if plan.scheduler or cores is None else max(1, cores // plan.workers))
+
+
 def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_corrections=None, frame=None,
                 reports=None):
     """Correct every input file once (all its strips) into st's corrected/ folder, the files on
@@ -408,13 +424,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
     files = list(dict.fromkeys(s.path for s in inputs.strips))
     names = corrected_names(files, cfg)
     out_cfg = cfg["output"]
-    # apply spreads its files (output.workers, output.scheduler); calibrate corrects here, on threads
-    producing = cfg.get("command") == "apply"
-    scheduler = out_cfg["scheduler"] if producing else None
-    plan = parallel.Plan(workers=1 if scheduler or not producing else min(parallel.local_workers(out_cfg["workers"]),
-                                                                          len(files)),
-                         scheduler=scheduler)
-    threads = None if plan.workers <= 1 and not plan.scheduler else max(1, (os.cpu_count() or 1) // plan.workers)
+    plan, threads = correction_plan(cfg, len(files))
     jobs, notes, file_notes, firsts = [], [], [], []
     for path in files:
         in_file = [(i, s) for i, s in enumerate(inputs.strips) if s.path == path]

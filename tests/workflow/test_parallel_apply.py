@@ -53,6 +53,26 @@ def local(project, tmp_path_factory):
     return digests(apply(project, tmp_path_factory.mktemp("one") / "out", workers=1))
 
 
+@pytest.mark.parametrize("workers, files, processes, threads", [(1, 6, 1, 1), (2, 6, 2, 1), (4, 2, 2, 2),
+                                                                (2, 1, 1, 2)])
+def test_workers_is_the_number_of_cores_apply_uses(project, tmp_path, monkeypatch, workers, files, processes,
+                                                   threads):
+    """--workers N: N processes at most one per file, the rest of the N cores as each file's threads
+    (--workers 1 leaves the other cores free)."""
+    from plugin.core import parallel
+
+    seen = {}
+
+    def run(func, jobs, plan, progress=None, names=None):
+        seen["processes"], seen["threads"] = plan.workers, {job.threads for job in jobs}
+        raise parallel.ParallelError("stopped here")
+
+    monkeypatch.setattr(parallel, "run", run)
+    with pytest.raises(Exception, match="stopped here"):
+        apply(dict(project, strips=project["strips"][:files]), tmp_path / "out", workers=workers)
+    assert seen == {"processes": processes, "threads": {threads}}
+
+
 def test_local_processes_write_the_same_bytes(project, local, tmp_path):
     res = apply(project, tmp_path / "out", workers=2)
     assert digests(res) == local
