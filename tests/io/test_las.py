@@ -82,6 +82,36 @@ def test_round_trip(tmp_path, name, version, fmt):
     assert not list(tmp_path.glob("*.part"))
 
 
+@pytest.mark.parametrize("name,version,fmt", [("a.las", "1.2", 1), ("c.las", "1.4", 6), ("e.laz", "1.2", 1)])
+def test_thinned_read_holds_the_full_reads_fields_at_its_indices(tmp_path, name, version, fmt):
+    """The thinned read takes whole records (one copy, not numpy's field-by-field fancy
+    indexing): every field as the full read has it at the kept indices, each chunk's first and
+    last point in time kept."""
+    from plugin.core.io.thin import GridThinner
+
+    path = tmp_path / name
+    write(path, version=version, point_format=fmt)
+    (full,) = read_strips([path])
+    (thin,) = read_strips([path], thin=GridThinner(20.0), chunk_size=500)
+    assert 0 < thin.n < full.n and np.all(np.diff(thin.index) > 0)
+    for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "intensity", "return_number", "number_of_returns",
+              "classification", "point_source"):
+        np.testing.assert_array_equal(getattr(thin, f), getattr(full, f)[thin.index], err_msg=f)
+    for a in range(0, N, 500):
+        t = full.gps_time[a:a + 500]
+        assert {a + int(np.argmin(t)), a + int(np.argmax(t))} <= set(thin.index.tolist())
+
+
+def test_adding_rows_is_a_union():
+    from plugin.core.io.las import _with_rows
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        rows = np.unique(rng.integers(0, 40, rng.integers(0, 30))).astype(np.int64)
+        extra = tuple(int(v) for v in rng.integers(0, 45, 2))
+        np.testing.assert_array_equal(_with_rows(rows, extra), np.union1d(rows, extra))
+
+
 def test_crs_from_geotiff_keys(tmp_path):
     """A LAS 1.2 file with only GeoTIFF keys, made with laspy directly."""
     from laspy.vlrs.known import GeoKeyDirectoryVlr, GeoKeyEntryStruct

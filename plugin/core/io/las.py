@@ -585,8 +585,8 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                             inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
                         rows = rows[inside]
                     t = np.asarray(chunk.gps_time)
-                    rows = np.union1d(rows, [int(np.argmin(t)), int(np.argmax(t))])
-                    chunk = chunk[rows]
+                    rows = _with_rows(rows, (int(np.argmin(t)), int(np.argmax(t))))
+                    chunk = _take(chunk, rows)
                 if scaled:
                     angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
                 else:
@@ -609,6 +609,26 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                        f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
     if pos != n:
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
+
+
+def _with_rows(rows, extra):
+    """The ascending indices ``rows`` with the few ``extra`` ones added (np.union1d without
+    sorting all of them again)."""
+    extra = np.unique(np.asarray(extra, dtype=rows.dtype if rows.size else np.int64))
+    at = np.searchsorted(rows, extra)
+    new = extra[(at >= rows.size) | (rows[np.minimum(at, max(rows.size - 1, 0))] != extra)] if rows.size else extra
+    return np.insert(rows, np.searchsorted(rows, new), new) if new.size else rows
+
+
+def _take(chunk, rows):
+    """chunk[rows] (a laspy ScaleAwarePointRecord) through a view of whole records: numpy's
+    fancy indexing of the packed, unaligned record dtype copies field by field, 18x slower
+    (65 ms against 3.6 ms for 282 k of 500 k points)."""
+    import laspy
+
+    arr = np.ascontiguousarray(chunk.array)
+    taken = arr.view(f"V{arr.dtype.itemsize}")[rows].view(arr.dtype)
+    return laspy.ScaleAwarePointRecord(taken, chunk.point_format, chunk.scales, chunk.offsets)
 
 
 def _read_laspy(info, progress, chunk_size):
