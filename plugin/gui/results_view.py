@@ -19,6 +19,9 @@ from . import layers
 from .messages import PARAMETER_LABELS
 
 MAX_WARNINGS_SHOWN = 3
+#: what the effective roll is, in its row's tooltip (the label stays short enough for a narrow dock)
+EFFECTIVE_ROLL_TIP = ("the bore-sight roll minus the scan-angle offset: with the offset fixed, only their "
+                      "difference is determined")
 #: a warning longer than this is cut at a word in the summary (whole in its tooltip and the Log tab)
 MAX_WARNING_CHARS = 160
 QC_GROUPS = {"before": "Overlap dz before calibration", "after": "Overlap dz after calibration"}
@@ -34,8 +37,8 @@ def short_warning(text, limit=MAX_WARNING_CHARS):
 
 def result_label(key):
     """A calibration.json parameter key (e.g. boresight_roll_deg) -> (label, unit, factor)."""
-    if key == "boresight_roll_effective_deg":   # only roll - scan-angle offset is determined
-        return "Effective bore-sight roll (roll − scan-angle offset)", "°", 1.0
+    if key == "boresight_roll_effective_deg":   # only roll - scan-angle offset is determined (EFFECTIVE_ROLL_TIP)
+        return "Effective bore-sight roll", "°", 1.0
     for suffix, unit in (("_deg", "°"), ("_m", "m")):
         if key.endswith(suffix):
             base = key[: -len(suffix)]
@@ -114,6 +117,8 @@ class ResultsPart:
                 tip = ("" if tval is None else f"t = {tval:.2f}: ") + (
                     "significantly different from the a priori value" if sig else
                     "not significantly different from the a priori value" if sig is not None else "")
+            if key == "boresight_roll_effective_deg":
+                tip = EFFECTIVE_ROLL_TIP + (f"; {tip}" if tip else "")
             cells = (label, format_value(value, unit), sigma_text, test)
             for col, text in enumerate(cells):
                 item = QTableWidgetItem(text)

@@ -198,8 +198,9 @@ def test_the_task_calibrates_the_small_flight_and_shows_the_results(dock, sim_sm
     t = dock.resultsTable
     assert t.rowCount() == len(cal["parameters"])
     roll = cal["parameters"]["boresight_roll_effective_deg"]
-    row = next(r for r in range(t.rowCount()) if t.item(r, 0).text().startswith("Effective bore-sight roll"))
+    row = next(r for r in range(t.rowCount()) if t.item(r, 0).text() == "Effective bore-sight roll")
     assert t.item(row, 1).text() == f"{roll['value']:+.5f} °"
+    assert "minus the scan-angle offset" in t.item(row, 0).toolTip()
     assert f"{cal['n_planes']} planes" in dock.summaryLabel.text()
     # the result layers
     rasters = dock.load_qc_layers()
