@@ -21,8 +21,7 @@ def run(cfg, progress):
     names = corrected_names(cfg["strips"], cfg)    # two inputs onto one output: refused before any work
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        files = list(dict.fromkeys(names))
-        parallel.prestart(correction_plan(cfg, len(files))[0], correct_file, len(files))
+        parallel.prestart(correction_plan(cfg, len(names))[0], correct_file, len(names))   # one name per file
         inputs = load_headers(cfg, progress.sub(0.0, 0.2))
         inputs.sensor = sensor_from_json(apriori)
         st.refuse_existing([os.path.join("corrected", names[p])
