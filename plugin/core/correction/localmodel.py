@@ -25,6 +25,8 @@ _N_SAMPLES = 256
 STENCIL_M = 100.0
 #: points farther than this from the aircraft go to the exact chain, metres
 MAX_DISTANCE_M = 6000.0
+#: node tables of this many cells are kept for the block pass (a block spans two to four cells)
+TABLES_KEPT = 8
 #: points computed in one pass (the temporaries stay in the caches)
 PIECE = 16384
 #: columns per matrix product: under OpenBLAS's threading threshold, whose helper threads would
@@ -122,6 +124,7 @@ class LocalModel:
             self._compiled, self._block = shift_points()
         self._cells = {}
         self._lock = threading.Lock()
+        self._tables = {}   # cell number -> its whole node table for the block pass (the last few)
         self.levels = {}   # node level -> number of cells built at it (-1: no model, exact chain)
 
     # -- cells -----------------------------------------------------------------------
@@ -335,10 +338,10 @@ class LocalModel:
             nn = int(round(cell.inv_h * CELL_S))
             if 2 * counts[c] < nn:
                 return None
-            table, ok = self.nodes(cell, np.arange(nn + 1))
-            tables.append(table[:, :-1].T)
-            diffs.append(np.diff(table, axis=1).T)
-            oks.append(ok[:-1] & ok[1:])
+            table, diff, ok = self._block_table(k0 + c, cell, nn)
+            tables.append(table)
+            diffs.append(diff)
+            oks.append(ok)
             cell_ok[c], t0[c], inv_h[c], start[c], count[c] = True, cell.t0, cell.inv_h, at, nn
             base[c], w1[c], w2[c] = np.asarray(offsets, dtype=float) - cell.origin, cell.w1, cell.w2
             at += nn
@@ -351,6 +354,22 @@ class LocalModel:
                     np.concatenate(oks), np.asarray(scales, dtype=float), ch.so, ch.sn, ch.m, ch.alpha, ch.beta,
                     ch.cos_dth, ch.sin_dth, ch.moves_attitude, MAX_DISTANCE_M ** 2, served, out)
         return served, out[0], out[1], out[2:5], out[5:8]
+
+    def _block_table(self, k, cell, nn):
+        """Cell k's nodes for the block pass, node-major (values, differences to the next, both
+        covered), kept for the last TABLES_KEPT cells: a cell cut by blocks is built once."""
+        with self._lock:
+            got = self._tables.get(k)
+        if got is not None:
+            return got
+        table, ok = self.nodes(cell, np.arange(nn + 1))
+        got = (np.ascontiguousarray(table[:, :-1].T), np.ascontiguousarray(np.diff(table, axis=1).T),
+               ok[:-1] & ok[1:])
+        with self._lock:
+            self._tables[k] = got
+            while len(self._tables) > TABLES_KEPT:
+                self._tables.pop(next(iter(self._tables)))
+        return got
 
     def apply(self, t, ints, scales, offsets):
         """Shift the points (sorted finite GPS week seconds ``t``, three int64 arrays ``ints`` of
