@@ -256,6 +256,9 @@ def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajec
     assert f"determine it to {100 * s_data:.2f} cm" in warning
     assert "control planes, a cross line" in warning
     assert f"the tie planes alone: {100 * s_data:.2f} cm" in res.range_bias_note
+    # what one surveyed plane would bring, also without the priors that carry the range bias now
+    alone_ctrl = float(res.range_bias_note.split(" cm from the planes alone")[0].rsplit("(", 1)[1])
+    assert alone_ctrl < 100 * s_data, res.range_bias_note
     (row,) = range_bias_rows(res)
     assert row[0] == "Range bias" and "tie planes alone" in row[1]
     # the fixture's flight: the tie planes carry the range bias themselves, nothing to warn

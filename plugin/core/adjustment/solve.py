@@ -516,7 +516,7 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
         return None, None, None
     have = bool(np.any(D.planes.kind != 0))
     s_now = sigmas["range_bias"]
-    s_data, warning = None, None
+    s_data, warning, loose = None, None, None
     lin = _linearize(D, st, cal)      # neither the priors' factors nor the planes' kinds enter it
     lin.w = lin.f
     if D.priors:
@@ -548,9 +548,12 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
     s_ctrl = _sigma_of(Dh, st, cal, Ts, lin, it.W, sigma0, "range_bias")
     if s_ctrl is None:
         return None, warning, s_data
+    # where the priors carry it, what the surveyed plane brings shows without them
+    s_ctrl_data = _sigma_of(Dh, loose, cal, Ts, lin, it.W, sigma0, "range_bias") if warning else None
+    with_data = "" if s_ctrl_data is None else f" ({100 * s_ctrl_data:.2f} cm from the planes alone)"
     return (f"without control planes the range bias is determined to {100 * s_now:.2f} cm{alone}; one surveyed "
             f"plane of +-2 cm, e.g. plane {D.planes.ids[j]} ({int(live[j])} points), would bring it to "
-            f"{100 * s_ctrl:.2f} cm and fix the height datum", warning, s_data)
+            f"{100 * s_ctrl:.2f} cm{with_data} and fix the height datum", warning, s_data)
 
 
 def component_names(lay):
