@@ -429,6 +429,9 @@ def main(argv=None):
                         "bench/results-quick.json with --quick (the full run's table is the README's)")
     p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
     p.add_argument("--keep", metavar="DIR", help="keep the work files in DIR")
+    p.add_argument("--block", metavar="STRIPS,POINTS",
+                   help="with the memory benchmark, also calibrate a block of STRIPS parallel lines of POINTS "
+                        "points each (the issue's size: 8,20000000; about 40 minutes to simulate on 2 cores)")
     p.add_argument("--no-install", action="store_true",
                    help="do not pip-install bench/requirements.txt nor apt-install the libraries open3d needs")
     args = p.parse_args(argv)
@@ -437,7 +440,13 @@ def main(argv=None):
     if unknown:
         p.error(f"unknown benchmark(s) {sorted(unknown)}; choose from {', '.join(BENCHMARKS)}")
     install = None if args.no_install else ensure_requirements()
-    sizes = SIZES["quick" if args.quick else "full"]
+    sizes = dict(SIZES["quick" if args.quick else "full"])
+    if args.block:
+        try:
+            strips, points = (int(v) for v in args.block.split(","))
+        except ValueError:
+            p.error(f"--block {args.block!r}: give STRIPS,POINTS, e.g. 8,20000000")
+        sizes["calibrate_block"] = (strips, points)
     t0 = time.perf_counter()
     date = now_iso()
     load0 = os.getloadavg()
