@@ -770,3 +770,36 @@ def test_an_internal_error_has_its_own_exit_status(monkeypatch, capsys, tmp_path
     err = capsys.readouterr().err
     assert code == 3
     assert "internal error" in err and "ZeroDivisionError: boom" in err
+
+
+
+MALLOC_PROBE = """
+import sys
+import numpy as np
+from plugin.core import memory
+def rss():
+    return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmRSS")) / 1024
+x = np.ones(1_000_000); del x         # a large free: glibc then raises its threshold past 8 MB
+base = rss()
+big, small = [], []
+for _ in range(50):
+    big.append(np.ones(1_000_000))
+    small.append(np.ones(1000))        # small blocks between the large ones
+del big
+if sys.argv[1] == "trimmed":
+    assert memory.trim()
+print(rss() - base)
+"""
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux /proc")
+def test_freed_arrays_go_back_to_the_system_between_stages():
+    """calibrate's peak memory: glibc keeps 400 MB of freed 8 MB arrays in its heap; the trim
+    calibrate runs after each stage gives them back."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    kept = {how: float(subprocess.run([sys.executable, "-c", MALLOC_PROBE, how], cwd=root, capture_output=True,
+                                      text=True, check=True).stdout) for how in ("kept", "trimmed")}
+    assert kept["trimmed"] < 40.0 and kept["kept"] > kept["trimmed"] + 200.0, kept

@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 
+from ...core import memory
 from ...core.errors import DocumentError
 from ...core.geo.sensor import forward
 from ...core.io.staging import OutputStaging, atomic_write_json
@@ -44,6 +45,7 @@ def run(cfg, progress):
         st.refuse_existing([os.path.join("corrected", n) for n in names.values()])   # before the adjustment
         require_overlap(inputs.strips, unit_m=inputs.crs.unit_m)
         timings["read_s"] = time.time() - t0
+        memory.trim()    # the reading threads' freed chunks back to the system
         timings.update({f"read_{k}": v for k, v in inputs.timings.items()})
         cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
         outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 0.98), timings)
@@ -89,6 +91,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     frame = stages.strips_frame(inputs.strips, inputs.crs)
     points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(0.0, 0.3))
     timings["reconstruct_s"] = time.time() - t
+    memory.trim()    # the stage's freed temporaries back to the system
     warnings = list(inputs.warnings)
     consistency = []
     for s, o in zip(inputs.strips, points):
@@ -107,6 +110,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     t = time.time()
     planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.3, 0.6))
     timings["planes_s"] = time.time() - t
+    memory.trim()    # the stage's freed temporaries back to the system
     geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
     free = [k for k, v in cfg["estimate"].items() if v != "fixed"]
     geometry["sufficiency"] = sufficiency(geometry, free, cfg["strip_offsets"])
@@ -124,6 +128,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     t = time.time()
     result = adjust(problem, options, progress=progress.sub(0.6, 1.0))
     timings["adjust_s"] = time.time() - t
+    memory.trim()    # the stage's freed temporaries back to the system
     warnings += list(result.warnings)
     before, after = plane_residuals(problem, result, frame)
     doc = {
@@ -224,6 +229,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
                                     if w not in cal["json"]["warnings"]]
     cal["json"]["correction"] = stages.correction_summary(reports, cfg)
     timings["correct_s"] = time.time() - t
+    memory.trim()    # the stage's freed temporaries back to the system
     write_planes_gpkg(st.path("planes.gpkg"), cal["planes"], cal["frame"], inputs.crs.wkt,
                          [s.name for s in inputs.strips])
     outputs["planes"] = st.path("planes.gpkg")
@@ -233,6 +239,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
                           for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t
+    memory.trim()    # the stage's freed temporaries back to the system
     t = time.time()
     from .. import reporting
 
