@@ -779,8 +779,11 @@ import numpy as np
 from plugin.core import memory
 def rss():
     return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmRSS")) / 1024
-x = np.ones(1_000_000); del x         # a large free: glibc then raises its threshold past 8 MB
-base = rss()
+import ctypes
+libc = ctypes.CDLL(None)
+libc.mallopt(-3, 64 << 20)             # M_MMAP_THRESHOLD: 8 MB arrays from the heap, as glibc does
+libc.mallopt(-1, 1 << 40)              # M_TRIM_THRESHOLD: after its first large frees (fixed here:
+base = rss()                           # the environment may tune glibc otherwise)
 big, small = [], []
 for _ in range(50):
     big.append(np.ones(1_000_000))
@@ -794,8 +797,9 @@ print(rss() - base)
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux /proc")
 def test_freed_arrays_go_back_to_the_system_between_stages():
-    """calibrate's peak memory: glibc keeps 400 MB of freed 8 MB arrays in its heap; the trim
-    calibrate runs after each stage gives them back."""
+    """calibrate's peak memory: glibc keeps 400 MB of freed 8 MB arrays in its heap (its default
+    behaviour after the first large frees, fixed in the probe); the trim calibrate runs after
+    each stage gives them back."""
     import subprocess
     import sys
 
