@@ -46,13 +46,9 @@ def processes_allowed():
             and "qgis" not in os.path.basename(sys.executable).lower())
 
 
-def local_workers(requested):
-    """The number of local processes for a set-up's ``workers`` (0: the cores; 1 where
-    :func:`processes_allowed` says no)."""
-    if not processes_allowed():
-        return 1
-    n = int(requested) if requested else (os.cpu_count() or 1)
-    return max(1, n)
+def local_workers(n):
+    """The number of local processes for ``n`` asked: 1 where :func:`processes_allowed` says no."""
+    return max(1, int(n)) if processes_allowed() else 1
 
 
 def run(func, items, plan, progress=None, names=None):

@@ -89,7 +89,7 @@ def _cache_ok():
 
 #: points taken through the whole-block pass at once, all of one cell: their node rows are
 #: gathered first, then the chain runs over them as one loop of independent iterations over
-#: contiguous rows, which the compiler runs four points at a time in the vector registers
+#: contiguous rows, which the compiler runs several points at a time in the vector registers
 BATCH = 128
 #: the constants of a batch in one vector (cell's w1 and w2, then the change's)
 _W1, _W2, _SO, _SN, _M, _INV, _AL, _BE, _CO, _SI, _FAR = 0, 30, 84, 87, 90, 99, 102, 103, 104, 105, 106
@@ -222,8 +222,9 @@ def _block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, 
     """A whole block in one pass, the record's own X/Y/Z (int32, strided) shifted in place:
     point p in cell k = floor(t_p / CELL_S) - k0 (cell_ok[k]; its nodes node_start[k] ..
     + node_count[k] of the node-major tables from the cell's start), then the chain over BATCH
-    points of one cell at a time (:func:`_batch`). served[p] says which; out[0] the sum of squared shifts, out[1] the largest,
-    out[2:8] the served points' integer mins and maxs (the others are left to the exact chain)."""
+    points of one cell at a time (:func:`_batch`). served[p] says which; out[0] the sum of
+    squared shifts, out[1] the largest, out[2:8] the served points' integer mins and maxs (the
+    others are left to the exact chain)."""
     nrow = table.shape[1]
     inv_cell = 1.0 / 0.25
     coef = _constants(so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)

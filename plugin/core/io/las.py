@@ -614,10 +614,11 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
 def _with_rows(rows, extra):
     """The ascending indices ``rows`` with the few ``extra`` ones added (np.union1d without
     sorting all of them again)."""
-    extra = np.unique(np.asarray(extra, dtype=rows.dtype if rows.size else np.int64))
+    extra = np.unique(np.asarray(extra, dtype=np.int64))
     at = np.searchsorted(rows, extra)
-    new = extra[(at >= rows.size) | (rows[np.minimum(at, max(rows.size - 1, 0))] != extra)] if rows.size else extra
-    return np.insert(rows, np.searchsorted(rows, new), new) if new.size else rows
+    present = at < rows.size
+    present[present] = rows[at[present]] == extra[present]
+    return np.insert(rows, at[~present], extra[~present])
 
 
 def _take(chunk, rows):
