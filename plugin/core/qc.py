@@ -24,7 +24,7 @@ from .progress import ensure
 
 REJECT_FLOOR_M = 0.02
 #: cells per processing band (memory stays bounded for any overlap size)
-BAND_CELLS = 1 << 20
+BAND_CELLS = 1 << 18
 
 
 @dataclass
@@ -108,18 +108,20 @@ class _Strip:
 
     def __init__(self, xyz, x0, ytop, cell, width, height, margin):
         xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
-        xyz = xyz[np.isfinite(xyz).all(axis=1)]
-        col = np.floor((xyz[:, 0] - x0) / cell).astype(np.int64)
-        row = np.floor((ytop - xyz[:, 1]) / cell).astype(np.int64)
-        keep = (col >= -margin) & (col < width + margin) & (row >= -margin) & (row < height + margin)
-        col, row, xyz = col[keep], row[keep], xyz[keep]
-        order = np.argsort(row, kind="stable")
-        self.row, self.col = row[order], col[order]
-        xyz = xyz[order]
-        self.dx = xyz[:, 0] - (x0 + (self.col + 0.5) * cell)
-        self.dy = xyz[:, 1] - (ytop - (self.row + 0.5) * cell)
-        self.zref = float(np.median(xyz[:, 2])) if xyz.size else 0.0
-        self.z = xyz[:, 2] - self.zref
+        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        fc, fr = np.floor((x - x0) / cell), np.floor((ytop - y) / cell)     # NaN for non-finite points
+        keep = np.flatnonzero((fc >= -margin) & (fc < width + margin) & (fr >= -margin) & (fr < height + margin)
+                              & np.isfinite(z))
+        row = fr[keep].astype(np.int64)
+        del fc, fr
+        keep = keep[np.argsort(row, kind="stable")]       # the points by row, in file order within a row
+        self.row = np.sort(row, kind="stable")
+        self.col = np.floor((x[keep] - x0) / cell).astype(np.int64)
+        self.dx = x[keep] - (x0 + (self.col + 0.5) * cell)
+        self.dy = y[keep] - (ytop - (self.row + 0.5) * cell)
+        z = z[keep]
+        self.zref = float(np.median(z)) if z.size else 0.0
+        self.z = z - self.zref
 
     def rows(self, r_from, r_to):
         """Slice of the points with r_from <= row < r_to."""

@@ -1,6 +1,7 @@
 """Fill the report's context from a calibration run and write the PDF (core/report.py)."""
 
 import os
+from dataclasses import dataclass
 from datetime import datetime, timezone
 
 import numpy as np
@@ -69,9 +70,26 @@ def _headings(points):
     return out
 
 
-def cross_section(cal, inputs, corrected, half_length=20.0, half_width=1.5):
-    """A profile across a sloped roof seen by two strips of the most different directions."""
-    frame, points, planes = cal["frame"], cal["points"], cal["planes"]
+@dataclass
+class SectionChoice:
+    """The report's cross-section before the corrected points are read: plane ``plane`` seen by
+    strips ``pair``, the section's centre and downhill direction (frame L) and the rows of each
+    strip's reconstructed points inside it (``rows[k]``, ascending)."""
+
+    plane: object
+    pair: tuple
+    centre: np.ndarray
+    along: np.ndarray
+    rows: dict
+    headings: list
+    half_length: float
+    half_width: float
+
+
+def section_choice(cal, half_length=20.0, half_width=1.5):
+    """A profile across a sloped roof seen by two strips of the most different directions
+    (a :class:`SectionChoice`), or None."""
+    points, planes = cal["points"], cal["planes"]
     heads = _headings(points)
     best = None
     for p in planes:
@@ -93,30 +111,44 @@ def cross_section(cal, inputs, corrected, half_length=20.0, half_width=1.5):
         return None
     _, p, i, j = best
     n = np.asarray(p.normal, float)
-    xyz_i = points[i].xyz[p.members[i]].astype(float)
-    centre = np.nanmean(xyz_i, axis=0)
+    centre = np.nanmean(points[i].xyz[p.members[i]].astype(float), axis=0)
     a = n[:2] / max(np.hypot(*n[:2]), 1e-12)          # downhill azimuth: across the ridge
     perp = np.array([-a[1], a[0]])
-    profiles = []
+    rows = {}
     for k in (i, j):
         xyz = points[k].xyz
         sel = np.flatnonzero(np.isfinite(xyz[:, 0]))
         rel = xyz[sel, :2].astype(float) - centre[:2]
-        along, across = rel @ a, rel @ perp
-        m = sel[(np.abs(along) < half_length) & (np.abs(across) < half_width)]
-        before = xyz[m].astype(float)
-        s_after = corrected[k]
-        after = frame.from_ecef(inputs.crs.to_ecef(s_after.x[m], s_after.y[m], s_after.z[m]))
+        rows[k] = sel[(np.abs(rel @ a) < half_length) & (np.abs(rel @ perp) < half_width)]
+    return SectionChoice(plane=p, pair=(i, j), centre=centre, along=a, rows=rows, headings=heads,
+                         half_length=half_length, half_width=half_width)
+
+
+def cross_section(cal, inputs, choice, corrected):
+    """The report's CrossSection of ``choice`` (:func:`section_choice`, None: no section) from
+    the reconstructed points and the corrected ones (a stages.CorrectedPoints holding its rows)."""
+    if choice is None:
+        return None
+    frame, points = cal["frame"], cal["points"]
+    p, centre, a = choice.plane, choice.centre, choice.along
+    n = np.asarray(p.normal, float)
+    profiles = []
+    for k in choice.pair:
+        m = choice.rows[k]
+        before = points[k].xyz[m].astype(float)
+        s_after = corrected.at(k, m)[1]
+        after = frame.from_ecef(inputs.crs.to_ecef(s_after.x, s_after.y, s_after.z))
         along_b = (before[:, :2] - centre[:2]) @ a
         along_a = (after[:, :2] - centre[:2]) @ a
         profiles.append(SectionProfile(
             strip=inputs.strips[k].name,
             before=np.column_stack([along_b, before[:, 2] + frame.h0]),
             after=np.column_stack([along_a, after[:, 2] + frame.h0]),
-            heading_deg=heads[k]))
+            heading_deg=choice.headings[k]))
     e, nn, _ = inputs.crs.from_ecef(frame.to_ecef(centre[None]))
     desc = (f"plane {p.plane_id} (slope {np.degrees(np.arccos(n[2])):.0f} deg) at E {e[0]:.0f} N {nn[0]:.0f}: "
-            f"{2 * half_length:.0f} m section along the slope, {2 * half_width:.0f} m wide; heights in frame L + h0")
+            f"{2 * choice.half_length:.0f} m section along the slope, {2 * choice.half_width:.0f} m wide; "
+            "heights in frame L + h0")
     return CrossSection(description=desc, profiles=profiles)
 
 
@@ -212,7 +244,7 @@ def stochastic_notes(res):
     return notes
 
 
-def build_context(cfg, inputs, cal, outputs, corrected):
+def build_context(cfg, inputs, cal, outputs, section=None):
     from ..core.io.las import crs_name
 
     doc = cal["json"]
@@ -235,7 +267,6 @@ def build_context(cfg, inputs, cal, outputs, corrected):
                                   crs=crs_name(inputs.crs.wkt) if role == "strip" else ""))
     qc = [QcPair(name_a=q["pair"][0], name_b=q["pair"][1], before_tif=q["before"], after_tif=q["after"],
                     stats_before=q["stats_before"], stats_after=q["stats_after"]) for q in outputs["qc"]]
-    cs = cross_section(cal, inputs, corrected)
     plane_flags = [(t["plane_id"], t["flag_reason"]) for t in res.plane_tests if t.get("flagged")]
     return ReportContext(
         project=os.path.basename(os.path.normpath(cfg["out"])),
@@ -254,7 +285,7 @@ def build_context(cfg, inputs, cal, outputs, corrected):
         n_planes=int(res.n_planes), n_points=int(res.n_points), n_strips=len(inputs.strips),
         residuals_before=before, residuals_after=after[~res.rejected],
         qc=qc, qc_cell_size_m=cfg["qc"]["cell_size_m"],
-        cross_section=cs,
+        cross_section=section,
         planes=plane_footprints(cal, inputs), flight_lines=flight_lines(cal, inputs),
         crs_name=crs_name(inputs.crs.wkt),
         blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
@@ -283,13 +314,14 @@ def range_bias_rows(res):
                            f"±{100 * s_data:.2f} cm from the tie planes alone (see the warnings)")]
 
 
-def write(path, cfg, inputs, cal, outputs, corrected, progress=None):
-    """Build the report's context and write the PDF, with progress per page."""
+def write(path, cfg, inputs, cal, outputs, section=None, progress=None):
+    """Build the report's context and write the PDF, with progress per page; ``section`` is the
+    CrossSection of :func:`cross_section` (None: the page says there is none)."""
     from ..core.progress import ensure
 
     progress = ensure(progress)
     progress.update(0.0, "report: collecting the results")
-    ctx = build_context(cfg, inputs, cal, outputs, corrected)
+    ctx = build_context(cfg, inputs, cal, outputs, section)
     progress.check()
     write_report(path, ctx, progress.sub(0.1, 1.0))
 

@@ -18,17 +18,20 @@ from .settings import param_specs, plane_params, sigmas_from_config, trajectory_
 
 
 # --- reconstruct -------------------------------------------------------------------
-#: points per strip of the full observations kept for consistency() and the report
+#: points per strip of the full observations for consistency(), and of those kept for the
+#: report (its flight lines and headings)
 OBS_SAMPLE = 200_000
+REPORT_SAMPLE = 5_000
 
 
 @dataclass
 class StripPoints:
     """What the later stages keep of one strip's reconstruction, per point of the (thinned)
     strip: its position in frame L (float32, NaN outside the trajectory), its random standard
-    deviations (E, N, U, float32: :func:`point_sigmas`) and whether the trajectory covers it;
-    the strip's time and coverage reports, the consistency() of a spread sample and that sample
-    (every k-th point's full Observations, for the report's flight lines and headings)."""
+    deviations (E, N, U, float32: :func:`point_sigmas`; None once the planes are found) and
+    whether the trajectory covers it; the strip's time and coverage reports, the consistency()
+    of a spread sample and part of that sample (every k-th point's full Observations, for the
+    report's flight lines and headings)."""
 
     name: str
     xyz: np.ndarray
@@ -113,6 +116,7 @@ def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress, crs):
         where.append(pick + sl.start)
     sample = _concat_observations(samples, head, np.concatenate(where))
     cons = consistency(sample)
+    sample = sample.subset(np.arange(0, sample.n, max(1, sample.n // REPORT_SAMPLE)))
     n_outside = int(n - np.count_nonzero(head.valid))
     return StripPoints(name=strip.name, xyz=xyz, sigma=sigma, valid=head.valid, n_outside=n_outside,
                        time_info=head.time_info, coverage=head.coverage, consistency=cons, sample=sample)
@@ -541,25 +545,86 @@ def corrected_names(paths, cfg):
     return out
 
 
-def read_for_qc(paths, cfg, inputs, progress=None):
-    """The corrected files (``paths``, as correct_all returned them) at the points of
-    ``inputs.strips``: one Strip per input strip, the same points in the same order (streamed;
-    the whole file is never held)."""
+@dataclass
+class QcPoints:
+    """The points of one strip that the overlap QC compares: x, y, z in the strips' CRS."""
+
+    name: str
+    crs_wkt: object
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+
+    @classmethod
+    def of(cls, strip, rows):
+        return cls(strip.name, strip.crs_wkt, strip.x[rows], strip.y[rows], strip.z[rows])
+
+    @property
+    def n(self):
+        return int(self.x.size)
+
+    def subset(self, pos):
+        return QcPoints(self.name, self.crs_wkt, self.x[pos], self.y[pos], self.z[pos])
+
+
+@dataclass
+class CorrectedPoints:
+    """Some points of each input strip before and after the correction: ``rows[k]`` (rows of
+    the input strip ``k``, ascending) and ``before[k]``, ``after[k]`` (:class:`QcPoints`)
+    those points as read for the calibration and in the corrected file."""
+
+    rows: list
+    before: list
+    after: list
+
+    def at(self, k, rows):
+        """(before, after) of strip ``k`` at ``rows`` (rows of the input strip that were read);
+        the QcPoints themselves when ``rows`` are all of them."""
+        have = self.rows[k]
+        if rows.size == have.size and np.array_equal(rows, have):
+            return self.before[k], self.after[k]
+        pos = np.searchsorted(have, rows)
+        if pos.size and (pos.max() >= have.size or np.any(have[pos] != rows)):
+            raise ValueError(f"strip {k}: rows asked that were not read from the corrected file")
+        return self.before[k].subset(pos), self.after[k].subset(pos)
+
+
+def read_for_qc(paths, strips, rows, progress=None):
+    """The corrected files (``paths``, as correct_all returned them for the input ``strips``) at
+    the points ``rows[k]`` of each strip (ascending rows): a :class:`CorrectedPoints`. Streamed:
+    no file is held whole, and only the points asked for are kept."""
     from ..core.io import las as lasio
 
     progress = ensure(progress)
-    files = list(dict.fromkeys(s.path for s in inputs.strips))
-    out = [None] * len(inputs.strips)
+    files = list(dict.fromkeys(s.path for s in strips))
+    rows = [np.asarray(r, dtype=np.int64) for r in rows]
+    after = [None] * len(strips)
     for f, (src, dst) in enumerate(zip(files, paths)):
-        mine = [k for k, s in enumerate(inputs.strips) if s.path == src]
-        index = np.unique(np.concatenate([inputs.strips[k].index for k in mine]))
+        mine = [k for k, s in enumerate(strips) if s.path == src]
+        index = np.unique(np.concatenate([strips[k].index[rows[k]] for k in mine]))
         xyz = lasio.read_points_at(dst, index, progress.sub(f / len(files), (f + 1) / len(files)))
         for k in mine:
-            s = inputs.strips[k]
-            at = np.searchsorted(index, s.index)
-            out[k] = s.subset(np.arange(s.n))
-            out[k].path, out[k].x, out[k].y, out[k].z = dst, xyz["x"][at], xyz["y"][at], xyz["z"][at]
-    return out
+            at = np.searchsorted(index, strips[k].index[rows[k]])
+            after[k] = QcPoints(strips[k].name, strips[k].crs_wkt, xyz["x"][at], xyz["y"][at], xyz["z"][at])
+        del xyz
+    return CorrectedPoints(rows=rows, before=[QcPoints.of(s, r) for s, r in zip(strips, rows)], after=after)
+
+
+def qc_rows(cfg, strips):
+    """Per strip, the rows the overlap QC compares: one point per half raster cell (four per
+    cell are plenty for its 3 x 3 window's plane), the same points before and after."""
+    from ..core.io.thin import GridThinner
+
+    grid = _qc_grid(cfg, strips)[1]
+    thin = GridThinner(0.5 * grid)
+    return [thin.select(s.x, s.y) if s.n else np.arange(0) for s in strips]
+
+
+def _qc_grid(cfg, strips):
+    """(CRS WKT, raster cell in CRS units, metres per vertical unit) of the QC rasters."""
+    crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
+    unit_m, vunit_m = _units(crs_wkt, cfg)
+    return crs_wkt, cfg["qc"]["cell_size_m"] / unit_m, vunit_m      # the grid in CRS units, the differences in metres
 
 
 def _tag(text):
@@ -570,18 +635,13 @@ def _tag(text):
 
 
 def qc_pairs(cfg, strips, corrected, st, progress):
-    """Height differences for every overlapping pair; ``corrected`` (same order) adds 'after'.
-    Pairs on parallel threads."""
+    """Height differences for every overlapping pair of ``strips`` (:class:`QcPoints` of the rows
+    :func:`qc_rows` picks); ``corrected`` (the same points, corrected) adds 'after'. Pairs on
+    parallel threads."""
     from ..core import qc
-    from ..core.io.thin import GridThinner
     from ..core.progress import threaded
 
-    crs_wkt = cfg["crs"] or next((s.crs_wkt for s in strips if s.crs_wkt), None)
-    unit_m, vunit_m = _units(crs_wkt, cfg)
-    grid = cfg["qc"]["cell_size_m"] / unit_m            # the grid in CRS units, the differences in metres
-    # four points per raster cell are plenty for its 3 x 3 window's plane: the same points of
-    # each strip before and after
-    strips, corrected = _qc_points(strips, corrected, GridThinner(0.5 * grid))
+    crs_wkt, grid, vunit_m = _qc_grid(cfg, strips)
     names = [s.name for s in strips]
     pairs = [(p.i, p.j) for p in qc.overlap_pairs(*overlap_sample(strips, cfg))]
     tags = []
@@ -608,17 +668,6 @@ def qc_pairs(cfg, strips, corrected, st, progress):
 
     return threaded([job(i, j, tag) for (i, j), tag in zip(pairs, tags)], progress,
                     weights=[strips[i].n + strips[j].n for i, j in pairs], message="overlap height differences")
-
-
-def _qc_points(strips, corrected, thin):
-    """The strips (and the corrected strips, at the same positions) thinned by ``thin``."""
-    out_s, out_c = [], [] if corrected is not None else None
-    for k, s in enumerate(strips):
-        keep = thin.select(s.x, s.y) if s.n else np.arange(0)
-        out_s.append(s.subset(keep))
-        if corrected is not None:
-            out_c.append(corrected[k].subset(keep))
-    return out_s, out_c
 
 
 def _units(crs_wkt, cfg):

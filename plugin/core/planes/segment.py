@@ -568,9 +568,8 @@ def _segment_strips(jobs, params, progress):
     several = len(jobs) > 1
 
     def job(make):
-        def run(sink):
-            x, sg = make()
-            return _StripSegmenter(x, sg, params, sink, knn_workers=1 if several else -1).run()
+        def run(sink):     # the copies make() returns live only while the segmenter is built
+            return _StripSegmenter(*make(), params, sink, knn_workers=1 if several else -1).run()
         return run
 
     return threaded([job(make) for make, _ in jobs], progress, weights=[n for _, n in jobs],

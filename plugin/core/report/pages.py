@@ -404,7 +404,7 @@ def _cross_section(doc, ctx):
     if cs is None or not cs.profiles:
         doc.paragraph(f"No cross-section: {ctx.cross_section_missing}.")
         return
-    doc.paragraph(cs.description + " Before calibration the strips, flown in different directions, show the "
+    doc.paragraph(cs.description.rstrip(".") + ". Before calibration the strips, flown in different directions, show the "
                   "roof displaced against each other (the effect of bore-sight errors, seed Fig. 2); after "
                   "calibration they coincide.")
     pts = [np.asarray(a, dtype=float).reshape(-1, 2) for pr in cs.profiles for a in (pr.before, pr.after)]

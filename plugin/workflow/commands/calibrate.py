@@ -110,6 +110,8 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     t = time.time()
     planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.3, 0.6))
     timings["planes_s"] = time.time() - t
+    for p in points:     # the per-point accuracies served the plane search only
+        p.sigma = None
     memory.trim()    # the stage's freed temporaries back to the system
     geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
     free = [k for k, v in cfg["estimate"].items() if v != "fixed"]
@@ -234,17 +236,24 @@ def write_products(cfg, inputs, cal, st, progress, timings):
                          [s.name for s in inputs.strips])
     outputs["planes"] = st.path("planes.gpkg")
     t = time.time()
-    corrected_strips = stages.read_for_qc(outputs["corrected"], cfg, inputs, progress.sub(0.5, 0.58))
-    outputs["qc"] = stages.qc_pairs(cfg, inputs.strips, corrected_strips, st, progress.sub(0.58, 0.75))
+    from .. import reporting
+
+    rows = stages.qc_rows(cfg, inputs.strips)
+    section = reporting.section_choice(cal)          # the report's profile: its points read with the QC's
+    wanted = [np.union1d(r, section.rows[k]) if section and k in section.rows else r for k, r in enumerate(rows)]
+    corrected = stages.read_for_qc(outputs["corrected"], inputs.strips, wanted, progress.sub(0.5, 0.58))
+    before, after = zip(*(corrected.at(k, r) for k, r in enumerate(rows)))
+    outputs["qc"] = stages.qc_pairs(cfg, list(before), list(after), st, progress.sub(0.58, 0.75))
+    del before, after
+    profile = reporting.cross_section(cal, inputs, section, corrected)
+    del corrected
     cal["json"]["qc"] = [{k: ({kk: vv for kk, vv in v.items() if kk != "path"} if k.startswith("stats") else v)
                           for k, v in q.items() if k not in ("before", "after")} for q in outputs["qc"]]
     timings["qc_s"] = time.time() - t
     memory.trim()    # the stage's freed temporaries back to the system
     t = time.time()
-    from .. import reporting
-
     outputs["report"] = st.path("report.pdf")
-    reporting.write(outputs["report"], cfg, inputs, cal, outputs, corrected_strips, progress.sub(0.75, 1.0))
+    reporting.write(outputs["report"], cfg, inputs, cal, outputs, profile, progress.sub(0.75, 1.0))
     timings["report_s"] = time.time() - t
     progress.update(1.0, "report written")
     return outputs

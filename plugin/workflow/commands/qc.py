@@ -4,7 +4,7 @@ import os
 
 from ...core.io.staging import OutputStaging
 from ..inputs import file_warnings, input_files, read_strips, require
-from ..stages import no_pair_reason, overlap_sample, qc_pairs
+from ..stages import QcPoints, no_pair_reason, overlap_sample, qc_pairs, qc_rows
 
 
 NAME = "qc"
@@ -25,6 +25,7 @@ def run(cfg, progress):
                             "rasters written without a CRS")
         if not qc.overlap_pairs(*overlap_sample(strips, cfg)):   # before any raster
             raise GeometryError(no_pair_reason(strips, cfg))
+        strips = [QcPoints.of(s, r) for s, r in zip(strips, qc_rows(cfg, strips))]
         pairs = qc_pairs(cfg, strips, None, st, progress.sub(0.3, 1.0))
     for q in pairs:
         q["before"] = st.final(os.path.relpath(q["before"], st.staging))
