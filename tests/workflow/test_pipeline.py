@@ -276,3 +276,46 @@ def test_planes_and_calibrate_read_one_control_file_the_same_way(sim_small, tmp_
     assert code == 0, capsys.readouterr().err
     kinds = [p["kind"] for p in json.load(open(out / "calibration.json"))["adjustment"]["planes"]]
     assert kinds.count("fixed control") == 1 and kinds.count("weighted control") == 1
+
+
+class _Recorder:
+    """A progress sink that keeps every (fraction, message)."""
+
+    def __init__(self):
+        from plugin.core.progress import Progress
+
+        outer = self
+        self.seen = []
+
+        class Sink(Progress):
+            def report(self, fraction, message):
+                outer.seen.append((fraction, message))
+
+        self.progress = Sink()
+
+
+def test_calibrate_progress_follows_the_stages_time_shares(sim_small, tmp_path):
+    """Each stage's messages fall in its span of the bar (STAGE_SHARES: the stages' shares of the
+    time on the 8 x 20 M block), in the order the data flow, so that the time left holds."""
+    from plugin.workflow import pipeline
+    from plugin.workflow.commands.calibrate import STAGE_SHARES, stage_spans
+
+    truth = json.load(open(sim_small.truth))
+    cfg = json.load(open(sim_small.config))
+    cfg.update(command="calibrate", out=str(tmp_path / "out"), lever_arm=truth["lever_arm_m"], strips=sim_small.strips,
+               trajectory=sim_small.trajectory)
+    rec = _Recorder()
+    pipeline.run(cfg, rec.progress)
+    assert abs(sum(STAGE_SHARES.values()) - 1.0) < 1e-9
+    span = stage_spans()
+    firsts = {}
+    for stage, word in (("read", "reading the strips"), ("reconstruct", "reconstructing"), ("planes", "planes of the strips"),
+                        ("adjust", "adjustment"), ("correct", "correcting"), ("qc", "overlap height differences"),
+                        ("report", "report: page"), ("commit", "moving the results into place")):
+        at = [f for f, m in rec.seen if word in m]
+        assert at, f"no progress message of the {stage} stage"
+        lo, hi = span[stage]
+        assert lo - 1e-9 <= min(at) and max(at) <= hi + 1e-9, (stage, lo, hi, min(at), max(at))
+        firsts[stage] = min(at)
+    assert list(firsts.values()) == sorted(firsts.values())
+    assert rec.seen[-1][0] == 1.0

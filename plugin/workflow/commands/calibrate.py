@@ -32,6 +32,24 @@ def versions():
     return v
 
 
+#: each stage's share of calibrate's progress: its share of the time on the 8 x 20 M points
+#: block (bench/results-block.md: 157 s), so that the time left the bar shows holds on long runs
+STAGE_SHARES = {"read": 0.07, "reconstruct": 0.11, "planes": 0.38, "adjust": 0.12, "correct": 0.13, "qc": 0.07,
+                "report": 0.10, "commit": 0.02}
+STAGES = tuple(STAGE_SHARES)
+
+
+def stage_spans(names=STAGES):
+    """(start, end) of each of the consecutive stages ``names`` within the part of the progress
+    they make up together (0 to 1), in proportion to their STAGE_SHARES."""
+    total = sum(STAGE_SHARES[n] for n in names)
+    spans, at = {}, 0.0
+    for n in names:
+        spans[n] = (at / total, (at + STAGE_SHARES[n]) / total)
+        at += STAGE_SHARES[n]
+    return spans
+
+
 def run(cfg, progress):
     require(cfg, "strips", "trajectory", "out")
     stages.corrected_names(cfg["strips"], cfg)    # two inputs onto one corrected file: refused before any work
@@ -39,17 +57,18 @@ def run(cfg, progress):
     timings = {}
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
         st.refuse_existing(["calibration.json", "report.pdf", "planes.gpkg"])   # before the work
+        span = stage_spans()
         progress.update(0.0, "reading strips and trajectory")
-        inputs = load_inputs(cfg, progress.sub(0.0, 0.15), thin=cfg["planes"]["thin_cell_m"])
+        inputs = load_inputs(cfg, progress.sub(*span["read"]), thin=cfg["planes"]["thin_cell_m"])
         names = stages.corrected_names(list(dict.fromkeys(s.path for s in inputs.strips)), cfg)
         st.refuse_existing([os.path.join("corrected", n) for n in names.values()])   # before the adjustment
         require_overlap(inputs.strips, unit_m=inputs.crs.unit_m)
         timings["read_s"] = time.time() - t0
         memory.trim()    # the reading threads' freed chunks back to the system
         timings.update({f"read_{k}": v for k, v in inputs.timings.items()})
-        cal = calibrate_inputs(cfg, inputs, progress.sub(0.15, 0.55), timings)
-        outputs = write_products(cfg, inputs, cal, st, progress.sub(0.55, 0.98), timings)
-        progress.update(0.98, "writing calibration.json and moving the results into place")
+        cal = calibrate_inputs(cfg, inputs, progress.sub(span["reconstruct"][0], span["adjust"][1]), timings)
+        outputs = write_products(cfg, inputs, cal, st, progress.sub(span["correct"][0], span["report"][1]), timings)
+        progress.update(span["commit"][0], "writing calibration.json and moving the results into place")
         timings["total_s"] = time.time() - t0
         cal["json"]["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
         atomic_write_json(st.path("calibration.json"), cal["json"], indent=2, default=_json_default)
@@ -88,8 +107,9 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     from ...core.planes.check import geometry_check, sufficiency
 
     t = time.time()
+    span = stage_spans(("reconstruct", "planes", "adjust"))
     frame = stages.strips_frame(inputs.strips, inputs.crs)
-    points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(0.0, 0.3))
+    points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(*span["reconstruct"]))
     timings["reconstruct_s"] = time.time() - t
     memory.trim()    # the stage's freed temporaries back to the system
     warnings = list(inputs.warnings)
@@ -108,7 +128,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
                             f"than {cfg['max_gap_s']:g} s): left out of the calibration and copied unchanged")
         warnings += [n for n in o.time_info.get("notes", []) if n not in warnings]
     t = time.time()
-    planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(0.3, 0.6))
+    planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(*span["planes"]))
     timings["planes_s"] = time.time() - t
     for p in points:     # the per-point accuracies served the plane search only
         p.sigma = None
@@ -128,7 +148,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
                             snooping=a["snooping"], alpha=a["alpha"], max_rejection_rounds=a["max_rejection_rounds"],
                             variance_components=a["variance_components"])
     t = time.time()
-    result = adjust(problem, options, progress=progress.sub(0.6, 1.0))
+    result = adjust(problem, options, progress=progress.sub(*span["adjust"]))
     timings["adjust_s"] = time.time() - t
     memory.trim()    # the stage's freed temporaries back to the system
     warnings += list(result.warnings)
@@ -212,6 +232,8 @@ def write_products(cfg, inputs, cal, st, progress, timings):
 
     outputs = {}
     t = time.time()
+    span = stage_spans(("correct", "qc", "report"))
+    qc_read = span["qc"][0] + 0.6 * (span["qc"][1] - span["qc"][0])    # reading the corrected files: 60 % of it
     offsets = None
     res = cal["result"]
     applied = "none: the calibration only (output.apply_strip_offsets is false)"
@@ -224,7 +246,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     cal["json"]["trajectory_applied"] = applied
     reports = []
     outputs["corrected"] = stages.correct_all(cfg, inputs, cal["json"]["sensor_estimated"], st,
-                                                 progress.sub(0.0, 0.5), trajectory_corrections=offsets,
+                                                 progress.sub(*span["correct"]), trajectory_corrections=offsets,
                                                  frame=cal["frame"], reports=reports)
     for r in reports:  # points outside and the time systems are already said by the reconstruction
         cal["json"]["warnings"] += [w for w in stages.correction_warnings(r, cfg, outside=False)
@@ -241,9 +263,9 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     rows = stages.qc_rows(cfg, inputs.strips)
     section = reporting.section_choice(cal)          # the report's profile: its points read with the QC's
     wanted = [np.union1d(r, section.rows[k]) if section and k in section.rows else r for k, r in enumerate(rows)]
-    corrected = stages.read_for_qc(outputs["corrected"], inputs.strips, wanted, progress.sub(0.5, 0.58))
+    corrected = stages.read_for_qc(outputs["corrected"], inputs.strips, wanted, progress.sub(span["qc"][0], qc_read))
     before, after = zip(*(corrected.at(k, r) for k, r in enumerate(rows)))
-    outputs["qc"] = stages.qc_pairs(cfg, list(before), list(after), st, progress.sub(0.58, 0.75))
+    outputs["qc"] = stages.qc_pairs(cfg, list(before), list(after), st, progress.sub(qc_read, span["qc"][1]))
     del before, after
     profile = reporting.cross_section(cal, inputs, section, corrected)
     del corrected
@@ -253,7 +275,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     memory.trim()    # the stage's freed temporaries back to the system
     t = time.time()
     outputs["report"] = st.path("report.pdf")
-    reporting.write(outputs["report"], cfg, inputs, cal, outputs, profile, progress.sub(0.75, 1.0))
+    reporting.write(outputs["report"], cfg, inputs, cal, outputs, profile, progress.sub(*span["report"]))
     timings["report_s"] = time.time() - t
     progress.update(1.0, "report written")
     return outputs
