@@ -217,10 +217,12 @@ def _band_heights(st, r0, nr, width, cell, min_points, max_rms_m, reject_k, roun
 def _grid(xyz_a, xyz_b, cell):
     def bounds(p):
         p = np.asarray(p, dtype=float).reshape(-1, 3)
-        p = p[np.isfinite(p).all(axis=1)]
-        if p.size == 0:
+        ok = np.isfinite(p).all(axis=1)
+        if not ok.any():
             raise GeometryError("height difference: a strip has no finite points")
-        return p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()
+        x, y = p[:, 0], p[:, 1]
+        return (x.min(where=ok, initial=np.inf), y.min(where=ok, initial=np.inf),
+                x.max(where=ok, initial=-np.inf), y.max(where=ok, initial=-np.inf))
 
     ba, bb = bounds(xyz_a), bounds(xyz_b)
     x0 = np.floor(max(ba[0], bb[0]) / cell) * cell

@@ -48,10 +48,12 @@ class StripPoints:
         return int(self.valid.size)
 
 
-def reconstruct_all(cfg, inputs, frame, progress=None):
+def reconstruct_all(cfg, inputs, frame, progress=None, release=False):
     """Each strip reconstructed chunk by chunk into :class:`StripPoints` (the full
     Observations of a chunk live only while it is worked on); strips on parallel threads,
-    each with its own CRS transformer (PROJ's are not shared between threads)."""
+    each with its own CRS transformer (PROJ's are not shared between threads). ``release``:
+    each strip's x, y, z are given back (None) once it is reconstructed (see
+    :func:`releases_coordinates`)."""
     from ..core.geo.crs import CrsTransformer
     from ..core.progress import threaded
 
@@ -63,7 +65,10 @@ def reconstruct_all(cfg, inputs, frame, progress=None):
     def job(strip):
         def run(sink):
             crs = CrsTransformer(inputs.crs.wkt) if several else inputs.crs
-            return _reconstruct_strip(cfg, inputs, strip, frame, sig, sink, crs)
+            done = _reconstruct_strip(cfg, inputs, strip, frame, sig, sink, crs)
+            if release:
+                strip.x = strip.y = strip.z = None
+            return done
         return run
 
     return threaded([job(s) for s in inputs.strips], progress, weights=[max(s.n, 1) for s in inputs.strips],
@@ -122,6 +127,48 @@ def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress, crs):
                        time_info=head.time_info, coverage=head.coverage, consistency=cons, sample=sample)
 
 
+#: strips keeping more points than this together give their coordinates back once reconstructed
+#: (24 bytes a point: 420 MB of 17.6 M kept points) and read them again where later stages need
+#: them (the adjustment's sample, the QC): a re-read of the files for a third of the memory
+RELEASE_MIN_POINTS = 8_000_000
+
+
+def releases_coordinates(cfg, strips):
+    """Whether the reconstruction gives the strips' x, y, z back once it has them in frame L:
+    when they are many and no later stage reads them whole (drawn regions and control planes
+    do). :func:`with_coordinates` reads them again where needed."""
+    return not (sum(s.n for s in strips) < RELEASE_MIN_POINTS or cfg["planes"]["source"] in ("regions", "both")
+                or cfg["planes"]["control"])
+
+
+def with_coordinates(strips, rows, progress=None):
+    """The Strips ``strips[k].subset(rows[k])``, with their x, y, z read again from the files
+    where the reconstruction gave them back (:func:`coordinates_at`)."""
+    out = [s.subset(np.asarray(r, dtype=np.int64)) for s, r in zip(strips, rows)]
+    for sub, xyz in zip(out, coordinates_at(strips, rows, progress)):
+        sub.x, sub.y, sub.z = xyz
+    return out
+
+
+def coordinates_at(strips, rows, progress=None):
+    """(x, y, z) of each strip at its ``rows``: from the strip, or where the reconstruction gave
+    them back (None) read again from its file (one streamed read per file)."""
+    from ..core.io import las as lasio
+
+    rows = [np.asarray(r, dtype=np.int64) for r in rows]
+    out = [None if s.x is None else (s.x[r], s.y[r], s.z[r]) for s, r in zip(strips, rows)]
+    files = list(dict.fromkeys(s.path for s in strips if s.x is None))
+    for f, path in enumerate(files):
+        mine = [k for k, s in enumerate(strips) if s.path == path and s.x is None]
+        index = np.unique(np.concatenate([strips[k].index[rows[k]] for k in mine]))
+        xyz = lasio.read_points_at(path, index, ensure(progress).sub(f / len(files), (f + 1) / len(files)))
+        for k in mine:
+            at = np.searchsorted(index, strips[k].index[rows[k]])
+            out[k] = (xyz["x"][at], xyz["y"][at], xyz["z"][at])
+        del xyz
+    return out
+
+
 def _concat_observations(parts, head, where):
     """One Observations of the pieces ``parts`` (the points at positions ``where`` of the
     strip), with the strip's reports and scan-angle field from ``head``."""
@@ -175,8 +222,9 @@ def find_planes(cfg, inputs, points, frame, progress=None):
 
     With the reconstruction (``points``, :class:`StripPoints` per strip) the points are the
     reconstructed ones inside the trajectory, with per-point accuracies propagated from the
-    configured sigmas; without (``None``) the strips' own coordinates with PlaneParams' default
-    accuracies. Plane members index the points of ``inputs.strips``."""
+    configured sigmas (handed over: each StripPoints' sigma is None afterwards); without
+    (``None``) the strips' own coordinates with PlaneParams' default accuracies. Plane members
+    index the points of ``inputs.strips``."""
     from ..core.planes.control import attach_control, read_control_planes
     from ..core.planes.match import combine_planes, extract_planes
     from ..core.planes.regions import planes_from_regions
@@ -193,7 +241,9 @@ def find_planes(cfg, inputs, points, frame, progress=None):
     else:   # NaN rows for the points outside the trajectory
         xyz = [p.xyz for p in points]
         valid = [p.valid for p in points]
-        sigma = [p.sigma for p in points]
+        sigma = [p.sigma for p in points]      # handed to the plane search: gone once each strip is segmented
+        for p in points:
+            p.sigma = None
     auto, drawn, control = [], [], []
     if src in ("auto", "both"):
         auto = extract_planes(xyz, sigma, params, progress=progress.sub(0.0, 0.9), valid=valid)
@@ -258,17 +308,17 @@ def sample_observations(cfg, inputs, planes, seed=0, points=None, progress=None)
     for j, p in enumerate(planes):
         for k in sorted(p.members):
             picked[k][j] = p.sample(k, maxp, rng)
-    obs, where = [], []
-    for k, strip in enumerate(inputs.strips):
-        idx = np.unique(np.concatenate(list(picked[k].values()))) if picked[k] else np.empty(0, np.int64)
-        where.append(idx)
+    where = [np.unique(np.concatenate(list(picked[k].values()))) if picked[k] else np.empty(0, np.int64)
+             for k in range(len(inputs.strips))]
+    obs = []
+    for k, sub in enumerate(with_coordinates(inputs.strips, where)):
         system, week = cfg["time_system"], cfg["gps_week"]
         if points is not None:
             system, week = points[k].time_info["system"], points[k].time_info["gps_week"]
-        if idx.size == 0:
-            obs.append(_no_observations(strip.name))
+        if sub.n == 0:
+            obs.append(_no_observations(sub.name))
             continue
-        obs.append(reconstruct(strip.subset(idx), inputs.trajectory, inputs.sensor, inputs.crs, time_system=system,
+        obs.append(reconstruct(sub, inputs.trajectory, inputs.sensor, inputs.crs, time_system=system,
                                gps_week=week, time_offset_s=cfg["time_offset_s"], max_gap_s=cfg["max_gap_s"]))
     out = []
     for j, p in enumerate(planes):
@@ -607,7 +657,8 @@ def read_for_qc(paths, strips, rows, progress=None):
             at = np.searchsorted(index, strips[k].index[rows[k]])
             after[k] = QcPoints(strips[k].name, strips[k].crs_wkt, xyz["x"][at], xyz["y"][at], xyz["z"][at])
         del xyz
-    return CorrectedPoints(rows=rows, before=[QcPoints.of(s, r) for s, r in zip(strips, rows)], after=after)
+    before = [QcPoints(s.name, s.crs_wkt, *xyz) for s, xyz in zip(strips, coordinates_at(strips, rows))]
+    return CorrectedPoints(rows=rows, before=before, after=after)
 
 
 def qc_rows(cfg, strips):
@@ -617,7 +668,8 @@ def qc_rows(cfg, strips):
 
     grid = _qc_grid(cfg, strips)[1]
     thin = GridThinner(0.5 * grid)
-    return [thin.select(s.x, s.y) if s.n else np.arange(0) for s in strips]
+    return [thin.select(s.x, s.y).astype(np.int32 if s.n < 2 ** 31 else np.int64) if s.n else np.arange(0)
+            for s in strips]
 
 
 def _qc_grid(cfg, strips):

@@ -85,8 +85,8 @@ def test_round_trip(tmp_path, name, version, fmt):
 @pytest.mark.parametrize("name,version,fmt", [("a.las", "1.2", 1), ("c.las", "1.4", 6), ("e.laz", "1.2", 1)])
 def test_thinned_read_holds_the_full_reads_fields_at_its_indices(tmp_path, name, version, fmt):
     """The thinned read takes whole records (one copy, not numpy's field-by-field fancy
-    indexing): every field as the full read has it at the kept indices, each chunk's first and
-    last point in time kept."""
+    indexing): every field the calibration uses as the full read has it at the kept indices,
+    the others not kept (memory), each chunk's first and last point in time kept."""
     from plugin.core.io.thin import GridThinner
 
     path = tmp_path / name
@@ -94,9 +94,10 @@ def test_thinned_read_holds_the_full_reads_fields_at_its_indices(tmp_path, name,
     (full,) = read_strips([path])
     (thin,) = read_strips([path], thin=GridThinner(20.0), chunk_size=500)
     assert 0 < thin.n < full.n and np.all(np.diff(thin.index) > 0)
-    for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "intensity", "return_number", "number_of_returns",
-              "classification", "point_source"):
+    for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source"):
         np.testing.assert_array_equal(getattr(thin, f), getattr(full, f)[thin.index], err_msg=f)
+    for f in ("intensity", "return_number", "number_of_returns", "classification"):   # not kept: not used
+        assert getattr(thin, f) is None and getattr(full, f) is not None
     for a in range(0, N, 500):
         t = full.gps_time[a:a + 500]
         assert {a + int(np.argmin(t)), a + int(np.argmax(t))} <= set(thin.index.tolist())

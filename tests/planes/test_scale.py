@@ -42,8 +42,9 @@ def test_read_strips_thinned_keeps_file_indices(sim_small, tmp_path):
     thin = lasio.read_strips(sim_small.strips[:1], thin=GridThinner(2.0), chunk_size=10_000)[0]
     assert thin.extra["points_read"] == full.n and 0 < thin.n < full.n
     assert np.all(np.diff(thin.index) > 0)
-    for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "intensity", "classification"):
+    for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source"):
         assert np.array_equal(getattr(thin, f), getattr(full, f)[thin.index]), f
+    assert thin.intensity is None and thin.classification is None     # not used by the calibration
     at = lasio.read_points_at(sim_small.strips[0], thin.index, chunk_size=7_000)
     assert np.array_equal(at["x"], thin.x) and np.array_equal(at["z"], thin.z)
     split = lasio.read_strips(sim_small.strips[:1], split_by_point_source=True, thin=GridThinner(2.0))

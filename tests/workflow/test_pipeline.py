@@ -319,3 +319,33 @@ def test_calibrate_progress_follows_the_stages_time_shares(sim_small, tmp_path):
         firsts[stage] = min(at)
     assert list(firsts.values()) == sorted(firsts.values())
     assert rec.seen[-1][0] == 1.0
+
+
+def test_coordinates_given_back_and_read_again_change_nothing(calibrated, tmp_path, monkeypatch):
+    """Strips that keep many points give their x, y, z back after the reconstruction and read
+    them again for the adjustment's sample and the QC: the same calibration, QC and corrected
+    files as holding them (forced here on the small flight)."""
+    from plugin.workflow import stages
+
+    released = []
+    real = stages.reconstruct_all
+
+    def reconstruct_all(cfg, inputs, frame, progress=None, release=False):
+        out = real(cfg, inputs, frame, progress, release)
+        released.append([s.x is None for s in inputs.strips])
+        return out
+
+    monkeypatch.setattr(stages, "RELEASE_MIN_POINTS", 0)
+    monkeypatch.setattr(stages, "reconstruct_all", reconstruct_all)
+    sim, truth = calibrated["sim"], calibrated["truth"]
+    out = tmp_path / "out"
+    argv = ["calibrate", "--quiet", "--strips", *sim.strips, "--trajectory", sim.trajectory,
+            "--lever-arm", *map(str, truth["lever_arm_m"]), "--out", str(out), "--config", sim.config]
+    assert cli.main(argv) == 0
+    assert released and all(released[0]) and len(released[0]) == len(sim.strips)
+    cal, ref = json.load(open(out / "calibration.json")), calibrated["cal"]
+    assert cal["parameters"] == ref["parameters"] and cal["sigma0"] == ref["sigma0"]
+    assert cal["qc"] == ref["qc"] and cal["n_points"] == ref["n_points"]
+    for src in sim.strips:
+        name = os.path.basename(src)
+        assert sha256(out / "corrected" / name) == sha256(calibrated["out"] / "corrected" / name)

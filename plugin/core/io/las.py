@@ -557,7 +557,8 @@ def _alloc_for(info):
 
 def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None):
     """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
-    of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps,
+    of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps
+    and only the arrays the calibration uses (no intensity, returns or classification),
     chosen on the raw integer coordinates before any field is converted, with ``boxes`` (K, 4:
     xmin, ymin, xmax, ymax) only those inside one, and always each chunk's first and last point
     in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
@@ -593,11 +594,12 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                     angle = np.asarray(chunk.scan_angle_rank, dtype=np.float32)
                 arrays = {"x": np.asarray(chunk.x, dtype=float), "y": np.asarray(chunk.y, dtype=float),
                           "z": np.asarray(chunk.z, dtype=float), "gps_time": np.asarray(chunk.gps_time, dtype=float),
-                          "scan_angle_deg": angle, "intensity": np.asarray(chunk.intensity, np.uint16),
-                          "return_number": np.asarray(chunk.return_number, np.uint8),
-                          "number_of_returns": np.asarray(chunk.number_of_returns, np.uint8),
-                          "classification": np.asarray(chunk.classification, np.uint8),
-                          "point_source": np.asarray(chunk.point_source_id, np.uint16)}
+                          "scan_angle_deg": angle, "point_source": np.asarray(chunk.point_source_id, np.uint16)}
+                if thin is None:    # thinned reads are for the calibration, which does not use these
+                    arrays.update(intensity=np.asarray(chunk.intensity, np.uint16),
+                                  return_number=np.asarray(chunk.return_number, np.uint8),
+                                  number_of_returns=np.asarray(chunk.number_of_returns, np.uint8),
+                                  classification=np.asarray(chunk.classification, np.uint8))
                 yield pos, arrays, rows
                 pos += k
                 progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")

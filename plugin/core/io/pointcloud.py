@@ -93,7 +93,7 @@ class Strip:
 
     @property
     def n(self):
-        return int(self.x.shape[0])
+        return int(self.index.shape[0])
 
     def xyz(self):
         return np.column_stack([self.x, self.y, self.z])

@@ -150,14 +150,17 @@ def extract_planes(xyz, sigma=None, params=None, progress=None, valid=None):
     float32 or float64; rows with NaN, or where ``valid[k]`` is False, take no part);
     ``sigma[k]`` (N_k, 3) per-point standard deviations (E, N, U) or None for the defaults.
     Plane members are row indices of ``xyz[k]``. Each strip is copied (float64) only while it
-    is segmented."""
+    is segmented. A list ``sigma`` is handed over: each entry is set to None once its strip's
+    copy is made (the caller holding no other reference, the memory goes)."""
     params = params or PlaneParams()
     progress = ensure(progress)
     if not len(xyz):
         raise GeometryError("no strips to extract planes from")
     xyz = [x if isinstance(x, np.ndarray) and x.dtype in (np.float32, np.float64) else np.asarray(x, dtype=float)
            for x in xyz]
-    sig = [None if sigma is None or sigma[k] is None else np.asarray(sigma[k]) for k in range(len(xyz))]
+    sig = sigma if isinstance(sigma, list) else [None] * len(xyz) if sigma is None else list(sigma)
+    for k in range(len(xyz)):
+        sig[k] = None if sig[k] is None else np.asarray(sig[k])
     for k, x in enumerate(xyz):
         if x.ndim != 2 or x.shape[1] != 3:
             raise InputError(f"strip {k}: expected (N, 3) points, got shape {x.shape}")
@@ -169,8 +172,11 @@ def extract_planes(xyz, sigma=None, params=None, progress=None, valid=None):
     use = [np.flatnonzero(m & np.isfinite(x[:, 2])) for x, m in zip(xyz, in_overlap)]
     del in_overlap
     jobs = [k for k in range(len(xyz)) if use[k].size >= max(params.knn, params.min_points)]
-    results = _segment_strips([(lambda k=k: (xyz[k][use[k]], None if sig[k] is None else sig[k][use[k]]),
-                                use[k].size) for k in jobs], params, progress.sub(0.0, 0.9))
+    def make(k):
+        s, sig[k] = sig[k], None
+        return xyz[k][use[k]], None if s is None else s[use[k]]
+
+    results = _segment_strips([(lambda k=k: make(k), use[k].size) for k in jobs], params, progress.sub(0.0, 0.9))
     segs, labels = [None] * len(xyz), []
     for k, x in enumerate(xyz):
         labels.append(np.full(x.shape[0], -1, np.int32))

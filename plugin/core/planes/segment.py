@@ -93,19 +93,22 @@ class _StripSegmenter:
         n = xyz.shape[0]
         self.n_in = n
         cell = np.floor((xyz[:, :2] - xyz[:, :2].min(0)) / 8.0).astype(np.int64)
-        self.order = np.argsort(cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1], kind="stable")
+        self.order = np.argsort(cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1], kind="stable").astype(np.int32)
         self.origin = xyz.mean(axis=0)
         self.P = xyz[self.order] - self.origin
-        if sigma is None:
-            self.sig2 = np.array([[params.default_sigma_xy_m ** 2, params.default_sigma_xy_m ** 2,
-                                   params.default_sigma_z_m ** 2]])
-        else:
-            s = np.asarray(sigma, dtype=float)[self.order]
-            self.sig2 = s * s
+        # the point variances: one row of defaults, or each point's sigmas as given (float32 from
+        # the reconstruction: half the memory of their squares), squared in float64 where used
+        self.sig = None if sigma is None else np.asarray(sigma)[self.order]
+        self.sig2_default = np.array([[params.default_sigma_xy_m ** 2, params.default_sigma_xy_m ** 2,
+                                       params.default_sigma_z_m ** 2]])
         self.cos_thr = np.cos(np.radians(params.max_normal_angle_deg))
 
-    def _sig2(self, j):
-        return self.sig2 if self.sig2.shape[0] == 1 else self.sig2[j]
+    def _sig2(self, j=slice(None)):
+        """The variances (E, N, U) of the points ``j`` (float64), or the one row of defaults."""
+        if self.sig is None:
+            return self.sig2_default
+        s = self.sig[j].astype(float)
+        return s * s
 
     # -- 1. local fits ---------------------------------------------------------------------
     def local_fits(self):
@@ -139,7 +142,7 @@ class _StripSegmenter:
                           (z * z).sum(1)], axis=1)
             lam = sym_eigvals(c)
             nv = smallest_eigvec(c, lam[:, 0])
-            sd = np.sqrt(sigma_d2(nv, self.sig2 if self.sig2.shape[0] == 1 else self.sig2[s:s + chunk]))
+            sd = np.sqrt(sigma_d2(nv, self._sig2(slice(s, s + chunk))))
             s0 = np.sqrt(lam[:, 0] / max(k - 3, 1))
             ok = (s0 <= p.seed_sigma_factor * sd) & (s0 <= p.max_sigma_m)
             # normal well determined: its angular std sigma_D / sqrt(lambda_mid) < a third of the test
@@ -265,7 +268,7 @@ class _StripSegmenter:
             return label, None if not (label >= 0).any() else self.regions(label, int(label.max()) + 1)
         cnt, mu, m = _scatter(self.P[self.nb[seeds].ravel()], np.repeat(np.arange(seeds.size), self.nb.shape[1]),
                               seeds.size)
-        reg = _Regions(cnt, mu, m, self.sig2.mean(axis=0))   # the seeds' local planes
+        reg = _Regions(cnt, mu, m, self._sig2().mean(axis=0))   # the seeds' local planes
         cj = self.nb[seeds].ravel().astype(np.int64)
         cr = np.repeat(np.arange(seeds.size), self.nb.shape[1])
         t, ok = self._test(cj, cr, reg)
@@ -280,10 +283,11 @@ class _StripSegmenter:
         """Exact moments of the labelled points."""
         sel = label >= 0
         cnt, mu, m = _scatter(self.P[sel], label[sel], n_regions)
-        if self.sig2.shape[0] == 1:
-            sig2 = self.sig2[0]
+        if self.sig is None:
+            sig2 = self.sig2_default[0]
         else:
-            sig2 = np.stack([np.bincount(label[sel], self.sig2[sel, c], n_regions) for c in range(3)], axis=1)
+            v = self._sig2(sel)
+            sig2 = np.stack([np.bincount(label[sel], v[:, c], n_regions) for c in range(3)], axis=1)
             sig2 /= np.maximum(cnt, 1.0)[:, None]
         return _Regions(cnt, mu, m, sig2)
 

@@ -109,7 +109,9 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     t = time.time()
     span = stage_spans(("reconstruct", "planes", "adjust"))
     frame = stages.strips_frame(inputs.strips, inputs.crs)
-    points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(*span["reconstruct"]))
+    qc_rows = stages.qc_rows(cfg, inputs.strips)      # while every strip has its coordinates
+    points = stages.reconstruct_all(cfg, inputs, frame, progress.sub(*span["reconstruct"]),
+                                    release=stages.releases_coordinates(cfg, inputs.strips))
     timings["reconstruct_s"] = time.time() - t
     memory.trim()    # the stage's freed temporaries back to the system
     warnings = list(inputs.warnings)
@@ -130,8 +132,6 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     t = time.time()
     planes = stages.find_planes(cfg, inputs, points, frame, progress.sub(*span["planes"]))
     timings["planes_s"] = time.time() - t
-    for p in points:     # the per-point accuracies served the plane search only
-        p.sigma = None
     memory.trim()    # the stage's freed temporaries back to the system
     geometry = geometry_check(planes, len(inputs.strips), [s.name for s in inputs.strips])
     free = [k for k, v in cfg["estimate"].items() if v != "fixed"]
@@ -186,7 +186,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
     except DocumentError as exc:
         warnings.append(f"calibration.json {exc.key}: {exc.detail}: apply will refuse this calibration")
     return {"json": doc, "points": points, "frame": frame, "planes": planes, "problem": problem,
-            "result": result, "residuals": (before, after), "geometry": geometry}
+            "result": result, "residuals": (before, after), "geometry": geometry, "qc_rows": qc_rows}
 
 
 def _rms(x):
@@ -260,7 +260,7 @@ def write_products(cfg, inputs, cal, st, progress, timings):
     t = time.time()
     from .. import reporting
 
-    rows = stages.qc_rows(cfg, inputs.strips)
+    rows = cal["qc_rows"]
     section = reporting.section_choice(cal)          # the report's profile: its points read with the QC's
     wanted = [np.union1d(r, section.rows[k]) if section and k in section.rows else r for k, r in enumerate(rows)]
     corrected = stages.read_for_qc(outputs["corrected"], inputs.strips, wanted, progress.sub(span["qc"][0], qc_read))
