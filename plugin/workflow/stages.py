@@ -128,8 +128,9 @@ def _reconstruct_strip(cfg, inputs, strip, frame, sig, progress, crs):
 
 
 #: strips keeping more points than this together give their coordinates back once reconstructed
-#: (24 bytes a point: 420 MB of 17.6 M kept points) and read them again where later stages need
-#: them (the adjustment's sample, the QC): a re-read of the files for a third of the memory
+#: and read them again where later stages need them (the adjustment's sample, the QC): 24 bytes
+#: a point (420 MB of the 8 x 20 M block's 17.6 M kept points) for two re-reads of the files
+#: (about 10 s there)
 RELEASE_MIN_POINTS = 8_000_000
 
 
