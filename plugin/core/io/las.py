@@ -555,14 +555,15 @@ def _alloc_for(info):
                        "memory holds; the header is corrupt or the strip must be split") from exc
 
 
-def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None):
+def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None, at=None):
     """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
     of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps
     and only the arrays the calibration uses (no intensity, returns or classification),
     chosen on the raw integer coordinates before any field is converted, with ``boxes`` (K, 4:
     xmin, ymin, xmax, ymax) only those inside one, and always each chunk's first and last point
     in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
-    every point read per point_source_id."""
+    every point read per point_source_id. With ``at`` (ascending file indices) only those
+    points, and only their x, y, z."""
     n = info.point_count
     pos = 0
     try:
@@ -574,6 +575,10 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                 if k == 0:
                     break
                 rows = None
+                if at is not None:
+                    lo, hi = np.searchsorted(at, [pos, pos + k])
+                    rows = at[lo:hi] - pos
+                    chunk = _take(chunk, rows)
                 if sources is not None:
                     sources += np.bincount(np.asarray(chunk.point_source_id), minlength=1 << 16)
                 if thin is not None:
@@ -588,19 +593,8 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                     t = np.asarray(chunk.gps_time)
                     rows = _with_rows(rows, (int(np.argmin(t)), int(np.argmax(t))))
                     chunk = _take(chunk, rows)
-                if scaled:
-                    angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
-                else:
-                    angle = np.asarray(chunk.scan_angle_rank, dtype=np.float32)
-                arrays = {"x": np.asarray(chunk.x, dtype=float), "y": np.asarray(chunk.y, dtype=float),
-                          "z": np.asarray(chunk.z, dtype=float), "gps_time": np.asarray(chunk.gps_time, dtype=float),
-                          "scan_angle_deg": angle, "point_source": np.asarray(chunk.point_source_id, np.uint16)}
-                if thin is None:    # thinned reads are for the calibration, which does not use these
-                    arrays.update(intensity=np.asarray(chunk.intensity, np.uint16),
-                                  return_number=np.asarray(chunk.return_number, np.uint8),
-                                  number_of_returns=np.asarray(chunk.number_of_returns, np.uint8),
-                                  classification=np.asarray(chunk.classification, np.uint8))
-                yield pos, arrays, rows
+                which = "xyz" if at is not None else "calibration" if thin is not None else "all"
+                yield pos, _arrays(chunk, scaled, which), rows
                 pos += k
                 progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")
                 progress.check()
@@ -611,6 +605,27 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                        f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
     if pos != n:
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
+
+
+def _arrays(chunk, scaled, which):
+    """The Strip arrays of a laspy chunk: "xyz", "calibration" (what the calibration uses: no
+    intensity, returns or classification) or "all"."""
+    out = {"x": np.asarray(chunk.x, dtype=float), "y": np.asarray(chunk.y, dtype=float),
+           "z": np.asarray(chunk.z, dtype=float)}
+    if which == "xyz":
+        return out
+    if scaled:
+        angle = (np.asarray(chunk.scan_angle) * SCAN_ANGLE_UNIT_DEG).astype(np.float32)
+    else:
+        angle = np.asarray(chunk.scan_angle_rank, dtype=np.float32)
+    out.update(gps_time=np.asarray(chunk.gps_time, dtype=float), scan_angle_deg=angle,
+               point_source=np.asarray(chunk.point_source_id, np.uint16))
+    if which == "all":
+        out.update(intensity=np.asarray(chunk.intensity, np.uint16),
+                   return_number=np.asarray(chunk.return_number, np.uint8),
+                   number_of_returns=np.asarray(chunk.number_of_returns, np.uint8),
+                   classification=np.asarray(chunk.classification, np.uint8))
+    return out
 
 
 def _with_rows(rows, extra):
@@ -802,11 +817,10 @@ def read_points_at(path, index, progress=None, chunk_size=1_000_000):
     if index.size and (index[0] < 0 or index[-1] >= info.point_count or np.any(np.diff(index) < 0)):
         raise LasError(f"{path}: point indices must be ascending within 0..{info.point_count - 1}")
     out = {k: np.empty(index.size) for k in ("x", "y", "z")}
-    for pos, arrays, _ in _chunks_laspy(info, progress, chunk_size):
-        lo, hi = np.searchsorted(index, [pos, pos + arrays["x"].size])
-        if hi > lo:
-            for k in out:
-                out[k][lo:hi] = arrays[k][index[lo:hi] - pos]
+    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, at=index):
+        lo = np.searchsorted(index, pos)
+        for k in out:
+            out[k][lo:lo + rows.size] = arrays[k]
     return out
 
 

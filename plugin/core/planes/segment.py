@@ -213,7 +213,7 @@ class _StripSegmenter:
         """Distinct candidate points with up to two proposing regions (first and last), without
         sorting: (j, r1, r2) where r2 == r1 when one region proposed the point."""
         n = cj.size
-        ar = np.arange(n)
+        ar = np.arange(n, dtype=np.int32)
         self._pos[cj] = ar
         last = np.flatnonzero(self._pos[cj] == ar)
         self._pos[cj[::-1]] = ar[::-1]
@@ -236,7 +236,7 @@ class _StripSegmenter:
     def grow(self, reg, label, frontier, frac=(0.5, 0.7)):
         """Multi-region ring growth from ``frontier`` points until no region can grow."""
         kcols = self.nb.shape[1]
-        self._pos = np.zeros(label.size, np.int64)
+        self._pos = np.zeros(label.size, np.int32)
         rounds = 0
         while frontier.size and rounds < self.p.max_rounds:
             rounds += 1
@@ -263,7 +263,7 @@ class _StripSegmenter:
     def init_regions(self, seeds, label=None):
         """Regions from seeds and their unlabelled neighbours that fit the seed's local plane;
         new regions are numbered after those already in ``label``."""
-        label = np.full(self.P.shape[0], -1, np.int64) if label is None else label
+        label = np.full(self.P.shape[0], -1, np.int32) if label is None else label
         if seeds.size == 0:
             return label, None if not (label >= 0).any() else self.regions(label, int(label.max()) + 1)
         cnt, mu, m = _scatter(self.P[self.nb[seeds].ravel()], np.repeat(np.arange(seeds.size), self.nb.shape[1]),
@@ -510,7 +510,7 @@ class _StripSegmenter:
     def run(self):
         p = self.p
         n = self.P.shape[0]
-        label = np.full(n, -1, np.int64)
+        label = np.full(n, -1, np.int32)     # labels and positions in int32: the growth's candidates are many
         if n < max(p.knn, p.min_points):
             return self._result(label, None)
         self.local_fits()
