@@ -138,33 +138,47 @@ def releases_coordinates(cfg, strips):
     """Whether the reconstruction gives the strips' x, y, z back once it has them in frame L:
     when they are many and no later stage reads them whole (drawn regions and control planes
     do). :func:`with_coordinates` reads them again where needed."""
-    return not (sum(s.n for s in strips) < RELEASE_MIN_POINTS or cfg["planes"]["source"] in ("regions", "both")
-                or cfg["planes"]["control"])
+    return (sum(s.n for s in strips) >= RELEASE_MIN_POINTS and cfg["planes"]["source"] not in ("regions", "both")
+            and not cfg["planes"]["control"])
 
 
 def with_coordinates(strips, rows, progress=None):
     """The Strips ``strips[k].subset(rows[k])``, with their x, y, z read again from the files
-    where the reconstruction gave them back (:func:`coordinates_at`)."""
+    where the reconstruction gave them back."""
     out = [s.subset(np.asarray(r, dtype=np.int64)) for s, r in zip(strips, rows)]
-    for sub, xyz in zip(out, coordinates_at(strips, rows, progress)):
-        sub.x, sub.y, sub.z = xyz
+    released = [k for k, s in enumerate(strips) if s.x is None]
+    for k, xyz in _xyz_from_files(strips, rows, released, progress=progress).items():
+        out[k].x, out[k].y, out[k].z = xyz
     return out
 
 
 def coordinates_at(strips, rows, progress=None):
     """(x, y, z) of each strip at its ``rows``: from the strip, or where the reconstruction gave
-    them back (None) read again from its file (one streamed read per file)."""
+    them back (None) read again from its file."""
+    out = [None if s.x is None else (s.x[r], s.y[r], s.z[r]) for s, r in zip(strips, rows)]
+    released = [k for k, s in enumerate(strips) if s.x is None]
+    for k, xyz in _xyz_from_files(strips, rows, released, progress=progress).items():
+        out[k] = xyz
+    return out
+
+
+def _xyz_from_files(strips, rows, ks, file_of=None, progress=None):
+    """{k: (x, y, z)} of the strips ``ks`` at their ``rows``, read from each strip's file (or
+    from ``file_of[path]``, e.g. its corrected file): one streamed read per file for all its
+    strips."""
     from ..core.io import las as lasio
 
-    rows = [np.asarray(r, dtype=np.int64) for r in rows]
-    out = [None if s.x is None else (s.x[r], s.y[r], s.z[r]) for s, r in zip(strips, rows)]
-    files = list(dict.fromkeys(s.path for s in strips if s.x is None))
+    progress = ensure(progress)
+    files = list(dict.fromkeys(strips[k].path for k in ks))
+    out = {}
     for f, path in enumerate(files):
-        mine = [k for k, s in enumerate(strips) if s.path == path and s.x is None]
-        index = np.unique(np.concatenate([strips[k].index[rows[k]] for k in mine]))
-        xyz = lasio.read_points_at(path, index, ensure(progress).sub(f / len(files), (f + 1) / len(files)))
+        mine = [k for k in ks if strips[k].path == path]
+        file_index = {k: strips[k].index[np.asarray(rows[k], dtype=np.int64)] for k in mine}
+        index = np.unique(np.concatenate(list(file_index.values())))
+        xyz = lasio.read_points_at((file_of or {}).get(path, path), index,
+                                   progress.sub(f / len(files), (f + 1) / len(files)))
         for k in mine:
-            at = np.searchsorted(index, strips[k].index[rows[k]])
+            at = np.searchsorted(index, file_index[k])
             out[k] = (xyz["x"][at], xyz["y"][at], xyz["z"][at])
         del xyz
     return out
@@ -644,22 +658,12 @@ def read_for_qc(paths, strips, rows, progress=None):
     """The corrected files (``paths``, as correct_all returned them for the input ``strips``) at
     the points ``rows[k]`` of each strip (ascending rows): a :class:`CorrectedPoints`. Streamed:
     no file is held whole, and only the points asked for are kept."""
-    from ..core.io import las as lasio
-
-    progress = ensure(progress)
-    files = list(dict.fromkeys(s.path for s in strips))
     rows = [np.asarray(r, dtype=np.int64) for r in rows]
-    after = [None] * len(strips)
-    for f, (src, dst) in enumerate(zip(files, paths)):
-        mine = [k for k, s in enumerate(strips) if s.path == src]
-        index = np.unique(np.concatenate([strips[k].index[rows[k]] for k in mine]))
-        xyz = lasio.read_points_at(dst, index, progress.sub(f / len(files), (f + 1) / len(files)))
-        for k in mine:
-            at = np.searchsorted(index, strips[k].index[rows[k]])
-            after[k] = QcPoints(strips[k].name, strips[k].crs_wkt, xyz["x"][at], xyz["y"][at], xyz["z"][at])
-        del xyz
-    before = [QcPoints(s.name, s.crs_wkt, *xyz) for s, xyz in zip(strips, coordinates_at(strips, rows))]
-    return CorrectedPoints(rows=rows, before=before, after=after)
+    files = list(dict.fromkeys(s.path for s in strips))
+    after = _xyz_from_files(strips, rows, range(len(strips)), dict(zip(files, paths)), progress)
+    return CorrectedPoints(rows=rows, before=[QcPoints(s.name, s.crs_wkt, *xyz) for s, xyz in
+                                             zip(strips, coordinates_at(strips, rows))],
+                           after=[QcPoints(s.name, s.crs_wkt, *after[k]) for k, s in enumerate(strips)])
 
 
 def qc_rows(cfg, strips):
