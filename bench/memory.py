@@ -12,8 +12,9 @@ for truth_points):
 
 Each flight is calibrated by ``python -m plugin.cli calibrate`` in a fresh process (peak RSS =
 its VmHWM); beside it a plain laspy read of the same files (laspy.read and the x, y, z, GPS
-time arrays: the floor of any reader) for the read ratio, and the stage times from
-calibration.json. Wall time should grow linearly with the points.
+time arrays: the floor of any reader) for the read ratio against calibrate's ``read_strips_s``
+(both without laspy's import, which calibrate times as ``read_imports_s``), and the stage
+times from calibration.json. Wall time should grow linearly with the points.
 """
 
 import json

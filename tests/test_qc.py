@@ -126,6 +126,19 @@ def test_overlap_pairs_use_the_points_not_the_boxes():
     assert overlap_pairs([diag1, cross], min_overlap_m2=1e6) == []
 
 
+def test_overlap_pairs_the_same_from_boolean_grids_and_sorted_cells(monkeypatch):
+    import plugin.core.qc as qc
+
+    rng = np.random.default_rng(5)
+    t = rng.uniform(0, 1000, 20_000)
+    strips = [np.column_stack([t, t + dy]) + rng.uniform(-30, 30, (t.size, 2)) for dy in (0.0, 40.0, 300.0)]
+    strips.append(np.vstack([strips[0][:5000], [[np.nan, 1.0]]]))
+    dense = overlap_pairs(strips, cell_size=10.0, min_overlap_m2=100.0)
+    monkeypatch.setattr(qc, "DENSE_GRID_CELLS", 0)
+    assert overlap_pairs(strips, cell_size=10.0, min_overlap_m2=100.0) == dense
+    assert {(p.i, p.j) for p in dense} >= {(0, 1), (0, 3), (1, 3)}
+
+
 def test_banding_does_not_change_the_raster(tmp_path, monkeypatch):
     import plugin.core.qc as qc
 

@@ -39,12 +39,15 @@ class OverlapPair:
     n_cells: int
 
 
-def _occupied(xy, x0, y0, cell, ny):
-    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    xy = xy[np.isfinite(xy).all(axis=1)]
+#: occupancy grids up to this many cells are boolean tables; larger ones sorted cell lists
+DENSE_GRID_CELLS = 1 << 22
+
+
+def _cells(xy, x0, y0, cell, ny):
+    """Cell numbers (ix * ny + iy) of the finite rows of an (N, 2) array."""
     ix = np.floor((xy[:, 0] - x0) / cell).astype(np.int64)
     iy = np.floor((xy[:, 1] - y0) / cell).astype(np.int64)
-    return np.unique(ix * ny + iy)
+    return ix * ny + iy
 
 
 def overlap_pairs(xy_list, names=None, cell_size=10.0, min_overlap_m2=500.0):
@@ -57,19 +60,32 @@ def overlap_pairs(xy_list, names=None, cell_size=10.0, min_overlap_m2=500.0):
     :class:`OverlapPair`, largest overlap first."""
     names = list(names) if names is not None else [str(k) for k in range(len(xy_list))]
     arrays = [np.asarray(a, dtype=float).reshape(-1, 2) for a in xy_list]
-    finite = [a[np.isfinite(a).all(axis=1)] for a in arrays]
+    finite = [a if np.isfinite(a).all() else a[np.isfinite(a).all(axis=1)] for a in arrays]
     nonempty = [a for a in finite if a.size]
     if not nonempty:
         return []
-    allmin = np.min([a.min(axis=0) for a in nonempty], axis=0)
-    allmax = np.max([a.max(axis=0) for a in nonempty], axis=0)
+    # per column: numpy reduces an (N, 2) array along its long axis 2 values at a time
+    allmin = np.array([min(a[:, k].min() for a in nonempty) for k in (0, 1)])
+    allmax = np.array([max(a[:, k].max() for a in nonempty) for k in (0, 1)])
     ny = int(np.floor((allmax[1] - allmin[1]) / cell_size)) + 2
-    cells = [_occupied(a, allmin[0], allmin[1], cell_size, ny) if a.size else np.empty(0, np.int64)
-             for a in finite]
+    nx = int(np.floor((allmax[0] - allmin[0]) / cell_size)) + 2
+    dense = nx * ny <= DENSE_GRID_CELLS
+    cells = []
+    for a in finite:
+        key = _cells(a, allmin[0], allmin[1], cell_size, ny) if a.size else np.empty(0, np.int64)
+        if dense:
+            occupied = np.zeros(nx * ny, bool)
+            occupied[key] = True
+            cells.append(occupied)
+        else:
+            cells.append(np.unique(key))
     out = []
     for i in range(len(cells)):
         for j in range(i + 1, len(cells)):
-            n = np.intersect1d(cells[i], cells[j], assume_unique=True).size
+            if dense:
+                n = int(np.count_nonzero(cells[i] & cells[j]))
+            else:
+                n = np.intersect1d(cells[i], cells[j], assume_unique=True).size
             area = n * cell_size * cell_size
             if n and area >= min_overlap_m2:
                 out.append(OverlapPair(i, j, names[i], names[j], float(area), int(n)))

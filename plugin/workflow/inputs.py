@@ -38,7 +38,7 @@ class Inputs:
     sensor: object        # a priori SensorModel
     files: list = field(default_factory=list)   # [{"path", "sha256", "size"}]
     warnings: list = field(default_factory=list)
-    timings: dict = field(default_factory=dict)  # seconds: strips_s, trajectory_s, checksums_s
+    timings: dict = field(default_factory=dict)  # seconds: imports_s, strips_s, trajectory_s, checksums_s
 
 
 def input_files(cfg):
@@ -112,9 +112,14 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=
 
     import time
 
+    from ..core.io import las as lasio
+
     progress = ensure(progress)
     require(cfg, "strips")
     timings = {}
+    t = time.perf_counter()
+    lasio.load_reader()
+    timings["imports_s"] = time.perf_counter() - t   # start-up, apart from the reading
     t = time.perf_counter()
     strips = read_strips(cfg, progress=progress.sub(0.0, 0.8), points=points, thin=thin)
     timings["strips_s"] = time.perf_counter() - t
@@ -165,8 +170,7 @@ def require_near_trajectory(strips, traj, crs, max_range_m=MAX_RANGE_M, max_poin
         if not s.n:
             continue
         k = max(1, s.n // max_points)
-        d, _ = tree.query(np.column_stack([s.x[::k], s.y[::k]]) * crs.unit_m, distance_upper_bound=max_range_m)
-        far = ~np.isfinite(d)
+        far = far_from(tree, s.x[::k] * crs.unit_m, s.y[::k] * crs.unit_m, max_range_m)
         if far.any():
             share = far.mean()
             i = int(np.argmax(far)) * k
@@ -175,6 +179,40 @@ def require_near_trajectory(strips, traj, crs, max_range_m=MAX_RANGE_M, max_poin
                 f"every position of the trajectory {traj.source or ''} (e.g. point {i:,} at x {s.x[i]:.3f}, y "
                 f"{s.y[i]:.3f} in {crs.describe()['name']}): corrupt coordinates, a wrong CRS (--crs) or the "
                 "trajectory of another flight")
+
+
+#: points are judged by square cells of this size (metres) first: a cell whose centre lies
+#: within the range less half the cell's diagonal of a position holds only points within range
+NEAR_CELL_M = 500.0
+
+
+def far_from(tree, x, y, max_range_m, cell_m=NEAR_CELL_M):
+    """Mask of the points ``x``, ``y`` (metres) farther than ``max_range_m`` from every point of
+    the cKDTree ``tree``: one query per occupied cell, then one per point of the cells that
+    their centre does not clear (the same answer as querying every point, in a fraction of
+    the time: the points of a strip fill few cells)."""
+    cx, cy = np.floor(x / cell_m), np.floor(y / cell_m)
+    x0, y0 = cx.min(), cy.min()
+    nx, ny = cx.max() - x0 + 1.0, cy.max() - y0 + 1.0
+    if not nx * ny < 2.0 ** 31:                     # far-flung (corrupt) coordinates: every point
+        d, _ = tree.query(np.column_stack([x, y]), distance_upper_bound=max_range_m)
+        return ~np.isfinite(d)
+    key = (cx - x0).astype(np.int64) * int(ny) + (cy - y0).astype(np.int64)
+    if nx * ny <= 4 * key.size:
+        occupied = np.flatnonzero(np.bincount(key, minlength=int(nx * ny)))
+        slot = np.zeros(int(nx * ny), np.int64)
+        slot[occupied] = np.arange(occupied.size)
+        inverse = slot[key]
+    else:
+        occupied, inverse = np.unique(key, return_inverse=True)
+    centres = (np.column_stack([occupied // int(ny) + x0, occupied % int(ny) + y0]) + 0.5) * cell_m
+    d, _ = tree.query(centres, distance_upper_bound=max_range_m - cell_m * np.sqrt(0.5))
+    rows = np.flatnonzero(~np.isfinite(d)[inverse])
+    far = np.zeros(key.size, bool)
+    if rows.size:
+        d, _ = tree.query(np.column_stack([x[rows], y[rows]]), distance_upper_bound=max_range_m)
+        far[rows] = ~np.isfinite(d)
+    return far
 
 
 def time_converter(strip, traj, cfg):

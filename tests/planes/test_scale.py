@@ -23,6 +23,40 @@ def test_grid_thinner_keeps_one_point_per_occupied_column(spread):
     assert np.array_equal(GridThinner(0.0).select(x, y, z), np.arange(n))
 
 
+def test_grid_thinner_on_raw_integers_keeps_what_it_keeps_of_the_coordinates():
+    rng = np.random.default_rng(8)
+    xi, yi = rng.integers(-40_000, 40_000, 100_000, dtype=np.int32), rng.integers(0, 30_000, 100_000, dtype=np.int32)
+    scales, offsets = (0.01, 0.001), (500_000.0, 5_000_000.0)
+    x, y = xi * scales[0] + offsets[0], yi * scales[1] + offsets[1]
+    for cell in (0.5, 1.7):
+        thin = GridThinner(cell)
+        assert np.array_equal(thin.select_raw(xi, yi, scales, offsets), thin.select(x, y))
+    assert np.array_equal(thin.select_raw(xi[:0], yi[:0], scales, offsets), np.arange(0))
+
+
+def test_the_reading_helpers_answer_as_their_plain_numpy_forms():
+    from plugin.core.io.las import _count_sources, _id_counts, _inside_any
+
+    rng = np.random.default_rng(9)
+    x, y = rng.uniform(0, 1000, 50_000), rng.uniform(0, 300, 50_000)
+    cases = [[(-5, -5, 2000, 100)], [(200, 100, 400, 250), (350, -10, 1200, 120)], [(2000, 0, 3000, 10)],
+             [(-1, -1, 1001, 301)], [(0, 0, 500, 300), (x.min(), y.min(), x.min(), y.max())]]
+    for boxes in cases:
+        plain = np.zeros(x.size, bool)
+        for x0, y0, x1, y1 in boxes:
+            plain |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+        assert np.array_equal(_inside_any(x, y, np.array(boxes, float)), plain), boxes
+    for ids in (np.full(1000, 7, np.uint16), rng.integers(0, 40, 1000).astype(np.uint16),
+                np.array([65535, 0, 65535], np.uint16)):
+        sources = np.zeros(1 << 16, np.int64)
+        _count_sources(sources, ids)
+        _count_sources(sources, ids[:10])
+        assert np.array_equal(sources, np.bincount(ids, minlength=1 << 16) + np.bincount(ids[:10], minlength=1 << 16))
+        got, plain = _id_counts(ids), np.unique(ids, return_counts=True)
+        assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(got, plain))
+    assert all(np.array_equal(a, b) for a, b in zip(_id_counts(np.array([3, 1, 3])), ([1, 3], [1, 2])))
+
+
 def test_grid_thinning_does_not_bias_a_flat_roof():
     """At 400 points per square metre, a flat roof 1 cm above a cell boundary keeps points whose
     height noise averages zero (cubes would keep the noise's lower tail below the boundary)."""

@@ -216,3 +216,28 @@ def test_laz_backend_for_an_old_laszip_file():
     assert lasio.laz_backends_for(path) == (laspy.LazBackend.Laszip,)
     with laspy.open(path, laz_backend=lasio.laz_backends_for(path)) as r:
         assert len(r.read().points) == 1065
+
+
+def test_far_from_by_cells_answers_as_every_point_queried():
+    """The near-trajectory check judges the points by cells first: the same mask as one query
+    per point, for points near, far, and just either side of the range."""
+    from scipy.spatial import cKDTree
+
+    from plugin.workflow.inputs import far_from
+
+    rng = np.random.default_rng(3)
+    track = np.column_stack([np.linspace(0.0, 30_000.0, 3000), np.zeros(3000)])
+    tree = cKDTree(track)
+    near = rng.uniform([-5000.0, -15_000.0], [35_000.0, 15_000.0], (50_000, 2))
+    edge = np.column_stack([rng.uniform(0.0, 30_000.0, 2000), rng.choice([-1.0, 1.0], 2000)
+                            * (1000.0 + rng.uniform(-30.0, 30.0, 2000))])
+    far = rng.uniform([-5000.0, 30_000.0], [35_000.0, 40_000.0], (500, 2))
+    for xy, max_range in ((np.vstack([near, edge, far]), 20_000.0), (edge, 1000.0), (far, 20_000.0)):
+        d, _ = tree.query(xy, distance_upper_bound=max_range)
+        expected = ~np.isfinite(d)
+        for cell_m in (500.0, 2.0):       # few cells (a table) and many (sorted)
+            assert np.array_equal(far_from(tree, xy[:, 0], xy[:, 1], max_range, cell_m), expected)
+    assert far_from(tree, far[:, 0], far[:, 1], 20_000.0).all()
+    assert 0 < far_from(tree, edge[:, 0], edge[:, 1], 1000.0).sum() < edge.shape[0]
+    spread = np.array([[0.0, 0.0], [1e12, 1e12]])      # far-flung: every point queried
+    assert far_from(tree, spread[:, 0], spread[:, 1], 20_000.0).tolist() == [False, True]

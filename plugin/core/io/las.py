@@ -580,16 +580,13 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                     rows = at[lo:hi] - pos
                     chunk = _take(chunk, rows)
                 if sources is not None:
-                    sources += np.bincount(np.asarray(chunk.point_source_id), minlength=1 << 16)
+                    _count_sources(sources, np.asarray(chunk.point_source_id))
                 if thin is not None:
                     rows = thin.select_raw(chunk.X, chunk.Y, scales, offsets)
                     if boxes is not None:
                         x = np.asarray(chunk.X[rows]) * scales[0] + offsets[0]
                         y = np.asarray(chunk.Y[rows]) * scales[1] + offsets[1]
-                        inside = np.zeros(rows.size, bool)
-                        for x0, y0, x1, y1 in boxes:
-                            inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
-                        rows = rows[inside]
+                        rows = rows[_inside_any(x, y, boxes)]
                     t = np.asarray(chunk.gps_time)
                     rows = _with_rows(rows, (int(np.argmin(t)), int(np.argmax(t))))
                     chunk = _take(chunk, rows)
@@ -605,6 +602,40 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                        f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
     if pos != n:
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
+
+
+def _inside_any(x, y, boxes):
+    """Mask of the points inside at least one of ``boxes`` (K, 4: xmin, ymin, xmax, ymax, edges
+    included); a box's side beyond all the points is not compared (parallel strips' boxes span
+    each other's length)."""
+    if not x.size:
+        return np.zeros(0, bool)
+    lo, hi = (float(x.min()), float(y.min())), (float(x.max()), float(y.max()))
+    inside = None
+    for x0, y0, x1, y1 in boxes:
+        if x0 > hi[0] or x1 < lo[0] or y0 > hi[1] or y1 < lo[1]:
+            continue                              # no point inside
+        box = None
+        for v, a, b, vlo, vhi in ((x, x0, x1, lo[0], hi[0]), (y, y0, y1, lo[1], hi[1])):
+            for cond, needed in ((np.greater_equal, a > vlo), (np.less_equal, b < vhi)):
+                if not needed:
+                    continue
+                c = cond(v, a if cond is np.greater_equal else b)
+                box = c if box is None else np.logical_and(box, c, out=box)
+        if box is None:                           # the box holds every point
+            return np.ones(x.size, bool)
+        inside = box if inside is None else np.logical_or(inside, box, out=inside)
+    return inside if inside is not None else np.zeros(x.size, bool)
+
+
+def _count_sources(sources, ids):
+    """Add the points per point_source_id of ``ids`` to ``sources`` (65536 counts): a strip's
+    chunk mostly holds one id, counted without a pass of bincount over the table."""
+    lo, hi = int(ids.min()), int(ids.max())
+    if lo == hi:
+        sources[lo] += ids.size
+    else:
+        sources[:hi + 1] += np.bincount(ids, minlength=hi + 1)
 
 
 def _arrays(chunk, scaled, which):
@@ -668,7 +699,8 @@ def _read_thinned(info, progress, chunk_size, thin, boxes=None):
         arrays["index"] = rows.astype(np.int64) + pos
         parts.append(arrays)
     ids = np.flatnonzero(sources)
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, dict(zip(ids.tolist(),
+    return {key: np.concatenate([p[key] for p in parts]) if len(parts) > 1 else parts[0][key]
+            for key in parts[0]}, dict(zip(ids.tolist(),
                                                                                      sources[ids].tolist()))
 
 
@@ -705,6 +737,14 @@ def _read_pdal(info, progress):
     progress.update(1.0, f"read {os.path.basename(info.path)}")
     progress.check()
     return out
+
+
+def load_reader():
+    """Import what reading needs (laspy with its LAZ and GeoTIFF parts, GDAL's osr for the
+    CRSs: 0.2-0.5 s on a fresh process) ahead of the reading, so that a caller timing the
+    reading keeps this start-up apart."""
+    import laspy  # noqa: F401
+    from osgeo import osr  # noqa: F401
 
 
 def _backend(backend):
@@ -922,7 +962,7 @@ def divide(strip, split_by_point_source=False, split_by_time_gap_s=None):
     ``strip.info.warnings``."""
     info = strip.info
     psid = strip.point_source if strip.point_source is not None else np.zeros(strip.n, np.uint16)
-    ids, counts = np.unique(psid, return_counts=True)
+    ids, counts = _id_counts(psid)
     gap = split_by_time_gap_s
     zero_ids = ids.size == 1 and int(ids[0]) == 0
     if gap and zero_ids and split_by_point_source is not True:
@@ -947,6 +987,15 @@ def divide(strip, split_by_point_source=False, split_by_time_gap_s=None):
         info.warnings.append(f"{strip.path}: holds {lines.size} point source ids ({_id_list(lines)}) but is "
                              "taken as one strip, as asked (--split-by-point-source splits it)")
     return [strip]
+
+
+def _id_counts(psid):
+    """np.unique(psid, return_counts=True), by a count table for LAS's 16-bit ids (no sort)."""
+    if psid.size and psid.dtype.kind in "ui" and psid.dtype.itemsize <= 2:
+        counts = np.bincount(psid)
+        ids = np.flatnonzero(counts)
+        return ids.astype(psid.dtype), counts[ids]
+    return np.unique(psid, return_counts=True)
 
 
 def _id_list(ids, most=8):

@@ -33,19 +33,28 @@ class GridThinner:
         n = int(np.size(x))
         if n == 0 or not self.cell_m > 0:
             return np.arange(n)
-        inv = 1.0 / float(self.cell_m)
-        cells = []
-        for v in (x, y):
-            f = np.floor(np.asarray(v, dtype=float) * inv)
-            f -= f.min()
-            cells.append(f)
-        return _one_per_cell(*cells)
+        return _one_per_cell(*(self._cells(np.array(v, dtype=float)) for v in (x, y)))
 
     def select_raw(self, xi, yi, scales, offsets):
         """:meth:`select` on a LAS chunk's integer coordinates (coordinate = integer * scale +
         offset), before any other field of the chunk is decoded (the heights are not needed:
         columns)."""
-        return self.select(*(np.asarray(v) * sc + off for v, sc, off in zip((xi, yi), scales, offsets)))
+        n = int(np.size(xi))
+        if n == 0 or not self.cell_m > 0:
+            return np.arange(n)
+        cells = []
+        for v, sc, off in zip((xi, yi), scales, offsets):
+            f = np.multiply(v, float(sc))        # float64, then in place: the same values as x, y
+            f += off
+            cells.append(self._cells(f))
+        return _one_per_cell(*cells)
+
+    def _cells(self, f):
+        """The cell numbers of coordinates ``f`` (a float64 array, overwritten) less their smallest."""
+        f *= 1.0 / float(self.cell_m)
+        np.floor(f, out=f)
+        f -= f.min()
+        return f
 
 
 def _one_per_cell(fx, fy):
@@ -56,7 +65,7 @@ def _one_per_cell(fx, fy):
     if nx * ny <= MAX_TABLE_PER_POINT * n and nx * ny < 2 ** 31:
         key = fx.astype(np.int32)
         key *= ny
-        key += fy.astype(np.int32)
+        np.add(key, fy, out=key, casting="unsafe")      # whole numbers: exact
         owner = np.empty(nx * ny, np.int32)
         idx = np.arange(n, dtype=np.int32)
         owner[key] = idx                 # the last point of each cell owns it
