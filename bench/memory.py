@@ -74,17 +74,31 @@ def _block_flight(work, n_strips, points_per_strip, density=20.0, workers=2):
                                "n_buildings": int(area / 2500.0), "n_patches": int(area / 40000.0) + 2})
 
 
-def laspy_read_s(paths):
-    """Seconds of a plain laspy read of the files (the points and their scaled coordinates)."""
-    import laspy
+_FLOOR_SCRIPT = """
+import sys, time
+import laspy
+import numpy as np
+t = time.perf_counter()
+for path in sys.argv[1:]:
+    las = laspy.read(path)
+    for a in (las.x, las.y, las.z, las.gps_time):
+        np.asarray(a)
+    del las
+print(time.perf_counter() - t)
+"""
 
-    t = time.perf_counter()
-    for path in paths:
-        las = laspy.read(path)
-        for a in (las.x, las.y, las.z, las.gps_time):
-            np.asarray(a)
-        del las
-    return time.perf_counter() - t
+
+def laspy_read_s(paths):
+    """Seconds of a plain laspy read of the files (the points and their scaled coordinates) in
+    a new process, as calibrate reads them, laspy's import apart (calibrate's ``read_strips_s``
+    leaves its imports out too): a process that has read before reads faster (its memory is
+    mapped), which made the floor 0.04 s or 0.13 s for the same files."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FLOOR_SCRIPT, *map(os.fspath, paths)], check=True,
+                         capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def _calibrate(sim, work, tag):
