@@ -228,6 +228,19 @@ def trajectory_residuals(sim, doc):
     return {"source": source, "true_rms": np.sqrt(true_sq / n).tolist(), "residual_rms": np.sqrt(res_sq / n).tolist()}
 
 
+def mean_attitude_error(sim, samples=400):
+    """The flight's mean error of the recorded roll, pitch and heading (deg; measured minus true,
+    over each strip's time, the strips weighted by their points). A rotation of the body that
+    lasts the whole flight: the data see it as a bore-sight, which it shifts by minus this mean
+    (the tie planes cannot tell the two apart; only the trajectory priors share it out)."""
+    from plugin.core.sim.flight import line_errors
+
+    lines = sim.truth_data["flight_lines"]
+    means = [line_errors(ln, np.linspace(ln["t_start"], ln["t_end"], samples))[:, 3:].mean(axis=0) for ln in lines]
+    w = np.array([ln["n_points"] for ln in lines], dtype=float)
+    return (np.asarray(means) * w[:, None]).sum(axis=0) / max(w.sum(), 1.0)
+
+
 # --- the reference solver on StripCal's tie planes ------------------------------------------------
 def match_planes(doc, sim, max_angle_deg=1.0, max_offset_m=0.5):
     """Truth plane ids of calibration.json's tie planes (normal and offset in StripCal's frame,
@@ -324,7 +337,8 @@ def run_seed(work, seed, kind, sizes, keep=False):
         row.update({"estimates": estimates(doc, truth), "sigma0": doc.get("sigma0"), "n_planes": doc.get("n_planes"),
                     "n_obs": doc.get("n_points"), "converged": doc.get("converged"),
                     "warnings": list(doc.get("warnings", [])), "rms": strip_rms(sim, out),
-                    "trajectory": trajectory_residuals(sim, doc)})
+                    "trajectory": trajectory_residuals(sim, doc),
+                    "attitude_mean_deg": mean_attitude_error(sim).tolist()})
         if kind in COMPARISONS:
             matched = match_planes(doc, sim)
             row["reference"] = reference_solution(sim, matched, seed)
@@ -371,6 +385,12 @@ def summarize(rows):
         row["z_rms_ok"] = row["rms_z"] is not None and TARGETS["z_rms"][0] <= row["rms_z"] <= TARGETS["z_rms"][1]
         if p in BORESIGHT:
             row["within_target"] = int(np.sum(np.abs(err) <= TARGETS["boresight_deg"]))
+            with_mean = [(r["estimates"][p]["error"], r["attitude_mean_deg"][BORESIGHT.index(p)]) for r in ok
+                         if p in r["estimates"] and r.get("attitude_mean_deg") is not None]
+            if len(with_mean) >= 2:
+                e, m = np.array(with_mean).T
+                row["attitude_mean"] = {"n": int(e.size), "rms_mean_deg": _rms(m), "correlation": float(np.corrcoef(e, m)[0, 1]),
+                                        "rms_error_less_mean_deg": _rms(e + m)}
         if p == "range_bias_m":
             for label, want in (("with_control", True), ("without_control", False)):
                 ee = [r["estimates"][p] for r in ok if p in r["estimates"] and (r["control_planes"] > 0) == want]
@@ -480,6 +500,13 @@ def markdown(doc):
                       f"{_f(v)} {'m' if i < 3 else 'deg'}" for i, v in enumerate(tr["true_rms"])) + " |",
                   "| Left after StripCal's correction | " + " | ".join(
                       f"{_f(v)} {'m' if i < 3 else 'deg'}" for i, v in enumerate(tr["residual_rms"])) + " |"]
+    att = {p: r["attitude_mean"] for p, r in s["parameters"].items() if r.get("attitude_mean")}
+    if att:
+        lines += ["", "| Bore-sight error and the flight's mean attitude error (deg) | RMS error | RMS mean error of "
+                  "the recorded attitude | Correlation | RMS of error + mean (the rest) |", "|---|---|---|---|---|"]
+        for p, a in att.items():
+            lines.append(f"| {p} | {_f(s['parameters'][p]['rms_error'])} | {_f(a['rms_mean_deg'])} | "
+                         f"{a['correlation']:+.2f} | {_f(a['rms_error_less_mean_deg'])} |")
     cc = s["constant_comparison"]
     if cc:
         lines += ["", "| Constant trajectory errors only | Seeds | StripCal RMS error | Point-to-plane RMS error "

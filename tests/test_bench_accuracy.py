@@ -37,6 +37,7 @@ def test_a_seed_is_simulated_calibrated_and_compared(rows):
         assert rms["true_parameters"] < rms["delivered"] and rms["corrected"] < rms["delivered"]
         assert rms["ratio"] == pytest.approx(rms["corrected"] / rms["true_parameters"])
         assert len(r["trajectory"]["true_rms"]) == 6 and len(r["trajectory"]["residual_rms"]) == 6
+        assert len(r["attitude_mean_deg"]) == 3 and np.all(np.isfinite(r["attitude_mean_deg"]))
     assert real["control_planes"] == accuracy.CONTROL_PLANES
     assert const["control_planes"] == 0 and "reference" not in real
     ref = const["reference"]
@@ -61,6 +62,12 @@ def test_the_table_has_every_column(rows, tmp_path):
                 "True calibration alone", "StripCal's corrected strips", "Left after StripCal's correction",
                 "Point-to-plane RMS error", "Targets met"):
         assert row in text
+    # the flight's mean attitude error beside the bore-sight's (two realistic seeds: a correlation)
+    two = accuracy.summarize([rows[0], dict(rows[0], seed=1003, attitude_mean_deg=[0.001, -0.002, 0.0005])])
+    a = two["parameters"]["boresight_roll_deg"]["attitude_mean"]
+    e, m = rows[0]["estimates"]["boresight_roll_deg"]["error"], rows[0]["attitude_mean_deg"][0]
+    assert a["n"] == 2 and a["rms_error_less_mean_deg"] == pytest.approx(np.sqrt(((e + m) ** 2 + (e + 0.001) ** 2) / 2))
+    assert "the flight's mean attitude error" in accuracy.markdown(dict(doc, summary=two))
     assert set(summary["met"]) == {"boresight_within_0.002deg", "boresight_within_4sigma", "rms_z_0.65_to_1.5",
                                    "range_bias_1cm_with_control", "corrected_no_further_than_truth",
                                    "constant_errors_no_worse_than_reference"}
