@@ -239,8 +239,9 @@ def stochastic_notes(res):
                      "0.8-1.25 or one group disagrees with the rest.")
     if res.datum is not None:
         notes.append(res.datum.summary)
-    if res.range_bias_note:
-        notes.append(res.range_bias_note[0].upper() + res.range_bias_note[1:] + ".")
+    for note in (res.range_bias_note, res.boresight_note):
+        if note:
+            notes.append(note[0].upper() + note[1:] + ".")
     return notes
 
 

@@ -265,3 +265,23 @@ def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajec
     _, _, good = wandering
     assert not range_bias_rests_on_priors(good.range_bias_sigma_tie_planes, good.sigmas["range_bias"])
     assert not [w for w in good.warnings if w.startswith("range_bias rests")] and range_bias_rows(good) == []
+
+
+def test_the_result_says_the_bore_sight_rests_on_the_trajectory_attitude_accuracy(wandering):
+    """A rotation of the body held through the flight is a bore-sight to the tie planes: the
+    planes alone hardly determine the angles, the trajectory's stated attitude accuracy does,
+    and the result says so with the mean attitude error that accuracy allows."""
+    from plugin.core.adjustment.solve import PRIOR_RELIANCE
+
+    _, _, res = wandering
+    note = res.boresight_note
+    assert note and note.startswith("the bore-sight rests on the trajectory's attitude accuracy")
+    for name in ("roll", "pitch", "heading"):
+        s_now = float(note.split(f"{name} +-")[1].split(" deg")[0])
+        s_alone = float(note.split(f"{name} +-")[1].split("the tie planes alone +-")[1].split(")")[0])
+        allowed = float(note.split(f"{name} of +-")[1].split(" deg")[0])
+        assert s_now == pytest.approx(math.degrees(res.sigmas[f"boresight_{name}"]), abs=1e-4)
+        assert s_alone > PRIOR_RELIANCE * s_now
+        # the bore-sight is about as uncertain as the flight's mean attitude error under the priors
+        assert 0.3 * allowed < s_now < 1.5 * allowed, (name, s_now, allowed)
+    assert res.to_dict()["boresight_note"] == note

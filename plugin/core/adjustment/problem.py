@@ -307,6 +307,7 @@ class AdjustmentResult:
     datum: Datum | None = None
     range_bias_note: str | None = None
     range_bias_sigma_tie_planes: float | None = None   # m: its sigma with the trajectory priors ten times looser
+    boresight_note: str | None = None     # when the bore-sight rests on the trajectory's attitude priors
     notes: list = field(default_factory=list)
 
     @property
@@ -371,6 +372,7 @@ class AdjustmentResult:
             "datum": self.datum.to_dict() if self.datum else None,
             "range_bias_note": self.range_bias_note,
             "range_bias_sigma_tie_planes_m": _finite_or_none(self.range_bias_sigma_tie_planes),
+            "boresight_note": self.boresight_note,
             "correlation": {"names": list(self.names), "matrix": np.round(self.correlation, 6).tolist()},
             "high_correlations": _high_correlations(self.names, self.correlation, 0.9),
             "iterations": int(self.iterations), "converged": bool(self.converged), "rounds": int(self.rounds),

@@ -333,7 +333,13 @@ def adjust(problem, options=None, progress=None):
         if pt_["flagged"]:
             warnings.append(f"plane {pt_['plane_id']}: {pt_['flag_reason']}")
     datum = _datum_report(D, st, it, Ts, sigma0)
-    rb_note, rb_warning, rb_data = _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options)
+    lin, loose_sigmas = None, None
+    if "range_bias" in sigmas or (D.priors and any(n in sigmas for n, _ in _BORESIGHT)):
+        lin = _linearize(D, st, cal)      # neither the priors' factors nor the planes' kinds enter it
+        lin.w = lin.f
+        loose_sigmas = _sigmas_of(D, _loose(st), cal, Ts, lin, it.W, sigma0) if D.priors else None
+    rb_note, rb_warning, rb_data = _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, lin, loose_sigmas)
+    bs_note = _boresight_note(D, st, sigmas, loose_sigmas)
     if rb_warning:
         warnings.insert(lead, rb_warning)
     rejected = ~st.active
@@ -354,7 +360,7 @@ def adjust(problem, options=None, progress=None):
         n_points=int(st.active.sum()), n_planes=int(np.sum(np.bincount(D.plane[st.active], minlength=D.n_planes) > 0)),
         n_rejected=int(rejected.sum()), rounds=rnd, strip_names=list(D.strip_names), point_plane=_unsort(D, D.plane),
         point_strip=_unsort(D, D.strip), variance_components=comps, sigma0_apriori_model=sigma0_apriori,
-        datum=datum, range_bias_note=rb_note, range_bias_sigma_tie_planes=rb_data,
+        datum=datum, range_bias_note=rb_note, range_bias_sigma_tie_planes=rb_data, boresight_note=bs_note,
         notes=est.messages + [n for n in dnotes + lay.notes if n not in est.messages])
     progress.update(1.0, f"adjustment done: sigma0 {sigma0:.3f}, {res.n_rejected} points rejected")
     return res
@@ -490,9 +496,10 @@ def range_bias_rests_on_priors(sigma_tie_planes, sigma):
     return sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > PRIOR_RELIANCE * sigma
 
 
-def _sigma_of(D, st, cal, Ts, lin, W, sigma0, name):
-    """sigma of calibration parameter ``name`` for the problem D at the state st (its priors and
-    variance factors) from the linearisation ``lin`` at st and the weights W."""
+def _sigmas_of(D, st, cal, Ts, lin, W, sigma0):
+    """{name: sigma} of the calibration parameters for the problem D at the state st (its priors
+    and variance factors) from the linearisation ``lin`` at st and the weights W; None when the
+    normal equations are singular."""
     ne = _normals(D, st, lin, cal, W)
     N, r = ne.N, np.zeros(ne.m)
     _add_priors(D, cal, st, N, r)
@@ -503,25 +510,75 @@ def _sigma_of(D, st, cal, Ts, lin, W, sigma0, name):
         Q = np.linalg.inv(N)
     except np.linalg.LinAlgError:
         return None
-    c = [PARAMETERS[i] for i in cal].index(name)
-    return sigma0 * math.sqrt(max(Q[c, c], 0.0))
+    return {PARAMETERS[i]: sigma0 * math.sqrt(max(Q[c, c], 0.0)) for c, i in enumerate(cal)}
 
 
-def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, options):
-    """How well the range bias is determined (by the tie planes alone and with the trajectory
-    priors), without control what one surveyed plane would bring; and a warning when it rests
-    on the trajectory priors. Returns (note or None, warning or None, the tie planes' sigma or
-    None)."""
+def _sigma_of(D, st, cal, Ts, lin, W, sigma0, name):
+    """sigma of calibration parameter ``name`` (see :func:`_sigmas_of`)."""
+    got = _sigmas_of(D, st, cal, Ts, lin, W, sigma0)
+    return None if got is None else got[name]
+
+
+def _loose(st):
+    """The state with the trajectory priors 100 times looser in variance: what the tie planes
+    alone determine."""
+    return dataclasses.replace(st, prior_factor=st.prior_factor * 100.0)
+
+
+_BORESIGHT = (("boresight_roll", 3), ("boresight_pitch", 4), ("boresight_heading", 5))
+
+
+def mean_attitude_sigmas(D, st):
+    """{component: sigma (rad)} of the mean over all knots of each attitude correction under its
+    prior (the trajectory's stated accuracy, with its variance factors): the error of the
+    recorded attitude over the whole flight that a bore-sight absorbs."""
+    out = {}
+    for pb in D.priors:
+        if pb.kind != 1:
+            continue
+        C = pb.covariance(st.prior_factor)
+        w = np.full(C.shape[0], 1.0 / C.shape[0])
+        out[pb.component] = math.sqrt(max(float(w @ C @ w), 0.0))
+    return out
+
+
+def _boresight_note(D, st, sigmas, loose_sigmas):
+    """How far the bore-sight angles rest on the trajectory's attitude priors: a rotation of the
+    body that lasts the whole flight moves the points as a bore-sight does, so the tie planes
+    see only their sum; where the planes alone (the priors 100 times looser) determine an angle
+    more than PRIOR_RELIANCE times less well, the note says so and gives the mean attitude
+    error the trajectory's accuracy allows. None when no angle rests on them."""
+    if not D.priors or not loose_sigmas:
+        return None
+    mean = mean_attitude_sigmas(D, st)
+    held = [(name.split("_")[1], sigmas[name], loose_sigmas[name], mean[c]) for name, c in _BORESIGHT
+            if sigmas.get(name) and loose_sigmas.get(name) and c in mean
+            and loose_sigmas[name] > PRIOR_RELIANCE * sigmas[name]]
+    if not held:
+        return None
+    deg = math.degrees
+    return ("the bore-sight rests on the trajectory's attitude accuracy: "
+            + ", ".join(f"{a} +-{deg(s):.4f} deg (the tie planes alone +-{deg(sa):.4f})" for a, s, sa, _ in held)
+            + "; that accuracy allows a mean error of the recorded "
+            + ", ".join(f"{a} of +-{deg(m):.4f} deg" for a, _, _, m in held)
+            + " over the flight, which the tie planes cannot tell from a bore-sight (a rotation of the body held "
+            "through the flight moves the points as one does): more lines flown over a longer time, or a trajectory "
+            "of better attitude accuracy, bring the bore-sight closer")
+
+
+def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, lin, loose_sigmas):
+    """How well the range bias is determined (by the tie planes alone, ``loose_sigmas``, and with
+    the trajectory priors), without control what one surveyed plane would bring; and a warning
+    when it rests on the trajectory priors. ``lin``: the linearisation at st. Returns (note or
+    None, warning or None, the tie planes' sigma or None)."""
     if "range_bias" not in sigmas:
         return None, None, None
     have = bool(np.any(D.planes.kind != 0))
     s_now = sigmas["range_bias"]
-    s_data, warning, loose = None, None, None
-    lin = _linearize(D, st, cal)      # neither the priors' factors nor the planes' kinds enter it
-    lin.w = lin.f
-    if D.priors:
-        loose = dataclasses.replace(st, prior_factor=st.prior_factor * 100.0)
-        s_data = _sigma_of(D, loose, cal, Ts, lin, it.W, sigma0, "range_bias")
+    s_data, warning = None, None
+    loose = _loose(st) if D.priors else None
+    if loose_sigmas:
+        s_data = loose_sigmas.get("range_bias")
     alone = "" if s_data is None else f" (the tie planes alone: {100 * s_data:.2f} cm; the rest from the trajectory priors)"
     if range_bias_rests_on_priors(s_data, s_now):
         warning = (f"range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it "

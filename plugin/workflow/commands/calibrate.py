@@ -174,6 +174,7 @@ def calibrate_inputs(cfg, inputs, progress, timings):
         "variance_components": [v.to_dict() for v in result.variance_components],
         "range_bias_note": result.range_bias_note,
         "range_bias_sigma_tie_planes_m": result.range_bias_sigma_tie_planes,
+        "boresight_note": result.boresight_note,
         "inputs": {"files": inputs.files, "strips": [strip_json(s, o) for s, o in zip(inputs.strips, points)],
                    "crs_wkt": inputs.crs.wkt},
         "config": cfg,
@@ -313,6 +314,8 @@ def summary(result):
         lines.append(cal["datum"]["summary"])
     if cal.get("range_bias_note"):
         lines.append(cal["range_bias_note"])
+    if cal.get("boresight_note"):
+        lines.append(cal["boresight_note"])
     warnings = result.get("warnings", [])
     plane_w = [w for w in warnings if w.startswith("plane ")]
     for w in warnings:
