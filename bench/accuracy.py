@@ -389,8 +389,8 @@ def summarize(rows):
                          if p in r["estimates"] and r.get("attitude_mean_deg") is not None]
             if len(with_mean) >= 2:
                 e, m = np.array(with_mean).T
-                row["attitude_mean"] = {"n": int(e.size), "rms_mean_deg": _rms(m), "correlation": float(np.corrcoef(e, m)[0, 1]),
-                                        "rms_error_less_mean_deg": _rms(e + m)}
+                row["attitude_mean"] = {"n": int(e.size), "rms_mean_deg": _rms(m),
+                                        "correlation": float(np.corrcoef(e, m)[0, 1]), "rms_error_less_mean_deg": _rms(e + m)}
         if p == "range_bias_m":
             for label, want in (("with_control", True), ("without_control", False)):
                 ee = [r["estimates"][p] for r in ok if p in r["estimates"] and (r["control_planes"] > 0) == want]

@@ -404,7 +404,7 @@ def markdown(doc):
     lines += ["", "Ratios: correction = copy time / correction time; adjustment = time linearly extrapolated "
               "from the smallest size / measured; planes = Open3D time / StripCal time; RSS = limit / peak; "
               "planes by density = recall / recall at 4 pts/m2; calibrate = laspy read time / calibrate's "
-              "reading of the strips (thinning included; both without the import of laspy, 0.2-0.5 s once per process)."]
+              "reading of the strips (thinning included; both in a new process, without laspy's import)."]
     return "\n".join(lines) + "\n"
 
 

@@ -606,26 +606,21 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
 
 def _inside_any(x, y, boxes):
     """Mask of the points inside at least one of ``boxes`` (K, 4: xmin, ymin, xmax, ymax, edges
-    included); a box's side beyond all the points is not compared (parallel strips' boxes span
-    each other's length)."""
+    included)."""
+    inside = np.zeros(x.size, bool)
     if not x.size:
-        return np.zeros(0, bool)
-    lo, hi = (float(x.min()), float(y.min())), (float(x.max()), float(y.max()))
-    inside = None
+        return inside
+    xlo, xhi, ylo, yhi = x.min(), x.max(), y.min(), y.max()
     for x0, y0, x1, y1 in boxes:
-        if x0 > hi[0] or x1 < lo[0] or y0 > hi[1] or y1 < lo[1]:
-            continue                              # no point inside
-        box = None
-        for v, a, b, vlo, vhi in ((x, x0, x1, lo[0], hi[0]), (y, y0, y1, lo[1], hi[1])):
-            for cond, needed in ((np.greater_equal, a > vlo), (np.less_equal, b < vhi)):
-                if not needed:
-                    continue
-                c = cond(v, a if cond is np.greater_equal else b)
-                box = c if box is None else np.logical_and(box, c, out=box)
-        if box is None:                           # the box holds every point
-            return np.ones(x.size, bool)
-        inside = box if inside is None else np.logical_or(inside, box, out=inside)
-    return inside if inside is not None else np.zeros(x.size, bool)
+        if x0 > xhi or x1 < xlo or y0 > yhi or y1 < ylo:
+            continue                                  # holds no point
+        box = np.ones(x.size, bool)
+        for v, test, edge, cuts in ((x, np.greater_equal, x0, x0 > xlo), (x, np.less_equal, x1, x1 < xhi),
+                                    (y, np.greater_equal, y0, y0 > ylo), (y, np.less_equal, y1, y1 < yhi)):
+            if cuts:        # a side beyond every point is not compared (parallel strips' boxes span their length)
+                box &= test(v, edge)
+        inside |= box
+    return inside
 
 
 def _count_sources(sources, ids):
@@ -699,9 +694,8 @@ def _read_thinned(info, progress, chunk_size, thin, boxes=None):
         arrays["index"] = rows.astype(np.int64) + pos
         parts.append(arrays)
     ids = np.flatnonzero(sources)
-    return {key: np.concatenate([p[key] for p in parts]) if len(parts) > 1 else parts[0][key]
-            for key in parts[0]}, dict(zip(ids.tolist(),
-                                                                                     sources[ids].tolist()))
+    arrays = {key: np.concatenate([p[key] for p in parts]) if len(parts) > 1 else parts[0][key] for key in parts[0]}
+    return arrays, dict(zip(ids.tolist(), sources[ids].tolist()))
 
 
 def _read_pdal(info, progress):
