@@ -206,11 +206,18 @@ def fit_plane(points):
 
 def _scatter(points, labels, n_labels):
     """Per-label count, mean (n_labels, 3) and packed scatter (n_labels, 6): two passes."""
+    return _scatter_columns([np.array(points[:, c], dtype=float) for c in range(3)], labels, n_labels)
+
+
+def _scatter_columns(cols, labels, n_labels):
+    """:func:`_scatter` of the points as three float64 columns, which it overwrites (with the
+    points less their label's mean): the temporaries of one coordinate at a time."""
     cnt = np.bincount(labels, minlength=n_labels).astype(float)
     safe = np.maximum(cnt, 1.0)
-    mu = np.stack([np.bincount(labels, points[:, c], n_labels) for c in range(3)], axis=1) / safe[:, None]
-    q = points - mu[labels]
-    m = np.stack([np.bincount(labels, q[:, i] * q[:, j], n_labels) for i, j in _PAIRS], axis=1)
+    mu = np.stack([np.bincount(labels, c, n_labels) for c in cols], axis=1) / safe[:, None]
+    for k, c in enumerate(cols):
+        c -= mu[labels, k]
+    m = np.stack([np.bincount(labels, cols[i] * cols[j], n_labels) for i, j in _PAIRS], axis=1)
     return cnt, mu, m
 
 

@@ -9,6 +9,7 @@ from .model import (
     _f_crit,
     _quad,
     _scatter,
+    _scatter_columns,
     orient,
     plane_basis,
     sigma_d2,
@@ -17,9 +18,13 @@ from .model import (
 )
 
 
-#: points per block of the neighbour query and of the growth test (bounded temporaries)
+#: points per block of the neighbour query and of the growth test (bounded temporaries: the
+#: test's come to about 250 bytes a point)
 NB_BLOCK = 131072
-TEST_BLOCK = 262144
+TEST_BLOCK = 65536
+#: frontier points whose neighbours are gathered at once in the growth (bounds its temporaries:
+#: a frontier of a million points has some fifteen million neighbours)
+FRONTIER_SLICE = 65536
 
 
 # --- per-strip segmentation ------------------------------------------------------------------
@@ -233,20 +238,44 @@ class _StripSegmenter:
             ok[two[better]] = True
         return r, t, ok
 
+    def _frontier_candidates(self, label, frontier):
+        """:meth:`_candidates` of the free neighbours of ``frontier`` (proposed by the frontier
+        points' regions), in slices of FRONTIER_SLICE frontier points: each slice's distinct
+        candidates with their first and last proposer, then the same over the slices' lists in
+        order (the first proposer of a point is that of the earliest slice holding it, the last
+        that of the latest): the result of one pass over all, without its frontier x k arrays."""
+        kcols = self.nb.shape[1]
+        parts = []
+        for s in range(0, frontier.size, FRONTIER_SLICE):
+            f = frontier[s:s + FRONTIER_SLICE]
+            cj = self.nb[f, 1:].ravel()
+            cr = np.repeat(label[f], kcols - 1)
+            free = label[cj] < 0
+            cj, cr = cj[free], cr[free]
+            if cj.size:
+                parts.append(self._candidates(cj, cr))
+        if len(parts) <= 1:
+            return parts[0] if parts else None
+        cj = np.concatenate([p[0] for p in parts])
+        last_r = np.concatenate([p[1] for p in parts])
+        first_r = np.concatenate([p[2] for p in parts])
+        ar = np.arange(cj.size, dtype=np.int32)
+        self._pos[cj] = ar
+        last = np.flatnonzero(self._pos[cj] == ar)
+        self._pos[cj[::-1]] = ar[::-1]
+        j = cj[last]
+        return j, last_r[last], first_r[self._pos[j]]
+
     def grow(self, reg, label, frontier, frac=(0.5, 0.7)):
         """Multi-region ring growth from ``frontier`` points until no region can grow."""
-        kcols = self.nb.shape[1]
         self._pos = np.zeros(label.size, np.int32)
         rounds = 0
         while frontier.size and rounds < self.p.max_rounds:
             rounds += 1
-            cj = self.nb[frontier, 1:].ravel()
-            cr = np.repeat(label[frontier], kcols - 1)
-            free = label[cj] < 0
-            cj, cr = cj[free], cr[free]
-            if cj.size == 0:
+            got = self._frontier_candidates(label, frontier)
+            if got is None:
                 break
-            j, r1, r2 = self._candidates(cj, cr)
+            j, r1, r2 = got
             r, _, ok = self._test_best(j, r1, r2, reg)
             if not ok.any():
                 break
@@ -281,13 +310,17 @@ class _StripSegmenter:
 
     def regions(self, label, n_regions):
         """Exact moments of the labelled points."""
-        sel = label >= 0
-        cnt, mu, m = _scatter(self.P[sel], label[sel], n_regions)
+        sel = np.flatnonzero(label >= 0)
+        lab = label[sel]
+        cnt, mu, m = _scatter_columns([self.P[sel, c] for c in range(3)], lab, n_regions)
         if self.sig is None:
             sig2 = self.sig2_default[0]
-        else:
-            v = self._sig2(sel)
-            sig2 = np.stack([np.bincount(label[sel], v[:, c], n_regions) for c in range(3)], axis=1)
+        else:               # column by column: the temporaries of one coordinate at a time
+            sig2 = np.empty((n_regions, 3))
+            for c in range(3):
+                v = self.sig[sel, c].astype(float)
+                v *= v
+                sig2[:, c] = np.bincount(lab, v, n_regions)
             sig2 /= np.maximum(cnt, 1.0)[:, None]
         return _Regions(cnt, mu, m, sig2)
 
@@ -387,12 +420,16 @@ class _StripSegmenter:
         if keep.size == 0 or not (label >= 0).any():
             return np.full_like(label, -1), None
         lab = np.where((label >= 0) & keep[np.maximum(label, 0)], label, -1)
-        uniq, inv = np.unique(lab[lab >= 0], return_inverse=True)
+        used = lab >= 0
+        present = np.zeros(keep.size, bool)
+        present[lab[used]] = True
+        rank = (np.cumsum(present) - 1).astype(label.dtype)   # np.unique's inverse, without its sort
         out = np.full_like(lab, -1)
-        out[lab >= 0] = inv
-        if uniq.size == 0:
+        out[used] = rank[lab[used]]
+        n_kept = int(present.sum())
+        if n_kept == 0:
             return out, None
-        return out, self.regions(out, uniq.size)
+        return out, self.regions(out, n_kept)
 
     def boundary(self, reg, label):
         """Move boundary points to the adjacent plane they fit best."""
@@ -453,6 +490,7 @@ class _StripSegmenter:
                 break
             cut = curved[r] & (np.abs(g) > 0.5 * sd[r])
             label[j[cut]] = -1
+            del q, w, u, v, cols, g, cut, j, r     # the points' arrays go before the re-fit builds its own
             label, reg = self.compact(label, None)
             if reg is None:
                 break
