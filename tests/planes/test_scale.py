@@ -146,6 +146,24 @@ def test_plane_search_after_thinning_does_not_depend_on_the_density():
         assert found[80][f][0] <= max(2.0 * ang, 0.1) and found[80][f][1] <= 1.2 * s0
 
 
+def test_the_segmentation_in_slices_labels_as_in_one_pass(monkeypatch):
+    """The growth gathers its frontier's candidates in slices and tests in blocks (bounded
+    memory): with slices of a few hundred points the labels are those of the default slices."""
+    from plugin.core.planes import segment
+    from plugin.core.planes.model import PlaneParams
+    from plugin.core.progress import ensure
+
+    xyz = _scene(8)[0][0]
+    xyz = xyz[GridThinner(0.5).select(*xyz.T)]
+    sig = (0.015 + 0.02 * np.random.default_rng(4).random(xyz.shape)).astype(np.float32)
+    labels = []
+    for slice_, block in ((segment.FRONTIER_SLICE, segment.TEST_BLOCK), (300, 500)):
+        monkeypatch.setattr(segment, "FRONTIER_SLICE", slice_)
+        monkeypatch.setattr(segment, "TEST_BLOCK", block)
+        labels.append(segment._StripSegmenter(xyz, sig, PlaneParams(), ensure(None)).run()[0])
+    assert labels[0].max() >= 10 and np.array_equal(labels[0], labels[1])
+
+
 # --- too few planes ----------------------------------------------------------------------------------
 def _roof_regions(sim, path, count):
     """A GeoJSON of ``count`` roof faces' outlines (the truth's polygons) in the strips' CRS."""
