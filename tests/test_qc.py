@@ -38,6 +38,19 @@ def test_difference_stats_known_values():
     assert difference_stats([])["n_cells"] == 0 and np.isnan(difference_stats([])["mean_m"])
 
 
+def test_columns_give_the_raster_of_the_n_by_3_arrays(tmp_path):
+    from osgeo import gdal
+
+    rng = np.random.default_rng(6)
+    a = sloped(rng, 20_000, 500000, 500200, 5200000, 5200150)
+    b = sloped(rng, 20_000, 500050, 500250, 5200020, 5200170, dz=-0.05)
+    whole = height_difference(a, b, 2.0, tmp_path / "whole.tif", WKT)
+    cols = height_difference(tuple(a.T), tuple(b.T), 2.0, tmp_path / "cols.tif", WKT)
+    assert {k: v for k, v in whole.items() if k != "path"} == {k: v for k, v in cols.items() if k != "path"}
+    r = [gdal.Open(str(tmp_path / f)).ReadAsArray() for f in ("whole.tif", "cols.tif")]
+    assert np.array_equal(r[0], r[1], equal_nan=True)
+
+
 def test_offset_sloped_strips_give_their_offset(tmp_path):
     rng = np.random.default_rng(1)
     a = sloped(rng, 60_000, 500000, 500300, 5200000, 5200200)

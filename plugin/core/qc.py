@@ -123,8 +123,7 @@ class _Strip:
     centre) and z (relative to zref)."""
 
     def __init__(self, xyz, x0, ytop, cell, width, height, margin):
-        xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
-        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        x, y, z = _columns(xyz)
         fc, fr = np.floor((x - x0) / cell), np.floor((ytop - y) / cell)     # NaN for non-finite points
         keep = np.flatnonzero((fc >= -margin) & (fc < width + margin) & (fr >= -margin) & (fr < height + margin)
                               & np.isfinite(z))
@@ -230,13 +229,20 @@ def _band_heights(st, r0, nr, width, cell, min_points, max_rms_m, reject_k, roun
     return h[m - 1:m - 1 + nr, m - 1:m - 1 + width]
 
 
+def _columns(xyz):
+    """x, y, z (float arrays) of an (N, 3) array or of three arrays (no copy of the points)."""
+    if isinstance(xyz, (tuple, list)) and len(xyz) == 3:
+        return tuple(np.asarray(v, dtype=float).ravel() for v in xyz)
+    xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
+    return xyz[:, 0], xyz[:, 1], xyz[:, 2]
+
+
 def _grid(xyz_a, xyz_b, cell):
     def bounds(p):
-        p = np.asarray(p, dtype=float).reshape(-1, 3)
-        ok = np.isfinite(p).all(axis=1)
+        x, y, z = _columns(p)
+        ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
         if not ok.any():
             raise GeometryError("height difference: a strip has no finite points")
-        x, y = p[:, 0], p[:, 1]
         return (x.min(where=ok, initial=np.inf), y.min(where=ok, initial=np.inf),
                 x.max(where=ok, initial=-np.inf), y.max(where=ok, initial=-np.inf))
 
@@ -256,7 +262,8 @@ def height_difference(xyz_a, xyz_b, cell_size, out_tif, crs_wkt, progress=None, 
                       max_rms_m=0.2, reject_k=3.0, rounds=3):
     """GeoTIFF of strip a's local surface height minus strip b's, and its statistics.
 
-    xyz_a, xyz_b: (N, 3) coordinates in the strips' CRS (the same for both); cell_size in
+    xyz_a, xyz_b: (N, 3) coordinates in the strips' CRS (the same for both), or each the three
+    arrays x, y, z; cell_size in
     CRS units. Cells on a grid aligned to multiples of cell_size over the common extent.
     The raster (float32, nodata NaN, DEFLATE, the CRS when crs_wkt is given) is written to
     a hidden partial_path() and renamed when complete. Returns difference_stats() of the

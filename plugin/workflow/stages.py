@@ -742,8 +742,9 @@ def _units(crs_wkt, cfg):
 
 
 def _metric(strip, vunit_m):
-    """x, y in CRS units and z in metres (N, 3): height differences in metres whatever the unit."""
-    return np.column_stack([strip.x, strip.y, strip.z * vunit_m if vunit_m != 1.0 else strip.z])
+    """(x, y in CRS units, z in metres): height differences in metres whatever the unit; the
+    strip's own arrays (no copy) but for z in another unit."""
+    return strip.x, strip.y, strip.z * vunit_m if vunit_m != 1.0 else strip.z
 
 
 def overlap_sample(strips, cfg, cell_m=10.0, max_points=200_000):
