@@ -127,11 +127,11 @@ class _Strip:
         fc, fr = np.floor((x - x0) / cell), np.floor((ytop - y) / cell)     # NaN for non-finite points
         keep = np.flatnonzero((fc >= -margin) & (fc < width + margin) & (fr >= -margin) & (fr < height + margin)
                               & np.isfinite(z))
-        row = fr[keep].astype(np.int64)
+        row = fr[keep].astype(np.int32)          # rows and columns of a grid: int32 (k stays in a band)
         del fc, fr
         keep = keep[np.argsort(row, kind="stable")]       # the points by row, in file order within a row
         self.row = np.sort(row, kind="stable")
-        self.col = np.floor((x[keep] - x0) / cell).astype(np.int64)
+        self.col = np.floor((x[keep] - x0) / cell).astype(np.int32)
         self.dx = x[keep] - (x0 + (self.col + 0.5) * cell)
         self.dy = y[keep] - (ytop - (self.row + 0.5) * cell)
         z = z[keep]
