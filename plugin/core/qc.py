@@ -44,7 +44,7 @@ DENSE_GRID_CELLS = 1 << 22
 
 
 def _cells(xy, x0, y0, cell, ny):
-    """Cell numbers (ix * ny + iy) of the finite rows of an (N, 2) array."""
+    """Cell numbers (ix * ny + iy) of the rows of an (N, 2) array of finite points."""
     ix = np.floor((xy[:, 0] - x0) / cell).astype(np.int64)
     iy = np.floor((xy[:, 1] - y0) / cell).astype(np.int64)
     return ix * ny + iy

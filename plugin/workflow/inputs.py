@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.arrays import unique_inverse
 from ..core.errors import ConfigError, GeometryError
 from ..core.geo.crs import CrsTransformer
 from ..core.options import option
@@ -198,13 +199,7 @@ def far_from(tree, x, y, max_range_m, cell_m=NEAR_CELL_M):
         d, _ = tree.query(np.column_stack([x, y]), distance_upper_bound=max_range_m)
         return ~np.isfinite(d)
     key = (cx - x0).astype(np.int64) * int(ny) + (cy - y0).astype(np.int64)
-    if nx * ny <= 4 * key.size:
-        occupied = np.flatnonzero(np.bincount(key, minlength=int(nx * ny)))
-        slot = np.zeros(int(nx * ny), np.int64)
-        slot[occupied] = np.arange(occupied.size)
-        inverse = slot[key]
-    else:
-        occupied, inverse = np.unique(key, return_inverse=True)
+    occupied, inverse = unique_inverse(key, int(nx * ny))
     centres = (np.column_stack([occupied // int(ny) + x0, occupied % int(ny) + y0]) + 0.5) * cell_m
     d, _ = tree.query(centres, distance_upper_bound=max_range_m - cell_m * np.sqrt(0.5))
     rows = np.flatnonzero(~np.isfinite(d)[inverse])

@@ -55,6 +55,11 @@ def test_the_reading_helpers_answer_as_their_plain_numpy_forms():
         got, plain = _id_counts(ids), np.unique(ids, return_counts=True)
         assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(got, plain))
     assert all(np.array_equal(a, b) for a, b in zip(_id_counts(np.array([3, 1, 3])), ([1, 3], [1, 2])))
+    from plugin.core.arrays import unique_inverse
+
+    for key, size in ((rng.integers(0, 50, 1000), 50), (rng.integers(0, 10 ** 6, 1000), 10 ** 6), (np.arange(0), 5)):
+        got, plain = unique_inverse(key, size), np.unique(key, return_inverse=True)
+        assert np.array_equal(got[0], plain[0]) and np.array_equal(got[1], plain[1])
 
 
 def test_grid_thinning_does_not_bias_a_flat_roof():

@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from ..arrays import unique_inverse
 from ..progress import threaded
 from .model import (
     _PAIRS,
@@ -214,16 +215,17 @@ class _StripSegmenter:
         first = np.r_[True, j[1:] != j[:-1]]
         return j[first], r[first], t[first]
 
-    def _candidates(self, cj, cr):
-        """Distinct candidate points with up to two proposing regions (first and last), without
-        sorting: (j, r1, r2) where r2 == r1 when one region proposed the point."""
+    def _candidates(self, cj, cr, cr_first=None):
+        """Distinct candidate points with up to two proposing regions (last and first), without
+        sorting: (j, r1, r2) where r2 == r1 when one region proposed the point; with
+        ``cr_first`` the first proposer is read from it (lists already reduced)."""
         n = cj.size
         ar = np.arange(n, dtype=np.int32)
         self._pos[cj] = ar
         last = np.flatnonzero(self._pos[cj] == ar)
         self._pos[cj[::-1]] = ar[::-1]
         j = cj[last]
-        return j, cr[last], cr[self._pos[j]]
+        return j, cr[last], (cr if cr_first is None else cr_first)[self._pos[j]]
 
     def _test_best(self, j, r1, r2, reg):
         """Test points against one or two regions; the passing one with the smaller t wins."""
@@ -256,15 +258,7 @@ class _StripSegmenter:
                 parts.append(self._candidates(cj, cr))
         if len(parts) <= 1:
             return parts[0] if parts else None
-        cj = np.concatenate([p[0] for p in parts])
-        last_r = np.concatenate([p[1] for p in parts])
-        first_r = np.concatenate([p[2] for p in parts])
-        ar = np.arange(cj.size, dtype=np.int32)
-        self._pos[cj] = ar
-        last = np.flatnonzero(self._pos[cj] == ar)
-        self._pos[cj[::-1]] = ar[::-1]
-        j = cj[last]
-        return j, last_r[last], first_r[self._pos[j]]
+        return self._candidates(*(np.concatenate([p[k] for p in parts]) for k in range(3)))
 
     def grow(self, reg, label, frontier, frac=(0.5, 0.7)):
         """Multi-region ring growth from ``frontier`` points until no region can grow."""
@@ -318,9 +312,7 @@ class _StripSegmenter:
         else:               # column by column: the temporaries of one coordinate at a time
             sig2 = np.empty((n_regions, 3))
             for c in range(3):
-                v = self.sig[sel, c].astype(float)
-                v *= v
-                sig2[:, c] = np.bincount(lab, v, n_regions)
+                sig2[:, c] = np.bincount(lab, self._sig2((sel, c)), n_regions)
             sig2 /= np.maximum(cnt, 1.0)[:, None]
         return _Regions(cnt, mu, m, sig2)
 
@@ -421,15 +413,12 @@ class _StripSegmenter:
             return np.full_like(label, -1), None
         lab = np.where((label >= 0) & keep[np.maximum(label, 0)], label, -1)
         used = lab >= 0
-        present = np.zeros(keep.size, bool)
-        present[lab[used]] = True
-        rank = (np.cumsum(present) - 1).astype(label.dtype)   # np.unique's inverse, without its sort
+        uniq, inv = unique_inverse(lab[used], keep.size)
         out = np.full_like(lab, -1)
-        out[used] = rank[lab[used]]
-        n_kept = int(present.sum())
-        if n_kept == 0:
+        out[used] = inv
+        if uniq.size == 0:
             return out, None
-        return out, self.regions(out, n_kept)
+        return out, self.regions(out, uniq.size)
 
     def boundary(self, reg, label):
         """Move boundary points to the adjacent plane they fit best."""
