@@ -9,7 +9,7 @@ import pytest
 from plugin.core.errors import ConfigError
 from plugin.core.geo.sensor import forward_ecef
 from plugin.core.io.trajectory import read_sbet
-from plugin.core.sim.flight import ERROR_COMPONENTS, SBET_RATE_HZ, line_errors
+from plugin.core.sim.flight import ERROR_COMPONENTS, SBET_RATE_HZ, euler_errors, line_errors
 from plugin.core.sim.simulator import PRESETS, REAL_SBET_ROUGHNESS_DEG, open_simulation, simulate
 from plugin.workflow.commands._common import add_arguments, config_from_args
 
@@ -87,6 +87,53 @@ def test_errors_are_constant_plus_wander_plus_white_noise(sim):
     # constants differ between strips (a new ambiguity fix after each turn)
     consts = np.array([ln["errors"]["constant"] for ln in sim.truth_data["flight_lines"]])
     assert np.ptp(consts, axis=0).min() > 0
+
+
+def test_attitude_errors_are_the_navigation_frame_s():
+    """A GNSS/INS's attitude error is a tilt of its navigation frame (about north and east) and an
+    azimuth error: flown east the north tilt is a pitch error and the east tilt a roll error,
+    flown west both change sign; the heading error is the azimuth error either way."""
+    tilt = np.array([[0.002, -0.001, 0.003]] * 4)                  # north, east, down (deg)
+    heading = np.radians([0.0, 180.0, 90.0, 270.0])
+    att = np.column_stack([np.radians([1.5, -2.0, 0.5, 3.0]), np.radians([2.0, -1.0, 1.5, 0.0]), heading])
+    d = euler_errors(att, tilt)
+    # small roll and pitch: the body-frame projection of the tilt, to a few per cent
+    assert d[0] == pytest.approx([0.002, -0.001, 0.003], abs=1e-4)      # north: roll = north tilt
+    assert d[1] == pytest.approx([-0.002, 0.001, 0.003], abs=1e-4)     # south: both change sign
+    assert d[2] == pytest.approx([-0.001, -0.002, 0.003], abs=1e-4)    # east
+    assert d[3] == pytest.approx([0.001, 0.002, 0.003], abs=1e-4)      # west
+    # exact: the measured attitude's rotation is the tilt times the true one
+    from plugin.core.geo.rotations import r_b2n
+
+    meas = att + np.radians(d)
+    rel = np.einsum("nij,nkj->nik", r_b2n(*meas.T), r_b2n(*att.T))
+    v = np.column_stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0], rel[:, 1, 0] - rel[:, 0, 1]]) / 2
+    assert np.degrees(v) == pytest.approx(tilt, abs=1e-9)
+
+
+def test_opposite_lines_see_opposite_roll_errors_from_one_wander(sim):
+    """The long wander is nearly the same in two consecutive lines flown opposite ways: their
+    roll errors (the component the wander's north or east tilt makes along the line) have
+    opposite signs where a body-frame error would keep its sign."""
+    lines = sim.truth_data["flight_lines"]
+    assert sim.truth_data["trajectory_errors"]["attitude_frame"] == "navigation"
+    a, b = lines[0], lines[1]
+    assert abs((a["azimuth_deg"] - b["azimuth_deg"]) % 360 - 180) < 1e-9
+    t_a, t_b = a["t_end"], b["t_start"]      # the end of one line, the start of the next
+    # the wander alone (each line's constant is its own, drawn anew after the turn)
+    ea, eb = (line_errors(ln, [t])[0] - ln["errors"]["constant"] for ln, t in ((a, t_a), (b, t_b)))
+    tilt_a, tilt_b = (line_errors(dict(ln, errors=dict(ln["errors"], attitude_frame="euler")), [t])[0][3:]
+                      - ln["errors"]["constant"][3:] for ln, t in ((a, t_a), (b, t_b)))
+    # each line's error is its own tilt seen from its own true attitude
+    for k, e, tilt, t in ((0, ea, tilt_a, t_a), (1, eb, tilt_b, t_b)):
+        st = sim.states(k, np.array([t]))
+        att = np.array([[st["roll"][0], st["pitch"][0], st["heading"][0]]])
+        assert e[3:] == pytest.approx(euler_errors(att, tilt[None])[0], abs=1e-12)
+        h = att[0, 2]       # near level: the roll error is the tilt along the heading
+        assert e[3] == pytest.approx(np.cos(h) * tilt[0] + np.sin(h) * tilt[1], abs=0.1 * np.abs(tilt).max())
+    # the two tilts are close (the long band), the two roll errors are not of the same sign
+    # unless the short band turned the tilt around in the turn
+    assert np.sign(ea[3]) != np.sign(eb[3]) or np.sign(tilt_a[1]) != np.sign(tilt_b[1])
 
 
 def test_wander_is_one_process_across_the_whole_flight(sim):

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..geo.ellipsoid import ecef_to_geodetic, geodetic_to_ecef
 from ..geo.frames import LocalFrame
-from ..geo.rotations import r_b2n, r_n2e
+from ..geo.rotations import r_b2n, r_n2e, rpy_from_matrix
 from .scene import _axes
 
 FIRST_LINE_S = 3 * 86400 + 9 * 3600       # Wednesday 09:00 GPS time, seconds of week
@@ -30,6 +30,13 @@ NO_TRAJECTORY_ERRORS = {"trajectory_drift_m": 0.0, "trajectory_height_offset_m":
 ERROR_PROFILES = ("drift", "realistic", "constant", "none")
 #: the six error components: east, north, up in frame L (m); roll, pitch, heading (deg)
 ERROR_COMPONENTS = ("east_m", "north_m", "up_m", "roll_deg", "pitch_deg", "heading_deg")
+#: the frames the realistic profile draws its attitude wander in (preset key
+#: "error_attitude_frame"): "navigation" (a GNSS/INS's: tilts about north and east and an azimuth
+#: error about down, so that a line flown the other way sees its roll and pitch errors change
+#: sign; line_errors gives them as the roll, pitch and heading errors they make) or "euler"
+#: (drawn as roll, pitch and heading errors directly, whatever the heading). The per-line
+#: constants are drawn anew for every line: as roll, pitch and heading errors either way
+ATTITUDE_ERROR_FRAMES = ("navigation", "euler")
 WANDER_STEP_S = 1.0          # the Gauss-Markov wanders are sampled at this step, cubic spline between
 WANDER_MARGIN_S = 15.0       # grid beyond each end of a line's SBET segment (spline end effects < 1e-6)
 WHITE_POSITION_HZ = 10.0     # the position's white noise is drawn per GNSS epoch at this rate
@@ -212,11 +219,13 @@ def _realistic_errors(rng, p, lines, seed):
             "wander_t0": t0 + i0 * WANDER_STEP_S, "wander_step_s": WANDER_STEP_S,
             "wander": grid[i0:i1].tolist(),
             "white": white.tolist(), "white_seed": [int(seed), 6, k],
+            "attitude_frame": p["error_attitude_frame"],
         }
         line["measured"] = "sbet"
     total = np.sqrt(const_sigma ** 2 + sum(np.asarray(b["sigma"]) ** 2 for b in bands) + white ** 2)
     return {
         "profile": profile, "components": list(ERROR_COMPONENTS),
+        "attitude_frame": p["error_attitude_frame"],
         "constant_sigma": const_sigma.tolist(), "white_sigma": white.tolist(), "total_sigma": total.tolist(),
         "wander": [{"sigma": b["sigma"], "tau_s": b["tau_s"], "periods_s": b["periods_s"]} for b in bands],
         "grid_t0": t0, "grid_step_s": WANDER_STEP_S,
@@ -239,15 +248,40 @@ def _sbet_epochs(line):
     return np.arange(k0, k1 + 1) / SBET_RATE_HZ
 
 
-def line_errors(line, t):
+def line_errors(line, t, true_attitude=None):
     """The smooth trajectory error (measured minus true, without the white noise) of one line at
-    times t: (N, 6) east, north, up (m, frame L), roll, pitch, heading (deg)."""
+    times t: (N, 6) east, north, up (m, frame L), roll, pitch, heading (deg). true_attitude:
+    the line's true (N, 3) attitude at t (rad) when the caller has it."""
     t = np.asarray(t, dtype=float).ravel()
     e = line["errors"]
     if "profile" not in e:     # "drift" (and "none"): the analytic series
         tau = t - line["t_ref"]
         return np.column_stack([_eval_series(e[k], tau, 0) for k in ERROR_COMPONENTS])
-    return np.asarray(e["constant"], dtype=float) + _wander(e, t)
+    wander = _wander(e, t)
+    if e.get("attitude_frame", "euler") == "navigation" and wander[:, 3:].any():
+        if true_attitude is None:
+            true_attitude = _analytic_kinematics(line, t, measured=False)[3]
+        wander[:, 3:] = euler_errors(true_attitude, wander[:, 3:])
+    return np.asarray(e["constant"], dtype=float) + wander
+
+
+def euler_errors(attitude, tilt_deg):
+    """The roll, pitch and heading errors (deg) of an attitude (N, 3 rad, true) whose navigation
+    frame is rotated by ``tilt_deg`` (N, 3: about north, east, down, deg): R_b^n measured =
+    R(tilt) R_b^n true, the rotation by the vector ``tilt`` (Rodrigues)."""
+    att = np.asarray(attitude, dtype=float)
+    v = np.radians(np.asarray(tilt_deg, dtype=float))
+    angle = np.linalg.norm(v, axis=1)
+    axis = v / np.where(angle > 0.0, angle, 1.0)[:, None]
+    k = np.zeros((v.shape[0], 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k -= np.transpose(k, (0, 2, 1))
+    rot = (np.eye(3) + np.sin(angle)[:, None, None] * k
+           + (1.0 - np.cos(angle))[:, None, None] * np.einsum("nij,njk->nik", k, k))
+    measured = rpy_from_matrix(np.einsum("nij,njk->nik", rot, r_b2n(att[:, 0], att[:, 1], att[:, 2])))
+    d = np.column_stack(measured) - att
+    d[:, 2] = (d[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    return np.degrees(d)
 
 
 def _sbet_raw(line):
@@ -259,7 +293,7 @@ def _sbet_raw(line):
 
     t = _sbet_epochs(line)
     p_l, _, _, att, _ = _analytic_kinematics(line, t, measured=False)
-    e = line_errors(line, t)
+    e = line_errors(line, t, att)
     white = np.asarray(line["errors"]["white"], dtype=float)
     if white.any():
         rng = np.random.default_rng(line["errors"]["white_seed"])

@@ -18,6 +18,7 @@ from ..geo.frames import LocalFrame
 from ..geo.sensor import SensorModel
 from ..progress import ensure
 from .flight import (
+    ATTITUDE_ERROR_FRAMES,
     DRIFT_RMS,
     ERROR_PROFILES,
     FIRST_LINE_S,
@@ -85,6 +86,7 @@ _BASE = {
     "error_white_m": 0.002,                     # white noise per SBET epoch ("realistic" only)
     "error_white_deg": 0.0003,
     "error_heading_factor": 1.5,
+    "error_attitude_frame": "navigation",       # flight.ATTITUDE_ERROR_FRAMES
     # std of the second difference of the recorded 200 Hz roll, pitch, heading (deg): the true
     # motion's turbulence and vibration, which the points follow; None: the smooth motion only
     "attitude_roughness_deg": None,
@@ -282,6 +284,9 @@ def _preset(preset, overrides):
         if k not in p:
             raise ConfigError(f"overrides.{k}", f"unknown simulator parameter; known: {', '.join(sorted(p))}")
         p[k] = v
+    if p["error_attitude_frame"] not in ATTITUDE_ERROR_FRAMES:
+        raise ConfigError("overrides.error_attitude_frame",
+                          f"{p['error_attitude_frame']!r} is not one of {', '.join(ATTITUDE_ERROR_FRAMES)}")
     if p["trajectory_errors"] not in ERROR_PROFILES:
         raise ConfigError("overrides.trajectory_errors",
                           f"{p['trajectory_errors']!r} is not one of {', '.join(ERROR_PROFILES)}")
