@@ -54,9 +54,14 @@ def block_lines(n_strips, length_m, altitude_m=700.0, half_fov_deg=20.0, side_ov
     return tuple((90.0 if k % 2 == 0 else 270.0, 0.0, float(y), altitude_m, 0.0) for k, y in enumerate(ys)), swath
 
 
+#: the block flight's trajectory as a real one: GNSS/INS errors that wander within and across
+#: the strips, the attitude as rough as a real 200 Hz SBET (the realistic preset's)
+BLOCK_TRAJECTORY = ("trajectory_errors", "attitude_roughness_deg")
+
+
 def _block_flight(work, n_strips, points_per_strip, density=20.0, workers=2):
     """``n_strips`` lines of ``points_per_strip`` points at about ``density`` pts/m2 over a block
-    of buildings as long as the lines need."""
+    of buildings as long as the lines need, the trajectory as the realistic preset's."""
     from plugin.core.sim.simulator import PRESETS, open_simulation, simulate
 
     p = PRESETS["medium"]
@@ -65,13 +70,14 @@ def _block_flight(work, n_strips, points_per_strip, density=20.0, workers=2):
     length = points_per_strip / rate * p["speed_m_s"]
     half_x = max(length / 2.0 - p["line_extra_m"], 50.0)
     half_y = abs(lines[-1][2]) + 0.3 * swath
-    out = os.path.join(work, f"block_{n_strips}x{points_per_strip}")
+    out = os.path.join(work, f"block_{n_strips}x{points_per_strip}_realistic")
     if os.path.isfile(os.path.join(out, "truth.json")):
         return open_simulation(out)
     area = 4 * half_x * half_y
     return simulate(out, "medium", seed=12, truth_points=False, workers=workers,
                     overrides={"pulse_rate_hz": rate, "lines": lines, "block_half_m": (half_x, half_y),
-                               "n_buildings": int(area / 2500.0), "n_patches": int(area / 40000.0) + 2})
+                               "n_buildings": int(area / 2500.0), "n_patches": int(area / 40000.0) + 2,
+                               **{k: PRESETS["realistic"][k] for k in BLOCK_TRAJECTORY}})
 
 
 _FLOOR_SCRIPT = """
