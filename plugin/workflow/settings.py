@@ -54,7 +54,8 @@ def trajectory_model(cfg, accuracy=None):
                            wander_time_s=tm["wander_time_s"], accuracy=accuracy,
                            position_offset_share=tm["position_offset_share"],
                            attitude_offset_share=tm["attitude_offset_share"],
-                           min_planes_per_interval=tm["min_planes_per_interval"], max_parameters=tm["max_parameters"])
+                           min_planes_per_interval=tm["min_planes_per_interval"], max_parameters=tm["max_parameters"],
+                           attitude_frame=tm["attitude_frame"])
 
 
 def sigmas_from_config(cfg):

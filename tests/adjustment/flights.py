@@ -222,10 +222,12 @@ def _gauss_markov(rng, n, step, tau, sigma):
     return x
 
 
-def gauss_markov_errors(rng, strips, profile=GM_PROFILE, constant_only=False, step=1.0):
+def gauss_markov_errors(rng, strips, profile=GM_PROFILE, constant_only=False, step=1.0, frame="navigation"):
     """errors(k, t) -> (N, 6) for simulate: per strip constants (sigma drawn once per flight),
     and (unless constant_only) two Gauss-Markov wanders on one grid over the whole flight,
-    cubic spline between the grid points."""
+    cubic spline between the grid points. frame "navigation": the wanders' roll and pitch are
+    an INS's tilt about north and east, which strip k sees along its course h (roll = cos h N +
+    sin h E, pitch = -sin h N + cos h E); "body": roll and pitch as drawn on every course."""
     from scipy.interpolate import CubicSpline
 
     factor = np.array([1.0, 1.0, 1.0, 1.0, 1.0, profile["heading_factor"]])
@@ -245,7 +247,12 @@ def gauss_markov_errors(rng, strips, profile=GM_PROFILE, constant_only=False, st
     spline = CubicSpline(grid_t, grid, axis=0)
 
     def errors(k, t):
-        return const[k] + spline(np.asarray(t, float))
+        w = spline(np.asarray(t, float))
+        if frame == "navigation":
+            h = math.radians(strips[k][2])
+            north, east = w[:, 3].copy(), w[:, 4].copy()
+            w[:, 3], w[:, 4] = math.cos(h) * north + math.sin(h) * east, -math.sin(h) * north + math.cos(h) * east
+        return const[k] + w
     return errors
 
 

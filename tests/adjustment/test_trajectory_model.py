@@ -200,7 +200,7 @@ def test_the_trajectory_accuracy_file_scales_the_prior_over_time():
     plain = _prepare(problem, AdjustOptions())
     scaled = _prepare(dataclasses.replace(problem, trajectory=dataclasses.replace(model, accuracy=acc)), AdjustOptions())
     for a, b in zip(plain.priors, scaled.priors):
-        times = np.concatenate([kn for kn in plain.layout.knots])
+        times = np.tile(np.concatenate([kn for kn in plain.layout.knots]), len(a.components))   # roll and pitch: one block
         late = times > mid + 5.0
         early = times < mid - 5.0
         for pa, pb in zip(a.parts, b.parts):
@@ -285,3 +285,44 @@ def test_the_result_says_the_bore_sight_rests_on_the_trajectory_attitude_accurac
         # the bore-sight is about as uncertain as the flight's mean attitude error under the priors
         assert 0.3 * allowed < s_now < 1.5 * allowed, (name, s_now, allowed)
     assert res.to_dict()["boresight_note"] == note
+
+
+def test_roll_and_pitch_priors_are_one_tilt_of_the_navigation_frame():
+    """The default prior: the slow roll and pitch errors are an INS's tilt of its navigation
+    frame, so a strip flown the other way shares them with the opposite sign and a cross strip
+    sees the roll of one as the pitch of the other; each strip's offset stays its own. "body"
+    keeps each angle its own process (the same sign on every heading)."""
+    from plugin.core.adjustment.prepare import _prepare
+    from plugin.core.adjustment.trajectory import check_model
+    from plugin.core.errors import ConfigError
+
+    problem, _ = F.simulate(3, n_per_group=6, strips=F.long_strips(length=600.0)[:4],     # courses 0, 180, 0, 90
+                            trajectory_model=TrajectoryModel(knot_spacing_s=None), errors=np.zeros((4, 6)),
+                            sigmas=F.gauss_markov_sigmas())
+    D = _prepare(problem, AdjustOptions())
+    blocks = {pb.components: pb for pb in D.priors}
+    assert (3, 4) in blocks and (3,) not in blocks and (4,) not in blocks and (5,) in blocks
+    pb = blocks[(3, 4)]
+    ones = np.ones(6)
+    C = pb.covariance(ones)
+    assert np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0
+    heading = np.array([st[1][0, 2] for st in D.layout.state])
+    k = len(D.layout.knots)              # one knot per strip: roll entries 0..k-1, pitch k..2k-1
+    drift = pb.parts[1]
+    for i in range(k):
+        for j in range(k):
+            dh = heading[i] - heading[j]
+            base = drift[i, j] / math.cos(dh) if abs(math.cos(dh)) > 0.5 else None
+            if base is not None:
+                assert drift[k + i, k + j] == pytest.approx(drift[i, j], rel=1e-12)        # pitch as roll
+                assert drift[i, k + j] == pytest.approx(base * math.sin(dh), rel=1e-9, abs=1e-30)
+    opposite = [(i, j) for i in range(k) for j in range(k) if abs(abs(heading[i] - heading[j]) - math.pi) < 0.1]
+    assert opposite and all(drift[i, j] < 0 for i, j in opposite)
+    assert np.count_nonzero(pb.parts[0][:k, k:]) == 0                # the offsets: per strip and angle
+    body = _prepare(dataclasses.replace(problem, trajectory=TrajectoryModel(knot_spacing_s=None,
+                                                                           attitude_frame="body")), AdjustOptions())
+    assert {pb.components for pb in body.priors} == {(c,) for c in range(6)}
+    roll = next(pb for pb in body.priors if pb.components == (3,))
+    assert all(roll.parts[1][i, j] > 0 for i, j in opposite)
+    with pytest.raises(ConfigError, match="attitude_frame"):
+        check_model(TrajectoryModel(attitude_frame="north-up"))

@@ -78,7 +78,9 @@ class TrajectoryModel:
     drift (drift_time_s), and the wander (WANDER_KEYS, wander_time_s). accuracy: optional
     per-epoch sigmas (an object with ``at(t) -> (position NED (N, 3), attitude (N, 3))``, e.g.
     io.trajectory.TrajectoryAccuracy) that scale them over time. max_parameters: above it the
-    knot spacing grows."""
+    knot spacing grows. attitude_frame: "navigation" (roll's and pitch's drift and wander one
+    tilt of the navigation frame, seen along each strip's heading) or "body" (each its own
+    process)."""
 
     components: str = "full"
     knot_spacing_s: float | None = 1.0
@@ -90,6 +92,7 @@ class TrajectoryModel:
     accuracy: object | None = None
     min_planes_per_interval: int = 3
     max_parameters: int = 4000
+    attitude_frame: str = "navigation"
 
 
 @dataclass

@@ -537,8 +537,9 @@ def mean_attitude_sigmas(D, st):
         if pb.kind != 1:
             continue
         C = pb.covariance(st.prior_factor)
-        w = np.full(C.shape[0], 1.0 / C.shape[0])
-        out[pb.component] = math.sqrt(max(float(w @ C @ w), 0.0))
+        for c in pb.components:
+            w = (pb.of_entry == c) / max(int(np.count_nonzero(pb.of_entry == c)), 1)
+            out[c] = math.sqrt(max(float(w @ C @ w), 0.0))
     return out
 
 

@@ -165,15 +165,22 @@ PRIOR_PARTS = ("position offset", "position drift", "position wander",
 
 @dataclass
 class PriorBlock:
-    """The prior of one component over the knots of all strips (strip -1; or one strip's):
-    parameter indices and the covariance's three parts (offset, drift, wander), each (K, K);
-    kind 0 position, 1 attitude. The precision with variance factors f is (sum_k f_k C_k)^-1."""
+    """The prior of one component over the knots of all strips (strip -1; or one strip's), or
+    of roll and pitch together (their slow parts are one tilt of the navigation frame):
+    parameter indices, the component of each, and the covariance's three parts (offset, drift,
+    wander), each (K, K); kind 0 position, 1 attitude. The precision with variance factors f is
+    (sum_k f_k C_k)^-1."""
 
     strip: int
-    component: int          # 0..5 (COMPONENT_NAMES)
+    components: tuple       # of COMPONENT_NAMES' numbers, in the order of ``index``
     index: np.ndarray       # (K,) into the trajectory block
+    of_entry: np.ndarray    # (K,) the component of each entry
     parts: tuple            # (C_offset, C_drift, C_wander)
     kind: int
+
+    @property
+    def name(self):
+        return " and ".join(COMPONENT_NAMES[c] for c in self.components)
 
     def factor_index(self, part):
         return 3 * self.kind + part
@@ -185,9 +192,13 @@ class PriorBlock:
         try:
             P = np.linalg.inv(self.covariance(factors))
         except np.linalg.LinAlgError:
-            raise AdjustmentError(f"trajectory prior of {COMPONENT_NAMES[self.component]}: the covariance of the "
-                                  "knots is singular; check the trajectory sigmas and correlation times") from None
+            raise AdjustmentError(f"trajectory prior of {self.name}: the covariance of the knots is singular; "
+                                  "check the trajectory sigmas and correlation times") from None
         return 0.5 * (P + P.T)
+
+
+#: the frames of the attitude corrections' slow parts (TrajectoryModel.attitude_frame)
+ATTITUDE_FRAMES = ("navigation", "body")
 
 
 def _mean_variance_factor(span, tau):
@@ -209,7 +220,14 @@ def prior_blocks(lay, slow, fast, model):
     a the model's offset share (position or attitude), s the trajectory's own accuracy over the
     configured one (1 without it). slow, fast: (6,)
     sigmas (east, north, up, roll, pitch, heading). A one-knot strip's own variance is that of
-    the processes' mean over its span."""
+    the processes' mean over its span.
+
+    With model.attitude_frame "navigation" roll and pitch share one block: their drift and
+    wander are an INS's tilt of the navigation frame (north, east; independent processes of
+    that covariance), which a knot at heading h sees as roll = cos h N + sin h E, pitch =
+    -sin h N + cos h E: cov(roll_i, roll_j) = cov(pitch_i, pitch_j) = C cos(h_i - h_j),
+    cov(roll_i, pitch_j) = C sin(h_i - h_j), so strips flown the other way share the tilt with
+    the opposite sign (the offsets stay per strip and axis)."""
     strips = [s for s, kn in enumerate(lay.knots) if kn.size]
     times = np.concatenate([lay.knots[s] for s in strips])
     which = np.concatenate([np.full(lay.knots[s].size, s) for s in strips])
@@ -233,15 +251,41 @@ def prior_blocks(lay, slow, fast, model):
             L = lay.span[s][1] - lay.span[s][0]
             drift_corr[i, i] = _mean_variance_factor(L, model.drift_time_s)
             wander_corr[i, i] = _mean_variance_factor(L, model.wander_time_s)
+    heading = np.concatenate([lay.state[s][1][:, 2] for s in strips])
     out = []
+    tilt = model.attitude_frame == "navigation" and {3, 4} <= set(lay.components)
     for ci, c in enumerate(lay.components):
-        sc = np.outer(scale[:, c], scale[:, c])
+        if tilt and c == 4:
+            continue
+        comps = (3, 4) if tilt and c == 3 else (c,)
+        cols = [lay.components.index(k) for k in comps]
+        amp = np.concatenate([scale[:, k] for k in comps])
+        sc = np.outer(amp, amp)
         share = model.position_offset_share if c < 3 else model.attitude_offset_share
-        parts = (sc * slow[c] ** 2 * share * same,
-                 sc * slow[c] ** 2 * (1 - share) * drift_corr,
-                 sc * fast[c] ** 2 * wander_corr)
-        index = np.concatenate([lay.comp_index(s, ci) for s in strips])
-        pb = PriorBlock(strip=-1, component=c, index=index, parts=parts, kind=0 if c < 3 else 1)
+        slow_c, fast_c = slow[c], fast[c]
+        if len(comps) == 2:   # one tilt (north, east) of the navigation frame seen along each knot's heading
+            if slow[4] != slow[3] or fast[4] != fast[3]:
+                raise AdjustmentError("trajectory prior in the navigation frame: roll and pitch need one accuracy "
+                                      f"(got {slow[3]:.3g} and {slow[4]:.3g} rad); or set "
+                                      "trajectory_model.attitude_frame to body")
+            dh = heading[:, None] - heading[None, :]
+            cos, sin = np.cos(dh), np.sin(dh)
+
+            def rotated(base):
+                return np.block([[base * cos, base * sin], [-base * sin, base * cos]])
+
+            same2 = np.kron(np.eye(2), same)
+            parts = (sc * slow_c ** 2 * share * same2,
+                     sc * slow_c ** 2 * (1 - share) * rotated(drift_corr),
+                     sc * fast_c ** 2 * rotated(wander_corr))
+        else:
+            parts = (sc * slow_c ** 2 * share * same,
+                     sc * slow_c ** 2 * (1 - share) * drift_corr,
+                     sc * fast_c ** 2 * wander_corr)
+        index = np.concatenate([lay.comp_index(s, ci2) for ci2 in cols for s in strips])
+        of_entry = np.repeat(np.array(comps), times.size)
+        pb = PriorBlock(strip=-1, components=comps, index=index, of_entry=of_entry, parts=parts,
+                        kind=0 if c < 3 else 1)
         pb.precision(np.ones(len(PRIOR_PARTS)))    # refuses a singular covariance before any work
         out.append(pb)
     return out
@@ -257,6 +301,9 @@ def check_model(model):
         v = getattr(model, key)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ConfigError(f"trajectory_model.{key}", f"expected a number of seconds > 0, got {v!r}")
+    if model.attitude_frame not in ATTITUDE_FRAMES:
+        raise ConfigError("trajectory_model.attitude_frame",
+                          f"{model.attitude_frame!r} is not one of {', '.join(ATTITUDE_FRAMES)}")
     for key in ("position_offset_share", "attitude_offset_share"):
         v = getattr(model, key)
         if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
