@@ -338,7 +338,7 @@ OPTIONS = (
                                                      ("navigation frame (an INS's tilt)", "each strip's own")),
            "navigation", "Frame of the attitude errors",
            "roll's and pitch's slow errors: one tilt of the navigation frame seen along each strip's heading (an "
-           "INS's), or each strip's own roll and pitch", CALIBRATE),
+           "INS's), or each strip's own roll and pitch", CALIBRATE, report=True),
     Option("trajectory_model.min_planes_per_interval", Integer(1, 1000), 3, "Planes between two knots",
            "fewest planes between two knots (else the interval grows)", CALIBRATE),
     Option("trajectory_model.max_parameters", Integer(10, 100000), 4000, "Most trajectory parameters",

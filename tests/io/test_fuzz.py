@@ -373,6 +373,7 @@ TYPES = {
     "trajectory_model.min_planes_per_interval": int, "trajectory_model.max_parameters": int,
     "trajectory_model.drift_time_s": NUMBER, "trajectory_model.wander_time_s": NUMBER,
     "trajectory_model.position_offset_share": NUMBER, "trajectory_model.attitude_offset_share": NUMBER,
+    "trajectory_model.attitude_frame": str,
     "adjustment.variance_components": bool,
     "calibration": (str, None), "out": (str, None), "overwrite": bool, "preset": str, "seed": int,
     "precision.inputs": list, "precision.targets": str, "precision.polygons": (str, None),
