@@ -36,13 +36,16 @@ PLAIN_SIGMAS = {"position_h": 0.002, "position_v": 0.002, "roll_pitch": math.rad
                 "heading": math.radians(0.0003), "range": 0.02, "scan_angle": math.radians(0.0007)}
 
 
-def flight(seed, constant_only=False):
+def flight(seed, constant_only=False, attitude_frame="navigation"):
+    """A synthetic flight whose attitude wander is drawn in ``attitude_frame`` (navigation: an
+    INS's tilt; body: each angle its own) and adjusted with the prior of that frame."""
     rng = np.random.default_rng(seed)
     planes = F.town(rng)
     strips = F.long_strips()
-    errors = F.gauss_markov_errors(rng, strips, constant_only=constant_only)
+    errors = F.gauss_markov_errors(rng, strips, constant_only=constant_only, frame=attitude_frame)
     problem, truth = F.simulate(seed, n_per_group=25, planes=planes, strips=strips, errors=errors,
-                                sigmas=F.gauss_markov_sigmas(), trajectory_model=TrajectoryModel(),
+                                sigmas=F.gauss_markov_sigmas(),
+                                trajectory_model=TrajectoryModel(attitude_frame=attitude_frame),
                                 noise={"range": 0.02})
     true_err = np.vstack([errors(k, problem.time[problem.strip == k]) for k in range(len(strips))])
     return problem, truth["x"], true_err
@@ -93,10 +96,12 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first", type=int, default=200)
     ap.add_argument("--profile", choices=("realistic", "constant"), default="realistic")
+    ap.add_argument("--attitude-frame", choices=("navigation", "body"), default="navigation",
+                    help="the frame the attitude wander is drawn and modelled in")
     args = ap.parse_args(argv)
     rows = []
     for seed in range(args.first, args.first + args.seeds):
-        problem, x, true_err = flight(seed, args.profile == "constant")
+        problem, x, true_err = flight(seed, args.profile == "constant", args.attitude_frame)
         rows.append({"model": evaluate(problem, x, true_err), "plain": evaluate(problem, x, true_err, plain=True)})
         print(f"seed {seed}: " + ", ".join(f"{n} {rows[-1]['model'][n][0] / rows[-1]['model'][n][1]:+.2f} sigma"
                                            for n in TRUTH), flush=True)
