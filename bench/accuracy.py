@@ -389,8 +389,10 @@ def summarize(rows):
                          if p in r["estimates"] and r.get("attitude_mean_deg") is not None]
             if len(with_mean) >= 2:
                 e, m = np.array(with_mean).T
+                varied = e.std() > 0 and m.std() > 0    # a correlation needs both to vary
                 row["attitude_mean"] = {"n": int(e.size), "rms_mean_deg": _rms(m),
-                                        "correlation": float(np.corrcoef(e, m)[0, 1]), "rms_error_less_mean_deg": _rms(e + m)}
+                                        "correlation": float(np.corrcoef(e, m)[0, 1]) if varied else None,
+                                        "rms_error_less_mean_deg": _rms(e + m)}
         if p == "range_bias_m":
             for label, want in (("with_control", True), ("without_control", False)):
                 ee = [r["estimates"][p] for r in ok if p in r["estimates"] and (r["control_planes"] > 0) == want]
@@ -506,7 +508,8 @@ def markdown(doc):
                   "the recorded attitude | Correlation | RMS of error + mean (the rest) |", "|---|---|---|---|---|"]
         for p, a in att.items():
             lines.append(f"| {p} | {_f(s['parameters'][p]['rms_error'])} | {_f(a['rms_mean_deg'])} | "
-                         f"{a['correlation']:+.2f} | {_f(a['rms_error_less_mean_deg'])} |")
+                         f"{'-' if a['correlation'] is None else format(a['correlation'], '+.2f')} | "
+                         f"{_f(a['rms_error_less_mean_deg'])} |")
     cc = s["constant_comparison"]
     if cc:
         lines += ["", "| Constant trajectory errors only | Seeds | StripCal RMS error | Point-to-plane RMS error "
