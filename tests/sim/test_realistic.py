@@ -122,7 +122,7 @@ def test_opposite_lines_see_opposite_roll_errors_from_one_wander(sim):
     t_a, t_b = a["t_end"], b["t_start"]      # the end of one line, the start of the next
     # the wander alone (each line's constant is its own, drawn anew after the turn)
     ea, eb = (line_errors(ln, [t])[0] - ln["errors"]["constant"] for ln, t in ((a, t_a), (b, t_b)))
-    tilt_a, tilt_b = (line_errors(dict(ln, errors=dict(ln["errors"], attitude_frame="euler")), [t])[0][3:]
+    tilt_a, tilt_b = (line_errors(dict(ln, errors=dict(ln["errors"], attitude_frame="body")), [t])[0][3:]
                       - ln["errors"]["constant"][3:] for ln, t in ((a, t_a), (b, t_b)))
     # each line's error is its own tilt seen from its own true attitude
     for k, e, tilt, t in ((0, ea, tilt_a, t_a), (1, eb, tilt_b, t_b)):

@@ -160,6 +160,8 @@ def layout(model, time, strip, plane, n_strips, pos, att, rnl):
 #: and part 0 the offset (constant over a strip), 1 the drift, 2 the wander; index = 3 kind + part
 PRIOR_PARTS = ("position offset", "position drift", "position wander",
                "attitude offset", "attitude drift", "attitude wander")
+#: the frames of the attitude corrections' slow parts (TrajectoryModel.attitude_frame)
+ATTITUDE_FRAMES = ("navigation", "body")
 
 
 
@@ -195,10 +197,6 @@ class PriorBlock:
             raise AdjustmentError(f"trajectory prior of {self.name}: the covariance of the knots is singular; "
                                   "check the trajectory sigmas and correlation times") from None
         return 0.5 * (P + P.T)
-
-
-#: the frames of the attitude corrections' slow parts (TrajectoryModel.attitude_frame)
-ATTITUDE_FRAMES = ("navigation", "body")
 
 
 def _mean_variance_factor(span, tau):
@@ -266,8 +264,8 @@ def prior_blocks(lay, slow, fast, model):
         if len(comps) == 2:   # one tilt (north, east) of the navigation frame seen along each knot's heading
             if slow[4] != slow[3] or fast[4] != fast[3]:
                 raise AdjustmentError("trajectory prior in the navigation frame: roll and pitch need one accuracy "
-                                      f"(got {slow[3]:.3g} and {slow[4]:.3g} rad); or set "
-                                      "trajectory_model.attitude_frame to body")
+                                      f"(got {math.degrees(slow[3]):.3g} and {math.degrees(slow[4]):.3g} deg); "
+                                      "or set trajectory_model.attitude_frame to body")
             dh = heading[:, None] - heading[None, :]
             cos, sin = np.cos(dh), np.sin(dh)
 

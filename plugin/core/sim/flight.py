@@ -33,10 +33,10 @@ ERROR_COMPONENTS = ("east_m", "north_m", "up_m", "roll_deg", "pitch_deg", "headi
 #: the frames the realistic profile draws its attitude wander in (preset key
 #: "error_attitude_frame"): "navigation" (a GNSS/INS's: tilts about north and east and an azimuth
 #: error about down, so that a line flown the other way sees its roll and pitch errors change
-#: sign; line_errors gives them as the roll, pitch and heading errors they make) or "euler"
+#: sign; line_errors gives them as the roll, pitch and heading errors they make) or "body"
 #: (drawn as roll, pitch and heading errors directly, whatever the heading). The per-line
 #: constants are drawn anew for every line: as roll, pitch and heading errors either way
-ATTITUDE_ERROR_FRAMES = ("navigation", "euler")
+ATTITUDE_ERROR_FRAMES = ("navigation", "body")
 WANDER_STEP_S = 1.0          # the Gauss-Markov wanders are sampled at this step, cubic spline between
 WANDER_MARGIN_S = 15.0       # grid beyond each end of a line's SBET segment (spline end effects < 1e-6)
 WHITE_POSITION_HZ = 10.0     # the position's white noise is drawn per GNSS epoch at this rate
@@ -258,7 +258,7 @@ def line_errors(line, t, true_attitude=None):
         tau = t - line["t_ref"]
         return np.column_stack([_eval_series(e[k], tau, 0) for k in ERROR_COMPONENTS])
     wander = _wander(e, t)
-    if e.get("attitude_frame", "euler") == "navigation" and wander[:, 3:].any():
+    if e.get("attitude_frame", "body") == "navigation" and wander[:, 3:].any():
         if true_attitude is None:
             true_attitude = _analytic_kinematics(line, t, measured=False)[3]
         wander[:, 3:] = euler_errors(true_attitude, wander[:, 3:])
