@@ -128,7 +128,10 @@ def _row(sim, work, tag, progress):
            "n_planes": cal.get("n_planes"), "kept_points": sum(s.get("n_points_kept", 0)
                                                                for s in cal["inputs"]["strips"]),
            "parameters": {k: [v["value"], v["sigma"]] for k, v in cal["parameters"].items()},
-           "error_sigmas": errors_in_sigmas(sim, cal)}
+           "error_sigmas": errors_in_sigmas(sim, cal),
+           # what calibrate said of how far to trust it (a wrong answer must not come silently)
+           "range_bias_sigma_tie_planes_m": cal.get("range_bias_sigma_tie_planes_m"),
+           "warnings": cal.get("warnings", [])}
     progress(f"  calibrate {tag}: {n:,} points, peak {row['peak_rss_mb']:.0f} MB, {row['seconds']:.0f} s "
              f"(reading the strips {t.get('read_strips_s', 0):.1f} s, laspy {floor:.1f} s), {row['n_planes']} planes")
     return row
