@@ -261,6 +261,12 @@ def test_profiles_work_with_every_preset_and_keep_the_flight(tmp_path):
         assert np.abs(m["pos_ecef"] - tr["pos_ecef"]).max() < 1e-6 and np.abs(m["roll"] - tr["roll"]).max() == 0
         assert none.true_correction(k).is_zero
     assert const.trajectory_accuracy and drift.trajectory_accuracy is None and drift.control is None
+    # config.json says what made the attitude errors: the drift's are each line's own angles,
+    # not an INS's tilt shared over the flight (the adjustment's default)
+    with open(drift.config) as fh:
+        assert json.load(fh)["trajectory_model"] == {"attitude_frame": "body"}
+    with open(const.config) as fh:
+        assert "trajectory_model" not in json.load(fh)
     again = open_simulation(const.out_dir)
     assert again.files == const.files
     json.dumps(const.truth_data)

@@ -470,6 +470,10 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
         "sigmas": config_sigmas(p, trajectory_errors),
         "out": config_out, "seed": seed, "preset": preset,
     }
+    if p["trajectory_errors"] in ("drift", "none") or p["error_attitude_frame"] == "body":
+        # its attitude errors are not an INS's tilt shared over the flight (the drift: slow sines
+        # of each line's own roll, pitch and heading): said as an operator says what made the SBET
+        config["trajectory_model"] = {"attitude_frame": "body"}
     if control_ids:
         config["planes"] = {"control": CONTROL_FILE}
     atomic_write_json(files["config"], config, indent=2)
