@@ -263,8 +263,8 @@ def height_difference(xyz_a, xyz_b, cell_size, out_tif, crs_wkt, progress=None, 
     """GeoTIFF of strip a's local surface height minus strip b's, and its statistics.
 
     xyz_a, xyz_b: (N, 3) coordinates in the strips' CRS (the same for both), or each the three
-    arrays x, y, z; cell_size in
-    CRS units. Cells on a grid aligned to multiples of cell_size over the common extent.
+    arrays x, y, z; cell_size in CRS units. Cells on a grid aligned to multiples of cell_size
+    over the common extent.
     The raster (float32, nodata NaN, DEFLATE, the CRS when crs_wkt is given) is written to
     a hidden partial_path() and renamed when complete. Returns difference_stats() of the
     cells plus path, cell_size, width, height, geotransform and warning (None, or why the

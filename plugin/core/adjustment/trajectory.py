@@ -249,9 +249,9 @@ def prior_blocks(lay, slow, fast, model):
             L = lay.span[s][1] - lay.span[s][0]
             drift_corr[i, i] = _mean_variance_factor(L, model.drift_time_s)
             wander_corr[i, i] = _mean_variance_factor(L, model.wander_time_s)
-    heading = np.concatenate([lay.state[s][1][:, 2] for s in strips])
     out = []
     tilt = model.attitude_frame == "navigation" and {3, 4} <= set(lay.components)
+    heading = np.concatenate([lay.state[s][1][:, 2] for s in strips]) if tilt else None
     for ci, c in enumerate(lay.components):
         if tilt and c == 4:
             continue
@@ -260,26 +260,17 @@ def prior_blocks(lay, slow, fast, model):
         amp = np.concatenate([scale[:, k] for k in comps])
         sc = np.outer(amp, amp)
         share = model.position_offset_share if c < 3 else model.attitude_offset_share
-        slow_c, fast_c = slow[c], fast[c]
         if len(comps) == 2:   # one tilt (north, east) of the navigation frame seen along each knot's heading
             if slow[4] != slow[3] or fast[4] != fast[3]:
                 raise AdjustmentError("trajectory prior in the navigation frame: roll and pitch need one accuracy "
                                       f"(got {math.degrees(slow[3]):.3g} and {math.degrees(slow[4]):.3g} deg); "
                                       "or set trajectory_model.attitude_frame to body")
-            dh = heading[:, None] - heading[None, :]
-            cos, sin = np.cos(dh), np.sin(dh)
-
-            def rotated(base):
-                return np.block([[base * cos, base * sin], [-base * sin, base * cos]])
-
-            same2 = np.kron(np.eye(2), same)
-            parts = (sc * slow_c ** 2 * share * same2,
-                     sc * slow_c ** 2 * (1 - share) * rotated(drift_corr),
-                     sc * fast_c ** 2 * rotated(wander_corr))
+            same_c, drift_c, wander_c = np.kron(np.eye(2), same), _tilt(drift_corr, heading), _tilt(wander_corr, heading)
         else:
-            parts = (sc * slow_c ** 2 * share * same,
-                     sc * slow_c ** 2 * (1 - share) * drift_corr,
-                     sc * fast_c ** 2 * wander_corr)
+            same_c, drift_c, wander_c = same, drift_corr, wander_corr
+        parts = (sc * slow[c] ** 2 * share * same_c,
+                 sc * slow[c] ** 2 * (1 - share) * drift_c,
+                 sc * fast[c] ** 2 * wander_c)
         index = np.concatenate([lay.comp_index(s, ci2) for ci2 in cols for s in strips])
         of_entry = np.repeat(np.array(comps), times.size)
         pb = PriorBlock(strip=-1, components=comps, index=index, of_entry=of_entry, parts=parts,
@@ -287,6 +278,14 @@ def prior_blocks(lay, slow, fast, model):
         pb.precision(np.ones(len(PRIOR_PARTS)))    # refuses a singular covariance before any work
         out.append(pb)
     return out
+
+
+def _tilt(base, heading):
+    """The (2K, 2K) covariance of roll and pitch at knots of ``heading`` (K,) when they are one
+    tilt (north, east) of the navigation frame, each axis of correlation ``base`` (K, K)."""
+    dh = heading[:, None] - heading[None, :]
+    cos, sin = np.cos(dh), np.sin(dh)
+    return np.block([[base * cos, base * sin], [-base * sin, base * cos]])
 
 
 def check_model(model):

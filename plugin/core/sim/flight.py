@@ -30,13 +30,6 @@ NO_TRAJECTORY_ERRORS = {"trajectory_drift_m": 0.0, "trajectory_height_offset_m":
 ERROR_PROFILES = ("drift", "realistic", "constant", "none")
 #: the six error components: east, north, up in frame L (m); roll, pitch, heading (deg)
 ERROR_COMPONENTS = ("east_m", "north_m", "up_m", "roll_deg", "pitch_deg", "heading_deg")
-#: the frames the realistic profile draws its attitude wander in (preset key
-#: "error_attitude_frame"): "navigation" (a GNSS/INS's: tilts about north and east and an azimuth
-#: error about down, so that a line flown the other way sees its roll and pitch errors change
-#: sign; line_errors gives them as the roll, pitch and heading errors they make) or "body"
-#: (drawn as roll, pitch and heading errors directly, whatever the heading). The per-line
-#: constants are drawn anew for every line: as roll, pitch and heading errors either way
-ATTITUDE_ERROR_FRAMES = ("navigation", "body")
 WANDER_STEP_S = 1.0          # the Gauss-Markov wanders are sampled at this step, cubic spline between
 WANDER_MARGIN_S = 15.0       # grid beyond each end of a line's SBET segment (spline end effects < 1e-6)
 WHITE_POSITION_HZ = 10.0     # the position's white noise is drawn per GNSS epoch at this rate

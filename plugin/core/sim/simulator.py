@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..adjustment.trajectory import ATTITUDE_FRAMES
 from ..config import DEFAULTS as CONFIG_DEFAULTS
 from ..atomic import atomic_write, atomic_write_json
 from ..errors import ConfigError
@@ -18,7 +19,6 @@ from ..geo.frames import LocalFrame
 from ..geo.sensor import SensorModel
 from ..progress import ensure
 from .flight import (
-    ATTITUDE_ERROR_FRAMES,
     DRIFT_RMS,
     ERROR_PROFILES,
     FIRST_LINE_S,
@@ -86,7 +86,12 @@ _BASE = {
     "error_white_m": 0.002,                     # white noise per SBET epoch ("realistic" only)
     "error_white_deg": 0.0003,
     "error_heading_factor": 1.5,
-    "error_attitude_frame": "navigation",       # flight.ATTITUDE_ERROR_FRAMES
+    # the frame of the realistic profile's attitude wander (adjustment.trajectory.ATTITUDE_FRAMES):
+    # "navigation", a GNSS/INS's tilt about north and east and an azimuth error, which a line
+    # flown the other way sees with the opposite roll and pitch (flight.line_errors), or "body",
+    # roll, pitch and heading errors whatever the heading; the per-line constants are drawn
+    # anew for every line as roll, pitch and heading errors either way
+    "error_attitude_frame": "navigation",
     # std of the second difference of the recorded 200 Hz roll, pitch, heading (deg): the true
     # motion's turbulence and vibration, which the points follow; None: the smooth motion only
     "attitude_roughness_deg": None,
@@ -284,9 +289,9 @@ def _preset(preset, overrides):
         if k not in p:
             raise ConfigError(f"overrides.{k}", f"unknown simulator parameter; known: {', '.join(sorted(p))}")
         p[k] = v
-    if p["error_attitude_frame"] not in ATTITUDE_ERROR_FRAMES:
+    if p["error_attitude_frame"] not in ATTITUDE_FRAMES:
         raise ConfigError("overrides.error_attitude_frame",
-                          f"{p['error_attitude_frame']!r} is not one of {', '.join(ATTITUDE_ERROR_FRAMES)}")
+                          f"{p['error_attitude_frame']!r} is not one of {', '.join(ATTITUDE_FRAMES)}")
     if p["trajectory_errors"] not in ERROR_PROFILES:
         raise ConfigError("overrides.trajectory_errors",
                           f"{p['trajectory_errors']!r} is not one of {', '.join(ERROR_PROFILES)}")
