@@ -408,3 +408,24 @@ def test_mutated_files_give_clear_errors(tmp_path, pristine, name):
             pass
 
     check()
+
+
+def test_a_new_process_reads_without_laspys_http_client(tmp_path):
+    """The command line's laspy comes without requests (0.08 s of its start-up); the file reads,
+    and requests imports afterwards as usual."""
+    import os
+    import subprocess
+    import sys
+
+    path = tmp_path / "a.las"
+    write_las(path, [1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [1.0, 2.0], crs_wkt="EPSG:32632")
+    script = ("import sys\n"
+              "from plugin.core.io.las import laspy_module, read_info\n"
+              f"info = read_info({str(path)!r})\n"
+              "print(info.point_count, 'requests' in sys.modules, sys.modules['laspy'] is laspy_module())\n"
+              "import requests\n"
+              "print(requests.__name__)\n")
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, check=True,
+                         env=dict(os.environ, PYTHONPATH=root))
+    assert out.stdout.split() == ["2", "False", "True", "requests"]

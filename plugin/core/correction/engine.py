@@ -346,7 +346,9 @@ PROBE_POINTS = 65536
 def time_probe(path, n=PROBE_POINTS):
     """The finite GPS times of the first and last ``n`` points of ``path`` (a seek for LAZ: its
     chunk table): what deciding the time system needs, without reading every point first."""
-    import laspy
+    from ..io.las import laspy_module
+
+    laspy = laspy_module()
 
     try:
         with laspy.open(path) as reader:
@@ -413,7 +415,9 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     An existing ``out_path`` is replaced (the caller decides whether that is allowed).
     Returns {"n_points", "n_selected", "n_changed", "n_outside", "shift_rms_m",
     "shift_max_m", "offset_changed", "offsets", "compressed", "out", "method", "kernel"}."""
-    import laspy
+    from ..io.las import laspy_module
+
+    laspy = laspy_module()
 
     in_path, out_path = os.fspath(in_path), os.fspath(out_path)
     progress = ensure(progress)
@@ -466,7 +470,9 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
 
 def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_size, laz, out_off, progress,
            threads, models=None):
-    import laspy
+    from ..io.las import laspy_module
+
+    laspy = laspy_module()
 
     tmp = partial_path(out_path)
     name = os.path.basename(in_path)

@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import struct
+import sys
 
 import numpy as np
 
@@ -185,12 +186,30 @@ def _fatal(exc):
     return isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit, LasError, CrsError, Cancelled))
 
 
+
+def laspy_module():
+    """laspy, imported in a plain Python process (the command line, a worker) without the HTTP
+    client its COPC reader would use: ``requests`` costs 0.08 s of a new process's start-up and
+    StripCal reads files, never URLs. Inside QGIS (other threads, other plugins) it is imported
+    as it is. Later imports of ``requests`` work as usual."""
+    mod = sys.modules.get("laspy")
+    if mod is not None:
+        return mod
+    block = "requests" not in sys.modules and "qgis" not in sys.modules
+    if block:
+        sys.modules["requests"] = None      # import requests: ModuleNotFoundError, which laspy expects
+    try:
+        import laspy
+    finally:
+        if block and sys.modules.get("requests", False) is None:
+            del sys.modules["requests"]
+    return laspy
+
 def _laz_backends(name=""):
     """laspy LAZ backends: lazrs's sequential decompressor (as fast as the parallel one on
     chunked reads, and a corrupt laszip VLR gives an error instead of aborting the process),
     or only laszip (``name`` "laszip") for the files lazrs cannot decode."""
-    import laspy
-
+    laspy = laspy_module()
     found = laspy.LazBackend.detect_available()
     if name == "laszip":
         return (laspy.LazBackend.Laszip,)
@@ -199,7 +218,7 @@ def _laz_backends(name=""):
 
 def laszip_available():
     """True when laspy's laszip backend (the ``laszip`` package) is installed."""
-    import laspy
+    laspy = laspy_module()
 
     return laspy.LazBackend.Laszip in laspy.LazBackend.detect_available()
 
@@ -228,7 +247,7 @@ def open_las(path, info=None):
 
 
 def _open(path, laz_backend=""):
-    import laspy
+    laspy = laspy_module()
 
     try:
         return laspy.open(path, read_evlrs=True, laz_backend=_laz_backends(laz_backend))
@@ -668,7 +687,7 @@ def _take(chunk, rows):
     """chunk[rows] (a laspy ScaleAwarePointRecord) through a view of whole records: numpy's
     fancy indexing of the packed, unaligned record dtype copies field by field, 18x slower
     (65 ms against 3.6 ms for 282 k of 500 k points)."""
-    import laspy
+    laspy = laspy_module()
 
     arr = np.ascontiguousarray(chunk.array)
     taken = arr.view(f"V{arr.dtype.itemsize}")[rows].view(arr.dtype)
@@ -737,7 +756,7 @@ def load_reader():
     """Import what reading needs (laspy with its LAZ and GeoTIFF parts, GDAL's osr for the
     CRSs: 0.2-0.5 s on a fresh process) ahead of the reading, so that a caller timing the
     reading keeps this start-up apart."""
-    import laspy  # noqa: F401
+    laspy_module()
     from osgeo import osr  # noqa: F401
 
 
@@ -1177,7 +1196,7 @@ def write_las(path, x, y, z, gps_time, scan_angle_deg=None, *, version="1.2", po
     ``creation`` is (year, day of year), default today; ``crs_wkt`` goes into an OGC WKT
     VLR (with the global-encoding WKT bit for LAS 1.4). gps_time must be None for point
     formats 0 and 2."""
-    import laspy
+    laspy = laspy_module()
     from laspy.vlrs.known import WktCoordinateSystemVlr
 
     path = os.fspath(path)
