@@ -360,6 +360,10 @@ OPTIONS = (
     Option("sigmas.attitude_wander_deg", Number(0.0, 100.0, "deg", limits=(_IMPLAUSIBLE_ATTITUDE,)), 0.002,
            "Attitude wander", "trajectory attitude error wandering within a strip (seconds), deg; the heading's "
            "is scaled as heading / attitude accuracy", CALIBRATE, report=True),
+    Option("sigmas.plane_strip_m", Number(0.0, 1.0, "m"), 0.003, "Offset of a strip on a plane",
+           "how far one strip's points on a plane may sit off it beyond their noise (surfaces not quite planar, "
+           "trajectory jitter between the knots), m; its variance is estimated with the variance components; 0: none",
+           CALIBRATE, report=True),
     # per-pulse random errors (white noise)
     Option("sigmas.range_m", Number(**_SIGMA_M), 0.025, "Range accuracy", "range std, m", PLANES,
            cli="--sigma-range", processing="SIGMA_RANGE", advanced=True, dock="sigRangeSpin", report=True),

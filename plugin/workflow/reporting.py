@@ -225,8 +225,9 @@ def trajectory_series(res):
     return out if names else []
 
 
-def stochastic_notes(res):
-    """Sentences on the a priori sigmas' chi-square test, the datum and the range bias."""
+def stochastic_notes(res, plane_strip_m=None):
+    """Sentences on the a priori sigmas' chi-square test, the strips' offsets on the planes (a
+    priori ``plane_strip_m``), the datum and the range bias."""
     chi = res.chi2
     lo, hi = chi.get("interval", [float("nan"), float("nan")])
     s0 = res.sigma0_apriori_model
@@ -237,6 +238,12 @@ def stochastic_notes(res):
                      f"{'passed' if chi['passed'] else 'failed'} (p = {chi['p_value']:.2g}). After the variance "
                      f"components sigma0 = {res.sigma0:.3f}; a warning is given only when a factor leaves "
                      "0.8-1.25 or one group disagrees with the rest.")
+    offsets = [v for v in res.variance_components if v.kind == "plane offsets"]
+    if offsets and plane_strip_m:
+        said = "; ".join(f"{v.name[len('offsets of the strips on '):]} +-{1000 * plane_strip_m * v.sigma_factor * res.sigma0:.1f} mm"
+                         + ("" if v.estimated else " (not estimated)") for v in offsets)
+        notes.append(f"A strip's points on a plane sit off it, beyond their noise, by: {said} (a priori "
+                     f"+-{1000 * plane_strip_m:.1f} mm, sigmas.plane_strip_m).")
     if res.datum is not None:
         notes.append(res.datum.summary)
     for note in (res.range_bias_note, res.boresight_note):
@@ -294,7 +301,7 @@ def build_context(cfg, inputs, cal, outputs, section=None):
         trajectory_corrections=trajectory_series(res),
         variance_components=[VarianceRow(name=v.name, n=v.n, redundancy=v.redundancy, sigma_factor=v.sigma_factor,
                                          estimated=v.estimated, p_value=v.p_value) for v in res.variance_components],
-        stochastic_notes=stochastic_notes(res) + ([f"The corrected strips take out: {doc['trajectory_applied']}."]
+        stochastic_notes=stochastic_notes(res, cfg["sigmas"]["plane_strip_m"]) + ([f"The corrected strips take out: {doc['trajectory_applied']}."]
                                                   if doc.get("trajectory_applied") else []),
         summary_extra=[("residual RMS before / after", f"{doc['residuals_m']['before_rms']:.3f} m / "
                                                        f"{doc['residuals_m']['after_rms']:.3f} m")]

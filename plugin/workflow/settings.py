@@ -72,6 +72,7 @@ def sigmas_from_config(cfg):
         "attitude_noise": s["attitude_noise_deg"] * d2r,
         "position_wander": s["position_wander_m"],
         "attitude_wander": s["attitude_wander_deg"] * d2r,
+        "plane_strip": s["plane_strip_m"],
     }
 
 

@@ -95,14 +95,16 @@ def strip_start(k, strips):
 
 def simulate(seed, n_per_group=50, planes=ROOFS, strips=STRIPS, true=TRUE, apriori=APRIORI, sigmas=SIGMAS,
              errors=HEIGHT_ERRORS, trajectory_model=None, blunders=0.0, shift=None, params=None, fov_deg=40,
-             wiggle=1.0, noise=None, **problem_kw):
+             wiggle=1.0, noise=None, group_offsets_m=None, **problem_kw):
     """A synthetic AdjustmentProblem and its truth. errors: (strips, 6) each strip's constant
     trajectory error (position in L, roll, pitch, heading), or a callable errors(k, t) -> (N, 6)
     of strip k at GPS times t: recorded = true - error, so the correction to estimate is +error.
     Per-pulse noise at the sigmas (the noise keys when given; ``noise`` overrides them: a dict of
     the sigmas actually drawn). shift = (plane, strip, metres) moves one strip's points of one plane
-    along the plane normal (a plane that does not match)."""
+    along the plane normal (a plane that does not match); group_offsets_m moves every strip's points
+    of every plane by an offset of that sigma (surfaces a little off their planes)."""
     rng = np.random.default_rng(seed)
+    rng_offsets = np.random.default_rng([seed, 77])
     if not callable(errors):
         const = np.asarray(errors, dtype=float)
 
@@ -120,6 +122,8 @@ def simulate(seed, n_per_group=50, planes=ROOFS, strips=STRIPS, true=TRUE, aprio
             x = np.column_stack([xy, z])
             if shift is not None and shift[0] == j and shift[1] == k:
                 x = x + shift[2] * nv
+            if group_offsets_m:
+                x = x + rng_offsets.normal(0.0, group_offsets_m) * nv
             xs.append(x)
             js.append(np.full(n_per_group, j))
         x, jj = np.concatenate(xs), np.concatenate(js)

@@ -93,11 +93,12 @@ def test_feet_and_orthometric_heights_reconstruct_the_same_pulses(flights):
 
 
 def test_feet_and_orthometric_heights_calibrate_like_metres(flights):
-    """End to end: the same parameters within their sigma and the same sigmas within 15 %. The
+    """End to end: the same parameters within 1.5 sigma and the same sigmas within 15 %. The
     plane detection itself moves its results for micrometre changes of the coordinates (the metre
     strips re-quantised with 0.15 mm of jitter give 0.55 sigma in heading; since the segmentation
-    works in blocks, up to 0.65 sigma in range bias between these two versions): a units error
-    would show as many sigmas (a foot is 0.3 m; the geoid moves the heights by 47 m)."""
+    works in blocks, up to 0.65 sigma in range bias between these two versions; with the strips'
+    offsets on the planes, whose information each plane caps, 1.02 sigma in heading): a units
+    error would show as many sigmas (a foot is 0.3 m; the geoid moves the heights by 47 m)."""
     assert 45.0 < flights["N"] < 50.0   # EGM96 in the simulator's area: the heights moved by ~47 m
     ins_f, feet = _calibrate(flights["feet"])
     assert ins_f.crs.unit_name == "US survey foot" and ins_f.crs.vertical_name == "EGM96 height"
@@ -107,7 +108,7 @@ def test_feet_and_orthometric_heights_calibrate_like_metres(flights):
         assert f["fixed"] == m["fixed"], name
         if not m["fixed"]:
             print(f"{name}: metres {m['value']:+.6f}, feet {f['value']:+.6f} (sigma {m['sigma']:.6f})")
-            assert abs(f["value"] - m["value"]) <= 1.0 * m["sigma"], name
+            assert abs(f["value"] - m["value"]) <= 1.5 * m["sigma"], name
             assert f["sigma"] == pytest.approx(m["sigma"], rel=0.15), name
     assert feet["sigma0"] == pytest.approx(metric["sigma0"], rel=0.05)
 

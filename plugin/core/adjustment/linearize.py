@@ -1,7 +1,7 @@
 """The condition equations linearised per point: misclosures and the analytic partials."""
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -16,7 +16,8 @@ class State:
     (J, 3), centroids c (J, 3) and offsets dp (J,) (d' = d + n . c), observation corrections v
     (8, N), the active points with their rejection reason and round, and the variance factors
     (per point group ``point_factor``, per trajectory-prior part ``prior_factor`` (6,):
-    trajectory.PRIOR_PARTS)."""
+    trajectory.PRIOR_PARTS); per (plane, strip, interval) group its offset ``u`` along the plane's
+    normal (None when Prepared.group_var is 0) and the variance factor of their prior, ``u_factor``."""
 
     x: np.ndarray
     t: np.ndarray
@@ -31,6 +32,14 @@ class State:
     point_factor: np.ndarray   # per variance-component group of points
     prior_factor: np.ndarray   # (6,): trajectory.PRIOR_PARTS
     pv: np.ndarray | None = None   # per point v^T P v of its observations (= W e^2), set by each iteration
+    u: np.ndarray | None = None    # per group its offset (m)
+    u_factor: np.ndarray = field(default_factory=lambda: np.ones(2))   # per class (problem.OFFSET_CLASSES)
+
+    def group_weight(self, D):
+        """Per group 1 / the variance of its offset with its class's factor (None: no offsets)."""
+        if self.u is None or D.group_var <= 0:
+            return None
+        return 1.0 / (D.group_var * self.u_factor[D.group_class])
 
     def point_scale(self):
         """Per point the variance factor of its group."""
@@ -69,7 +78,7 @@ def _initial_state(D):
                c=np.zeros((D.n_planes, 3)), dp=D.planes.d.copy(), v=np.zeros((8, D.n)),
                active=np.ones(D.n, dtype=bool), reason=np.zeros(D.n, dtype=np.int8),
                round=np.zeros(D.n, dtype=np.int32), vce_group=g, point_factor=np.ones(len(groups)),
-               prior_factor=np.ones(6))
+               prior_factor=np.ones(6), u=np.zeros(D.groups.n) if D.group_var > 0 else None)
     p = _linearize(D, st, (), partials=False).p
     cnt = np.bincount(D.plane, minlength=D.n_planes)
     st.c = np.stack([np.bincount(D.plane, weights=p[k], minlength=D.n_planes) for k in range(3)], 1) / cnt[:, None]

@@ -104,6 +104,36 @@ def group_sums(D, W, cols, w=None, Bc=None):
     return Gam, GB, gam
 
 
+def eliminate_offsets(st, k, Gam, GB, gam, one):
+    """The groups' sums with each group's offset u eliminated (one parameter per group that
+    enters its points as the point column ``one`` does, prior 0 with weight k): rank-one
+    downdates Gam - g g^T / (S + k), g = Gam[:, :, one], S = sum W, the right-hand side with
+    the current offsets; and the calibration block's (downdate of Bc W Bc^T, of -Bc W w). k: per
+    group (G,) or one for all."""
+    S = Gam[:, one, one]
+    c = 1.0 / (S + k)
+    g1 = Gam[:, :, one].copy()
+    t1 = gam[:, one] + k * st.u
+    Gam = Gam - (c[:, None, None] * g1[:, :, None]) * g1[:, None, :]
+    gam = gam - (c * t1)[:, None] * g1
+    cal = None
+    if GB is not None:
+        b1 = GB[:, :, one].copy()
+        GB = GB - (c[:, None, None] * b1[:, :, None]) * g1[:, None, :]
+        cal = (np.einsum("g,ga,gb->ab", c, b1, b1), b1.T @ (c * t1))
+    return Gam, GB, gam, cal
+
+
+def offset_step(D, st, W, e):
+    """The step du of the groups' offsets for the residuals e (N,) of the other unknowns' step
+    (None without offsets)."""
+    k = st.group_weight(D)
+    if k is None:
+        return None
+    start = D.groups.start
+    return -(np.add.reduceat(W * e, start) + k * st.u) / (np.add.reduceat(W, start) + k)
+
+
 #: plane blocks per chunk of the Schur complement: chunk x l^2 entries
 _SCHUR_CHUNK = 10_000_000
 #: the chunks' flat indices are kept (computed once) up to this many entries in all
@@ -194,11 +224,18 @@ def _normals(D, st, lin, cal, W):
     _, s_idx, y_idx = column_layout(D)
     cols_pt = point_columns(D, lin)
     Gam, GB, gam = group_sums(D, W, cols_pt, lin.w, lin.Bc)
+    k = st.group_weight(D)
+    cal_down = None
+    if k is not None:                                         # each group's offset, eliminated
+        Gam, GB, gam, cal_down = eliminate_offsets(st, k, Gam, GB, gam, one=s_idx[-1])
     E = strip_map(D, st)
     Nxx = np.zeros((m, m))
     rx = np.zeros(m)
     Nxx[:nc, :nc] = (lin.Bc * W) @ lin.Bc.T
     rx[:nc] = -(lin.Bc @ (W * lin.w))
+    if cal_down is not None and nc:
+        Nxx[:nc, :nc] -= cal_down[0]
+        rx[:nc] += cal_down[1]
     Gss = Gam[:, s_idx][:, :, s_idx]
     Gsy = Gam[:, s_idx][:, :, y_idx]
     cols = sc.cols

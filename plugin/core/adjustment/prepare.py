@@ -11,7 +11,9 @@ from ..geo.rotations import rpy_matrix
 from ..geo.sensor import SensorModel
 from . import trajectory as tmod
 from .problem import (
+    GENTLE_SLOPE_DEG,
     NOISE_KEYS,
+    PLANE_KEYS,
     SIGMA_KEYS,
     WANDER_KEYS,
     AdjustmentProblem,
@@ -116,6 +118,8 @@ class Prepared:
     fast: np.ndarray | None
     priors: list
     plane_tcols: np.ndarray     # (J, lt): each plane's trajectory parameters (-1 pads)
+    group_var: float = 0.0      # a priori variance of a group's offset (m^2; 0: none), problem.sigmas plane_strip
+    group_class: np.ndarray | None = None   # per group its offsets' class (problem.OFFSET_CLASSES)
     cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -211,10 +215,10 @@ def _planes(planes, options):
 def _sigmas(sig):
     """(per-point variances (8,), slow (6,), fast (6,) or None, noise given) from problem.sigmas."""
     sig = sig if isinstance(sig, dict) else {}
-    unknown = set(sig) - set(SIGMA_KEYS) - set(NOISE_KEYS) - set(WANDER_KEYS)
+    unknown = set(sig) - set(SIGMA_KEYS) - set(NOISE_KEYS) - set(WANDER_KEYS) - set(PLANE_KEYS)
     if unknown:
         raise AdjustmentError(f"problem.sigmas: unknown key(s) {sorted(unknown)}; known: "
-                              f"{', '.join(SIGMA_KEYS + NOISE_KEYS + WANDER_KEYS)}")
+                              f"{', '.join(SIGMA_KEYS + NOISE_KEYS + WANDER_KEYS + PLANE_KEYS)}")
     vals = {}
     for k in SIGMA_KEYS + NOISE_KEYS + WANDER_KEYS:
         v = sig.get(k)
@@ -238,7 +242,11 @@ def _sigmas(sig):
         aw = vals.get("attitude_wander", 0.0)
         hw = vals.get("heading_wander", aw * vals["heading"] / vals["roll_pitch"])
         fast = np.array([pw, pw, pw, aw, aw, hw])
-    return var, slow, fast, noise
+    ps = sig.get("plane_strip", 0.0)
+    if not isinstance(ps, (int, float)) or not math.isfinite(ps) or ps < 0:
+        raise AdjustmentError(f"problem.sigmas['plane_strip'] = {ps!r}: expected a finite number >= 0 (metres; 0: "
+                              "no offset per plane and strip)")
+    return var, slow, fast, noise, float(ps) ** 2
 
 
 def _calibration(P):
@@ -315,7 +323,7 @@ def _prepare(problem, options):
         j = int(few[0])
         raise AdjustmentError(f"plane {planes.ids[j]}: {counts[j]} points, each plane needs at least "
                               f"{options.min_plane_points} ({few.size} planes below)")
-    var, slow, fast, noise = _sigmas(P.sigmas)
+    var, slow, fast, noise, group_var = _sigmas(P.sigmas)
     model = P.trajectory
     if model is None:
         model = TrajectoryModel() if noise else TrajectoryModel(components="z", knot_spacing_s=None, free=True)
@@ -363,7 +371,14 @@ def _prepare(problem, options):
         strip=strip[order], plane=plane[order], point_id=point_id[order], lam=lam[order], order=order, var=var,
         n_strips=S, strip_names=names, rho_median=float(np.median(rho)), planes=planes, cal=cal, groups=groups,
         layout=lay, model=model, weighted=weighted, slow=slow if weighted else None,
-        fast=(np.zeros(6) if fast is None else fast) if weighted else None, priors=priors, plane_tcols=tcols)
+        fast=(np.zeros(6) if fast is None else fast) if weighted else None, priors=priors, plane_tcols=tcols,
+        group_var=group_var, group_class=_offset_classes(planes.normals, g_plane))
+
+
+def _offset_classes(normals, g_plane):
+    """Per group its offsets' class (OFFSET_CLASSES): 0 on a gentle plane, 1 on a steeper one."""
+    slope = np.degrees(np.arccos(np.clip(np.abs(normals[g_plane, 2]), 0.0, 1.0)))
+    return (slope >= GENTLE_SLOPE_DEG).astype(np.int64)
 
 
 def _plane_columns(lay, g_plane, g_strip, ga, gb, J):

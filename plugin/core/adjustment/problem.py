@@ -7,7 +7,7 @@ import numpy as np
 
 from ..config import DEFAULT_ESTIMATE, PARAMETERS
 from ..geo.sensor import SensorModel
-from ..planes.check import FLAT_SLOPE_DEG
+from ..planes.check import FLAT_SLOPE_DEG, SLOPE_CLASSES_DEG
 
 #: the eight observations of a point, in the columns of A
 OBSERVATIONS = ("position_n", "position_e", "position_d", "roll", "pitch", "heading", "range", "scan_angle")
@@ -22,6 +22,13 @@ NOISE_KEYS = ("position_noise", "attitude_noise")
 #: optional: the part of the trajectory error that wanders within a strip (correlation time
 #: TrajectoryModel.wander_time_s); heading_wander defaults to attitude_wander scaled as heading / roll_pitch
 WANDER_KEYS = ("position_wander", "attitude_wander", "heading_wander")
+#: optional: how far one strip's points on a plane may sit off it beyond their noise (m; 0: not
+#: modelled): a random offset per (plane, strip, interval) group, its variance estimated
+PLANE_KEYS = ("plane_strip",)
+#: the offsets' variance is estimated apart for gentle planes (terrain, mostly: less planar) and
+#: the steeper ones (roofs); the gentle ones up to the planes' "gentle" slope class
+GENTLE_SLOPE_DEG = SLOPE_CLASSES_DEG[1][2]
+OFFSET_CLASSES = (f"gentle planes (under {GENTLE_SLOPE_DEG:g} deg)", "steeper planes")
 _ANGLES = ("boresight_roll", "boresight_pitch", "boresight_heading", "scan_angle_bias")
 #: user-boundary keys and factors core -> user of parameters_json()
 _JSON = {
@@ -212,7 +219,7 @@ class VarianceComponent:
     """One observation group's variance factor (estimated sigma^2 / a priori sigma^2)."""
 
     name: str
-    kind: str                   # "points" | "trajectory prior"
+    kind: str                   # "points" | "trajectory prior" | "plane offsets"
     n: int                      # observations (points, or prior pseudo-observations)
     redundancy: float           # its share of the degrees of freedom
     factor: float               # the variance factor applied (1 = the a priori sigmas hold)

@@ -15,7 +15,7 @@ from ..progress import ensure
 from . import vce
 from .estimability import _estimability, mean_correction_vectors
 from .linearize import _initial_state, _linearize, point_corrections
-from .normals import _add_priors, _control_omega, _datum, _expand, _normals, prior_matrix, prior_omega
+from .normals import _add_priors, _control_omega, _datum, _expand, _normals, offset_step, prior_matrix, prior_omega
 from .prepare import _prepare, _unsort
 from .problem import COMPONENT_NAMES, AdjustmentResult, AdjustOptions, Datum, _vector_sensor
 from .statistics import _dof, _plane_reports, _statistics
@@ -50,6 +50,9 @@ def _omega(D, st, cal, apriori=False):
     for i in cal:
         if D.cal.mode[i] == "prior":
             om += ((st.x[i] - D.cal.prior[i]) / D.cal.prior_sigma[i]) ** 2
+    k = st.group_weight(D)
+    if k is not None:                  # the groups' offsets against their prior 0
+        om += float(np.sum(k * st.u ** 2))
     return om + prior_omega(D, st) + _control_omega(D, st)
 
 
@@ -90,7 +93,9 @@ def _iterate(D, st, cal, Ts, want_inverse, sx):
     A = lin.A
     scale = st.point_scale()
     q = np.zeros(D.n)
-    w = lin.f                          # becomes the misclosure w = f + A (l0 - l^)
+    w = lin.f                          # becomes the misclosure w = f + u + A (l0 - l^)
+    if st.u is not None:
+        w += np.take(st.u, D.groups.of_point)
     tmp = np.empty(D.n)
     for k in range(8):
         np.multiply(A[k], A[k], out=tmp)
@@ -138,6 +143,10 @@ def _iterate(D, st, cal, Ts, want_inverse, sx):
     e += tmp
     np.multiply(lin.e2p, np.take(dy[:, 1], D.plane), out=tmp)
     e += tmp
+    du = offset_step(D, st, W, e)
+    if du is not None:
+        e += np.take(du, D.groups.of_point)
+        st.u += du
     np.multiply(W, e, out=tmp)
     st.pv = tmp * e                         # v^T P v per point: v = -Cvv A^T W e gives W e^2
     tmp *= -scale
@@ -246,12 +255,13 @@ def adjust(problem, options=None, progress=None):
                               single=bool(history))
         total_iter += n_it
         stats = _statistics(D, st, it, options)
-        comps, f_pts, f_pri = vce.components(D, st, it, stats, options)
+        comps, f_pts, f_pri, f_u = vce.components(D, st, it, stats, options)
         if final or sum(1 for h in history if h["round"] == rnd) >= options.max_iterations:
             converged_all &= conv and final
             break
-        if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps):
-            st.point_factor, st.prior_factor = f_pts, f_pri
+        if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps,
+                                                 f_u if st.u is not None else None):
+            st.point_factor, st.prior_factor, st.u_factor = f_pts, f_pri, f_u
             n_vce += 1
             continue
         if rnd < rnd_max and _snoop(D, st, stats, options, rnd + 1):
@@ -368,7 +378,7 @@ def adjust(problem, options=None, progress=None):
 
 def _omega_apriori(D, st, cal):
     """v^T P v with the a priori weights (every variance factor 1)."""
-    s = dataclasses.replace(st, prior_factor=np.ones_like(st.prior_factor))
+    s = dataclasses.replace(st, prior_factor=np.ones_like(st.prior_factor), u_factor=np.ones_like(st.u_factor))
     return _omega(D, s, cal, apriori=True)
 
 

@@ -32,6 +32,7 @@ class PointStatistics:
     s2: np.ndarray
     r_sum: np.ndarray
     pvar: np.ndarray
+    u_red: np.ndarray | None = None     # per group the redundancy of its offset's prior (None: no offsets)
 
 
 def _dof(D, st, cal, Ts):
@@ -97,6 +98,28 @@ def _group_forms(D, it):
     return H
 
 
+def _with_offsets(D, st, it, H):
+    """The group forms with each group's offset u (the point column "1" of the group): H +
+    Q_uu e e^T + e Q_zu^T + Q_zu e^T, with Q_uu = c + c^2 s^T H s, Q_zu = -c H s, s = sum W z over
+    the group, c = 1 / (S + k); and per group the redundancy 1 - k Q_uu of its prior."""
+    k = st.group_weight(D)
+    if k is None:
+        return H, None
+    _, s_idx, _ = column_layout(D)
+    one = it.ne.nc + s_idx[-1]
+    start = D.groups.start
+    s = np.array([np.add.reduceat(it.W if x is None else it.W * x, start) for x in _z_columns(D, it)]).T   # (G, L)
+    c = 1.0 / (s[:, one] + k)
+    Hs = (H @ s[:, :, None])[:, :, 0]
+    quu = c + c * c * np.einsum("gl,gl->g", s, Hs)
+    qzu = -c[:, None] * Hs
+    H = H.copy()
+    H[:, :, one] += qzu
+    H[:, one, :] += qzu
+    H[:, one, one] += quu
+    return H, 1.0 - k * quu
+
+
 def _z_columns(D, it):
     return list(it.lin.Bc) + point_columns(D, it.lin)
 
@@ -126,7 +149,7 @@ def _statistics(D, st, it, options):
     from scipy.stats import chi2, norm
 
     act = st.active
-    H = _group_forms(D, it)
+    H, u_red = _with_offsets(D, st, it, _group_forms(D, it))
     h = _point_quadratic(D, it, H)
     p = 1.0 / it.q
     qee = np.where(act, it.q - h, it.q + h)
@@ -164,7 +187,7 @@ def _statistics(D, st, it, options):
         s2 = pe2 / r_sum
     pvar = np.where(r_sum > 0.5, chi2.sf(pe2, np.maximum(r_sum, 1e-9)), np.nan)
     return PointStatistics(h=h, w=w, red=red, crit=crit, crit_g=crit_g, wg=wg, shift=shift, sshift=sshift,
-                           gmean=gmean, excl=excl, n_act=n_act, s2=s2, r_sum=r_sum, pvar=pvar)
+                           gmean=gmean, excl=excl, n_act=n_act, s2=s2, r_sum=r_sum, pvar=pvar, u_red=u_red)
 
 
 def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):

@@ -1,6 +1,7 @@
 """Variance component estimation: a variance factor per observation group (the points of each
-strip on tie planes and on control planes, the trajectory priors of position and attitude),
-by Foerstner's iteration f <- f * (v^T P v)_g / r_g, robust to blunders not yet snooped."""
+strip on tie planes and on control planes, the trajectory priors of position and attitude, the
+offsets of the (plane, strip) groups), by Foerstner's iteration f <- f * (v^T P v)_g / r_g,
+robust to blunders not yet snooped."""
 
 import math
 
@@ -8,11 +9,14 @@ import numpy as np
 
 from .linearize import vce_groups
 from .normals import prior_precisions
-from .problem import VarianceComponent
+from .problem import OFFSET_CLASSES, VarianceComponent
 from .trajectory import PRIOR_PARTS
 
 _KIND = ("tie planes", "control planes")
 _PRIOR_NAMES = tuple(f"trajectory {p} prior" for p in PRIOR_PARTS)
+OFFSET_NAMES = tuple(f"offsets of the strips on {c}" for c in OFFSET_CLASSES)
+#: the groups' offsets keep a factor above this (sigma x 0.1): below it the data see none
+OFFSET_FLOOR = 0.01
 _LIMITS = (1e-4, 1e4)
 #: a trajectory prior's factor stays above this (sigma x 0.22): below it the data see no trajectory
 #: error worth modelling, and the factor would only creep towards zero
@@ -52,7 +56,7 @@ def _prior_parts(D, st, it):
 
 def components(D, st, it, stats, options):
     """The VarianceComponents at the current solution and the factors the next iteration
-    would take: (list, new point factors, new prior factors)."""
+    would take: (list, new point factors, new prior factors, new offset factor)."""
     _, keys = vce_groups(D)
     act = st.active & np.isfinite(stats.w)
     k = stats.crit
@@ -81,15 +85,32 @@ def components(D, st, it, stats, options):
             out.append(VarianceComponent(name=_PRIOR_NAMES[kind], kind="trajectory prior", n=int(n_k),
                                          redundancy=float(r_k), factor=float(st.prior_factor[kind]),
                                          estimated=bool(ok or st.prior_factor[kind] != 1.0)))
-    return out, f_pts, f_pri
+    f_u = st.u_factor.copy()
+    k = st.group_weight(D)
+    if k is not None and stats.u_red is not None:
+        for cls, name in enumerate(OFFSET_NAMES):
+            live = (stats.n_act > 0) & (D.group_class == cls)
+            if not live.any():
+                continue
+            om_u, r_u = float(np.sum(k[live] * st.u[live] ** 2)), float(np.sum(stats.u_red[live]))
+            ok = r_u >= options.vce_min_redundancy
+            if ok:
+                f_u[cls] = float(np.clip(st.u_factor[cls] * om_u / r_u, OFFSET_FLOOR, _LIMITS[1]))
+            out.append(VarianceComponent(name=name, kind="plane offsets", n=int(live.sum()), redundancy=r_u,
+                                         factor=float(st.u_factor[cls]), estimated=bool(ok or st.u_factor[cls] != 1.0)))
+    return out, f_pts, f_pri, f_u
 
 
-def converged(st, f_pts, f_pri, tol, comps=()):
+def converged(st, f_pts, f_pri, tol, comps=(), f_u=None):
     """True when no factor would change by more than tol (relative), or by more than a quarter
-    of its own relative precision sqrt(2 / r) (the trajectory priors' redundancy is small)."""
-    red = {c.name: c.redundancy for c in comps if c.kind == "trajectory prior"}
-    lim = [tol] * len(f_pts) + [max(tol, 0.25 * np.sqrt(2.0 / max(red.get(n, 1e9), 1.0))) for n in _PRIOR_NAMES]
-    rel = [abs(a / b - 1) for a, b in zip(np.r_[f_pts, f_pri], np.r_[st.point_factor, st.prior_factor])]
+    of its own relative precision sqrt(2 / r) (the trajectory priors' and the offsets'
+    redundancy can be small)."""
+    red = {c.name: c.redundancy for c in comps if c.kind in ("trajectory prior", "plane offsets")}
+    names = _PRIOR_NAMES + (OFFSET_NAMES if f_u is not None else ())
+    lim = [tol] * len(f_pts) + [max(tol, 0.25 * np.sqrt(2.0 / max(red.get(n, 1e9), 1.0))) for n in names]
+    new = np.r_[f_pts, f_pri, f_u if f_u is not None else []]
+    old = np.r_[st.point_factor, st.prior_factor, st.u_factor if f_u is not None else []]
+    rel = [abs(a / b - 1) for a, b in zip(new, old)]
     return all(r <= t for r, t in zip(rel, lim))
 
 

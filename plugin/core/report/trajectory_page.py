@@ -59,7 +59,11 @@ def trajectory_section(doc, ctx):
         doc.subheading("Variance components")
         doc.paragraph("Each observation group's a priori sigmas are scaled by the factor the data give (variance "
                       "component estimation), so that sigma0 and every sigma in this report are the data's. The "
-                      "test compares a group's factor with the others' (F-test).")
+                      "test compares a group's factor with the others' (F-test). The offsets of the strips on the "
+                      "planes are how far one strip's points on a plane sit off it beyond their noise (surfaces "
+                      "not quite planar, trajectory jitter between the knots): one random offset per plane and "
+                      "strip, its sigma (sigmas.plane_strip_m times the factor) estimated too; without them the "
+                      "many points of each plane would make every sigma optimistic.")
         cols = [_Col("group", 0.42), _Col("n", 0.12, "right"), _Col("redundancy", 0.16, "right"),
                 _Col("sigma factor", 0.15, "right"), _Col("p (vs the others)", 0.15, "right")]
         rows = [[r.name, f"{r.n:,}", f"{r.redundancy:,.0f}",
