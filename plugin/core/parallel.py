@@ -99,90 +99,35 @@ def _context(func):
 
 
 def _run_processes(func, items, workers, progress, names):
-    """``workers`` at work: this process (warm: its imports and transformers made, no first-file
-    start-up) and ``workers - 1`` worker processes, each taking the next item when it is free."""
-    import threading
-    from collections import deque
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     from .errors import Cancelled
-    from .progress import Sink
 
-    n = len(items)
-    todo, lock = deque(range(n)), threading.Lock()
-    results, done = [None] * n, []
-    cancel = threading.Event()
-    here = {"sink": None, "error": None}
-
-    def take():
-        with lock:
-            return todo.popleft() if todo else None
-
-    def work_here():
-        try:
-            while not cancel.is_set():
-                k = take()
-                if k is None:
-                    return
-                here["sink"] = Sink(cancel)
-                results[k] = func(items[k], here["sink"])
-                here["sink"] = None
-                done.append(k)
-        except BaseException as exc:  # noqa: BLE001 - raised by the waiting thread
-            here["error"] = exc
-
-    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=_context(func))
-    futures = {}
-    for _ in range(workers - 1):
-        k = take()
-        if k is not None:
-            futures[pool.submit(func, items[k])] = k
-    local = threading.Thread(target=work_here, name="stripcal-local-task", daemon=True)
-    local.start()
-    reported = 0
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context(func))
+    futures = [pool.submit(func, item) for item in items]
+    index = {f: k for k, f in enumerate(futures)}
+    pending, done_count = set(futures), 0
     try:
-        while futures or local.is_alive():
+        while pending:
             progress.check()
-            if futures:
-                finished = wait(futures, timeout=POLL_S, return_when=FIRST_COMPLETED)[0]
-            else:
-                finished = ()
-                local.join(POLL_S)
-            for f in finished:
-                k = futures.pop(f)
+            done, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+            for f in done:
                 exc = f.exception()
                 if exc is not None:
                     if isinstance(exc, BrokenProcessPool):
-                        raise ParallelError(f"a worker process died while correcting {names[k]} (killed, or "
+                        raise ParallelError(f"a worker process died while correcting {names[index[f]]} (killed, or "
                                             f"out of memory); run again, or with fewer workers") from None
                     raise exc
-                results[k] = f.result()
-                done.append(k)
-                nxt = take()
-                if nxt is not None:
-                    futures[pool.submit(func, items[nxt])] = nxt
-            if here["error"] is not None:
-                raise here["error"]
-            while reported < len(done):
-                k = done[reported]
-                reported += 1
-                sink = here["sink"]
-                progress.update((reported + (sink.fraction if sink is not None else 0.0)) / n,
-                                f"{names[k]} done ({reported} of {n})")
-        if here["error"] is not None:
-            raise here["error"]
-        return results
+                done_count += 1
+                progress.update(done_count / len(items), f"{names[index[f]]} done ({done_count} of {len(items)})")
+        return [f.result() for f in futures]
     except BaseException as exc:
-        cancel.set()
-        with lock:
-            todo.clear()
         for f in futures:
             f.cancel()
         if isinstance(exc, (Cancelled, KeyboardInterrupt)):
             for proc in list(getattr(pool, "_processes", {}).values()):
                 proc.terminate()
-        local.join()
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -133,7 +133,7 @@ def ensure(progress):
     return progress if progress is not None else NullProgress()
 
 
-class Sink(Progress):
+class _Sink(Progress):
     """A worker thread's progress: records its fraction, stops when the caller cancels (the
     front end's progress is only ever called from the calling thread)."""
 
@@ -174,7 +174,7 @@ def threaded(jobs, progress, weights=None, workers=None, message="working", poll
             done += sh
         return out
     cancel = threading.Event()
-    sinks = [Sink(cancel) for _ in jobs]
+    sinks = [_Sink(cancel) for _ in jobs]
     futs = [None] * n
     with ThreadPoolExecutor(workers) as ex:
         for i in sorted(range(n), key=lambda i: -w[i]):
