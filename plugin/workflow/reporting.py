@@ -238,9 +238,13 @@ def stochastic_notes(res, plane_strip_m=None):
                      f"{'passed' if chi['passed'] else 'failed'} (p = {chi['p_value']:.2g}). After the variance "
                      f"components sigma0 = {res.sigma0:.3f}; a warning is given only when a factor leaves "
                      "0.8-1.25 or one group disagrees with the rest.")
+    from ..core.adjustment.problem import OFFSET_CLASSES
+    from ..core.adjustment.vce import OFFSET_NAMES
+
+    on = dict(zip(OFFSET_NAMES, OFFSET_CLASSES))
     offsets = [v for v in res.variance_components if v.kind == "plane offsets"]
     if offsets and plane_strip_m:
-        said = "; ".join(f"{v.name[len('offsets of the strips on '):]} +-{1000 * plane_strip_m * v.sigma_factor * res.sigma0:.1f} mm"
+        said = "; ".join(f"{on[v.name]} +-{1000 * plane_strip_m * v.sigma_factor * res.sigma0:.1f} mm"
                          + ("" if v.estimated else " (not estimated)") for v in offsets)
         notes.append(f"A strip's points on a plane sit off it, beyond their noise, by: {said} (a priori "
                      f"+-{1000 * plane_strip_m:.1f} mm, sigmas.plane_strip_m).")

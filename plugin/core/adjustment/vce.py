@@ -56,7 +56,7 @@ def _prior_parts(D, st, it):
 
 def components(D, st, it, stats, options):
     """The VarianceComponents at the current solution and the factors the next iteration
-    would take: (list, new point factors, new prior factors, new offset factor)."""
+    would take: (list, new point factors, new prior factors, new offset factors per class)."""
     _, keys = vce_groups(D)
     act = st.active & np.isfinite(stats.w)
     k = stats.crit
@@ -86,13 +86,13 @@ def components(D, st, it, stats, options):
                                          redundancy=float(r_k), factor=float(st.prior_factor[kind]),
                                          estimated=bool(ok or st.prior_factor[kind] != 1.0)))
     f_u = st.u_factor.copy()
-    k = st.group_weight(D)
-    if k is not None and stats.u_red is not None:
+    weight = st.group_weight(D)
+    if weight is not None and stats.u_red is not None:
         for cls, name in enumerate(OFFSET_NAMES):
             live = (stats.n_act > 0) & (D.group_class == cls)
             if not live.any():
                 continue
-            om_u, r_u = float(np.sum(k[live] * st.u[live] ** 2)), float(np.sum(stats.u_red[live]))
+            om_u, r_u = float(np.sum(weight[live] * st.u[live] ** 2)), float(np.sum(stats.u_red[live]))
             ok = r_u >= options.vce_min_redundancy
             if ok:
                 f_u[cls] = float(np.clip(st.u_factor[cls] * om_u / r_u, OFFSET_FLOOR, _LIMITS[1]))
