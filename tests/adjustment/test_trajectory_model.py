@@ -238,7 +238,7 @@ def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajec
     neighbouring strips, which the strips' roll errors make too. The tie planes alone hardly
     determine it, and the result says so in a warning and on the report's title page; the
     flight with an opposite pair, a higher line and a cross line (the fixture) does not."""
-    from plugin.core.adjustment.solve import PRIOR_RELIANCE, range_bias_rests_on_priors
+    from plugin.core.adjustment.solve import RANGE_BIAS_RELIANCE, range_bias_rests_on_priors
     from plugin.workflow.reporting import range_bias_rows
 
     rng = np.random.default_rng(8)
@@ -250,7 +250,7 @@ def test_lines_side_by_side_at_one_height_say_the_range_bias_rests_on_the_trajec
                             trajectory_model=TrajectoryModel(), noise={"range": 0.02})
     res = adjust(problem)
     s_now, s_data = res.sigmas["range_bias"], res.range_bias_sigma_tie_planes
-    assert range_bias_rests_on_priors(s_data, s_now) and s_data > 1.25 * PRIOR_RELIANCE * s_now, (s_data, s_now)
+    assert range_bias_rests_on_priors(s_data, s_now) and s_data > 1.25 * RANGE_BIAS_RELIANCE * s_now, (s_data, s_now)
     (warning,) = [w for w in res.warnings if w.startswith("range_bias rests on the trajectory priors")]
     assert res.warnings[0] == warning       # first: the dock shows the first three
     assert f"determine it to {100 * s_data:.2f} cm" in warning

@@ -494,16 +494,21 @@ def _datum_report(D, st, it, Ts, sigma0):
     return Datum(directions=rows, summary=summary)
 
 
-#: the range bias rests on the trajectory priors, not on the tie planes, when its sigma from the
-#: planes alone (the priors ten times looser) is more than PRIOR_RELIANCE times its sigma: the
-#: priors then carry more than 1 - 1/PRIOR_RELIANCE**2 (94 %) of what is known of it
+#: a parameter rests on the trajectory priors, not on the tie planes, when its sigma from the
+#: planes alone (the priors ten times looser) is more than PRIOR_RELIANCE times its sigma:
+#: the priors then carry more than 1 - 1/PRIOR_RELIANCE**2 (94 %) of what is known of it (the
+#: bore-sight's note)
 PRIOR_RELIANCE = 4.0
+#: the range bias's warning comes earlier, at 89 % (3 times): the 8 x 20 M block of parallel
+#: lines at one height had 3.8 and its range bias 3.7 sigma off; the accuracy flights with
+#: cross lines and a higher line have 1.7-2.5
+RANGE_BIAS_RELIANCE = 3.0
 
 
 def range_bias_rests_on_priors(sigma_tie_planes, sigma):
     """True when a range bias of sigma (m) would be +-sigma_tie_planes (m) from the tie planes alone,
-    more than PRIOR_RELIANCE times as uncertain."""
-    return sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > PRIOR_RELIANCE * sigma
+    more than RANGE_BIAS_RELIANCE times as uncertain."""
+    return sigma_tie_planes is not None and bool(sigma) and sigma_tie_planes > RANGE_BIAS_RELIANCE * sigma
 
 
 def _sigmas_of(D, st, cal, Ts, lin, W, sigma0):
