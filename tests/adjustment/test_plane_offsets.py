@@ -67,3 +67,20 @@ def test_with_offsets_on_the_planes_the_sigmas_are_honest_only_when_modelled():
             z[ps] += [(res.values[n] - TRUE[n]) / res.sigmas[n] for n in TRUE]
     rms = {ps: float(np.sqrt(np.mean(np.square(v)))) for ps, v in z.items()}
     assert rms[0.003] < 1.5 < 2.0 < rms[0.0], rms
+
+
+def test_the_offsets_factors_steps_are_extrapolated_where_they_shrink_steadily():
+    """Foerstner's step of the offsets shrinks by a steady ratio: after two steps of one way the
+    extrapolation lands where the steps lead (in the logarithm); a step that turns back, or the
+    first one, is taken as it is."""
+    from plugin.core.adjustment.vce import accelerate
+
+    target, rho = np.array([0.2, 3.0]), 0.7
+    f0 = np.ones(2)
+    steps = np.log(target / f0) * (1 - rho) * rho ** np.arange(3)[:, None]   # Foerstner's: the rest shrinks by rho
+    f1, s1 = accelerate(f0, f0 * np.exp(steps[0]), np.zeros(2))
+    assert np.allclose(f1, f0 * np.exp(steps[0]))                            # the first step: as it is
+    f2, _ = accelerate(f1, f1 * np.exp(steps[1]), s1)
+    assert np.allclose(f2, target, rtol=1e-9)
+    back, _ = accelerate(f1, f1 * np.exp(-steps[1]), s1)
+    assert np.allclose(back, f1 * np.exp(-steps[1]))

@@ -261,6 +261,8 @@ def adjust(problem, options=None, progress=None):
             break
         if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps,
                                                  f_u if st.u is not None else None):
+            if st.u is not None:
+                f_u, st.u_step = vce.accelerate(st.u_factor, f_u, st.u_step)
             st.point_factor, st.prior_factor, st.u_factor = f_pts, f_pri, f_u
             n_vce += 1
             continue
