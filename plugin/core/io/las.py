@@ -186,10 +186,9 @@ def _fatal(exc):
     return isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit, LasError, CrsError, Cancelled))
 
 
-
 def laspy_module():
     """laspy, imported in a plain Python process (the command line, a worker) without the HTTP
-    client its COPC reader would use: ``requests`` costs 0.08 s of a new process's start-up and
+    client its COPC reader would use: ``requests`` costs 0.05-0.08 s of a new process's start-up and
     StripCal reads files, never URLs. Inside QGIS (other threads, other plugins) it is imported
     as it is. Later imports of ``requests`` work as usual."""
     mod = sys.modules.get("laspy")
@@ -205,6 +204,7 @@ def laspy_module():
             del sys.modules["requests"]
     return laspy
 
+
 def _laz_backends(name=""):
     """laspy LAZ backends: lazrs's sequential decompressor (as fast as the parallel one on
     chunked reads, and a corrupt laszip VLR gives an error instead of aborting the process),
@@ -219,7 +219,6 @@ def _laz_backends(name=""):
 def laszip_available():
     """True when laspy's laszip backend (the ``laszip`` package) is installed."""
     laspy = laspy_module()
-
     return laspy.LazBackend.Laszip in laspy.LazBackend.detect_available()
 
 
