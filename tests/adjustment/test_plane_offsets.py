@@ -78,9 +78,9 @@ def test_the_offsets_factors_steps_are_extrapolated_where_they_shrink_steadily()
     target, rho = np.array([0.2, 3.0]), 0.7
     f0 = np.ones(2)
     steps = np.log(target / f0) * (1 - rho) * rho ** np.arange(3)[:, None]   # Foerstner's: the rest shrinks by rho
-    f1, s1 = accelerate(f0, f0 * np.exp(steps[0]), np.zeros(2))
+    f1, s1 = accelerate(f0, f0 * np.exp(steps[0]), np.zeros(2), 0.01)
     assert np.allclose(f1, f0 * np.exp(steps[0]))                            # the first step: as it is
-    f2, _ = accelerate(f1, f1 * np.exp(steps[1]), s1)
+    f2, _ = accelerate(f1, f1 * np.exp(steps[1]), s1, 0.01)
     assert np.allclose(f2, target, rtol=1e-9)
-    back, _ = accelerate(f1, f1 * np.exp(-steps[1]), s1)
+    back, _ = accelerate(f1, f1 * np.exp(-steps[1]), s1, 0.01)
     assert np.allclose(back, f1 * np.exp(-steps[1]))

@@ -35,6 +35,7 @@ class State:
     u: np.ndarray | None = None    # per group its offset (m)
     u_factor: np.ndarray = field(default_factory=lambda: np.ones(2))   # per class (problem.OFFSET_CLASSES)
     u_step: np.ndarray = field(default_factory=lambda: np.zeros(2))    # the factors' last step (log)
+    prior_step: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
     def group_weight(self, D):
         """Per group 1 / the variance of its offset with its class's factor (None: no offsets)."""

@@ -261,8 +261,9 @@ def adjust(problem, options=None, progress=None):
             break
         if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps,
                                                  f_u if st.u is not None else None):
+            f_pri, st.prior_step = vce.accelerate(st.prior_factor, f_pri, st.prior_step, vce.PRIOR_FLOOR)
             if st.u is not None:
-                f_u, st.u_step = vce.accelerate(st.u_factor, f_u, st.u_step)
+                f_u, st.u_step = vce.accelerate(st.u_factor, f_u, st.u_step, vce.OFFSET_FLOOR)
             st.point_factor, st.prior_factor, st.u_factor = f_pts, f_pri, f_u
             n_vce += 1
             continue

@@ -101,18 +101,19 @@ def components(D, st, it, stats, options):
     return out, f_pts, f_pri, f_u
 
 
-def accelerate(old, new, previous):
-    """The offsets' factors (old -> new, this step) with Aitken's extrapolation: Foerstner's step
-    for the offsets shrinks by a steady ratio rho (0.7 on the simulator's flights: their variance
-    is partly the points' noise), so when this step goes the way the previous one did and is
-    shorter, the rest of the way, step rho / (1 - rho) more (rho at most 0.75: 4 steps), is
-    taken at once (in the logarithm). Returns (the factors, this step for the next call)."""
+def accelerate(old, new, previous, floor):
+    """Factors (old -> new, this step) with Aitken's extrapolation: Foerstner's step for the
+    offsets and the trajectory priors shrinks by a steady ratio rho (0.7-0.8 on the simulator's
+    flights: their variances share the residuals), so when this step goes the way the previous
+    one did and is shorter, the rest of the way, step rho / (1 - rho) more (rho at most 0.75:
+    4 steps), is taken at once (in the logarithm). Returns (the factors, this step for the next
+    call)."""
     step = np.log(new / old)
     with np.errstate(divide="ignore", invalid="ignore"):
         rho = np.where(previous != 0, step / np.where(previous != 0, previous, 1.0), 0.0)
     go = (rho > 0) & (rho < 1)
     out = np.where(go, step / (1.0 - np.minimum(rho, 0.75)), step)
-    return np.clip(old * np.exp(out), OFFSET_FLOOR, _LIMITS[1]), step
+    return np.clip(old * np.exp(out), floor, _LIMITS[1]), step
 
 
 def converged(st, f_pts, f_pri, tol, comps=(), f_u=None):
