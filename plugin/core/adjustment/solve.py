@@ -504,7 +504,7 @@ def _datum_report(D, st, it, Ts, sigma0):
 PRIOR_RELIANCE = 4.0
 #: the range bias's warning comes earlier, at 89 % (3 times): the 8 x 20 M block of parallel
 #: lines at one height had 3.8 and its range bias 3.7 sigma off; the accuracy flights with
-#: cross lines and a higher line have 1.7-2.5
+#: cross lines and a higher line have 1.64-2.71
 RANGE_BIAS_RELIANCE = 3.0
 
 

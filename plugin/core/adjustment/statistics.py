@@ -98,17 +98,16 @@ def _group_forms(D, it):
     return H
 
 
-def _with_offsets(D, st, it, H):
+def _with_offsets(D, st, it, H, s):
     """The group forms with each group's offset u (the point column "1" of the group): H +
     Q_uu e e^T + e Q_zu^T + Q_zu e^T, with Q_uu = c + c^2 s^T H s, Q_zu = -c H s, s = sum W z over
-    the group, c = 1 / (S + k); and per group the redundancy 1 - k Q_uu of its prior."""
+    the group (_group_sums of the active weights), c = 1 / (S + k); and per group the redundancy
+    1 - k Q_uu of its prior."""
     k = st.group_weight(D)
     if k is None:
         return H, None
     _, s_idx, _ = column_layout(D)
     one = it.ne.nc + s_idx[-1]
-    start = D.groups.start
-    s = np.array([np.add.reduceat(it.W if x is None else it.W * x, start) for x in _z_columns(D, it)]).T   # (G, L)
     c = 1.0 / (s[:, one] + k)
     Hs = (H @ s[:, :, None])[:, :, 0]
     quu = c + c * c * np.einsum("gl,gl->g", s, Hs)
@@ -136,22 +135,28 @@ def _point_quadratic(D, it, H):
     return h
 
 
-def _group_quadratic(D, it, H, wt):
-    """Per group: sum p, sum p e and c^T P B Q B^T P c (c the group's indicator) for weights wt."""
-    def gs(x):
-        return np.add.reduceat(x, D.groups.start)
+def _group_sums(D, it, wt):
+    """(G, L): per group sum wt z over the columns z (_z_columns)."""
+    start = D.groups.start
+    return np.array([np.add.reduceat(wt if x is None else wt * x, start) for x in _z_columns(D, it)]).T
 
-    zeta = np.array([gs(wt) if x is None else gs(wt * x) for x in _z_columns(D, it)])
-    return gs(wt), gs(wt * it.e), np.einsum("lg,glk,kg->g", zeta, H, zeta)
+
+def _group_quadratic(D, it, H, wt, zeta=None):
+    """Per group: sum p, sum p e and c^T P B Q B^T P c (c the group's indicator) for weights wt
+    (zeta: their _group_sums when already made)."""
+    start = D.groups.start
+    zeta = _group_sums(D, it, wt) if zeta is None else zeta
+    return np.add.reduceat(wt, start), np.add.reduceat(wt * it.e, start), np.einsum("gl,glk,gk->g", zeta, H, zeta)
 
 
 def _statistics(D, st, it, options):
     from scipy.stats import chi2, norm
 
     act = st.active
-    H, u_red = _with_offsets(D, st, it, _group_forms(D, it))
-    h = _point_quadratic(D, it, H)
     p = 1.0 / it.q
+    zeta_act = _group_sums(D, it, p * act)      # the offsets' cofactors and the groups' tests share them
+    H, u_red = _with_offsets(D, st, it, _group_forms(D, it), zeta_act)
+    h = _point_quadratic(D, it, H)
     qee = np.where(act, it.q - h, it.q + h)
     red = np.where(act, 1.0 - p * h, np.nan)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -159,7 +164,7 @@ def _statistics(D, st, it, options):
     crit = float(norm.isf(options.alpha / 2))
     crit_g = float(norm.isf(options.alpha_group / 2))
     # groups: the active part, or (wholly excluded groups) the prediction
-    Sp, Pe, quad = _group_quadratic(D, it, H, p * act)
+    Sp, Pe, quad = _group_quadratic(D, it, H, p * act, zeta_act)
     Gr = D.groups
     n_act = np.add.reduceat(act.astype(np.int64), Gr.start)
     excl = (n_act == 0) & (Gr.count > 0)

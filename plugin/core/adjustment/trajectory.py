@@ -174,11 +174,15 @@ class PriorBlock:
     (sum_k f_k C_k)^-1."""
 
     strip: int
-    components: tuple       # of COMPONENT_NAMES' numbers, in the order of ``index``
+    components: tuple       # of COMPONENT_NAMES' numbers, in the order of ``index`` (equal runs)
     index: np.ndarray       # (K,) into the trajectory block
-    of_entry: np.ndarray    # (K,) the component of each entry
     parts: tuple            # (C_offset, C_drift, C_wander)
     kind: int
+
+    @property
+    def of_entry(self):
+        """(K,) the component of each entry of ``index``."""
+        return np.repeat(np.array(self.components), self.index.size // len(self.components))
 
     @property
     def name(self):
@@ -272,9 +276,7 @@ def prior_blocks(lay, slow, fast, model):
                  sc * slow[c] ** 2 * (1 - share) * drift_c,
                  sc * fast[c] ** 2 * wander_c)
         index = np.concatenate([lay.comp_index(s, ci2) for ci2 in cols for s in strips])
-        of_entry = np.repeat(np.array(comps), times.size)
-        pb = PriorBlock(strip=-1, components=comps, index=index, of_entry=of_entry, parts=parts,
-                        kind=0 if c < 3 else 1)
+        pb = PriorBlock(strip=-1, components=comps, index=index, parts=parts, kind=0 if c < 3 else 1)
         pb.precision(np.ones(len(PRIOR_PARTS)))    # refuses a singular covariance before any work
         out.append(pb)
     return out
