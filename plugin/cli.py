@@ -147,5 +147,23 @@ def main(argv=None):
     return int(result.get("exit_code", 0)) if isinstance(result, dict) else 0
 
 
+def _exit(code):
+    """End the process with ``code`` once the command is done: the streams flushed and the
+    exit handlers run as at a normal exit, without Python's teardown of every module and object
+    (0.05-0.15 s after a correction, most of it numba's). Where another thread still runs,
+    the normal exit (which waits for it)."""
+    if threading.active_count() > 1:
+        sys.exit(code)
+    import atexit
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # a closed pipe: what a normal exit would also lose
+            pass
+    getattr(atexit, "_run_exitfuncs", lambda: None)()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit(main())

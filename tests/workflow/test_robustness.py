@@ -772,6 +772,37 @@ def test_an_internal_error_has_its_own_exit_status(monkeypatch, capsys, tmp_path
     assert "internal error" in err and "ZeroDivisionError: boom" in err
 
 
+EXIT_PROBE = """
+import atexit, sys, threading, time
+from plugin import cli
+atexit.register(lambda: print("exit handler ran", flush=True))
+print("x" * 200_000)                      # buffered: a pipe is not a terminal
+sys.stderr.write("said on stderr")
+if sys.argv[1] == "thread":               # a thread still working: the normal exit waits for it
+    threading.Thread(target=lambda: (time.sleep(0.3), print("thread done"))).start()
+cli._exit(int(sys.argv[2]))
+"""
+
+
+@pytest.mark.parametrize("how, code", [("plain", 0), ("plain", 2), ("thread", 3)])
+def test_the_command_line_ends_with_its_output_flushed_and_its_exit_handlers_run(how, code):
+    """The command line skips Python's teardown of its modules at the end (a tenth of a second
+    after a correction) but not what a normal exit does that the user sees: the buffered
+    output, the exit handlers, the exit status, the threads still running."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    proc = subprocess.run([sys.executable, "-c", EXIT_PROBE, how, str(code)], cwd=root, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == code
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "x" * 200_000 and "exit handler ran" in lines
+    assert proc.stderr == "said on stderr"
+    if how == "thread":
+        assert lines.index("thread done") < lines.index("exit handler ran")
+
+
 
 MALLOC_PROBE = """
 import sys
