@@ -5,6 +5,7 @@ refuses; for calibration, every file either reads or is refused with a StripCalE
 import csv
 import os
 
+import numpy as np
 import pytest
 from osgeo import osr
 
@@ -105,3 +106,32 @@ def test_user_defined_keys_and_old_laszip():
     new = summarize(corpus_file("laz/simple.laz"))
     assert old.info.laz_backend == "laszip" and old.n_points == new.n_points == 1065
     assert old.bounds == new.bounds and old.gps_time == new.gps_time
+
+
+@pytest.mark.parametrize("row", [r for r in ROWS if r.values and r.values[0] and r.values[0]["file"].endswith(".las")])
+def test_thinned_reads_of_the_raw_records_are_laspys(row, monkeypatch):
+    """A thinned read of an uncompressed file takes its records raw into one buffer for all
+    its chunks: on every real LAS file, in chunks of 97 points (the buffer reused hundreds of
+    times, the last chunk short), the same strips as through laspy's own chunks, or the same
+    refusal."""
+    from plugin.core.io import las as lasio
+    from plugin.core.io.thin import GridThinner
+
+    path = corpus_file(row["file"])
+
+    def read():
+        try:
+            return read_strips([path], thin=GridThinner(0.5), chunk_size=97)
+        except StripCalError as exc:
+            return type(exc).__name__
+    raw = read()
+    laspy = lasio.laspy_module()
+    monkeypatch.setattr(lasio, "_record_chunks", lambda header, p, n: laspy.open(p).chunk_iterator(n))
+    ref = read()
+    if isinstance(ref, str) or isinstance(raw, str):
+        assert raw == ref
+        return
+    assert len(raw) == len(ref)
+    for a, b in zip(raw, ref):
+        for key in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source", "index"):
+            assert np.array_equal(getattr(a, key), getattr(b, key)), key

@@ -4,6 +4,8 @@ import io
 
 import numpy as np
 
+from ..io.las import record_chunks
+
 
 class _RecordingFile(io.FileIO):
     """The output file; remembers the first OSError of a write (lazrs reports a failed write
@@ -65,18 +67,7 @@ class _RawLas:
         self._put(self.src.read(self.start))
 
     def chunk_iterator(self, n):
-        self.src.seek(self.start)
-        left = self.total
-        while left > 0:
-            k = min(int(n), left)
-            buf = np.empty(k * self.rec, dtype=np.uint8)
-            got = self.src.readinto(memoryview(buf))
-            if got < buf.size:
-                k = got // self.rec
-                if k:
-                    yield _RawChunk(buf[:k * self.rec], self.dtype)
-                return
-            left -= k
+        for buf in record_chunks(self.src, self.start, self.total, self.rec, n):
             yield _RawChunk(buf, self.dtype)
 
     def write_points(self, chunk):

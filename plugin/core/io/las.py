@@ -588,7 +588,11 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
         with _open(info.path, info.laz_backend) as reader:
             scaled = reader.header.point_format.id >= 6
             scales, offsets = tuple(reader.header.scales), tuple(reader.header.offsets)
-            for chunk in reader.chunk_iterator(chunk_size):
+            # thinned: only the kept rows are copied out of a chunk, so an uncompressed file's
+            # records are read into one buffer for all its chunks
+            chunks = (reader.chunk_iterator(chunk_size) if thin is None or info.compressed
+                      else _record_chunks(reader.header, info.path, chunk_size))
+            for chunk in chunks:
                 k = len(chunk)
                 if k == 0:
                     break
@@ -620,6 +624,41 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                        f"({type(exc).__name__}: {exc}); the file is truncated or corrupt") from exc
     if pos != n:
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
+
+
+def record_chunks(fh, start, total, record_size, chunk_size, reuse=False):
+    """The point records of an uncompressed LAS file from byte ``start`` of ``fh``: uint8
+    arrays of up to ``chunk_size`` whole records, ``total`` records in all, the last one short
+    where the file is (and none after it). ``reuse``: every chunk in the same buffer (each is
+    valid until the next is read), which a new buffer per chunk would page in again."""
+    fh.seek(start)
+    left = int(total)
+    buf = None
+    while left > 0:
+        k = min(int(chunk_size), left)
+        if buf is None or not reuse:
+            buf = np.empty(k * record_size, dtype=np.uint8)
+        view = buf[:k * record_size]
+        got = fh.readinto(memoryview(view))
+        if got < view.size:
+            k = got // record_size
+            if k:
+                yield view[:k * record_size]
+            return
+        left -= k
+        yield view
+
+
+def _record_chunks(header, path, chunk_size):
+    """Chunks of laspy records (ScaleAwarePointRecord) of an uncompressed LAS read raw by
+    :func:`record_chunks` into one reused buffer: each valid until the next."""
+    laspy = laspy_module()
+
+    dtype = header.point_format.dtype()
+    with open(path, "rb") as fh:
+        for buf in record_chunks(fh, int(header.offset_to_point_data), int(header.point_count), dtype.itemsize,
+                                 chunk_size, reuse=True):
+            yield laspy.ScaleAwarePointRecord(buf.view(dtype), header.point_format, header.scales, header.offsets)
 
 
 def _inside_any(x, y, boxes):
