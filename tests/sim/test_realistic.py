@@ -217,6 +217,7 @@ def test_config_smrmsg_and_control_say_the_truth(sim):
     assert cfg["sigmas"]["attitude_deg"] == pytest.approx(slow[3])
     assert cfg["sigmas"]["heading_deg"] == pytest.approx(slow[5])
     assert cfg["sigmas"]["position_noise_m"] == 0.002 and cfg["sigmas"]["attitude_noise_deg"] == 0.0003
+    assert (cfg["sigmas"]["position_wander_m"], cfg["sigmas"]["attitude_wander_deg"]) == (0.0125, 0.002)  # a real INS's
     # smrmsg: time, N, E, D position RMS (m), N, E, D velocity RMS (m/s), roll, pitch, heading RMS (arcmin)
     acc = np.fromfile(sim.trajectory_accuracy, dtype="<f8").reshape(-1, 10)
     assert np.all(np.diff(acc[:, 0]) > 0)
@@ -247,6 +248,10 @@ def test_profiles_work_with_every_preset_and_keep_the_flight(tmp_path):
     const = simulate(str(tmp_path / "c"), preset="small", seed=4, overrides=dict(tiny, trajectory_errors="constant"))
     none = simulate(str(tmp_path / "n"), preset="small", seed=4, overrides=dict(tiny, trajectory_errors="none"))
     assert const.truth_data["planes"] == drift.truth_data["planes"]
+    said = json.load(open(const.config))                  # errors constant per strip: the set-up says so
+    assert said["sigmas"]["position_wander_m"] <= 1e-4 and said["sigmas"]["attitude_wander_deg"] <= 1e-5
+    assert said["trajectory_model"]["position_offset_share"] == said["trajectory_model"]["attitude_offset_share"] == 0.99
+    assert "position_offset_share" not in json.load(open(drift.config)).get("trajectory_model", {})
     for a, b in zip(const.truth_data["flight_lines"], drift.truth_data["flight_lines"]):
         assert a["motion"] == b["motion"]                 # the same flight, other errors
     for k, line, rec in _segments(const):
@@ -266,7 +271,7 @@ def test_profiles_work_with_every_preset_and_keep_the_flight(tmp_path):
     with open(drift.config) as fh:
         assert json.load(fh)["trajectory_model"] == {"attitude_frame": "body"}
     with open(const.config) as fh:
-        assert "trajectory_model" not in json.load(fh)
+        assert "attitude_frame" not in json.load(fh).get("trajectory_model", {})
     again = open_simulation(const.out_dir)
     assert again.files == const.files
     json.dumps(const.truth_data)

@@ -257,7 +257,8 @@ def config_sigmas(p, trajectory_errors=None):
     """config.json's sigmas for preset parameters p: the simulated pulse noise, the trajectory
     accuracy and the per-pulse remainder. "drift": the drift's RMS (nearly constant over a strip),
     a small wander and a small remainder; the other profiles: the RMS of their slow errors (constant and
-    wandering: ``trajectory_errors``, truth.json's) and their white noise.
+    wandering: ``trajectory_errors``, truth.json's) and their white noise, and where they do not wander
+    (constant errors per strip) no wander (the defaults are a real GNSS/INS's).
 
     Only keys the configuration schema knows are given (the schema decides what the adjustment
     models)."""
@@ -273,6 +274,8 @@ def config_sigmas(p, trajectory_errors=None):
         pos, vertical, att, head = float(np.hypot(slow[0], slow[1]) / np.sqrt(2.0)), slow[2], slow[3], slow[5]
         white = trajectory_errors["white_sigma"]
         noise = {"position_noise_m": max(white[0], 1e-4), "attitude_noise_deg": max(white[3], 1e-5)}
+        if not trajectory_errors.get("wander"):     # errors constant per strip: no wander to model
+            noise.update(position_wander_m=1e-4, attitude_wander_deg=1e-5)
     values = {"position_m": max(pos, 1e-4), "position_vertical_m": max(vertical, 1e-4),
               "attitude_deg": max(att, 1e-5),
               "heading_deg": max(1.5 * att if trajectory_errors is None or trajectory_errors["profile"]
@@ -479,6 +482,9 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
         # its attitude errors are not an INS's tilt shared over the flight (the drift: slow sines
         # of each line's own roll, pitch and heading): said as an operator says what made the SBET
         config["trajectory_model"] = {"attitude_frame": "body"}
+    if trajectory_errors is not None and trajectory_errors["profile"] == "constant":
+        # its slow errors are an offset per strip, nothing drifts (and nothing wanders: the sigmas)
+        config.setdefault("trajectory_model", {}).update(position_offset_share=0.99, attitude_offset_share=0.99)
     if control_ids:
         config["planes"] = {"control": CONTROL_FILE}
     atomic_write_json(files["config"], config, indent=2)
