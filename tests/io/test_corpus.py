@@ -108,7 +108,10 @@ def test_user_defined_keys_and_old_laszip():
     assert old.bounds == new.bounds and old.gps_time == new.gps_time
 
 
-@pytest.mark.parametrize("row", [r for r in ROWS if r.values and r.values[0] and r.values[0]["file"].endswith(".las")])
+LAS_ROWS = [r for r in ROWS if r.values[0] and r.values[0]["file"].endswith(".las")]
+
+
+@pytest.mark.parametrize("row", LAS_ROWS)
 def test_thinned_reads_of_the_raw_records_are_laspys(row, monkeypatch):
     """A thinned read of an uncompressed file takes its records raw into one buffer for all
     its chunks: on every real LAS file, in chunks of 97 points (the buffer reused hundreds of
@@ -124,9 +127,13 @@ def test_thinned_reads_of_the_raw_records_are_laspys(row, monkeypatch):
             return read_strips([path], thin=GridThinner(0.5), chunk_size=97)
         except StripCalError as exc:
             return type(exc).__name__
+
+    def laspys_chunks(header, p, n):
+        with lasio.laspy_module().open(p) as reader:
+            yield from reader.chunk_iterator(n)
+
     raw = read()
-    laspy = lasio.laspy_module()
-    monkeypatch.setattr(lasio, "_record_chunks", lambda header, p, n: laspy.open(p).chunk_iterator(n))
+    monkeypatch.setattr(lasio, "_record_chunks", laspys_chunks)
     ref = read()
     if isinstance(ref, str) or isinstance(raw, str):
         assert raw == ref
