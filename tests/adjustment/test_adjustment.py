@@ -251,6 +251,31 @@ def test_data_snooping_rejects_gross_range_errors():
     assert any("too optimistic" in w for w in raw.warnings)
 
 
+def test_the_variance_components_settle_again_after_a_snooping_round(monkeypatch):
+    """A snooping round's rejections change what the variance factors settle to: each round has
+    its own vce_max_iterations, and the warning says what the last round left unsettled (the
+    demo's flight spent 7 of 8 settling its plane offsets and warned after its one rejection
+    round)."""
+    from plugin.core.adjustment import vce
+
+    problem, _ = simulate(21, n_per_group=70, blunders=0.01)
+    real, seen = vce.converged, []
+
+    def not_in_the_first_round(st, *args, **kw):        # the first round runs out of iterations
+        seen.append(int(st.active.sum()))
+        return real(st, *args, **kw) and seen[-1] != seen[0]
+
+    monkeypatch.setattr(vce, "converged", not_in_the_first_round)
+    res = adjust(problem, AdjustOptions(vce_max_iterations=3))
+    assert res.rounds >= 1 and len(set(seen)) > 1
+    first = max(h["vce"] for h in res.history if h["round"] == 0)
+    assert max(h["vce"] for h in res.history if h["round"] >= 1) > first == 3
+    assert not any("did not settle" in w for w in res.warnings), res.warnings
+    monkeypatch.setattr(vce, "converged", lambda *args, **kw: False)
+    res = adjust(problem, AdjustOptions(vce_max_iterations=3))
+    assert any("did not settle within 3 iterations" in w for w in res.warnings)
+
+
 def test_history_records_every_iteration_with_its_wall_time():
     """One history entry per iteration over all snooping rounds, each with its own wall time."""
     problem, _ = simulate(21, n_per_group=70, blunders=0.01)

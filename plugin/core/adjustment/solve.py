@@ -243,7 +243,9 @@ def adjust(problem, options=None, progress=None):
     total_iter = 0
     converged_all = True
     rnd = 0
-    n_vce = 0
+    n_vce = 0          # variance-component iterations in all (the history's labels)
+    settling = 0       # in this snooping round: its rejections change what the factors settle to
+    unsettled = False  # the last round's iterations ran out before the factors settled
     comps = []
     final = False
     while True:
@@ -259,16 +261,20 @@ def adjust(problem, options=None, progress=None):
         if final or sum(1 for h in history if h["round"] == rnd) >= options.max_iterations:
             converged_all &= conv and final
             break
-        if n_vce < vce_max and not vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps,
-                                                 f_u if st.u is not None else None):
+        settled = not vce_max or vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps,
+                                               f_u if st.u is not None else None)
+        if settling < vce_max and not settled:
             f_pri, st.prior_step = vce.accelerate(st.prior_factor, f_pri, st.prior_step, vce.PRIOR_FLOOR)
             if st.u is not None:
                 f_u, st.u_step = vce.accelerate(st.u_factor, f_u, st.u_step, vce.OFFSET_FLOOR)
             st.point_factor, st.prior_factor, st.u_factor = f_pts, f_pri, f_u
             n_vce += 1
+            settling += 1
             continue
+        unsettled = not settled
         if rnd < rnd_max and _snoop(D, st, stats, options, rnd + 1):
             rnd += 1
+            settling = 0
             continue
         final = True          # nothing changes any more: converge strictly from here
     if not converged_all:
@@ -279,7 +285,7 @@ def adjust(problem, options=None, progress=None):
         if left:
             warnings.append(f"data snooping stopped after {rnd} rounds with {left} points still above the "
                             f"critical value {stats.crit:.2f}")
-    if vce_max and n_vce >= vce_max:
+    if unsettled:
         warnings.append(f"the variance components did not settle within {vce_max} iterations; the sigmas may be "
                         "off by a few per cent")
     # --- estimates and statistics
