@@ -261,12 +261,10 @@ def adjust(problem, options=None, progress=None):
         if final or sum(1 for h in history if h["round"] == rnd) >= options.max_iterations:
             converged_all &= conv and final
             break
-        settled = not vce_max or vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps,
-                                               f_u if st.u is not None else None)
+        settled = not vce_max or vce.converged(st, f_pts, f_pri, options.vce_tolerance, comps, f_u)
         if settling < vce_max and not settled:
             f_pri, st.prior_step = vce.accelerate(st.prior_factor, f_pri, st.prior_step, vce.PRIOR_FLOOR)
-            if st.u is not None:
-                f_u, st.u_step = vce.accelerate(st.u_factor, f_u, st.u_step, vce.OFFSET_FLOOR)
+            f_u, st.u_step = vce.accelerate(st.u_factor, f_u, st.u_step, vce.OFFSET_FLOOR)
             st.point_factor, st.prior_factor, st.u_factor = f_pts, f_pri, f_u
             n_vce += 1
             settling += 1

@@ -119,7 +119,9 @@ def accelerate(old, new, previous, floor):
 def converged(st, f_pts, f_pri, tol, comps=(), f_u=None):
     """True when no factor would change by more than tol (relative), or by more than a quarter
     of its own relative precision sqrt(2 / r) (the trajectory priors' and the offsets'
-    redundancy can be small)."""
+    redundancy can be small); f_u counts where the state has offsets."""
+    if st.u is None:
+        f_u = None
     red = {c.name: c.redundancy for c in comps if c.kind in ("trajectory prior", "plane offsets")}
     names = _PRIOR_NAMES + (OFFSET_NAMES if f_u is not None else ())
     lim = [tol] * len(f_pts) + [max(tol, 0.25 * np.sqrt(2.0 / max(red.get(n, 1e9), 1.0))) for n in names]
