@@ -94,17 +94,22 @@ print(time.perf_counter() - t)
 """
 
 
-def laspy_read_s(paths):
+def laspy_read_s(paths, repeats=5):
     """Seconds of a plain laspy read of the files (the points and their scaled coordinates) in
     a new process, as calibrate reads them, laspy's import apart (calibrate's ``read_strips_s``
     leaves its imports out too): a process that has read before reads faster (its memory is
-    mapped), which made the floor 0.04 s or 0.13 s for the same files."""
+    mapped), which made the floor 0.04 s or 0.13 s for the same files. The median of
+    ``repeats`` processes: one run of the same files on this machine ranged 0.07 to 0.12 s."""
+    import statistics
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", _FLOOR_SCRIPT, *map(os.fspath, paths)], check=True,
-                         capture_output=True, text=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    runs = []
+    for _ in range(repeats):
+        out = subprocess.run([sys.executable, "-c", _FLOOR_SCRIPT, *map(os.fspath, paths)], check=True,
+                             capture_output=True, text=True)
+        runs.append(float(out.stdout.strip().splitlines()[-1]))
+    return statistics.median(runs)
 
 
 def _calibrate(sim, work, tag):

@@ -113,10 +113,10 @@ LAS_ROWS = [r for r in ROWS if r.values[0] and r.values[0]["file"].endswith(".la
 
 @pytest.mark.parametrize("row", LAS_ROWS)
 def test_thinned_reads_of_the_raw_records_are_laspys(row, monkeypatch):
-    """A thinned read of an uncompressed file takes its records raw into one buffer for all
-    its chunks: on every real LAS file, in chunks of 97 points (the buffer reused hundreds of
-    times, the last chunk short), the same strips as through laspy's own chunks, or the same
-    refusal."""
+    """A thinned read of an uncompressed file maps its records from the file, a window per
+    chunk: on every real LAS file, in chunks of 97 points (hundreds of windows, most not on a
+    page boundary, the last chunk short), the same strips as through laspy's own chunks, or the
+    same refusal."""
     from plugin.core.io import las as lasio
     from plugin.core.io.thin import GridThinner
 

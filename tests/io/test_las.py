@@ -429,3 +429,23 @@ def test_a_new_process_reads_without_laspys_http_client(tmp_path):
     out = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, check=True,
                          env=dict(os.environ, PYTHONPATH=root))
     assert out.stdout.split() == ["2", "False", "True", "requests"]
+
+
+def test_mapped_records_are_the_files_records_window_by_window(tmp_path):
+    """The thinned read's records mapped from the file, a window per chunk (starts off the
+    mapping granularity, a short last chunk, a file cut inside a record): byte for byte the
+    records a plain read gives, and nothing beyond the file's end."""
+    from plugin.core.io.las import mapped_records, record_chunks
+
+    dtype = np.dtype([("X", "<i4"), ("t", "<f8"), ("pad", "V3")])       # 15-byte records
+    rng = np.random.default_rng(2)
+    body = rng.integers(0, 256, 1000 * dtype.itemsize + 7, dtype=np.uint8).tobytes()
+    path = tmp_path / "records.bin"
+    path.write_bytes(b"h" * 4099 + body)
+    for total, chunk in ((1000, 97), (1000, 1000), (1000, 4096), (1003, 333), (10, 3)):
+        got = list(mapped_records(path, 4099, total, dtype, chunk))
+        with open(path, "rb") as fh:
+            plain = list(record_chunks(fh, 4099, total, dtype.itemsize, chunk))
+        assert [g.size for g in got] == [p.size // dtype.itemsize for p in plain]
+        assert all(g.tobytes() == p.tobytes() and not g.flags.writeable for g, p in zip(got, plain))
+        assert sum(g.size for g in got) == min(total, 1000)

@@ -23,19 +23,51 @@ def test_grid_thinner_keeps_one_point_per_occupied_column(spread):
     assert np.array_equal(GridThinner(0.0).select(x, y, z), np.arange(n))
 
 
-def test_grid_thinner_on_raw_integers_keeps_what_it_keeps_of_the_coordinates():
+@pytest.mark.parametrize("spread", [40_000, 4_000_000])     # owner table (two blocks) and sorted cells
+def test_grid_thinner_on_raw_integers_keeps_what_it_keeps_of_the_coordinates(spread):
     rng = np.random.default_rng(8)
-    xi, yi = rng.integers(-40_000, 40_000, 100_000, dtype=np.int32), rng.integers(0, 30_000, 100_000, dtype=np.int32)
-    scales, offsets = (0.01, 0.001), (500_000.0, 5_000_000.0)
-    x, y = xi * scales[0] + offsets[0], yi * scales[1] + offsets[1]
-    for cell in (0.5, 1.7):
-        thin = GridThinner(cell)
-        assert np.array_equal(thin.select_raw(xi, yi, scales, offsets), thin.select(x, y))
+    n = 100_000
+    xi, yi = rng.integers(-spread, spread, n, dtype=np.int32), rng.integers(0, 30_000, n, dtype=np.int32)
+    xi[:1000] = np.arange(-500, 500) * 50            # on the cells' edges: x a whole multiple of the cell
+    for scales, offsets in (((0.01, 0.001), (500_000.0, 5_000_000.0)), ((0.01, 0.001), (-0.25, 0.0)),
+                            ((-0.01, 0.001), (500_000.0, 5_000_000.0))):
+        x, y = xi * scales[0] + offsets[0], yi * scales[1] + offsets[1]
+        for cell in (0.5, 1.7):
+            thin = GridThinner(cell)
+            assert np.array_equal(thin.select_raw(xi, yi, scales, offsets), thin.select(x, y)), (scales, cell)
     assert np.array_equal(thin.select_raw(xi[:0], yi[:0], scales, offsets), np.arange(0))
 
 
+@pytest.mark.parametrize("spread", [40_000, 4_000_000])     # boxes on the owner table's cells, and on points
+def test_grid_thinner_with_boxes_keeps_the_cells_that_meet_them(spread):
+    from plugin.core.io.thin import inside_any
+
+    rng = np.random.default_rng(4)
+    n, cell = 100_000, 0.5
+    xi, yi = rng.integers(-spread, spread, n, dtype=np.int32), rng.integers(0, 30_000, n, dtype=np.int32)
+    scales, offsets = (0.01, 0.001), (500_000.0, 5_000_000.0)
+    x, y = xi * scales[0] + offsets[0], yi * scales[1] + offsets[1]
+    boxes = np.array([(499_900.3, 5_000_010.1, 500_050.2, 5_000_020.7), (500_100.0, 4_999_000.0, 500_100.2, 5_000_001.0),
+                      (400_000.0, 0.0, 400_001.0, 9e6)])
+    thin = GridThinner(cell)
+    every = thin.select_raw(xi, yi, scales, offsets)
+    got = thin.select_raw(xi, yi, scales, offsets, boxes)
+    assert np.all(np.diff(got) > 0) and np.isin(got, every).all()
+    inside = every[inside_any(x[every], y[every], boxes)]
+    assert np.isin(inside, got).all() and inside.size > 50              # every kept point inside a box stays
+    extra = np.setdiff1d(got, inside)                                    # the others share a cell with a box
+    near = np.zeros(extra.size, bool)
+    for x0, y0, x1, y1 in boxes:
+        near |= ((x[extra] >= x0 - cell) & (x[extra] <= x1 + cell) & (y[extra] >= y0 - cell) & (y[extra] <= y1 + cell))
+    assert near.all()
+    if spread > 100_000:                                                 # sorted cells: the points' own test
+        assert np.array_equal(got, inside)
+    assert thin.select_raw(xi, yi, scales, offsets, boxes[2:]).size == 0
+
+
 def test_the_reading_helpers_answer_as_their_plain_numpy_forms():
-    from plugin.core.io.las import _count_sources, _id_counts, _inside_any
+    from plugin.core.io.las import _count_sources, _id_counts
+    from plugin.core.io.thin import inside_any
 
     rng = np.random.default_rng(9)
     x, y = rng.uniform(0, 1000, 50_000), rng.uniform(0, 300, 50_000)
@@ -45,7 +77,7 @@ def test_the_reading_helpers_answer_as_their_plain_numpy_forms():
         plain = np.zeros(x.size, bool)
         for x0, y0, x1, y1 in boxes:
             plain |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
-        assert np.array_equal(_inside_any(x, y, np.array(boxes, float)), plain), boxes
+        assert np.array_equal(inside_any(x, y, np.array(boxes, float)), plain), boxes
     for ids in (np.full(1000, 7, np.uint16), rng.integers(0, 40, 1000).astype(np.uint16),
                 np.array([65535, 0, 65535], np.uint16)):
         sources = np.zeros(1 << 16, np.int64)

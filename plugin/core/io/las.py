@@ -25,6 +25,7 @@ from ..geo.crs import crs_facts, crs_from_geotiff_keys, parse_srs, read_srs, srs
 from ..progress import ensure, threaded
 from .pointcloud import LasInfo, LasSummary, Strip
 from .staging import atomic_write
+from .thin import BLOCK
 
 LAS_SIGNATURE = b"LASF"
 SCAN_ANGLE_UNIT_DEG = 0.006      # LAS 1.4 scaled scan angle
@@ -578,7 +579,7 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
     of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps
     and only the arrays the calibration uses (no intensity, returns or classification),
     chosen on the raw integer coordinates before any field is converted, with ``boxes`` (K, 4:
-    xmin, ymin, xmax, ymax) only those inside one, and always each chunk's first and last point
+    xmin, ymin, xmax, ymax) only those in a cell that meets one, and always each chunk's first and last point
     in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
     every point read per point_source_id. With ``at`` (ascending file indices) only those
     points, and only their x, y, z."""
@@ -589,7 +590,7 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
             scaled = reader.header.point_format.id >= 6
             scales, offsets = tuple(reader.header.scales), tuple(reader.header.offsets)
             # thinned: only the kept rows are copied out of a chunk, so an uncompressed file's
-            # records are read into one buffer for all its chunks
+            # records are mapped from the file, not read
             chunks = (reader.chunk_iterator(chunk_size) if thin is None or info.compressed
                       else _record_chunks(reader.header, info.path, chunk_size))
             for chunk in chunks:
@@ -604,16 +605,13 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                 if sources is not None:
                     _count_sources(sources, np.asarray(chunk.point_source_id))
                 if thin is not None:
-                    rows = thin.select_raw(chunk.X, chunk.Y, scales, offsets)
-                    if boxes is not None:
-                        x = np.asarray(chunk.X[rows]) * scales[0] + offsets[0]
-                        y = np.asarray(chunk.Y[rows]) * scales[1] + offsets[1]
-                        rows = rows[_inside_any(x, y, boxes)]
+                    rows = thin.select_raw(chunk.X, chunk.Y, scales, offsets, boxes)
                     t = np.asarray(chunk.gps_time)
                     rows = _with_rows(rows, (int(np.argmin(t)), int(np.argmax(t))))
-                    chunk = _take(chunk, rows)
-                which = "xyz" if at is not None else "calibration" if thin is not None else "all"
-                yield pos, _arrays(chunk, scaled, which), rows
+                    arrays = _kept_arrays(chunk, rows, scaled)
+                else:
+                    arrays = _arrays(chunk, scaled, "xyz" if at is not None else "all")
+                yield pos, arrays, rows
                 pos += k
                 progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")
                 progress.check()
@@ -626,19 +624,16 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
         raise LasError(f"{info.path}: truncated: the header claims {n} points but only {pos} could be read")
 
 
-def record_chunks(fh, start, total, record_size, chunk_size, reuse=False):
+def record_chunks(fh, start, total, record_size, chunk_size):
     """The point records of an uncompressed LAS file from byte ``start`` of ``fh``: uint8
     arrays of up to ``chunk_size`` whole records, ``total`` records in all, the last one short
-    where the file is (and none after it). ``reuse``: every chunk in the same buffer (each is
-    valid until the next is read), which a new buffer per chunk would page in again."""
+    where the file is (and none after it); each in a buffer of its own (the correction
+    writes chunk k - 1 while it reads k + 1)."""
     fh.seek(start)
     left = int(total)
-    buf = None
     while left > 0:
         k = min(int(chunk_size), left)
-        if buf is None or not reuse:
-            buf = np.empty(k * record_size, dtype=np.uint8)
-        view = buf[:k * record_size]
+        view = np.empty(k * record_size, dtype=np.uint8)
         got = fh.readinto(memoryview(view))
         if got < view.size:
             k = got // record_size
@@ -650,34 +645,33 @@ def record_chunks(fh, start, total, record_size, chunk_size, reuse=False):
 
 
 def _record_chunks(header, path, chunk_size):
-    """Chunks of laspy records (ScaleAwarePointRecord) of an uncompressed LAS read raw by
-    :func:`record_chunks` into one reused buffer: each valid until the next."""
+    """Chunks of laspy records (ScaleAwarePointRecord, read-only) of an uncompressed LAS,
+    each mapped from the file (:func:`mapped_records`): no copy into fresh memory, whose page
+    faults cost a read of small files more than the reading itself."""
     laspy = laspy_module()
 
     dtype = header.point_format.dtype()
+    for records in mapped_records(path, int(header.offset_to_point_data), int(header.point_count), dtype,
+                                  chunk_size):
+        yield laspy.ScaleAwarePointRecord(records, header.point_format, header.scales, header.offsets)
+
+
+def mapped_records(path, start, total, dtype, chunk_size):
+    """Read-only arrays of up to ``chunk_size`` records (``dtype``) of ``path`` from byte
+    ``start``, ``total`` records in all, each a window of the file mapped into memory, unmapped
+    when the array is gone (a process's memory holds one chunk, not the file); the last one
+    short where the file is (and none after it)."""
+    import mmap
+
+    size = np.dtype(dtype).itemsize
     with open(path, "rb") as fh:
-        for buf in record_chunks(fh, int(header.offset_to_point_data), int(header.point_count), dtype.itemsize,
-                                 chunk_size, reuse=True):
-            yield laspy.ScaleAwarePointRecord(buf.view(dtype), header.point_format, header.scales, header.offsets)
-
-
-def _inside_any(x, y, boxes):
-    """Mask of the points inside at least one of ``boxes`` (K, 4: xmin, ymin, xmax, ymax, edges
-    included)."""
-    inside = np.zeros(x.size, bool)
-    if not x.size:
-        return inside
-    xlo, xhi, ylo, yhi = x.min(), x.max(), y.min(), y.max()
-    for x0, y0, x1, y1 in boxes:
-        if x0 > xhi or x1 < xlo or y0 > yhi or y1 < ylo:
-            continue                                  # holds no point
-        box = np.ones(x.size, bool)
-        for v, test, edge, cuts in ((x, np.greater_equal, x0, x0 > xlo), (x, np.less_equal, x1, x1 < xhi),
-                                    (y, np.greater_equal, y0, y0 > ylo), (y, np.less_equal, y1, y1 < yhi)):
-            if cuts:        # a side beyond every point is not compared (parallel strips' boxes span their length)
-                box &= test(v, edge)
-        inside |= box
-    return inside
+        have = min(int(total), max(os.fstat(fh.fileno()).st_size - int(start), 0) // size)
+        for first in range(0, have, int(chunk_size)):
+            k = min(int(chunk_size), have - first)
+            at = int(start) + first * size
+            base = at - at % mmap.ALLOCATIONGRANULARITY
+            window = mmap.mmap(fh.fileno(), at + k * size - base, access=mmap.ACCESS_READ, offset=base)
+            yield np.frombuffer(window, dtype, k, at - base)
 
 
 def _count_sources(sources, ids):
@@ -691,8 +685,7 @@ def _count_sources(sources, ids):
 
 
 def _arrays(chunk, scaled, which):
-    """The Strip arrays of a laspy chunk: "xyz", "calibration" (what the calibration uses: no
-    intensity, returns or classification) or "all"."""
+    """The Strip arrays of a laspy chunk: "xyz" or "all"."""
     out = {"x": np.asarray(chunk.x, dtype=float), "y": np.asarray(chunk.y, dtype=float),
            "z": np.asarray(chunk.z, dtype=float)}
     if which == "xyz":
@@ -702,12 +695,40 @@ def _arrays(chunk, scaled, which):
     else:
         angle = np.asarray(chunk.scan_angle_rank, dtype=np.float32)
     out.update(gps_time=np.asarray(chunk.gps_time, dtype=float), scan_angle_deg=angle,
-               point_source=np.asarray(chunk.point_source_id, np.uint16))
-    if which == "all":
-        out.update(intensity=np.asarray(chunk.intensity, np.uint16),
-                   return_number=np.asarray(chunk.return_number, np.uint8),
-                   number_of_returns=np.asarray(chunk.number_of_returns, np.uint8),
-                   classification=np.asarray(chunk.classification, np.uint8))
+               point_source=np.asarray(chunk.point_source_id, np.uint16),
+               intensity=np.asarray(chunk.intensity, np.uint16),
+               return_number=np.asarray(chunk.return_number, np.uint8),
+               number_of_returns=np.asarray(chunk.number_of_returns, np.uint8),
+               classification=np.asarray(chunk.classification, np.uint8))
+    return out
+
+
+def _kept_arrays(chunk, rows, scaled):
+    """The arrays the calibration uses (no intensity, returns or classification) of the
+    chunk's ``rows``, converted as :func:`_arrays` converts them, a block of :data:`BLOCK` rows
+    at a time through one scratch of records (no copy of all the kept records beside them)."""
+    arr = np.ascontiguousarray(chunk.array)
+    whole = arr.view(f"V{arr.dtype.itemsize}")
+    k = rows.size
+    out = {"x": np.empty(k), "y": np.empty(k), "z": np.empty(k), "gps_time": np.empty(k),
+           "scan_angle_deg": np.empty(k, np.float32), "point_source": np.empty(k, np.uint16)}
+    scratch = np.empty(min(k, BLOCK), arr.dtype)
+    angle = np.empty(scratch.size)
+    for start in range(0, k, BLOCK):
+        part = slice(start, min(start + BLOCK, k))
+        sub = scratch[:part.stop - start]
+        np.take(whole, rows[part], out=sub.view(whole.dtype), mode="clip")
+        for key, dim, sc, off in zip("xyz", "XYZ", chunk.scales, chunk.offsets):
+            v = out[key][part]
+            np.multiply(sub[dim], sc, out=v)          # as laspy scales: integer * scale + offset
+            v += off
+        out["gps_time"][part] = sub["gps_time"]
+        out["point_source"][part] = sub["point_source_id"]
+        if scaled:
+            np.multiply(sub["scan_angle"], SCAN_ANGLE_UNIT_DEG, out=angle[:sub.size])
+            out["scan_angle_deg"][part] = angle[:sub.size]
+        else:
+            out["scan_angle_deg"][part] = sub["scan_angle_rank"]
     return out
 
 
@@ -748,7 +769,9 @@ def _read_thinned(info, progress, chunk_size, thin, boxes=None):
     parts = []
     sources = np.zeros(1 << 16, np.int64)
     for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources, boxes):
-        arrays["index"] = rows.astype(np.int64) + pos
+        index = rows.astype(np.int64, copy=False)
+        index += pos
+        arrays["index"] = index
         parts.append(arrays)
     ids = np.flatnonzero(sources)
     arrays = {key: np.concatenate([p[key] for p in parts]) if len(parts) > 1 else parts[0][key] for key in parts[0]}
@@ -795,7 +818,7 @@ def load_reader():
     CRSs: 0.2-0.5 s on a fresh process) ahead of the reading, so that a caller timing the
     reading keeps this start-up apart."""
     laspy_module()
-    from osgeo import osr  # noqa: F401
+    from osgeo import gdal, osr  # noqa: F401  (gdal: the CRS checks' message handler)
 
 
 def _backend(backend):
