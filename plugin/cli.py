@@ -23,10 +23,12 @@ from .workflow.commands._common import add_arguments, config_from_args
 ALL = "*"
 
 
-def build_parser(command=ALL):
+def build_parser(command=ALL, listed=True):
     """The parser with every command's options, or (``command`` a command's name, or None for
     none) only that command's: the others' help lines are then read from their sources without
-    importing them (start-up: ``--help`` imports no scientific package)."""
+    importing them (start-up: ``--help`` imports no scientific package), or with ``listed``
+    False left out (a run of one command prints no list of the commands: reading the sources
+    cost 0.05 s of every run)."""
     parser = argparse.ArgumentParser(
         prog="python3 -m plugin.cli",
         description="StripCal: calibrate airborne laser scanners from overlapping strips.",
@@ -34,7 +36,7 @@ def build_parser(command=ALL):
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in pipeline.COMMANDS:
         if command != ALL and name != command:
-            text = pipeline.command_help(name)
+            text = pipeline.command_help(name) if listed else None
             sub.add_parser(name, help=text, description=text)
             continue
         mod = pipeline.command_module(name)
@@ -107,7 +109,8 @@ def main(argv=None):
     if argv is None:
         _reexec_in_venv()
     words = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(next((w for w in words if w in pipeline.COMMANDS), None))
+    command = next((w for w in words if w in pipeline.COMMANDS), None)
+    parser = build_parser(command, listed=command is None or any(w in ("-h", "--help") for w in words))
     args = parser.parse_args(argv)
     mod = pipeline.command_module(args.command)
     progress = None if args.quiet else PrintProgress()

@@ -8,7 +8,7 @@ import laspy
 import numpy as np
 import pytest
 from plugin.core.correction.engine import correct_strip
-from plugin.core.errors import Cancelled, OutputError, TrajectoryError
+from plugin.core.errors import Cancelled, LasError, OutputError, TrajectoryError
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.geo.rotations import r_b2n, r_n2e
 from plugin.core.geo.sensor import forward_ecef, inverse_ecef, reapply_shift
@@ -409,3 +409,26 @@ def test_the_output_depends_on_nothing_but_the_points(tmp_path, monkeypatch):
     for ax in "XYZ":
         assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
         assert np.mean(np.asarray(a[ax]) != np.asarray(b[ax])) < 1e-3
+
+
+def test_the_time_check_counts_every_kind_of_bad_time_over_the_chunks():
+    """Chunks whose times are all finite pass on their minimum and maximum; a NaN, a +inf or a
+    -inf alone in a chunk is counted, with the index of the first in the file."""
+    from plugin.core.correction.engine import _TimeCheck
+
+    records = np.zeros(1000, [("X", "<i4"), ("gps_time", "<f8")])       # strided, as the chunks are
+    t = records["gps_time"]
+    t[:] = np.linspace(0, 10, t.size)
+    check = _TimeCheck()
+    check.count(t[:100])
+    for k, bad in ((150, np.inf), (420, -np.inf), (777, np.nan)):
+        t[k] = bad
+    for a in range(100, 1000, 300):
+        check.count(t[a:a + 300])
+    check.count(t[:0])
+    assert (check.seen, check.bad, check.nan, check.first) == (1000, 3, 1, 150)
+    clean = _TimeCheck()
+    clean.count(np.linspace(0, 1, 50))
+    clean.check("x.las")
+    with pytest.raises(LasError, match=r"3 of 1,000 points .* \(1 NaN, 2 infinite; the first is point 150\)"):
+        check.check("x.las")

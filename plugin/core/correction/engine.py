@@ -86,6 +86,9 @@ class _TimeCheck:
 
     def count(self, gps_time):
         t = np.asarray(gps_time)
+        if t.size and np.isfinite(t.min()) and np.isfinite(t.max()):   # a NaN or an infinity shows in them
+            self.seen += t.size
+            return
         bad = ~np.isfinite(t)
         k = int(np.count_nonzero(bad))
         if k:
