@@ -44,21 +44,16 @@ class GridThinner:
         xmin, ymin, xmax, ymax, in the coordinates): only the points of the cells that meet
         one of them (every point inside a box, and the others of its edge cells)."""
         n = int(np.size(xi))
-        if n == 0 or not self.cell_m > 0:
-            rows = np.arange(n)
-        else:
-            rows = self._select_raw(xi, yi, scales, offsets, boxes)
-            if not isinstance(rows, tuple):
-                return rows
-            rows = rows[0]
-        if boxes is None or not rows.size:
+        rows, boxed = ((np.arange(n), False) if n == 0 or not self.cell_m > 0
+                       else self._select_raw(xi, yi, scales, offsets, boxes))
+        if boxes is None or boxed or not rows.size:
             return rows
         x, y = (np.asarray(v)[rows] * float(sc) + float(off) for v, sc, off in zip((xi, yi), scales, offsets))
         return rows[inside_any(x, y, boxes)]
 
     def _select_raw(self, xi, yi, scales, offsets, boxes):
-        """The rows kept, boxes applied on the owner table's cells; or (rows,) without the boxes
-        applied (a sparse chunk's sorted cells, or a scale that is not positive)."""
+        """(the rows kept, whether ``boxes`` are applied): on the owner table's cells they are;
+        not with a sparse chunk's sorted cells or a scale that is not positive."""
         n = int(np.size(xi))
         inv = 1.0 / float(self.cell_m)
         axes = tuple(zip((xi, yi), (float(s) for s in scales[:2]), (float(o) for o in offsets[:2])))
@@ -82,13 +77,14 @@ class GridThinner:
                     fx[:m] *= ny
                     fx[:m] += fy[:m]                        # whole numbers below 2**31: exact
                     key[part] = fx[:m]
-                return _last_of_each(key, nx * ny, None if boxes is None else _cells_meeting(boxes, lo, (nx, ny), inv))
+                cell_ok = None if boxes is None else _cells_meeting(boxes, lo, (nx, ny), inv)
+                return _last_of_each(key, nx * ny, cell_ok), True
         cells = []
         for v, sc, off in axes:
             f = np.multiply(v, sc)        # float64, then in place: the same values as x, y
             f += off
             cells.append(self._cells(f))
-        return (_one_per_cell(*cells),)
+        return _one_per_cell(*cells), False
 
     def _cells(self, f):
         """The cell numbers of coordinates ``f`` (a float64 array, overwritten) less their smallest."""
