@@ -431,10 +431,11 @@ def test_a_new_process_reads_without_laspys_http_client(tmp_path):
     assert out.stdout.split() == ["2", "False", "True", "requests"]
 
 
-def test_mapped_records_are_the_files_records_window_by_window(tmp_path):
+def test_mapped_records_are_the_files_records_window_by_window(tmp_path, monkeypatch):
     """The thinned read's records mapped from the file, a window per chunk (starts off the
     mapping granularity, a short last chunk, a file cut inside a record): byte for byte the
-    records a plain read gives, and nothing beyond the file's end."""
+    records a plain read gives, and nothing beyond the file's end; where the file system
+    refuses to map, the rest is read."""
     from plugin.core.io.las import mapped_records, record_chunks
 
     dtype = np.dtype([("X", "<i4"), ("t", "<f8"), ("pad", "V3")])       # 15-byte records
@@ -449,3 +450,19 @@ def test_mapped_records_are_the_files_records_window_by_window(tmp_path):
         assert [g.size for g in got] == [p.size // dtype.itemsize for p in plain]
         assert all(g.tobytes() == p.tobytes() and not g.flags.writeable for g, p in zip(got, plain))
         assert sum(g.size for g in got) == min(total, 1000)
+    calls = []
+
+    def refused(*args, **kwargs):          # a file system that cannot map: from the third chunk on
+        calls.append(1)
+        if len(calls) > 2:
+            raise OSError(19, "No such device")
+        return real(*args, **kwargs)
+
+    import mmap
+
+    real = mmap.mmap
+    monkeypatch.setattr(mmap, "mmap", refused)
+    got = list(mapped_records(path, 4099, 1003, dtype, 97))
+    with open(path, "rb") as fh:
+        plain = list(record_chunks(fh, 4099, 1003, dtype.itemsize, 97))
+    assert len(calls) == 3 and [g.tobytes() for g in got] == [p.tobytes() for p in plain]

@@ -660,17 +660,24 @@ def mapped_records(path, start, total, dtype, chunk_size):
     """Read-only arrays of up to ``chunk_size`` records (``dtype``) of ``path`` from byte
     ``start``, ``total`` records in all, each a window of the file mapped into memory, unmapped
     when the array is gone (a process's memory holds one chunk, not the file); the last one
-    short where the file is (and none after it)."""
+    short where the file is (and none after it). Where the file cannot be mapped (a file
+    system without it), the rest is read (:func:`record_chunks`)."""
     import mmap
 
-    size = np.dtype(dtype).itemsize
+    dtype = np.dtype(dtype)
+    size = dtype.itemsize
     with open(path, "rb") as fh:
         have = min(int(total), max(os.fstat(fh.fileno()).st_size - int(start), 0) // size)
         for first in range(0, have, int(chunk_size)):
             k = min(int(chunk_size), have - first)
             at = int(start) + first * size
             base = at - at % mmap.ALLOCATIONGRANULARITY
-            window = mmap.mmap(fh.fileno(), at + k * size - base, access=mmap.ACCESS_READ, offset=base)
+            try:
+                window = mmap.mmap(fh.fileno(), at + k * size - base, access=mmap.ACCESS_READ, offset=base)
+            except (OSError, ValueError):
+                for records in record_chunks(fh, at, have - first, size, chunk_size):
+                    yield records.view(dtype)
+                return
             yield np.frombuffer(window, dtype, k, at - base)
 
 
