@@ -47,8 +47,8 @@ def test_grid_thinner_with_boxes_keeps_the_cells_that_meet_them(spread):
     xi, yi = rng.integers(-spread, spread, n, dtype=np.int32), rng.integers(0, 30_000, n, dtype=np.int32)
     scales, offsets = (0.01, 0.001), (500_000.0, 5_000_000.0)
     x, y = xi * scales[0] + offsets[0], yi * scales[1] + offsets[1]
-    boxes = np.array([(499_900.3, 5_000_010.1, 500_050.2, 5_000_020.7), (500_100.0, 4_999_000.0, 500_100.2, 5_000_001.0),
-                      (400_000.0, 0.0, 400_001.0, 9e6)])
+    boxes = np.array([(499_900.3, 5_000_010.1, 500_050.2, 5_000_020.7),
+                      (500_100.0, 4_999_000.0, 500_100.2, 5_000_001.0), (400_000.0, 0.0, 400_001.0, 9e6)])
     thin = GridThinner(cell)
     every = thin.select_raw(xi, yi, scales, offsets)
     got = thin.select_raw(xi, yi, scales, offsets, boxes)

@@ -579,8 +579,8 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
     of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps
     and only the arrays the calibration uses (no intensity, returns or classification),
     chosen on the raw integer coordinates before any field is converted, with ``boxes`` (K, 4:
-    xmin, ymin, xmax, ymax) only those in a cell that meets one, and always each chunk's first and last point
-    in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
+    xmin, ymin, xmax, ymax) only those in a cell that meets one, and always each chunk's first
+    and last point in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
     every point read per point_source_id. With ``at`` (ascending file indices) only those
     points, and only their x, y, z."""
     n = info.point_count
