@@ -713,7 +713,10 @@ def _arrays(chunk, scaled, which):
 def _kept_arrays(chunk, rows, scaled):
     """The arrays the calibration uses (no intensity, returns or classification) of the
     chunk's ``rows``, converted as :func:`_arrays` converts them, a block of :data:`BLOCK` rows
-    at a time through one scratch of records (no copy of all the kept records beside them)."""
+    at a time through one scratch of records (no copy of all the kept records beside them).
+    Not ``_arrays(_take(...))`` per block: its new records and arrays in every block made the
+    4 x 0.5 M read 4 % slower (two runs of 21 pairs); the thinned read's tests hold the two
+    conversions to the same values."""
     arr = np.ascontiguousarray(chunk.array)
     whole = arr.view(f"V{arr.dtype.itemsize}")
     k = rows.size

@@ -55,7 +55,7 @@ class GridThinner:
         """(the rows kept, whether ``boxes`` are applied): on the owner table's cells they are;
         not with a sparse chunk's sorted cells or a scale that is not positive."""
         n = int(np.size(xi))
-        inv = 1.0 / float(self.cell_m)
+        inv = 1.0 / float(self.cell_m)     # as _cells multiplies
         axes = tuple(zip((xi, yi), (float(s) for s in scales[:2]), (float(o) for o in offsets[:2])))
         # with a positive scale the cell grows with the integer: the smallest and largest cells
         # are those of the smallest and largest integers
@@ -71,9 +71,7 @@ class GridThinner:
                     for f, (v, sc, off), c in zip((fx[:m], fy[:m]), axes, lo):
                         np.multiply(v[part], sc, out=f)      # as x = integer * scale + offset
                         f += off
-                        f *= inv
-                        np.floor(f, out=f)
-                        f -= c
+                        self._cells(f, c)
                     fx[:m] *= ny
                     fx[:m] += fy[:m]                        # whole numbers below 2**31: exact
                     key[part] = fx[:m]
@@ -86,11 +84,12 @@ class GridThinner:
             cells.append(self._cells(f))
         return _one_per_cell(*cells), False
 
-    def _cells(self, f):
-        """The cell numbers of coordinates ``f`` (a float64 array, overwritten) less their smallest."""
+    def _cells(self, f, lo=None):
+        """The cell numbers of coordinates ``f`` (a float64 array, overwritten) less ``lo`` (by
+        default their smallest)."""
         f *= 1.0 / float(self.cell_m)
         np.floor(f, out=f)
-        f -= f.min()
+        f -= f.min() if lo is None else lo
         return f
 
 
