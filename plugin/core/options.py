@@ -448,7 +448,8 @@ OPTIONS = (
                                               ("auto (numba for large jobs when installed)", "numpy",
                                                "numba (compiled)")), "auto",
            "Point correction kernel", "the fast method's per-point chain: numpy, numba (compiled: pip install "
-           "numba) or auto (numba from 4 M points when it is installed); the same points either way", CORRECT,
+           "numba) or auto (numba when it is installed: from 500 k points once compiled, compiling once from 4 M); "
+           "the same points either way", CORRECT,
            cli="--kernel", advanced=True, report=True),
     Option("output.workers", Integer(0, 256), 0, "Cores",
            "cores correcting the files: that many processes, one file each at a time (with fewer files than "

@@ -202,16 +202,7 @@ def test_the_compiled_block_pass_writes_the_numpy_bytes(tmp_path):
     shifts the record in place without sorting, writes the numpy chain's bytes; points beyond
     the trajectory's end go to the exact chain in both."""
     pytest.importorskip("numba")
-    from tests.correction.conftest import Line, georef, observe, sbet_like
-
-    rng = np.random.default_rng(37)
-    line = Line(np.radians(30.0), 1000.0, 1001.5)
-    traj = sbet_like(line, seed=7)
-    t = np.sort(rng.uniform(line.t0 - 0.5, line.t1 + 1.3, 60000))   # the trajectory ends at t1 + 1
-    t[::7] = t[::7][::-1]                                   # not in time order
-    rho, theta, st = observe(traj, np.clip(t, line.t0 - 0.9, line.t1 + 0.9), rng)
-    src = tmp_path / "in.las"
-    make_las(src, georef(st, rho, theta, APRIORI), t, rng)
+    src, traj = _dense_case(tmp_path)
     outs = {}
     for name in ("numpy", "numba"):
         outs[name] = tmp_path / f"{name}.las"
@@ -228,3 +219,101 @@ def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
     assert kernel.choose("auto", 10 ** 9) == "numpy"
     with pytest.raises(ImportError, match="pip install numba"):
         kernel.choose("numba", 10)
+
+
+def _dense_case(tmp_path):
+    """A strip denser than the nodes, partly beyond the trajectory's end and out of time order."""
+    from tests.correction.conftest import Line, georef, observe, sbet_like
+
+    rng = np.random.default_rng(37)
+    line = Line(np.radians(30.0), 1000.0, 1001.5)
+    traj = sbet_like(line, seed=7)
+    t = np.sort(rng.uniform(line.t0 - 0.5, line.t1 + 1.3, 60000))   # the trajectory ends at t1 + 1
+    t[::7] = t[::7][::-1]                                   # not in time order
+    rho, theta, st = observe(traj, np.clip(t, line.t0 - 0.9, line.t1 + 0.9), rng)
+    src = tmp_path / "in.las"
+    make_las(src, georef(st, rho, theta, APRIORI), t, rng)
+    return src, traj
+
+
+_KEPT_SCRIPT = """
+import sys, pathlib
+sys.path.insert(0, sys.argv[1])
+from plugin.core.correction import kernel
+from plugin.core.correction.engine import correct_strip
+from tests.correction.conftest import APRIORI, CRS, TRUE, week_seconds
+from tests.correction.test_localmodel import _dense_case
+tmp = pathlib.Path(sys.argv[2])
+src, traj = _dense_case(tmp)
+correct_strip(src, tmp / "kept.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numba")
+print(kernel.loaded_from(), "numba" in sys.modules)
+"""
+
+
+def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
+    """The machine code compiled once is kept: a new process loads it with llvmlite alone (numba
+    not imported) and writes the numpy chain's bytes."""
+    pytest.importorskip("numba")
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from plugin.core.correction import kernel
+
+    src, traj = _dense_case(tmp_path)
+    out = tmp_path / "numpy.las"
+    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numpy")
+    kernel.shift_points()
+    assert kernel.loaded_from() in ("kept", "compiled") and kernel._kept()
+    root = str(Path(__file__).resolve().parents[2])
+    (tmp_path / "child").mkdir()
+    run = subprocess.run([sys.executable, "-c", _KEPT_SCRIPT, root, str(tmp_path / "child")], capture_output=True,
+                         text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["kept", "False"]
+    assert sha256(tmp_path / "child" / "kept.las") == sha256(out)
+
+
+def test_damaged_kept_machine_code_is_compiled_again(tmp_path, monkeypatch):
+    """A damaged kept file is never loaded (LLVM would crash on it): it is compiled again (here
+    the compiler fails too, so the numpy chain runs, and asking for numba says why)."""
+    from plugin.core.correction import kernel, objcode
+
+    pytest.importorskip("llvmlite")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernel, "_loaded", {})
+    monkeypatch.setattr(kernel, "_installed", lambda: True)
+
+    def no_compiler():
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(kernel, "_compile", no_compiler)
+    path = kernel._kept_path()
+    assert path.startswith(str(tmp_path))
+    assert objcode.keep(path, b"\x7fELF not really")
+    assert objcode.read_cached(path) == b"\x7fELF not really"
+    with open(path, "r+b") as fh:      # one byte changed on the disk
+        fh.seek(-3, 2)
+        fh.write(b"X")
+    assert objcode.read_cached(path) is None
+    assert kernel.choose("auto", 10 ** 9) == "numpy"
+    assert "no compiler here" in kernel.missing_reason()
+    with pytest.raises(ImportError, match="no compiler here"):
+        kernel.choose("numba", 10 ** 9)
+
+
+def test_auto_compiles_only_for_large_files(monkeypatch):
+    """auto: kept machine code runs from AUTO_MIN_POINTS; without it, numpy until a file is large
+    enough to be worth the compile."""
+    from plugin.core.correction import kernel
+
+    monkeypatch.setattr(kernel, "_loaded", {"fn": object(), "block": object(), "from": "kept"})
+    monkeypatch.setattr(kernel, "_installed", lambda: True)
+    monkeypatch.setattr(kernel, "_kept", lambda: True)
+    assert kernel.choose("auto", kernel.AUTO_MIN_POINTS - 1) == "numpy"
+    assert kernel.choose("auto", kernel.AUTO_MIN_POINTS) == "numba"
+    monkeypatch.setattr(kernel, "_kept", lambda: False)
+    assert kernel.choose("auto", kernel.AUTO_MIN_POINTS) == "numpy"
+    assert kernel.choose("auto", kernel.COMPILE_MIN_POINTS - 1) == "numpy"
+    assert kernel.choose("auto", kernel.COMPILE_MIN_POINTS) == "numba"
+    assert kernel.choose("numba", 10) == "numba"

@@ -1,15 +1,20 @@
-"""The local model's per-point chain compiled with numba (optional): the same formulas as
-:func:`~.localmodel._shift`, over batches of points in the vector registers; numba is imported
-only when a correction asks for it."""
+"""The local model's per-point chain compiled (optional): the same formulas as
+:func:`~.localmodel._shift`, over batches of points in the vector registers. numba compiles it
+once per machine (C signatures, nothing allocated or raised inside); the machine code is kept
+beside this file and later processes load it with llvmlite alone (objcode.py)."""
 
+import ctypes
+import functools
 import os
 import threading
 
 import numpy as np
 
-#: below this many points to correct, numba's import and the loading of its cached code
-#: (a quarter of a second) cost more than the compiled chain saves (measured: even at about 3 M)
-AUTO_MIN_POINTS = 4_000_000
+#: below this many points to correct, loading the kept machine code (0.05 s) costs more than
+#: it saves (measured whole-process: the same time at 200 k points, 0.75 of numpy's at 1.5 M)
+AUTO_MIN_POINTS = 500_000
+#: below this many, a machine without kept code runs numpy rather than compile (about 10 s, once)
+COMPILE_MIN_POINTS = 4_000_000
 KERNELS = ("auto", "numpy", "numba")
 
 _lock = threading.Lock()
@@ -17,7 +22,7 @@ _loaded = {}
 
 
 def missing_reason():
-    """None when numba imports, else why not (for the message and the report)."""
+    """None when the compiled chain loads, else why not (for the message and the report)."""
     _load()
     return _loaded.get("error")
 
@@ -30,7 +35,7 @@ def choose(kernel, n_points):
         raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
     if kernel == "numpy" or (kernel == "auto" and n_points < AUTO_MIN_POINTS):
         return "numpy"
-    if kernel == "auto" and not _installed():
+    if kernel == "auto" and (not _installed() or (n_points < COMPILE_MIN_POINTS and not _kept())):
         return "numpy"
     err = missing_reason()
     if err is not None:
@@ -48,8 +53,8 @@ def _installed():
 
 
 def shift_points():
-    """The compiled (run chain, whole-block chain): :func:`_chain`, :func:`_block`; loaded once
-    per process."""
+    """The compiled (run chain, whole-block chain): :func:`_chain`, :func:`_block` with their
+    arrays; loaded once per process."""
     _load()
     fn = _loaded.get("fn")
     if fn is None:
@@ -57,34 +62,209 @@ def shift_points():
     return fn, _loaded["block"]
 
 
+def loaded_from():
+    """How this process got the compiled chain: "kept" (machine code kept by an earlier
+    process, loaded with llvmlite), "compiled" (by numba, here) or None (not loaded)."""
+    return _loaded.get("from")
+
+
+#: the C entry points' arguments, in order: "name:kind" with kind f8, i8 or u1 the address of
+#: such an array, d a float64; a bare name an int64
+_ENTRIES = {
+    "stripcal_chain": "jj:i8 frac:f8 n nnode nrow table:f8 diff:f8 ok:u1 ints0:i8 ints1:i8 ints2:i8 rows:i8 nints "
+                      "base:f8 scales:f8 w1:f8 w2:f8 so:f8 sn:f8 m:f8 alpha:d beta:d cos:d sin:d moves max_r2:d "
+                      "served:u1 sq:f8 coef:f8 at:i8 inp:f8 res:f8",
+    "stripcal_block": "t:f8 n xp:u1 xs yp:u1 ys zp:u1 zs k0 nk cell_ok:u1 t0:f8 inv_h:f8 start:i8 count:i8 "
+                      "base:f8 w1:f8 w2:f8 nnode nrow table:f8 diff:f8 ok:u1 scales:f8 so:f8 sn:f8 m:f8 alpha:d "
+                      "beta:d cos:d sin:d moves max_r2:d served:u1 out:f8 coef:f8 at:i8 inp:f8 res:f8",
+}
+
+
+_CTYPES = {"p": ctypes.c_void_p, "i": ctypes.c_int64, "d": ctypes.c_double}
+
+
+def _kinds(spec):
+    """The kinds of a spec's arguments: "p" (an address), "d" (float64), "i" (int64)."""
+    return ["i" if ":" not in w else "d" if w.endswith(":d") else "p" for w in spec.split()]
+
+
 def _load():
     with _lock:
         if _loaded:
             return
         try:
-            import numba
-        except Exception as exc:  # noqa: BLE001 - any import failure means: the numpy kernel
+            addresses, how = _addresses()
+        except Exception as exc:  # noqa: BLE001 - any failure to import or compile means: the numpy kernel
             _loaded["error"] = f"{type(exc).__name__}: {exc}"
             return
-        jit = numba.njit(cache=_cache_ok(), nogil=True, fastmath=False, error_model="numpy")
-        # both passes call the one chain (_batch) and its helpers, inlined
-        inline = numba.njit(cache=_cache_ok(), nogil=True, error_model="numpy", inline="always")
-        for name in ("_crs_axis", "_batch", "_constants", "_set_cell"):
-            globals()[name] = inline(globals()[name])
-        _loaded["fn"] = jit(_chain)
-        _loaded["block"] = jit(_block)
+        fns = {name: ctypes.CFUNCTYPE(None, *(_CTYPES[k] for k in _kinds(spec)))(addresses[name])
+               for name, spec in _ENTRIES.items()}
+        _loaded["fn"] = _chain_caller(fns["stripcal_chain"])
+        _loaded["block"] = _block_caller(fns["stripcal_block"])
+        _loaded["from"] = how
 
 
-def _cache_ok():
-    """numba caches beside this file (__pycache__); where that is not writable, it would warn
-    on every run: compile in memory instead."""
+def _kept_path():
+    """Where this source's machine code for this machine is kept, or None (no writable folder
+    or no llvmlite)."""
+    from . import objcode
+
+    folder = _cache_folder()
+    if folder is None:
+        return None
+    try:
+        return objcode.cache_path(folder, "kernel", _source_key())
+    except ImportError:
+        return None
+
+
+@functools.lru_cache(maxsize=1)
+def _source_key():
+    from . import objcode
+
+    with open(os.path.abspath(__file__), "rb") as fh:
+        return objcode.host_key(fh.read())
+
+
+def _kept():
+    path = _kept_path()
+    return path is not None and os.path.exists(path)
+
+
+def _addresses():
+    """{entry: address}, and "kept" or "compiled": the kept machine code where there is some
+    for this source and machine, else compiled by numba (and kept for the next process)."""
+    from . import objcode
+
+    path = _kept_path()
+    data = objcode.read_cached(path) if path else None
+    if data is not None:
+        try:
+            return objcode.load(data, _ENTRIES), "kept"
+        except Exception:  # noqa: BLE001 - a kept file that does not load is compiled again
+            pass
+    if not _installed():
+        raise ModuleNotFoundError("No module named 'numba'")
+    entries = _compile()
+    if path:
+        try:
+            objcode.keep(path, objcode.object_code([cf.inspect_llvm() for cf in entries.values()],
+                                                   [(cf.native_name, name) for name, cf in entries.items()]))
+        except Exception:  # noqa: BLE001 - not kept: the next process compiles again
+            pass
+    return {name: cf.address for name, cf in entries.items()}, "compiled"
+
+
+def _cache_folder():
+    """Beside this file (__pycache__; NUMBA_CACHE_DIR where set), or None where that is not
+    writable (then every process compiles)."""
     here = os.path.dirname(os.path.abspath(__file__))
     cache = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(here, "__pycache__")
     try:
         os.makedirs(cache, exist_ok=True)
     except OSError:
-        return False
-    return os.access(cache, os.W_OK)
+        return None
+    return cache if os.access(cache, os.W_OK) else None
+
+
+def _compile():
+    """The C entry points compiled by numba: {name: numba CFunc}."""
+    import numba
+    from llvmlite import ir
+    from numba import carray, types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def get_i32(typingctx, base, offset):
+        def codegen(context, builder, sig, args):
+            at = builder.gep(args[0], [args[1]])
+            return builder.load(builder.bitcast(at, ir.IntType(32).as_pointer()), align=1)
+        return types.int32(base, offset), codegen
+
+    @intrinsic
+    def set_i32(typingctx, base, offset, value):
+        def codegen(context, builder, sig, args):
+            at = builder.bitcast(builder.gep(args[0], [args[1]]), ir.IntType(32).as_pointer())
+            builder.store(context.cast(builder, args[2], sig.args[2], types.int32), at, align=1)
+            return context.get_dummy_value()
+        return types.void(base, offset, value), codegen
+
+    inline = numba.njit(error_model="numpy", inline="always")
+    g = globals()
+    for name in ("_crs_axis", "_batch", "_constants", "_set_cell"):
+        g[name] = inline(g[name])
+    g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
+    for name in ("_chain", "_block"):
+        g[name] = inline(g[name])
+    sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
+    options = dict(nopython=True, error_model="numpy")
+    return {"stripcal_chain": numba.cfunc(sigs["stripcal_chain"], **options)(_chain_entry),
+            "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry)}
+
+
+def _signature(types, spec):
+    """numba's C signature of an :data:`_ENTRIES` spec."""
+    scalar = {"f8": types.float64, "i8": types.int64, "u1": types.uint8}
+    args = []
+    for word in spec.split():
+        kind = word.partition(":")[2]
+        args.append(types.float64 if kind == "d" else types.int64 if not kind else types.CPointer(scalar[kind]))
+    return types.void(*args)
+
+
+def _address(a, dtype, n=None):
+    """The address of the C-contiguous array ``a`` of ``dtype`` (written in place: never a copy)."""
+    if a.dtype != dtype or not a.flags.c_contiguous or (n is not None and a.size != n):
+        raise ValueError(f"the compiled chain needs a contiguous {np.dtype(dtype).name} array"
+                         + (f" of {n}" if n is not None else "") + f", got {a.dtype} {a.shape}")
+    return a.ctypes.data
+
+
+def _chain_caller(fn):
+    def chain(jj, frac, table, diff, ok, ints0, ints1, ints2, rows, base, scales, w1, w2, so, sn, m, alpha, beta,
+              cos_dth, sin_dth, moves_attitude, max_r2, served, sq):
+        keep = [np.ascontiguousarray(jj, dtype=np.int64), np.ascontiguousarray(frac, dtype=float),
+                np.ascontiguousarray(table, dtype=float), np.ascontiguousarray(diff, dtype=float),
+                np.ascontiguousarray(ok, dtype=bool).view(np.uint8), np.ascontiguousarray(rows, dtype=np.int64)]
+        inputs = [np.ascontiguousarray(v, dtype=float) for v in (base, scales, w1, w2, so, sn, m)]
+        n, nints = keep[0].size, ints0.size
+        scratch = _scratch()
+        fn(keep[0].ctypes.data, keep[1].ctypes.data, n, keep[2].shape[0], keep[2].shape[1], keep[2].ctypes.data,
+           keep[3].ctypes.data, keep[4].ctypes.data, *(_address(v, np.int64, nints) for v in (ints0, ints1, ints2)),
+           keep[5].ctypes.data, nints, *(v.ctypes.data for v in inputs), float(alpha), float(beta), float(cos_dth),
+           float(sin_dth), int(bool(moves_attitude)), float(max_r2), _address(served, np.bool_, nints),
+           _address(sq, np.float64, nints), *(v.ctypes.data for v in scratch))
+    return chain
+
+
+def _block_caller(fn):
+    def block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, w1, w2, table, diff, ok, scales,
+              so, sn, m, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2, served, out):
+        t = np.ascontiguousarray(t, dtype=float)
+        n = t.size
+        ints = []
+        for v in (xs, ys, zs):
+            if v.dtype != np.int32 or v.ndim != 1 or v.size != n:
+                raise ValueError(f"the compiled chain needs int32 X, Y, Z of {n} points, got {v.dtype} {v.shape}")
+            ints += [v.ctypes.data, v.strides[0]]
+        cells = [np.ascontiguousarray(cell_ok, dtype=bool).view(np.uint8)] + [
+            np.ascontiguousarray(v, dtype=dt) for v, dt in ((t0, float), (inv_h, float), (node_start, np.int64),
+                                                            (node_count, np.int64), (base, float), (w1, float),
+                                                            (w2, float))]
+        nodes = [np.ascontiguousarray(table, dtype=float), np.ascontiguousarray(diff, dtype=float),
+                 np.ascontiguousarray(ok, dtype=bool).view(np.uint8)]
+        inputs = [np.ascontiguousarray(v, dtype=float) for v in (scales, so, sn, m)]
+        scratch = _scratch()
+        fn(t.ctypes.data, n, *ints, int(k0), cells[0].size, *(v.ctypes.data for v in cells),
+           nodes[0].shape[0], nodes[0].shape[1], *(v.ctypes.data for v in nodes), *(v.ctypes.data for v in inputs),
+           float(alpha), float(beta), float(cos_dth), float(sin_dth), int(bool(moves_attitude)), float(max_r2),
+           _address(served, np.bool_, n), _address(out, np.float64, 8), *(v.ctypes.data for v in scratch))
+    return block
+
+
+def _scratch():
+    """One call's batch scratch: the coefficients, the rows served, their inputs and results."""
+    return (np.zeros(_NCOEF), np.zeros(BATCH, dtype=np.int64), np.zeros((_D + 3, BATCH)), np.zeros((5, BATCH)))
 
 
 #: points taken through the whole-block pass at once, all of one cell: their node rows are
@@ -156,17 +336,17 @@ def _batch(nb, nrow, inp, coef, moves_attitude, res):
         res[4, b] = 0.0 if r0 * r0 + r1 * r1 + r2 * r2 > coef[_FAR] else 1.0
 
 
-def _constants(so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2):
-    """The change's constants in a batch's coefficient vector (the cell's w1 and w2 follow:
-    :func:`_set_cell`). With an attitude correction m is the identity and sn zero."""
-    coef = np.zeros(_NCOEF)
+def _constants(coef, so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2):
+    """The change's constants in a batch's coefficient vector ``coef`` (the cell's w1 and w2
+    follow: :func:`_set_cell`). With an attitude correction m is the identity and sn zero."""
+    for c in range(_NCOEF):
+        coef[c] = 0.0
     for c in range(3):
         coef[_SO + c], coef[_INV + c] = so[c], 1.0 / scales[c]
         coef[_SN + c] = 0.0 if moves_attitude else sn[c]
         for j in range(3):
             coef[_M + 3 * c + j] = (1.0 if c == j else 0.0) if moves_attitude else m[c, j]
     coef[_AL], coef[_BE], coef[_CO], coef[_SI], coef[_FAR] = alpha, beta, cos_dth, sin_dth, max_r2
-    return coef
 
 
 def _set_cell(coef, w1, w2, kc):
@@ -178,17 +358,15 @@ def _set_cell(coef, w1, w2, kc):
 
 
 def _chain(jj, frac, table, diff, ok, ints0, ints1, ints2, rows, base, scales, w1, w2, so, sn, m, alpha, beta,
-           cos_dth, sin_dth, moves_attitude, max_r2, served, sq):
+           cos_dth, sin_dth, moves_attitude, max_r2, served, sq, scratch):
     """The points of one run (rows[p] its index in ints*/served/sq) in one cell (w1, w2 as
     (1, 3, 10), (1, 3, 18)): point p between node jj[p] and the next (ok[jj[p]]: both covered;
     table and diff node-major, (n, m)) at weight frac[p], through :func:`_batch`; ints*
-    shifted in place."""
+    shifted in place. scratch: the batch's coefficients, rows, inputs and results."""
+    coef, at, inp, res = scratch
     nrow = table.shape[1]
-    coef = _constants(so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)
+    _constants(coef, so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)
     _set_cell(coef, w1, w2, 0)
-    at = np.empty(BATCH, dtype=np.int64)
-    inp = np.zeros((_D + 3, BATCH))
-    res = np.empty((5, BATCH))
     n = jj.size
     p = 0
     while p < n:
@@ -214,23 +392,21 @@ def _chain(jj, frac, table, diff, ok, ints0, ints1, ints2, rows, base, scales, w
                 ints1[i] += int(res[1, b])
                 ints2[i] += int(res[2, b])
                 sq[i] = res[3, b]
-                served[i] = True
+                served[i] = 1
 
 
-def _block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, w1, w2, table, diff, ok, scales,
-           so, sn, m, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2, served, out):
-    """A whole block in one pass, the record's own X/Y/Z (int32, strided) shifted in place:
-    point p in cell k = floor(t_p / CELL_S) - k0 (cell_ok[k]; its nodes node_start[k] ..
+def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base, w1, w2, table, diff,
+           ok, scales, so, sn, m, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2, served, out, scratch):
+    """A whole block in one pass, the record's own X/Y/Z (point p's at xyz[c] + p strides[c]
+    bytes, int32) shifted in place: point p in cell k = floor(t_p / CELL_S) - k0 (cell_ok[k]; its nodes node_start[k] ..
     + node_count[k] of the node-major tables from the cell's start), then the chain over BATCH
     points of one cell at a time (:func:`_batch`). served[p] says which; out[0] the sum of
     squared shifts, out[1] the largest, out[2:8] the served points' integer mins and maxs (the
-    others are left to the exact chain)."""
+    others are left to the exact chain). scratch: as :func:`_chain`'s."""
+    coef, at, inp, res = scratch
     nrow = table.shape[1]
     inv_cell = 1.0 / 0.25
-    coef = _constants(so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)
-    at = np.empty(BATCH, dtype=np.int64)
-    inp = np.zeros((_D + 3, BATCH))
-    res = np.empty((5, BATCH))
+    _constants(coef, so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)
     n = t.size
     p = 0
     kc_prev = -1
@@ -252,9 +428,9 @@ def _block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, 
                         w = u - j
                         for c in range(nrow):
                             inp[c, nb] = table[g, c] + w * diff[g, c]
-                        inp[_D, nb] = xs[p] * scales[0] + base[k, 0]
-                        inp[_D + 1, nb] = ys[p] * scales[1] + base[k, 1]
-                        inp[_D + 2, nb] = zs[p] * scales[2] + base[k, 2]
+                        inp[_D, nb] = _get_i32(xyz[0], p * strides[0]) * scales[0] + base[k, 0]
+                        inp[_D + 1, nb] = _get_i32(xyz[1], p * strides[1]) * scales[1] + base[k, 1]
+                        inp[_D + 2, nb] = _get_i32(xyz[2], p * strides[2]) * scales[2] + base[k, 2]
                         at[nb] = p
                         nb += 1
             p += 1
@@ -268,12 +444,16 @@ def _block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, 
             if res[4, b] == 0.0:
                 continue
             i = at[b]
-            nx, ny, nz = int(xs[i]) + int(res[0, b]), int(ys[i]) + int(res[1, b]), int(zs[i]) + int(res[2, b])
+            nx = int(_get_i32(xyz[0], i * strides[0])) + int(res[0, b])
+            ny = int(_get_i32(xyz[1], i * strides[1])) + int(res[1, b])
+            nz = int(_get_i32(xyz[2], i * strides[2])) + int(res[2, b])
             if nx < -2147483648 or nx > 2147483647 or ny < -2147483648 or ny > 2147483647 \
                     or nz < -2147483648 or nz > 2147483647:
                 continue    # the exact chain reports the overflow
-            xs[i], ys[i], zs[i] = nx, ny, nz
-            served[i] = True
+            _set_i32(xyz[0], i * strides[0], nx)
+            _set_i32(xyz[1], i * strides[1], ny)
+            _set_i32(xyz[2], i * strides[2], nz)
+            served[i] = 1
             q2 = res[3, b]
             out[0] += q2
             if q2 > out[1]:
@@ -290,3 +470,32 @@ def _block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, 
                 out[6] = ny
             if nz > out[7]:
                 out[7] = nz
+
+
+#: numba's view of foreign memory, set when the entries are compiled (:func:`_compile`)
+carray = None
+
+
+def _chain_entry(jj, frac, n, nnode, nrow, table, diff, ok, ints0, ints1, ints2, rows, nints, base, scales, w1,
+                 w2, so, sn, m, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2, served, sq, coef, at, inp,
+                 res):
+    """:func:`_chain` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _chain(carray(jj, (n,)), carray(frac, (n,)), carray(table, (nnode, nrow)), carray(diff, (nnode, nrow)),
+           carray(ok, (nnode,)), carray(ints0, (nints,)), carray(ints1, (nints,)), carray(ints2, (nints,)),
+           carray(rows, (n,)), carray(base, (3,)), carray(scales, (3,)), carray(w1, (1, 3, 10)),
+           carray(w2, (1, 3, 18)), carray(so, (3,)), carray(sn, (3,)), carray(m, (3, 3)), alpha, beta, cos_dth,
+           sin_dth, moves_attitude, max_r2, carray(served, (nints,)), carray(sq, (nints,)),
+           (carray(coef, (_NCOEF,)), carray(at, (BATCH,)), carray(inp, (_D + 3, BATCH)), carray(res, (5, BATCH))))
+
+
+def _block_entry(t, n, xp, xs, yp, ys, zp, zs, k0, nk, cell_ok, t0, inv_h, node_start, node_count, base, w1, w2,
+                 nnode, nrow, table, diff, ok, scales, so, sn, m, alpha, beta, cos_dth, sin_dth, moves_attitude,
+                 max_r2, served, out, coef, at, inp, res):
+    """:func:`_block` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _block(carray(t, (n,)), (xp, yp, zp), (xs, ys, zs), k0, carray(cell_ok, (nk,)), carray(t0, (nk,)),
+           carray(inv_h, (nk,)), carray(node_start, (nk,)), carray(node_count, (nk,)), carray(base, (nk, 3)),
+           carray(w1, (nk, 3, 10)), carray(w2, (nk, 3, 18)), carray(table, (nnode, nrow)),
+           carray(diff, (nnode, nrow)), carray(ok, (nnode,)), carray(scales, (3,)), carray(so, (3,)),
+           carray(sn, (3,)), carray(m, (3, 3)), alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2,
+           carray(served, (n,)), carray(out, (8,)),
+           (carray(coef, (_NCOEF,)), carray(at, (BATCH,)), carray(inp, (_D + 3, BATCH)), carray(res, (5, BATCH))))

@@ -1,0 +1,127 @@
+"""Compiled functions kept as machine code between processes: numba compiles them once per
+machine and source, later processes load the object code with llvmlite alone (about 0.05 s,
+against 0.33 s for numba's import and cached dispatchers). Only functions with C signatures
+that allocate nothing and raise nothing are kept this way (see kernel.py)."""
+
+import hashlib
+import os
+import sys
+import threading
+
+from ..atomic import atomic_write
+
+#: what the object code's unresolved symbols resolve to when numba is not loaded: numba's GIL
+#: helpers as in its helperlib (on the error path of a C callback only), and the destructor call
+#: of its reference counting, which views of foreign memory (carray) never reach
+_SUPPORT_IR = """
+declare i32 @PyGILState_Ensure()
+declare void @PyGILState_Release(i32)
+define void @numba_gil_ensure(ptr %state) {
+  %s = call i32 @PyGILState_Ensure()
+  store i32 %s, ptr %state
+  ret void
+}
+define void @numba_gil_release(ptr %state) {
+  %s = load i32, ptr %state
+  call void @PyGILState_Release(i32 %s)
+  ret void
+}
+define void @NRT_MemInfo_call_dtor(ptr %mi) {
+  ret void
+}
+"""
+
+_lock = threading.Lock()
+_engines = []   # the execution engines whose code is in use: kept for the process's life
+
+
+def _binding():
+    import llvmlite.binding as llvm
+
+    llvm.initialize_native_target()
+    llvm.initialize_native_asmprinter()
+    return llvm
+
+
+def _target_machine(llvm):
+    target = llvm.Target.from_default_triple()
+    return target.create_target_machine(cpu=llvm.get_host_cpu_name(), features=llvm.get_host_cpu_features().flatten(),
+                                        opt=3, reloc="default", codemodel="jitdefault")
+
+
+def host_key(*parts):
+    """A hex key of ``parts`` (bytes or str: the source) and what the machine code depends on:
+    the CPU and its features, llvmlite, Python and the platform."""
+    import llvmlite
+
+    llvm = _binding()
+    h = hashlib.sha256()
+    for p in (llvm.get_host_cpu_name(), llvm.get_host_cpu_features().flatten(), llvmlite.__version__,
+              sys.version, sys.platform, *parts):
+        h.update(p if isinstance(p, bytes) else str(p).encode("utf-8"))
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def object_code(ir_modules, names):
+    """One object file (bytes) of the LLVM IR texts ``ir_modules`` linked together, each
+    module's function ``names[i]`` renamed to the i-th public name (``names``: pairs of the
+    compiler's symbol and the name to export)."""
+    llvm = _binding()
+    mods = [llvm.parse_assembly(text) for text in ir_modules]
+    for mod, (symbol, public) in zip(mods, names):
+        mod.get_function(symbol).name = public
+    for other in mods[1:]:
+        mods[0].link_in(other)
+    mods[0].verify()
+    return _target_machine(llvm).emit_object(mods[0])
+
+
+def load(data, names):
+    """{name: address} of the functions ``names`` in the object code ``data``; the code stays
+    loaded for the life of the process. Any failure raises (the caller compiles instead)."""
+    llvm = _binding()
+    with _lock:
+        support = llvm.parse_assembly(_SUPPORT_IR)
+        engine = llvm.create_mcjit_compiler(support, _target_machine(llvm))
+        engine.add_object_file(llvm.ObjectFileRef.from_data(data))
+        engine.finalize_object()
+        found = {n: engine.get_function_address(n) for n in names}
+        missing = [n for n, a in found.items() if not a]
+        if missing:
+            raise LookupError(f"the object code has no function {', '.join(missing)}")
+        _engines.append(engine)
+    return found
+
+
+def cache_path(folder, stem, key):
+    return os.path.join(folder, f"{stem}-{key}.o")
+
+
+#: a kept file: this tag, the SHA-256 of the object code, the object code (LLVM does not check
+#: what it loads: a damaged file would crash the process, so it is never handed over)
+_TAG = b"stripcal object code 1\n"
+
+
+def read_cached(path):
+    """The object code kept at ``path``, or None where there is none or it is damaged."""
+    try:
+        with open(path, "rb") as fh:
+            blob = fh.read()
+    except OSError:
+        return None
+    head, digest, data = blob[:len(_TAG)], blob[len(_TAG):len(_TAG) + 32], blob[len(_TAG) + 32:]
+    if head != _TAG or hashlib.sha256(data).digest() != digest:
+        return None
+    return data
+
+
+def keep(path, data):
+    """Keep the object code ``data`` at ``path`` (atomically: a reader sees all of it or
+    nothing); False where the folder is not writable (the next process compiles again)."""
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        atomic_write(path, lambda fh: fh.write(_TAG + hashlib.sha256(data).digest() + data))
+    except OSError:
+        return False
+    return True
