@@ -536,6 +536,10 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
         file_notes.append(said)
         firsts.append(strip)
     _CRS.setdefault(inputs.crs.source, inputs.crs)
+    if out_cfg["correction_method"] == "fast" and not plan.scheduler:
+        from ..core.correction.kernel import prepare
+
+        prepare(out_cfg["correction_kernel"], sum(int(s.info.point_count) for s in firsts), progress)
     if plan.workers > 1 or plan.scheduler:
         progress.info(f"correcting {len(files)} files on {plan.where}")
     results = parallel.run(correct_file, jobs, plan, progress, names=[os.path.basename(p) for p in files])

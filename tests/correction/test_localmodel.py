@@ -303,8 +303,8 @@ def test_damaged_kept_machine_code_is_compiled_again(tmp_path, monkeypatch):
 
 
 def test_auto_compiles_only_for_large_files(monkeypatch):
-    """auto: kept machine code runs from AUTO_MIN_POINTS; without it, numpy until a file is large
-    enough to be worth the compile."""
+    """auto: kept machine code runs from AUTO_MIN_POINTS; without it, numpy until a file (or a
+    run's files together) is large enough to be worth the compile."""
     from plugin.core.correction import kernel
 
     monkeypatch.setattr(kernel, "_loaded", {"fn": object(), "block": object(), "from": "kept"})
@@ -317,3 +317,15 @@ def test_auto_compiles_only_for_large_files(monkeypatch):
     assert kernel.choose("auto", kernel.COMPILE_MIN_POINTS - 1) == "numpy"
     assert kernel.choose("auto", kernel.COMPILE_MIN_POINTS) == "numba"
     assert kernel.choose("numba", 10) == "numba"
+    # a run of many smaller files compiles once before its first file (then every file loads it)
+    compiled, said = [], []
+    monkeypatch.setattr(kernel, "_load", lambda: compiled.append(1))
+    progress = type("P", (), {"info": lambda self, text: said.append(text)})()
+    kernel.prepare("auto", kernel.COMPILE_MIN_POINTS - 1, progress)
+    kernel.prepare("numpy", 10 ** 9, progress)
+    assert not compiled and not said
+    kernel.prepare("auto", kernel.COMPILE_MIN_POINTS, progress)
+    assert compiled == [1] and "once on this machine" in said[0]
+    monkeypatch.setattr(kernel, "_kept", lambda: True)
+    kernel.prepare("auto", 10 ** 9, progress)
+    assert compiled == [1]
