@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from plugin.core.correction.engine import correct_strip
+from plugin.core.correction.kernel import choose
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.io.trajectory import write_sbet
 
@@ -122,20 +123,23 @@ def in_process(work, n_points, chunk_size, repeats, progress, rough):
             if r["n_changed"] != n_points:
                 raise RuntimeError(f"correct_strip {key} changed {r['n_changed']} of {n_points} points")
         floor_s = min(times["floor"])
-        fast_s = min(times[("fast", "numpy")])
+        # the default (auto) kernel's time is the row's; the other kernel is shown beside it
+        default = choose("auto", n_points) if ("fast", "numba") in times else "numpy"
+        fast_s = min(times[("fast", default)])
         row = {"format": fmt.upper(), "trajectory": "rough" if rough else "smooth", "n_points": n_points,
                "chunk_size": chunk_size, "file_mb": os.path.getsize(src) / 1e6, "floor_s": floor_s,
                "correction_s": fast_s, "ratio": floor_s / fast_s, "floor_points_per_s": n_points / floor_s,
-               "correction_points_per_s": n_points / fast_s, "method": "fast", "kernel": "numpy",
-               "shift_rms_m": res[("fast", "numpy")]["shift_rms_m"],
+               "correction_points_per_s": n_points / fast_s, "method": "fast", "kernel": default,
+               "numpy_s": min(times[("fast", "numpy")]), "shift_rms_m": res[("fast", default)]["shift_rms_m"],
                "exact_s": min(times[("exact", None)]), "repeats": len(times["floor"])}
         row["exact_ratio"] = floor_s / row["exact_s"]
+        row["numpy_ratio"] = floor_s / row["numpy_s"]
         if ("fast", "numba") in times:
             row["numba_s"] = min(times[("fast", "numba")])
             row["numba_ratio"] = floor_s / row["numba_s"]
         rows.append(row)
         progress(f"  correction {fmt.upper()} {n_points:,} points ({row['trajectory']}): floor {floor_s:.2f} s, "
-                 f"local model {fast_s:.2f} s (ratio {row['ratio']:.3f})"
+                 f"local model ({default}) {fast_s:.2f} s (ratio {row['ratio']:.3f}), numpy {row['numpy_s']:.2f} s"
                  + (f", numba {row['numba_s']:.2f} s ({row['numba_ratio']:.3f})" if "numba_s" in row else "")
                  + f", exact chain {row['exact_s']:.2f} s ({row['exact_ratio']:.3f})")
         for p in (dst, copy_path):

@@ -225,11 +225,15 @@ def _rows(results):
     b = results.get("correction", {})
     if b.get("status") == "ok":
         for r in b["rows"]:
-            numba = (f"; numba {_f(r['numba_s'])} s (ratio {_f(r['numba_ratio'])})" if "numba_s" in r else "")
+            kernel = r.get("kernel", "numpy")
+            if kernel == "numpy":
+                other = f"; numba {_f(r['numba_s'])} s (ratio {_f(r['numba_ratio'])})" if "numba_s" in r else ""
+            else:
+                other = f"; numpy {_f(r['numpy_s'])} s (ratio {_f(r['numpy_ratio'])})"
             out.append([f"Correction {r['format']}, {r.get('trajectory', 'smooth')} trajectory",
                         f"{_n(r['n_points'])} points",
                         f"{_f(r['correction_s'])} s ({_f(r['correction_points_per_s'] / 1e6)} M pts/s, local model, "
-                        f"numpy){numba}; exact chain {_f(r['exact_s'])} s (ratio {_f(r['exact_ratio'])})",
+                        f"{kernel}, the default){other}; exact chain {_f(r['exact_s'])} s (ratio {_f(r['exact_ratio'])})",
                         f"laspy copy {_f(r['floor_s'])} s ({_f(r['floor_points_per_s'] / 1e6)} M pts/s)",
                         _f(r["ratio"]), ">= 0.7", _met(r["ratio"] >= 0.7)])
         for r in b.get("whole_process", []):
