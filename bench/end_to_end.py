@@ -18,7 +18,8 @@ RSS_LIMIT_MB = 1500.0
 def demo(work, preset):
     """``python -m plugin.cli demo`` in a child; stage times from calibration.json."""
     out = os.path.join(work, f"demo_{preset}")
-    res = run_child(["cli", "demo", "--out", out, "--preset", preset, "--quiet"], timeout=3600)
+    # --overwrite: with --keep the folder holds the previous run's demo (the bench's own work)
+    res = run_child(["cli", "demo", "--out", out, "--preset", preset, "--quiet", "--overwrite"], timeout=3600)
     with open(os.path.join(out, "calibration", "calibration.json"), encoding="utf-8") as fh:
         cal = json.load(fh)
     stages = dict(cal.get("timings_s", {}))

@@ -1,6 +1,8 @@
 """The correction's default method (plugin.core.correction.localmodel) against the exact chain,
 on a smooth flight and on one as rough as a real 200 Hz SBET."""
 
+import os
+
 import laspy
 import numpy as np
 import pytest
@@ -284,7 +286,7 @@ def test_damaged_kept_machine_code_is_compiled_again(tmp_path, monkeypatch):
     monkeypatch.setattr(kernel, "_loaded", {})
     monkeypatch.setattr(kernel, "_installed", lambda: True)
 
-    def no_compiler():
+    def no_compiler(numba_cache=False):
         raise RuntimeError("no compiler here")
 
     monkeypatch.setattr(kernel, "_compile", no_compiler)
@@ -329,3 +331,51 @@ def test_auto_compiles_only_for_large_files(monkeypatch):
     monkeypatch.setattr(kernel, "_kept", lambda: True)
     kernel.prepare("auto", 10 ** 9, progress)
     assert compiled == [1]
+
+
+def test_the_support_code_reads_in_either_pointer_syntax():
+    """The symbols the kept code needs besides Python's, for LLVM with opaque pointers (15 and
+    later) and with typed ones; the one this llvmlite reads parses."""
+    llvm = pytest.importorskip("llvmlite.binding")
+    from plugin.core.correction import objcode
+
+    typed = type("Old", (), {"llvm_version_info": (14, 0, 6)})
+    opaque = type("New", (), {"llvm_version_info": (15, 0, 0)})
+    assert "i32* %state" in objcode._support_ir(typed) and "ptr" not in objcode._support_ir(typed)
+    assert "ptr %state" in objcode._support_ir(opaque) and "i32*" not in objcode._support_ir(opaque)
+    mod = llvm.parse_assembly(objcode._support_ir(llvm))
+    assert {f.name for f in mod.functions} >= {"numba_gil_ensure", "numba_gil_release", "NRT_MemInfo_call_dtor"}
+
+
+def test_where_object_code_does_not_load_numbas_cache_serves(tmp_path, monkeypatch):
+    """Compiled code whose object code does not load on this machine is not kept; the folder
+    says so, and the next process takes numba's own cache instead of compiling again."""
+    from plugin.core.correction import kernel, objcode
+
+    pytest.importorskip("llvmlite")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernel, "_installed", lambda: True)
+    asked = []
+
+    class Compiled:
+        def __init__(self, name):
+            self.native_name, self.address = f"native_{name}", 1000 + len(name)
+
+        def inspect_llvm(self):
+            return "; no code"
+
+    def compile_(numba_cache=False):
+        asked.append(numba_cache)
+        return {name: Compiled(name) for name in kernel._ENTRIES}
+
+    def no_loading(data, names):
+        raise OSError("this platform's loader refuses object code")
+
+    monkeypatch.setattr(kernel, "_compile", compile_)
+    monkeypatch.setattr(objcode, "object_code", lambda texts, names: b"object code")
+    monkeypatch.setattr(objcode, "load", no_loading)
+    for _ in range(2):
+        addresses, how = kernel._addresses()
+        assert how == "compiled" and addresses == {name: 1000 + len(name) for name in kernel._ENTRIES}
+    assert asked == [False, True]
+    assert not kernel._kept() and os.path.exists(kernel._kept_path() + ".unloadable")

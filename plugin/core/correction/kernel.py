@@ -125,7 +125,7 @@ def _kept_path():
         return None
     try:
         return objcode.cache_path(folder, "kernel", _source_key())
-    except ImportError:
+    except Exception:  # noqa: BLE001 - llvmlite missing or not loading: nothing can be kept
         return None
 
 
@@ -144,7 +144,9 @@ def _kept():
 
 def _addresses():
     """{entry: address}, and "kept" or "compiled": the kept machine code where there is some
-    for this source and machine, else compiled by numba (and kept for the next process)."""
+    for this source and machine, else compiled by numba, its object code loaded here and kept
+    for the next process. Where object code does not load on this machine (marked beside the
+    kept file's name), numba's own cache serves instead (0.33 s a process)."""
     from . import objcode
 
     path = _kept_path()
@@ -156,13 +158,18 @@ def _addresses():
             pass
     if not _installed():
         raise ModuleNotFoundError("No module named 'numba'")
-    entries = _compile()
-    if path:
+    unloadable = path is not None and os.path.exists(path + ".unloadable")
+    entries = _compile(numba_cache=unloadable)
+    if path and not unloadable:
         try:
-            objcode.keep(path, objcode.object_code([cf.inspect_llvm() for cf in entries.values()],
-                                                   [(cf.native_name, name) for name, cf in entries.items()]))
-        except Exception:  # noqa: BLE001 - not kept: the next process compiles again
-            pass
+            data = objcode.object_code([cf.inspect_llvm() for cf in entries.values()],
+                                       [(cf.native_name, name) for name, cf in entries.items()])
+            addresses = objcode.load(data, _ENTRIES)
+        except Exception:  # noqa: BLE001 - object code does not load here: say so for the next process
+            objcode.keep(path + ".unloadable", b"")
+        else:
+            objcode.keep(path, data)
+            return addresses, "compiled"
     return {name: cf.address for name, cf in entries.items()}, "compiled"
 
 
@@ -178,8 +185,9 @@ def _cache_folder():
     return cache if os.access(cache, os.W_OK) else None
 
 
-def _compile():
-    """The C entry points compiled by numba: {name: numba CFunc}."""
+def _compile(numba_cache=False):
+    """The C entry points compiled by numba: {name: numba CFunc} (from numba's own cache with
+    ``numba_cache``: its code cannot be inspected, so it is not kept)."""
     import numba
     from llvmlite import ir
     from numba import carray, types
@@ -208,7 +216,7 @@ def _compile():
     for name in ("_chain", "_block"):
         g[name] = inline(g[name])
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
-    options = dict(nopython=True, error_model="numpy")
+    options = dict(nopython=True, error_model="numpy", cache=numba_cache)
     return {"stripcal_chain": numba.cfunc(sigs["stripcal_chain"], **options)(_chain_entry),
             "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry)}
 

@@ -12,24 +12,31 @@ from ..atomic import atomic_write
 
 #: what the object code's unresolved symbols resolve to when numba is not loaded: numba's GIL
 #: helpers as in its helperlib (on the error path of a C callback only), and the destructor call
-#: of its reference counting, which views of foreign memory (carray) never reach
+#: of its reference counting, which views of foreign memory (carray) never reach. PTR: "ptr"
+#: (LLVM 15 and later) or a typed pointer
 _SUPPORT_IR = """
 declare i32 @PyGILState_Ensure()
 declare void @PyGILState_Release(i32)
-define void @numba_gil_ensure(ptr %state) {
+define void @numba_gil_ensure({i32} %state) {
   %s = call i32 @PyGILState_Ensure()
-  store i32 %s, ptr %state
+  store i32 %s, {i32} %state
   ret void
 }
-define void @numba_gil_release(ptr %state) {
-  %s = load i32, ptr %state
+define void @numba_gil_release({i32} %state) {
+  %s = load i32, {i32} %state
   call void @PyGILState_Release(i32 %s)
   ret void
 }
-define void @NRT_MemInfo_call_dtor(ptr %mi) {
+define void @NRT_MemInfo_call_dtor({i8} %mi) {
   ret void
 }
 """
+
+
+def _support_ir(llvm):
+    opaque = llvm.llvm_version_info[0] >= 15
+    return _SUPPORT_IR.replace("{i32}", "ptr" if opaque else "i32*").replace("{i8}", "ptr" if opaque else "i8*")
+
 
 _lock = threading.Lock()
 _engines = []   # the execution engines whose code is in use: kept for the process's life
@@ -82,7 +89,7 @@ def load(data, names):
     loaded for the life of the process. Any failure raises (the caller compiles instead)."""
     llvm = _binding()
     with _lock:
-        support = llvm.parse_assembly(_SUPPORT_IR)
+        support = llvm.parse_assembly(_support_ir(llvm))
         engine = llvm.create_mcjit_compiler(support, _target_machine(llvm))
         engine.add_object_file(llvm.ObjectFileRef.from_data(data))
         engine.finalize_object()
