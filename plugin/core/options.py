@@ -29,6 +29,8 @@ PARAMETERS = (
     "boresight_roll", "boresight_pitch", "boresight_heading", "range_bias", "scan_angle_bias",
     "lever_x", "lever_y", "lever_z", "range_scale",
 )
+#: the key of the bore-sight roll when the scan-angle offset is held: only omega - offset is determined
+EFFECTIVE_ROLL_KEY = "boresight_roll_effective_deg"
 
 #: default estimation modes: "free", "fixed", or {"prior": value, "sigma": s}
 DEFAULT_ESTIMATE = {

@@ -3,10 +3,9 @@ reading it back for `apply` (validated before anything is written)."""
 
 import numpy as np
 
-from ..core.adjustment.problem import EFFECTIVE_ROLL_KEY
 from ..core.errors import DocumentError, InputError
 from ..core.geo.sensor import SensorModel
-from ..core.options import option
+from ..core.options import EFFECTIVE_ROLL_KEY, option
 from ..core.schema import (
     Boolean,
     Field,

@@ -143,3 +143,35 @@ def test_apply_reads_the_points_once_in_any_order(project, tmp_path, monkeypatch
     a, b = (laspy.read(p) for p in res["outputs"]["corrected"])
     assert np.array_equal(np.asarray(a.X), np.asarray(b.X)[order])
     assert np.array_equal(np.asarray(a.Z), np.asarray(b.Z)[order])
+
+
+_IMPORTS_SCRIPT = """
+import os, sys
+sys.path.insert(0, sys.argv[1])
+def report():
+    print("imported:", " ".join(sorted(m for m in sys.modules if m.split(".")[0] in ("scipy", "matplotlib", "numba")
+                          or ".core.sim" in m or ".core.adjustment" in m or ".core.planes" in m
+                          or ".core.report" in m or ".core.qc" in m)))
+from plugin import cli
+code = cli.main(sys.argv[2:])
+report()
+sys.exit(code)
+"""
+
+
+def test_apply_imports_nothing_it_does_not_need(project, tmp_path):
+    """A new process applying a calibration imports no scipy, matplotlib or numba, nor the
+    simulator, the adjustment, the plane search, the QC or the report (their import time is
+    not the correction's)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[2])
+    args = ["apply", "--quiet", "--calibration", project["calibration"], "--strips", project["strips"][0],
+            "--trajectory", project["trajectory"], "--gps-week", "2250", "--out", str(tmp_path / "out")]
+    run = subprocess.run([sys.executable, "-c", _IMPORTS_SCRIPT, root, *args], capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    assert [line for line in run.stdout.splitlines() if line.startswith("imported:")] == ["imported: "]
+    assert (tmp_path / "out" / "corrected" / "strip_0.las").exists()

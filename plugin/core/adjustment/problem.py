@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import DEFAULT_ESTIMATE, PARAMETERS
+from ..options import EFFECTIVE_ROLL_KEY
 from ..geo.sensor import SensorModel
 from ..planes.check import FLAT_SLOPE_DEG, SLOPE_CLASSES_DEG
 
@@ -37,8 +38,6 @@ _JSON = {
     "scan_angle_bias": ("scan_angle_bias_deg", 180 / math.pi), "lever_x": ("lever_x_m", 1.0),
     "lever_y": ("lever_y_m", 1.0), "lever_z": ("lever_z_m", 1.0), "range_scale": ("range_scale", 1.0),
 }
-#: the key of the bore-sight roll when the scan-angle offset is held: only omega - offset is determined
-EFFECTIVE_ROLL_KEY = "boresight_roll_effective_deg"
 #: which parameter of a degenerate combination to fix first
 _FIX_PREFERENCE = ("scan_angle_bias", "range_scale", "lever_z", "lever_y", "lever_x", "range_bias",
                    "boresight_heading", "boresight_pitch", "boresight_roll")
