@@ -379,3 +379,38 @@ def test_where_object_code_does_not_load_numbas_cache_serves(tmp_path, monkeypat
         assert how == "compiled" and addresses == {name: 1000 + len(name) for name in kernel._ENTRIES}
     assert asked == [False, True]
     assert not kernel._kept() and os.path.exists(kernel._kept_path() + ".unloadable")
+
+
+def test_the_compiled_chain_refuses_arrays_it_would_overrun():
+    """Its C entry points read as far as the sizes say: arrays of other sizes, nodes beyond the
+    tables or read-only points are refused before the call (never memory beyond them)."""
+    pytest.importorskip("numba")
+    from plugin.core.correction import kernel
+
+    chain, block = kernel.shift_points()
+    n, nnode, nrow = 4, 3, 15
+    t = np.full(n, 0.1)
+    xyz = [np.zeros(n, dtype=np.int32) for _ in range(3)]
+    good = dict(k0=0, cell_ok=np.ones(1, bool), t0=np.zeros(1), inv_h=np.ones(1), node_start=np.zeros(1, np.int64),
+                node_count=np.full(1, nnode, np.int64), base=np.zeros((1, 3)), w1=np.zeros((1, 3, 10)),
+                w2=np.zeros((1, 3, 18)), table=np.zeros((nnode, nrow)), diff=np.zeros((nnode, nrow)),
+                ok=np.ones(nnode, bool), scales=np.ones(3), so=np.zeros(3), sn=np.zeros(3), m=np.eye(3), alpha=1.0,
+                beta=0.0, cos_dth=1.0, sin_dth=0.0, moves_attitude=False, max_r2=1.0)
+
+    def run(**change):
+        args = dict(good, **change)
+        block(t, *xyz, *args.values(), np.zeros(n, bool), np.zeros(8))
+
+    run()
+    for change in ({"w1": np.zeros((1, 3, 9))}, {"diff": np.zeros((nnode - 1, nrow))},
+                   {"node_count": np.full(1, nnode + 1, np.int64)}, {"m": np.eye(2)}):
+        with pytest.raises(ValueError, match="compiled chain"):
+            run(**change)
+    frozen = xyz[0].copy()
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="writable"):
+        block(t, frozen, xyz[1], xyz[2], *good.values(), np.zeros(n, bool), np.zeros(8))
+    with pytest.raises(ValueError, match="outside"):
+        chain(np.array([nnode]), np.zeros(1), good["table"], good["diff"], good["ok"], *(np.zeros(n, np.int64),) * 3,
+              np.zeros(1, np.int64), np.zeros(3), np.ones(3), np.zeros((1, 3, 10)), np.zeros((1, 3, 18)),
+              np.zeros(3), np.zeros(3), np.eye(3), 1.0, 0.0, 1.0, 0.0, False, 1.0, np.zeros(n, bool), np.zeros(n))

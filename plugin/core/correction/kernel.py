@@ -40,7 +40,7 @@ def choose(kernel, n_points):
     err = missing_reason()
     if err is not None:
         if kernel == "numba":
-            raise ImportError(f"the numba kernel was asked for but numba does not import ({err}); install it "
+            raise ImportError(f"the numba kernel was asked for but cannot be loaded ({err}); install numba "
                               "with `python -m pip install numba` into QGIS's Python, or choose the numpy kernel")
         return "numpy"
     return "numba"
@@ -210,11 +210,11 @@ def _compile(numba_cache=False):
 
     inline = numba.njit(error_model="numpy", inline="always")
     g = globals()
-    for name in ("_crs_axis", "_batch", "_constants", "_set_cell"):
-        g[name] = inline(g[name])
+    for name in ("_crs_axis", "_batch", "_constants", "_set_cell"):    # (again: their Python functions)
+        g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
     for name in ("_chain", "_block"):
-        g[name] = inline(g[name])
+        g[name] = inline(getattr(g[name], "py_func", g[name]))
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
     options = dict(nopython=True, error_model="numpy", cache=numba_cache)
     return {"stripcal_chain": numba.cfunc(sigs["stripcal_chain"], **options)(_chain_entry),
@@ -232,11 +232,20 @@ def _signature(types, spec):
 
 
 def _address(a, dtype, n=None):
-    """The address of the C-contiguous array ``a`` of ``dtype`` (written in place: never a copy)."""
-    if a.dtype != dtype or not a.flags.c_contiguous or (n is not None and a.size != n):
-        raise ValueError(f"the compiled chain needs a contiguous {np.dtype(dtype).name} array"
+    """The address of the C-contiguous, writable array ``a`` of ``dtype`` (written in place:
+    never a copy)."""
+    if a.dtype != dtype or not a.flags.c_contiguous or not a.flags.writeable or (n is not None and a.size != n):
+        raise ValueError(f"the compiled chain needs a contiguous writable {np.dtype(dtype).name} array"
                          + (f" of {n}" if n is not None else "") + f", got {a.dtype} {a.shape}")
     return a.ctypes.data
+
+
+def _sized(arrays, sizes):
+    """The compiled chain reads as many values as the sizes say: refuse arrays of other sizes
+    (a wrong one would read or write beyond them)."""
+    for a, n in zip(arrays, sizes):
+        if a.size != n:
+            raise ValueError(f"the compiled chain needs an array of {n} values, got {a.shape}")
 
 
 def _chain_caller(fn):
@@ -247,6 +256,10 @@ def _chain_caller(fn):
                 np.ascontiguousarray(ok, dtype=bool).view(np.uint8), np.ascontiguousarray(rows, dtype=np.int64)]
         inputs = [np.ascontiguousarray(v, dtype=float) for v in (base, scales, w1, w2, so, sn, m)]
         n, nints = keep[0].size, ints0.size
+        nnode, nrow = keep[2].shape
+        _sized(keep[1:] + inputs, [n, nnode * nrow, nnode * nrow, nnode, n, 3, 3, 30, 54, 3, 3, 9])
+        if n and (keep[0].min() < 0 or keep[0].max() >= nnode or keep[5].min() < 0 or keep[5].max() >= nints):
+            raise ValueError("the compiled chain's nodes or rows are outside its tables")
         scratch = _scratch()
         fn(keep[0].ctypes.data, keep[1].ctypes.data, n, keep[2].shape[0], keep[2].shape[1], keep[2].ctypes.data,
            keep[3].ctypes.data, keep[4].ctypes.data, *(_address(v, np.int64, nints) for v in (ints0, ints1, ints2)),
@@ -263,8 +276,9 @@ def _block_caller(fn):
         n = t.size
         ints = []
         for v in (xs, ys, zs):
-            if v.dtype != np.int32 or v.ndim != 1 or v.size != n:
-                raise ValueError(f"the compiled chain needs int32 X, Y, Z of {n} points, got {v.dtype} {v.shape}")
+            if v.dtype != np.int32 or v.ndim != 1 or v.size != n or not v.flags.writeable:
+                raise ValueError(f"the compiled chain needs writable int32 X, Y, Z of {n} points, got {v.dtype} "
+                                 f"{v.shape}")
             ints += [v.ctypes.data, v.strides[0]]
         cells = [np.ascontiguousarray(cell_ok, dtype=bool).view(np.uint8)] + [
             np.ascontiguousarray(v, dtype=dt) for v, dt in ((t0, float), (inv_h, float), (node_start, np.int64),
@@ -273,6 +287,10 @@ def _block_caller(fn):
         nodes = [np.ascontiguousarray(table, dtype=float), np.ascontiguousarray(diff, dtype=float),
                  np.ascontiguousarray(ok, dtype=bool).view(np.uint8)]
         inputs = [np.ascontiguousarray(v, dtype=float) for v in (scales, so, sn, m)]
+        nk, (nnode, nrow) = cells[0].size, nodes[0].shape
+        _sized(cells[1:] + nodes[1:] + inputs, [nk] * 4 + [3 * nk, 30 * nk, 54 * nk, nnode * nrow, nnode, 3, 3, 3, 9])
+        if nk and (cells[3].min() < 0 or (cells[3] + cells[4]).max() > nnode):
+            raise ValueError("the compiled chain's cells are outside its node tables")
         scratch = _scratch()
         fn(t.ctypes.data, n, *ints, int(k0), cells[0].size, *(v.ctypes.data for v in cells),
            nodes[0].shape[0], nodes[0].shape[1], *(v.ctypes.data for v in nodes), *(v.ctypes.data for v in inputs),
