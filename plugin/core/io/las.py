@@ -748,8 +748,8 @@ def _together(k, fields):
     """{name: array of k values of its dtype} for ``fields`` (largest items first), views of one
     allocation: one allocation of a chunk's kept points is large enough for numpy to ask for
     huge pages (from 4 MiB), one per field mostly is not, and a new process pays a page fault per
-    4 KiB it first touches (4 x 0.5 M points: 28,800 faults -> 19,600, the read 0.94 of the
-    time). The arrays live as long as the longest-lived of them."""
+    4 KiB it first touches (4 x 0.5 M points: 28,800 faults -> 19,500, the read about 0.92 of
+    the time). The arrays live as long as the longest-lived of them."""
     buf = np.empty(k * sum(np.dtype(dt).itemsize for _name, dt in fields), np.uint8)
     out, at = {}, 0
     for name, dt in fields:
