@@ -91,12 +91,10 @@ _ENTRIES = {
 }
 
 
-_CTYPES = {"p": ctypes.c_void_p, "i": ctypes.c_int64, "d": ctypes.c_double}
-
-
 def _kinds(spec):
-    """The kinds of a spec's arguments: "p" (an address), "d" (float64), "i" (int64)."""
-    return ["i" if ":" not in w else "d" if w.endswith(":d") else "p" for w in spec.split()]
+    """The kinds of an :data:`_ENTRIES` spec's arguments, in order: "f8", "i8", "u1" (an
+    address of such values), "d" (a float64) or "" (an int64)."""
+    return [word.partition(":")[2] for word in spec.split()]
 
 
 def _load():
@@ -108,7 +106,8 @@ def _load():
         except Exception as exc:  # noqa: BLE001 - any failure to import or compile means: the numpy kernel
             _loaded["error"] = f"{type(exc).__name__}: {exc}"
             return
-        fns = {name: ctypes.CFUNCTYPE(None, *(_CTYPES[k] for k in _kinds(spec)))(addresses[name])
+        of = {"d": ctypes.c_double, "": ctypes.c_int64}     # the rest: addresses
+        fns = {name: ctypes.CFUNCTYPE(None, *(of.get(k, ctypes.c_void_p) for k in _kinds(spec)))(addresses[name])
                for name, spec in _ENTRIES.items()}
         _loaded["fn"] = _chain_caller(fns["stripcal_chain"])
         _loaded["block"] = _block_caller(fns["stripcal_block"])
@@ -223,12 +222,9 @@ def _compile(numba_cache=False):
 
 def _signature(types, spec):
     """numba's C signature of an :data:`_ENTRIES` spec."""
-    scalar = {"f8": types.float64, "i8": types.int64, "u1": types.uint8}
-    args = []
-    for word in spec.split():
-        kind = word.partition(":")[2]
-        args.append(types.float64 if kind == "d" else types.int64 if not kind else types.CPointer(scalar[kind]))
-    return types.void(*args)
+    of = {"d": types.float64, "": types.int64, "f8": types.CPointer(types.float64),
+          "i8": types.CPointer(types.int64), "u1": types.CPointer(types.uint8)}
+    return types.void(*(of[k] for k in _kinds(spec)))
 
 
 def _address(a, dtype, n=None):
