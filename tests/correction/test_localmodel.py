@@ -130,6 +130,36 @@ def test_files_do_not_depend_on_threads_or_chunks(tmp_path, monkeypatch):
         assert np.mean(np.asarray(a[ax]) != np.asarray(b[ax])) < 1e-3
 
 
+def test_records_go_to_the_file_block_by_block(tmp_path, monkeypatch):
+    """LAS to LAS, each block's records are written as soon as it and those before it are done
+    (not the chunk's at its end); the header's bounds are still its points'."""
+    from plugin.core.correction import rawlas
+
+    rng = np.random.default_rng(33)
+    traj, t, _truth, xyz = rough_flight(rng, n=6000)
+    src, ref = tmp_path / "in.las", tmp_path / "ref.las"
+    make_las(src, xyz, t, rng, "1.4", 6)
+    correct_strip(src, ref, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=2)
+    monkeypatch.setattr(engine, "BLOCK", 500)
+    parts, real = [], rawlas._RawLas.write_part
+
+    def spy(self, chunk, rows, lo, hi):
+        parts.append((rows.start, rows.stop))
+        return real(self, chunk, rows, lo, hi)
+
+    monkeypatch.setattr(rawlas._RawLas, "write_part", spy)
+    out = tmp_path / "out.las"
+    correct_strip(src, out, traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=2, chunk_size=2000)
+    assert parts == [(a, a + 500) for _chunk in range(3) for a in range(0, 2000, 500)]
+    a, b = laspy.read(ref), laspy.read(out)
+    for ax in "XYZ":
+        assert np.abs(np.asarray(a[ax]).astype(np.int64) - np.asarray(b[ax])).max() <= 1
+    got = np.array([[np.asarray(b[ax]).min(), np.asarray(b[ax]).max()] for ax in "XYZ"], dtype=float)
+    scales, offsets = np.asarray(b.header.scales), np.asarray(b.header.offsets)
+    assert np.array_equal(b.header.mins, got[:, 0] * scales + offsets)
+    assert np.array_equal(b.header.maxs, got[:, 1] * scales + offsets)
+
+
 def test_trajectory_ends_and_gaps_go_to_the_exact_chain(tmp_path):
     """Points near the ends of the trajectory and of a gap in it: the valid ones corrected (by
     the exact chain where a cell or node is not covered), the others copied."""

@@ -573,15 +573,15 @@ def test_disk_full_while_correcting_keeps_the_previous_results(tiny, tmp_path, i
     from plugin.core.correction.rawlas import _RawLas
 
     calls = {"n": 0}
-    real = _RawLas.write_points   # LAS to LAS: the points are copied as records
+    real = _RawLas.write_part   # LAS to LAS: the points are copied as records, block by block
 
-    def full(self, points):
+    def full(self, *args):
         calls["n"] += 1
-        if calls["n"] == 12:              # in the second file, after a few chunks
+        if calls["n"] == 12:              # in the second file, after a few chunks (a block each)
             raise OSError(errno.ENOSPC, "No space left on device")
-        return real(self, points)
+        return real(self, *args)
 
-    monkeypatch.setattr(_RawLas, "write_points", full)
+    monkeypatch.setattr(_RawLas, "write_part", full)
     code, err, _ = run(capsys, *args, "--overwrite")
     assert calls["n"] == 12 and code == 2
     words_in(err, "disk full while writing", "nothing was kept", "free space and run again")

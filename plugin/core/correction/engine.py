@@ -293,8 +293,9 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
     """Start correcting one chunk in place: its integers move to the output offsets, then its
     blocks of BLOCK points are computed on ``pool``'s threads (without a pool: here, now;
     ``inline_first``: the first block here, so that lazily built interpolants are built
-    once). Returns finish() -> (n_selected, n_changed, sum of squared shifts, largest
-    shift), which waits for the blocks."""
+    once). Returns finish(each=None) -> (n_selected, n_changed, sum of squared shifts, largest
+    shift), which waits for the blocks and calls each(selection, BlockResult) for every block
+    in order as soon as it is done."""
     arr = chunk.array
     n = len(chunk)
     steps = np.round((ctx.in_off - ctx.out_off) / ctx.scales).astype(np.int64)
@@ -331,8 +332,12 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
     done = [run(j) for j in jobs[:k]]
     futures = [pool.submit(run, j) for j in jobs[k:]]
 
-    def finish():
-        results = done + [f.result() for f in futures]
+    def finish(each=None):
+        results = []
+        for job, got in zip(jobs, done + futures):
+            results.append(got if isinstance(got, BlockResult) else got.result())
+            if each is not None:     # each block as soon as it and those before it are done
+                each(job[0], results[-1])
         # the chunk's integer bounds when the blocks hold all its points
         if isinstance(chunk, _RawChunk) and n_sel == n and results:
             chunk.bounds = (np.min([r.lo for r in results], axis=0), np.max([r.hi for r in results], axis=0))
@@ -471,6 +476,20 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
         return result
 
 
+def _block_writer(writer, chunk, flusher, raw, out_path):
+    """each(selection, BlockResult) of a chunk's finish(): the block's records written (a
+    _RawLas writer, the chunk's slices in order) and sent on to the disk."""
+
+    def each(sel, result):
+        try:
+            writer.write_part(chunk, sel, result.lo, result.hi)
+        except Exception as exc:  # noqa: BLE001 - any failure of the writer is an output failure
+            raise _write_error(exc, raw, out_path) from exc
+        flusher.kick()
+
+    return each
+
+
 def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_size, laz, out_off, progress,
            threads, models=None):
     from ..io.las import laspy_module
@@ -496,6 +515,9 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                 raise wrap_os_error(exc, os.path.dirname(os.path.abspath(out_path))) from exc
             flusher = _Writeback(raw.fileno())
             use_raw = not hin.are_points_compressed and not compress
+            # the records written block by block as they are done (the disk busy meanwhile, and
+            # little left for the final fsync) where the blocks are the chunk's slices in order
+            streamed = use_raw and len(groups) == 1 and groups[0].key is None
             try:
                 if use_raw:
                     writer = _RawLas(in_path, hin, raw)
@@ -526,15 +548,20 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                     started = None
                     if chunk is not None and len(chunk):
                         times.count(chunk.array["gps_time"])
+                        # without a model the first block builds the trajectory's interpolants
+                        # here (with one, the chunk's cells built them)
                         started = (chunk, _correct_chunk(chunk, groups, ctx, pool,
-                                                         inline_first=pending is None and done == 0))
+                                                         inline_first=pending is None and done == 0
+                                                         and models is None))
                     if pending is not None:
-                        s, c, s2, sm = pending[1]()
+                        s, c, s2, sm = pending[1](_block_writer(writer, pending[0], flusher, raw, out_path)
+                                                  if streamed else None)
                         n_sel, n_chg, sum2, smax = n_sel + s, n_chg + c, sum2 + s2, max(smax, sm)
-                        try:
-                            writer.write_points(pending[0])
-                        except Exception as exc:  # noqa: BLE001
-                            raise _write_error(exc, raw, out_path) from exc
+                        if not streamed:
+                            try:
+                                writer.write_points(pending[0])
+                            except Exception as exc:  # noqa: BLE001
+                                raise _write_error(exc, raw, out_path) from exc
                         done += len(pending[0])
                         flusher.kick()
                         progress.update(done / max(total, 1),

@@ -82,6 +82,13 @@ class _RawLas:
                 self.maxs[i] = max(self.maxs[i], int(v.max()))
         self._put(chunk.buf)
 
+    def write_part(self, chunk, rows, lo, hi):
+        """The records ``rows`` (a slice) of ``chunk``, whose integer X/Y/Z lie within ``lo``,
+        ``hi`` (3,), as the blocks that shifted them report."""
+        np.minimum(self.mins, lo, out=self.mins)
+        np.maximum(self.maxs, hi, out=self.maxs)
+        self._put(chunk.buf[rows.start * self.rec:rows.stop * self.rec])
+
     def close(self, scales, offsets):
         """Copy what follows the point records and patch the header's offsets (the chunks'
         integers are relative to ``offsets``) and bounds."""
