@@ -41,6 +41,18 @@ with laspy.open(sys.argv[1]) as r:
         for c in r.chunk_iterator(1_000_000):
             w.write_points(c)
 """
+#: the same floor with its output on the disk at the end (fsync), as apply leaves its own: a
+#: copy larger than the page cache's dirty share, or read soon after, pays the disk's time too
+DURABLE_FLOOR_SCRIPT = """import copy, os, sys, laspy
+with laspy.open(sys.argv[1]) as r:
+    h = copy.deepcopy(r.header)
+    with open(sys.argv[2], "wb") as fh:
+        with laspy.open(fh, mode="w", header=h, do_compress=r.header.are_points_compressed, closefd=False) as w:
+            for c in r.chunk_iterator(1_000_000):
+                w.write_points(c)
+        fh.flush()
+        os.fsync(fh.fileno())
+"""
 
 
 def laspy_copy(src, dst, chunk_size, compress=None):
@@ -216,20 +228,25 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
         src = files[fmt.lower()]
         inputs, sbet, cal = _project(work, f"in_{fmt}_{n}", [src], traj)
         floor = [sys.executable, "-c", FLOOR_SCRIPT, inputs[0], os.path.join(work, f"floor.{fmt.lower()}")]
+        durable = [sys.executable, "-c", DURABLE_FLOOR_SCRIPT, inputs[0], floor[-1]]
         apply = _apply_args(inputs, sbet, cal, out_dir)
-        t = {"floor": [], "apply": []}
+        t = {"floor": [], "durable": [], "apply": []}
         _fresh(lambda: _timed_process(apply, ROOT), out_dir)    # warm-up (bytecode, page cache), untimed
         for _ in range(max(int(repeats), 2)):
             t["floor"].append(_fresh(lambda: _timed_process(floor, ROOT), floor[-1])[1])
+            t["durable"].append(_fresh(lambda: _timed_process(durable, ROOT), floor[-1])[1])
             t["apply"].append(_fresh(lambda: _timed_process(apply, ROOT), out_dir)[1])
         fw, fc = min(x[0] for x in t["floor"]), min(x[1] for x in t["floor"])
+        dw = min(x[0] for x in t["durable"])
         aw, ac = min(x[0] for x in t["apply"]), min(x[1] for x in t["apply"])
         row = {"format": fmt, "n_points": n, "trajectory": "rough", "floor_wall_s": fw, "floor_cpu_s": fc,
+               "durable_floor_wall_s": dw, "durable_ratio": dw / aw,
                "apply_wall_s": aw, "apply_cpu_s": ac, "ratio": fw / aw, "cpu_ratio": fc / ac,
                "repeats": len(t["floor"])}
         rows.append(row)
-        progress(f"  whole-process apply {fmt} {n:,} points: floor {fw:.2f} s wall ({fc:.2f} s CPU), apply "
-                 f"{aw:.2f} s wall ({ac:.2f} s CPU): ratio {fw / aw:.3f} (CPU {fc / ac:.3f})")
+        progress(f"  whole-process apply {fmt} {n:,} points: floor {fw:.2f} s wall ({fc:.2f} s CPU; with fsync "
+                 f"{dw:.2f} s), apply {aw:.2f} s wall ({ac:.2f} s CPU): ratio {fw / aw:.3f} (CPU {fc / ac:.3f}, "
+                 f"against the durable floor {dw / aw:.3f})")
     workers = None
     if worker_files:
         n, count = worker_files

@@ -239,7 +239,9 @@ def _rows(results):
         for r in b.get("whole_process", []):
             out.append([f"apply, whole process, {r['format']}", f"{_n(r['n_points'])} points, rough",
                         f"{_f(r['apply_wall_s'])} s wall, {_f(r['apply_cpu_s'])} s CPU (CPU ratio {_f(r['cpu_ratio'])})",
-                        f"laspy copy process {_f(r['floor_wall_s'])} s wall, {_f(r['floor_cpu_s'])} s CPU",
+                        f"laspy copy process {_f(r['floor_wall_s'])} s wall, {_f(r['floor_cpu_s'])} s CPU"
+                        + (f"; with its output fsynced as apply's {_f(r['durable_floor_wall_s'])} s (ratio "
+                           f"{_f(r['durable_ratio'])})" if r.get("durable_floor_wall_s") else ""),
                         _f(r["ratio"]), f">= {r.get('target', '')}", _met(r.get("meets_target"))])
         w = b.get("workers")
         if w:
