@@ -401,8 +401,11 @@ def markdown(doc):
              f"open3d {mc['versions'].get('open3d') or 'unavailable'}; load average "
              f"{_f(m['loadavg_start'][0])} at the start, {_f(m['loadavg_end'][0])} at the end"
              + (f"; other processes used {_f(m['other_cores'])} cores on average." if m.get("other_cores") is not None
-                else "."), "",
-             *_busy_note(doc),
+                else "."),
+             *(f"The {r['only']} rows were run again on their own at {r['date']} (`--only {r['only']}`, "
+               f"{_f(r['duration_s'])} s, commit {r['commit'] or '?'}; other processes used "
+               f"{_f(r.get('other_cores'))} cores on average): their figures are that run's." for r in m.get("reruns", [])),
+             "", *_busy_note(doc),
              "| Benchmark | Size | StripCal | Reference | Ratio | Target | Met |",
              "|---|---|---|---|---|---|---|"]
     for r in _rows(doc["results"]):
