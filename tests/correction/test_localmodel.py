@@ -278,13 +278,13 @@ from tests.correction.test_localmodel import _dense_case
 tmp = pathlib.Path(sys.argv[2])
 src, traj = _dense_case(tmp)
 correct_strip(src, tmp / "kept.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numba")
-print(kernel.loaded_from(), "numba" in sys.modules)
+print(kernel.loaded_from(), "numba" in sys.modules, kernel.loader(), "llvmlite.binding" in sys.modules)
 """
 
 
 def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
-    """The machine code compiled once is kept: a new process loads it with llvmlite alone (numba
-    not imported) and writes the numpy chain's bytes."""
+    """The machine code compiled once is kept: a new process loads it without numba (on Linux
+    x86-64 without LLVM at all, elsewhere with llvmlite) and writes the numpy chain's bytes."""
     pytest.importorskip("numba")
     import subprocess
     import sys
@@ -302,8 +302,71 @@ def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
     run = subprocess.run([sys.executable, "-c", _KEPT_SCRIPT, root, str(tmp_path / "child")], capture_output=True,
                          text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stderr
-    assert run.stdout.split() == ["kept", "False"]
+    from plugin.core.correction import elfload
+
+    expected = ["kept", "False"] + (["elf", "False"] if elfload.supported() else ["mcjit", "True"])
+    assert run.stdout.split() == expected
     assert sha256(tmp_path / "child" / "kept.las") == sha256(out)
+
+
+def test_the_elf_loader_runs_the_code_llvm_would(tmp_path, monkeypatch):
+    """The kept object loaded by elfload.py and by llvmlite's MCJIT: the same bytes as the numpy
+    chain from both."""
+    pytest.importorskip("numba")
+    from plugin.core.correction import elfload, kernel, objcode
+
+    if not elfload.supported():
+        pytest.skip("the ELF loader serves Linux x86-64 only")
+    kernel.shift_points()
+    data = objcode.read_cached(kernel._kept_path())
+    assert data is not None
+    src, traj = _dense_case(tmp_path)
+    ref = tmp_path / "numpy.las"
+    correct_strip(src, ref, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numpy")
+    for name, load in (("elf", elfload.load), ("mcjit", objcode._mcjit)):
+        chain, block = kernel.callers(load(data, kernel._ENTRIES))
+        monkeypatch.setattr(kernel, "_loaded", {"fn": chain, "block": block, "from": "kept", "loader": name})
+        out = tmp_path / f"{name}.las"
+        correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numba")
+        assert sha256(out) == sha256(ref), name
+
+
+def test_the_elf_loader_refuses_what_it_does_not_know(monkeypatch):
+    """Not ELF, writable data, an unknown relocation, a symbol this process lacks: Unsupported
+    (never a guess); objcode then loads with MCJIT."""
+    pytest.importorskip("numba")
+    import struct
+
+    from plugin.core.correction import elfload, kernel, objcode
+
+    if not elfload.supported():
+        pytest.skip("the ELF loader serves Linux x86-64 only")
+    kernel.shift_points()
+    data = objcode.read_cached(kernel._kept_path())
+    with pytest.raises(elfload.Unsupported, match="not a little-endian"):
+        elfload.load(b"MZ" + data[2:], kernel._ENTRIES)
+    shoff, = struct.unpack_from("<Q", data, 0x28)
+    entsize, count = struct.unpack_from("<HH", data, 0x3A)
+    heads = [shoff + k * entsize for k in range(count)]
+    kinds = [struct.unpack_from("<I", data, h + 4)[0] for h in heads]
+    flags = [struct.unpack_from("<Q", data, h + 8)[0] for h in heads]
+    alloc = next(h for h, f in zip(heads, flags) if f & 2 and struct.unpack_from("<Q", data, h + 32)[0])
+    writable = bytearray(data)
+    struct.pack_into("<Q", writable, alloc + 8, struct.unpack_from("<Q", data, alloc + 8)[0] | 1)
+    with pytest.raises(elfload.Unsupported, match="writable"):
+        elfload.load(bytes(writable), kernel._ENTRIES)
+    rela = next(h for h, k in zip(heads, kinds) if k == 4 and struct.unpack_from("<I", data, h + 44)[0] in
+                [i for i, f in enumerate(flags) if f & 4])
+    first = struct.unpack_from("<Q", data, rela + 24)[0]
+    unknown = bytearray(data)
+    struct.pack_into("<I", unknown, first + 8, 99)
+    with pytest.raises(elfload.Unsupported, match="relocation type 99"):
+        elfload.load(bytes(unknown), kernel._ENTRIES)
+    monkeypatch.setattr(elfload, "process_symbol", lambda name: None)
+    with pytest.raises(elfload.Unsupported, match="no symbol"):
+        elfload.load(data, kernel._ENTRIES)
+    addresses, how = objcode.load(data, kernel._ENTRIES)
+    assert how == "mcjit" and set(addresses) == set(kernel._ENTRIES)
 
 
 def test_damaged_kept_machine_code_is_compiled_again(tmp_path, monkeypatch):
@@ -405,8 +468,9 @@ def test_where_object_code_does_not_load_numbas_cache_serves(tmp_path, monkeypat
     monkeypatch.setattr(objcode, "object_code", lambda texts, names: b"object code")
     monkeypatch.setattr(objcode, "load", no_loading)
     for _ in range(2):
-        addresses, how = kernel._addresses()
-        assert how == "compiled" and addresses == {name: 1000 + len(name) for name in kernel._ENTRIES}
+        addresses, how, loader = kernel._addresses()
+        assert how == "compiled" and loader == "numba"
+        assert addresses == {name: 1000 + len(name) for name in kernel._ENTRIES}
     assert asked == [False, True]
     assert not kernel._kept() and os.path.exists(kernel._kept_path() + ".unloadable")
 

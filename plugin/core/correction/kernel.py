@@ -75,8 +75,14 @@ def shift_points():
 
 def loaded_from():
     """How this process got the compiled chain: "kept" (machine code kept by an earlier
-    process, loaded with llvmlite), "compiled" (by numba, here) or None (not loaded)."""
+    process), "compiled" (by numba, here) or None (not loaded)."""
     return _loaded.get("from")
+
+
+def loader():
+    """What put the machine code in memory: "elf" (objcode's own loader, no LLVM), "mcjit"
+    (llvmlite), "numba" (numba's own cache or compiler) or None (not loaded)."""
+    return _loaded.get("loader")
 
 
 #: the C entry points' arguments, in order: "name:kind" with kind f8, i8 or u1 the address of
@@ -102,16 +108,20 @@ def _load():
         if _loaded:
             return
         try:
-            addresses, how = _addresses()
+            addresses, how, loader = _addresses()
         except Exception as exc:  # noqa: BLE001 - any failure to import or compile means: the numpy kernel
             _loaded["error"] = f"{type(exc).__name__}: {exc}"
             return
-        of = {"d": ctypes.c_double, "": ctypes.c_int64}     # the rest: addresses
-        fns = {name: ctypes.CFUNCTYPE(None, *(of.get(k, ctypes.c_void_p) for k in _kinds(spec)))(addresses[name])
-               for name, spec in _ENTRIES.items()}
-        _loaded["fn"] = _chain_caller(fns["stripcal_chain"])
-        _loaded["block"] = _block_caller(fns["stripcal_block"])
-        _loaded["from"] = how
+        _loaded["fn"], _loaded["block"] = callers(addresses)
+        _loaded["from"], _loaded["loader"] = how, loader
+
+
+def callers(addresses):
+    """(run chain, whole-block chain) callers of the C entry points at ``addresses``."""
+    of = {"d": ctypes.c_double, "": ctypes.c_int64}     # the rest: addresses
+    fns = {name: ctypes.CFUNCTYPE(None, *(of.get(k, ctypes.c_void_p) for k in _kinds(spec)))(addresses[name])
+           for name, spec in _ENTRIES.items()}
+    return _chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"])
 
 
 def _kept_path():
@@ -142,17 +152,19 @@ def _kept():
 
 
 def _addresses():
-    """{entry: address}, and "kept" or "compiled": the kept machine code where there is some
-    for this source and machine, else compiled by numba, its object code loaded here and kept
-    for the next process. Where object code does not load on this machine (marked beside the
-    kept file's name), numba's own cache serves instead (0.33 s a process)."""
+    """{entry: address}, "kept" or "compiled", and the loader (:func:`loader`): the kept machine
+    code where there is some for this source and machine, else compiled by numba, its object
+    code loaded here and kept for the next process. Where object code does not load on this
+    machine (marked beside the kept file's name), numba's own cache serves instead (0.33 s a
+    process)."""
     from . import objcode
 
     path = _kept_path()
     data = objcode.read_cached(path) if path else None
     if data is not None:
         try:
-            return objcode.load(data, _ENTRIES), "kept"
+            addresses, how = objcode.load(data, _ENTRIES)
+            return addresses, "kept", how
         except Exception:  # noqa: BLE001 - a kept file that does not load is compiled again
             pass
     if not _installed():
@@ -163,13 +175,13 @@ def _addresses():
         try:
             data = objcode.object_code([cf.inspect_llvm() for cf in entries.values()],
                                        [(cf.native_name, name) for name, cf in entries.items()])
-            addresses = objcode.load(data, _ENTRIES)
+            addresses, how = objcode.load(data, _ENTRIES)
         except Exception:  # noqa: BLE001 - object code does not load here: say so for the next process
             objcode.keep(path + ".unloadable", b"")
         else:
             objcode.keep(path, data)
-            return addresses, "compiled"
-    return {name: cf.address for name, cf in entries.items()}, "compiled"
+            return addresses, "compiled", how
+    return {name: cf.address for name, cf in entries.items()}, "compiled", "numba"
 
 
 def _cache_folder():

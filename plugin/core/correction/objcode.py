@@ -1,7 +1,8 @@
 """Compiled functions kept as machine code between processes: numba compiles them once per
-machine and source, later processes load the object code with llvmlite alone (about 0.05 s,
-against 0.33 s for numba's import and cached dispatchers). Only functions with C signatures
-that allocate nothing and raise nothing are kept this way (see kernel.py)."""
+machine and source, later processes load the object code without numba: on Linux x86-64 by
+elfload.py (no LLVM at all, about 2 ms), elsewhere with llvmlite's MCJIT (about 0.05 s), against
+0.33 s for numba's import and cached dispatchers. Only functions with C signatures that
+allocate nothing and raise nothing are kept this way (see kernel.py)."""
 
 import hashlib
 import os
@@ -10,10 +11,10 @@ import threading
 
 from ..atomic import atomic_write
 
-#: what the object code's unresolved symbols resolve to when numba is not loaded: numba's GIL
-#: helpers as in its helperlib (on the error path of a C callback only), and the destructor call
-#: of its reference counting, which views of foreign memory (carray) never reach. PTR: "ptr"
-#: (LLVM 15 and later) or a typed pointer
+#: linked into the object code, for the symbols numba's code leaves to numba's own libraries:
+#: its GIL helpers as in its helperlib (on the error path of a C callback only), and the
+#: destructor call of its reference counting, which views of foreign memory (carray) never
+#: reach. {i32}, {i8}: "ptr" (LLVM 15 and later) or a typed pointer
 _SUPPORT_IR = """
 declare i32 @PyGILState_Ensure()
 declare void @PyGILState_Release(i32)
@@ -56,15 +57,32 @@ def _target_machine(llvm):
                                         opt=3, reloc="default", codemodel="jitdefault")
 
 
+def _host_cpu():
+    """The CPU the machine code is compiled for, as text: on Linux x86-64 its model and feature
+    flags from /proc/cpuinfo (no LLVM needed to read them), elsewhere LLVM's name and features."""
+    from . import elfload
+
+    if elfload.supported():
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+                first = fh.read().split("\n\n", 1)[0]
+        except OSError:
+            first = ""
+        facts = [line for line in first.splitlines() if line.split(":")[0].strip() in ("vendor_id", "model name",
+                                                                                      "cpu family", "model", "flags")]
+        if len(facts) == 5:
+            return "\n".join(facts)
+    llvm = _binding()
+    return llvm.get_host_cpu_name() + "\n" + llvm.get_host_cpu_features().flatten()
+
+
 def host_key(*parts):
     """A hex key of ``parts`` (bytes or str: the source) and what the machine code depends on:
     the CPU and its features, llvmlite, Python and the platform."""
     import llvmlite
 
-    llvm = _binding()
     h = hashlib.sha256()
-    for p in (llvm.get_host_cpu_name(), llvm.get_host_cpu_features().flatten(), llvmlite.__version__,
-              sys.version, sys.platform, *parts):
+    for p in (_host_cpu(), llvmlite.__version__, sys.version, sys.platform, *parts):
         h.update(p if isinstance(p, bytes) else str(p).encode("utf-8"))
         h.update(b"\0")
     return h.hexdigest()[:24]
@@ -78,26 +96,37 @@ def object_code(ir_modules, names):
     mods = [llvm.parse_assembly(text) for text in ir_modules]
     for mod, (symbol, public) in zip(mods, names):
         mod.get_function(symbol).name = public
-    for other in mods[1:]:
+    for other in mods[1:] + [llvm.parse_assembly(_support_ir(llvm))]:
         mods[0].link_in(other)
     mods[0].verify()
     return _target_machine(llvm).emit_object(mods[0])
 
 
 def load(data, names):
-    """{name: address} of the functions ``names`` in the object code ``data``; the code stays
-    loaded for the life of the process. Any failure raises (the caller compiles instead)."""
-    llvm = _binding()
+    """{name: address} of the functions ``names`` in the object code ``data``, and how it was
+    loaded ("elf" or "mcjit"); the code stays loaded for the life of the process. Any failure
+    raises (the caller compiles instead)."""
+    from . import elfload
+
     with _lock:
-        support = llvm.parse_assembly(_support_ir(llvm))
-        engine = llvm.create_mcjit_compiler(support, _target_machine(llvm))
-        engine.add_object_file(llvm.ObjectFileRef.from_data(data))
-        engine.finalize_object()
-        found = {n: engine.get_function_address(n) for n in names}
-        missing = [n for n, a in found.items() if not a]
-        if missing:
-            raise LookupError(f"the object code has no function {', '.join(missing)}")
-        _engines.append(engine)
+        if elfload.supported():
+            try:
+                return elfload.load(data, names), "elf"
+            except elfload.Unsupported:
+                pass
+        return _mcjit(data, names), "mcjit"
+
+
+def _mcjit(data, names):
+    llvm = _binding()
+    engine = llvm.create_mcjit_compiler(llvm.parse_assembly(""), _target_machine(llvm))
+    engine.add_object_file(llvm.ObjectFileRef.from_data(data))
+    engine.finalize_object()
+    found = {n: engine.get_function_address(n) for n in names}
+    missing = [n for n, a in found.items() if not a]
+    if missing:
+        raise LookupError(f"the object code has no function {', '.join(missing)}")
+    _engines.append(engine)
     return found
 
 
@@ -107,7 +136,7 @@ def cache_path(folder, stem, key):
 
 #: a kept file: this tag, the SHA-256 of the object code, the object code (LLVM does not check
 #: what it loads: a damaged file would crash the process, so it is never handed over)
-_TAG = b"stripcal object code 1\n"
+_TAG = b"stripcal object code 2\n"   # 2: the support code linked in
 
 
 def read_cached(path):
