@@ -309,6 +309,36 @@ def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
     assert sha256(tmp_path / "child" / "kept.las") == sha256(out)
 
 
+def test_compiled_node_tables_are_the_numpy_tables():
+    """The block pass's node tables built by the compiled kernel hold numpy's values exactly (the
+    same operations in the same order), nodes beyond the trajectory's end included."""
+    pytest.importorskip("numba")
+    from dataclasses import replace
+
+    from plugin.core.correction import kernel
+
+    rng = np.random.default_rng(41)
+    traj, t, _truth, _xyz = rough_flight(rng, n=2000)
+    model = L.LocalModel(traj.interpolate, CRS, L.Change(APRIORI_X, NEW_X), kernel="numba")
+    k = int(np.floor(t[len(t) // 2] / L.CELL_S))
+    model.prepare(np.array([(k + 0.5) * L.CELL_S]))
+    inside = model.cell(k)
+    past_the_end = replace(inside, t0=float(traj.time[-1]) - 0.1)
+    for cell in (inside, past_the_end):
+        nn = int(round(cell.inv_h * L.CELL_S))
+        table, ok = model.nodes(cell, np.arange(nn + 1))
+        want = (table[:, :-1].T, np.diff(table, axis=1).T, ok[:-1] & ok[1:])
+        pos, att, ok = model.kinematics(cell.t0 + np.arange(nn + 1) / cell.inv_h)
+        got = model._node_table(pos, att, ok, cell.x0, cell.lat0, cell.lon0, cell.grad, model.change.r_o)
+        for a, b in zip(want, got):
+            assert a.shape == b.shape and a.dtype == b.dtype
+            assert np.array_equal(a, b)
+    assert 0 < np.count_nonzero(want[2]) < want[2].size     # the second cell runs past the end
+    with pytest.raises(ValueError, match="two nodes"):
+        kernel.shift_points()[2](np.zeros((1, 3)), np.zeros((1, 3)), np.ones(1, bool), np.zeros(3), 0.0, 0.0,
+                                 np.zeros((2, 3)), np.eye(3))
+
+
 def test_the_elf_loader_runs_the_code_llvm_would(tmp_path, monkeypatch):
     """The kept object loaded by elfload.py and by llvmlite's MCJIT: the same bytes as the numpy
     chain from both."""
@@ -324,8 +354,9 @@ def test_the_elf_loader_runs_the_code_llvm_would(tmp_path, monkeypatch):
     ref = tmp_path / "numpy.las"
     correct_strip(src, ref, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numpy")
     for name, load in (("elf", elfload.load), ("mcjit", objcode._mcjit)):
-        chain, block = kernel.callers(load(data, kernel._ENTRIES))
-        monkeypatch.setattr(kernel, "_loaded", {"fn": chain, "block": block, "from": "kept", "loader": name})
+        chain, block, nodes = kernel.callers(load(data, kernel._ENTRIES))
+        monkeypatch.setattr(kernel, "_loaded", {"fn": chain, "block": block, "nodes": nodes, "from": "kept",
+                                                "loader": name})
         out = tmp_path / f"{name}.las"
         correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numba")
         assert sha256(out) == sha256(ref), name
@@ -481,7 +512,7 @@ def test_the_compiled_chain_refuses_arrays_it_would_overrun():
     pytest.importorskip("numba")
     from plugin.core.correction import kernel
 
-    chain, block = kernel.shift_points()
+    chain, block, _nodes = kernel.shift_points()
     n, nnode, nrow = 4, 3, 15
     t = np.full(n, 0.1)
     xyz = [np.zeros(n, dtype=np.int32) for _ in range(3)]

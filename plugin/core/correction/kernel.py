@@ -64,13 +64,13 @@ def _installed():
 
 
 def shift_points():
-    """The compiled (run chain, whole-block chain): :func:`_chain`, :func:`_block` with their
-    arrays; loaded once per process."""
+    """The compiled (run chain, whole-block chain, node table): :func:`_chain`, :func:`_block`,
+    :func:`_nodes` with their arrays; loaded once per process."""
     _load()
     fn = _loaded.get("fn")
     if fn is None:
         raise ImportError(_loaded.get("error") or "numba is not available")
-    return fn, _loaded["block"]
+    return fn, _loaded["block"], _loaded["nodes"]
 
 
 def loaded_from():
@@ -94,6 +94,8 @@ _ENTRIES = {
     "stripcal_block": "t:f8 n xp:u1 xs yp:u1 ys zp:u1 zs k0 nk cell_ok:u1 t0:f8 inv_h:f8 start:i8 count:i8 "
                       "base:f8 w1:f8 w2:f8 nnode nrow table:f8 diff:f8 ok:u1 scales:f8 so:f8 sn:f8 m:f8 alpha:d "
                       "beta:d cos:d sin:d moves max_r2:d served:u1 out:f8 coef:f8 at:i8 inp:f8 res:f8",
+    "stripcal_nodes": "n pos:f8 att:f8 okin:u1 x0:f8 lat0:d lon0:d grad:f8 r_o:f8 table:f8 diff:f8 okout:u1 "
+                      "prev:f8",
 }
 
 
@@ -112,16 +114,17 @@ def _load():
         except Exception as exc:  # noqa: BLE001 - any failure to import or compile means: the numpy kernel
             _loaded["error"] = f"{type(exc).__name__}: {exc}"
             return
-        _loaded["fn"], _loaded["block"] = callers(addresses)
+        _loaded["fn"], _loaded["block"], _loaded["nodes"] = callers(addresses)
         _loaded["from"], _loaded["loader"] = how, loader
 
 
 def callers(addresses):
-    """(run chain, whole-block chain) callers of the C entry points at ``addresses``."""
+    """(run chain, whole-block chain, node table) callers of the C entry points at ``addresses``."""
     of = {"d": ctypes.c_double, "": ctypes.c_int64}     # the rest: addresses
     fns = {name: ctypes.CFUNCTYPE(None, *(of.get(k, ctypes.c_void_p) for k in _kinds(spec)))(addresses[name])
            for name, spec in _ENTRIES.items()}
-    return _chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"])
+    return (_chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"]),
+            _nodes_caller(fns["stripcal_nodes"]))
 
 
 def _kept_path():
@@ -224,12 +227,13 @@ def _compile(numba_cache=False):
     for name in ("_crs_axis", "_batch", "_constants", "_set_cell"):    # (again: their Python functions)
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
-    for name in ("_chain", "_block"):
+    for name in ("_chain", "_block", "_nodes"):
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
     options = dict(nopython=True, error_model="numpy", cache=numba_cache)
     return {"stripcal_chain": numba.cfunc(sigs["stripcal_chain"], **options)(_chain_entry),
-            "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry)}
+            "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry),
+            "stripcal_nodes": numba.cfunc(sigs["stripcal_nodes"], **options)(_nodes_entry)}
 
 
 def _signature(types, spec):
@@ -305,6 +309,28 @@ def _block_caller(fn):
            float(alpha), float(beta), float(cos_dth), float(sin_dth), int(bool(moves_attitude)), float(max_r2),
            _address(served, np.bool_, n), _address(out, np.float64, 8), *(v.ctypes.data for v in scratch))
     return block
+
+
+def _nodes_caller(fn):
+    def nodes(pos, att, ok, x0, lat0, lon0, grad, r_o):
+        """localmodel.LocalModel.nodes's table of one cell without a trajectory correction, node-major
+        for the block pass: (values (n - 1, 15), differences to the next (n - 1, 15), both nodes
+        covered (n - 1,)) of the n nodes' kinematics ``pos`` (n, 3), ``att`` (n, 3), ``ok`` (n,)."""
+        keep = [np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(att, dtype=float),
+                np.ascontiguousarray(ok, dtype=bool).view(np.uint8)]
+        consts = [np.ascontiguousarray(v, dtype=float) for v in (x0, grad, r_o)]
+        n = keep[2].size
+        _sized(keep[:2] + consts, [3 * n, 3 * n, 3, 6, 9])
+        if n < 2:
+            raise ValueError(f"a node table needs two nodes or more, got {n}")
+        table, diff = np.empty((n - 1, _NODE_ROWS)), np.empty((n - 1, _NODE_ROWS))
+        pairs = np.empty(n - 1, dtype=bool)
+        prev = np.empty(_NODE_ROWS)
+        fn(n, keep[0].ctypes.data, keep[1].ctypes.data, keep[2].ctypes.data, consts[0].ctypes.data, float(lat0),
+           float(lon0), consts[1].ctypes.data, consts[2].ctypes.data, table.ctypes.data, diff.ctypes.data,
+           pairs.ctypes.data, prev.ctypes.data)
+        return table, diff, pairs
+    return nodes
 
 
 def _scratch():
@@ -517,6 +543,57 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
                 out[7] = nz
 
 
+#: the rows of a node table without a trajectory correction: Q_o (9), L (3, zero), X - x0 (3)
+_NODE_ROWS = 15
+
+
+def _nodes(pos, att, okin, x0, lat0, lon0, grad, r_o, table, diff, okout, prev):
+    """localmodel.LocalModel._rows for one cell without a trajectory correction, node-major, the
+    same operations in the same order (the same values): node j's rows into table[j] (j < n -
+    1), their change from node j - 1 into diff[j - 1], both covered into okout[j - 1]. prev: the
+    node before's rows (scratch)."""
+    n = okin.size
+    for j in range(n):
+        ok = okin[j] != 0
+        r0, r1, r2 = pos[j, 0] - x0[0], pos[j, 1] - x0[1], pos[j, 2] - x0[2]
+        a0, a1, a2 = att[j, 0], att[j, 1], att[j, 2]
+        if not ok:
+            r0 = r1 = r2 = a0 = a1 = a2 = 0.0
+        lat = lat0 + grad[0, 0] * r0 + grad[0, 1] * r1 + grad[0, 2] * r2
+        lon = lon0 + grad[1, 0] * r0 + grad[1, 1] * r1 + grad[1, 2] * r2
+        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+        ne0, ne1, ne2 = -sl * co, -so, -cl * co
+        ne3, ne4, ne5 = -sl * so, co, -cl * so
+        ne6, ne7, ne8 = cl, 0.0, -sl
+        sr, cr, sp, cp, sh, ch = np.sin(a0), np.cos(a0), np.sin(a1), np.cos(a1), np.sin(a2), np.cos(a2)
+        bn0, bn1, bn2 = ch * cp, ch * sp * sr - sh * cr, sh * sr + ch * sp * cr
+        bn3, bn4, bn5 = sh * cp, ch * cr + sh * sp * sr, sh * sp * cr - ch * sr
+        bn6, bn7, bn8 = -sp, cp * sr, cp * cr
+        e0, e1, e2 = ne0 * bn0 + ne1 * bn3 + ne2 * bn6, ne0 * bn1 + ne1 * bn4 + ne2 * bn7, ne0 * bn2 + ne1 * bn5 + ne2 * bn8
+        e3, e4, e5 = ne3 * bn0 + ne4 * bn3 + ne5 * bn6, ne3 * bn1 + ne4 * bn4 + ne5 * bn7, ne3 * bn2 + ne4 * bn5 + ne5 * bn8
+        e6, e7, e8 = ne6 * bn0 + ne7 * bn3 + ne8 * bn6, ne6 * bn1 + ne7 * bn4 + ne8 * bn7, ne6 * bn2 + ne7 * bn5 + ne8 * bn8
+        for i in range(3):
+            ea, eb, ec = (e0, e1, e2) if i == 0 else ((e3, e4, e5) if i == 1 else (e6, e7, e8))
+            for c in range(3):
+                v = ea * r_o[0, c] + eb * r_o[1, c] + ec * r_o[2, c]
+                if j > 0:
+                    diff[j - 1, 3 * i + c] = v - prev[3 * i + c]
+                if j < n - 1:
+                    table[j, 3 * i + c] = v
+                prev[3 * i + c] = v
+        for c in range(3):
+            v = r0 if c == 0 else (r1 if c == 1 else r2)
+            if j > 0:
+                diff[j - 1, 9 + c] = 0.0
+                diff[j - 1, 12 + c] = v - prev[12 + c]
+            if j < n - 1:
+                table[j, 9 + c] = 0.0
+                table[j, 12 + c] = v
+            prev[12 + c] = v
+        if j > 0:
+            okout[j - 1] = 1 if okin[j - 1] != 0 and ok else 0
+
+
 #: numba's view of foreign memory, set when the entries are compiled (:func:`_compile`)
 carray = None
 
@@ -531,6 +608,13 @@ def _chain_entry(jj, frac, n, nnode, nrow, table, diff, ok, ints0, ints1, ints2,
            carray(w2, (1, 3, 18)), carray(so, (3,)), carray(sn, (3,)), carray(m, (3, 3)), alpha, beta, cos_dth,
            sin_dth, moves_attitude, max_r2, carray(served, (nints,)), carray(sq, (nints,)),
            (carray(coef, (_NCOEF,)), carray(at, (BATCH,)), carray(inp, (_D + 3, BATCH)), carray(res, (5, BATCH))))
+
+
+def _nodes_entry(n, pos, att, okin, x0, lat0, lon0, grad, r_o, table, diff, okout, prev):
+    """:func:`_nodes` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _nodes(carray(pos, (n, 3)), carray(att, (n, 3)), carray(okin, (n,)), carray(x0, (3,)), lat0, lon0,
+           carray(grad, (2, 3)), carray(r_o, (3, 3)), carray(table, (n - 1, _NODE_ROWS)),
+           carray(diff, (n - 1, _NODE_ROWS)), carray(okout, (n - 1,)), carray(prev, (_NODE_ROWS,)))
 
 
 def _block_entry(t, n, xp, xs, yp, ys, zp, zs, k0, nk, cell_ok, t0, inv_h, node_start, node_count, base, w1, w2,

@@ -117,11 +117,11 @@ class LocalModel:
     def __init__(self, interpolate, crs, change, kernel="numpy"):
         self.kinematics = kinematics_of(interpolate)
         self.crs, self.change = crs, change
-        self._compiled = self._block = None
+        self._compiled = self._block = self._node_table = None
         if kernel == "numba":
             from .kernel import shift_points
 
-            self._compiled, self._block = shift_points()
+            self._compiled, self._block, self._node_table = shift_points()
         self._cells = {}
         self._lock = threading.Lock()
         self._tables = {}   # cell number -> its whole node table for the block pass (the last few)
@@ -362,9 +362,13 @@ class LocalModel:
             got = self._tables.get(k)
         if got is not None:
             return got
-        table, ok = self.nodes(cell, np.arange(nn + 1))
-        got = (np.ascontiguousarray(table[:, :-1].T), np.ascontiguousarray(np.diff(table, axis=1).T),
-               ok[:-1] & ok[1:])
+        if self._node_table is not None and self.change.correction is None:   # compiled: the same values
+            pos, att, ok = self.kinematics(cell.t0 + np.arange(nn + 1) / cell.inv_h)
+            got = self._node_table(pos, att, ok, cell.x0, cell.lat0, cell.lon0, cell.grad, self.change.r_o)
+        else:
+            table, ok = self.nodes(cell, np.arange(nn + 1))
+            got = (np.ascontiguousarray(table[:, :-1].T), np.ascontiguousarray(np.diff(table, axis=1).T),
+                   ok[:-1] & ok[1:])
         with self._lock:
             self._tables[k] = got
             while len(self._tables) > TABLES_KEPT:
