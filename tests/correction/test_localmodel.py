@@ -309,6 +309,15 @@ def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
     assert sha256(tmp_path / "child" / "kept.las") == sha256(out)
 
 
+def _libm_trig():
+    """True when numpy's sine and cosine are the C library's (the compiled kernel's), value for value."""
+    import math
+
+    x = np.random.default_rng(5).uniform(-4.0, 4.0, 20000)
+    return (np.array_equal(np.sin(x), [math.sin(v) for v in x])
+            and np.array_equal(np.cos(x), [math.cos(v) for v in x]))
+
+
 def test_compiled_node_tables_are_the_numpy_tables():
     """The block pass's node tables built by the compiled kernel hold numpy's values exactly (the
     same operations in the same order), nodes beyond the trajectory's end included."""
@@ -332,7 +341,10 @@ def test_compiled_node_tables_are_the_numpy_tables():
         got = model._node_table(pos, att, ok, cell.x0, cell.lat0, cell.lon0, cell.grad, model.change.r_o)
         for a, b in zip(want, got):
             assert a.shape == b.shape and a.dtype == b.dtype
-            assert np.array_equal(a, b)
+            if a.dtype == bool or _libm_trig():
+                assert np.array_equal(a, b)
+            else:   # numpy's own SIMD sine (AVX-512 builds) may differ from the C library's in the last bit
+                assert np.allclose(a, b, rtol=0.0, atol=1e-15 * max(1.0, float(np.abs(a).max())))
     assert 0 < np.count_nonzero(want[2]) < want[2].size     # the second cell runs past the end
     with pytest.raises(ValueError, match="two nodes"):
         kernel.shift_points()[2](np.zeros((1, 3)), np.zeros((1, 3)), np.ones(1, bool), np.zeros(3), 0.0, 0.0,
