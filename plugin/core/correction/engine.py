@@ -50,28 +50,43 @@ def _write_error(exc, raw, out_path):
 
 
 class _Writeback:
-    """The written file's data sent to the disk in the background after each chunk (one flush
-    at a time), so that the final fsync of the commit finds little left to write."""
+    """The written file's data sent to the disk in the background after each write (one flush
+    at a time: a write while one runs asks for none), so that the final fsync of the commit
+    finds little left to write. One thread for the file: starting one per write cost the
+    writing thread about 0.1 s at 6 M points on two busy cores."""
 
     def __init__(self, fd):
         self.fd = fd
         self.thread = None
+        self._asked = threading.Event()
+        self._busy = self._done = False
 
     def kick(self):
-        if self.thread is not None and self.thread.is_alive():
-            return
-        self.thread = threading.Thread(target=self._sync, name="stripcal-writeback", daemon=True)
-        self.thread.start()
+        if self.thread is None:
+            self.thread = threading.Thread(target=self._run, name="stripcal-writeback", daemon=True)
+            self.thread.start()
+        if not self._busy:
+            self._asked.set()
 
-    def _sync(self):
-        try:
-            getattr(os, "fdatasync", os.fsync)(self.fd)
-        except OSError:     # the final fsync reports what matters
-            pass
+    def _run(self):
+        while True:
+            self._asked.wait()
+            self._asked.clear()
+            if self._done:
+                return
+            self._busy = True
+            try:
+                getattr(os, "fdatasync", os.fsync)(self.fd)
+            except OSError:     # the final fsync reports what matters
+                pass
+            finally:
+                self._busy = False
 
     def wait(self):
         """Before the file is closed (the descriptor must outlive the flush)."""
         if self.thread is not None:
+            self._done = True
+            self._asked.set()
             self.thread.join()
             self.thread = None
 
@@ -86,7 +101,7 @@ class _TimeCheck:
 
     def count(self, gps_time):
         t = np.asarray(gps_time)
-        if t.size and np.isfinite(t.min()) and np.isfinite(t.max()):   # a NaN or an infinity shows in them
+        if t.size and np.isfinite(t.sum()):   # a NaN or an infinity shows in the sum (one pass)
             self.seen += t.size
             return
         bad = ~np.isfinite(t)
