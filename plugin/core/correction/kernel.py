@@ -224,7 +224,7 @@ def _compile(numba_cache=False):
 
     inline = numba.njit(error_model="numpy", inline="always")
     g = globals()
-    for name in ("_crs_axis", "_batch", "_constants", "_set_cell"):    # (again: their Python functions)
+    for name in ("_crs_axis", "_batch", "_constants", "_set_cell", "_node_row"):    # (again: their Python functions)
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
     for name in ("_chain", "_block", "_nodes"):
@@ -547,6 +547,16 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
 _NODE_ROWS = 15
 
 
+def _node_row(table, diff, prev, j, c, v):
+    """Row c of node j: its value into table[j] (but for the last node), its change from the
+    node before into diff[j - 1], and kept in prev for the next."""
+    if j > 0:
+        diff[j - 1, c] = v - prev[c]
+    if j < table.shape[0]:
+        table[j, c] = v
+    prev[c] = v
+
+
 def _nodes(pos, att, okin, x0, lat0, lon0, grad, r_o, table, diff, okout, prev):
     """localmodel.LocalModel._rows for one cell without a trajectory correction, node-major, the
     same operations in the same order (the same values): node j's rows into table[j] (j < n -
@@ -572,24 +582,14 @@ def _nodes(pos, att, okin, x0, lat0, lon0, grad, r_o, table, diff, okout, prev):
         e0, e1, e2 = ne0 * bn0 + ne1 * bn3 + ne2 * bn6, ne0 * bn1 + ne1 * bn4 + ne2 * bn7, ne0 * bn2 + ne1 * bn5 + ne2 * bn8
         e3, e4, e5 = ne3 * bn0 + ne4 * bn3 + ne5 * bn6, ne3 * bn1 + ne4 * bn4 + ne5 * bn7, ne3 * bn2 + ne4 * bn5 + ne5 * bn8
         e6, e7, e8 = ne6 * bn0 + ne7 * bn3 + ne8 * bn6, ne6 * bn1 + ne7 * bn4 + ne8 * bn7, ne6 * bn2 + ne7 * bn5 + ne8 * bn8
-        for i in range(3):
-            ea, eb, ec = (e0, e1, e2) if i == 0 else ((e3, e4, e5) if i == 1 else (e6, e7, e8))
-            for c in range(3):
-                v = ea * r_o[0, c] + eb * r_o[1, c] + ec * r_o[2, c]
-                if j > 0:
-                    diff[j - 1, 3 * i + c] = v - prev[3 * i + c]
-                if j < n - 1:
-                    table[j, 3 * i + c] = v
-                prev[3 * i + c] = v
-        for c in range(3):
-            v = r0 if c == 0 else (r1 if c == 1 else r2)
-            if j > 0:
-                diff[j - 1, 9 + c] = 0.0
-                diff[j - 1, 12 + c] = v - prev[12 + c]
-            if j < n - 1:
-                table[j, 9 + c] = 0.0
-                table[j, 12 + c] = v
-            prev[12 + c] = v
+        for c in range(3):      # Q_o = R_b^e R_o row by row, L (zero), X - x0
+            _node_row(table, diff, prev, j, c, e0 * r_o[0, c] + e1 * r_o[1, c] + e2 * r_o[2, c])
+            _node_row(table, diff, prev, j, 3 + c, e3 * r_o[0, c] + e4 * r_o[1, c] + e5 * r_o[2, c])
+            _node_row(table, diff, prev, j, 6 + c, e6 * r_o[0, c] + e7 * r_o[1, c] + e8 * r_o[2, c])
+            _node_row(table, diff, prev, j, 9 + c, 0.0)
+        _node_row(table, diff, prev, j, 12, r0)
+        _node_row(table, diff, prev, j, 13, r1)
+        _node_row(table, diff, prev, j, 14, r2)
         if j > 0:
             okout[j - 1] = 1 if okin[j - 1] != 0 and ok else 0
 
