@@ -6,6 +6,7 @@ raises Unsupported and the caller loads the object with llvmlite's MCJIT instead
 
 import ctypes
 import mmap
+import os
 import struct
 import sys
 from collections import namedtuple
@@ -25,9 +26,8 @@ class Unsupported(Exception):
 
 
 def supported():
-    import platform
-
-    return sys.platform.startswith("linux") and platform.machine() in ("x86_64", "AMD64")
+    """True on Linux x86-64, the system this loader knows."""
+    return sys.platform.startswith("linux") and os.uname().machine == "x86_64"
 
 
 def process_symbol(name):

@@ -1,7 +1,8 @@
 """The local model's per-point chain compiled (optional): the same formulas as
 :func:`~.localmodel._shift`, over batches of points in the vector registers. numba compiles it
 once per machine (C signatures, nothing allocated or raised inside); the machine code is kept
-beside this file and later processes load it with llvmlite alone (objcode.py)."""
+beside this file and later processes load it without numba (objcode.py; on Linux x86-64 without
+LLVM, elfload.py)."""
 
 import ctypes
 import functools
@@ -10,9 +11,12 @@ import threading
 
 import numpy as np
 
-#: below this many points to correct, loading the kept machine code (0.05 s) costs more than
-#: it saves (measured whole-process: the same time at 200 k points, 0.75 of numpy's at 1.5 M)
-AUTO_MIN_POINTS = 500_000
+from . import elfload
+
+#: below this many points to correct, loading the kept machine code costs more than it saves:
+#: loaded by elfload.py (Linux x86-64, about 2 ms) whole-process apply at 200 k points takes 0.89
+#: of numpy's time (15 pairs); with llvmlite (0.05 s) the same time at 200 k, 0.75 at 1.5 M
+AUTO_MIN_POINTS = 200_000 if elfload.supported() else 500_000
 #: below this many, a machine without kept code runs numpy rather than compile (about 10 s, once)
 COMPILE_MIN_POINTS = 4_000_000
 KERNELS = ("auto", "numpy", "numba")
