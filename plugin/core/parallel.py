@@ -51,12 +51,13 @@ def local_workers(n):
     return max(1, int(n)) if processes_allowed() else 1
 
 
-def run(func, items, plan, progress=None, names=None):
+def run(func, items, plan, progress=None, names=None, preload=()):
     """[func(item) for item in items] as ``plan`` says, in the items' order. ``func`` must be a
     module-level function and the items picklable (for processes and clusters); names[i] is said
     in the progress. Run here, func(item, progress) gets its share of ``progress`` (updates and
     cancel within the item). An exception raised by a task is raised here (the first to arrive,
-    once the others are stopped)."""
+    once the others are stopped). ``preload``: modules the local processes import before
+    their first task, once (see :func:`prestart`)."""
     progress = ensure(progress)
     items = list(items)
     names = list(names) if names is not None else [str(i) for i in range(len(items))]
@@ -71,40 +72,42 @@ def run(func, items, plan, progress=None, names=None):
             out.append(func(item, progress.sub(k / len(items), (k + 1) / len(items))))
             progress.update((k + 1) / len(items), f"{names[k]} done ({k + 1} of {len(items)})")
         return out
-    return _run_processes(func, items, min(plan.workers, len(items)), progress, names)
+    return _run_processes(func, items, min(plan.workers, len(items)), progress, names, preload)
 
 
-def prestart(plan, func, n_items):
+def prestart(plan, func, n_items, preload=()):
     """Start the machinery of :func:`run`'s local processes now, when it will use them: on
-    Linux the forkserver, which imports ``func``'s module while this process goes on reading
-    its inputs (otherwise that import would wait for the first task)."""
+    Linux the forkserver, which imports ``func``'s module and the modules ``preload`` (names,
+    as :func:`run` is given them) while this process goes on reading its inputs (otherwise each
+    worker would import them before its first task)."""
     if plan.scheduler or plan.workers <= 1 or n_items <= 1 or not sys.platform.startswith("linux"):
         return
     from multiprocessing import forkserver
 
-    _context(func)
+    _context(func, preload)
     forkserver.ensure_running()
 
 
-def _context(func):
+def _context(func, preload=()):
     """forkserver on Linux (workers forked from a clean process that imported ``func``'s module
-    once: no lock held by another thread of this one is inherited), spawn elsewhere."""
+    and the modules ``preload`` once: no lock held by another thread of this one is inherited),
+    spawn elsewhere."""
     import multiprocessing
 
     if sys.platform.startswith("linux"):
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload([func.__module__])
+        ctx.set_forkserver_preload([func.__module__, *preload])
         return ctx
     return multiprocessing.get_context("spawn")
 
 
-def _run_processes(func, items, workers, progress, names):
+def _run_processes(func, items, workers, progress, names, preload=()):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     from .errors import Cancelled
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context(func))
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context(func, preload))
     futures = [pool.submit(func, item) for item in items]
     index = {f: k for k, f in enumerate(futures)}
     pending, done_count = set(futures), 0

@@ -450,6 +450,10 @@ def correct_file(job, progress=None):
                          method=job.method, kernel=job.kernel, threads=job.threads, progress=progress)
 
 
+#: what the worker processes of correct_file import once, before they are forked (parallel.prestart)
+CORRECTION_PRELOAD = (__package__.rsplit(".", 1)[0] + ".core.correction.warm",)
+
+
 def _span_trajectory(traj, t0, t1):
     """The records covering [t0, t1] and SPAN_MARGIN_RECORDS more each side."""
     i0 = max(int(np.searchsorted(traj.time, t0, side="right")) - 1 - SPAN_MARGIN_RECORDS, 0)
@@ -542,7 +546,8 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
         prepare(out_cfg["correction_kernel"], sum(int(s.info.point_count) for s in firsts), progress)
     if plan.workers > 1 or plan.scheduler:
         progress.info(f"correcting {len(files)} files on {plan.where}")
-    results = parallel.run(correct_file, jobs, plan, progress, names=[os.path.basename(p) for p in files])
+    results = parallel.run(correct_file, jobs, plan, progress, names=[os.path.basename(p) for p in files],
+                           preload=CORRECTION_PRELOAD)
     if reports is not None:
         for res, strip, note, said in zip(results, firsts, notes, file_notes):
             reports.append(dict(res, name=os.path.basename(strip.path), input_offsets=list(strip.info.offsets),

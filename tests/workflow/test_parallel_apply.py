@@ -63,7 +63,7 @@ def test_workers_is_the_number_of_cores_apply_uses(project, tmp_path, monkeypatc
 
     seen = {}
 
-    def run(func, jobs, plan, progress=None, names=None):
+    def run(func, jobs, plan, progress=None, names=None, preload=()):
         seen["processes"], seen["threads"] = plan.workers, {job.threads for job in jobs}
         raise parallel.ParallelError("stopped here")
 

@@ -1,0 +1,15 @@
+"""Imported by the worker processes' forkserver before it forks them (parallel.prestart): what
+each worker's first file would load (laspy with its LAZ and GeoTIFF parts, osr for the CRS, the
+correction's modules, the kept machine code), loaded once for all the workers."""
+
+from ..geo import crs  # noqa: F401
+from ..io.las import laspy_module
+from . import engine, kernel, localmodel, windows  # noqa: F401
+
+laspy_module()
+try:
+    from osgeo import gdal, osr  # noqa: F401
+except ImportError:     # the CRS says so when it is needed
+    pass
+if kernel._kept():      # never compile here: the command does that before the workers start
+    kernel._load()
