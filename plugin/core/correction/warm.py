@@ -11,5 +11,5 @@ try:
     from osgeo import gdal, osr  # noqa: F401
 except ImportError:     # the CRS says so when it is needed
     pass
-if kernel._kept():      # never compile here: the command does that before the workers start
-    kernel._load()
+if kernel._kept():      # only kept code (the command compiles before the workers start); a kept
+    kernel._load()      # file that does not load is compiled again here, once for all the workers
