@@ -33,25 +33,19 @@ from .common import ROOT
 TARGET_RATIO = 0.7
 #: whole-process targets (issue 15): LAS at the larger size, at the smaller, LAZ, workers
 TARGETS = {"las_large": 0.8, "las_small": 0.5, "laz": 0.9, "workers": 1.7}
-#: the laspy read+write floor as its own process: nothing but laspy
-FLOOR_SCRIPT = """import copy, sys, laspy
-with laspy.open(sys.argv[1]) as r:
-    h = copy.deepcopy(r.header)
-    with laspy.open(sys.argv[2], mode="w", header=h, do_compress=r.header.are_points_compressed) as w:
-        for c in r.chunk_iterator(1_000_000):
-            w.write_points(c)
-"""
-#: the same floor with its output on the disk at the end (fsync), as apply leaves its own: a
-#: copy larger than the page cache's dirty share, or read soon after, pays the disk's time too
-DURABLE_FLOOR_SCRIPT = """import copy, os, sys, laspy
+#: the laspy read+write floor as its own process: nothing but laspy; with a third argument
+#: "fsync" its output is on the disk at the end, as apply leaves its own (the durable floor: a copy
+#: larger than the page cache's dirty share, or read soon after, pays the disk's time too)
+FLOOR_SCRIPT = """import copy, os, sys, laspy
 with laspy.open(sys.argv[1]) as r:
     h = copy.deepcopy(r.header)
     with open(sys.argv[2], "wb") as fh:
         with laspy.open(fh, mode="w", header=h, do_compress=r.header.are_points_compressed, closefd=False) as w:
             for c in r.chunk_iterator(1_000_000):
                 w.write_points(c)
-        fh.flush()
-        os.fsync(fh.fileno())
+        if sys.argv[3:] == ["fsync"]:
+            fh.flush()
+            os.fsync(fh.fileno())
 """
 
 
@@ -228,13 +222,13 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
         src = files[fmt.lower()]
         inputs, sbet, cal = _project(work, f"in_{fmt}_{n}", [src], traj)
         floor = [sys.executable, "-c", FLOOR_SCRIPT, inputs[0], os.path.join(work, f"floor.{fmt.lower()}")]
-        durable = [sys.executable, "-c", DURABLE_FLOOR_SCRIPT, inputs[0], floor[-1]]
+        durable = floor + ["fsync"]
         apply = _apply_args(inputs, sbet, cal, out_dir)
         t = {"floor": [], "durable": [], "apply": []}
         _fresh(lambda: _timed_process(apply, ROOT), out_dir)    # warm-up (bytecode, page cache), untimed
         for _ in range(max(int(repeats), 2)):
             t["floor"].append(_fresh(lambda: _timed_process(floor, ROOT), floor[-1])[1])
-            t["durable"].append(_fresh(lambda: _timed_process(durable, ROOT), floor[-1])[1])
+            t["durable"].append(_fresh(lambda: _timed_process(durable, ROOT), durable[-2])[1])
             t["apply"].append(_fresh(lambda: _timed_process(apply, ROOT), out_dir)[1])
         fw, fc = min(x[0] for x in t["floor"]), min(x[1] for x in t["floor"])
         dw = min(x[0] for x in t["durable"])

@@ -450,7 +450,8 @@ OPTIONS = (
                                               ("auto (numba for large jobs when installed)", "numpy",
                                                "numba (compiled)")), "auto",
            "Point correction kernel", "the fast method's per-point chain: numpy, numba (compiled: pip install "
-           "numba) or auto (numba when it is installed: from 500 k points once compiled, compiling once from 4 M); "
+           "numba) or auto (numba when it is installed: from 200 k points once compiled on Linux x86-64, 500 k "
+           "elsewhere; compiling once from 4 M); "
            "the same points either way", CORRECT,
            cli="--kernel", advanced=True, report=True),
     Option("output.workers", Integer(0, 256), 0, "Cores",

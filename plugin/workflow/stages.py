@@ -454,6 +454,14 @@ def correct_file(job, progress=None):
 CORRECTION_PRELOAD = (__package__.rsplit(".", 1)[0] + ".core.correction.warm",)
 
 
+def prestart_correction(cfg, n_files):
+    """Start :func:`correct_all`'s worker processes' machinery now (parallel.prestart), while the
+    command goes on reading its inputs."""
+    from ..core import parallel
+
+    parallel.prestart(correction_plan(cfg, n_files)[0], correct_file, n_files, preload=CORRECTION_PRELOAD)
+
+
 def _span_trajectory(traj, t0, t1):
     """The records covering [t0, t1] and SPAN_MARGIN_RECORDS more each side."""
     i0 = max(int(np.searchsorted(traj.time, t0, side="right")) - 1 - SPAN_MARGIN_RECORDS, 0)

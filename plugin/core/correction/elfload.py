@@ -5,6 +5,7 @@ read-only data, the relocations of its large code model and of the default one);
 raises Unsupported and the caller loads the object with llvmlite's MCJIT instead."""
 
 import ctypes
+import functools
 import mmap
 import os
 import struct
@@ -30,11 +31,17 @@ def supported():
     return sys.platform.startswith("linux") and os.uname().machine == "x86_64"
 
 
+@functools.lru_cache(maxsize=1)
+def _process():
+    """This process's symbols (the executable and the libraries it loaded), errno kept."""
+    return ctypes.CDLL(None, use_errno=True)
+
+
 def process_symbol(name):
-    """The address of the symbol ``name`` in this process (the executable and the libraries it
-    loaded: Python's C API, the C library), or None."""
+    """The address of the symbol ``name`` in this process (Python's C API, the C library), or
+    None."""
     try:
-        return ctypes.addressof(ctypes.c_char.in_dll(ctypes.CDLL(None), name))
+        return ctypes.addressof(ctypes.c_char.in_dll(_process(), name))
     except ValueError:
         return None
 
@@ -140,7 +147,7 @@ def _relocate(image, base, target, data, rel, symbols, address):
 
 def _protect(base, code_size, size):
     """The code's pages read and execute, the data's read only."""
-    libc = ctypes.CDLL(None, use_errno=True)
+    libc = _process()
     libc.mprotect.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
     for start, length, prot in ((0, code_size, mmap.PROT_READ | mmap.PROT_EXEC),
                                 (code_size, size - code_size, mmap.PROT_READ)):

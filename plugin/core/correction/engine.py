@@ -353,8 +353,9 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
             results.append(got if isinstance(got, BlockResult) else got.result())
             if each is not None:     # each block as soon as it and those before it are done
                 each(job[0], results[-1])
-        # the chunk's integer bounds when the blocks hold all its points
-        if isinstance(chunk, _RawChunk) and n_sel == n and results:
+        # the chunk's integer bounds when the blocks hold all its points (handed out one by one,
+        # each block carries its own)
+        if each is None and isinstance(chunk, _RawChunk) and n_sel == n and results:
             chunk.bounds = (np.min([r.lo for r in results], axis=0), np.max([r.hi for r in results], axis=0))
         return (n_sel, sum(r.n_changed for r in results), sum(r.sum_sq for r in results),
                 max((r.max_shift for r in results), default=0.0))

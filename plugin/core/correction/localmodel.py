@@ -264,7 +264,7 @@ class LocalModel:
         correction is the linear ``piece`` between its knots (extended over the nodes: no kink
         between two nodes)."""
         ch = self.change
-        tn = cell.t0 + np.asarray(jn) / cell.inv_h
+        tn = _node_times(cell, jn)
         pos, att, ok = self.kinematics(tn)
         rel = np.where(ok, np.asarray(pos, dtype=float).T - cell.x0[:, None], 0.0)   # (3, n)
         att = np.where(ok, np.asarray(att, dtype=float).T, 0.0)
@@ -363,7 +363,7 @@ class LocalModel:
         if got is not None:
             return got
         if self._node_table is not None and self.change.correction is None:   # compiled: the same values
-            pos, att, ok = self.kinematics(cell.t0 + np.arange(nn + 1) / cell.inv_h)
+            pos, att, ok = self.kinematics(_node_times(cell, np.arange(nn + 1)))
             got = self._node_table(pos, att, ok, cell.x0, cell.lat0, cell.lon0, cell.grad, self.change.r_o)
         else:
             table, ok = self.nodes(cell, np.arange(nn + 1))
@@ -439,6 +439,11 @@ class LocalModel:
                 served[rows] = True
                 sq[rows] = sq_p
         return served, sq
+
+
+def _node_times(cell, jn):
+    """GPS week seconds of ``cell``'s nodes ``jn``."""
+    return cell.t0 + np.asarray(jn) / cell.inv_h
 
 
 def _r_ne(lat, lon):

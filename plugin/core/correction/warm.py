@@ -3,13 +3,9 @@ each worker's first file would load (laspy with its LAZ and GeoTIFF parts, osr f
 correction's modules, the kept machine code), loaded once for all the workers."""
 
 from ..geo import crs  # noqa: F401
-from ..io.las import laspy_module
+from ..io.las import load_reader
 from . import engine, kernel, localmodel, windows  # noqa: F401
 
-laspy_module()
-try:
-    from osgeo import gdal, osr  # noqa: F401
-except ImportError:     # the CRS says so when it is needed
-    pass
+load_reader()           # laspy with its LAZ and GeoTIFF parts, GDAL's osr
 if kernel._kept():      # only kept code (the command compiles before the workers start); a kept
     kernel._load()      # file that does not load is compiled again here, once for all the workers

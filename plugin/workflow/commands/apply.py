@@ -2,12 +2,10 @@
 
 import os
 
-from ...core import parallel
 from ...core.io.staging import OutputStaging
 from ..calibration_file import read_calibration, sensor_from_json
 from ..inputs import input_files, require
-from ..stages import (CORRECTION_PRELOAD, correct_all, correct_file, corrected_names, correction_plan,
-                      correction_warnings)
+from ..stages import correct_all, corrected_names, correction_warnings, prestart_correction
 
 
 NAME = "apply"
@@ -22,8 +20,7 @@ def run(cfg, progress):
     names = corrected_names(cfg["strips"], cfg)    # two inputs onto one output: refused before any work
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
     with OutputStaging(cfg["out"], inputs=input_files(cfg), overwrite=cfg["overwrite"]) as st:
-        parallel.prestart(correction_plan(cfg, len(names))[0], correct_file, len(names),   # one name per file
-                          preload=CORRECTION_PRELOAD)
+        prestart_correction(cfg, len(names))     # one name per file
         inputs = load_headers(cfg, progress.sub(0.0, 0.2))
         inputs.sensor = sensor_from_json(apriori)
         st.refuse_existing([os.path.join("corrected", names[p])
