@@ -418,8 +418,10 @@ def direct_solution(problem, res):
         for j, k in enumerate(kinds):
             if k == 1:
                 c = problem.planes[j].control
+                q = c["centroid"]          # the control's offset is the distance at its surveyed centroid
                 out.append(np.array([e1[j] @ normals[j] / c["sigma_angle"], e2[j] @ normals[j] / c["sigma_angle"],
-                                     (ds[j] - problem.planes[j].d) / c["sigma_d"]]))
+                                     (normals[j] @ q + ds[j] - problem.planes[j].normal @ q - problem.planes[j].d)
+                                     / c["sigma_d"]]))
         if D.weighted:
             out += [L.T @ t[idx] for idx, L in chol]
         return np.concatenate(out)
@@ -539,7 +541,8 @@ def test_same_estimates_as_a_direct_least_squares_solution(case):
         problem.planes[0] = PlaneInit(plane_normal(35, 90), float(-plane_normal(35, 90) @ [-250, 350, 0]),
                                       {"fixed": True}, 100)
         problem.planes[5] = PlaneInit(plane_normal(30, 45), float(-plane_normal(30, 45) @ [-100, 120, 0]),
-                                      {"fixed": False, "sigma_angle": math.radians(0.05), "sigma_d": 0.01}, 105)
+                                      {"fixed": False, "sigma_angle": math.radians(0.05), "sigma_d": 0.01,
+                                       "centroid": np.array([-100.0, 120.0, 0.0])}, 105)
     res = adjust(problem, AdjustOptions(snooping=False, tolerance=1e-14, max_iterations=12, variance_components=False))
     (x, t, normals, ds, _), vtpv = direct_solution(problem, res)
     for name in res.names:

@@ -166,6 +166,33 @@ def test_control_planes_fix_the_height_and_the_result_says_what_fixes_what():
     assert res_c.sigmas["range_bias"] < res.sigmas["range_bias"]
 
 
+@pytest.mark.parametrize("surveyed", [True, False])
+def test_a_control_plane_far_from_the_origin_holds_the_block_where_it_lies(surveyed):
+    """A height error common to every strip (invisible to tie planes) and one surveyed flat roof
+    400 m from the origin of frame L: the control's sigma d holds at the roof (at the surveyed
+    points' centroid, or where the plane's points are), not at the origin, where a tilt within
+    its sigma angle (0.01 deg) would let the roof move by 7 cm."""
+    errors = np.tile([0.0, 0.0, 0.04, 0.0, 0.0, 0.0], (4, 1))
+    problem, truth = F.simulate(26, n_per_group=40, sigmas=NOISY, trajectory_model=CONSTANT, errors=errors,
+                                params=F.default_params())
+    e, n_, _, slope, aspect = F.ROOFS[13]
+    normal = F.plane_normal(slope, aspect)
+    centre = np.array([e, n_, 0.0])
+    control = {"fixed": False, "sigma_angle": math.radians(0.01), "sigma_d": 0.005}
+    if surveyed:
+        control["centroid"] = centre
+    planes = list(problem.planes)
+    planes[13] = PlaneInit(normal, float(-normal @ centre), control, planes[13].plane_id)
+    res = adjust(dataclasses.replace(problem, planes=planes))
+    at_roof = float(res.plane_normals[13] @ centre + res.plane_d[13])
+    assert abs(at_roof) < 3 * 0.005, at_roof
+    up = np.array([tc.position[0, 2] for tc in res.trajectory_corrections])
+    sig = np.array([tc.position_sigma[0, 2] for tc in res.trajectory_corrections])
+    assert np.all(np.abs(up - 0.04) < 3 * sig) and np.all(sig < 0.015), (up, sig)
+    pts = corrected_local(problem, res.sensor, res.trajectory_corrections)
+    assert abs(float(np.mean(pts[:, 2] - truth["x"][:, 2]))) < 0.01
+
+
 def test_held_parameters_say_whether_the_user_or_the_default_held_them():
     problem, _ = F.simulate(24, n_per_group=20)
     params = F.default_params(lever_x=ParamSpec("fixed", by_default=True))

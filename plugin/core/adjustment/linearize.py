@@ -85,6 +85,11 @@ def _initial_state(D):
     cnt = np.bincount(D.plane, minlength=D.n_planes)
     st.c = np.stack([np.bincount(D.plane, weights=p[k], minlength=D.n_planes) for k in range(3)], 1) / cnt[:, None]
     st.dp = D.planes.d + np.einsum("jk,jk->j", D.planes.normals, st.c)
+    # a weighted control plane without surveyed points: its sigma d holds where its points are
+    pending = np.flatnonzero((D.planes.kind == 1) & ~np.isfinite(D.planes.ctrl_point[:, 0]) & (cnt > 0))
+    n0 = D.planes.normals[pending]
+    D.planes.ctrl_point[pending] = st.c[pending] - (np.einsum("jk,jk->j", n0, st.c[pending])
+                                                    + D.planes.d[pending])[:, None] * n0
     return st
 
 

@@ -32,7 +32,9 @@ PLANE_KINDS = ("tie", "weighted control", "fixed control")
 @dataclass
 class PlaneSet:
     """The planes: start normals and d, kind (0 tie, 1 weighted control, 2 fixed control),
-    control sigmas (angle, d), ids and the control planes' tangent basis."""
+    control sigmas (angle, d), ids, the control planes' tangent basis and the point of each
+    weighted control plane where its sigma d holds (frame L; the surveyed points' centroid,
+    NaN until the adjustment's start takes the centroid of the plane's points)."""
 
     normals: np.ndarray
     d: np.ndarray
@@ -41,6 +43,7 @@ class PlaneSet:
     ids: list
     ctrl_e1: np.ndarray
     ctrl_e2: np.ndarray
+    ctrl_point: np.ndarray
 
     @property
     def n(self):
@@ -183,6 +186,7 @@ def _planes(planes, options):
     J = len(planes)
     normals, d = np.empty((J, 3)), np.empty(J)
     kind, ctrl_sigma, ids = np.zeros(J, dtype=np.int8), np.zeros((J, 2)), []
+    ctrl_point = np.full((J, 3), np.nan)
     for j, pl in enumerate(planes):
         if not isinstance(pl, PlaneInit):
             raise AdjustmentError(f"problem.planes[{j}]: expected a PlaneInit, got {type(pl).__name__}")
@@ -208,8 +212,15 @@ def _planes(planes, options):
                                               f"(core units), got {v!r}")
                 kind[j] = 1
                 ctrl_sigma[j] = (sa, sd)
+                if c.get("centroid") is not None:
+                    q = np.asarray(c["centroid"], dtype=float)
+                    if q.shape != (3,) or not np.all(np.isfinite(q)):
+                        raise AdjustmentError(f"plane {pl.plane_id}: control centroid {c['centroid']!r} is not "
+                                              "three finite coordinates (frame L, m)")
+                    ctrl_point[j] = q
     e1, e2 = plane_basis(normals)
-    return PlaneSet(normals=normals, d=d, kind=kind, ctrl_sigma=ctrl_sigma, ids=ids, ctrl_e1=e1, ctrl_e2=e2)
+    return PlaneSet(normals=normals, d=d, kind=kind, ctrl_sigma=ctrl_sigma, ids=ids, ctrl_e1=e1, ctrl_e2=e2,
+                    ctrl_point=ctrl_point)
 
 
 def _sigmas(sig):

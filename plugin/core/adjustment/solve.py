@@ -624,7 +624,9 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, lin, loose_sigmas):
     kind[j] = 1
     sig = D.planes.ctrl_sigma.copy()
     sig[j] = (math.radians(0.01), 0.02)
-    Dh = dataclasses.replace(D, planes=dataclasses.replace(D.planes, kind=kind, ctrl_sigma=sig))
+    point = D.planes.ctrl_point.copy()
+    point[j] = st.c[j]                                   # surveyed where its points are
+    Dh = dataclasses.replace(D, planes=dataclasses.replace(D.planes, kind=kind, ctrl_sigma=sig, ctrl_point=point))
     s_ctrl = _sigma_of(Dh, st, cal, Ts, lin, it.W, sigma0, "range_bias")
     if s_ctrl is None:
         return None, warning, s_data
