@@ -9,6 +9,7 @@ import numpy as np
 from ..core.options import OPTIONS, get
 from ..core.report.context import (
     Blunder,
+    ControlCheck,
     CrossSection,
     FlightLine,
     GlobalTest,
@@ -169,6 +170,21 @@ def plane_footprints(cal, inputs):
     return out
 
 
+def control_checks(cal):
+    """The weighted control planes' check after the adjustment (ControlCheck rows), by the
+    control's own name."""
+    names = {p.plane_id: p.name for p in cal["planes"] if p.control}
+    out = []
+    for t in cal["result"].plane_tests:
+        c = t.get("control")
+        if c:
+            out.append(ControlCheck(name=str(names.get(t["plane_id"], t["plane_id"])), slope_deg=t["slope_deg"],
+                                    n_points=t["n_used"], n_strips=t["n_strips"], offset_m=c["offset_m"],
+                                    offset_sigmas=c["offset_sigmas"], tilt_deg=c["tilt_deg"],
+                                    tilt_sigmas=c["tilt_sigmas"]))
+    return out
+
+
 def flight_lines(cal, inputs):
     out = []
     for s, p in zip(inputs.strips, cal["points"]):
@@ -302,7 +318,7 @@ def build_context(cfg, inputs, cal, outputs, section=None):
         crs_name=crs_name(inputs.crs.wkt),
         blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
-        trajectory_corrections=trajectory_series(res),
+        trajectory_corrections=trajectory_series(res), control_checks=control_checks(cal),
         variance_components=[VarianceRow(name=v.name, n=v.n, redundancy=v.redundancy, sigma_factor=v.sigma_factor,
                                          estimated=v.estimated, p_value=v.p_value) for v in res.variance_components],
         stochastic_notes=stochastic_notes(res, cfg["sigmas"]["plane_strip_m"]) + ([f"The corrected strips take out: {doc['trajectory_applied']}."]

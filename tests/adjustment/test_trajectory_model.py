@@ -186,11 +186,40 @@ def test_a_control_plane_far_from_the_origin_holds_the_block_where_it_lies(surve
     res = adjust(dataclasses.replace(problem, planes=planes))
     at_roof = float(res.plane_normals[13] @ centre + res.plane_d[13])
     assert abs(at_roof) < 3 * 0.005, at_roof
+    said = {p["plane_id"]: p["control"] for p in res.to_dict()["planes"]}
+    assert said[planes[13].plane_id]["offset_m"] == pytest.approx(-at_roof, abs=1e-4 if surveyed else 2e-3)
+    assert said[planes[13].plane_id]["offset_sigmas"] == pytest.approx(said[planes[13].plane_id]["offset_m"] / 0.005)
+    assert said[planes[0].plane_id] is None                          # a tie plane
     up = np.array([tc.position[0, 2] for tc in res.trajectory_corrections])
     sig = np.array([tc.position_sigma[0, 2] for tc in res.trajectory_corrections])
     assert np.all(np.abs(up - 0.04) < 3 * sig) and np.all(sig < 0.015), (up, sig)
     pts = corrected_local(problem, res.sensor, res.trajectory_corrections)
     assert abs(float(np.mean(pts[:, 2] - truth["x"][:, 2]))) < 0.01
+
+
+def test_a_control_plane_off_its_survey_is_flagged_by_name():
+    """Three surveyed planes, one 10 cm off (a wrong height): it is flagged, with a warning
+    naming it, and it is the furthest off in its sigmas (the one flat plane beside it, pulled
+    towards it, may be flagged too: two flat planes alone cannot say which is wrong)."""
+    problem, _ = F.simulate(27, n_per_group=40, sigmas=NOISY, trajectory_model=CONSTANT,
+                            errors=np.zeros((4, 6)), params=F.default_params())
+    planes = list(problem.planes)
+    for j, lift in ((9, 0.0), (12, 0.0), (13, 0.10)):
+        e, n_, _, slope, aspect = F.ROOFS[j]
+        normal = F.plane_normal(slope, aspect)
+        centre = np.array([e, n_, 0.0]) + lift * np.array([0.0, 0.0, 1.0])
+        planes[j] = PlaneInit(normal, float(-normal @ centre), {"fixed": False, "sigma_angle": math.radians(0.01),
+                                                              "sigma_d": 0.005, "centroid": centre},
+                              planes[j].plane_id)
+    res = adjust(dataclasses.replace(problem, planes=planes))
+    tests = {p["plane_id"]: p for p in res.to_dict()["planes"]}
+    bad = tests[planes[13].plane_id]
+    assert bad["flagged"] and "control plane off its survey" in bad["flag_reason"]
+    assert bad["control"]["offset_m"] < -0.05 and bad["control"]["offset_sigmas"] < -4
+    assert any(w.startswith(f"plane {planes[13].plane_id}:") and "off its survey" in w for w in res.warnings)
+    for j in (9, 12):
+        assert abs(tests[planes[j].plane_id]["control"]["offset_sigmas"]) < abs(bad["control"]["offset_sigmas"])
+    assert abs(tests[planes[9].plane_id]["control"]["offset_sigmas"]) < 4      # the sloped one holds
 
 
 def test_held_parameters_say_whether_the_user_or_the_default_held_them():

@@ -2,6 +2,8 @@
 
 import json
 import os
+import shutil
+import subprocess
 
 import laspy
 import numpy as np
@@ -274,8 +276,17 @@ def test_planes_and_calibrate_read_one_control_file_the_same_way(sim_small, tmp_
     out = tmp_path / "cal"
     code = cli.main(["calibrate", "--quiet", "--config", sim_small.config, "--control", str(path), "--out", str(out)])
     assert code == 0, capsys.readouterr().err
-    kinds = [p["kind"] for p in json.load(open(out / "calibration.json"))["adjustment"]["planes"]]
+    planes = json.load(open(out / "calibration.json"))["adjustment"]["planes"]
+    kinds = [p["kind"] for p in planes]
     assert kinds.count("fixed control") == 1 and kinds.count("weighted control") == 1
+    # the weighted one is checked where its points are (its entry gave no surveyed points)
+    check = next(p["control"] for p in planes if p["kind"] == "weighted control")
+    assert abs(check["offset_m"]) < 0.05 and check["offset_sigmas"] == pytest.approx(check["offset_m"] / 0.01)
+    assert all(p["control"] is None for p in planes if p["kind"] != "weighted control")
+    if shutil.which("pdftotext"):
+        text = subprocess.run(["pdftotext", "-layout", str(out / "report.pdf"), "-"], capture_output=True,
+                              text=True).stdout
+        assert "Control planes" in text and "surveyed B" in text and "offset (cm)" in text
 
 
 class _Recorder:

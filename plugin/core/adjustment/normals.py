@@ -284,11 +284,12 @@ def _normals(D, st, lin, cal, W):
                           has_unknowns=has_unknowns, Nyy=Nyy)
 
 
-def _control_misfit(D, st, j):
+def control_misfit(D, st, j):
     """Weighted control plane j against the estimated plane: the tilt (two components along
     the control's tangent basis) and the offset at the control's own point (its sigma d holds
     there: at the origin of frame L, a plane surveyed 100 m away could tilt by its sigma angle
-    and move by centimetres where it lies). With (c - q) the points' centroid from that point."""
+    and move by centimetres where it lies). With (c - q) the points' centroid from that point.
+    The offset is positive where the control lies above the estimated plane."""
     q = D.planes.ctrl_point[j]
     cq = st.c[j] - q
     at_q = st.dp[j] - st.n[j] @ cq - (D.planes.d[j] + D.planes.normals[j] @ q)
@@ -299,7 +300,7 @@ def _control_rows(D, st, lin, j):
     """Pseudo-observations of weighted control plane j: rows G (3x3 over a, b, d') and value r0."""
     e1, e2 = lin.e1[j], lin.e2[j]
     c1, c2 = D.planes.ctrl_e1[j], D.planes.ctrl_e2[j]
-    r0, cq = _control_misfit(D, st, j)
+    r0, cq = control_misfit(D, st, j)
     Gm = np.array([[c1 @ e1, c1 @ e2, 0.0], [c2 @ e1, c2 @ e2, 0.0], [-(e1 @ cq), -(e2 @ cq), 1.0]])
     return Gm, r0
 
@@ -308,7 +309,7 @@ def _control_omega(D, st):
     om = 0.0
     live = np.bincount(D.plane[st.active], minlength=D.n_planes) > 0
     for j in np.flatnonzero((D.planes.kind == 1) & live):
-        r = _control_misfit(D, st, j)[0]
+        r = control_misfit(D, st, j)[0]
         s = D.planes.ctrl_sigma[j]
         om += float(np.sum(r ** 2 / np.array([s[0], s[0], s[1]]) ** 2))
     return om

@@ -4,7 +4,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .normals import column_layout, point_columns
+from .normals import column_layout, control_misfit, point_columns
 from .problem import _finite_or_none
 
 #: points per block of the per-point quadratic forms (memory: block x L^2 floats)
@@ -195,6 +195,21 @@ def _statistics(D, st, it, options):
                            gmean=gmean, excl=excl, n_act=n_act, s2=s2, r_sum=r_sum, pvar=pvar, u_red=u_red)
 
 
+#: a weighted control plane further than this many of its own sigmas from the strips' plane
+#: (offset where it was surveyed, or tilt) is flagged
+CONTROL_SIGMAS = 4.0
+
+
+def _control_check(D, st, j):
+    """Weighted control plane j after the adjustment: the strips' plane's offset above it at
+    its point (m), its tilt from it (deg), each also in the control's sigmas, and that point."""
+    misfit = control_misfit(D, st, j)[0]
+    sa, sd = D.planes.ctrl_sigma[j]
+    tilt = float(np.hypot(misfit[0], misfit[1]))
+    return {"offset_m": -float(misfit[2]), "offset_sigmas": -float(misfit[2]) / sd,
+            "tilt_deg": float(np.degrees(tilt)), "tilt_sigmas": tilt / sa, "at": D.planes.ctrl_point[j].tolist()}
+
+
 def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
     from scipy.stats import norm
 
@@ -257,6 +272,12 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
         if cnt_act[j] == 0:
             reasons.append("no points left")
         kind = ("tie", "weighted control", "fixed control")[int(D.planes.kind[j])]
+        control = _control_check(D, st, j) if D.planes.kind[j] == 1 and cnt_act[j] else None
+        if control and max(abs(control["offset_sigmas"]), control["tilt_sigmas"]) > CONTROL_SIGMAS:
+            reasons.append(f"control plane off its survey: the strips' plane lies {100 * control['offset_m']:+.1f} cm "
+                           f"({control['offset_sigmas']:+.1f} sigma) from it and is tilted "
+                           f"{control['tilt_deg']:.4f} deg ({control['tilt_sigmas']:.1f} sigma); check the survey "
+                           "(point ids, ellipsoidal heights, the strips' CRS)")
         planes.append({"plane_id": D.planes.ids[j], "kind": kind, "normal": st.n[j].tolist(), "d": float(plane_d[j]),
                        "sigma_angle_deg": float(np.degrees(sig_angle[j])), "sigma_d_m": float(sig_d[j]),
                        "slope_deg": float(np.degrees(np.arccos(np.clip(st.n[j, 2], -1, 1)))),
@@ -264,5 +285,6 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
                        "n_rejected_mismatch": int(rej_g[j]), "n_strips": len(gl),
                        "variance_factor": _finite_or_none(stats.s2[j]), "variance_p_value": _finite_or_none(pvar),
                        "max_abs_w_strip": _finite_or_none(max((abs(g["w"]) for g in gl if g["w"] is not None), default=float("nan"))),
-                       "flagged": bool(reasons), "flag_reason": "; ".join(reasons) or None})
+                       "flagged": bool(reasons), "flag_reason": "; ".join(reasons) or None,
+                       "control": control})
     return planes, groups

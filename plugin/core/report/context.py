@@ -157,6 +157,22 @@ class VarianceRow:
 
 
 @dataclass
+class ControlCheck:
+    """A weighted control plane after the adjustment: its name, slope (deg), points and strips
+    on it, how far the strips' plane lies above the control where it was surveyed (m) and its
+    tilt from the control (deg), each also in the control's own sigmas."""
+
+    name: str
+    slope_deg: float
+    n_points: int
+    n_strips: int
+    offset_m: float
+    offset_sigmas: float
+    tilt_deg: float
+    tilt_sigmas: float
+
+
+@dataclass
 class ReportContext:
     """Everything the report shows. Units: as each field says; angles in degrees."""
 
@@ -222,6 +238,8 @@ class ReportContext:
     trajectory_corrections: list = field(default_factory=list)
     variance_components: list = field(default_factory=list)
     stochastic_notes: list = field(default_factory=list)
+    #: list of ControlCheck (weighted control planes)
+    control_checks: list = field(default_factory=list)
 
 
 def library_versions():

@@ -46,7 +46,7 @@ def _strip_block(series):
 
 def trajectory_section(doc, ctx):
     """The section (nothing when the adjustment estimated no trajectory correction)."""
-    if not ctx.trajectory_corrections and not ctx.variance_components:
+    if not ctx.trajectory_corrections and not ctx.variance_components and not ctx.control_checks:
         return
     doc.start_section("Trajectory corrections and the stochastic model")
     doc.paragraph("The recorded trajectory (GNSS/INS) is not wrong by a constant per strip: its errors wander. "
@@ -55,6 +55,19 @@ def trajectory_section(doc, ctx):
                   "linear between the knots, held to the trajectory's own accuracy by a prior. Shaded: +-1 sigma.")
     for note in ctx.stochastic_notes:
         doc.paragraph(note, bullet=True)
+    if ctx.control_checks:
+        doc.subheading("Control planes")
+        doc.paragraph("How far the strips' plane lies from each weighted control plane after the adjustment, at the "
+                      "centroid of its surveyed points (of the strips' points on it where it was given as a plane; "
+                      "positive: the strips lie above it), and how far it is tilted from it, each also in the "
+                      "control's own sigmas. A control plane several sigmas off disagrees with the strips and the "
+                      "other control: check its survey (point ids, ellipsoidal heights, the strips' CRS).")
+        doc.table([_Col("control plane", 0.2), _Col("slope (deg)", 0.12, "right"), _Col("points", 0.11, "right"),
+                   _Col("strips", 0.09, "right"), _Col("offset (cm)", 0.13, "right"), _Col("offset / σ", 0.11, "right"),
+                   _Col("tilt (deg)", 0.13, "right"), _Col("tilt / σ", 0.11, "right")],
+                  [[c.name, f"{c.slope_deg:.1f}", f"{c.n_points:,}", str(c.n_strips), f"{100 * c.offset_m:+.1f}",
+                    f"{c.offset_sigmas:+.1f}", f"{c.tilt_deg:.4f}", f"{c.tilt_sigmas:.1f}"]
+                   for c in ctx.control_checks])
     if ctx.variance_components:
         doc.subheading("Variance components")
         doc.paragraph("Each observation group's a priori sigmas are scaled by the factor the data give (variance "
