@@ -602,9 +602,10 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, lin, loose_sigmas):
     loose = _loose(st) if D.priors else None
     if loose_sigmas:
         s_data = loose_sigmas.get("range_bias")
-    alone = "" if s_data is None else f" (the tie planes alone: {100 * s_data:.2f} cm; the rest from the trajectory priors)"
+    planes = "the tie and control planes" if have else "the tie planes"
+    alone = "" if s_data is None else f" ({planes} alone: {100 * s_data:.2f} cm; the rest from the trajectory priors)"
     if range_bias_rests_on_priors(s_data, s_now):
-        warning = (f"range_bias rests on the trajectory priors, not on the tie planes: the planes alone determine it "
+        warning = (f"range_bias rests on the trajectory priors, not on {planes}: the planes alone determine it "
                    f"to {100 * s_data:.2f} cm, the trajectory's priors bring it to {100 * s_now:.2f} cm, so its value "
                    "and sigma hold only if the trajectory is as accurate as those priors say (a range bias moves "
                    "the points much as the strips' height and roll errors do: lines flown side by side at one "
