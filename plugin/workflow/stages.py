@@ -514,7 +514,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
         if not exact:   # header-only strips (apply): the time system from the file's first and last points
             from ..core.correction.engine import time_probe
 
-            strip = replace(strip, gps_time=time_probe(path))
+            strip = replace(strip, gps_time=time_probe(path, info=strip.info))
             in_file = [(i, strip) for i, _s in in_file]
         conv, off = time_conversion(strip, inputs.trajectory, cfg["time_system"], cfg["gps_week"],
                                     cfg["time_offset_s"])

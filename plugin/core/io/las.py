@@ -241,6 +241,16 @@ def laz_backends_for(path):
     return _laz_backends(read_info(path).laz_backend)
 
 
+def laz_chunk_size(header):
+    """Points per chunk of a LAZ file (its laszip VLR, as :func:`_check_laz` reads it), or None:
+    variable-sized chunks, point-wise compression, no or a short VLR."""
+    raw = _vlr_bytes(next((v for v in header.vlrs if getattr(v, "record_id", None) == 22204), None))
+    if len(raw) < 16 or struct.unpack_from("<H", raw, 0)[0] not in (2, 3):
+        return None
+    size = struct.unpack_from("<I", raw, 12)[0]
+    return size if 0 < size < 0xFFFFFFFF else None
+
+
 def open_las(path, info=None):
     """laspy reader of a checked file, with the LAZ backend its header asked for (:func:`read_info`)."""
     return _open(os.fspath(path), info.laz_backend if info is not None else "")
