@@ -39,6 +39,8 @@ def test_a_seed_is_simulated_calibrated_and_compared(rows):
         assert len(r["trajectory"]["true_rms"]) == 6 and len(r["trajectory"]["residual_rms"]) == 6
         assert len(r["attitude_mean_deg"]) == 3 and np.all(np.isfinite(r["attitude_mean_deg"]))
     assert real["control_planes"] == accuracy.CONTROL_PLANES
+    # its surveys are right: the strips' planes end where they were surveyed (none flagged)
+    assert not [w for w in real["warnings"] if "off its survey" in w]
     assert const["control_planes"] == 0 and "reference" not in real
     ref = const["reference"]
     assert ref["n_planes"] >= 5 and set(ref["errors"]) == set(accuracy.BORESIGHT) | {"range_bias_m"}

@@ -3,6 +3,7 @@ GeoPackage output and the planes command, on synthetic scenes with known faces."
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -465,6 +466,31 @@ def test_control_planes_from_json_and_csv(scene, tmp_path):
     both = combine_planes(xyz, att, planes)
     assert len(both) == len(planes) and [p.plane_id for p in both] == list(range(1, len(both) + 1))
     assert [p.source for p in both[:2]] == ["control", "control"]
+
+
+def test_control_in_another_height_system_is_named(scene, tmp_path):
+    """Surveyed heights 47.5 m off the strips' (orthometric against ellipsoidal, the geoid's
+    undulation here): no control plane has points near it, and the refusal says that the strips
+    lie that far below every one of them alike and what to check."""
+    xyz, _faces, _truth, _planes, true = scene
+    crs = CrsTransformer(EPSG_UTM32)
+    surveys = []
+    for face, (x0, y0) in ((8, (71.0, 11.0)), (11, (17.0, 42.0))):
+        n, d = true[face]
+        xy = np.array([[x0, y0], [x0 + 8, y0], [x0 + 8, y0 + 6], [x0, y0 + 6]])
+        z = -(d + xy @ n[:2]) / n[2]
+        pts = _to_crs(FRAME, crs, np.column_stack([xy, z]))
+        surveys.append({"id": f"roof {face}", "points": (pts + [0.0, 0.0, 47.5]).tolist(), "sigma_m": 0.01})
+    path = tmp_path / "control.json"
+    path.write_text(json.dumps(surveys))
+    ctl = read_control_planes(str(path), FRAME, EPSG_UTM32)
+    with pytest.raises(GeometryError) as err:
+        attach_control(ctl, xyz)
+    text = str(err.value)
+    assert "'roof 8'" in text and "'roof 11'" in text
+    said = [float(v) for v in re.findall(r"lie a median ([-+0-9.]+) m above it, vertically", text)]
+    assert len(said) == 2 and said == pytest.approx([-47.5, -47.5], abs=0.1)
+    assert "about 47.5 m below every one of these control planes" in text and "height system" in text
 
 
 def test_control_plane_errors_are_named(tmp_path):

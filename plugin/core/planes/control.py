@@ -177,7 +177,7 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
     names = list(strip_names) if strip_names else [f"strip {k}" for k in range(len(xyz))]
     xyz = [np.asarray(x, dtype=float) for x in xyz]
     rng = np.random.default_rng(0)
-    out, missing = [], []
+    out, missing, offsets = [], [], []
     for c in control:
         fp_crs = (c.control or {}).get("footprint_crs")
         use_crs = fp_crs is not None and xy_crs is not None
@@ -185,17 +185,23 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
         if ring.shape[0] < 3:
             raise InputError(f"control plane {c.name!r} has no footprint: give 'footprint' (polygon in the strip "
                              "CRS) or surveyed 'points', so that StripCal knows which points lie on it")
-        cand = {}
+        cand, away = {}, []
         for k, x in enumerate(xyz):
             xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if use_crs else x[:, :2]
-            ok = np.isfinite(x).all(axis=1)
-            ok &= np.abs(np.where(ok[:, None], x, 0.0) @ c.normal + c.d) <= p.match_distance_m
-            ok &= points_in_polygon(xy, [ring])
-            cand[k] = np.flatnonzero(ok)
+            inside = np.flatnonzero(np.isfinite(x).all(axis=1) & points_in_polygon(xy, [ring]))
+            dist = x[inside] @ c.normal + c.d
+            cand[k] = inside[np.abs(dist) <= p.match_distance_m]
+            away.append(dist)
         fits = _fit_strips(cand, xyz, p, rng)
         if not fits:
+            away = np.concatenate(away)
+            # vertically (a height system's offset is vertical), where the plane is not steep
+            off = float(np.median(away)) / c.normal[2] if away.size and c.normal[2] >= 0.5 else None
+            offsets.append(off)
             missing.append(f"{c.name!r} ({', '.join(f'{names[k]} {v.size}' for k, v in cand.items())} points "
-                           f"within {p.match_distance_m} m)")
+                           f"within {p.match_distance_m} m"
+                           + ("" if off is None else f"; the points inside its footprint lie a median {off:+.2f} m "
+                                                     "above it, vertically") + ")")
             continue
         q = make_plane(c.plane_id, "control", xyz, {k: f["idx"] for k, f in fits.items()}, name=c.name,
                        control=c.control)
@@ -208,9 +214,26 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
             allr.append(r)
         q.sigma0 = float(np.sqrt(np.mean(np.concatenate(allr) ** 2)))
         out.append(q)
+    hint = _height_system_hint(offsets, p.match_distance_m)
     if missing:
-        progress.info("control planes without points on them, left out: " + "; ".join(missing))
+        progress.info("control planes without points on them, left out: " + "; ".join(missing) + hint)
     if control and not out:
         raise GeometryError("no control plane has points of any strip on it: " + "; ".join(missing)
-                            + f"; at least planes.min_points = {p.min_points} are needed")
+                            + f"; at least planes.min_points = {p.min_points} are needed" + hint)
     return out
+
+
+def _height_system_hint(offsets, match_m):
+    """What to check when the control planes left out all lie about one height from the strips'
+    points (``offsets``: each one's median signed distance of the points inside its footprint,
+    positive: the points above it; two or more, beyond match_m, within 10 % of each other): the
+    surveyed heights in another height system than the strips' (orthometric against
+    ellipsoidal: the geoid's undulation, tens of metres) or another CRS. "" otherwise."""
+    off = np.array([o for o in offsets if o is not None])
+    if off.size < 2 or np.min(np.abs(off)) <= match_m or np.ptp(off) > 0.1 * np.min(np.abs(off)):
+        return ""
+    side = "above" if np.median(off) > 0 else "below"
+    return (f". The strips' points lie about {abs(float(np.median(off))):.1f} m {side} every one of these control "
+            "planes alike: are the surveyed heights in another height system than the strips' (orthometric heights "
+            "against ellipsoidal ones differ by the geoid's undulation, tens of metres) or in another CRS? Give the "
+            "control in the strips' CRS and height system")
