@@ -488,8 +488,9 @@ def test_control_in_another_height_system_is_named(scene, tmp_path):
         attach_control(ctl, xyz)
     text = str(err.value)
     assert "'roof 8'" in text and "'roof 11'" in text
-    said = [float(v) for v in re.findall(r"lie a median ([-+0-9.]+) m above it, vertically", text)]
-    assert len(said) == 2 and said == pytest.approx([-47.5, -47.5], abs=0.1)
+    said = [float(v) for v in re.findall(r"lie ([0-9.]+) m below it \(median, vertically\)", text)]
+    assert len(said) == 2 and said == pytest.approx([47.5, 47.5], abs=0.1)
+    assert text.index("height system") < text.index("'roof 8'")          # what to check first
     assert "about 47.5 m below every one of these control planes" in text and "height system" in text
 
 

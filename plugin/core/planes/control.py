@@ -198,10 +198,12 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
             # vertically (a height system's offset is vertical), where the plane is not steep
             off = float(np.median(away)) / c.normal[2] if away.size and c.normal[2] >= 0.5 else None
             offsets.append(off)
-            missing.append(f"{c.name!r} ({', '.join(f'{names[k]} {v.size}' for k, v in cand.items())} points "
-                           f"within {p.match_distance_m} m"
-                           + ("" if off is None else f"; the points inside its footprint lie a median {off:+.2f} m "
-                                                     "above it, vertically") + ")")
+            near = (f"no strip's points within {p.match_distance_m} m" if not any(v.size for v in cand.values())
+                    else f"{', '.join(f'{names[k]} {v.size}' for k, v in cand.items())} points within "
+                         f"{p.match_distance_m} m")
+            side = "" if off is None else (f"; the points in its footprint lie {abs(off):.2f} m "
+                                           f"{'above' if off > 0 else 'below'} it (median, vertically)")
+            missing.append(f"{c.name!r} ({near}{side})")
             continue
         q = make_plane(c.plane_id, "control", xyz, {k: f["idx"] for k, f in fits.items()}, name=c.name,
                        control=c.control)
@@ -215,11 +217,13 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
         q.sigma0 = float(np.sqrt(np.mean(np.concatenate(allr) ** 2)))
         out.append(q)
     hint = _height_system_hint(offsets, p.match_distance_m)
-    if missing:
-        progress.info("control planes without points on them, left out: " + "; ".join(missing) + hint)
     if control and not out:
-        raise GeometryError("no control plane has points of any strip on it: " + "; ".join(missing)
-                            + f"; at least planes.min_points = {p.min_points} are needed" + hint)
+        raise GeometryError("no control plane has points of any strip on it" + (f": {hint}" if hint else "")
+                            + ". Each: " + "; ".join(missing)
+                            + f" (at least planes.min_points = {p.min_points} are needed on one)")
+    if missing:
+        progress.info("control planes without points on them, left out: " + "; ".join(missing)
+                      + (f". {hint[0].upper()}{hint[1:]}" if hint else ""))
     return out
 
 
@@ -233,7 +237,7 @@ def _height_system_hint(offsets, match_m):
     if off.size < 2 or np.min(np.abs(off)) <= match_m or np.ptp(off) > 0.1 * np.min(np.abs(off)):
         return ""
     side = "above" if np.median(off) > 0 else "below"
-    return (f". The strips' points lie about {abs(float(np.median(off))):.1f} m {side} every one of these control "
+    return (f"the strips' points lie about {abs(float(np.median(off))):.1f} m {side} every one of these control "
             "planes alike: are the surveyed heights in another height system than the strips' (orthometric heights "
             "against ellipsoidal ones differ by the geoid's undulation, tens of metres) or in another CRS? Give the "
             "control in the strips' CRS and height system")
