@@ -45,7 +45,8 @@ def _strip_block(series):
 
 
 def trajectory_section(doc, ctx):
-    """The section (nothing when the adjustment estimated no trajectory correction)."""
+    """The section: the trajectory corrections, the stochastic model and the control planes'
+    check (nothing when there is none of them)."""
     if not ctx.trajectory_corrections and not ctx.variance_components and not ctx.control_checks:
         return
     doc.start_section("Trajectory corrections and the stochastic model")
