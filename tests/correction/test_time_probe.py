@@ -7,7 +7,7 @@ import laspy
 import numpy as np
 import pytest
 
-from plugin.core.correction.engine import PROBE_LAZ_POINTS, time_probe
+from plugin.core.correction.engine import PROBE_POINTS, time_probe
 from plugin.core.errors import StripCalError
 from plugin.core.io.las import laz_chunk_size, read_info
 from tests.io.test_corpus import CORPUS
@@ -32,11 +32,11 @@ def test_a_laz_file_is_probed_in_its_first_and_last_chunk(tmp_path):
     assert chunk == 50_000                       # laspy's (lazrs's) default
     lo, hi = time_probe(str(tmp_path / "s.laz"), info=read_info(str(tmp_path / "s.laz")))
     last = (t.size - 1) // chunk * chunk
-    assert lo == t[0] and hi == t[last + PROBE_LAZ_POINTS - 1]
+    assert lo == t[0] and hi == t[last + PROBE_POINTS - 1]
     # uncompressed: the first and last points themselves
     t = _strip(str(tmp_path / "s.las"), 130_000, False)
     assert list(time_probe(str(tmp_path / "s.las"))) == [t[0], t[-1]]
-    # a LAZ file of one chunk: all of it
+    # a LAZ file of one chunk: its first and last points
     t = _strip(str(tmp_path / "one.laz"), 30_000, True)
     assert list(time_probe(str(tmp_path / "one.laz"))) == [t[0], t[-1]]
 
@@ -58,6 +58,6 @@ def test_the_corpus_laz_files_are_probed_within_their_times():
             t = np.asarray(reader.read().gps_time, dtype=float)
         lo, hi = time_probe(path, info=info)
         assert t.min() <= lo <= hi <= t.max(), path
-        assert lo == t[:PROBE_LAZ_POINTS].min(), path
+        assert lo == t[:PROBE_POINTS].min(), path
         probed += 1
     assert probed >= 2

@@ -363,19 +363,18 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
     return finish
 
 
-#: points read at each end of a file to decide its time system before correcting it
-PROBE_POINTS = 65536
-#: of a LAZ file with chunks of one size: points from its first chunk and from the start of its
-#: last (a seek to a chunk's start costs nothing, into one it decompresses the chunk up to there;
-#: the first and last 65,536 points of a 1.5 M point file took 48 ms, these 3 ms)
-PROBE_LAZ_POINTS = 4096
+#: points read at each end of a file to decide its time system before correcting it (the range
+#: of their times is what it takes); of a LAZ file with chunks of one size, from its first chunk
+#: and from the start of its last: a seek to a chunk's start costs nothing, into one it
+#: decompresses the chunk up to there. 65,536 took 12 ms of a LAS file, 48 ms of a 1.5 M point LAZ
+PROBE_POINTS = 4096
 
 
 def time_probe(path, n=PROBE_POINTS, info=None):
     """The finite GPS times of the first and last ``n`` points of ``path``: what deciding the time
     system needs, without reading every point first. Of a LAZ file with chunks of one size, the
-    first PROBE_LAZ_POINTS of its first chunk and of its last (that chunk's times stand for the
-    file's end). ``info``: its header (io.las.read_info), for the LAZ decoder it needs."""
+    first ``n`` of its first chunk and of its last (that chunk's times stand for the file's end).
+    ``info``: its header (io.las.read_info), for the LAZ decoder it needs."""
     from ..io.las import laspy_module, laz_chunk_size, open_las
 
     laspy = laspy_module()
@@ -384,7 +383,7 @@ def time_probe(path, n=PROBE_POINTS, info=None):
             total = int(reader.header.point_count)
             chunk = laz_chunk_size(reader.header) if reader.header.are_points_compressed else None
             if chunk and total > chunk:
-                n_head, start = min(n, PROBE_LAZ_POINTS, chunk), (total - 1) // chunk * chunk
+                n_head, start = min(n, chunk), (total - 1) // chunk * chunk
                 n_tail = min(n_head, total - start)
             else:
                 n_head, start = min(n, total), max(total - n, n)
