@@ -241,10 +241,15 @@ def laz_backends_for(path):
     return _laz_backends(read_info(path).laz_backend)
 
 
+def _laszip_vlr(header):
+    """The header's laszip VLR (record 22204), or None."""
+    return next((v for v in header.vlrs if getattr(v, "record_id", None) == 22204), None)
+
+
 def laz_chunk_size(header):
     """Points per chunk of a LAZ file (its laszip VLR, as :func:`_check_laz` reads it), or None:
     variable-sized chunks, point-wise compression, no or a short VLR."""
-    raw = _vlr_bytes(next((v for v in header.vlrs if getattr(v, "record_id", None) == 22204), None))
+    raw = _vlr_bytes(_laszip_vlr(header))
     if len(raw) < 16 or struct.unpack_from("<H", raw, 0)[0] not in (2, 3):
         return None
     size = struct.unpack_from("<I", raw, 12)[0]
@@ -334,7 +339,7 @@ def _check_laz(path, header, size):
     VLR data: compressor (uint16; 2, 3: chunked), ..., chunk size (uint32 at byte 12),
     number of items (uint16 at 32), items of (type, size, version) uint16. Point data start with the chunk table's offset (int64; -1: in the file's last 8
     bytes); the table starts with version and number of chunks (uint32 each)."""
-    vlr = next((v for v in header.vlrs if getattr(v, "record_id", None) == 22204), None)
+    vlr = _laszip_vlr(header)
     if vlr is None:
         raise LasError(f"{path}: compressed points but no laszip VLR; the file is corrupt")
     raw = vlr.record_data_bytes()
