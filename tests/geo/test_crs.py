@@ -4,6 +4,7 @@ one-iteration ecef_to_geodetic against an exact inversion."""
 import numpy as np
 import pytest
 
+from plugin.core.geo import crs as crs_module
 from plugin.core.geo.crs import _TILE_SCAN_MAX, TILE_TOLERANCE_M, CrsTransformer, _wrap
 from plugin.core.geo.ellipsoid import WGS84_A, ecef_to_geodetic, geodetic_to_ecef
 
@@ -27,9 +28,15 @@ def _metres(crs, dlat, dlon, lat):
     return np.hypot(dlat, dlon * np.cos(lat)) * WGS84_A
 
 
-@pytest.mark.parametrize("crs_def,lon0,lat0", CASES)
-def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, lat0):
+@pytest.fixture
+def pyproj_always(monkeypatch):
+    """Every call of an "auto" transformer through pyproj, however few its points."""
     pytest.importorskip("pyproj")
+    monkeypatch.setattr(crs_module, "PYPROJ_MIN_POINTS", 1)
+
+
+@pytest.mark.parametrize("crs_def,lon0,lat0", CASES)
+def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, lat0, pyproj_always):
     rng = np.random.default_rng(1)
     fast, slow = CrsTransformer(crs_def), CrsTransformer(crs_def, backend="osr")
     assert fast.backend == "pyproj" and slow.backend == "osr"
@@ -52,6 +59,25 @@ def test_pyproj_and_osr_agree_far_below_a_tenth_of_a_millimetre(crs_def, lon0, l
     assert np.abs(h_f - h).max() < 1e-6
 
 
+def test_a_point_goes_through_the_same_proj_in_a_small_call_and_a_large_one():
+    """Calls of fewer than PYPROJ_MIN_POINTS points go through osr, larger ones through pyproj
+    (when it runs GDAL's PROJ): the same bits either way, so a point's result does not depend
+    on how many are transformed with it."""
+    pytest.importorskip("pyproj")
+    rng = np.random.default_rng(5)
+    n = crs_module.PYPROJ_MIN_POINTS
+    for crs_def, lon0, lat0 in CASES[:3]:
+        crs = CrsTransformer(crs_def)
+        x, y, lat, lon = _area(crs_def, lon0, lat0, n, rng, half_m=20_000.0)
+        big = crs.to_geodetic(x, y)
+        small = [np.concatenate(v) for v in zip(*(crs.to_geodetic(x[k::4], y[k::4]) for k in range(4)))]
+        order = np.argsort(np.concatenate([np.arange(k, n, 4) for k in range(4)]))
+        assert all(np.array_equal(b, s[order]) for b, s in zip(big, small))
+        big, small = crs.from_geodetic(lat, lon), crs.from_geodetic(lat[:10], lon[:10])
+        assert all(np.array_equal(b[:10], s) for b, s in zip(big, small))
+    assert crs.backend == "pyproj"
+
+
 def test_backend_choice_and_units():
     assert CrsTransformer("EPSG:32632", backend="osr").backend == "osr"
     with pytest.raises(ValueError, match="backend"):
@@ -65,9 +91,10 @@ def test_backend_choice_and_units():
 
 @pytest.mark.parametrize("backend", ["pyproj", "osr"])
 @pytest.mark.parametrize("crs_def,lon0,lat0", CASES)
-def test_tile_models_reproduce_proj(crs_def, lon0, lat0, backend):
+def test_tile_models_reproduce_proj(crs_def, lon0, lat0, backend, monkeypatch):
     if backend == "pyproj":
         pytest.importorskip("pyproj")
+        monkeypatch.setattr(crs_module, "PYPROJ_MIN_POINTS", 1)
     rng = np.random.default_rng(2)
     crs = CrsTransformer(crs_def, backend=backend)
     # 3 km around the centre: several tiles of TILE_M (4 km)

@@ -410,9 +410,10 @@ def test_mutated_files_give_clear_errors(tmp_path, pristine, name):
     check()
 
 
-def test_a_new_process_reads_without_laspys_http_client(tmp_path):
-    """The command line's laspy comes without requests (0.08 s of its start-up); the file reads,
-    and requests imports afterwards as usual."""
+def test_a_new_process_reads_without_laspys_http_client_and_pyproj(tmp_path):
+    """The command line's laspy comes without requests and pyproj (0.05-0.08 s of its start-up
+    each); the file reads, its CRS's small transformations (the tiles' fits) run through osr,
+    and both modules import afterwards as usual."""
     import os
     import subprocess
     import sys
@@ -422,13 +423,17 @@ def test_a_new_process_reads_without_laspys_http_client(tmp_path):
     script = ("import sys\n"
               "from plugin.core.io.las import laspy_module, read_info\n"
               f"info = read_info({str(path)!r})\n"
-              "print(info.point_count, 'requests' in sys.modules, sys.modules['laspy'] is laspy_module())\n"
-              "import requests\n"
-              "print(requests.__name__)\n")
+              "from plugin.core.geo.crs import CrsTransformer\n"
+              "crs = CrsTransformer(info.crs_wkt)\n"
+              "crs.local([500000.0, 500100.0], [5200000.0, 5200100.0])\n"
+              "print(info.point_count, 'requests' in sys.modules, 'pyproj' in sys.modules,\n"
+              "      sys.modules['laspy'] is laspy_module())\n"
+              "import requests, pyproj\n"
+              "print(requests.__name__, pyproj.__name__)\n")
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, check=True,
                          env=dict(os.environ, PYTHONPATH=root))
-    assert out.stdout.split() == ["2", "False", "True", "requests"]
+    assert out.stdout.split() == ["2", "False", "False", "True", "requests", "pyproj"]
 
 
 def test_mapped_records_are_the_files_records_window_by_window(tmp_path, monkeypatch):

@@ -20,6 +20,9 @@ _TILE_FIT_NODES = 8     # Chebyshev nodes per axis the models are fitted to
 _TILE_CHECK_NODES = 9   # equispaced nodes per axis, edges included, they are checked on
 _TILE_MARGIN = 0.125    # the forward model's box extends the tile's image by this share per side
 _TILE_SCAN_MAX = 64     # more tiles than this in one call: grouped with np.unique
+#: fewer points than this in one call go through osr (0.85 us a point against pyproj's 0.23,
+#: whose import takes 0.05 s of a new process: the tiles' fits never import it)
+PYPROJ_MIN_POINTS = 50_000
 #: the ``vertical`` of a CrsTransformer that takes the heights as ellipsoidal whatever the CRS says
 ELLIPSOIDAL = "ellipsoidal"
 _PIPELINE_HINT = ("a PROJ pipeline or coordinate operation is not a CRS; give the strips' CRS as EPSG:XXXX "
@@ -181,10 +184,17 @@ def crs_from_geotiff_keys(directory, doubles=b"", ascii_params=b""):
 
 def _pyproj_transformers(src_wkt, geo_wkt):
     """(to geographic, from geographic) pyproj Transformers built from the same WKT, or None
-    when pyproj is not importable or does not read the CRS."""
+    when pyproj is not importable, does not read the CRS or runs another PROJ than GDAL's (a
+    wheel's own: its results could differ from osr's in the last bits, and a point's result
+    must not depend on how many points are transformed with it)."""
+    from osgeo import osr
+
     try:
         import pyproj
     except ImportError:
+        return None
+    gdal_proj = f"{osr.GetPROJVersionMajor()}.{osr.GetPROJVersionMinor()}.{osr.GetPROJVersionMicro()}"
+    if pyproj.proj_version_str != gdal_proj:
         return None
     try:
         src, geo = pyproj.CRS.from_wkt(src_wkt), pyproj.CRS.from_wkt(geo_wkt)
@@ -206,9 +216,10 @@ def _osr_points(ct, a, b):
 class CrsTransformer:
     """Projected (or geographic) CRS with its heights <-> ECEF, through PROJ.
 
-    The map projection runs in PROJ through pyproj when it is importable (``backend``
-    "pyproj": vectorised on numpy arrays, several times faster) and through GDAL/osr
-    otherwise ("osr"); both start from the same WKT and the same WGS84 geographic CRS
+    The map projection runs in PROJ through pyproj for PYPROJ_MIN_POINTS points or more at a
+    time when it is importable (``backend`` "pyproj": vectorised on numpy arrays, several times
+    faster; imported at the first such call) and through GDAL/osr for fewer, or always ("osr");
+    both start from the same WKT and the same WGS84 geographic CRS and call the same PROJ
     (tests/geo/test_crs.py: they agree to well below 0.1 mm). ``backend="osr"`` forces osr.
 
     Units: x, y in the CRS's horizontal unit (``unit_m`` metres each: US survey feet, feet,
@@ -247,16 +258,16 @@ class CrsTransformer:
         self.is_geographic = bool(src.IsGeographic())
         self._to_geo = osr.CoordinateTransformation(src, geo)
         self._from_geo = osr.CoordinateTransformation(geo, src)
-        self._pyproj = None if backend == "osr" else _pyproj_transformers(self.wkt, geo.ExportToWkt())
-        if backend == "pyproj" and self._pyproj is None:
+        self._lock = threading.Lock()   # osr transformations are not thread-safe
+        self._geo_wkt = geo.ExportToWkt()
+        self._pyproj = False if backend == "osr" else None    # None: not looked for yet
+        if backend == "pyproj" and not self._pyproj_pair():
             raise CrsError(f"pyproj is not importable or does not read the CRS {self.wkt[:80]!r}")
-        self.backend = "osr" if self._pyproj is None else "pyproj"
         #: metres per horizontal CRS unit (for a geographic CRS: per angular unit on the equator)
         self.unit_m = WGS84_A * src.GetAngularUnits() if self.is_geographic else src.GetLinearUnits()
         self.unit_name = _unit_name(src, self.is_geographic)
         self._tile_side = TILE_M / self.unit_m
         self._tiles = {}
-        self._lock = threading.Lock()   # osr transformations are not thread-safe
         self._heights(full, vertical)
         self.warning = "; ".join(self.warnings) or None
 
@@ -294,16 +305,32 @@ class CrsTransformer:
                 "vertical_unit": self.vertical_unit_name, "vertical_unit_m": self.vertical_unit_m,
                 "heights": self.vertical_name, "geoid": None if self._geoid is None else self._geoid.description}
 
+    def _pyproj_pair(self):
+        """pyproj's (to geographic, from geographic) Transformers, made at the first need; None
+        with ``backend="osr"``, without pyproj or where it does not read the CRS."""
+        if self._pyproj is None:
+            with self._lock:
+                if self._pyproj is None:
+                    self._pyproj = _pyproj_transformers(self.wkt, self._geo_wkt) or False
+        return self._pyproj or None
+
+    @property
+    def backend(self):
+        """"pyproj" when large calls run through pyproj (see the class), else "osr"."""
+        return "osr" if self._pyproj_pair() is None else "pyproj"
+
     def _lonlat(self, x, y):
         """lon, lat (degrees) of CRS coordinates (float64 arrays)."""
-        if self._pyproj is not None:
-            return self._pyproj[0].transform(x, y)
+        fast = self._pyproj_pair() if x.size >= PYPROJ_MIN_POINTS else None
+        if fast is not None:
+            return fast[0].transform(x, y)
         with self._lock:
             return _osr_points(self._to_geo, x, y)
 
     def _xy(self, lon_deg, lat_deg):
-        if self._pyproj is not None:
-            return self._pyproj[1].transform(lon_deg, lat_deg)
+        fast = self._pyproj_pair() if lon_deg.size >= PYPROJ_MIN_POINTS else None
+        if fast is not None:
+            return fast[1].transform(lon_deg, lat_deg)
         with self._lock:
             return _osr_points(self._from_geo, lon_deg, lat_deg)
 

@@ -187,22 +187,28 @@ def _fatal(exc):
     return isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit, LasError, CrsError, Cancelled))
 
 
+#: what laspy imports at its own import and StripCal never uses through it: the HTTP client of
+#: its COPC reader (StripCal reads files, never URLs) and pyproj for its CRS helpers (StripCal
+#: reads a file's CRS through GDAL): 0.05-0.08 s of a new process's start-up each
+_LASPY_UNUSED = ("requests", "pyproj")
+
+
 def laspy_module():
-    """laspy, imported in a plain Python process (the command line, a worker) without the HTTP
-    client its COPC reader would use: ``requests`` costs 0.05-0.08 s of a new process's start-up and
-    StripCal reads files, never URLs. Inside QGIS (other threads, other plugins) it is imported
-    as it is. Later imports of ``requests`` work as usual."""
+    """laspy, imported in a plain Python process (the command line, a worker) without the
+    modules of _LASPY_UNUSED, which laspy imports only if they are there. Inside QGIS (other
+    threads, other plugins) it is imported as it is. Later imports of them work as usual."""
     mod = sys.modules.get("laspy")
     if mod is not None:
         return mod
-    block = "requests" not in sys.modules and "qgis" not in sys.modules
-    if block:
-        sys.modules["requests"] = None      # import requests: ModuleNotFoundError, which laspy expects
+    blocked = [] if "qgis" in sys.modules else [m for m in _LASPY_UNUSED if m not in sys.modules]
+    for name in blocked:
+        sys.modules[name] = None            # import NAME: ModuleNotFoundError, which laspy expects
     try:
         import laspy
     finally:
-        if block and sys.modules.get("requests", False) is None:
-            del sys.modules["requests"]
+        for name in blocked:
+            if sys.modules.get(name, False) is None:
+                del sys.modules[name]
     return laspy
 
 
