@@ -1,6 +1,7 @@
 """LAS/LAZ loader boundary: round trips checked against laspy's own reading, files made
 directly with laspy (independently of write_las), and every refusal."""
 
+import os
 import shutil
 import struct
 
@@ -256,7 +257,24 @@ def test_duplicate_strips(tmp_path):
     assert "same content" in str(e.value) and str(b) in str(e.value) and str(a) in str(e.value)
     c = tmp_path / "c.las"
     write(c, seed=1)
+    assert os.path.getsize(c) == os.path.getsize(a)       # the same size, another content
     assert [s.name for s in read_strips([a, c])] == ["a", "c"]
+
+
+def test_files_of_different_sizes_are_not_hashed_for_duplicates(tmp_path, monkeypatch):
+    from plugin.core.io import las as lasio
+
+    a, b, c = tmp_path / "a.las", tmp_path / "b.las", tmp_path / "c.las"
+    write(a)
+    write_las(b, [1.0, 2.0, 3.0], [3.0, 4.0, 5.0], [5.0, 6.0, 7.0], [1.0, 2.0, 3.0], crs_wkt="EPSG:32632")
+    shutil.copy(a, c)
+    hashed = []
+    monkeypatch.setattr(lasio, "_checksum", lambda p: hashed.append(p) or "same")
+    lasio._check_duplicates([str(a), str(b)])
+    assert hashed == []
+    with pytest.raises(LasError, match="same content"):
+        lasio._check_duplicates([str(a), str(b), str(c)])
+    assert hashed == [str(a), str(c)]
 
 
 def test_mixed_crs(tmp_path):

@@ -1260,8 +1260,11 @@ def _check_duplicates(paths):
         if real in seen:
             raise LasError(f"{p}: the same file is given twice (also as {seen[real]}); give each strip once")
         seen[real] = p
-    sums = {}
+    sizes = {}
     for p in paths:
+        sizes.setdefault(os.path.getsize(p), []).append(p)
+    sums = {}
+    for p in (p for same in sizes.values() if len(same) > 1 for p in same):   # one of a size differs
         c = _checksum(p)
         if c in sums:
             raise LasError(f"{p} and {sums[c]} have the same content: the same strip is given twice; "
