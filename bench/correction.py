@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from plugin.core.correction.engine import correct_strip
-from plugin.core.correction.kernel import choose
+from plugin.core.compiled.kernel import choose
 from plugin.core.geo.crs import CrsTransformer
 from plugin.core.io.trajectory import write_sbet
 

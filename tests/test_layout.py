@@ -10,6 +10,7 @@ PLUGIN = os.path.join(ROOT, "plugin")
 #: layers from the bottom up: a module may import its own layer (without a cycle) and those below
 LAYERS = (
     ("plugin.core.errors", "plugin.core.progress", "plugin.core.version", "plugin.core.atomic", "plugin.core.arrays"),
+    ("plugin.core.compiled",),
     ("plugin.core.schema", "plugin.core.options", "plugin.core.config"),
     ("plugin.core.geo",),
     ("plugin.core.io",),

@@ -549,7 +549,7 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
         firsts.append(strip)
     _CRS.setdefault(inputs.crs.source, inputs.crs)
     if out_cfg["correction_method"] == "fast" and not plan.scheduler:
-        from ..core.correction.kernel import prepare
+        from ..core.compiled.kernel import prepare
 
         prepare(out_cfg["correction_kernel"], sum(int(s.info.point_count) for s in firsts), progress)
     if plan.workers > 1 or plan.scheduler:

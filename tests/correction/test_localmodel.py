@@ -209,7 +209,7 @@ def test_a_rougher_attitude_gets_denser_nodes():
 def test_numba_and_numpy_kernels_write_the_same_file(tmp_path):
     """The compiled chain is the numpy chain: the same bytes (numba optional: skipped without)."""
     pytest.importorskip("numba")
-    from plugin.core.correction import kernel
+    from plugin.core.compiled import kernel
 
     rng = np.random.default_rng(36)
     traj, t, _truth, xyz = rough_flight(rng, n=6000)
@@ -244,7 +244,7 @@ def test_the_compiled_block_pass_writes_the_numpy_bytes(tmp_path):
 
 
 def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
-    from plugin.core.correction import kernel
+    from plugin.core.compiled import kernel
 
     monkeypatch.setattr(kernel, "_loaded", {"error": "ModuleNotFoundError: No module named 'numba'"})
     monkeypatch.setattr(kernel, "_installed", lambda: False)
@@ -271,7 +271,7 @@ def _dense_case(tmp_path):
 _KEPT_SCRIPT = """
 import sys, pathlib
 sys.path.insert(0, sys.argv[1])
-from plugin.core.correction import kernel
+from plugin.core.compiled import kernel
 from plugin.core.correction.engine import correct_strip
 from tests.correction.conftest import APRIORI, CRS, TRUE, week_seconds
 from tests.correction.test_localmodel import _dense_case
@@ -290,7 +290,7 @@ def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
     import sys
     from pathlib import Path
 
-    from plugin.core.correction import kernel
+    from plugin.core.compiled import kernel
 
     src, traj = _dense_case(tmp_path)
     out = tmp_path / "numpy.las"
@@ -302,7 +302,7 @@ def test_a_new_process_runs_the_kept_machine_code_without_numba(tmp_path):
     run = subprocess.run([sys.executable, "-c", _KEPT_SCRIPT, root, str(tmp_path / "child")], capture_output=True,
                          text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stderr
-    from plugin.core.correction import elfload
+    from plugin.core.compiled import elfload
 
     expected = ["kept", "False"] + (["elf", "False"] if elfload.supported() else ["mcjit", "True"])
     assert run.stdout.split() == expected
@@ -324,7 +324,7 @@ def test_compiled_node_tables_are_the_numpy_tables():
     pytest.importorskip("numba")
     from dataclasses import replace
 
-    from plugin.core.correction import kernel
+    from plugin.core.compiled import kernel
 
     rng = np.random.default_rng(41)
     traj, t, _truth, _xyz = rough_flight(rng, n=2000)
@@ -355,7 +355,7 @@ def test_the_elf_loader_runs_the_code_llvm_would(tmp_path, monkeypatch):
     """The kept object loaded by elfload.py and by llvmlite's MCJIT: the same bytes as the numpy
     chain from both."""
     pytest.importorskip("numba")
-    from plugin.core.correction import elfload, kernel, objcode
+    from plugin.core.compiled import elfload, kernel, objcode
 
     if not elfload.supported():
         pytest.skip("the ELF loader serves Linux x86-64 only")
@@ -372,6 +372,20 @@ def test_the_elf_loader_runs_the_code_llvm_would(tmp_path, monkeypatch):
         out = tmp_path / f"{name}.las"
         correct_strip(src, out, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel="numba")
         assert sha256(out) == sha256(ref), name
+    # the thinned reading's passes from both loaders: numpy's strip
+    from plugin.core.io import las as lasio
+    from plugin.core.io.thin import GridThinner
+
+    monkeypatch.setattr(lasio, "THIN_KERNEL", "numpy")
+    (want,) = lasio.read_strips([src], thin=GridThinner(2.0))
+    monkeypatch.setattr(lasio, "THIN_KERNEL", "numba")
+    for name, load in (("elf", elfload.load), ("mcjit", objcode._mcjit)):
+        caller = kernel.thin_caller(load(data, kernel._ENTRIES))
+        monkeypatch.setattr(kernel, "thinning", lambda _kernel, _n, c=caller: c)
+        (got,) = lasio.read_strips([src], thin=GridThinner(2.0))
+        assert got.n == want.n < 0.9 * got.extra["points_read"]
+        for f in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source", "index"):
+            assert np.array_equal(getattr(got, f), getattr(want, f)), (name, f)
 
 
 def test_the_elf_loader_refuses_what_it_does_not_know(monkeypatch):
@@ -380,7 +394,7 @@ def test_the_elf_loader_refuses_what_it_does_not_know(monkeypatch):
     pytest.importorskip("numba")
     import struct
 
-    from plugin.core.correction import elfload, kernel, objcode
+    from plugin.core.compiled import elfload, kernel, objcode
 
     if not elfload.supported():
         pytest.skip("the ELF loader serves Linux x86-64 only")
@@ -415,7 +429,7 @@ def test_the_elf_loader_refuses_what_it_does_not_know(monkeypatch):
 def test_damaged_kept_machine_code_is_compiled_again(tmp_path, monkeypatch):
     """A damaged kept file is never loaded (LLVM would crash on it): it is compiled again (here
     the compiler fails too, so the numpy chain runs, and asking for numba says why)."""
-    from plugin.core.correction import kernel, objcode
+    from plugin.core.compiled import kernel, objcode
 
     pytest.importorskip("llvmlite")
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
@@ -443,7 +457,7 @@ def test_damaged_kept_machine_code_is_compiled_again(tmp_path, monkeypatch):
 def test_auto_compiles_only_for_large_files(monkeypatch):
     """auto: kept machine code runs from AUTO_MIN_POINTS; without it, numpy until a file (or a
     run's files together) is large enough to be worth the compile."""
-    from plugin.core.correction import kernel
+    from plugin.core.compiled import kernel
 
     monkeypatch.setattr(kernel, "_loaded", {"fn": object(), "block": object(), "from": "kept"})
     monkeypatch.setattr(kernel, "_installed", lambda: True)
@@ -473,7 +487,7 @@ def test_the_support_code_reads_in_either_pointer_syntax():
     """The symbols the kept code needs besides Python's, for LLVM with opaque pointers (15 and
     later) and with typed ones; the one this llvmlite reads parses."""
     llvm = pytest.importorskip("llvmlite.binding")
-    from plugin.core.correction import objcode
+    from plugin.core.compiled import objcode
 
     typed = type("Old", (), {"llvm_version_info": (14, 0, 6)})
     opaque = type("New", (), {"llvm_version_info": (15, 0, 0)})
@@ -486,7 +500,7 @@ def test_the_support_code_reads_in_either_pointer_syntax():
 def test_where_object_code_does_not_load_numbas_cache_serves(tmp_path, monkeypatch):
     """Compiled code whose object code does not load on this machine is not kept; the folder
     says so, and the next process takes numba's own cache instead of compiling again."""
-    from plugin.core.correction import kernel, objcode
+    from plugin.core.compiled import kernel, objcode
 
     pytest.importorskip("llvmlite")
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
@@ -522,7 +536,7 @@ def test_the_compiled_chain_refuses_arrays_it_would_overrun():
     """Its C entry points read as far as the sizes say: arrays of other sizes, nodes beyond the
     tables or read-only points are refused before the call (never memory beyond them)."""
     pytest.importorskip("numba")
-    from plugin.core.correction import kernel
+    from plugin.core.compiled import kernel
 
     chain, block, _nodes = kernel.shift_points()
     n, nnode, nrow = 4, 3, 15

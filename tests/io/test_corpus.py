@@ -142,3 +142,33 @@ def test_thinned_reads_of_the_raw_records_are_laspys(row, monkeypatch):
     for a, b in zip(raw, ref):
         for key in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source", "index"):
             assert np.array_equal(getattr(a, key), getattr(b, key)), key
+
+
+@pytest.mark.parametrize("row", ROWS)
+def test_the_compiled_thinned_read_of_every_real_file_is_numpys(row, monkeypatch):
+    """Every real LAS and LAZ file read thinned through the compiled kernel's passes (the
+    records in place, whatever their point format and extra bytes): numpy's strips value for
+    value, or the same refusal."""
+    pytest.importorskip("numba")
+    from plugin.core.io import las as lasio
+    from plugin.core.io.thin import GridThinner
+
+    path = corpus_file(row["file"])
+
+    def read(kernel):
+        monkeypatch.setattr(lasio, "THIN_KERNEL", kernel)
+        try:
+            return read_strips([path], thin=GridThinner(0.5), chunk_size=50_000)
+        except StripCalError as exc:
+            return str(exc)
+
+    ref, got = read("numpy"), read("numba")
+    if isinstance(ref, str) or isinstance(got, str):
+        assert got == ref
+        return
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert a.extra == b.extra
+        for key in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source", "index"):
+            mine, numpys = getattr(a, key), getattr(b, key)
+            assert mine.dtype == numpys.dtype and np.array_equal(mine, numpys), key

@@ -104,6 +104,55 @@ def test_thinned_read_holds_the_full_reads_fields_at_its_indices(tmp_path, name,
         assert {a + int(np.argmin(t)), a + int(np.argmax(t))} <= set(thin.index.tolist())
 
 
+@pytest.mark.parametrize("name,version,fmt", [("a.las", "1.2", 1), ("c.las", "1.4", 6), ("e.laz", "1.2", 1)])
+def test_the_compiled_thinned_read_is_numpys(tmp_path, monkeypatch, name, version, fmt):
+    """The compiled kernel's passes over a thinned read's records (in place) give numpy's rows
+    and values field for field, and its counts per point source: times in no order (their
+    first and last kept, ties too), with the boxes near another strip and without, with a
+    table of cells and with cells too sparse for one (sorted), chunks cut anywhere; a NaN
+    time (that a thinned read could drop) is refused alike."""
+    pytest.importorskip("numba")
+    from plugin.core.io import las as lasio
+    from plugin.core.io.thin import GridThinner
+
+    rng = np.random.default_rng(7)
+    p = points(3)
+    t = rng.permutation(p["gps_time"])
+    t[[5, 900]] = t.min() - 1.0                     # a tie of the smallest
+    paths = [tmp_path / name, tmp_path / ("other" + name[-4:])]
+    write_las(paths[0], p["x"], p["y"], p["z"], t, p["scan_angle_deg"], extra=p["extra"], crs_wkt="EPSG:32632",
+              version=version, point_format=fmt)
+    q = points(4)
+    write_las(paths[1], q["x"] + 200.0, q["y"] + 100.0, q["z"], q["gps_time"], q["scan_angle_deg"],
+              crs_wkt="EPSG:32632", version=version, point_format=fmt)
+
+    def read(kernel, files, cell, near_others):
+        monkeypatch.setattr(lasio, "THIN_KERNEL", kernel)
+        try:
+            return read_strips(files, thin=GridThinner(cell), chunk_size=613, near_others=near_others)
+        except LasError as exc:
+            return str(exc)
+
+    fields = ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source", "index")
+    for cell, near_others in ((20.0, False), (20.0, True), (0.5, True), (0.001, False)):
+        ref, got = read("numpy", paths, cell, near_others), read("numba", paths, cell, near_others)
+        assert len(got) == len(ref) == 2
+        for a, b in zip(got, ref):
+            assert a.n == b.n and a.extra == b.extra, (cell, near_others)
+            for f in fields:
+                assert getattr(a, f).dtype == getattr(b, f).dtype
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{f} {cell} {near_others}")
+        if cell == 20.0:
+            assert 0 < ref[0].n < N / 2 and {5, 900, int(np.argmax(t))} <= set(ref[0].index.tolist())
+    assert ref[0].extra["points_read_by_source"] == {11: N // 3, 12: N - N // 3}
+    t[1234] = np.nan
+    bad = tmp_path / ("nan" + name[-4:])
+    write_las(bad, p["x"], p["y"], p["z"], t, p["scan_angle_deg"], crs_wkt="EPSG:32632", version=version,
+              point_format=fmt)
+    refused = read("numpy", [bad], 50.0, False)
+    assert "not a finite number" in refused and read("numba", [bad], 50.0, False) == refused
+
+
 def test_adding_rows_is_a_union():
     from plugin.core.io.las import _with_rows
 

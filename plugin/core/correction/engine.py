@@ -15,7 +15,7 @@ from ..errors import Cancelled, LasError, OutputError, TrajectoryError
 from ..io.staging import finish_partial, partial_path, wrap_os_error
 from ..progress import ensure
 from .exact import exact_ints
-from .kernel import choose as choose_kernel
+from ..compiled.kernel import choose as choose_kernel
 from .localmodel import Change, LocalModel
 from .rawlas import _RawChunk, _RawLas, _RecordingFile
 

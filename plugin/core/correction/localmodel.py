@@ -119,7 +119,7 @@ class LocalModel:
         self.crs, self.change = crs, change
         self._compiled = self._block = self._node_table = None
         if kernel == "numba":
-            from .kernel import shift_points
+            from ..compiled.kernel import shift_points
 
             self._compiled, self._block, self._node_table = shift_points()
         self._cells = {}

@@ -4,7 +4,8 @@ correction's modules, the kept machine code), loaded once for all the workers.""
 
 from ..geo import crs  # noqa: F401
 from ..io.las import load_reader
-from . import engine, kernel, localmodel, windows  # noqa: F401
+from ..compiled import kernel
+from . import engine, localmodel, windows  # noqa: F401
 
 load_reader()           # laspy with its LAZ and GeoTIFF parts, GDAL's osr
 if kernel._kept():      # only kept code (the command compiles before the workers start); a kept

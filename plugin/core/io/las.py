@@ -623,14 +623,11 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                     lo, hi = np.searchsorted(at, [pos, pos + k])
                     rows = at[lo:hi] - pos
                     chunk = _take(chunk, rows)
-                if sources is not None:
-                    _count_sources(sources, np.asarray(chunk.point_source_id))
                 if thin is not None:
-                    rows = thin.select_raw(chunk.X, chunk.Y, scales, offsets, boxes)
-                    t = np.asarray(chunk.gps_time)
-                    rows = _with_rows(rows, (int(np.argmin(t)), int(np.argmax(t))))
-                    arrays = _kept_arrays(chunk, rows, scaled)
+                    rows, arrays = _thinned(chunk, thin, scales, offsets, scaled, sources, boxes)
                 else:
+                    if sources is not None:
+                        _count_sources(sources, np.asarray(chunk.point_source_id))
                     arrays = _arrays(chunk, scaled, "xyz" if at is not None else "all")
                 yield pos, arrays, rows
                 pos += k
@@ -731,6 +728,50 @@ def _arrays(chunk, scaled, which):
     return out
 
 
+#: which does a thinned read's passes over a chunk: "auto" (the compiled kernel where
+#: ``compiled.kernel.thinning`` takes it for the chunk's points), "numpy" or "numba"; the same
+#: rows and values either way
+THIN_KERNEL = "auto"
+
+
+def _thinned(chunk, thin, scales, offsets, scaled, sources, boxes):
+    """(rows, arrays) of a thinned read's chunk (:func:`_chunks_laspy`): its points counted into
+    ``sources`` by id, the rows ``thin`` keeps (only in cells meeting ``boxes``) with the first
+    and last point in time, and their arrays (:func:`_kept_arrays`). The compiled kernel's
+    passes read the records in place, three where numpy takes about ten."""
+    compiled = None
+    if THIN_KERNEL != "numpy" and thin.cell_m > 0:
+        from ..compiled import kernel
+
+        compiled = kernel.thinning(THIN_KERNEL, len(chunk))
+    layout = None if compiled is None else compiled.layout(chunk.array)
+    if layout is None:
+        if sources is not None:
+            _count_sources(sources, np.asarray(chunk.point_source_id))
+        rows = thin.select_raw(chunk.X, chunk.Y, scales, offsets, boxes)
+        t = np.asarray(chunk.gps_time)
+        rows = _with_rows(rows, (int(np.argmin(t)), int(np.argmax(t))))
+        return rows, _kept_arrays(chunk, rows, scaled)
+    records, (at, angle) = chunk.array, layout
+    ends, t_ends = compiled.scan(records, at, np.zeros(1 << 16, np.int64) if sources is None else sources)
+    plan = thin.table(ends, scales, offsets, len(records), boxes)
+    if plan is None:                 # sorted cells: numpy's
+        rows = _with_rows(thin.select_raw(chunk.X, chunk.Y, scales, offsets, boxes), t_ends)
+    else:
+        rows = compiled.rows(records, at, scales, offsets, thin.inverse(), *plan, t_ends)
+    arrays = _kept_buffers(rows.size)
+    compiled.gather(records, at, angle, SCAN_ANGLE_UNIT_DEG, rows, chunk.scales, chunk.offsets, arrays)
+    return rows, arrays
+
+
+def _kept_buffers(k):
+    """The arrays of :func:`_kept_arrays` for ``k`` points, empty."""
+    # by lifetime: x, y, z may be given back after the reconstruction (stages.RELEASE_MIN_POINTS)
+    return dict(_together(k, (("x", np.float64), ("y", np.float64), ("z", np.float64))),
+                **_together(k, (("gps_time", np.float64), ("scan_angle_deg", np.float32),
+                                ("point_source", np.uint16))))
+
+
 def _kept_arrays(chunk, rows, scaled):
     """The arrays the calibration uses (no intensity, returns or classification) of the
     chunk's ``rows``, converted as :func:`_arrays` converts them, a block of :data:`BLOCK` rows
@@ -741,10 +782,7 @@ def _kept_arrays(chunk, rows, scaled):
     arr = np.ascontiguousarray(chunk.array)
     whole = arr.view(f"V{arr.dtype.itemsize}")
     k = rows.size
-    # by lifetime: x, y, z may be given back after the reconstruction (stages.RELEASE_MIN_POINTS)
-    out = dict(_together(k, (("x", np.float64), ("y", np.float64), ("z", np.float64))),
-               **_together(k, (("gps_time", np.float64), ("scan_angle_deg", np.float32),
-                               ("point_source", np.uint16))))
+    out = _kept_buffers(k)
     scratch = np.empty(min(k, BLOCK), arr.dtype)
     angle = np.empty(scratch.size)
     for start in range(0, k, BLOCK):

@@ -55,14 +55,11 @@ class GridThinner:
         """(the rows kept, whether ``boxes`` are applied): on the owner table's cells they are;
         not with a sparse chunk's sorted cells or a scale that is not positive."""
         n = int(np.size(xi))
-        inv = 1.0 / float(self.cell_m)     # as _cells multiplies
         axes = tuple(zip((xi, yi), (float(s) for s in scales[:2]), (float(o) for o in offsets[:2])))
-        # with a positive scale the cell grows with the integer: the smallest and largest cells
-        # are those of the smallest and largest integers
         if all(sc > 0 for _, sc, _ in axes):
-            lo = [_cell(v.min(), sc, off, inv) for v, sc, off in axes]
-            nx, ny = (int(_cell(v.max(), sc, off, inv) - c) + 1 for (v, sc, off), c in zip(axes, lo))
-            if _table_fits(nx, ny, n):
+            plan = self.table([e for v in (xi, yi) for e in (v.min(), v.max())], scales, offsets, n, boxes)
+            if plan is not None:
+                lo, (nx, ny), cell_ok = plan
                 key = np.empty(n, np.int32)
                 fx, fy = np.empty(min(n, BLOCK)), np.empty(min(n, BLOCK))
                 for start in range(0, n, BLOCK):
@@ -75,7 +72,6 @@ class GridThinner:
                     fx[:m] *= ny
                     fx[:m] += fy[:m]                        # whole numbers below 2**31: exact
                     key[part] = fx[:m]
-                cell_ok = None if boxes is None else _cells_meeting(boxes, lo, (nx, ny), inv)
                 return _last_of_each(key, nx * ny, cell_ok), True
         cells = []
         for v, sc, off in axes:
@@ -84,10 +80,31 @@ class GridThinner:
             cells.append(self._cells(f))
         return _one_per_cell(*cells), False
 
+    def inverse(self):
+        """1 / cell_m, as the cells are computed: cell = floor(coordinate * inverse)."""
+        return 1.0 / float(self.cell_m)
+
+    def table(self, ends, scales, offsets, n, boxes=None):
+        """The owner table of a chunk of ``n`` points whose integer coordinates span ``ends``
+        (smallest X, largest X, smallest Y, largest Y): (the cell numbers ``lo`` of its first
+        cell, its shape (nx, ny), the flat mask of its cells that meet ``boxes`` or None), or
+        None where sorting the cells is cheaper or a scale is not positive."""
+        inv = self.inverse()
+        axes = tuple(zip((float(s) for s in scales[:2]), (float(o) for o in offsets[:2])))
+        if not all(sc > 0 for sc, _ in axes):
+            return None
+        # with a positive scale the cell grows with the integer: the smallest and largest cells
+        # are those of the smallest and largest integers
+        lo = [_cell(ends[2 * k], sc, off, inv) for k, (sc, off) in enumerate(axes)]
+        nx, ny = (int(_cell(ends[2 * k + 1], sc, off, inv) - c) + 1 for k, ((sc, off), c) in enumerate(zip(axes, lo)))
+        if not _table_fits(nx, ny, n):
+            return None
+        return lo, (nx, ny), None if boxes is None else _cells_meeting(boxes, lo, (nx, ny), inv)
+
     def _cells(self, f, lo=None):
         """The cell numbers of coordinates ``f`` (a float64 array, overwritten) less ``lo`` (by
         default their smallest)."""
-        f *= 1.0 / float(self.cell_m)
+        f *= self.inverse()
         np.floor(f, out=f)
         f -= f.min() if lo is None else lo
         return f

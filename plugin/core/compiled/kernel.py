@@ -1,5 +1,6 @@
 """The local model's per-point chain compiled (optional): the same formulas as
-:func:`~.localmodel._shift`, over batches of points in the vector registers. numba compiles it
+:func:`~.localmodel._shift`, over batches of points in the vector registers; and the reading's
+grid thinning (:mod:`..io.thin`), numpy's operations in numpy's order. numba compiles them
 once per machine (C signatures, nothing allocated or raised inside); the machine code is kept
 beside this file and later processes load it without numba (objcode.py; on Linux x86-64 without
 LLVM, elfload.py)."""
@@ -100,12 +101,17 @@ _ENTRIES = {
                       "beta:d cos:d sin:d moves max_r2:d served:u1 out:f8 coef:f8 at:i8 inp:f8 res:f8",
     "stripcal_nodes": "n pos:f8 att:f8 okin:u1 x0:f8 lat0:d lon0:d grad:f8 r_o:f8 table:f8 diff:f8 okout:u1 "
                       "prev:f8",
+    "stripcal_scan": "n rec:u1 size at:i8 sources:i8 out:i8",
+    "stripcal_thin": "n rec:u1 size at:i8 sx:d ox:d sy:d oy:d inv:d lox:d loy:d ny ncell owner:i4 use_ok "
+                     "cell_ok:u1 e0 e1 rows:i8 out:i8",
+    "stripcal_gather": "k rec:u1 size at:i8 angle unit:d rows:i8 scales:f8 offsets:f8 x:f8 y:f8 z:f8 t:f8 "
+                       "ang:f4 src:u2",
 }
 
 
 def _kinds(spec):
-    """The kinds of an :data:`_ENTRIES` spec's arguments, in order: "f8", "i8", "u1" (an
-    address of such values), "d" (a float64) or "" (an int64)."""
+    """The kinds of an :data:`_ENTRIES` spec's arguments, in order: "f8", "f4", "i8", "i4", "u2",
+    "u1" (an address of such values), "d" (a float64) or "" (an int64)."""
     return [word.partition(":")[2] for word in spec.split()]
 
 
@@ -119,16 +125,37 @@ def _load():
             _loaded["error"] = f"{type(exc).__name__}: {exc}"
             return
         _loaded["fn"], _loaded["block"], _loaded["nodes"] = callers(addresses)
+        _loaded["thin"] = thin_caller(addresses)
         _loaded["from"], _loaded["loader"] = how, loader
+
+
+def _functions(addresses):
+    """{entry: ctypes function} of the C entry points at ``addresses`` (called without the GIL)."""
+    of = {"d": ctypes.c_double, "": ctypes.c_int64}     # the rest: addresses
+    return {name: ctypes.CFUNCTYPE(None, *(of.get(k, ctypes.c_void_p) for k in _kinds(spec)))(addresses[name])
+            for name, spec in _ENTRIES.items()}
 
 
 def callers(addresses):
     """(run chain, whole-block chain, node table) callers of the C entry points at ``addresses``."""
-    of = {"d": ctypes.c_double, "": ctypes.c_int64}     # the rest: addresses
-    fns = {name: ctypes.CFUNCTYPE(None, *(of.get(k, ctypes.c_void_p) for k in _kinds(spec)))(addresses[name])
-           for name, spec in _ENTRIES.items()}
+    fns = _functions(addresses)
     return (_chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"]),
             _nodes_caller(fns["stripcal_nodes"]))
+
+
+def thin_caller(addresses):
+    """The thinned reading's caller (:class:`Thinning`) of the C entry points at ``addresses``."""
+    fns = _functions(addresses)
+    return Thinning(fns["stripcal_scan"], fns["stripcal_thin"], fns["stripcal_gather"])
+
+
+def thinning(kernel, n_points):
+    """The compiled thinned reading for a chunk of ``n_points`` (:class:`Thinning`), or None
+    where numpy does it: as :func:`choose` decides (with "auto", never a compile for it alone)."""
+    if choose(kernel, n_points) != "numba":
+        return None
+    _load()
+    return _loaded.get("thin")
 
 
 def _kept_path():
@@ -226,24 +253,39 @@ def _compile(numba_cache=False):
             return context.get_dummy_value()
         return types.void(base, offset, value), codegen
 
+    def getter(ir_type, nb_type):
+        @intrinsic
+        def get(typingctx, base, offset):
+            def codegen(context, builder, sig, args):
+                at = builder.gep(args[0], [args[1]])
+                return builder.load(builder.bitcast(at, ir_type.as_pointer()), align=1)
+            return nb_type(base, offset), codegen
+        return get
+
     inline = numba.njit(error_model="numpy", inline="always")
     g = globals()
+    g["_get_f64"], g["_get_i16"] = getter(ir.DoubleType(), types.float64), getter(ir.IntType(16), types.int16)
+    g["_get_u16"], g["_get_i8"] = getter(ir.IntType(16), types.uint16), getter(ir.IntType(8), types.int8)
     for name in ("_crs_axis", "_batch", "_constants", "_set_cell", "_node_row"):    # (again: their Python functions)
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
-    for name in ("_chain", "_block", "_nodes"):
+    for name in ("_chain", "_block", "_nodes", "_scan", "_thin_cell", "_thin", "_gather"):
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
     options = dict(nopython=True, error_model="numpy", cache=numba_cache)
     return {"stripcal_chain": numba.cfunc(sigs["stripcal_chain"], **options)(_chain_entry),
             "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry),
-            "stripcal_nodes": numba.cfunc(sigs["stripcal_nodes"], **options)(_nodes_entry)}
+            "stripcal_nodes": numba.cfunc(sigs["stripcal_nodes"], **options)(_nodes_entry),
+            "stripcal_scan": numba.cfunc(sigs["stripcal_scan"], **options)(_scan_entry),
+            "stripcal_thin": numba.cfunc(sigs["stripcal_thin"], **options)(_thin_entry),
+            "stripcal_gather": numba.cfunc(sigs["stripcal_gather"], **options)(_gather_entry)}
 
 
 def _signature(types, spec):
     """numba's C signature of an :data:`_ENTRIES` spec."""
     of = {"d": types.float64, "": types.int64, "f8": types.CPointer(types.float64),
-          "i8": types.CPointer(types.int64), "u1": types.CPointer(types.uint8)}
+          "f4": types.CPointer(types.float32), "i8": types.CPointer(types.int64), "i4": types.CPointer(types.int32),
+          "u2": types.CPointer(types.uint16), "u1": types.CPointer(types.uint8)}
     return types.void(*(of[k] for k in _kinds(spec)))
 
 
@@ -632,3 +674,197 @@ def _block_entry(t, n, xp, xs, yp, ys, zp, zs, k0, nk, cell_ok, t0, inv_h, node_
            carray(sn, (3,)), carray(m, (3, 3)), alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2,
            carray(served, (n,)), carray(out, (8,)),
            (carray(coef, (_NCOEF,)), carray(at, (BATCH,)), carray(inp, (_D + 3, BATCH)), carray(res, (5, BATCH))))
+
+
+# --- the thinned reading --------------------------------------------------------------------
+#: the record fields the thinned reading uses, by their byte offsets in :meth:`Thinning.scan` etc.
+THIN_FIELDS = ("X", "Y", "Z", "gps_time", "point_source_id", "angle")
+#: the scan angle's kinds: LAS 1.0-1.3's int8 degrees, LAS 1.4's int16 in units of :meth:`Thinning.gather`'s
+ANGLE_KINDS = {("scan_angle_rank", "int8"): 0, ("scan_angle", "int16"): 1}
+
+
+class Thinning:
+    """The compiled passes of a thinned read (io.las's ``_thinned``: the same values as its
+    numpy path) over a chunk's records in place: :meth:`scan`, :meth:`rows`, :meth:`gather`."""
+
+    def __init__(self, scan_fn, thin_fn, gather_fn):
+        self._scan, self._thin, self._gather = scan_fn, thin_fn, gather_fn
+
+    @staticmethod
+    def layout(records):
+        """(byte offsets of THIN_FIELDS as an int64 array, the scan angle's kind) of a chunk's
+        records (a contiguous laspy structured array), or None where the layout is not the
+        one the passes read."""
+        fields = records.dtype.fields or {}
+        if records.ndim != 1 or not records.flags.c_contiguous or records.size == 0:
+            return None
+        angle = [(name, ANGLE_KINDS[(name, str(fields[name][0]))]) for name in ("scan_angle", "scan_angle_rank")
+                 if name in fields and (name, str(fields[name][0])) in ANGLE_KINDS]
+        want = {"X": "int32", "Y": "int32", "Z": "int32", "gps_time": "float64", "point_source_id": "uint16"}
+        if not angle or any(name not in fields or str(fields[name][0]) != dt for name, dt in want.items()):
+            return None
+        at = np.array([fields[name][1] for name in THIN_FIELDS[:-1]] + [fields[angle[0][0]][1]], dtype=np.int64)
+        return at, angle[0][1]
+
+    def scan(self, records, at, sources):
+        """The chunk's (smallest X, largest X, smallest Y, largest Y) and (its first smallest and
+        first largest GPS time's indices, both the first NaN's where there is one: numpy's
+        argmin and argmax); each point counted into ``sources`` (int64, 65536) by its id."""
+        if sources.dtype != np.int64 or sources.size != 1 << 16 or not sources.flags.c_contiguous:
+            raise ValueError("the compiled scan needs the 65536 int64 counts of the point source ids")
+        out = np.zeros(6, dtype=np.int64)
+        self._scan(records.size, records.ctypes.data, records.dtype.itemsize, at.ctypes.data,
+                   _address(sources, np.int64, 1 << 16), out.ctypes.data)
+        return tuple(int(v) for v in out[:4]), (int(out[4]), int(out[5]))
+
+    def rows(self, records, at, scales, offsets, inv, lo, shape, cell_ok, ends):
+        """Ascending indices of the last point of each cell of io.thin's owner table (cells from
+        ``lo`` on a table of ``shape`` (nx, ny) that holds every point; with ``cell_ok``, a flat
+        mask of its cells, only of those it holds) and of the points ``ends``."""
+        n = records.size
+        nx, ny = (int(v) for v in shape)
+        owner = np.empty(nx * ny, np.int32)
+        ok = np.ascontiguousarray(cell_ok if cell_ok is not None else np.zeros(1, bool), dtype=bool).view(np.uint8)
+        if cell_ok is not None and ok.size != nx * ny:
+            raise ValueError(f"the compiled thinning's cell mask needs {nx * ny} cells, got {ok.size}")
+        rows, out = np.empty(n, np.int64), np.zeros(1, dtype=np.int64)
+        self._thin(n, records.ctypes.data, records.dtype.itemsize, at.ctypes.data, float(scales[0]),
+                   float(offsets[0]), float(scales[1]), float(offsets[1]), float(inv), float(lo[0]), float(lo[1]),
+                   ny, nx * ny, owner.ctypes.data, int(cell_ok is not None), ok.ctypes.data, int(ends[0]),
+                   int(ends[1]), rows.ctypes.data, out.ctypes.data)
+        if out[0] < 0:
+            raise ValueError("a point of the chunk falls outside the compiled thinning's table")
+        return rows[:out[0]]        # the pages beyond are never touched
+
+    def gather(self, records, at, angle, unit, rows, scales, offsets, out):
+        """The kept ``rows``' x, y, z (integer * scale + offset), gps_time, scan_angle_deg (LAS
+        1.4's integer times ``unit`` degrees) and point_source into the arrays of ``out``
+        (float64 x3, float64, float32, uint16 of len(rows))."""
+        k = rows.size
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        if k and (rows[0] < 0 or rows[-1] >= records.size):
+            raise ValueError("the compiled gather's rows are outside the chunk")
+        sc, off = np.ascontiguousarray(scales, dtype=float), np.ascontiguousarray(offsets, dtype=float)
+        _sized([sc, off], [3, 3])
+        self._gather(k, records.ctypes.data, records.dtype.itemsize, at.ctypes.data, int(angle), float(unit),
+                     rows.ctypes.data,
+                     sc.ctypes.data, off.ctypes.data, *(_address(out[key], dt, k) for key, dt in (
+                         ("x", np.float64), ("y", np.float64), ("z", np.float64), ("gps_time", np.float64),
+                         ("scan_angle_deg", np.float32), ("point_source", np.uint16))))
+
+
+def _scan(n, rec, size, at, sources, out):
+    """:meth:`Thinning.scan` of records 0 .. n - 1 (n >= 1) of ``size`` bytes from ``rec``."""
+    x0 = x1 = _get_i32(rec, at[0])
+    y0 = y1 = _get_i32(rec, at[1])
+    t0 = t1 = _get_f64(rec, at[3])
+    i0 = i1 = 0
+    nan = 0 if t0 != t0 else -1
+    for i in range(n):
+        b = i * size
+        x = _get_i32(rec, b + at[0])
+        y = _get_i32(rec, b + at[1])
+        sources[_get_u16(rec, b + at[4])] += 1
+        if x < x0:
+            x0 = x
+        if x > x1:
+            x1 = x
+        if y < y0:
+            y0 = y
+        if y > y1:
+            y1 = y
+        t = _get_f64(rec, b + at[3])
+        if t != t:
+            if nan < 0:
+                nan = i
+        else:
+            if t < t0:
+                t0 = t
+                i0 = i
+            if t > t1:
+                t1 = t
+                i1 = i
+    if nan >= 0:
+        i0 = i1 = nan
+    out[0] = x0
+    out[1] = x1
+    out[2] = y0
+    out[3] = y1
+    out[4] = i0
+    out[5] = i1
+
+
+def _thin_cell(rec, b, at, sx, ox, sy, oy, inv, lox, loy, ny):
+    """io.thin's cell of the record at byte b as numpy computes it: x = X * scale + offset,
+    floor(x * inv) - lo, the same for y, then cx * ny + cy."""
+    fx = _get_i32(rec, b + at[0]) * sx
+    fx += ox
+    fx *= inv
+    fx = np.floor(fx) - lox
+    fy = _get_i32(rec, b + at[1]) * sy
+    fy += oy
+    fy *= inv
+    fy = np.floor(fy) - loy
+    fx *= ny
+    fx += fy
+    return int(fx)
+
+
+def _thin(n, rec, size, at, sx, ox, sy, oy, inv, lox, loy, ny, owner, use_ok, cell_ok, e0, e1, rows, out):
+    """:meth:`Thinning.rows`: the last point of each cell (:func:`_thin_cell`) owns it; the
+    owners in order (of the cells cell_ok holds when use_ok) and e0, e1 into rows, how many into
+    out[0] (-1 where a cell falls outside the table). The cells are computed again in the
+    second pass rather than kept (an array of them would be memory touched first)."""
+    ncell = owner.size
+    for i in range(n):
+        k = _thin_cell(rec, i * size, at, sx, ox, sy, oy, inv, lox, loy, ny)
+        if k < 0 or k >= ncell:
+            out[0] = -1
+            return
+        owner[k] = i
+    c = 0
+    for i in range(n):
+        k = _thin_cell(rec, i * size, at, sx, ox, sy, oy, inv, lox, loy, ny)
+        if (owner[k] == i and (use_ok == 0 or cell_ok[k])) or i == e0 or i == e1:
+            rows[c] = i
+            c += 1
+    out[0] = c
+
+
+def _gather(k, rec, size, at, angle, unit, rows, scales, offsets, x, y, z, t, ang, src):
+    """:meth:`Thinning.gather`, as io.las's ``_kept_arrays`` converts: integer * scale, then +
+    offset; LAS 1.4's scan angle * unit in float64, then float32."""
+    for j in range(k):
+        b = rows[j] * size
+        v = _get_i32(rec, b + at[0]) * scales[0]
+        x[j] = v + offsets[0]
+        v = _get_i32(rec, b + at[1]) * scales[1]
+        y[j] = v + offsets[1]
+        v = _get_i32(rec, b + at[2]) * scales[2]
+        z[j] = v + offsets[2]
+        t[j] = _get_f64(rec, b + at[3])
+        src[j] = _get_u16(rec, b + at[4])
+        if angle == 1:
+            a = _get_i16(rec, b + at[5]) * unit
+            ang[j] = np.float32(a)
+        else:
+            ang[j] = np.float32(_get_i8(rec, b + at[5]))
+
+
+def _scan_entry(n, rec, size, at, sources, out):
+    """:func:`_scan` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _scan(n, rec, size, carray(at, (6,)), carray(sources, (1 << 16,)), carray(out, (6,)))
+
+
+def _thin_entry(n, rec, size, at, sx, ox, sy, oy, inv, lox, loy, ny, ncell, owner, use_ok, cell_ok, e0, e1, rows,
+                out):
+    """:func:`_thin` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _thin(n, rec, size, carray(at, (6,)), sx, ox, sy, oy, inv, lox, loy, ny, carray(owner, (ncell,)), use_ok,
+          carray(cell_ok, (ncell if use_ok else 1,)), e0, e1, carray(rows, (n,)), carray(out, (1,)))
+
+
+def _gather_entry(k, rec, size, at, angle, unit, rows, scales, offsets, x, y, z, t, ang, src):
+    """:func:`_gather` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _gather(k, rec, size, carray(at, (6,)), angle, unit, carray(rows, (k,)), carray(scales, (3,)),
+            carray(offsets, (3,)), carray(x, (k,)), carray(y, (k,)), carray(z, (k,)), carray(t, (k,)),
+            carray(ang, (k,)), carray(src, (k,)))
