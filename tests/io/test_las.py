@@ -153,6 +153,25 @@ def test_the_compiled_thinned_read_is_numpys(tmp_path, monkeypatch, name, versio
     assert "not a finite number" in refused and read("numba", [bad], 50.0, False) == refused
 
 
+def test_a_large_thinned_read_has_the_kernels_compiled_first(tmp_path, monkeypatch):
+    """A thinned read asks for the kernels with its total of points before any file is read (a
+    read of 4 M points or more compiles them once on a machine without kept code, as apply
+    does); an unthinned one does not."""
+    from plugin.core.compiled import kernel
+    from plugin.core.io import las as lasio
+    from plugin.core.io.thin import GridThinner
+
+    paths = [tmp_path / "a.las", tmp_path / "b.las"]
+    for k, path in enumerate(paths):
+        write(path, seed=k)
+    asked = []
+    monkeypatch.setattr(kernel, "prepare", lambda kind, total, progress=None: asked.append((kind, total)))
+    read_strips(paths)
+    assert asked == []
+    read_strips(paths, thin=GridThinner(5.0))
+    assert asked == [(lasio.THIN_KERNEL, 2 * N)]
+
+
 def test_adding_rows_is_a_union():
     from plugin.core.io.las import _with_rows
 

@@ -52,13 +52,14 @@ def choose(kernel, n_points):
 
 
 def prepare(kernel, total_points, progress=None):
-    """Before a run correcting ``total_points`` in all: with ``kernel`` "auto", compile the chain
-    now (once per machine) where the run is large enough for it and no machine code is kept, so
-    that every file of the run (and every worker) loads it; ``progress`` is told."""
+    """Before a run correcting (or reading thinned) ``total_points`` in all: with ``kernel``
+    "auto", compile the kernels now (once per machine) where the run is large enough for them
+    and no machine code is kept, so that every file of the run (and every worker) loads them;
+    ``progress`` is told."""
     if kernel != "auto" or total_points < COMPILE_MIN_POINTS or not _installed() or _kept():
         return
     if progress is not None:
-        progress.info("compiling the point correction's kernel (once on this machine, about 10 s)")
+        progress.info("compiling StripCal's point kernels (once on this machine, about 10 s)")
     _load()
 
 

@@ -968,6 +968,10 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
                               f"{crs_name(crs_wkt)}")
     use = _backend(backend)
     names = unique_names(paths)
+    if thin is not None and thin.cell_m > 0:
+        from ..compiled import kernel
+
+        kernel.prepare(THIN_KERNEL, sum(i.point_count for i in infos), progress)   # large reads compile first
 
     def job(info, name):
         def run(sub):
