@@ -1,6 +1,7 @@
 """The local model's per-point chain compiled (optional): the same formulas as
-:func:`~.localmodel._shift`, over batches of points in the vector registers; and the reading's
-grid thinning (:mod:`..io.thin`), numpy's operations in numpy's order. numba compiles them
+:func:`~..correction.localmodel._shift`, over batches of points in the vector registers; and the
+thinned read's passes (io.las's ``_thinned``, :mod:`..io.thin`'s cells), numpy's operations in
+numpy's order. numba compiles them
 once per machine (C signatures, nothing allocated or raised inside); the machine code is kept
 beside this file and later processes load it without numba (objcode.py; on Linux x86-64 without
 LLVM, elfload.py)."""
@@ -91,8 +92,8 @@ def loader():
     return _loaded.get("loader")
 
 
-#: the C entry points' arguments, in order: "name:kind" with kind f8, i8 or u1 the address of
-#: such an array, d a float64; a bare name an int64
+#: the C entry points' arguments, in order: "name:kind" with kind f8, f4, i8, i4, u2 or u1 the
+#: address of such an array, d a float64; a bare name an int64
 _ENTRIES = {
     "stripcal_chain": "jj:i8 frac:f8 n nnode nrow table:f8 diff:f8 ok:u1 ints0:i8 ints1:i8 ints2:i8 rows:i8 nints "
                       "base:f8 scales:f8 w1:f8 w2:f8 so:f8 sn:f8 m:f8 alpha:d beta:d cos:d sin:d moves max_r2:d "
