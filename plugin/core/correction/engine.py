@@ -11,11 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled.kernel import choose as choose_kernel
 from ..errors import Cancelled, LasError, OutputError, TrajectoryError
 from ..io.staging import finish_partial, partial_path, wrap_os_error
 from ..progress import ensure
 from .exact import exact_ints
-from ..compiled.kernel import choose as choose_kernel
 from .localmodel import Change, LocalModel
 from .rawlas import _RawChunk, _RawLas, _RecordingFile
 

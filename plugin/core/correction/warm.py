@@ -2,9 +2,9 @@
 each worker's first file would load (laspy with its LAZ and GeoTIFF parts, osr for the CRS, the
 correction's modules, the kept machine code), loaded once for all the workers."""
 
+from ..compiled import kernel
 from ..geo import crs  # noqa: F401
 from ..io.las import load_reader
-from ..compiled import kernel
 from . import engine, localmodel, windows  # noqa: F401
 
 load_reader()           # laspy with its LAZ and GeoTIFF parts, GDAL's osr
