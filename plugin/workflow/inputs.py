@@ -22,11 +22,29 @@ def require(cfg, *keys):
             raise ConfigError(k, f"missing: give {flag} (or '{k}' in the --config file)")
 
 
-def sha256(path, limit=None):
+#: bytes read (and hashed) at a time by :func:`sha256`
+HASH_BLOCK = 4 << 20
+
+
+def sha256(path, progress=None):
+    """The SHA-256 (hex) of a file, read HASH_BLOCK bytes at a time into one buffer (hashlib
+    lets other threads run while it hashes them); ``progress`` told and asked to cancel as it
+    goes (a real flight's inputs are tens of GB)."""
+    progress = ensure(progress)
+    size = max(os.path.getsize(path), 1)
     h = hashlib.sha256()
+    buf = bytearray(HASH_BLOCK)
+    view = memoryview(buf)
+    done = 0
     with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
+        while True:
+            k = fh.readinto(buf)
+            if not k:
+                break
+            h.update(view[:k])
+            done += k
+            progress.update(done / size)
+            progress.check()
     return h.hexdigest()
 
 
@@ -51,12 +69,15 @@ def input_files(cfg):
     return files
 
 
-def describe_inputs(paths):
-    out = []
-    for p in paths:
-        if os.path.isfile(p):
-            out.append({"path": os.path.abspath(p), "size": os.path.getsize(p), "sha256": sha256(p)})
-    return out
+def describe_inputs(paths, progress=None):
+    """[{path, size, sha256}] of the input files there are (the report's provenance), hashed on
+    threads (files of a flight in parallel), with progress and cancel."""
+    from ..core.progress import threaded
+
+    files = [p for p in paths if os.path.isfile(p)]
+    sums = threaded([lambda sub, p=p: sha256(p, sub) for p in files], progress,
+                    weights=[os.path.getsize(p) for p in files], message="checksums of the inputs")
+    return [{"path": os.path.abspath(p), "size": os.path.getsize(p), "sha256": h} for p, h in zip(files, sums)]
 
 
 def read_strips(cfg, paths=None, progress=None, points=True, crs=None, thin=None, near_others=None):
@@ -139,7 +160,7 @@ def load_inputs(cfg, progress=None, need_trajectory=True, points=True, describe=
     if describe:
         progress.update(0.9, "checksums of the inputs")
         t = time.perf_counter()
-        files = describe_inputs(input_files(cfg))
+        files = describe_inputs(input_files(cfg), progress.sub(0.9, 1.0))
         timings["checksums_s"] = time.perf_counter() - t
     progress.update(1.0, f"read {len(strips)} strips")
     return Inputs(strips=strips, trajectory=traj, crs=crs, sensor=sensor_from_config(cfg),
