@@ -75,9 +75,10 @@ def describe_inputs(paths, progress=None):
     from ..core.progress import threaded
 
     files = [p for p in paths if os.path.isfile(p)]
-    sums = threaded([lambda sub, p=p: sha256(p, sub) for p in files], progress,
-                    weights=[os.path.getsize(p) for p in files], message="checksums of the inputs")
-    return [{"path": os.path.abspath(p), "size": os.path.getsize(p), "sha256": h} for p, h in zip(files, sums)]
+    sizes = [os.path.getsize(p) for p in files]
+    sums = threaded([lambda sub, p=p: sha256(p, sub) for p in files], progress, weights=sizes,
+                    message="checksums of the inputs")
+    return [{"path": os.path.abspath(p), "size": n, "sha256": h} for p, n, h in zip(files, sizes, sums)]
 
 
 def read_strips(cfg, paths=None, progress=None, points=True, crs=None, thin=None, near_others=None):

@@ -712,8 +712,6 @@ class Thinning:
         """The chunk's (smallest X, largest X, smallest Y, largest Y) and (its first smallest and
         first largest GPS time's indices, both the first NaN's where there is one: numpy's
         argmin and argmax); each point counted into ``sources`` (int64, 65536) by its id."""
-        if sources.dtype != np.int64 or sources.size != 1 << 16 or not sources.flags.c_contiguous:
-            raise ValueError("the compiled scan needs the 65536 int64 counts of the point source ids")
         out = np.zeros(6, dtype=np.int64)
         self._scan(records.size, records.ctypes.data, records.dtype.itemsize, at.ctypes.data,
                    _address(sources, np.int64, 1 << 16), out.ctypes.data)
