@@ -243,6 +243,34 @@ def test_the_compiled_block_pass_writes_the_numpy_bytes(tmp_path):
     assert sha256(outs["numpy"]) == sha256(outs["numba"])
 
 
+@pytest.mark.parametrize("attitude", [False, True], ids=["position", "position-and-attitude"])
+def test_the_block_pass_with_a_constant_correction_writes_the_numpy_bytes(tmp_path, monkeypatch, attitude):
+    """A one-knot (constant) trajectory correction goes through the block pass too: its node rows
+    L are not zero (the pass interpolates every row there, not the 12 of an uncorrected table),
+    and with an attitude correction the table has 24 rows: the numpy chain's bytes either way."""
+    pytest.importorskip("numba")
+    src, traj = _dense_case(tmp_path)
+    att = np.radians([[0.004, -0.003, 0.006]]) if attitude else np.zeros((1, 3))
+    corr = TrajectoryCorrection(np.array([1000.75]), np.array([[0.05, -0.03, 0.02]]), att)  # mid-line
+    served = []
+    real = L.LocalModel.apply_block
+
+    def counted(self, *args):
+        out = real(self, *args)
+        served.append(out is not None and bool(out[0].any()))
+        return out
+
+    monkeypatch.setattr(L.LocalModel, "apply_block", counted)
+    outs = {}
+    for name in ("numpy", "numba"):
+        outs[name] = tmp_path / f"{name}.las"
+        res = correct_strip(src, outs[name], traj.interpolate, week_seconds, APRIORI, TRUE, CRS,
+                            corrections=corr, frame=FRAME, kernel=name)
+        assert res["n_changed"] > 50000
+    assert any(served)          # the compiled pass served points
+    assert sha256(outs["numpy"]) == sha256(outs["numba"])
+
+
 def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
     from plugin.core.compiled import kernel
 

@@ -521,14 +521,31 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
     + node_count[k] of the node-major tables from the cell's start), then the chain over BATCH
     points of one cell at a time (:func:`_batch`). served[p] says which; out[0] the sum of
     squared shifts, out[1] the largest, out[2:8] the served points' integer mins and maxs (the
-    others are left to the exact chain). scratch: as :func:`_chain`'s."""
+    others are left to the exact chain). scratch: as :func:`_chain`'s.
+
+    A table of :data:`_NODE_ROWS` whose L rows are all zero (no trajectory correction) has
+    only its other 12 rows interpolated (the L rows of the batch stay zero: the same sums);
+    the served points' sums, largest and bounds are kept in registers until the end."""
     coef, at, inp, res = scratch
     nrow = table.shape[1]
     inv_cell = 1.0 / 0.25
     _constants(coef, so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)
+    l_zero = nrow == _NODE_ROWS
+    for g in range(table.shape[0]):
+        if not l_zero:
+            break
+        for c in range(9, 12):
+            if table[g, c] != 0.0 or diff[g, c] != 0.0:
+                l_zero = False
+    if l_zero:
+        for c in range(9, 12):
+            for b in range(BATCH):
+                inp[c, b] = 0.0
     n = t.size
     p = 0
     kc_prev = -1
+    sum2, max2 = out[0], out[1]
+    lo0, lo1, lo2, hi0, hi1, hi2 = out[2], out[3], out[4], out[5], out[6], out[7]
     while p < n:
         nb = 0      # the next points served, all of one cell kc: their node rows and CRS offsets
         kc = -1
@@ -545,8 +562,22 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
                         kc = k
                         g = node_start[k] + j
                         w = u - j
-                        for c in range(nrow):
-                            inp[c, nb] = table[g, c] + w * diff[g, c]
+                        if l_zero:      # (the rows spelt out: a loop of constant length, unrolled)
+                            inp[0, nb] = table[g, 0] + w * diff[g, 0]
+                            inp[1, nb] = table[g, 1] + w * diff[g, 1]
+                            inp[2, nb] = table[g, 2] + w * diff[g, 2]
+                            inp[3, nb] = table[g, 3] + w * diff[g, 3]
+                            inp[4, nb] = table[g, 4] + w * diff[g, 4]
+                            inp[5, nb] = table[g, 5] + w * diff[g, 5]
+                            inp[6, nb] = table[g, 6] + w * diff[g, 6]
+                            inp[7, nb] = table[g, 7] + w * diff[g, 7]
+                            inp[8, nb] = table[g, 8] + w * diff[g, 8]
+                            inp[12, nb] = table[g, 12] + w * diff[g, 12]
+                            inp[13, nb] = table[g, 13] + w * diff[g, 13]
+                            inp[14, nb] = table[g, 14] + w * diff[g, 14]
+                        else:
+                            for c in range(nrow):
+                                inp[c, nb] = table[g, c] + w * diff[g, c]
                         inp[_D, nb] = _get_i32(xyz[0], p * strides[0]) * scales[0] + base[k, 0]
                         inp[_D + 1, nb] = _get_i32(xyz[1], p * strides[1]) * scales[1] + base[k, 1]
                         inp[_D + 2, nb] = _get_i32(xyz[2], p * strides[2]) * scales[2] + base[k, 2]
@@ -574,21 +605,23 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
             _set_i32(xyz[2], i * strides[2], nz)
             served[i] = 1
             q2 = res[3, b]
-            out[0] += q2
-            if q2 > out[1]:
-                out[1] = q2
-            if nx < out[2]:
-                out[2] = nx
-            if ny < out[3]:
-                out[3] = ny
-            if nz < out[4]:
-                out[4] = nz
-            if nx > out[5]:
-                out[5] = nx
-            if ny > out[6]:
-                out[6] = ny
-            if nz > out[7]:
-                out[7] = nz
+            sum2 += q2
+            if q2 > max2:
+                max2 = q2
+            if nx < lo0:
+                lo0 = nx
+            if ny < lo1:
+                lo1 = ny
+            if nz < lo2:
+                lo2 = nz
+            if nx > hi0:
+                hi0 = nx
+            if ny > hi1:
+                hi1 = ny
+            if nz > hi2:
+                hi2 = nz
+    out[0], out[1] = sum2, max2
+    out[2], out[3], out[4], out[5], out[6], out[7] = lo0, lo1, lo2, hi0, hi1, hi2
 
 
 #: the rows of a node table without a trajectory correction: Q_o (9), L (3, zero), X - x0 (3)
