@@ -30,6 +30,7 @@ from tests.correction.conftest import (
     georef,
     make_las,
     observe,
+    rough_flight,
     week_seconds,
 )
 
@@ -432,3 +433,25 @@ def test_the_time_check_counts_every_kind_of_bad_time_over_the_chunks():
     clean.check("x.las")
     with pytest.raises(LasError, match=r"3 of 1,000 points .* \(1 NaN, 2 infinite; the first is point 150\)"):
         check.check("x.las")
+    # the blocks count on the pool's threads, in any order, from their first point's index;
+    # their week seconds (finite where the times are) give the quick sum
+    blocks = _TimeCheck()
+    for a in (700, 100, 0, 400):
+        part = t[a:a + 300] if a else t[:100]
+        blocks.count(part, a, np.asarray(part) - 5.0)
+    assert (blocks.seen, blocks.bad, blocks.nan, blocks.first) == (1000, 3, 1, 150)
+
+
+def test_the_blocks_count_bad_times_with_their_index_in_the_file(tmp_path):
+    """NaN and infinite GPS times in several chunks, computed on two threads: the file is refused
+    with the count of each kind and the index of the first in the file (not in its chunk)."""
+    rng = np.random.default_rng(8)
+    traj, t, _truth, xyz = rough_flight(rng, n=5000)
+    t = t.copy()
+    t[[1234, 3100]], t[[2222, 4800]] = np.nan, np.inf
+    src = tmp_path / "bad_times.las"
+    make_las(src, xyz, t, rng)
+    with pytest.raises(LasError, match=r"4 of 5,000 points .* \(2 NaN, 2 infinite; the first is point 1,234\)"):
+        correct_strip(src, tmp_path / "out.las", traj.interpolate, week_seconds, APRIORI_X, NEW_X, CRS, threads=2,
+                      chunk_size=1000)
+    assert not (tmp_path / "out.las").exists()

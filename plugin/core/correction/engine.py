@@ -92,26 +92,35 @@ class _Writeback:
 
 
 class _TimeCheck:
-    """GPS times that are not finite numbers, counted over the chunks as they are read (the
-    file is refused at its end, as reading refuses it: the points cannot meet the trajectory)."""
+    """GPS times that are not finite numbers, counted over the chunks as they are read, or over
+    the blocks as they are computed (on the pool's threads: a block gives the index of its first
+    point in the file; the week seconds it computes anyway are summed, contiguous, and only a
+    block whose sum is not finite reads its times again). The file is refused at its end, as
+    reading refuses it: the points cannot meet the trajectory."""
 
     def __init__(self):
         self.seen = self.bad = self.nan = 0
         self.first = None
+        self._lock = threading.Lock()
 
-    def count(self, gps_time):
+    def count(self, gps_time, start=None, week_seconds=None):
+        """Count ``gps_time`` (the file's times from point ``start``; None: right after the
+        points counted so far). ``week_seconds``: their conversion, finite where they are."""
         t = np.asarray(gps_time)
-        if t.size and np.isfinite(t.sum()):   # a NaN or an infinity shows in the sum (one pass)
-            self.seen += t.size
+        quick = t if week_seconds is None else week_seconds
+        if t.size and np.isfinite(quick.sum()):   # a NaN or an infinity shows in the sum (one pass)
+            with self._lock:
+                self.seen += t.size
             return
         bad = ~np.isfinite(t)
         k = int(np.count_nonzero(bad))
-        if k:
-            if self.first is None:
-                self.first = self.seen + int(np.argmax(bad))
-            self.bad += k
-            self.nan += int(np.count_nonzero(np.isnan(t)))
-        self.seen += t.size
+        with self._lock:
+            if k:
+                first = (self.seen if start is None else start) + int(np.argmax(bad))
+                self.first = first if self.first is None else min(self.first, first)
+                self.bad += k
+                self.nan += int(np.count_nonzero(np.isnan(t)))
+            self.seen += t.size
 
     def check(self, path):
         if self.bad:
@@ -210,12 +219,17 @@ def _centred_offsets(header):
     return offsets + steps * scales
 
 
-def _correct_block(sel, arr, group, ctx):
+def _correct_block(sel, arr, group, ctx, times=None, start=0):
     """Correct the points ``sel`` (a slice or indices) of the chunk record ``arr`` in place:
     sorted by time (when they are not), through the local model where it serves them (the
     default method), the others (and every point with the exact method) through the exact
-    chain. _Overflow when a corrected coordinate leaves int32."""
-    t = np.asarray(ctx.to_week_seconds(np.asarray(arr["gps_time"][sel], dtype=float)), dtype=float)
+    chain. _Overflow when a corrected coordinate leaves int32. ``times``: a _TimeCheck that
+    counts the block's GPS times (a slice: the chunk's first point is point ``start`` of the
+    file)."""
+    raw = np.asarray(arr["gps_time"][sel], dtype=float)
+    t = np.asarray(ctx.to_week_seconds(raw), dtype=float)
+    if times is not None:
+        times.count(raw, start + sel.start, t)
     n = t.size
     empty = BlockResult(0, 0.0, 0.0, np.full(3, INT32_MAX, dtype=np.int64), np.full(3, INT32_MIN, dtype=np.int64))
     if n == 0:
@@ -304,13 +318,15 @@ def _compiled_block(sel, arr, t, group, model, ctx):
     return BlockResult(n_chg, float(sum_sq), float(np.sqrt(max_sq)), lo, hi)
 
 
-def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
+def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None, start=0):
     """Start correcting one chunk in place: its integers move to the output offsets, then its
     blocks of BLOCK points are computed on ``pool``'s threads (without a pool: here, now;
     ``inline_first``: the first block here, so that lazily built interpolants are built
     once). Returns finish(each=None) -> (n_selected, n_changed, sum of squared shifts, largest
     shift), which waits for the blocks and calls each(selection, BlockResult) for every block
-    in order as soon as it is done."""
+    in order as soon as it is done. ``times``: the blocks count their GPS times into this
+    _TimeCheck (they must then hold every point: one group of all; the chunk starts at point
+    ``start`` of the file)."""
     arr = chunk.array
     n = len(chunk)
     steps = np.round((ctx.in_off - ctx.out_off) / ctx.scales).astype(np.int64)
@@ -340,8 +356,11 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False):
             sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
         jobs += [(sel, group) for sel in sels]
 
+    if times is not None and not (len(groups) == 1 and groups[0].key is None):
+        raise ValueError("the blocks count the GPS times only where they hold every point")
+
     def run(job):
-        return _correct_block(job[0], arr, job[1], ctx)
+        return _correct_block(job[0], arr, job[1], ctx, times, start)
 
     k = len(jobs) if pool is None else int(inline_first)
     done = [run(j) for j in jobs[:k]]
@@ -561,6 +580,10 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
             pool = ThreadPoolExecutor(threads) if threads > 1 else None
             pending = None
             times = _TimeCheck()
+            # the blocks count the GPS times where they hold every point (on the pool's threads,
+            # from the week seconds they compute: a strided pass less here)
+            in_blocks = len(groups) == 1 and groups[0].key is None
+            read = 0
             try:
                 # chunk k is computed on the pool while chunk k - 1 is written and k + 1 read
                 while True:
@@ -574,12 +597,15 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                                        f"({exc})") from exc
                     started = None
                     if chunk is not None and len(chunk):
-                        times.count(chunk.array["gps_time"])
+                        if not in_blocks:
+                            times.count(chunk.array["gps_time"])
                         # without a model the first block builds the trajectory's interpolants
                         # here (with one, the chunk's cells built them)
                         started = (chunk, _correct_chunk(chunk, groups, ctx, pool,
                                                          inline_first=pending is None and done == 0
-                                                         and models is None))
+                                                         and models is None,
+                                                         times=times if in_blocks else None, start=read))
+                        read += len(chunk)
                     if pending is not None:
                         s, c, s2, sm = pending[1](_block_writer(writer, pending[0], flusher, raw, out_path)
                                                   if streamed else None)
