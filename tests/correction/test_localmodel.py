@@ -271,6 +271,41 @@ def test_the_block_pass_with_a_constant_correction_writes_the_numpy_bytes(tmp_pa
     assert sha256(outs["numpy"]) == sha256(outs["numba"])
 
 
+def test_the_compiled_cell_scan_counts_as_numpy():
+    """The block pass's scan of a block's cells: numpy's floor of t / CELL_S over the finite times,
+    the points of each cell from the first to the last; None without a finite time or over more
+    than CELL_SPAN cells (NaN and infinities left out, negative times floored down)."""
+    pytest.importorskip("numba")
+    from plugin.core.compiled import kernel
+
+    block = kernel.shift_points()[1]
+    rng = np.random.default_rng(41)
+
+    def numpy_cells(t):
+        fin = t[np.isfinite(t)]
+        if not fin.size:
+            return None
+        ks = np.floor(fin * (1.0 / L.CELL_S)).astype(np.int64)
+        if ks.max() - ks.min() > kernel.CELL_SPAN:
+            return None
+        return int(ks.min()), np.bincount(ks - ks.min())
+
+    cases = [rng.uniform(1000.0, 1000.0 + 16.0, 5000),             # 64 cells and a bit: either way
+             rng.uniform(1000.0, 1010.0, 5000), rng.uniform(-3.0, 2.0, 700),
+             np.array([np.nan, np.inf, -np.inf]), np.array([]), np.array([5.0, np.nan, 5.2, -np.inf, 20.9])]
+    cases[1][::17] = np.nan
+    cases[1][5] = np.inf
+    cases.append(np.array([3.0, 3.0 + kernel.CELL_SPAN * L.CELL_S]))     # exactly CELL_SPAN apart
+    cases.append(np.array([3.0, 3.0 + (kernel.CELL_SPAN + 1) * L.CELL_S]))
+    cases.append(np.array([3.0 + kernel.CELL_SPAN * L.CELL_S, 3.0 - kernel.CELL_SPAN * L.CELL_S]))  # wide of the first
+    for t in cases:
+        got, want = block.cells(t), numpy_cells(t)
+        if want is None:
+            assert got is None
+        else:
+            assert got[0] == want[0] and np.array_equal(got[1], want[1]), t
+
+
 def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
     from plugin.core.compiled import kernel
 

@@ -103,6 +103,7 @@ _ENTRIES = {
                       "beta:d cos:d sin:d moves max_r2:d served:u1 out:f8 coef:f8 at:i8 inp:f8 res:f8",
     "stripcal_nodes": "n pos:f8 att:f8 okin:u1 x0:f8 lat0:d lon0:d grad:f8 r_o:f8 table:f8 diff:f8 okout:u1 "
                       "prev:f8",
+    "stripcal_cells": "t:f8 n counts:i8 out:i8",
     "stripcal_scan": "n rec:u1 size at:i8 sources:i8 out:i8",
     "stripcal_thin": "n rec:u1 size at:i8 sx:d ox:d sy:d oy:d inv:d lox:d loy:d ny ncell owner:i4 use_ok "
                      "cell_ok:u1 e0 e1 rows:i8 out:i8",
@@ -141,7 +142,7 @@ def _functions(addresses):
 def callers(addresses):
     """(run chain, whole-block chain, node table) callers of the C entry points at ``addresses``."""
     fns = _functions(addresses)
-    return (_chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"]),
+    return (_chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"], fns["stripcal_cells"]),
             _nodes_caller(fns["stripcal_nodes"]))
 
 
@@ -271,13 +272,14 @@ def _compile(numba_cache=False):
     for name in ("_crs_axis", "_batch", "_constants", "_set_cell", "_node_row"):    # (again: their Python functions)
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
-    for name in ("_chain", "_block", "_nodes", "_scan", "_thin_cell", "_thin", "_gather"):
+    for name in ("_chain", "_block", "_cells", "_nodes", "_scan", "_thin_cell", "_thin", "_gather"):
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
     options = dict(nopython=True, error_model="numpy", cache=numba_cache)
     return {"stripcal_chain": numba.cfunc(sigs["stripcal_chain"], **options)(_chain_entry),
             "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry),
             "stripcal_nodes": numba.cfunc(sigs["stripcal_nodes"], **options)(_nodes_entry),
+            "stripcal_cells": numba.cfunc(sigs["stripcal_cells"], **options)(_cells_entry),
             "stripcal_scan": numba.cfunc(sigs["stripcal_scan"], **options)(_scan_entry),
             "stripcal_thin": numba.cfunc(sigs["stripcal_thin"], **options)(_thin_entry),
             "stripcal_gather": numba.cfunc(sigs["stripcal_gather"], **options)(_gather_entry)}
@@ -329,7 +331,20 @@ def _chain_caller(fn):
     return chain
 
 
-def _block_caller(fn):
+def _block_caller(fn, cells_fn=None):
+    def cells(t):
+        """The cells k = floor(t / CELL_S) of the block's finite times ``t``: (the first, the
+        number of points in each up to the last (int64)), or None where no time is finite or
+        they span more than CELL_SPAN cells."""
+        t = np.ascontiguousarray(t, dtype=float)
+        counts = np.zeros(2 * CELL_SPAN + 1, dtype=np.int64)
+        out = np.zeros(5, dtype=np.int64)
+        cells_fn(t.ctypes.data, t.size, counts.ctypes.data, out.ctypes.data)
+        first, lo, hi, n_finite, wide = (int(v) for v in out)
+        if not n_finite or wide or hi - lo > CELL_SPAN:
+            return None
+        return lo, counts[lo - first + CELL_SPAN:hi - first + CELL_SPAN + 1]
+
     def block(t, xs, ys, zs, k0, cell_ok, t0, inv_h, node_start, node_count, base, w1, w2, table, diff, ok, scales,
               so, sn, m, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2, served, out):
         t = np.ascontiguousarray(t, dtype=float)
@@ -356,6 +371,7 @@ def _block_caller(fn):
            nodes[0].shape[0], nodes[0].shape[1], *(v.ctypes.data for v in nodes), *(v.ctypes.data for v in inputs),
            float(alpha), float(beta), float(cos_dth), float(sin_dth), int(bool(moves_attitude)), float(max_r2),
            _address(served, np.bool_, n), _address(out, np.float64, 8), *(v.ctypes.data for v in scratch))
+    block.cells = cells
     return block
 
 
@@ -624,6 +640,41 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
     out[2], out[3], out[4], out[5], out[6], out[7] = lo0, lo1, lo2, hi0, hi1, hi2
 
 
+#: the most cells of CELL_S (localmodel's) a block's times may span beyond its first's for the
+#: block pass (more: its points go the other way)
+CELL_SPAN = 64
+
+
+def _cells(t, counts, out):
+    """One pass over a block's times ``t``: per cell k = floor(t_p / CELL_S) of a finite time, the
+    points in it, counts[k - k_first + CELL_SPAN] (k_first the first finite time's); out: k_first,
+    the smallest and largest k, the number of finite times, 1 where a k lies more than
+    CELL_SPAN from k_first (numpy's floor, then its cast to int64)."""
+    for i in range(counts.size):
+        counts[i] = 0
+    inv_cell = 1.0 / 0.25
+    first = lo = hi = 0
+    n_finite = wide = 0
+    for p in range(t.size):
+        tp = t[p]
+        if tp - tp != 0.0:      # NaN or an infinity
+            continue
+        k = int(np.floor(tp * inv_cell))
+        if n_finite == 0:
+            first = lo = hi = k
+        n_finite += 1
+        if k < lo:
+            lo = k
+        if k > hi:
+            hi = k
+        j = k - first + CELL_SPAN
+        if j < 0 or j >= counts.size:
+            wide = 1
+        else:
+            counts[j] += 1
+    out[0], out[1], out[2], out[3], out[4] = first, lo, hi, n_finite, wide
+
+
 #: the rows of a node table without a trajectory correction: Q_o (9), L (3, zero), X - x0 (3)
 _NODE_ROWS = 15
 
@@ -689,6 +740,11 @@ def _chain_entry(jj, frac, n, nnode, nrow, table, diff, ok, ints0, ints1, ints2,
            carray(w2, (1, 3, 18)), carray(so, (3,)), carray(sn, (3,)), carray(m, (3, 3)), alpha, beta, cos_dth,
            sin_dth, moves_attitude, max_r2, carray(served, (nints,)), carray(sq, (nints,)),
            (carray(coef, (_NCOEF,)), carray(at, (BATCH,)), carray(inp, (_D + 3, BATCH)), carray(res, (5, BATCH))))
+
+
+def _cells_entry(t, n, counts, out):
+    """:func:`_cells` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _cells(carray(t, (n,)), carray(counts, (2 * CELL_SPAN + 1,)), carray(out, (5,)))
 
 
 def _nodes_entry(n, pos, att, okin, x0, lat0, lon0, grad, r_o, table, diff, okout, prev):

@@ -295,6 +295,8 @@ def _compiled_block(sel, arr, t, group, model, ctx):
         return None
     served, sum_sq, max_sq, lo, hi = done
     n_chg = int(np.count_nonzero(served))
+    if n_chg == t.size:     # every point served: none left to the exact chain, bounds all known
+        return BlockResult(n_chg, float(sum_sq), float(np.sqrt(max_sq)), lo.astype(np.int64), hi.astype(np.int64))
     lo, hi = np.where(np.isfinite(lo), lo, INT32_MAX).astype(np.int64), np.where(np.isfinite(hi), hi, INT32_MIN).astype(np.int64)
     rest = np.flatnonzero(~served & np.isfinite(t))
     if rest.size:

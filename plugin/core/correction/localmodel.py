@@ -316,14 +316,10 @@ class LocalModel:
         ch = self.change
         if self._block is None or (ch.correction is not None and ch.correction.knots.size > 1):
             return None
-        fin = t[np.isfinite(t)]
-        if not fin.size:
+        scan = self._block.cells(t)     # one compiled pass: the cells' points
+        if scan is None:
             return None
-        ks = np.floor(fin * (1.0 / CELL_S)).astype(np.int64)
-        k0, k1 = int(ks.min()), int(ks.max())
-        if k1 - k0 > 64:
-            return None
-        counts = np.bincount(ks - k0, minlength=k1 - k0 + 1)
+        k0, counts = scan
         nk = counts.size
         cell_ok = np.zeros(nk, dtype=bool)
         t0, inv_h = np.zeros(nk), np.ones(nk)
