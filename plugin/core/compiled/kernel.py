@@ -140,7 +140,8 @@ def _functions(addresses):
 
 
 def callers(addresses):
-    """(run chain, whole-block chain, node table) callers of the C entry points at ``addresses``."""
+    """(run chain, whole-block chain (its ``cells`` the scan of a block's cells), node table)
+    callers of the C entry points at ``addresses``."""
     fns = _functions(addresses)
     return (_chain_caller(fns["stripcal_chain"]), _block_caller(fns["stripcal_block"], fns["stripcal_cells"]),
             _nodes_caller(fns["stripcal_nodes"]))
@@ -331,7 +332,7 @@ def _chain_caller(fn):
     return chain
 
 
-def _block_caller(fn, cells_fn=None):
+def _block_caller(fn, cells_fn):
     def cells(t):
         """The cells k = floor(t / CELL_S) of the block's finite times ``t``: (the first, the
         number of points in each up to the last (int64)), or None where no time is finite or
@@ -547,12 +548,12 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
     inv_cell = 1.0 / 0.25
     _constants(coef, so, sn, m, scales, alpha, beta, cos_dth, sin_dth, moves_attitude, max_r2)
     l_zero = nrow == _NODE_ROWS
-    for g in range(table.shape[0]):
-        if not l_zero:
-            break
+    g = 0
+    while l_zero and g < table.shape[0]:
         for c in range(9, 12):
             if table[g, c] != 0.0 or diff[g, c] != 0.0:
                 l_zero = False
+        g += 1
     if l_zero:
         for c in range(9, 12):
             for b in range(BATCH):

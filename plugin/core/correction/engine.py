@@ -329,6 +329,8 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None
     in order as soon as it is done. ``times``: the blocks count their GPS times into this
     _TimeCheck (they must then hold every point: one group of all; the chunk starts at point
     ``start`` of the file)."""
+    if times is not None and not (len(groups) == 1 and groups[0].key is None):
+        raise ValueError("the blocks count the GPS times only where they hold every point")
     arr = chunk.array
     n = len(chunk)
     steps = np.round((ctx.in_off - ctx.out_off) / ctx.scales).astype(np.int64)
@@ -357,9 +359,6 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None
             n_sel += idx.size
             sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
         jobs += [(sel, group) for sel in sels]
-
-    if times is not None and not (len(groups) == 1 and groups[0].key is None):
-        raise ValueError("the blocks count the GPS times only where they hold every point")
 
     def run(job):
         return _correct_block(job[0], arr, job[1], ctx, times, start)
