@@ -579,19 +579,11 @@ def _block(t, xyz, strides, k0, cell_ok, t0, inv_h, node_start, node_count, base
                         kc = k
                         g = node_start[k] + j
                         w = u - j
-                        if l_zero:      # (the rows spelt out: a loop of constant length, unrolled)
-                            inp[0, nb] = table[g, 0] + w * diff[g, 0]
-                            inp[1, nb] = table[g, 1] + w * diff[g, 1]
-                            inp[2, nb] = table[g, 2] + w * diff[g, 2]
-                            inp[3, nb] = table[g, 3] + w * diff[g, 3]
-                            inp[4, nb] = table[g, 4] + w * diff[g, 4]
-                            inp[5, nb] = table[g, 5] + w * diff[g, 5]
-                            inp[6, nb] = table[g, 6] + w * diff[g, 6]
-                            inp[7, nb] = table[g, 7] + w * diff[g, 7]
-                            inp[8, nb] = table[g, 8] + w * diff[g, 8]
-                            inp[12, nb] = table[g, 12] + w * diff[g, 12]
-                            inp[13, nb] = table[g, 13] + w * diff[g, 13]
-                            inp[14, nb] = table[g, 14] + w * diff[g, 14]
+                        if l_zero:      # rows 0-8 and 12-14: loops of constant length, unrolled
+                            for c in range(9):
+                                inp[c, nb] = table[g, c] + w * diff[g, c]
+                            for c in range(12, 15):
+                                inp[c, nb] = table[g, c] + w * diff[g, c]
                         else:
                             for c in range(nrow):
                                 inp[c, nb] = table[g, c] + w * diff[g, c]
