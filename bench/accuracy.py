@@ -513,15 +513,30 @@ def markdown(doc):
     cc = s["constant_comparison"]
     if cc:
         lines += ["", "| Constant trajectory errors only | Seeds | StripCal RMS error | Point-to-plane RMS error "
-                  "| StripCal max | Point-to-plane max | StripCal no worse |", "|---|---|---|---|---|---|---|"]
+                  "| StripCal max | Point-to-plane max | StripCal no worse | Squared errors, StripCal less "
+                  "point-to-plane: mean +- its standard error over the seeds |", "|---|---|---|---|---|---|---|---|"]
         for kind, table in cc.items():
             for p, c in table.items():
                 u = _unit(p)
                 lines.append(f"| {p}, {COMPARISONS[kind]} | {c['n']} | {_f(c['stripcal_rms'])} {u} | "
                              f"{_f(c['reference_rms'])} {u} | {_f(c['stripcal_max'])} {u} | {_f(c['reference_max'])} {u} | "
-                             f"{_yes(c['stripcal_rms'] <= c['reference_rms']) if p in BORESIGHT else '-'} |")
+                             f"{_yes(c['stripcal_rms'] <= c['reference_rms']) if p in BORESIGHT else '-'} | "
+                             f"{paired_difference(c['stripcal'], c['reference'], u)} |")
     lines += ["", "Targets met: " + "; ".join(f"{k.replace('_', ' ')}: {_yes(v)}" for k, v in s["met"].items()) + "."]
     return "\n".join(lines) + "\n"
+
+
+def paired_difference(stripcal, reference, unit):
+    """The seeds' squared errors, StripCal's less the reference's: "mean +- standard error unit^2",
+    and whether StripCal's are larger by more than two standard errors (a difference the seeds
+    show, not their noise)."""
+    d = np.square(np.asarray(stripcal, dtype=float)) - np.square(np.asarray(reference, dtype=float))
+    if d.size < 2:
+        return "-"
+    mean, se = float(d.mean()), float(d.std(ddof=1) / np.sqrt(d.size))
+    verdict = "larger beyond 2 s.e." if mean > 2.0 * se else ("smaller beyond 2 s.e." if mean < -2.0 * se
+                                                              else "within 2 s.e.")
+    return f"{mean:+.2g} +- {se:.2g} {unit}^2: {verdict}"
 
 
 def seed_table(doc):

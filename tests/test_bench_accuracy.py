@@ -62,7 +62,7 @@ def test_the_table_has_every_column(rows, tmp_path):
         assert col in text
     for row in ("boresight_roll_deg", "boresight_pitch_deg", "boresight_heading_deg", "range_bias_m with 4 control",
                 "True calibration alone", "StripCal's corrected strips", "Left after StripCal's correction",
-                "Point-to-plane RMS error", "Targets met"):
+                "Point-to-plane RMS error", "mean +- its standard error over the seeds", "Targets met"):
         assert row in text
     # the flight's mean attitude error beside the bore-sight's (two realistic seeds: a correlation)
     two = accuracy.summarize([rows[0], dict(rows[0], seed=1003, attitude_mean_deg=[0.001, -0.002, 0.0005])])
@@ -80,6 +80,20 @@ def test_the_table_has_every_column(rows, tmp_path):
     readme.write_text(f"a\n{accuracy.TABLE_START}\nold\n{accuracy.TABLE_END}\nb\n")
     assert accuracy.write_readme(text, str(readme))
     assert readme.read_text() == f"a\n{accuracy.TABLE_START}\n{text}{accuracy.TABLE_END}\nb\n"
+
+
+def test_the_paired_difference_says_whether_the_seeds_show_it():
+    """StripCal's squared errors less the reference's, seed by seed: a difference larger than two
+    standard errors is one the seeds show; a tie of RMS errors is noise."""
+    same = accuracy.paired_difference([1e-4, -2e-4, 3e-4], [1e-4, -2e-4, 3e-4], "deg")
+    assert same.startswith("+0 +- 0 deg^2") and same.endswith("within 2 s.e.")
+    rng = np.random.default_rng(4)
+    ref = rng.normal(0.0, 1e-4, 40)
+    assert accuracy.paired_difference(3.0 * ref, ref, "deg").endswith("larger beyond 2 s.e.")
+    assert accuracy.paired_difference(0.2 * ref, ref, "deg").endswith("smaller beyond 2 s.e.")
+    noisy = accuracy.paired_difference(rng.normal(0.0, 1e-4, 8), rng.normal(0.0, 1e-4, 8), "deg")
+    assert "deg^2" in noisy
+    assert accuracy.paired_difference([1e-4], [2e-4], "deg") == "-"
 
 
 def test_reference_recovers_a_known_boresight_on_a_noise_free_flight(tmp_path):
