@@ -298,12 +298,15 @@ def test_the_compiled_cell_scan_counts_as_numpy():
     cases.append(np.array([3.0, 3.0 + kernel.CELL_SPAN * L.CELL_S]))     # exactly CELL_SPAN apart
     cases.append(np.array([3.0, 3.0 + (kernel.CELL_SPAN + 1) * L.CELL_S]))
     cases.append(np.array([3.0 + kernel.CELL_SPAN * L.CELL_S, 3.0 - kernel.CELL_SPAN * L.CELL_S]))  # wide of the first
+    kinds = set()
     for t in cases:
         got, want = block.cells(t), numpy_cells(t)
+        kinds.add(want is None)
         if want is None:
             assert got is None
         else:
             assert got[0] == want[0] and np.array_equal(got[1], want[1]), t
+    assert kinds == {True, False}       # blocks the pass takes and blocks it leaves
 
 
 def test_asking_for_numba_without_it_says_how_to_install(monkeypatch):
