@@ -26,3 +26,39 @@ def test_hermite_is_scipys_and_nan_outside():
     assert np.abs(ours[inside] - ref[inside]).max() < 1e-12
     assert np.isnan(ours[~inside]).all()
     assert np.abs(hermite(x, y, dy).derivative_at_breakpoints() - dy).max() < 1e-9
+
+
+def test_the_compiled_cubic_gives_numpys_values(monkeypatch):
+    """Where the process has loaded the compiled kernels, many times at once go to the compiled
+    evaluation: numpy's values to the bit, on sorted and unsorted times, a node table's even
+    steps, the breakpoints themselves and a repeated one, NaN, infinities and times outside.
+    Without the kernels numpy evaluates: the reference."""
+    pytest.importorskip("numba")
+    from plugin.core.compiled import kernel
+    from plugin.core.io import spline
+
+    kernel.shift_points()       # loads the kernels
+    assert kernel.loaded_cubic() is not None
+    rng = np.random.default_rng(12)
+    x = np.cumsum(rng.uniform(0.004, 0.006, 4000)) + 3e5
+    x[700] = x[699]
+    cub = spline.Cubic(x, rng.normal(0.0, 1.0, (4, x.size - 1, 6)))
+    cases = [np.sort(rng.uniform(x[0] - 1.0, x[-1] + 1.0, 5000)), rng.uniform(x[0], x[-1], 3000), x.copy(),
+             x[::-1].copy(), x[100] + np.arange(2049) * (0.25 / 2048),
+             np.array([np.nan, np.inf, -np.inf, x[0], x[-1], x[699], x[700], x[0] - 1e-9] * 10)]
+    real = kernel.loaded_cubic
+    monkeypatch.setattr(kernel, "loaded_cubic", lambda: None)       # numpy evaluates
+    with_numpy = [cub(t) for t in cases]
+    used = []
+
+    def counted():
+        used.append(True)
+        return real()
+
+    monkeypatch.setattr(kernel, "loaded_cubic", counted)
+    for t, want in zip(cases, with_numpy):
+        assert np.array_equal(cub(t), want, equal_nan=True)
+    assert len(used) == len(cases)          # each went to the compiled evaluation
+    assert np.isnan(with_numpy[-1][:3]).all() and not np.isnan(with_numpy[-1][3:7]).any()
+    with pytest.raises(ValueError, match=r"coefficients \(4, 3999, k\)"):
+        real()(cases[0], x, np.zeros((4, 10, 6)))

@@ -104,6 +104,7 @@ _ENTRIES = {
     "stripcal_nodes": "n pos:f8 att:f8 okin:u1 x0:f8 lat0:d lon0:d grad:f8 r_o:f8 table:f8 diff:f8 okout:u1 "
                       "prev:f8",
     "stripcal_cells": "t:f8 n counts:i8 out:i8",
+    "stripcal_cubic": "t:f8 n x:f8 m c:f8 k out:f8",
     "stripcal_scan": "n rec:u1 size at:i8 sources:i8 out:i8",
     "stripcal_thin": "n rec:u1 size at:i8 sx:d ox:d sy:d oy:d inv:d lox:d loy:d ny ncell owner:i4 use_ok "
                      "cell_ok:u1 e0 e1 rows:i8 out:i8",
@@ -129,6 +130,7 @@ def _load():
             return
         _loaded["fn"], _loaded["block"], _loaded["nodes"] = callers(addresses)
         _loaded["thin"] = thin_caller(addresses)
+        _loaded["cubic"] = cubic_caller(addresses)
         _loaded["from"], _loaded["loader"] = how, loader
 
 
@@ -151,6 +153,30 @@ def thin_caller(addresses):
     """The thinned reading's caller (:class:`Thinning`) of the C entry points at ``addresses``."""
     fns = _functions(addresses)
     return Thinning(fns["stripcal_scan"], fns["stripcal_thin"], fns["stripcal_gather"])
+
+
+def cubic_caller(addresses):
+    """values(t, x, c) of io.spline.Cubic (breakpoints x (m,), coefficients c (4, m - 1, k), both
+    contiguous float64): the compiled evaluation at ``addresses``, numpy's operations in numpy's
+    order (the same values)."""
+    fn = _functions(addresses)["stripcal_cubic"]
+
+    def values(t, x, c):
+        t = np.ascontiguousarray(t, dtype=float)
+        if c.ndim != 3 or c.shape[0] != 4 or c.shape[1] != x.size - 1 or x.size < 2:
+            raise ValueError(f"a cubic needs coefficients (4, {x.size - 1}, k), got {c.shape}")
+        out = np.empty((t.size, c.shape[2]))
+        fn(t.ctypes.data, t.size, _address(x, np.float64), x.size, _address(c, np.float64), c.shape[2],
+           out.ctypes.data)
+        return out
+
+    return values
+
+
+def loaded_cubic():
+    """The compiled cubic's values(t, x, c) where this process has loaded the kernels already
+    (never a load or a compile for it alone), else None."""
+    return _loaded.get("cubic")
 
 
 def thinning(kernel, n_points):
@@ -273,7 +299,7 @@ def _compile(numba_cache=False):
     for name in ("_crs_axis", "_batch", "_constants", "_set_cell", "_node_row"):    # (again: their Python functions)
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
-    for name in ("_chain", "_block", "_cells", "_nodes", "_scan", "_thin_cell", "_thin", "_gather"):
+    for name in ("_chain", "_block", "_cells", "_cubic", "_nodes", "_scan", "_thin_cell", "_thin", "_gather"):
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
     options = dict(nopython=True, error_model="numpy", cache=numba_cache)
@@ -281,6 +307,7 @@ def _compile(numba_cache=False):
             "stripcal_block": numba.cfunc(sigs["stripcal_block"], **options)(_block_entry),
             "stripcal_nodes": numba.cfunc(sigs["stripcal_nodes"], **options)(_nodes_entry),
             "stripcal_cells": numba.cfunc(sigs["stripcal_cells"], **options)(_cells_entry),
+            "stripcal_cubic": numba.cfunc(sigs["stripcal_cubic"], **options)(_cubic_entry),
             "stripcal_scan": numba.cfunc(sigs["stripcal_scan"], **options)(_scan_entry),
             "stripcal_thin": numba.cfunc(sigs["stripcal_thin"], **options)(_thin_entry),
             "stripcal_gather": numba.cfunc(sigs["stripcal_gather"], **options)(_gather_entry)}
@@ -668,6 +695,42 @@ def _cells(t, counts, out):
     out[0], out[1], out[2], out[3], out[4] = first, lo, hi, n_finite, wide
 
 
+def _cubic(t, x, c, out):
+    """io.spline.Cubic's values at ``t``: the interval i of each time as numpy's searchsorted
+    (side "right", less one, clipped to the intervals) finds it, then c0 dt^3 + c1 dt^2 + c2 dt +
+    c3 in numpy's order (Horner, one operation at a time); NaN outside [x_0, x_m-1]."""
+    m = x.size
+    k = out.shape[1]
+    i = 0
+    for p in range(t.size):
+        tp = t[p]
+        if not (tp >= x[0] and tp <= x[m - 1]):
+            for j in range(k):
+                out[p, j] = np.nan
+            continue
+        # the last breakpoint <= tp: from the previous point's interval when the times are
+        # sorted (a node table's are), else by bisection
+        if not (x[i] <= tp and (i + 1 >= m or tp < x[i + 1])):
+            lo, hi = 0, m       # the first breakpoint > tp lies in [lo, hi]
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if x[mid] <= tp:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            i = lo - 1
+        g = min(max(i, 0), m - 2)
+        dt = tp - x[g]
+        for j in range(k):
+            v = c[0, g, j] * dt
+            v += c[1, g, j]
+            v *= dt
+            v += c[2, g, j]
+            v *= dt
+            v += c[3, g, j]
+            out[p, j] = v
+
+
 #: the rows of a node table without a trajectory correction: Q_o (9), L (3, zero), X - x0 (3)
 _NODE_ROWS = 15
 
@@ -733,6 +796,11 @@ def _chain_entry(jj, frac, n, nnode, nrow, table, diff, ok, ints0, ints1, ints2,
            carray(w2, (1, 3, 18)), carray(so, (3,)), carray(sn, (3,)), carray(m, (3, 3)), alpha, beta, cos_dth,
            sin_dth, moves_attitude, max_r2, carray(served, (nints,)), carray(sq, (nints,)),
            (carray(coef, (_NCOEF,)), carray(at, (BATCH,)), carray(inp, (_D + 3, BATCH)), carray(res, (5, BATCH))))
+
+
+def _cubic_entry(t, n, x, m, c, k, out):
+    """:func:`_cubic` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _cubic(carray(t, (n,)), carray(x, (m,)), carray(c, (4, m - 1, k)), carray(out, (n, k)))
 
 
 def _cells_entry(t, n, counts, out):

@@ -4,6 +4,10 @@ CubicHermiteSpline / CubicSpline define them (tests/io/test_spline.py holds them
 
 import numpy as np
 
+#: from this many times on, an evaluation goes to the compiled kernel where this process has
+#: loaded it already (compiled.kernel.loaded_cubic: the same values; a correction's node tables)
+COMPILED_MIN_TIMES = 64
+
 
 class Cubic:
     """Piecewise cubic on breakpoints ``x`` (n,) with coefficients ``c`` (4, n - 1, k): on
@@ -17,6 +21,12 @@ class Cubic:
     def __call__(self, t):
         """(len(t), k) values at ``t``."""
         t = np.asarray(t, dtype=float).ravel()
+        if t.size >= COMPILED_MIN_TIMES:
+            from ..compiled.kernel import loaded_cubic
+
+            compiled = loaded_cubic()
+            if compiled is not None:
+                return compiled(t, self.x, self.c)
         x = self.x
         i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, x.size - 2)
         dt = (t - x[i])[:, None]
