@@ -60,5 +60,8 @@ def test_the_compiled_cubic_gives_numpys_values(monkeypatch):
         assert np.array_equal(cub(t), want, equal_nan=True)
     assert len(used) == len(cases)          # each went to the compiled evaluation
     assert np.isnan(with_numpy[-1][:3]).all() and not np.isnan(with_numpy[-1][3:7]).any()
+    ro_x, ro_c = x.copy(), cub.c.copy()            # a mapped trajectory's arrays are read-only
+    ro_x.flags.writeable = ro_c.flags.writeable = False
+    assert np.array_equal(real()(cases[0], ro_x, ro_c), with_numpy[0], equal_nan=True)
     with pytest.raises(ValueError, match=r"coefficients \(4, 3999, k\)"):
         real()(cases[0], x, np.zeros((4, 10, 6)))

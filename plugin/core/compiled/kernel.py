@@ -162,12 +162,12 @@ def cubic_caller(addresses):
     fn = _functions(addresses)["stripcal_cubic"]
 
     def values(t, x, c):
-        t = np.ascontiguousarray(t, dtype=float)
+        # read only: read-only arrays serve (a mapped trajectory's), other layouts are copied
+        t, x, c = (np.ascontiguousarray(v, dtype=float) for v in (t, x, c))
         if c.ndim != 3 or c.shape[0] != 4 or c.shape[1] != x.size - 1 or x.size < 2:
             raise ValueError(f"a cubic needs coefficients (4, {x.size - 1}, k), got {c.shape}")
         out = np.empty((t.size, c.shape[2]))
-        fn(t.ctypes.data, t.size, _address(x, np.float64), x.size, _address(c, np.float64), c.shape[2],
-           out.ctypes.data)
+        fn(t.ctypes.data, t.size, x.ctypes.data, x.size, c.ctypes.data, c.shape[2], out.ctypes.data)
         return out
 
     return values
