@@ -156,13 +156,12 @@ def thin_caller(addresses):
 
 
 def cubic_caller(addresses):
-    """values(t, x, c) of io.spline.Cubic (breakpoints x (m,), coefficients c (4, m - 1, k), both
-    contiguous float64): the compiled evaluation at ``addresses``, numpy's operations in numpy's
-    order (the same values)."""
+    """values(t, x, c) of io.spline.Cubic (breakpoints x (m,), coefficients c (4, m - 1, k)): the
+    compiled evaluation at ``addresses``, numpy's operations in numpy's order (the same values)."""
     fn = _functions(addresses)["stripcal_cubic"]
 
     def values(t, x, c):
-        # read only: read-only arrays serve (a mapped trajectory's), other layouts are copied
+        # only read: read-only arrays serve as they are (a mapped trajectory's); others are copied
         t, x, c = (np.ascontiguousarray(v, dtype=float) for v in (t, x, c))
         if c.ndim != 3 or c.shape[0] != 4 or c.shape[1] != x.size - 1 or x.size < 2:
             raise ValueError(f"a cubic needs coefficients (4, {x.size - 1}, k), got {c.shape}")
