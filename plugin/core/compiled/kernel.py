@@ -364,8 +364,8 @@ def _block_caller(fn, cells_fn):
         number of points in each up to the last (int64)), or None where no time is finite or
         they span more than CELL_SPAN cells."""
         t = np.ascontiguousarray(t, dtype=float)
-        counts = np.zeros(2 * CELL_SPAN + 1, dtype=np.int64)
-        out = np.zeros(5, dtype=np.int64)
+        counts = np.empty(2 * CELL_SPAN + 1, dtype=np.int64)     # both set by the pass
+        out = np.empty(5, dtype=np.int64)
         cells_fn(t.ctypes.data, t.size, counts.ctypes.data, out.ctypes.data)
         first, lo, hi, n_finite, wide = (int(v) for v in out)
         if not n_finite or wide or hi - lo > CELL_SPAN:

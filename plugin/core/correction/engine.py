@@ -320,6 +320,12 @@ def _compiled_block(sel, arr, t, group, model, ctx):
     return BlockResult(n_chg, float(sum_sq), float(np.sqrt(max_sq)), lo, hi)
 
 
+def _every_point(groups):
+    """Whether ``groups`` is the one group of all the points (no point source chosen): then the
+    blocks are the chunk's slices in order and hold every point."""
+    return len(groups) == 1 and groups[0].key is None
+
+
 def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None, start=0):
     """Start correcting one chunk in place: its integers move to the output offsets, then its
     blocks of BLOCK points are computed on ``pool``'s threads (without a pool: here, now;
@@ -329,7 +335,7 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None
     in order as soon as it is done. ``times``: the blocks count their GPS times into this
     _TimeCheck (they must then hold every point: one group of all; the chunk starts at point
     ``start`` of the file)."""
-    if times is not None and not (len(groups) == 1 and groups[0].key is None):
+    if times is not None and not _every_point(groups):
         raise ValueError("the blocks count the GPS times only where they hold every point")
     arr = chunk.array
     n = len(chunk)
@@ -564,7 +570,8 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
             use_raw = not hin.are_points_compressed and not compress
             # the records written block by block as they are done (the disk busy meanwhile, and
             # little left for the final fsync) where the blocks are the chunk's slices in order
-            streamed = use_raw and len(groups) == 1 and groups[0].key is None
+            whole = _every_point(groups)
+            streamed = use_raw and whole
             try:
                 if use_raw:
                     writer = _RawLas(in_path, hin, raw)
@@ -583,7 +590,6 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
             times = _TimeCheck()
             # the blocks count the GPS times where they hold every point (on the pool's threads,
             # from the week seconds they compute: a strided pass less here)
-            in_blocks = len(groups) == 1 and groups[0].key is None
             read = 0
             try:
                 # chunk k is computed on the pool while chunk k - 1 is written and k + 1 read
@@ -598,14 +604,14 @@ def _write(in_path, out_path, groups, interpolate, to_week_seconds, crs, chunk_s
                                        f"({exc})") from exc
                     started = None
                     if chunk is not None and len(chunk):
-                        if not in_blocks:
+                        if not whole:
                             times.count(chunk.array["gps_time"])
                         # without a model the first block builds the trajectory's interpolants
                         # here (with one, the chunk's cells built them)
                         started = (chunk, _correct_chunk(chunk, groups, ctx, pool,
                                                          inline_first=pending is None and done == 0
                                                          and models is None,
-                                                         times=times if in_blocks else None, start=read))
+                                                         times=times if whole else None, start=read))
                         read += len(chunk)
                     if pending is not None:
                         s, c, s2, sm = pending[1](_block_writer(writer, pending[0], flusher, raw, out_path)
