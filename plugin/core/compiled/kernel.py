@@ -110,6 +110,7 @@ _ENTRIES = {
                      "cell_ok:u1 e0 e1 rows:i8 out:i8",
     "stripcal_gather": "k rec:u1 size at:i8 angle unit:d rows:i8 scales:f8 offsets:f8 x:f8 y:f8 z:f8 t:f8 "
                        "ang:f4 src:u2",
+    "stripcal_knn": "n x:f8 y:f8 z:f8 cell:i8 start:i8 pts:i8 x0:d y0:d c:d nx ny q0 q1 k out:i4 bd:f8 bi:i8",
 }
 
 
@@ -131,6 +132,7 @@ def _load():
         _loaded["fn"], _loaded["block"], _loaded["nodes"] = callers(addresses)
         _loaded["thin"] = thin_caller(addresses)
         _loaded["cubic"] = cubic_caller(addresses)
+        _loaded["knn"] = knn_caller(addresses)
         _loaded["from"], _loaded["loader"] = how, loader
 
 
@@ -298,7 +300,8 @@ def _compile(numba_cache=False):
     for name in ("_crs_axis", "_batch", "_constants", "_set_cell", "_node_row"):    # (again: their Python functions)
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     g["_get_i32"], g["_set_i32"], g["carray"] = get_i32, set_i32, carray
-    for name in ("_chain", "_block", "_cells", "_cubic", "_nodes", "_scan", "_thin_cell", "_thin", "_gather"):
+    for name in ("_chain", "_block", "_cells", "_cubic", "_nodes", "_scan", "_thin_cell", "_thin", "_gather",
+                 "_knn_offer", "_knn_cell", "_knn"):
         g[name] = inline(getattr(g[name], "py_func", g[name]))
     sigs = {name: _signature(types, spec) for name, spec in _ENTRIES.items()}
     options = dict(nopython=True, error_model="numpy", cache=numba_cache)
@@ -309,7 +312,8 @@ def _compile(numba_cache=False):
             "stripcal_cubic": numba.cfunc(sigs["stripcal_cubic"], **options)(_cubic_entry),
             "stripcal_scan": numba.cfunc(sigs["stripcal_scan"], **options)(_scan_entry),
             "stripcal_thin": numba.cfunc(sigs["stripcal_thin"], **options)(_thin_entry),
-            "stripcal_gather": numba.cfunc(sigs["stripcal_gather"], **options)(_gather_entry)}
+            "stripcal_gather": numba.cfunc(sigs["stripcal_gather"], **options)(_gather_entry),
+            "stripcal_knn": numba.cfunc(sigs["stripcal_knn"], **options)(_knn_entry)}
 
 
 def _signature(types, spec):
@@ -1017,3 +1021,160 @@ def _gather_entry(k, rec, size, at, angle, unit, rows, scales, offsets, x, y, z,
     _gather(k, rec, size, carray(at, (6,)), angle, unit, carray(rows, (k,)), carray(scales, (3,)),
             carray(offsets, (3,)), carray(x, (k,)), carray(y, (k,)), carray(z, (k,)), carray(t, (k,)),
             carray(ang, (k,)), carray(src, (k,)))
+
+
+# --- the k nearest neighbours of a strip's points (planes.segment's local fits) -------------------
+#: a neighbour grid's cells hold about this share of k points where the points lie (0.15-0.35
+#: took the least time on a strip of 1 M points at 1.3 pts/m2: 0.8 s against cKDTree's 3.0 s)
+KNN_CELL_SHARE = 0.25
+#: more points than this many times k in a query's own cell on average (points stacked in few
+#: cells): the grid would search too many, cKDTree serves
+KNN_MAX_CELL_LOAD = 32
+
+
+class Neighbours:
+    """The k nearest neighbours of every point among a strip's points, by 3-D distance, from a
+    grid of square cells in x, y searched ring by ring (the compiled :func:`_knn`): each point
+    itself first, then the others by (squared distance, index), as scipy's cKDTree orders them
+    (ties of distance apart, which it orders as it meets them)."""
+
+    def __init__(self, fn):
+        self._fn = fn
+
+    def index(self, P, k):
+        """The search's grid of the points ``P`` (n, 3) for ``k`` neighbours (1 <= k <= n, every
+        coordinate finite): the handle :meth:`query` takes; None where the points crowd into so
+        few cells that a query would look at more than KNN_MAX_CELL_LOAD * k of them."""
+        P = np.asarray(P, dtype=float)
+        n = P.shape[0]
+        if P.ndim != 2 or P.shape[1] != 3 or not 1 <= k <= n:
+            raise ValueError(f"neighbours of points (n, 3) for 1 <= k <= n, got {P.shape} and k = {k}")
+        xyz = [np.ascontiguousarray(P[:, i]) for i in range(3)]
+        lo = np.array([xyz[0].min(), xyz[1].min()])
+        span = np.array([xyz[0].max(), xyz[1].max()]) - lo
+        if not (np.isfinite(lo).all() and np.isfinite(span).all() and np.isfinite(xyz[2]).all()):
+            raise ValueError("neighbours of points with coordinates that are not finite")
+        # cells of KNN_CELL_SHARE * k points at the points' density (the occupied cells' once the
+        # box's says where they lie), never more than about 4 n of them
+        c = max(float(np.sqrt(max(span[0] * span[1], 1e-12) * KNN_CELL_SHARE * k / n)), 1e-6)
+        for refine in (True, False):
+            while (np.floor(span[0] / c) + 1) * (np.floor(span[1] / c) + 1) > 4 * n + 16:
+                c *= 2.0
+            shape = (int(np.floor(span[0] / c)) + 1, int(np.floor(span[1] / c)) + 1)
+            ix = np.minimum(np.floor((xyz[0] - lo[0]) / c).astype(np.int64), shape[0] - 1)
+            iy = np.minimum(np.floor((xyz[1] - lo[1]) / c).astype(np.int64), shape[1] - 1)
+            cell = ix * shape[1] + iy
+            counts = np.bincount(cell, minlength=shape[0] * shape[1])
+            if not refine:
+                break
+            per_cell = n / max(int(np.count_nonzero(counts)), 1)
+            if 0.5 < per_cell / (KNN_CELL_SHARE * k) < 2.0:
+                break
+            c *= float(np.sqrt(KNN_CELL_SHARE * k / per_cell))
+        if float(np.dot(counts, counts)) > KNN_MAX_CELL_LOAD * k * n:
+            return None
+        start = np.zeros(counts.size + 1, dtype=np.int64)
+        np.cumsum(counts, out=start[1:])
+        pts = np.argsort(cell, kind="stable").astype(np.int64)
+        return (xyz, cell, start, pts, float(lo[0]), float(lo[1]), c, shape, int(k))
+
+    def query(self, grid, q0, q1, out):
+        """The neighbours of points q0..q1-1 into ``out`` (q1 - q0, k) int32, nearest first."""
+        xyz, cell, start, pts, x0, y0, c, shape, k = grid
+        n = cell.size
+        if not 0 <= q0 <= q1 <= n:
+            raise ValueError(f"points {q0}..{q1} of {n}")
+        _address(out, np.int32, (q1 - q0) * k)
+        bd, bi = np.empty(k), np.empty(k, dtype=np.int64)
+        self._fn(n, xyz[0].ctypes.data, xyz[1].ctypes.data, xyz[2].ctypes.data, cell.ctypes.data,
+                 start.ctypes.data, pts.ctypes.data, x0, y0, c, shape[0], shape[1], q0, q1, k, out.ctypes.data,
+                 bd.ctypes.data, bi.ctypes.data)
+
+
+def knn_caller(addresses):
+    """The neighbour search (:class:`Neighbours`) of the C entry point at ``addresses``."""
+    return Neighbours(_functions(addresses)["stripcal_knn"])
+
+
+def neighbours(kernel, n_points):
+    """The compiled neighbour search for ``n_points`` (:class:`Neighbours`), or None where scipy's
+    cKDTree does it: as :func:`choose` decides (with "auto", never a compile for it alone)."""
+    if choose(kernel, n_points) != "numba":
+        return None
+    _load()
+    return _loaded.get("knn")
+
+
+def _knn_offer(d2, p, m, k, bd, bi):
+    """(d2, p) into the buffer bd, bi of m <= k entries sorted by (d2, index); the new m."""
+    j = m if m < k else k - 1
+    if m == k and not (d2 < bd[j] or (d2 == bd[j] and p < bi[j])):
+        return m
+    while j > 1 and (bd[j - 1] > d2 or (bd[j - 1] == d2 and bi[j - 1] > p)):
+        bd[j] = bd[j - 1]
+        bi[j] = bi[j - 1]
+        j -= 1
+    bd[j] = d2
+    bi[j] = p
+    return m + 1 if m < k else m
+
+
+def _knn_cell(key, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi):
+    """The points of cell ``key`` but q offered to the buffer (:func:`_knn_offer`); the new m."""
+    for t in range(start[key], start[key + 1]):
+        p = pts[t]
+        if p != q:
+            dx, dy, dz = x[p] - xq, y[p] - yq, z[p] - zq
+            m = _knn_offer(dx * dx + dy * dy + dz * dz, p, m, k, bd, bi)
+    return m
+
+
+def _knn(x, y, z, cell, start, pts, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
+    """The k nearest neighbours (3-D) of points q0..q1-1 (:class:`Neighbours`): the point's own
+    cell, then ring after ring of cells around it until the k-th distance lies within the rings
+    searched (the points beyond lie further in x, y alone)."""
+    margin = 1e-7 * c
+    for q in range(q0, q1):
+        xq, yq, zq = x[q], y[q], z[q]
+        a, b = cell[q] // ny, cell[q] % ny
+        bd[0] = -1.0        # the point itself, first
+        bi[0] = q
+        m = 1
+        r = 0
+        while True:
+            for ca in range(max(a - r, 0), min(a + r, nx - 1) + 1):
+                if ca == a - r or ca == a + r:      # the ring's first and last columns, whole
+                    for cb in range(max(b - r, 0), min(b + r, ny - 1) + 1):
+                        m = _knn_cell(ca * ny + cb, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi)
+                else:                               # the columns between: their two ends
+                    if b - r >= 0:
+                        m = _knn_cell(ca * ny + b - r, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi)
+                    if b + r <= ny - 1:
+                        m = _knn_cell(ca * ny + b + r, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi)
+            whole = a - r <= 0 and a + r >= nx - 1 and b - r <= 0 and b + r >= ny - 1
+            if whole:
+                break
+            if m == k:
+                # the nearest point outside the rings searched lies at least this far in x, y
+                near = np.inf
+                if a - r > 0:
+                    near = min(near, xq - (x0 + (a - r) * c))
+                if a + r < nx - 1:
+                    near = min(near, x0 + (a + r + 1) * c - xq)
+                if b - r > 0:
+                    near = min(near, yq - (y0 + (b - r) * c))
+                if b + r < ny - 1:
+                    near = min(near, y0 + (b + r + 1) * c - yq)
+                near -= margin
+                if near > 0.0 and near * near > bd[k - 1]:
+                    break
+            r += 1
+        for j in range(k):
+            out[q - q0, j] = bi[j]
+
+
+def _knn_entry(n, x, y, z, cell, start, pts, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
+    """:func:`_knn` from the addresses of its arrays (:data:`_ENTRIES`)."""
+    _knn(carray(x, (n,)), carray(y, (n,)), carray(z, (n,)), carray(cell, (n,)), carray(start, (nx * ny + 1,)),
+         carray(pts, (n,)), x0, y0, c, nx, ny, q0, q1, k, carray(out, (q1 - q0, k)), carray(bd, (k,)),
+         carray(bi, (k,)))

@@ -1,5 +1,8 @@
 """Region growing of planar segments in one strip (seed section 3.3)."""
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from ..arrays import unique_inverse
@@ -26,6 +29,10 @@ TEST_BLOCK = 65536
 #: frontier points whose neighbours are gathered at once in the growth (bounds its temporaries:
 #: a frontier of a million points has some fifteen million neighbours)
 FRONTIER_SLICE = 65536
+#: which finds each point's neighbours: "auto" (the compiled grid search where
+#: ``compiled.kernel.neighbours`` takes it for the strip's points, else scipy's cKDTree),
+#: "numpy" (cKDTree) or "numba"; the same neighbours, nearest first (ties of distance aside)
+KNN_KERNEL = "auto"
 
 
 # --- per-strip segmentation ------------------------------------------------------------------
@@ -117,18 +124,42 @@ class _StripSegmenter:
         return s * s
 
     # -- 1. local fits ---------------------------------------------------------------------
+    def _compiled_neighbours(self, k):
+        """self.nb from the compiled grid search where the kernel serves (as KNN_KERNEL and the
+        points decide; on the cores' threads for a lone strip): True; else False (cKDTree's)."""
+        from ..compiled import kernel
+
+        n = self.P.shape[0]
+        search = kernel.neighbours(KNN_KERNEL, n)
+        grid = None if search is None else search.index(self.P, k)
+        if grid is None:
+            return False
+        starts = range(0, n, NB_BLOCK)
+
+        def block(s):
+            search.query(grid, s, min(s + NB_BLOCK, n), self.nb[s:s + NB_BLOCK])
+            return s
+
+        threads = 1 if self.knn_workers == 1 else max(1, min(os.cpu_count() or 1, len(starts)))
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            for done, _ in enumerate(pool.map(block, starts), 1):
+                self.progress.update(0.3 * done / len(starts), "neighbours of the points")
+                self.progress.check()
+        return True
+
     def local_fits(self):
         from scipy.spatial import cKDTree
 
         p, n = self.p, self.P.shape[0]
         k = int(min(p.knn, n))
-        tree = cKDTree(self.P)
         self.nb = np.empty((n, k), np.int32)
-        for s in range(0, n, NB_BLOCK):     # in blocks: the int64 result of one query would be large
-            self.nb[s:s + NB_BLOCK] = tree.query(self.P[s:s + NB_BLOCK], k=k, workers=self.knn_workers)[1]
-            self.progress.update(0.3 * min(1.0, (s + NB_BLOCK) / n), "neighbours of the points")
-            self.progress.check()
-        del tree
+        if not self._compiled_neighbours(k):
+            tree = cKDTree(self.P)
+            for s in range(0, n, NB_BLOCK):     # in blocks: the int64 result of one query would be large
+                self.nb[s:s + NB_BLOCK] = tree.query(self.P[s:s + NB_BLOCK], k=k, workers=self.knn_workers)[1]
+                self.progress.update(0.3 * min(1.0, (s + NB_BLOCK) / n), "neighbours of the points")
+                self.progress.check()
+            del tree
         self.progress.update(0.3, "local plane fits")
         self.progress.check()
         cx, cy, cz = (np.ascontiguousarray(self.P[:, i], dtype=np.float32) for i in range(3))
