@@ -80,6 +80,45 @@ def _block_flight(work, n_strips, points_per_strip, density=20.0, workers=2):
                                **{k: PRESETS["realistic"][k] for k in BLOCK_TRAJECTORY}})
 
 
+#: the adjustment issue's flight: 6 strips at 40 kHz, 600-900 m above the ground (an opposite
+#: pair, a higher line and a fourth over it the other way, two opposite cross lines), the
+#: realistic profile's trajectory (errors that wander, attitude as rough as a real SBET) and 4
+#: control planes, over a block twice as long as wide and as large as the points ask.
+#: calibrate must take at most 60 s on 2 cores.
+FLIGHT_PULSE_HZ = 40_000.0
+FLIGHT_TARGET_S = 60.0
+FLIGHT_CONTROL_PLANES = 4
+FLIGHT_MIN_HALF_Y_M = 25.0
+
+
+def _issue_flight(work, n_points, pulse_hz=FLIGHT_PULSE_HZ, workers=2):
+    from plugin.core.sim.simulator import PRESETS, open_simulation, simulate
+
+    p = PRESETS["realistic"]
+    extra = p["line_extra_m"]
+    # four east-west lines of 2 (half_x + extra) metres, two cross lines of 2 (half_y + extra);
+    # half_x = 2 half_y
+    metres = n_points / pulse_hz * p["speed_m_s"]
+    half_y = (metres - 12.0 * extra) / 20.0
+    if half_y < FLIGHT_MIN_HALF_Y_M:
+        least = (20.0 * FLIGHT_MIN_HALF_Y_M + 12.0 * extra) * pulse_hz / p["speed_m_s"]
+        raise ValueError(f"n_points {n_points:,}: too few for the 6-strip flight at {pulse_hz:g} Hz "
+                         f"(at least {least:,.0f})")
+    half_x = 2.0 * half_y
+    lines = ((90.0, 0.0, 0.4 * half_y, 600.0, 2.5), (270.0, 0.0, -0.4 * half_y, 600.0, -1.8),
+             (90.0, 0.0, 0.0, 900.0, 3.0), (270.0, 0.0, 0.0, 750.0, -0.8),
+             (0.0, -0.5 * half_x, 0.0, 650.0, 0.1), (180.0, 0.5 * half_x, 0.0, 650.0, -1.2))
+    out = os.path.join(work, f"flight6_{n_points}_{pulse_hz:g}_realistic")
+    if os.path.isfile(os.path.join(out, "truth.json")):
+        return open_simulation(out)
+    area = 4 * half_x * half_y
+    density = p["n_buildings"] / (4 * p["block_half_m"][0] * p["block_half_m"][1])
+    return simulate(out, "realistic", seed=13, truth_points=False, workers=workers,
+                    overrides={"pulse_rate_hz": pulse_hz, "lines": lines, "block_half_m": (half_x, half_y),
+                               "n_buildings": max(int(area * density), 4), "n_patches": int(area / 40000.0) + 2,
+                               "n_control_planes": FLIGHT_CONTROL_PLANES})
+
+
 _FLOOR_SCRIPT = """
 import sys, time
 import laspy
@@ -177,18 +216,29 @@ def compare_parameters(a, b, k=2.0):
     return {"what": f"{a['flight']} vs {b['flight']}", "text": text, "agree": bool(agree)}
 
 
-def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False, preset="medium"):
-    """Rows of the density series (``sizes`` points per strip of the ``preset``'s scene) and, with
-    ``block`` = (n_strips, points per strip), the block flight. Flight files are deleted unless
-    ``keep``."""
+def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print, keep=False, preset="medium",
+        flight=None):
+    """Rows of the density series (``sizes`` points per strip of the ``preset``'s scene), with
+    ``block`` = (n_strips, points per strip) the block flight, and with ``flight`` ({"points": n,
+    "pulse_hz": rate}) the adjustment issue's 6-strip flight. Flight files are deleted unless ``keep``."""
     rows = []
+    out = {}
+    if flight:
+        pulse_hz = flight.get("pulse_hz", FLIGHT_PULSE_HZ)
+        sim = _issue_flight(work, flight["points"], pulse_hz)
+        row = _row(sim, work, f"6 strips, {pulse_hz / 1e3:g} kHz, 600-900 m", progress)
+        row.update(target_s=FLIGHT_TARGET_S, meets_target=row["seconds"] <= FLIGHT_TARGET_S,
+                   control_planes=len(sim.truth_data.get("control", {}).get("plane_ids", [])))
+        out["flight"] = row
+        if not keep:
+            shutil.rmtree(sim.out_dir, ignore_errors=True)
     for n in sizes:
         sim = _density_flight(work, n, preset)
         rows.append(_row(sim, work, f"4 x {n / 1e6:g} M", progress))
         if not keep:
             shutil.rmtree(sim.out_dir, ignore_errors=True)
-    out = {"rows": rows, "target": f"peak RSS growth < x{RSS_TARGET_GROWTH} for 16x the points; "
-                                   f"< {RSS_LIMIT_MB:.0f} MB at 8 x 20 M points; time linear"}
+    out.update({"rows": rows, "target": f"peak RSS growth < x{RSS_TARGET_GROWTH} for 16x the points; "
+                                   f"< {RSS_LIMIT_MB:.0f} MB at 8 x 20 M points; time linear"})
     if len(rows) > 1:
         a, b = rows[0], rows[-1]
         out["growth"] = {"size_ratio": b["n_points"] / a["n_points"],
@@ -205,5 +255,7 @@ def run(work, sizes=(500_000, 2_000_000, 8_000_000), block=None, progress=print,
             shutil.rmtree(sim.out_dir, ignore_errors=True)
     g = out.get("growth")
     out["meets_target"] = bool((g is None or g["rss_ratio"] < RSS_TARGET_GROWTH)
-                               and all(r["peak_rss_mb"] < RSS_LIMIT_MB for r in rows + [out.get("block") or rows[0]]))
+                               and all(r["peak_rss_mb"] < RSS_LIMIT_MB
+                                   for r in rows + [out[k] for k in ("block", "flight") if out.get(k)])
+                               and out.get("flight", {}).get("meets_target", True))
     return out

@@ -24,13 +24,15 @@ SIZES = {
     "quick": {"correction_points": 300_000, "adjust_obs": [10_000, 100_000], "plane_points": [250_000],
               "rss_points": [1_000_000], "rss_apply": False, "demo_preset": "small", "repeats": 1,
               "chunk_size": 1_000_000, "densities": [1, 4, 17], "calibrate_points": [250_000, 1_000_000],
-              "calibrate_block": None,
+              "calibrate_block": None, "calibrate_flight": {"points": 1_000_000},
               "correction_whole": {"sizes": [300_000, 1_500_000], "laz_size": 300_000, "workers": (300_000, 8)}},
     "full": {"correction_points": 3_000_000, "adjust_obs": [10_000, 100_000, 1_000_000],
              "plane_points": [1_000_000], "rss_points": [1_000_000, 10_000_000], "rss_apply": True,
              "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000,
              "densities": [1, 4, 17, 50, 200], "calibrate_points": [500_000, 2_000_000, 8_000_000],
              "calibrate_block": None,
+             # the adjustment issue's flight: 6 strips, 40 kHz, 600-900 m, about 5 M points, <= 60 s
+             "calibrate_flight": {"points": 5_000_000},
              # whole-process apply (issue 15): 1.5 M and 6 M point LAS, 10 x 6 M, LAZ, 8 files on 2 workers
              "correction_whole": {"sizes": [1_500_000, 6_000_000, 60_000_000], "laz_size": 1_500_000,
                                   "workers": (1_500_000, 8)}},
@@ -183,7 +185,7 @@ def run_all(sizes, work, only=None, progress=print):
         from . import memory as b
 
         return b.run(work, sizes["calibrate_points"], sizes.get("calibrate_block"), progress,
-                     preset=sizes.get("calibrate_preset", "medium"))
+                     preset=sizes.get("calibrate_preset", "medium"), flight=sizes.get("calibrate_flight"))
 
     funcs = {"correction": correction, "adjustment": adjustment, "planes": planes, "end_to_end": end_to_end,
              "densities": densities, "memory": memory}
@@ -335,6 +337,17 @@ def _rows(results):
                         f"{r['n_planes']} planes", f"laspy read {_f(r['laspy_read_s'])} s",
                         _f(r.get("read_ratio")), "read >= 0.7, < 2048 MB",
                         _met((r.get("read_ratio") or 0) >= 0.7 and r["peak_rss_mb"] < 2048)])
+        f = b.get("flight")
+        if f:
+            st = f["stages_s"]
+            z = ", ".join(f"{k} {v:+.1f}" for k, v in f.get("error_sigmas", {}).items())
+            out.append([f"calibrate, {f['flight']}", f"{_n(f['n_points'])} points, {f['control_planes']} control planes",
+                        f"{_f(f['seconds'])} s, peak {_f(f['peak_rss_mb'])} MB (read {_f(st.get('read_strips_s'))}, "
+                        f"reconstruct {_f(st.get('reconstruct_s'))}, planes {_f(st.get('planes_s'))}, "
+                        f"adjust {_f(st.get('adjust_s'))}, correct {_f(st.get('correct_s'))}, qc {_f(st.get('qc_s'))}), "
+                        f"{f['n_planes']} planes; error / sigma against the truth: {z}",
+                        f"target {_f(f['target_s'])} s", _f(f["target_s"] / f["seconds"]),
+                        f"<= {_f(f['target_s'])} s on 2 cores", _met(f["meets_target"])])
         g = b.get("growth")
         if g:
             out.append(["calibrate growth", f"{_f(g['size_ratio'])}x points", f"peak RSS x{_f(g['rss_ratio'])}, "
@@ -413,7 +426,8 @@ def markdown(doc):
     lines += ["", "Ratios: correction = copy time / correction time; adjustment = time linearly extrapolated "
               "from the smallest size / measured; planes = Open3D time / StripCal time; RSS = limit / peak; "
               "planes by density = recall / recall at 4 pts/m2; calibrate = laspy read time / calibrate's "
-              "reading of the strips (thinning included; both in a new process, without laspy's import)."]
+              "reading of the strips (thinning included; both in a new process, without laspy's import); "
+              "the 6-strip flight = its target time / calibrate's whole time in a new process."]
     return "\n".join(lines) + "\n"
 
 

@@ -11,7 +11,8 @@ from bench import synth
 
 TINY = {"correction_points": 20_000, "adjust_obs": [2_000, 4_000], "plane_points": [40_000], "plane_scene_scale": 0.5,
         "rss_points": [30_000], "rss_apply": False, "demo_preset": None, "repeats": 1, "chunk_size": 8_000,
-        "densities": [1], "calibrate_points": [25_000], "calibrate_preset": "small", "calibrate_block": None}
+        "densities": [1], "calibrate_points": [25_000], "calibrate_preset": "small", "calibrate_block": None,
+        "calibrate_flight": {"points": 20_000, "pulse_hz": 1_000.0}}
 
 
 @pytest.fixture(scope="module")
@@ -129,3 +130,8 @@ def test_density_and_calibrate_memory_rows(results):
                                         "loadavg_start": [0, 0, 0], "loadavg_end": [0, 0, 0]},
                                "results": results})
     assert "Planes at 1 pts/m2" in text and "calibrate 4 x 0.025 M" in text
+    f = results["memory"]["flight"]
+    assert f["n_strips"] == 6 and f["n_points"] > 0 and f["n_planes"] > 0 and f["control_planes"] > 0
+    assert _positive(f["seconds"]) and f["target_s"] == 60.0 and f["meets_target"] == (f["seconds"] <= 60.0)
+    assert "boresight_pitch_deg" in f["error_sigmas"]      # (too few planes here for the heading)
+    assert "calibrate, 6 strips, 1 kHz, 600-900 m" in text
