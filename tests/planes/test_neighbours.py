@@ -100,3 +100,39 @@ def test_segmentation_with_either_search(monkeypatch):
     for pa, pb in zip(a, b):
         assert all(np.array_equal(ma, mb) for ma, mb in zip(pa.members, pb.members))
         np.testing.assert_allclose(pa.normal, pb.normal, atol=1e-12)
+
+
+def test_a_lone_strip_searches_its_blocks_on_threads(monkeypatch):
+    """A lone strip (knn_workers -1) has its blocks searched on the cores' threads: the same
+    labels as cKDTree's, with progress through the blocks; a cancel stops the search."""
+    from plugin.core.errors import Cancelled
+    from plugin.core.planes.model import PlaneParams
+    from plugin.core.progress import Progress
+
+    class Said(Progress):
+        def __init__(self, stop_at=None):
+            super().__init__()
+            self.said, self.stop_at = [], stop_at
+
+        def report(self, fraction, message):
+            self.said.append((fraction, message))
+
+        def is_canceled(self):
+            return self.stop_at is not None and len(self.said) >= self.stop_at
+
+    xyz = make_strips(seed=5, n_strips=1)[0][0]
+    monkeypatch.setattr(segment, "NB_BLOCK", 4096)
+    labels, sinks = {}, {}
+    for kernel in ("numba", "numpy"):
+        monkeypatch.setattr(segment, "KNN_KERNEL", kernel)
+        sinks[kernel] = Said()
+        labels[kernel] = segment._StripSegmenter(xyz, None, PlaneParams(), sinks[kernel]).run()[0]
+    assert np.array_equal(labels["numba"], labels["numpy"]) and labels["numba"].max() > 5
+    steps = [f for f, msg in sinks["numba"].said if msg == "neighbours of the points"]
+    assert len(steps) == -(-xyz.shape[0] // 4096) > 2 and steps == sorted(steps)
+    assert steps[-1] == pytest.approx(0.3)
+    monkeypatch.setattr(segment, "KNN_KERNEL", "numba")
+    stop = Said(stop_at=2)
+    with pytest.raises(Cancelled):
+        segment._StripSegmenter(xyz, None, PlaneParams(), stop).run()
+    assert len([1 for _f, msg in stop.said if msg == "neighbours of the points"]) == 2
