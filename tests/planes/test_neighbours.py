@@ -47,7 +47,7 @@ def test_compiled_neighbours_are_cKDTrees(search, name, k):
     assert grid is not None
     out = np.empty((P.shape[0], k), np.int32)
     for s in range(0, P.shape[0], 7000):            # in blocks, as the segmentation asks
-        search.query(grid, s, min(s + 7000, P.shape[0]), out[s:s + 7000])
+        grid.query(s, min(s + 7000, P.shape[0]), out[s:s + 7000])
     dist, ref = cKDTree(P).query(P, k=k + 1)        # the (k + 1)-th: a tie at the k-th's distance
     ref, beyond = ref[:, :k], dist[:, k] ** 2
     assert (out[:, 0] == np.arange(P.shape[0])).all()

@@ -10,6 +10,7 @@ import ctypes
 import functools
 import os
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -110,7 +111,7 @@ _ENTRIES = {
                      "cell_ok:u1 e0 e1 rows:i8 out:i8",
     "stripcal_gather": "k rec:u1 size at:i8 angle unit:d rows:i8 scales:f8 offsets:f8 x:f8 y:f8 z:f8 t:f8 "
                        "ang:f4 src:u2",
-    "stripcal_knn": "n x:f8 y:f8 z:f8 cell:i8 start:i8 pts:i8 x0:d y0:d c:d nx ny q0 q1 k out:i4 bd:f8 bi:i8",
+    "stripcal_knn": "n pts:f8 cell:i4 start:i8 order:i4 x0:d y0:d c:d nx ny q0 q1 k out:i4 bd:f8 bi:i8",
 }
 
 
@@ -1042,18 +1043,17 @@ class Neighbours:
         self._fn = fn
 
     def index(self, P, k):
-        """The search's grid of the points ``P`` (n, 3) for ``k`` neighbours (1 <= k <= n, every
-        coordinate finite): the handle :meth:`query` takes; None where the points crowd into so
-        few cells that a query would look at more than KNN_MAX_CELL_LOAD * k of them."""
-        P = np.asarray(P, dtype=float)
+        """The :class:`NeighbourGrid` of the points ``P`` (n, 3) for ``k`` neighbours (1 <= k <=
+        n, every coordinate finite); None where the points crowd into so few cells that a query
+        would look at more than KNN_MAX_CELL_LOAD * k of them. 8 bytes a point besides ``P``."""
+        P = np.ascontiguousarray(P, dtype=float)
         n = P.shape[0]
         if P.ndim != 2 or P.shape[1] != 3 or not 1 <= k <= n:
             raise ValueError(f"neighbours of points (n, 3) for 1 <= k <= n, got {P.shape} and k = {k}")
-        xyz = [np.ascontiguousarray(P[:, i]) for i in range(3)]
-        lo = np.array([xyz[0].min(), xyz[1].min()])
-        span = np.array([xyz[0].max(), xyz[1].max()]) - lo
-        if not (np.isfinite(lo).all() and np.isfinite(span).all() and np.isfinite(xyz[2]).all()):
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
             raise ValueError("neighbours of points with coordinates that are not finite")
+        span = hi[:2] - lo[:2]
         # cells of KNN_CELL_SHARE * k points at the points' density (the occupied cells' once the
         # box's says where they lie), never more than about 4 n of them
         c = max(float(np.sqrt(max(span[0] * span[1], 1e-12) * KNN_CELL_SHARE * k / n)), 1e-6)
@@ -1061,9 +1061,9 @@ class Neighbours:
             while (np.floor(span[0] / c) + 1) * (np.floor(span[1] / c) + 1) > 4 * n + 16:
                 c *= 2.0
             shape = (int(np.floor(span[0] / c)) + 1, int(np.floor(span[1] / c)) + 1)
-            ix = np.minimum(np.floor((xyz[0] - lo[0]) / c).astype(np.int64), shape[0] - 1)
-            iy = np.minimum(np.floor((xyz[1] - lo[1]) / c).astype(np.int64), shape[1] - 1)
-            cell = ix * shape[1] + iy
+            cell = np.minimum(np.floor((P[:, 0] - lo[0]) / c), shape[0] - 1).astype(np.int32)
+            cell *= np.int32(shape[1])
+            cell += np.minimum(np.floor((P[:, 1] - lo[1]) / c), shape[1] - 1).astype(np.int32)
             counts = np.bincount(cell, minlength=shape[0] * shape[1])
             if not refine:
                 break
@@ -1075,20 +1075,36 @@ class Neighbours:
             return None
         start = np.zeros(counts.size + 1, dtype=np.int64)
         np.cumsum(counts, out=start[1:])
-        pts = np.argsort(cell, kind="stable").astype(np.int64)
-        return (xyz, cell, start, pts, float(lo[0]), float(lo[1]), c, shape, int(k))
+        return NeighbourGrid(self._fn, P, cell, start, np.argsort(cell, kind="stable").astype(np.int32),
+                             (float(lo[0]), float(lo[1])), c, shape, int(k))
 
-    def query(self, grid, q0, q1, out):
+
+@dataclass
+class NeighbourGrid:
+    """A strip's points in cells (:meth:`Neighbours.index`): ``cell`` per point (column * rows +
+    row, int32), ``start`` of each cell's points in ``order`` (the points by cell), the grid's
+    ``origin`` (x, y), cell ``size`` and ``shape`` (columns, rows), for ``k`` neighbours."""
+
+    fn: object
+    points: np.ndarray
+    cell: np.ndarray
+    start: np.ndarray
+    order: np.ndarray
+    origin: tuple
+    size: float
+    shape: tuple
+    k: int
+
+    def query(self, q0, q1, out):
         """The neighbours of points q0..q1-1 into ``out`` (q1 - q0, k) int32, nearest first."""
-        xyz, cell, start, pts, x0, y0, c, shape, k = grid
-        n = cell.size
+        n, k = self.cell.size, self.k
         if not 0 <= q0 <= q1 <= n:
             raise ValueError(f"points {q0}..{q1} of {n}")
         _address(out, np.int32, (q1 - q0) * k)
-        bd, bi = np.empty(k), np.empty(k, dtype=np.int64)
-        self._fn(n, xyz[0].ctypes.data, xyz[1].ctypes.data, xyz[2].ctypes.data, cell.ctypes.data,
-                 start.ctypes.data, pts.ctypes.data, x0, y0, c, shape[0], shape[1], q0, q1, k, out.ctypes.data,
-                 bd.ctypes.data, bi.ctypes.data)
+        best_d2, best = np.empty(k), np.empty(k, dtype=np.int64)
+        self.fn(n, self.points.ctypes.data, self.cell.ctypes.data, self.start.ctypes.data, self.order.ctypes.data,
+                self.origin[0], self.origin[1], self.size, self.shape[0], self.shape[1], q0, q1, k,
+                out.ctypes.data, best_d2.ctypes.data, best.ctypes.data)
 
 
 def knn_caller(addresses):
@@ -1119,23 +1135,23 @@ def _knn_offer(d2, p, m, k, bd, bi):
     return m + 1 if m < k else m
 
 
-def _knn_cell(key, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi):
+def _knn_cell(key, q, xq, yq, zq, pts, start, order, m, k, bd, bi):
     """The points of cell ``key`` but q offered to the buffer (:func:`_knn_offer`); the new m."""
     for t in range(start[key], start[key + 1]):
-        p = pts[t]
+        p = order[t]
         if p != q:
-            dx, dy, dz = x[p] - xq, y[p] - yq, z[p] - zq
+            dx, dy, dz = pts[p, 0] - xq, pts[p, 1] - yq, pts[p, 2] - zq
             m = _knn_offer(dx * dx + dy * dy + dz * dz, p, m, k, bd, bi)
     return m
 
 
-def _knn(x, y, z, cell, start, pts, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
+def _knn(pts, cell, start, order, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
     """The k nearest neighbours (3-D) of points q0..q1-1 (:class:`Neighbours`): the point's own
     cell, then ring after ring of cells around it until the k-th distance lies within the rings
     searched (the points beyond lie further in x, y alone)."""
     margin = 1e-7 * c
     for q in range(q0, q1):
-        xq, yq, zq = x[q], y[q], z[q]
+        xq, yq, zq = pts[q, 0], pts[q, 1], pts[q, 2]
         a, b = cell[q] // ny, cell[q] % ny
         bd[0] = -1.0        # the point itself, first
         bi[0] = q
@@ -1145,15 +1161,14 @@ def _knn(x, y, z, cell, start, pts, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
             for ca in range(max(a - r, 0), min(a + r, nx - 1) + 1):
                 if ca == a - r or ca == a + r:      # the ring's first and last columns, whole
                     for cb in range(max(b - r, 0), min(b + r, ny - 1) + 1):
-                        m = _knn_cell(ca * ny + cb, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi)
+                        m = _knn_cell(ca * ny + cb, q, xq, yq, zq, pts, start, order, m, k, bd, bi)
                 else:                               # the columns between: their two ends
                     if b - r >= 0:
-                        m = _knn_cell(ca * ny + b - r, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi)
+                        m = _knn_cell(ca * ny + b - r, q, xq, yq, zq, pts, start, order, m, k, bd, bi)
                     if b + r <= ny - 1:
-                        m = _knn_cell(ca * ny + b + r, q, xq, yq, zq, x, y, z, start, pts, m, k, bd, bi)
-            whole = a - r <= 0 and a + r >= nx - 1 and b - r <= 0 and b + r >= ny - 1
-            if whole:
-                break
+                        m = _knn_cell(ca * ny + b + r, q, xq, yq, zq, pts, start, order, m, k, bd, bi)
+            if a - r <= 0 and a + r >= nx - 1 and b - r <= 0 and b + r >= ny - 1:
+                break       # the whole grid searched
             if m == k:
                 # the nearest point outside the rings searched lies at least this far in x, y
                 near = np.inf
@@ -1173,8 +1188,7 @@ def _knn(x, y, z, cell, start, pts, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
             out[q - q0, j] = bi[j]
 
 
-def _knn_entry(n, x, y, z, cell, start, pts, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
+def _knn_entry(n, pts, cell, start, order, x0, y0, c, nx, ny, q0, q1, k, out, bd, bi):
     """:func:`_knn` from the addresses of its arrays (:data:`_ENTRIES`)."""
-    _knn(carray(x, (n,)), carray(y, (n,)), carray(z, (n,)), carray(cell, (n,)), carray(start, (nx * ny + 1,)),
-         carray(pts, (n,)), x0, y0, c, nx, ny, q0, q1, k, carray(out, (q1 - q0, k)), carray(bd, (k,)),
-         carray(bi, (k,)))
+    _knn(carray(pts, (n, 3)), carray(cell, (n,)), carray(start, (nx * ny + 1,)), carray(order, (n,)), x0, y0, c,
+         nx, ny, q0, q1, k, carray(out, (q1 - q0, k)), carray(bd, (k,)), carray(bi, (k,)))

@@ -137,7 +137,7 @@ class _StripSegmenter:
         starts = range(0, n, NB_BLOCK)
 
         def block(s):
-            search.query(grid, s, min(s + NB_BLOCK, n), self.nb[s:s + NB_BLOCK])
+            grid.query(s, min(s + NB_BLOCK, n), self.nb[s:s + NB_BLOCK])
             return s
 
         threads = 1 if self.knn_workers == 1 else max(1, min(os.cpu_count() or 1, len(starts)))
