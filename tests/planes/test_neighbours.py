@@ -136,3 +136,23 @@ def test_a_lone_strip_searches_its_blocks_on_threads(monkeypatch):
     with pytest.raises(Cancelled):
         segment._StripSegmenter(xyz, None, PlaneParams(), stop).run()
     assert len([1 for _f, msg in stop.said if msg == "neighbours of the points"]) == 2
+
+
+@pytest.mark.parametrize("name", ["las/autzen_trim.las", "las/4_6_crop.las"])
+def test_real_strips_segment_the_same_with_either_search(monkeypatch, name):
+    """Real airborne points (PDAL's corpus, read in place; coordinates on a 0.01 grid, where
+    distances tie more often): the same labels with the compiled search as with cKDTree."""
+    import laspy
+
+    from plugin.core.planes.model import PlaneParams
+    from plugin.core.progress import NullProgress
+    from tests.io.test_corpus import corpus_file
+
+    las = laspy.read(corpus_file(name))
+    xyz = np.column_stack([las.x, las.y, las.z]).astype(float)
+    labels = {}
+    for kernel in ("numba", "numpy"):
+        monkeypatch.setattr(segment, "KNN_KERNEL", kernel)
+        labels[kernel] = segment._StripSegmenter(xyz, None, PlaneParams(), NullProgress()).run()[0]
+    assert labels["numba"].max() >= 10
+    assert np.array_equal(labels["numba"], labels["numpy"])
