@@ -28,6 +28,34 @@ def test_rpy_composition_and_inverse():
     assert np.allclose(rpy_from_matrix(m), (r, p, h))
 
 
+def test_rpy_matrix_is_the_product_of_its_rotations_to_the_bit():
+    """The written-out R_z R_y R_x holds the values, and the signs of zero, of the product of
+    the three elementary rotations (einsum's sums): on random angles, on zeros of both signs,
+    multiples of pi/2, the smallest numbers and non-finite angles (NaN where the product has
+    one), on scalars and broadcast shapes."""
+    from plugin.core.geo.rotations import matmul
+
+    def product(r, p, h):
+        shape = np.broadcast(r, p, h).shape
+        r, p, h = (np.broadcast_to(np.asarray(a, dtype=float), shape) for a in (r, p, h))
+        return matmul(matmul(rot_z(h), rot_y(p)), rot_x(r))
+
+    rng = np.random.default_rng(7)
+    special = np.array([0.0, -0.0, np.pi, -np.pi, np.pi / 2, -np.pi / 2, 3 * np.pi / 2, 2 * np.pi, 1e-300,
+                        -1e-300, 5e-324, np.nan, np.inf, -np.inf])
+    grid = list(np.array(np.meshgrid(special, special, special)).reshape(3, -1))
+    cases = [[rng.uniform(-0.2, 0.2, 20000), rng.uniform(-0.2, 0.2, 20000), rng.uniform(-7, 7, 20000)],
+             [rng.uniform(-7, 7, 20000) for _ in range(3)], grid, [0.01, -0.02, 0.03], [0.0, -0.0, 0.0],
+             [0.1, rng.uniform(-1, 1, (4, 5)), rng.uniform(-1, 1, 5)]]
+    with np.errstate(invalid="ignore"):
+        for args in cases:
+            ours, ref = rpy_matrix(*args), product(*args)
+            assert ours.shape == ref.shape
+            finite = ~np.isnan(ref)
+            assert np.array_equal(np.isnan(ours), ~finite)
+            assert np.array_equal(ours[finite].view(np.int64), ref[finite].view(np.int64))
+
+
 def test_heading_is_clockwise_from_north():
     # body x (forward) with heading 90 deg points east in NED
     assert np.allclose(r_b2n(0, 0, np.pi / 2) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
