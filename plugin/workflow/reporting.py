@@ -212,6 +212,15 @@ def blunders(cal, inputs, limit=200):
     return rows
 
 
+def rejected_by_strip(res, inputs):
+    """(strip name, rejected, observations) of every strip with observations in the adjustment."""
+    n = len(inputs.strips)
+    strip = np.asarray(res.point_strip, dtype=np.int64)
+    seen = np.bincount(strip, minlength=n)
+    out = np.bincount(strip[np.asarray(res.rejected, dtype=bool)], minlength=n)
+    return [(inputs.strips[k].name, int(out[k]), int(seen[k])) for k in range(n) if seen[k]]
+
+
 def settings_rows(cfg, correction=None):
     """The report's set-up table: (label, value in words) of every option the schema marks for it,
     and how the points were corrected (``correction``: calibration.json's "correction")."""
@@ -316,7 +325,8 @@ def build_context(cfg, inputs, cal, outputs, section=None):
         cross_section=section,
         planes=plane_footprints(cal, inputs), flight_lines=flight_lines(cal, inputs),
         crs_name=crs_name(inputs.crs.wkt),
-        blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)), plane_flags=plane_flags,
+        blunders=blunders(cal, inputs), n_rejected=int(np.count_nonzero(res.rejected)),
+        rejected_by_strip=rejected_by_strip(res, inputs), plane_flags=plane_flags,
         warnings=list(doc["warnings"]),
         trajectory_corrections=trajectory_series(res), control_checks=control_checks(cal),
         variance_components=[VarianceRow(name=v.name, n=v.n, redundancy=v.redundancy, sigma_factor=v.sigma_factor,

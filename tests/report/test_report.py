@@ -164,6 +164,8 @@ def example_context(tmpdir, n_pairs=2, n_blunders=14, n_planes=45):
         planes=planes, flight_lines=lines, plane_colour="slope",
         crs_name="WGS 84 / UTM zone 32N (EPSG:32632)",
         blunders=blunders,
+        rejected_by_strip=[(f"strip_{k + 1:02d}", sum(b.strip == f"strip_{k + 1:02d}" for b in blunders),
+                            int(rng.integers(40_000, 90_000))) for k in range(4)],
         plane_flags=[(4, "fit σ 0.13 m near the 0.15 m limit: possibly two roof faces"),
                      (18, "seen by one strip only after rejections; kept with a warning")],
         warnings=["Bore-sight roll and scan-angle offset are one degree of freedom (R_x(ω) r_s(θ) = r_s(θ − ω)): "
@@ -224,6 +226,10 @@ def test_long_tables_continue_on_further_pages(tmp_path):
         assert f"page {n} of {n}" in text
         for b in ctx.blunders:  # every rejected observation is listed
             assert f"{b.point:,}" in text
+        # and how many each strip's are, of its observations
+        assert "By strip" in text
+        for name, k, m in ctx.rejected_by_strip:
+            assert re.search(rf"{name}\s+{k:,}\s+{m:,}\s+{100.0 * k / m:.2f} %", text), name
 
 
 def test_sparse_context_still_gives_every_section(tmp_path):
@@ -287,3 +293,17 @@ def test_report_uses_no_pyplot_and_no_global_state(tmp_path):
                           env=dict(os.environ, PYTHONPATH=root))
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "x.pdf").stat().st_size > 10_000
+
+
+def test_rejected_by_strip_counts_each_strips_share():
+    """The report's by-strip table: each strip's rejected and all observations (a strip without
+    observations left out), in the strips' order."""
+    from types import SimpleNamespace
+
+    from plugin.workflow.reporting import rejected_by_strip
+
+    strips = [SimpleNamespace(name=n) for n in ("strip_01", "strip_02", "strip_03", "strip_04")]
+    res = SimpleNamespace(point_strip=np.array([0, 0, 0, 1, 1, 3, 3, 3, 3]),
+                          rejected=np.array([1, 0, 0, 0, 0, 1, 1, 0, 0], bool))
+    assert rejected_by_strip(res, SimpleNamespace(strips=strips)) == [("strip_01", 1, 3), ("strip_02", 0, 2),
+                                                                      ("strip_04", 2, 4)]

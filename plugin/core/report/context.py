@@ -228,6 +228,9 @@ class ReportContext:
     #: observations were rejected in all (None: len(blunders)); plane_flags: (plane_id, text) rows
     blunders: list = field(default_factory=list)
     n_rejected: Optional[int] = None
+    #: (strip, rejected, observations) of every strip with observations: which strip the
+    #: rejections come from
+    rejected_by_strip: list = field(default_factory=list)
     plane_flags: list = field(default_factory=list)
     #: estimability and other warnings (the roll / scan-angle degeneracy note among them)
     warnings: list = field(default_factory=list)

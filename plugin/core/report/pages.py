@@ -518,6 +518,13 @@ def _blunders(doc, ctx):
     doc.gap()
     doc.subheading("Rejected observations (data snooping)")
     n_rejected = ctx.n_rejected if ctx.n_rejected is not None else len(ctx.blunders)
+    if n_rejected and ctx.rejected_by_strip:
+        doc.paragraph("By strip (one with a far larger share than the others is worth a look: its trajectory, "
+                      "its time system or what it saw):", size=SIZE_SMALL)
+        doc.table([_Col("Strip", 0.4), _Col("Rejected", 0.2, "right"), _Col("Observations", 0.2, "right"),
+                   _Col("Share", 0.2, "right")],
+                  [(name, f"{k:,}", f"{m:,}", f"{100.0 * k / max(m, 1):.2f} %") for name, k, m in ctx.rejected_by_strip])
+        doc.gap()
     if ctx.blunders and n_rejected > len(ctx.blunders):
         doc.paragraph(f"{n_rejected:,} observations were rejected; the {len(ctx.blunders):,} with the largest "
                       "|w| are listed (all of them are in calibration.json, adjustment.rejected_points).",
