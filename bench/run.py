@@ -222,6 +222,13 @@ def _met(ok):
     return "-" if ok is None else ("yes" if ok else "**no**")
 
 
+def _stages(st):
+    """calibrate's stage times (calibration.json's timings_s) in words."""
+    return ", ".join(f"{name} {_f(st.get(key))}" for name, key in (
+        ("read", "read_strips_s"), ("reconstruct", "reconstruct_s"), ("planes", "planes_s"),
+        ("adjust", "adjust_s"), ("correct", "correct_s"), ("qc", "qc_s")))
+
+
 def _rows(results):
     out = []
     b = results.get("correction", {})
@@ -331,10 +338,7 @@ def _rows(results):
         for r in rows:
             st = r["stages_s"]
             out.append([f"calibrate {r['flight']}", f"{_n(r['n_points'])} points ({_n(r['kept_points'])} kept)",
-                        f"peak {_f(r['peak_rss_mb'])} MB, {_f(r['seconds'])} s (read {_f(st.get('read_strips_s'))}, "
-                        f"reconstruct {_f(st.get('reconstruct_s'))}, planes {_f(st.get('planes_s'))}, "
-                        f"adjust {_f(st.get('adjust_s'))}, correct {_f(st.get('correct_s'))}, qc {_f(st.get('qc_s'))}), "
-                        f"{r['n_planes']} planes", f"laspy read {_f(r['laspy_read_s'])} s",
+                        f"peak {_f(r['peak_rss_mb'])} MB, {_f(r['seconds'])} s ({_stages(st)}), {r['n_planes']} planes", f"laspy read {_f(r['laspy_read_s'])} s",
                         _f(r.get("read_ratio")), "read >= 0.7, < 2048 MB",
                         _met((r.get("read_ratio") or 0) >= 0.7 and r["peak_rss_mb"] < 2048)])
         f = b.get("flight")
@@ -342,9 +346,7 @@ def _rows(results):
             st = f["stages_s"]
             z = ", ".join(f"{k} {v:+.1f}" for k, v in f.get("error_sigmas", {}).items())
             out.append([f"calibrate, {f['flight']}", f"{_n(f['n_points'])} points, {f['control_planes']} control planes",
-                        f"{_f(f['seconds'])} s, peak {_f(f['peak_rss_mb'])} MB (read {_f(st.get('read_strips_s'))}, "
-                        f"reconstruct {_f(st.get('reconstruct_s'))}, planes {_f(st.get('planes_s'))}, "
-                        f"adjust {_f(st.get('adjust_s'))}, correct {_f(st.get('correct_s'))}, qc {_f(st.get('qc_s'))}), "
+                        f"{_f(f['seconds'])} s, peak {_f(f['peak_rss_mb'])} MB ({_stages(st)}), "
                         f"{f['n_planes']} planes; error / sigma against the truth: {z}",
                         f"target {_f(f['target_s'])} s", _f(f["target_s"] / f["seconds"]),
                         f"<= {_f(f['target_s'])} s on 2 cores", _met(f["meets_target"])])

@@ -181,13 +181,19 @@ def loaded_cubic():
     return _loaded.get("cubic")
 
 
-def thinning(kernel, n_points):
-    """The compiled thinned reading for a chunk of ``n_points`` (:class:`Thinning`), or None
-    where numpy does it: as :func:`choose` decides (with "auto", never a compile for it alone)."""
+def _chosen(name, kernel, n_points):
+    """The loaded caller ``name`` where :func:`choose` takes the compiled kernel for ``n_points``
+    (with "auto", never a compile for it alone), else None."""
     if choose(kernel, n_points) != "numba":
         return None
     _load()
-    return _loaded.get("thin")
+    return _loaded.get(name)
+
+
+def thinning(kernel, n_points):
+    """The compiled thinned reading for a chunk of ``n_points`` (:class:`Thinning`), or None
+    where numpy does it."""
+    return _chosen("thin", kernel, n_points)
 
 
 def _kept_path():
@@ -1114,11 +1120,8 @@ def knn_caller(addresses):
 
 def neighbours(kernel, n_points):
     """The compiled neighbour search for ``n_points`` (:class:`Neighbours`), or None where scipy's
-    cKDTree does it: as :func:`choose` decides (with "auto", never a compile for it alone)."""
-    if choose(kernel, n_points) != "numba":
-        return None
-    _load()
-    return _loaded.get("knn")
+    cKDTree does it."""
+    return _chosen("knn", kernel, n_points)
 
 
 def _knn_offer(d2, p, m, k, bd, bi):

@@ -141,10 +141,13 @@ class _StripSegmenter:
             return s
 
         threads = 1 if self.knn_workers == 1 else max(1, min(os.cpu_count() or 1, len(starts)))
-        with ThreadPoolExecutor(max_workers=threads) as pool:
+        pool = ThreadPoolExecutor(max_workers=threads)
+        try:
             for done, _ in enumerate(pool.map(block, starts), 1):
                 self.progress.update(0.3 * done / len(starts), "neighbours of the points")
                 self.progress.check()
+        finally:    # a cancel drops the blocks not yet started
+            pool.shutdown(wait=True, cancel_futures=True)
         return True
 
     def local_fits(self):
