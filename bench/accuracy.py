@@ -206,12 +206,26 @@ def estimated_corrections(doc, names):
     return out, "strip_offsets"
 
 
+def knot_truth(correction, t, truth):
+    """The true correction as the estimate's model can hold it: the least-squares fit of
+    ``truth`` (N, 6) at times ``t`` by a correction linear between ``correction``'s knots (one
+    knot: the mean). What the model cannot follow (wander faster than its knots) is no error
+    of its parameters, so their sigmas are compared with this."""
+    if correction.knots.size == 1:
+        return truth.mean(axis=0, keepdims=True)
+    basis = np.column_stack([np.interp(t, correction.knots, np.eye(correction.knots.size)[j])
+                             for j in range(correction.knots.size)])
+    return np.linalg.lstsq(basis, truth, rcond=None)[0]
+
+
 def trajectory_residuals(sim, doc):
     """RMS over each strip's time of the true correction and of estimated minus true (east,
-    north, up in m; roll, pitch, heading in deg), over all strips."""
+    north, up in m; roll, pitch, heading in deg), over all strips; and at the estimate's knots,
+    where it has sigmas, error/sigma per component (the error against :func:`knot_truth`)."""
     names = [ln["name"] for ln in sim.truth_data["flight_lines"]]
     est, source = estimated_corrections(doc, names)
     true_sq, res_sq, n = np.zeros(6), np.zeros(6), 0
+    knot_z = [[] for _ in range(6)]
     for k, name in enumerate(names):
         line = sim.truth_data["flight_lines"][k]
         t = np.linspace(line["t_start"], line["t_end"], 500)
@@ -220,12 +234,20 @@ def trajectory_residuals(sim, doc):
         if name in est:
             ep, ea = est[name].at(t)
             e = np.column_stack([ep, np.degrees(ea)])
+            c = est[name]
+            if c.position_sigma is not None and c.attitude_sigma is not None:
+                value = np.column_stack([c.position, np.degrees(c.attitude)])
+                sigma = np.column_stack([c.position_sigma, np.degrees(c.attitude_sigma)])
+                z = (value - knot_truth(c, t, truth)) / np.where(sigma > 0, sigma, np.nan)
+                for j in range(6):
+                    knot_z[j] += [float(v) for v in z[:, j] if np.isfinite(v)]
         else:
             e = np.zeros_like(truth)
         true_sq += np.sum(truth ** 2, axis=0)
         res_sq += np.sum((e - truth) ** 2, axis=0)
         n += t.size
-    return {"source": source, "true_rms": np.sqrt(true_sq / n).tolist(), "residual_rms": np.sqrt(res_sq / n).tolist()}
+    return {"source": source, "true_rms": np.sqrt(true_sq / n).tolist(), "residual_rms": np.sqrt(res_sq / n).tolist(),
+            "knot_z": knot_z}
 
 
 def mean_attitude_error(sim, samples=400):
@@ -415,6 +437,10 @@ def summarize(rows):
         traj = {"source": ok[0]["trajectory"]["source"],
                 "true_rms": np.sqrt(np.mean([np.square(r["trajectory"]["true_rms"]) for r in ok], axis=0)).tolist(),
                 "residual_rms": np.sqrt(np.mean([np.square(r["trajectory"]["residual_rms"]) for r in ok], axis=0)).tolist()}
+        pooled = [[z for r in ok for z in (r["trajectory"].get("knot_z") or [[]] * 6)[j]] for j in range(6)]
+        if all(pooled):
+            traj["knot_z"] = [{"n": len(z), "rms_z": _rms(z), "max_abs_z": float(np.max(np.abs(z))),
+                               "within_4_sigma": int(np.sum(np.abs(z) <= TARGETS["z_max"]))} for z in pooled]
     comparison = {}
     for kind in COMPARISONS:
         const = [r for r in rows if r["status"] == "ok" and r["kind"] == kind and "reference" in r]
@@ -430,6 +456,8 @@ def summarize(rows):
         "boresight_within_0.002deg": all(table[p].get("within_target") == table[p]["n"] for p in BORESIGHT if p in table),
         "boresight_within_4sigma": all(table[p]["within_4_sigma"] == table[p]["n"] for p in BORESIGHT if p in table),
         "rms_z_0.65_to_1.5": all(row["z_rms_ok"] for row in table.values()),
+        "trajectory_corrections_rms_z_0.65_to_1.5": bool(traj.get("knot_z")) and all(
+            TARGETS["z_rms"][0] <= c["rms_z"] <= TARGETS["z_rms"][1] for c in traj["knot_z"]),
         "range_bias_1cm_with_control": ("range_bias_m" in table and "with_control" in table["range_bias_m"]
                                         and table["range_bias_m"]["with_control"]["within_1cm"]
                                         == table["range_bias_m"]["with_control"]["n"]),
@@ -502,6 +530,13 @@ def markdown(doc):
                       f"{_f(v)} {'m' if i < 3 else 'deg'}" for i, v in enumerate(tr["true_rms"])) + " |",
                   "| Left after StripCal's correction | " + " | ".join(
                       f"{_f(v)} {'m' if i < 3 else 'deg'}" for i, v in enumerate(tr["residual_rms"])) + " |"]
+        if tr.get("knot_z"):
+            kz = tr["knot_z"]
+            lines += [f"| At the corrections' knots ({kz[0]['n']} over the seeds): RMS error/sigma, the error against "
+                      "the true error's least-squares fit on the same knots (target 0.65-1.5) | " + " | ".join(
+                          f"{_f(c['rms_z'])}" for c in kz) + " |",
+                      "| At the knots: max abs error/sigma; within 4 sigma | " + " | ".join(
+                          f"{_f(c['max_abs_z'])}; {c['within_4_sigma']}/{c['n']}" for c in kz) + " |"]
     att = {p: r["attitude_mean"] for p, r in s["parameters"].items() if r.get("attitude_mean")}
     if att:
         lines += ["", "| Bore-sight error and the flight's mean attitude error (deg) | RMS error | RMS mean error of "
@@ -622,6 +657,7 @@ def main(argv=None):
     if args.render:
         with open(args.render, encoding="utf-8") as fh:
             doc = json.load(fh)
+        doc["summary"] = summarize(doc["rows"])     # the tables of this version from the rows
         return _write(doc, args.render, args.readme)
     sizes = SIZES["quick" if args.quick else "full"]
     t0 = time.perf_counter()

@@ -38,6 +38,9 @@ def test_a_seed_is_simulated_calibrated_and_compared(rows):
         assert rms["ratio"] == pytest.approx(rms["corrected"] / rms["true_parameters"])
         assert len(r["trajectory"]["true_rms"]) == 6 and len(r["trajectory"]["residual_rms"]) == 6
         assert len(r["attitude_mean_deg"]) == 3 and np.all(np.isfinite(r["attitude_mean_deg"]))
+    # the realistic flight's corrections have sigmas at their knots: error/sigma per component
+    knot_z = real["trajectory"]["knot_z"]
+    assert len(knot_z) == 6 and all(len(z) == len(knot_z[0]) > 0 and np.all(np.isfinite(z)) for z in knot_z)
     assert real["control_planes"] == accuracy.CONTROL_PLANES
     # its surveys are right: the strips' planes end where they were surveyed (none flagged)
     assert not [w for w in real["warnings"] if "off its survey" in w]
@@ -70,7 +73,12 @@ def test_the_table_has_every_column(rows, tmp_path):
     e, m = rows[0]["estimates"]["boresight_roll_deg"]["error"], rows[0]["attitude_mean_deg"][0]
     assert a["n"] == 2 and a["rms_error_less_mean_deg"] == pytest.approx(np.sqrt(((e + m) ** 2 + (e + 0.001) ** 2) / 2))
     assert "the flight's mean attitude error" in accuracy.markdown(dict(doc, summary=two))
+    kz = summary["trajectory"]["knot_z"]
+    assert [c["n"] for c in kz] == [len(z) for z in rows[0]["trajectory"]["knot_z"]]
+    assert kz[5]["rms_z"] == pytest.approx(np.sqrt(np.mean(np.square(rows[0]["trajectory"]["knot_z"][5]))))
+    assert "At the corrections' knots" in text
     assert set(summary["met"]) == {"boresight_within_0.002deg", "boresight_within_4sigma", "rms_z_0.65_to_1.5",
+                                   "trajectory_corrections_rms_z_0.65_to_1.5",
                                    "range_bias_1cm_with_control", "corrected_no_further_than_truth",
                                    "constant_errors_no_worse_than_reference"}
     json.dumps(doc, default=float)
@@ -110,3 +118,24 @@ def test_reference_recovers_a_known_boresight_on_a_noise_free_flight(tmp_path):
         assert abs(ref["errors"][p]) < 1e-6                  # degrees
     assert abs(ref["errors"]["range_bias_m"]) < 1e-6 and ref["rms_m"] < 1e-6
     assert np.isfinite(list(ref["sigma"].values())).all()
+
+
+def test_the_knots_truth_is_the_true_errors_fit_on_the_same_knots():
+    """What the corrections' sigmas are compared with: a true error the model can hold is
+    returned at its knots; a faster wander only as its least-squares fit; one knot: the mean."""
+    from plugin.core.geo.trajectory_correction import TrajectoryCorrection
+
+    knots = np.array([10.0, 20.0, 35.0, 50.0])
+    values = np.random.default_rng(3).normal(0.0, 0.01, (4, 6))
+    est = TrajectoryCorrection(knots, values[:, :3], values[:, 3:])
+    t = np.linspace(10.0, 50.0, 401)
+    held = np.column_stack([np.interp(t, knots, values[:, j]) for j in range(6)])
+    assert accuracy.knot_truth(est, t, held) == pytest.approx(values, abs=1e-12)
+    fast = held + 0.003 * np.sin(2 * np.pi * t / 3.0)[:, None]
+    fit = accuracy.knot_truth(est, t, fast)
+    basis = np.column_stack([np.interp(t, knots, np.eye(4)[j]) for j in range(4)])
+    assert np.abs(fit - values).max() < 0.003           # the wander mostly averages out ...
+    resid = fast - basis @ fit                           # ... and what is left is orthogonal to the model
+    assert np.abs(basis.T @ resid).max() < 1e-9
+    one = TrajectoryCorrection.constant()
+    assert accuracy.knot_truth(one, t, fast) == pytest.approx(fast.mean(axis=0, keepdims=True))
