@@ -66,7 +66,7 @@ class RunsPart:
             return OperatorMessage(problem)
         control = cfg["planes"]["control"]
         if control and not os.path.isfile(control):
-            return OperatorMessage(f"The control planes file {control} does not exist: choose it again or untick "
+            return OperatorMessage(f"The control file {control} does not exist: choose it again or untick "
                                    f"{option_words('planes.control', self.tab_of)}.")
         return None
 

@@ -16,6 +16,7 @@ from plugin.core.planes.check import FLAT_ONLY_WARNING, format_geometry_check, g
 from plugin.core.planes.control import attach_control, read_control_planes
 from plugin.core.planes.match import combine_planes, extract_planes
 from plugin.core.planes.model import Plane, PlaneParams, fit_plane, orient, smallest_eigvec, sym_eigvals
+from plugin.core.progress import Progress
 
 EPSG_UTM32 = "EPSG:32632"
 FRAME = LocalFrame(np.radians(47.4), np.radians(8.5), 400.0)
@@ -466,6 +467,79 @@ def test_control_planes_from_json_and_csv(scene, tmp_path):
     both = combine_planes(xyz, att, planes)
     assert len(both) == len(planes) and [p.plane_id for p in both] == list(range(1, len(both) + 1))
     assert [p.source for p in both[:2]] == ["control", "control"]
+
+
+class _Said(Progress):
+    """A progress sink keeping its info lines."""
+
+    def __init__(self, lines):
+        super().__init__()
+        self.lines = lines
+
+    def log(self, message):
+        self.lines.append(message)
+
+
+def test_control_points_hold_the_strips_surface_at_their_height(scene, tmp_path):
+    """A control point (a GCP: one surveyed point on flat ground, a CSV id of one row or a
+    JSON "point") takes the strips' points within its radius on one plane: the plane's tilt
+    from them, its height through the point; it is weighted, never fixed."""
+    xyz, faces, truth, planes, true = scene
+    crs = CrsTransformer(EPSG_UTM32)
+    n_flat, d_flat = true[8]                       # the flat roof at (70..80, 10..20)
+    at = np.array([75.0, 15.0])
+    gcp = _to_crs(FRAME, crs, np.array([[*at, -(d_flat + at @ n_flat[:2]) / n_flat[2]]]))[0]
+    with open(tmp_path / "gcp.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["id", "x", "y", "z", "sigma_m", "radius_m"])
+        w.writerow(["G1", *gcp, 0.02, 4.0])
+    ctl = read_control_planes(str(tmp_path / "gcp.csv"), FRAME, EPSG_UTM32)
+    assert len(ctl) == 1 and ctl[0].name == "G1" and ctl[0].source == "control"
+    c = ctl[0].control
+    assert c["point"] is True and c["fixed"] is False and c["sigma_angle"] is None
+    assert c["sigma_d"] == pytest.approx(0.02) and c["radius_m"] == pytest.approx(4.0)
+    assert c["centroid"][:2] == pytest.approx(at, abs=1e-6)
+    assert np.linalg.norm(ctl[0].footprint - at, axis=1) == pytest.approx(np.full(24, 4.0))
+    att = attach_control(ctl, xyz)
+    assert len(att) == 1 and att[0].strips == [0, 1]
+    for k in (0, 1):
+        idx = att[0].members[k]
+        assert (faces[k][idx] == 8).all() and idx.size >= 30
+        assert np.linalg.norm(xyz[k][idx, :2] - at, axis=1).max() <= 4.0
+    # the tilt is the strips' (roof 8's), the height the surveyed point's
+    assert att[0].normal == pytest.approx(n_flat, abs=2e-3)
+    assert float(att[0].normal @ c["centroid"] + att[0].d) == pytest.approx(0.0, abs=1e-9)
+    assert abs(att[0].stats[0]["offset_m"]) < 0.01
+    # JSON, and a "points" entry of one row, read the same
+    (tmp_path / "gcp.json").write_text(json.dumps([{"id": "G1", "point": list(gcp), "sigma_m": 0.02, "radius_m": 4.0},
+                                                   {"id": "G2", "points": [list(gcp)]}]))
+    js = read_control_planes(str(tmp_path / "gcp.json"), FRAME, EPSG_UTM32)
+    assert js[0].control["centroid"] == pytest.approx(c["centroid"]) and js[1].control["point"] is True
+    assert js[1].control["radius_m"] == pytest.approx(3.0) and js[1].control["sigma_d"] == pytest.approx(0.01)
+    # a point where no flat ground lies within its radius is left out, said by name
+    said = []
+    away = _to_crs(FRAME, crs, np.array([[75.0, 15.0, 60.0]]))[0]
+    (tmp_path / "far.json").write_text(json.dumps([{"id": "G1", "point": list(gcp)}, {"id": "high", "point": list(away)}]))
+    kept = attach_control(read_control_planes(str(tmp_path / "far.json"), FRAME, EPSG_UTM32), xyz,
+                          progress=_Said(said))
+    assert [k.name for k in kept] == ["G1"] and any("'high'" in m for m in said)
+
+
+def test_control_point_errors_are_named(tmp_path):
+    bad = {"two rows": ({"id": "p", "points": [[0, 0, 0], [1, 1, 1]]}, "or one: a control point"),
+           "not xyz": ({"id": "q", "point": [1.0, 2.0]}, "three finite numbers"),
+           "radius": ({"id": "r", "point": [1.0, 2.0, 3.0], "radius_m": 0}, "radius_m must be > 0"),
+           "sigma": ({"id": "s", "point": [1.0, 2.0, 3.0], "sigma_m": -1}, "sigma_m must be > 0"),
+           "fixed": ({"id": "f", "point": [1.0, 2.0, 3.0], "fixed": True}, "cannot be held fixed")}
+    for key, (entry, text) in bad.items():
+        path = tmp_path / f"{key.replace(' ', '_')}.json"
+        path.write_text(json.dumps([entry]))
+        with pytest.raises(InputError, match=f"control plane '{entry['id']}'.*{text}"):
+            read_control_planes(str(path), FRAME, EPSG_UTM32)
+    ok = tmp_path / "ok.json"
+    ok.write_text(json.dumps([{"id": "g", "point": [500000.0, 5500000.0, 100.0]}]))
+    with pytest.raises(InputError, match="cannot be held fixed"):        # control_mode "fixed"
+        read_control_planes(str(ok), FRAME, EPSG_UTM32, fixed=True)
 
 
 def test_control_in_another_height_system_is_named(scene, tmp_path):

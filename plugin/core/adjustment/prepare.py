@@ -32,7 +32,8 @@ PLANE_KINDS = ("tie", "weighted control", "fixed control")
 @dataclass
 class PlaneSet:
     """The planes: start normals and d, kind (0 tie, 1 weighted control, 2 fixed control),
-    control sigmas (angle, d), ids, the control planes' tangent basis and the point of each
+    control sigmas (angle, d; angle infinite for a control point: the tilt of its surface is
+    not surveyed), ids, the control planes' tangent basis and the point of each
     weighted control plane where its sigma d holds (frame L; the surveyed points' centroid,
     NaN until the adjustment's start takes the centroid of the plane's points)."""
 
@@ -206,7 +207,12 @@ def _planes(planes, options):
                 kind[j] = 2
             else:
                 sa, sd = c.get("sigma_angle"), c.get("sigma_d")
+                point = bool(c.get("point"))            # a control point: its surface's tilt is free
+                if point and sa is None:
+                    sa = math.inf
                 for key, v in (("sigma_angle", sa), ("sigma_d", sd)):
+                    if point and key == "sigma_angle":
+                        continue
                     if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                         raise AdjustmentError(f"plane {pl.plane_id}: weighted control needs {key} > 0 "
                                               f"(core units), got {v!r}")

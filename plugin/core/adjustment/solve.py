@@ -474,6 +474,7 @@ def _datum_report(D, st, it, Ts, sigma0):
     prior_info = prior_matrix(D, st) if D.priors else np.zeros((D.layout.size, D.layout.size))
     Ntt = it.ne.N[nc:, nc:]
     has_control = bool(np.any(D.planes.kind != 0))
+    control = control_words(D)
     rows = []
     for name, u in zip(_DIRECTIONS, _datum_directions(D, st)):
         if u is None or not u.any():
@@ -485,11 +486,11 @@ def _datum_report(D, st, it, Ts, sigma0):
         if Ts is not None and np.linalg.norm(Ts.T @ u) < 1e-6 * np.linalg.norm(u):
             by = "minimal constraints (zero mean correction)"
         elif has_control and data > float(u @ prior_info @ u):
-            by = "control planes"
+            by = control
         elif D.weighted:
             by = "trajectory priors (stays at the trajectory's own, zero mean correction)"
         else:
-            by = "control planes" if has_control else "minimal constraints (zero mean correction)"
+            by = control if has_control else "minimal constraints (zero mean correction)"
         unit = "m" if name.startswith("shift") else "deg"
         rows.append({"direction": name, "fixed_by": by,
                      "sigma": sigma if unit == "m" else math.degrees(sigma), "unit": unit})
@@ -589,6 +590,16 @@ def _boresight_note(D, st, sigmas, loose_sigmas):
             "of better attitude accuracy, bring the bore-sight closer")
 
 
+def control_words(D):
+    """What the control is called in the notes: "control planes", "control points" (surveyed
+    points on flat ground, their surface's tilt not surveyed) or both."""
+    ctrl = D.planes.kind != 0
+    points = ctrl & ~np.isfinite(D.planes.ctrl_sigma[:, 0])
+    if points.any():
+        return "control points" if points.sum() == ctrl.sum() else "control planes and points"
+    return "control planes"
+
+
 def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, lin, loose_sigmas):
     """How well the range bias is determined (by the tie planes alone, ``loose_sigmas``, and with
     the trajectory priors), without control what one surveyed plane would bring; and a warning
@@ -613,7 +624,7 @@ def _range_bias_note(D, st, cal, Ts, it, sigma0, sigmas, lin, loose_sigmas):
                    + ("" if have else "control planes, ")
                    + "a cross line or a line at another height, or hold it at a known value (estimate range_bias=fixed)")
     if have:
-        return (f"control planes fix the height datum: the range bias is determined to {100 * s_now:.2f} cm{alone}",
+        return (f"{control_words(D)} fix the height datum: the range bias is determined to {100 * s_now:.2f} cm{alone}",
                 warning, s_data)
     live = np.bincount(D.plane[st.active], minlength=D.n_planes)
     flat = np.flatnonzero((np.abs(st.n[:, 2]) > math.cos(math.radians(5.0))) & (live > 0))

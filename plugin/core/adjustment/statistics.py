@@ -38,7 +38,10 @@ class PointStatistics:
 def _dof(D, st, cal, Ts):
     act = st.active
     live = np.bincount(D.plane[act], minlength=D.n_planes) > 0
-    n_obs = int(act.sum()) + sum(D.cal.mode[i] == "prior" for i in cal) + 3 * int(np.sum(live & (D.planes.kind == 1)))
+    ctrl = live & (D.planes.kind == 1)
+    tilted = np.isfinite(D.planes.ctrl_sigma[:, 0])          # a control point: its offset alone
+    n_obs = (int(act.sum()) + sum(D.cal.mode[i] == "prior" for i in cal)
+             + 3 * int(np.sum(ctrl & tilted)) + int(np.sum(ctrl & ~tilted)))
     mt = D.layout.size
     if D.weighted:
         n_obs += mt
@@ -205,9 +208,12 @@ def _control_check(D, st, j):
     its point (m), its tilt from it (deg), each also in the control's sigmas, and that point."""
     misfit = control_misfit(D, st, j)[0]
     sa, sd = D.planes.ctrl_sigma[j]
-    tilt = float(np.hypot(misfit[0], misfit[1]))
-    return {"offset_m": -float(misfit[2]), "offset_sigmas": -float(misfit[2]) / sd,
-            "tilt_deg": float(np.degrees(tilt)), "tilt_sigmas": tilt / sa, "at": D.planes.ctrl_point[j].tolist()}
+    out = {"offset_m": -float(misfit[2]), "offset_sigmas": -float(misfit[2]) / sd, "tilt_deg": None,
+           "tilt_sigmas": None, "at": D.planes.ctrl_point[j].tolist(), "point": not np.isfinite(sa)}
+    if np.isfinite(sa):                 # a control point's surface has no surveyed tilt
+        tilt = float(np.hypot(misfit[0], misfit[1]))
+        out.update(tilt_deg=float(np.degrees(tilt)), tilt_sigmas=tilt / sa)
+    return out
 
 
 def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
@@ -273,7 +279,11 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
             reasons.append("no points left")
         kind = ("tie", "weighted control", "fixed control")[int(D.planes.kind[j])]
         control = _control_check(D, st, j) if D.planes.kind[j] == 1 and cnt_act[j] else None
-        if control and max(abs(control["offset_sigmas"]), control["tilt_sigmas"]) > CONTROL_SIGMAS:
+        if control and control["point"] and abs(control["offset_sigmas"]) > CONTROL_SIGMAS:
+            reasons.append(f"control point off its survey: the strips' surface lies {100 * control['offset_m']:+.1f} cm "
+                           f"({control['offset_sigmas']:+.1f} sigma) from it; check the survey (point id, "
+                           "ellipsoidal height, the strips' CRS, flat open ground around it)")
+        elif control and max(abs(control["offset_sigmas"]), control["tilt_sigmas"] or 0.0) > CONTROL_SIGMAS:
             reasons.append(f"control plane off its survey: the strips' plane lies {100 * control['offset_m']:+.1f} cm "
                            f"({control['offset_sigmas']:+.1f} sigma) from it and is tilted "
                            f"{control['tilt_deg']:.4f} deg ({control['tilt_sigmas']:.1f} sigma); check the survey "

@@ -18,12 +18,26 @@ JSON: {"frame": F, "planes": [...]} or a bare list of planes (F = "ecef"). A pla
   {"id": "hall", "normal": [s1, s2, s3], "d": s4, "sigma_angle_deg": 0.01, "sigma_d_m": 0.01,
    "fixed": false, "footprint": [[x, y], ...]}        (known plane, in frame F)
 or {"id": "P2", "points": [[x, y, z], ...], "sigma_m": 0.01, "fixed": false}
-                                                     (3+ surveyed points in the strip CRS, ellipsoidal heights).
+                                                     (3+ surveyed points in the strip CRS, ellipsoidal heights)
+or {"id": "G7", "point": [x, y, z], "sigma_m": 0.01, "radius_m": 3.0}
+                                                     (a control point, GCP: one surveyed point on flat ground
+                                                      in the strip CRS; the strips' points within radius_m
+                                                      of it, on one plane, must pass through it; weighted).
   F (for the whole file or per plane, key "frame"): "ecef" (WGS84 Earth-centred), "local"
   (the block's frame L that StripCal reports) or {"lat_deg", "lon_deg", "h_m"} (the origin of
   an east-north-up frame). "footprint" (strip CRS, optional) limits the points that belong to it.
-CSV (surveyed points): header id,x,y,z[,sigma_m]; one row per point, grouped by id.
+CSV (surveyed points): header id,x,y,z[,sigma_m][,radius_m]; one row per point, grouped by id: an
+  id of 3+ rows is a plane, an id of one row a control point.
 """
+
+#: the strips' points within this distance (horizontally) of a control point are its surface's
+#: unless the file gives its own radius_m (at 4 points a square metre about 110 points a strip);
+#: where fewer than two strips have planes.min_points on it there, the radius grows by half
+#: again up to CONTROL_POINT_MAX_RADIUS_M (sparse strips)
+CONTROL_POINT_RADIUS_M = 3.0
+CONTROL_POINT_MAX_RADIUS_M = 12.0
+#: the vertices of a control point's disc (its footprint)
+_DISC_VERTICES = 24
 
 
 def _ctl_err(path, pid, msg):
@@ -74,10 +88,15 @@ def read_control_planes(path, frame, crs_wkt, fixed=None):
             raise InputError(f"{os.path.basename(path)}: entry {i + 1} is not an object")
         pid = e.get("id", i + 1)
         is_fixed = bool(e.get("fixed", False)) if fixed is None else bool(fixed)
-        if "points" in e:
+        single = e.get("point") if "point" in e else (e["points"][0] if isinstance(e.get("points"), list)
+                                                      and len(e["points"]) == 1 else None)
+        if single is not None or "point" in e:
+            n, d, ctl, fp = _control_point(path, pid, e, single, is_fixed, tr, frame)
+        elif "points" in e:
             pts = np.asarray(e["points"], dtype=float)
             if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 3 or not np.isfinite(pts).all():
-                raise _ctl_err(path, pid, f"'points' must be 3 or more [x, y, z] rows, got shape {pts.shape}")
+                raise _ctl_err(path, pid, f"'points' must be 3 or more [x, y, z] rows (or one: a control "
+                                          f"point), got shape {pts.shape}")
             sig = float(e.get("sigma_m", 0.01))
             if not sig > 0:
                 raise _ctl_err(path, pid, f"sigma_m must be > 0, got {sig}")
@@ -126,6 +145,35 @@ def read_control_planes(path, frame, crs_wkt, fixed=None):
     return out
 
 
+def _control_point(path, pid, e, xyz, is_fixed, tr, frame):
+    """A control point's provisional plane (normal, d: through it, level; the strips' points
+    give its tilt), control dict and disc footprint in frame L."""
+    pt = np.asarray(xyz, dtype=float)
+    if pt.shape != (3,) or not np.isfinite(pt).all():
+        raise _ctl_err(path, pid, f"'point' must be [x, y, z] (three finite numbers), got {xyz!r}")
+    if is_fixed:
+        raise _ctl_err(path, pid, "a control point cannot be held fixed (the tilt of its surface was not surveyed): "
+                                  "give its sigma_m and leave it weighted (control_mode weighted)")
+    sig = float(e.get("sigma_m", 0.01))
+    radius = float(e.get("radius_m", CONTROL_POINT_RADIUS_M))
+    if not (np.isfinite(sig) and sig > 0):
+        raise _ctl_err(path, pid, f"sigma_m must be > 0, got {e.get('sigma_m')!r}")
+    if not (np.isfinite(radius) and radius > 0):
+        raise _ctl_err(path, pid, f"radius_m must be > 0 (metres around the point), got {e.get('radius_m')!r}")
+    q = frame.from_ecef(tr.to_ecef(pt[:1], pt[1:2], pt[2:]))[0]
+    above = frame.from_ecef(tr.to_ecef(pt[:1], pt[1:2], pt[2:] + 100.0))[0]
+    n = (above - q) / np.linalg.norm(above - q)          # the vertical there
+    ctl = {"fixed": False, "point": True, "sigma_angle": None, "sigma_d": sig, "centroid": q, "id": pid,
+           "radius_m": radius, "radius_given": "radius_m" in e}
+    return n, float(-n @ q), ctl, _disc(q, radius)
+
+
+def _disc(q, radius):
+    """A control point's footprint: the polygon of a circle of ``radius`` about it (frame L)."""
+    ang = np.linspace(0.0, 2.0 * np.pi, _DISC_VERTICES, endpoint=False)
+    return q[:2] + radius * np.column_stack([np.cos(ang), np.sin(ang)])
+
+
 def _read_control_entries(path):
     if path.lower().endswith(".csv"):
         import csv
@@ -142,12 +190,15 @@ def _read_control_entries(path):
                 try:
                     xyz = [float(row["x"]), float(row["y"]), float(row["z"])]
                     sig = float(row["sigma_m"]) if row.get("sigma_m") not in (None, "") else None
+                    rad = float(row["radius_m"]) if row.get("radius_m") not in (None, "") else None
                 except ValueError:
-                    raise InputError(f"{path}: line {line}: x, y, z (and sigma_m) must be numbers") from None
+                    raise InputError(f"{path}: line {line}: x, y, z (and sigma_m, radius_m) must be numbers") from None
                 g = groups.setdefault(row["id"].strip(), {"id": row["id"].strip(), "points": []})
                 g["points"].append(xyz)
                 if sig is not None:
                     g["sigma_m"] = sig
+                if rad is not None:
+                    g["radius_m"] = rad
         return list(groups.values()), "ecef"
     try:
         with open(path, encoding="utf-8") as fh:
@@ -185,14 +236,17 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
         if ring.shape[0] < 3:
             raise InputError(f"control plane {c.name!r} has no footprint: give 'footprint' (polygon in the strip "
                              "CRS) or surveyed 'points', so that StripCal knows which points lie on it")
-        cand, away = {}, []
-        for k, x in enumerate(xyz):
-            xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if use_crs else x[:, :2]
-            inside = np.flatnonzero(np.isfinite(x).all(axis=1) & points_in_polygon(xy, [ring]))
-            dist = x[inside] @ c.normal + c.d
-            cand[k] = inside[np.abs(dist) <= p.match_distance_m]
-            away.append(dist)
+        cand, away = _candidates(c, ring, xyz, xy_crs if use_crs else None, p)
         fits = _fit_strips(cand, xyz, p, rng)
+        ctl, footprint = c.control or {}, c.footprint
+        if ctl.get("point") and not ctl.get("radius_given"):
+            radius = ctl["radius_m"]
+            while len(fits) < 2 and radius < CONTROL_POINT_MAX_RADIUS_M:   # sparse strips: a wider disc
+                radius = min(1.5 * radius, CONTROL_POINT_MAX_RADIUS_M)
+                ring = _disc(ctl["centroid"], radius)
+                cand, away = _candidates(c, ring, xyz, None, p)
+                fits = _fit_strips(cand, xyz, p, rng)
+            ctl, footprint = dict(ctl, radius_m=radius), ring
         if not fits:
             away = np.concatenate(away)
             # vertically (a height system's offset is vertical), where the plane is not steep
@@ -206,9 +260,12 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
             missing.append(f"{c.name!r} ({near}{side})")
             continue
         q = make_plane(c.plane_id, "control", xyz, {k: f["idx"] for k, f in fits.items()}, name=c.name,
-                       control=c.control)
-        q.normal, q.d = np.asarray(c.normal, float), float(c.d)
-        q.footprint = c.footprint if len(c.footprint) >= 3 else q.footprint
+                       control=c.control if c.control is None else ctl)
+        if ctl.get("point"):      # the strips' surface there, through the surveyed point
+            q.d = float(-q.normal @ np.asarray(ctl["centroid"], dtype=float))
+        else:
+            q.normal, q.d = np.asarray(c.normal, float), float(c.d)
+        q.footprint = footprint if len(footprint) >= 3 else q.footprint
         allr = []
         for k, idx in q.members.items():
             r = xyz[k][idx] @ q.normal + q.d
@@ -225,6 +282,19 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
         progress.info("control planes without points on them, left out: " + "; ".join(missing)
                       + (f". {hint[0].upper()}{hint[1:]}" if hint else ""))
     return out
+
+
+def _candidates(c, ring, xyz, xy_crs, p):
+    """Per strip the points inside ``ring`` (strip CRS when ``xy_crs`` is given, else frame L)
+    within match_distance_m of control plane ``c``: ({strip: indices}, [distances inside])."""
+    cand, away = {}, []
+    for k, x in enumerate(xyz):
+        xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if xy_crs is not None else x[:, :2]
+        inside = np.flatnonzero(np.isfinite(x).all(axis=1) & points_in_polygon(xy, [ring]))
+        dist = x[inside] @ c.normal + c.d
+        cand[k] = inside[np.abs(dist) <= p.match_distance_m]
+        away.append(dist)
+    return cand, away
 
 
 def _height_system_hint(offsets, match_m):

@@ -160,7 +160,8 @@ class VarianceRow:
 class ControlCheck:
     """A weighted control plane after the adjustment: its name, slope (deg), points and strips
     on it, how far the strips' plane lies above the control where it was surveyed (m) and its
-    tilt from the control (deg), each also in the control's own sigmas."""
+    tilt from the control (deg), each also in the control's own sigmas (the tilt None for a
+    control point: its surface's tilt was not surveyed)."""
 
     name: str
     slope_deg: float
@@ -168,8 +169,8 @@ class ControlCheck:
     n_strips: int
     offset_m: float
     offset_sigmas: float
-    tilt_deg: float
-    tilt_sigmas: float
+    tilt_deg: float | None
+    tilt_sigmas: float | None
 
 
 @dataclass

@@ -57,17 +57,21 @@ def trajectory_section(doc, ctx):
     for note in ctx.stochastic_notes:
         doc.paragraph(note, bullet=True)
     if ctx.control_checks:
-        doc.subheading("Control planes")
+        points = any(c.tilt_deg is None for c in ctx.control_checks)
+        doc.subheading("Control planes and points" if points else "Control planes")
         doc.paragraph("How far the strips' plane lies from each weighted control plane after the adjustment, at the "
                       "centroid of its surveyed points (of the strips' points on it where it was given as a plane; "
                       "positive: the strips lie above it), and how far it is tilted from it, each also in the "
                       "control's own sigmas. A control plane several sigmas off disagrees with the strips and the "
-                      "other control: check its survey (point ids, ellipsoidal heights, the strips' CRS).")
-        doc.table([_Col("control plane", 0.2), _Col("slope (deg)", 0.12, "right"), _Col("points", 0.11, "right"),
+                      "other control: check its survey (point ids, ellipsoidal heights, the strips' CRS)."
+                      + (" A control point (one surveyed point on flat ground) holds the strips' surface around it "
+                         "at its height; the tilt of that surface was not surveyed (-)." if points else ""))
+        doc.table([_Col("control" if points else "control plane", 0.2), _Col("slope (deg)", 0.12, "right"), _Col("points", 0.11, "right"),
                    _Col("strips", 0.09, "right"), _Col("offset (cm)", 0.13, "right"), _Col("offset / σ", 0.11, "right"),
                    _Col("tilt (deg)", 0.13, "right"), _Col("tilt / σ", 0.11, "right")],
                   [[c.name, f"{c.slope_deg:.1f}", f"{c.n_points:,}", str(c.n_strips), f"{100 * c.offset_m:+.1f}",
-                    f"{c.offset_sigmas:+.1f}", f"{c.tilt_deg:.4f}", f"{c.tilt_sigmas:.1f}"]
+                    f"{c.offset_sigmas:+.1f}", "-" if c.tilt_deg is None else f"{c.tilt_deg:.4f}",
+                    "-" if c.tilt_sigmas is None else f"{c.tilt_sigmas:.1f}"]
                    for c in ctx.control_checks])
     if ctx.variance_components:
         doc.subheading("Variance components")
