@@ -381,7 +381,7 @@ TYPES = {
     "precision.operating_range_m": (NUMBER, None), "precision.outlier_alpha": NUMBER, "precision.min_samples": int,
     "precision.cluster_range_m": (NUMBER, None), "precision.cluster_angle_deg": (NUMBER, None),
     "precision.setup": (str, None),
-    "sim_trajectory_errors": str, "sim_control_planes": (int, None),
+    "sim_trajectory_errors": str, "sim_control_planes": (int, None), "sim_control_survey": str,
 }
 
 

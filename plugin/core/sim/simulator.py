@@ -34,7 +34,7 @@ from .flight import (
 )
 from .scan import _simulate_strip, scan_chunks
 from .scene import _KIND_TERRAIN, _add_patches, _make_buildings, _make_terrain, _Terrain
-from .survey import CONTROL_FILE, choose_control_planes, control_csv, survey_points
+from .survey import CONTROL_FILE, CONTROL_SURVEYS, POINTS_PER_PLANE, choose_control_planes, control_csv, survey_points
 
 SMRMSG_FILE = "smrmsg_trajectory.out"     # the SBET's accuracy file (not for the "drift" profile)
 
@@ -97,6 +97,9 @@ _BASE = {
     "attitude_roughness_deg": None,
     "n_control_planes": 0,                      # surveyed roofs/terrain facets written to control.csv
     "control_sigma_m": 0.01,                    # their survey points' accuracy
+    # "planes": each surveyed by POINTS_PER_PLANE points; "points": flat faces only, one point
+    # each at its centre (ground control points, GCPs)
+    "control_survey": "planes",
 }
 
 #: a flight as hard as a real one: 5 strips of 5-10 s (an opposite pair, a higher line and two
@@ -305,6 +308,8 @@ def _preset(preset, overrides):
                           "e.g. [0.008, 0.002, 0.0009]")
     if not isinstance(p["n_control_planes"], int) or not 0 <= p["n_control_planes"] <= 50:
         raise ConfigError("overrides.n_control_planes", f"{p['n_control_planes']!r}: expected an integer 0..50")
+    if p["control_survey"] not in CONTROL_SURVEYS:
+        raise ConfigError("overrides.control_survey", f"{p['control_survey']!r} is not one of {', '.join(CONTROL_SURVEYS)}")
     return p
 
 
@@ -445,12 +450,13 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
     files["truth"] = os.path.join(out_dir, "truth.json")
     if "trajectory_accuracy" in truth:
         files["trajectory_accuracy"] = os.path.join(out_dir, truth["trajectory_accuracy"])
+    as_points = p["control_survey"] == "points"
     control_ids = choose_control_planes(planes, [arrays[f"{ln['name']}_plane_id"] for ln in lines],
-                                        p["n_control_planes"]) if p["n_control_planes"] else []
+                                        p["n_control_planes"], flat_only=as_points) if p["n_control_planes"] else []
     if control_ids:
         files["control"] = os.path.join(out_dir, CONTROL_FILE)
         truth["control"] = {"file": CONTROL_FILE, "plane_ids": control_ids, "sigma_m": p["control_sigma_m"],
-                            "points_per_plane": 0}
+                            "points_per_plane": 0, "survey": p["control_survey"]}
     written.extend(files.values())
     records = np.concatenate(sbet).astype("<f8")
     atomic_write(files["trajectory"], lambda fh: fh.write(records.tobytes()))
@@ -462,9 +468,9 @@ def _simulate(out_dir, preset, p, seed, progress, written, config_out, with_trut
         by_id = {q["id"]: q for q in planes}
         rows = []
         for i in control_ids:
-            pts = survey_points(srng, by_id[i], p["control_sigma_m"])
+            pts = survey_points(srng, by_id[i], p["control_sigma_m"], n=1 if as_points else POINTS_PER_PLANE)
             xs, ys, zs = ct.from_ecef(frame.to_ecef(pts))
-            rows += [(f"CP{i}", x, y, z, p["control_sigma_m"]) for x, y, z in zip(xs, ys, zs)]
+            rows += [(f"{'GCP' if as_points else 'CP'}{i}", x, y, z, p["control_sigma_m"]) for x, y, z in zip(xs, ys, zs)]
         truth["control"]["points_per_plane"] = len(rows) // len(control_ids)
         text = control_csv(rows)
         atomic_write(files["control"], lambda fh: fh.write(text.encode("utf-8")))

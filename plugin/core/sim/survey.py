@@ -8,12 +8,14 @@ MIN_POINTS_PER_STRIP = 15          # a strip "sees" a candidate with at least th
 MIN_SPACING_M = 60.0               # chosen planes keep this far apart where the scene allows
 INSET = 0.2                        # survey points this share of the way from a corner to the centre
 KINDS = ("flat_roof", "terrain", "roof")     # walls are not surveyed
+CONTROL_SURVEYS = ("planes", "points")        # a plane's points, or one point on a flat face (a GCP)
 
 
-def choose_control_planes(planes, plane_ids_per_strip, n):
+def choose_control_planes(planes, plane_ids_per_strip, n, flat_only=False):
     """Ids of ``n`` planes to survey (fewer when the scene has fewer): faces seen by the most
     strips, flat and sloped ones in turn (the flat hold the height datum, the sloped the
-    horizontal), spread over the block. ``plane_ids_per_strip``: each strip's plane_id array."""
+    horizontal; ``flat_only``: the flat ones alone, for ground control points), spread over the
+    block. ``plane_ids_per_strip``: each strip's plane_id array."""
     if n <= 0:
         return []
     seen = {}
@@ -25,7 +27,8 @@ def choose_control_planes(planes, plane_ids_per_strip, n):
     by_id = {p["id"]: p for p in planes}
     cands = sorted((i for i in seen if by_id[i]["kind"] in KINDS and seen[i] >= 2),
                    key=lambda i: (-seen[i], -_area(by_id[i]["polygon_l"])))
-    queues = [[i for i in cands if by_id[i]["slope_deg"] <= 5.0], [i for i in cands if by_id[i]["slope_deg"] > 5.0]]
+    queues = [[i for i in cands if by_id[i]["slope_deg"] <= 5.0],
+              [] if flat_only else [i for i in cands if by_id[i]["slope_deg"] > 5.0]]
     centre = {i: np.mean(np.asarray(by_id[i]["polygon_l"])[:, :2], axis=0) for i in cands}
     chosen = []
     for spacing in (MIN_SPACING_M, 0.0):
@@ -47,13 +50,15 @@ def _area(polygon):
     return 0.5 * abs(np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]))
 
 
-def survey_points(rng, plane, sigma_m):
-    """POINTS_PER_PLANE points (frame L) on a plane's face: its corners moved INSET towards the
-    centre, the rest at random inside, each with a 3D survey error of sigma_m."""
+def survey_points(rng, plane, sigma_m, n=POINTS_PER_PLANE):
+    """``n`` points (frame L) on a plane's face: its corners moved INSET towards the centre, the
+    rest at random inside, each with a 3D survey error of sigma_m; one point: the face's centre."""
     poly = np.asarray(plane["polygon_l"], dtype=float)
     centre = poly.mean(axis=0)
-    pts = list(poly + INSET * (centre - poly))[:POINTS_PER_PLANE]
-    while len(pts) < POINTS_PER_PLANE:
+    if n == 1:
+        return centre[None] + rng.normal(0.0, sigma_m, (1, 3))
+    pts = list(poly + INSET * (centre - poly))[:n]
+    while len(pts) < n:
         w = rng.dirichlet(np.ones(len(poly)))
         q = w @ poly
         pts.append(q + INSET * (centre - q))

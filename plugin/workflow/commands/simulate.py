@@ -32,6 +32,8 @@ def run(cfg, progress):
         overrides["trajectory_errors"] = cfg["sim_trajectory_errors"]
     if cfg.get("sim_control_planes") is not None:
         overrides["n_control_planes"] = cfg["sim_control_planes"]
+    if cfg.get("sim_control_survey", "planes") != "planes":
+        overrides["control_survey"] = cfg["sim_control_survey"]
     with OutputStaging(out, overwrite=bool(cfg.get("overwrite"))) as st:
         simulate(st.staging, preset=preset, seed=int(cfg.get("seed") or 0), progress=progress,
                  overrides=overrides, config_out=os.path.join("..", name + "_calibration"))
