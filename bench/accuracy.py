@@ -13,7 +13,9 @@ on the same recorded trajectory; and the estimated trajectory corrections with t
 Two more sets of seeds have constant trajectory errors only (every component per strip; a
 height offset per strip only): there StripCal's bore-sight errors stand beside those of a plain
 point-to-plane Gauss-Newton with per-strip height offsets (bench/point_to_plane.py) on the tie
-planes StripCal found. Results: bench/accuracy-results.json and .md (the README's table,
+planes StripCal found. The seeds with control planes are flown once more with ground control
+points instead (one surveyed point on each of as many flat faces): their range bias beside the
+planes'. Results: bench/accuracy-results.json and .md (the README's table,
 between the accuracy-table markers, with --readme).
 """
 
@@ -68,6 +70,8 @@ def flight_overrides(seed, kind, sizes):
         over["trajectory_errors"] = "constant"
     elif kind == "height":
         over.update(trajectory_errors="constant", error_constant_horizontal_factor=0.0, error_constant_deg=(0.0, 0.0))
+    elif kind == "gcp":         # the same flight as the realistic seed, its control surveyed as points
+        over.update(n_control_planes=CONTROL_PLANES, control_survey="points")
     else:
         over["n_control_planes"] = CONTROL_PLANES if seed % 2 else 0
     return over
@@ -359,6 +363,7 @@ def run_seed(work, seed, kind, sizes, keep=False):
         row.update({"estimates": estimates(doc, truth), "sigma0": doc.get("sigma0"), "n_planes": doc.get("n_planes"),
                     "n_obs": doc.get("n_points"), "converged": doc.get("converged"),
                     "warnings": list(doc.get("warnings", [])), "rms": strip_rms(sim, out),
+                    "control_used": sum(1 for p in doc["adjustment"]["planes"] if p.get("control")),
                     "trajectory": trajectory_residuals(sim, doc),
                     "attitude_mean_deg": mean_attitude_error(sim).tolist()})
         if kind in COMPARISONS:
@@ -468,7 +473,30 @@ def summarize(rows):
     }
     failed = [{"seed": r["seed"], "kind": r["kind"], "status": r["status"]} for r in rows if r["status"] != "ok"]
     return {"parameters": table, "strips": strips, "trajectory": traj, "constant_comparison": comparison,
-            "met": met, "failed": failed}
+            "control_points": control_points(rows), "met": met, "failed": failed}
+
+
+def control_points(rows):
+    """The range bias of the flights whose control is ground control points, beside the same
+    seeds' flights with control planes (None without such flights)."""
+    gcp = {r["seed"]: r for r in rows if r["status"] == "ok" and r["kind"] == "gcp" and "range_bias_m" in r["estimates"]}
+    if not gcp:
+        return None
+    planes = {r["seed"]: r for r in rows if r["status"] == "ok" and r["kind"] == "realistic" and r["seed"] in gcp}
+    e = [gcp[s]["estimates"]["range_bias_m"] for s in sorted(gcp)]
+    v = np.array([x["error"] for x in e])
+    out = {"n": len(e), "rms_error": _rms(v), "max_abs_error": float(np.abs(v).max()),
+           "median_sigma": float(np.median([x["sigma"] for x in e if x["sigma"]] or [np.nan])),
+           "rms_z": _rms([x["z"] for x in e]), "within_1cm": int(np.sum(np.abs(v) <= TARGETS["range_bias_control_m"])),
+           "control_used": [gcp[s].get("control_used") for s in sorted(gcp)],
+           "control_points": CONTROL_PLANES}
+    paired = [s for s in sorted(gcp) if s in planes and "range_bias_m" in planes[s]["estimates"]]
+    if paired:
+        out["planes_same_seeds"] = {"n": len(paired), "rms_error": _rms([planes[s]["estimates"]["range_bias_m"]["error"]
+                                                                          for s in paired]),
+                                    "median_sigma": float(np.median([planes[s]["estimates"]["range_bias_m"]["sigma"]
+                                                                     for s in paired]))}
+    return out
 
 
 def _yes(ok):
@@ -487,8 +515,9 @@ def markdown(doc):
              f"the start, {_f(m['loadavg_end'][0])} at the end"
              + (f", other processes kept {_f(m['other_cores'])} cores busy on average" if m.get("other_cores") is not None
                 else "") + f". {m['n_realistic']} flights of the realistic profile "
-             f"({m['n_with_control']} with {CONTROL_PLANES} control planes), {m['n_constant']} with constant "
-             f"trajectory errors; {m['flight']}.", ""]
+             f"({m['n_with_control']} with {CONTROL_PLANES} control planes"
+             + (f", flown again with {CONTROL_PLANES} ground control points instead" if m.get("n_gcp") else "")
+             + f"), {m['n_constant']} with constant trajectory errors; {m['flight']}.", ""]
     if s["failed"]:
         lines += ["**Failed seeds**: " + "; ".join(f"{f['kind']} {f['seed']}: {f['status']}" for f in s["failed"]), ""]
     lines += ["| Parameter | Seeds | RMS error | Max abs error | Median sigma | RMS error/sigma | Max abs error/sigma "
@@ -513,6 +542,16 @@ def markdown(doc):
                       if label == "with_control" else "-")
             lines.append(f"| range_bias_m {text} | {c['n']} | {_f(c['rms_error'])} m | {_f(c['max_abs_error'])} m | "
                          f"{_f(c['median_sigma'])} m | {_f(c['rms_z'])} | | | {target} |")
+    cp = s.get("control_points")
+    if cp:
+        used = [u for u in cp["control_used"] if u is not None]
+        same = cp.get("planes_same_seeds")
+        lines.append(f"| range_bias_m with {cp['control_points']} ground control points instead (the same flights) | "
+                     f"{cp['n']} | {_f(cp['rms_error'])} m | {_f(cp['max_abs_error'])} m | {_f(cp['median_sigma'])} m | "
+                     f"{_f(cp['rms_z'])} | | | {cp['within_1cm']}/{cp['n']} within 1 cm; "
+                     f"{sum(u == cp['control_points'] for u in used)}/{len(used)} flights held every point"
+                     + (f"; the planes on the same seeds: RMS {_f(same['rms_error'])} m, median sigma "
+                        f"{_f(same['median_sigma'])} m" if same else "") + " |")
     st = s["strips"]
     lines += ["", "| Corrected strips against the true points (3D RMS over all points) | |", "|---|---|",
               f"| As delivered (a priori calibration) | {_f(st['rms_delivered_m'])} m |",
@@ -610,13 +649,17 @@ def write_readme(text, path=os.path.join(ROOT, "README.md")):
 
 
 def run(work, sizes, seeds=None, constant_seeds=None, jobs=1, keep=False, progress=print):
-    """The rows of every seed (realistic first, then the two constant-error kinds)."""
+    """The rows of every seed (realistic first, then the two constant-error kinds, then the
+    realistic flights with control planes again with ground control points)."""
     n_real = sizes["seeds"] if seeds is None else seeds
     n_const = sizes["constant_seeds"] if constant_seeds is None else constant_seeds
     n_height = sizes["height_seeds"] if constant_seeds is None else constant_seeds
     tasks = [(work, FIRST_SEED + i, "realistic", sizes, keep) for i in range(n_real)]
     tasks += [(work, FIRST_SEED + 500 + i, "constant", sizes, keep) for i in range(n_const)]
     tasks += [(work, FIRST_SEED + 700 + i, "height", sizes, keep) for i in range(n_height)]
+    # the flights with control planes once more, their control surveyed as points
+    tasks += [(work, FIRST_SEED + i, "gcp", sizes, keep) for i in range(n_real)
+              if flight_overrides(FIRST_SEED + i, "realistic", sizes)["n_control_planes"]]
     rows = []
 
     def report(r):
@@ -681,6 +724,7 @@ def main(argv=None):
                     "n_realistic": sum(r["kind"] == "realistic" for r in rows),
                     "n_with_control": sum(r["kind"] == "realistic" and r.get("control_planes", 0) > 0 for r in rows),
                     "n_constant": sum(r["kind"] in COMPARISONS for r in rows), "flight": flight,
+                    "n_gcp": sum(r["kind"] == "gcp" for r in rows),
                     "targets": TARGETS, "preset": PRESET, "overrides": sizes["overrides"]},
            "summary": summarize(rows), "rows": rows}
     out = args.out or os.path.join(ROOT, "bench", "accuracy-results-quick.json" if args.quick else "accuracy-results.json")

@@ -15,11 +15,13 @@ SMALL = accuracy.SIZES["quick"]
 def rows(tmp_path_factory):
     work = str(tmp_path_factory.mktemp("accuracy"))
     # seed 1001 is odd: the realistic flight has control planes
-    return [accuracy.run_seed(work, 1001, "realistic", SMALL), accuracy.run_seed(work, 1500, "constant", SMALL)]
+    return [accuracy.run_seed(work, 1001, "realistic", SMALL), accuracy.run_seed(work, 1500, "constant", SMALL),
+            accuracy.run_seed(work, 1001, "gcp", SMALL)]
 
 
 def test_a_seed_is_simulated_calibrated_and_compared(rows):
-    real, const = rows
+    real, const, _gcp = rows
+    rows = rows[:2]
     for r in rows:
         assert r["status"] == "ok", (r["status"], r.get("traceback"))
         assert r["n_strips"] == 5 and r["n_points"] > 10_000 and r["n_planes"] >= 10
@@ -53,7 +55,28 @@ def test_a_seed_is_simulated_calibrated_and_compared(rows):
         assert abs(const["estimates"][p]["error"]) < 0.05 or const["estimates"][p]["fixed"]
 
 
+def test_the_ground_control_points_fly_the_control_planes_seed_again(rows, monkeypatch):
+    """The gcp kind: the realistic seed with control planes, its control surveyed as points
+    (the small flight's sparse strips: the points' discs grow until two strips hold one)."""
+    _real, _const, gcp = rows
+    assert gcp["status"] == "ok", (gcp["status"], gcp.get("traceback"))
+    assert gcp["kind"] == "gcp" and gcp["control_planes"] == accuracy.CONTROL_PLANES
+    assert gcp["control_used"] == accuracy.CONTROL_PLANES       # every point held the strips' surface
+    rb = gcp["estimates"]["range_bias_m"]
+    assert abs(rb["z"]) < 4.0 and rb["sigma"] < 0.03
+    cp = accuracy.control_points(rows)
+    assert cp["n"] == 1 and cp["control_used"] == [accuracy.CONTROL_PLANES]
+    assert cp["rms_error"] == pytest.approx(abs(rb["error"])) and cp["planes_same_seeds"]["n"] == 1
+    # run() flies exactly the seeds with control planes again
+    tasks = []
+    monkeypatch.setattr(accuracy, "run_seed", lambda *task: tasks.append(task) or {"kind": task[2], "seed": task[1],
+                                                                                  "status": "-"})
+    accuracy.run("work", accuracy.SIZES["full"], seeds=4, constant_seeds=0, progress=lambda _m: None)
+    assert [t[1] for t in tasks if t[2] == "gcp"] == [1001, 1003]
+
+
 def test_the_table_has_every_column(rows, tmp_path):
+    rows = rows[:2]
     summary = accuracy.summarize(rows)
     doc = {"meta": {"date": "today", "command": "test", "duration_s": 1.0, "commit": None, "jobs": 1,
                     "machine": {"cores": 2, "cpu": "cpu"}, "loadavg_start": [0.0], "loadavg_end": [0.0],
