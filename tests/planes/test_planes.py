@@ -526,15 +526,15 @@ def test_control_points_hold_the_strips_surface_at_their_height(scene, tmp_path)
 
 
 def test_control_point_errors_are_named(tmp_path):
-    bad = {"two rows": ({"id": "p", "points": [[0, 0, 0], [1, 1, 1]]}, "or one: a control point"),
-           "not xyz": ({"id": "q", "point": [1.0, 2.0]}, "three finite numbers"),
-           "radius": ({"id": "r", "point": [1.0, 2.0, 3.0], "radius_m": 0}, "radius_m must be > 0"),
-           "sigma": ({"id": "s", "point": [1.0, 2.0, 3.0], "sigma_m": -1}, "sigma_m must be > 0"),
-           "fixed": ({"id": "f", "point": [1.0, 2.0, 3.0], "fixed": True}, "cannot be held fixed")}
+    bad = {"two rows": ({"id": "p", "points": [[0, 0, 0], [1, 1, 1]]}, "control plane 'p'.*or one: a control point"),
+           "not xyz": ({"id": "q", "point": [1.0, 2.0]}, "control point 'q'.*three finite numbers"),
+           "radius": ({"id": "r", "point": [1.0, 2.0, 3.0], "radius_m": 0}, "control point 'r'.*radius_m must be > 0"),
+           "sigma": ({"id": "s", "point": [1.0, 2.0, 3.0], "sigma_m": -1}, "control point 's'.*sigma_m must be > 0"),
+           "fixed": ({"id": "f", "point": [1.0, 2.0, 3.0], "fixed": True}, "control point 'f'.*cannot be held fixed")}
     for key, (entry, text) in bad.items():
         path = tmp_path / f"{key.replace(' ', '_')}.json"
         path.write_text(json.dumps([entry]))
-        with pytest.raises(InputError, match=f"control plane '{entry['id']}'.*{text}"):
+        with pytest.raises(InputError, match=text):
             read_control_planes(str(path), FRAME, EPSG_UTM32)
     ok = tmp_path / "ok.json"
     ok.write_text(json.dumps([{"id": "g", "point": [500000.0, 5500000.0, 100.0]}]))

@@ -38,10 +38,11 @@ CONTROL_POINT_RADIUS_M = 3.0
 CONTROL_POINT_MAX_RADIUS_M = 12.0
 #: the vertices of a control point's disc (its footprint)
 _DISC_VERTICES = 24
+POINT = "control point"
 
 
-def _ctl_err(path, pid, msg):
-    return InputError(f"{os.path.basename(path)}: control plane {pid!r}: {msg}")
+def _ctl_err(path, pid, msg, kind="control plane"):
+    return InputError(f"{os.path.basename(path)}: {kind} {pid!r}: {msg}")
 
 
 def _frame_rotation(path, pid, spec, frame):
@@ -150,16 +151,17 @@ def _control_point(path, pid, e, xyz, is_fixed, tr, frame):
     give its tilt), control dict and disc footprint in frame L."""
     pt = np.asarray(xyz, dtype=float)
     if pt.shape != (3,) or not np.isfinite(pt).all():
-        raise _ctl_err(path, pid, f"'point' must be [x, y, z] (three finite numbers), got {xyz!r}")
+        raise _ctl_err(path, pid, f"'point' must be [x, y, z] (three finite numbers), got {xyz!r}", POINT)
     if is_fixed:
         raise _ctl_err(path, pid, "a control point cannot be held fixed (the tilt of its surface was not surveyed): "
-                                  "give its sigma_m and leave it weighted (control_mode weighted)")
+                                  "give its sigma_m and leave it weighted (control_mode weighted)", POINT)
     sig = float(e.get("sigma_m", 0.01))
     radius = float(e.get("radius_m", CONTROL_POINT_RADIUS_M))
     if not (np.isfinite(sig) and sig > 0):
-        raise _ctl_err(path, pid, f"sigma_m must be > 0, got {e.get('sigma_m')!r}")
+        raise _ctl_err(path, pid, f"sigma_m must be > 0, got {e.get('sigma_m')!r}", POINT)
     if not (np.isfinite(radius) and radius > 0):
-        raise _ctl_err(path, pid, f"radius_m must be > 0 (metres around the point), got {e.get('radius_m')!r}")
+        raise _ctl_err(path, pid, f"radius_m must be > 0 (metres around the point), got {e.get('radius_m')!r}",
+                       POINT)
     q = frame.from_ecef(tr.to_ecef(pt[:1], pt[1:2], pt[2:]))[0]
     above = frame.from_ecef(tr.to_ecef(pt[:1], pt[1:2], pt[2:] + 100.0))[0]
     n = (above - q) / np.linalg.norm(above - q)          # the vertical there
@@ -260,7 +262,7 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
             missing.append(f"{c.name!r} ({near}{side})")
             continue
         q = make_plane(c.plane_id, "control", xyz, {k: f["idx"] for k, f in fits.items()}, name=c.name,
-                       control=c.control if c.control is None else ctl)
+                       control=ctl or c.control)
         if ctl.get("point"):      # the strips' surface there, through the surveyed point
             q.d = float(-q.normal @ np.asarray(ctl["centroid"], dtype=float))
         else:
