@@ -141,7 +141,7 @@ class StripCalDock(StripsPart, StripInfoPart, RegionsPart, RunsPart, ResultsPart
         self.outFolder.setStorageMode(QgsFileWidget.StorageMode.GetDirectory)
         self.outFolder.setDialogTitle("StripCal output folder")
         self.trajectoryFile.setDialogTitle("Trajectory (SBET or ASCII)")
-        self.controlFile.setDialogTitle("Control planes")
+        self.controlFile.setDialogTitle("Control planes or ground control points")
         self.drawRegionsButton.setIcon(icon("regions.svg"))
         self.detectPlanesButton.setIcon(icon("planes.svg"))
         self.runButton.setIcon(icon("stripcal.svg"))
