@@ -525,6 +525,42 @@ def test_control_points_hold_the_strips_surface_at_their_height(scene, tmp_path)
     assert [k.name for k in kept] == ["G1"] and any("'high'" in m for m in said)
 
 
+def test_control_files_are_read_as_survey_software_writes_them(tmp_path):
+    """GCP lists as surveyors hand them over: other column names (units in brackets), another
+    column order (northing first), semicolons with decimal commas, tabs, spaces and comments in
+    a .txt; one reading each. A file without a header line is refused, not guessed."""
+    e, n, h = 500123.25, 5250456.5, 412.75
+    canon = tmp_path / "canon.csv"
+    canon.write_text(f"id,x,y,z,sigma_m\nG1,{e},{n},{h},0.02\n")
+    want = read_control_planes(str(canon), FRAME, EPSG_UTM32)[0].control
+    files = {
+        "names.csv": f"Name,Easting (m),Northing (m),Elevation (m),Accuracy\nG1,{e},{n},{h},0.02\n",
+        "order.csv": f"point,northing,easting,h,sigma\nG1,{n},{e},{h},0.02\n",
+        "semicolon.csv": f"Point ID;East;North;Height;Sigma\nG1;{str(e).replace('.', ',')};"
+                         f"{str(n).replace('.', ',')};{str(h).replace('.', ',')};0,02\n",
+        "tabs.txt": f"id\tx\ty\tz\tsigma_m\nG1\t{e}\t{n}\t{h}\t0.02\n",
+        "spaces.txt": f"# GCPs, ETRS89 / UTM 32N, ellipsoidal heights\nID   X   Y   Z  SIGMA_M\n\nG1  {e}  {n}  {h}  0.02\n",
+    }
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+        got = read_control_planes(str(tmp_path / name), FRAME, EPSG_UTM32)
+        assert len(got) == 1 and got[0].name == "G1", name
+        assert got[0].control["centroid"] == pytest.approx(want["centroid"], abs=1e-6), name
+        assert got[0].control["sigma_d"] == pytest.approx(0.02), name
+    (tmp_path / "bare.csv").write_text(f"G1,{e},{n},{h}\nG2,{e + 5},{n},{h}\n")
+    with pytest.raises(InputError, match="first line holds numbers, not column names.*id,x,y,z"):
+        read_control_planes(str(tmp_path / "bare.csv"), FRAME, EPSG_UTM32)
+    (tmp_path / "nox.csv").write_text(f"id,lat,lon,z\nG1,47.4,8.5,{h}\n")
+    with pytest.raises(InputError, match=r"no column for x, y in the header \['id', 'lat', 'lon', 'z'\]"):
+        read_control_planes(str(tmp_path / "nox.csv"), FRAME, EPSG_UTM32)
+    (tmp_path / "word.csv").write_text(f"Name,Easting,Northing,Elevation (m)\nG1,{e},{n},{h}\nG2,{e},{n},abc\n")
+    with pytest.raises(InputError, match=r"line 3: Elevation \(m\) is 'abc', not a number"):
+        read_control_planes(str(tmp_path / "word.csv"), FRAME, EPSG_UTM32)
+    (tmp_path / "short.csv").write_text(f"id,x,y,z\nG1,{e},{n}\n")
+    with pytest.raises(InputError, match="line 2: 3 fields, the header names 4"):
+        read_control_planes(str(tmp_path / "short.csv"), FRAME, EPSG_UTM32)
+
+
 def test_control_point_errors_are_named(tmp_path):
     bad = {"two rows": ({"id": "p", "points": [[0, 0, 0], [1, 1, 1]]}, "control plane 'p'.*or one: a control point"),
            "not xyz": ({"id": "q", "point": [1.0, 2.0]}, "control point 'q'.*three finite numbers"),

@@ -26,8 +26,11 @@ or {"id": "G7", "point": [x, y, z], "sigma_m": 0.01, "radius_m": 3.0}
   F (for the whole file or per plane, key "frame"): "ecef" (WGS84 Earth-centred), "local"
   (the block's frame L that StripCal reports) or {"lat_deg", "lon_deg", "h_m"} (the origin of
   an east-north-up frame). "footprint" (strip CRS, optional) limits the points that belong to it.
-CSV (surveyed points): header id,x,y,z[,sigma_m][,radius_m]; one row per point, grouped by id: an
-  id of 3+ rows is a plane, an id of one row a control point.
+CSV or TXT (surveyed points; any file not starting with { or [): a header line naming the
+  columns id,x,y,z[,sigma_m][,radius_m] in any order (also read: name/point, easting/northing,
+  elevation/height, accuracy/sigma; case and a unit in brackets aside), separated by commas,
+  semicolons (decimal commas then allowed), tabs or spaces; # starts a comment line. One row per
+  point, grouped by id: an id of 3+ rows is a plane, an id of one row a control point.
 """
 
 #: the strips' points within this distance (horizontally) of a control point are its surface's
@@ -176,32 +179,92 @@ def _disc(q, radius):
     return q[:2] + radius * np.column_stack([np.cos(ang), np.sin(ang)])
 
 
-def _read_control_entries(path):
-    if path.lower().endswith(".csv"):
-        import csv
+#: a control CSV's columns under the names survey software writes (case, spaces and a unit in
+#: brackets aside): the first of each found is read
+CSV_COLUMNS = {"id": ("id", "name", "point", "point_id", "pointid", "pt", "label", "gcp"),
+               "x": ("x", "easting", "east", "e"), "y": ("y", "northing", "north", "n"),
+               "z": ("z", "elevation", "elev", "height", "h", "ellipsoidal_height", "alt", "altitude"),
+               "sigma_m": ("sigma_m", "sigma", "accuracy", "std", "stddev"), "radius_m": ("radius_m", "radius")}
 
-        groups = {}
-        with open(path, newline="", encoding="utf-8") as fh:
-            rd = csv.DictReader(fh)
-            need = {"id", "x", "y", "z"}
-            if not rd.fieldnames or not need <= {c.strip().lower() for c in rd.fieldnames}:
-                raise InputError(f"{path}: a control-plane CSV needs the header id,x,y,z[,sigma_m]; "
-                                 f"got {rd.fieldnames}")
-            for line, row in enumerate(rd, start=2):
-                row = {k.strip().lower(): v for k, v in row.items() if k}
-                try:
-                    xyz = [float(row["x"]), float(row["y"]), float(row["z"])]
-                    sig = float(row["sigma_m"]) if row.get("sigma_m") not in (None, "") else None
-                    rad = float(row["radius_m"]) if row.get("radius_m") not in (None, "") else None
-                except ValueError:
-                    raise InputError(f"{path}: line {line}: x, y, z (and sigma_m, radius_m) must be numbers") from None
-                g = groups.setdefault(row["id"].strip(), {"id": row["id"].strip(), "points": []})
-                g["points"].append(xyz)
-                if sig is not None:
-                    g["sigma_m"] = sig
-                if rad is not None:
-                    g["radius_m"] = rad
-        return list(groups.values()), "ecef"
+
+def _column_key(name):
+    """'Easting (m)' -> 'easting', 'Point ID' -> 'point_id'."""
+    import re
+
+    return re.sub(r"[\s\-]+", "_", re.sub(r"[\(\[].*?[\)\]]", "", name).strip().lower()).strip("_")
+
+
+def _text_rows(path):
+    """(header fields, [(line number, fields)]) of a delimited text file: comma, semicolon, tab
+    or spaces, as its header line has them; blank lines and lines starting with # skipped."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        lines = [(k, ln.rstrip("\r\n")) for k, ln in enumerate(fh, start=1)]
+    lines = [(k, ln) for k, ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        return [], []
+    head = lines[0][1]
+    delim = next((d for d in (",", ";", "\t") if d in head), None)
+    if delim is None:
+        split = str.split                                      # spaces
+    else:
+        split = lambda ln: next(csv.reader([ln], delimiter=delim))  # noqa: E731
+    rows = [(k, [f.strip() for f in split(ln)]) for k, ln in lines[1:]]
+    if delim == ";":                                           # decimal commas beside semicolons
+        rows = [(k, [f.replace(",", ".") if "," in f and "." not in f else f for f in r]) for k, r in rows]
+    return [f.strip() for f in split(head)], rows
+
+
+def _read_control_csv(path):
+    header, rows = _text_rows(path)
+    keys = [_column_key(h) for h in header]
+    col = {}
+    for want, names in CSV_COLUMNS.items():
+        found = next((keys.index(n) for n in names if n in keys), None)
+        if found is not None:
+            col[want] = found
+    missing = [c for c in ("id", "x", "y", "z") if c not in col]
+    if missing:
+        numeric = all(_is_number(h) for h in header[1:4]) if len(header) >= 4 else False
+        raise InputError(f"{path}: " + ("the first line holds numbers, not column names: " if numeric else
+                                        f"no column for {', '.join(missing)} in the header {header}: ")
+                         + "a control CSV needs a header naming its columns, id,x,y,z[,sigma_m][,radius_m] (also "
+                         "read: name/point, easting/northing, elevation/height, in any order), x and y in the "
+                         "strips' CRS, z an ellipsoidal height")
+    groups = {}
+    for line, fields in rows:
+        if len(fields) <= max(col.values()):
+            raise InputError(f"{path}: line {line}: {len(fields)} fields, the header names {len(header)}")
+        vals = {}
+        for key in ("x", "y", "z", "sigma_m", "radius_m"):
+            if key not in col or (key not in ("x", "y", "z") and fields[col[key]] == ""):
+                continue
+            text = fields[col[key]]
+            if not _is_number(text):
+                raise InputError(f"{path}: line {line}: {header[col[key]]} is {text!r}, not a number")
+            vals[key] = float(text)
+        pid = fields[col["id"]]
+        g = groups.setdefault(pid, {"id": pid, "points": []})
+        g["points"].append([vals["x"], vals["y"], vals["z"]])
+        for key in ("sigma_m", "radius_m"):
+            if key in vals:
+                g[key] = vals[key]
+    return list(groups.values())
+
+
+def _is_number(text):
+    try:
+        return np.isfinite(float(text))
+    except ValueError:
+        return False
+
+
+def _read_control_entries(path):
+    with open(path, "rb") as fh:
+        start = fh.read(4096).lstrip(b"\xef\xbb\xbf \t\r\n")
+    if not start.startswith((b"{", b"[")):          # not JSON: a delimited text file (CSV, TXT)
+        return _read_control_csv(path), "ecef"
     try:
         with open(path, encoding="utf-8") as fh:
             doc = json.load(fh)
