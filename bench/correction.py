@@ -49,6 +49,41 @@ with laspy.open(sys.argv[1]) as r:
 """
 
 
+#: the same durable copy of several files one after the other (pairs src dst ...): the workers
+#: pair's floor, in one process or split over two run at once
+FLOOR_MANY_SCRIPT = """import copy, os, sys, laspy
+for src, dst in zip(sys.argv[1::2], sys.argv[2::2]):
+    with laspy.open(src) as r:
+        h = copy.deepcopy(r.header)
+        with open(dst, "wb") as fh:
+            with laspy.open(fh, mode="w", header=h, do_compress=r.header.are_points_compressed, closefd=False) as w:
+                for c in r.chunk_iterator(1_000_000):
+                    w.write_points(c)
+            fh.flush()
+            os.fsync(fh.fileno())
+"""
+
+
+def _durable_copies(paths, out_dir, processes):
+    """Wall time of copying ``paths`` durably (laspy, fsync) into out_dir with ``processes``
+    processes at once, the files dealt out in turn."""
+    if os.path.isdir(out_dir):
+        shutil.rmtree(out_dir)
+    os.makedirs(out_dir)
+    subprocess.run(["sync"], check=False)
+    shares = [[a for k, p in enumerate(paths) if k % processes == w
+               for a in (p, os.path.join(out_dir, os.path.basename(p)))] for w in range(processes)]
+    t = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, "-c", FLOOR_MANY_SCRIPT, *share], cwd=ROOT, env=_env(),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for share in shares]
+    errors = [p.communicate()[1] for p in procs]
+    wall = time.perf_counter() - t
+    if any(p.returncode for p in procs):
+        raise RuntimeError("the durable copy failed: " + b"".join(errors).decode(errors="replace")[-800:])
+    shutil.rmtree(out_dir)
+    return wall
+
+
 def laspy_copy(src, dst, chunk_size, compress=None):
     """The I/O floor: read ``src`` and write ``dst`` chunk by chunk, nothing else."""
     import laspy
@@ -254,14 +289,20 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
             copies.append(q)
         inputs, sbet, cal = _project(work, "in_workers", copies, traj)
         t = {1: [], 2: []}
+        copies_t = {1: [], 2: []}
         for _ in range(max(int(repeats), 2)):
             for w in (1, 2):
                 t[w].append(_fresh(lambda: _timed_process(_apply_args(inputs, sbet, cal, out_dir,
                                                                       ("--workers", str(w))), ROOT), out_dir)[1])
+                copies_t[w].append(_durable_copies(inputs, os.path.join(work, "durable_copies"), w))
         one, two = min(x[0] for x in t[1]), min(x[0] for x in t[2])
+        c1, c2 = min(copies_t[1]), min(copies_t[2])
         workers = {"files": count, "n_points_each": n, "workers_1_s": one, "workers_2_s": two,
-                   "speedup": one / two, "cores": os.cpu_count(), "repeats": len(t[1])}
-        progress(f"  apply of {count} files: --workers 1 {one:.2f} s, --workers 2 {two:.2f} s: x{one / two:.2f}")
+                   "speedup": one / two, "cores": os.cpu_count(), "repeats": len(t[1]),
+                   # the disk's floor: laspy copying the same files durably, one process or two at once
+                   "durable_copy_1_s": c1, "durable_copy_2_s": c2, "durable_copy_speedup": c1 / c2}
+        progress(f"  apply of {count} files: --workers 1 {one:.2f} s, --workers 2 {two:.2f} s: x{one / two:.2f}; "
+                 f"laspy's durable copy of them: 1 process {c1:.2f} s, 2 at once {c2:.2f} s: x{c1 / c2:.2f}")
     if os.path.isdir(out_dir):
         shutil.rmtree(out_dir)
     return rows, workers

@@ -255,7 +255,11 @@ def _rows(results):
         w = b.get("workers")
         if w:
             out.append([f"apply, {w['files']} files", f"{_n(w['n_points_each'])} points each",
-                        f"--workers 2 {_f(w['workers_2_s'])} s", f"--workers 1 {_f(w['workers_1_s'])} s",
+                        f"--workers 2 {_f(w['workers_2_s'])} s",
+                        f"--workers 1 {_f(w['workers_1_s'])} s"
+                        + (f"; laspy's copy of the files with fsync (the disk's floor): 1 process "
+                           f"{_f(w['durable_copy_1_s'])} s, 2 at once {_f(w['durable_copy_2_s'])} s "
+                           f"(x{_f(w['durable_copy_speedup'])})" if w.get("durable_copy_2_s") else ""),
                         _f(w["speedup"]), f">= {w['target']}x on {w['cores']} cores", _met(w["meets_target"])])
     elif b:
         out.append(["Correction", "", b.get("status"), "", "", "", ""])

@@ -135,3 +135,18 @@ def test_density_and_calibrate_memory_rows(results):
     assert _positive(f["seconds"]) and f["target_s"] == 60.0 and f["meets_target"] == (f["seconds"] <= 60.0)
     assert "boresight_pitch_deg" in f["error_sigmas"]      # (too few planes here for the heading)
     assert "calibrate, 6 strips, 1 kHz, 600-900 m" in text
+
+
+def test_the_workers_pair_has_the_disks_floor_beside_it(tmp_path):
+    """The 8-file pair (here 2 tiny files) times apply on 1 and 2 workers and laspy's durable
+    copy of the same files by 1 and by 2 processes at once (the floor the disk sets)."""
+    from bench import correction
+
+    rows, w = correction.whole_process(str(tmp_path), [], 1, lambda msg: None, worker_files=(20_000, 2))
+    assert rows == [] and w["files"] == 2 and w["n_points_each"] == 20_000
+    assert _positive(w["workers_1_s"], w["workers_2_s"], w["durable_copy_1_s"], w["durable_copy_2_s"])
+    assert w["durable_copy_speedup"] == pytest.approx(w["durable_copy_1_s"] / w["durable_copy_2_s"])
+    assert not (tmp_path / "durable_copies").exists()
+    row = bench_run._rows({"correction": {"status": "ok", "rows": [], "workers": dict(w, target=1.7,
+                                                                                  meets_target=False)}})
+    assert any("laspy's copy of the files with fsync" in " ".join(map(str, r)) for r in row)
