@@ -166,6 +166,44 @@ def test_control_planes_fix_the_height_and_the_result_says_what_fixes_what():
     assert res_c.sigmas["range_bias"] < res.sigmas["range_bias"]
 
 
+def test_a_control_point_fixes_the_height_with_its_offset_alone():
+    """The flat plane at the origin surveyed as one point (a GCP): its tilt is the strips', its
+    height the point's; the height is fixed by it as by the surveyed plane, it counts one
+    observation where the plane counts three; of three points, one surveyed 10 cm high is
+    flagged by its id."""
+    problem, _ = F.simulate(23, n_per_group=40, sigmas=NOISY, trajectory_model=CONSTANT,
+                            errors=np.zeros((4, 6)), params=F.default_params())
+    res = adjust(problem)
+    up = np.array([0.0, 0.0, 1.0])
+    as_plane, as_point, lifted = list(problem.planes), list(problem.planes), list(problem.planes)
+    as_plane[12] = PlaneInit(up, 0.0, {"fixed": False, "sigma_angle": math.radians(0.01), "sigma_d": 0.01},
+                             problem.planes[12].plane_id)
+    point = {"fixed": False, "point": True, "sigma_angle": None, "sigma_d": 0.01, "centroid": np.zeros(3), "id": "G12"}
+    as_point[12] = PlaneInit(up, 0.0, point, problem.planes[12].plane_id)
+    for j, lift in ((9, 0.0), (12, 0.0), (13, 0.10)):         # three points, one surveyed 10 cm high
+        e, n_, _, slope, aspect = F.ROOFS[j]
+        normal = F.plane_normal(slope, aspect)
+        at = np.array([e, n_, lift])
+        lifted[j] = PlaneInit(normal, float(-normal @ at), dict(point, centroid=at, id=f"G{j}"),
+                              problem.planes[j].plane_id)
+    res_plane = adjust(dataclasses.replace(problem, planes=as_plane))
+    res_point = adjust(dataclasses.replace(problem, planes=as_point))
+    by = {d["direction"]: d["fixed_by"] for d in res_point.datum.directions}
+    assert by["shift up"] == "control points" and "trajectory priors" in by["shift east"]
+    assert res_point.range_bias_note.startswith("control points fix the height datum")
+    assert res_point.sigmas["range_bias"] < res.sigmas["range_bias"]
+    assert res_point.sigmas["range_bias"] == pytest.approx(res_plane.sigmas["range_bias"], rel=0.05)
+    assert res_plane.dof - res_point.dof == 2                  # the tilt's two rows are not there
+    said = {p["plane_id"]: p for p in res_point.to_dict()["planes"]}[problem.planes[12].plane_id]
+    assert said["kind"] == "weighted control" and not said["flagged"]
+    assert said["control"]["point"] is True and said["control"]["tilt_deg"] is None
+    assert abs(said["control"]["offset_sigmas"]) < 3
+    off = {p["plane_id"]: p for p in adjust(dataclasses.replace(problem, planes=lifted)).to_dict()["planes"]}
+    bad = off[problem.planes[13].plane_id]
+    assert bad["flagged"] and "control point 'G13' off its survey" in bad["flag_reason"]
+    assert bad["control"]["offset_m"] < -0.05 and bad["control"]["tilt_sigmas"] is None
+
+
 @pytest.mark.parametrize("surveyed", [True, False])
 def test_a_control_plane_far_from_the_origin_holds_the_block_where_it_lies(surveyed):
     """A height error common to every strip (invisible to tie planes) and one surveyed flat roof
@@ -209,12 +247,13 @@ def test_a_control_plane_off_its_survey_is_flagged_by_name():
         normal = F.plane_normal(slope, aspect)
         centre = np.array([e, n_, 0.0]) + lift * np.array([0.0, 0.0, 1.0])
         planes[j] = PlaneInit(normal, float(-normal @ centre), {"fixed": False, "sigma_angle": math.radians(0.01),
-                                                              "sigma_d": 0.005, "centroid": centre},
+                                                              "sigma_d": 0.005, "centroid": centre,
+                                                              "id": f"roof {j}"},
                               planes[j].plane_id)
     res = adjust(dataclasses.replace(problem, planes=planes))
     tests = {p["plane_id"]: p for p in res.to_dict()["planes"]}
     bad = tests[planes[13].plane_id]
-    assert bad["flagged"] and "control plane off its survey" in bad["flag_reason"]
+    assert bad["flagged"] and "control plane 'roof 13' off its survey" in bad["flag_reason"]
     assert bad["control"]["offset_m"] < -0.05 and bad["control"]["offset_sigmas"] < -4
     assert any(w.startswith(f"plane {planes[13].plane_id}:") and "off its survey" in w for w in res.warnings)
     for j in (9, 12):

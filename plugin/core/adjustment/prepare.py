@@ -45,6 +45,7 @@ class PlaneSet:
     ctrl_e1: np.ndarray
     ctrl_e2: np.ndarray
     ctrl_point: np.ndarray
+    ctrl_names: list = None     # each control plane's or point's own id (the survey's), else None
 
     @property
     def n(self):
@@ -225,7 +226,9 @@ def _planes(planes, options):
                                               "three finite coordinates (frame L, m)")
                     ctrl_point[j] = q
     e1, e2 = plane_basis(normals)
+    names = [None if pl.control is None or pl.control.get("id") is None else str(pl.control["id"]) for pl in planes]
     return PlaneSet(normals=normals, d=d, kind=kind, ctrl_sigma=ctrl_sigma, ids=ids, ctrl_e1=e1, ctrl_e2=e2,
+                    ctrl_names=names,
                     ctrl_point=ctrl_point)
 
 

@@ -279,12 +279,14 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
             reasons.append("no points left")
         kind = ("tie", "weighted control", "fixed control")[int(D.planes.kind[j])]
         control = _control_check(D, st, j) if D.planes.kind[j] == 1 and cnt_act[j] else None
+        own = (D.planes.ctrl_names or [None] * D.n_planes)[j]
+        own = f" {own!r}" if own else ""
         if control and control["point"] and abs(control["offset_sigmas"]) > CONTROL_SIGMAS:
-            reasons.append(f"control point off its survey: the strips' surface lies {100 * control['offset_m']:+.1f} cm "
+            reasons.append(f"control point{own} off its survey: the strips' surface lies {100 * control['offset_m']:+.1f} cm "
                            f"({control['offset_sigmas']:+.1f} sigma) from it; check the survey (point id, "
                            "ellipsoidal height, the strips' CRS, flat open ground around it)")
         elif control and max(abs(control["offset_sigmas"]), control["tilt_sigmas"] or 0.0) > CONTROL_SIGMAS:
-            reasons.append(f"control plane off its survey: the strips' plane lies {100 * control['offset_m']:+.1f} cm "
+            reasons.append(f"control plane{own} off its survey: the strips' plane lies {100 * control['offset_m']:+.1f} cm "
                            f"({control['offset_sigmas']:+.1f} sigma) from it and is tilted "
                            f"{control['tilt_deg']:.4f} deg ({control['tilt_sigmas']:.1f} sigma); check the survey "
                            "(point ids, ellipsoidal heights, the strips' CRS)")
