@@ -424,11 +424,7 @@ def summarize(rows):
             for label, want in (("with_control", True), ("without_control", False)):
                 ee = [r["estimates"][p] for r in ok if p in r["estimates"] and (r["control_planes"] > 0) == want]
                 if ee:
-                    v = np.array([x["error"] for x in ee])
-                    row[label] = {"n": len(ee), "rms_error": _rms(v), "max_abs_error": float(np.abs(v).max()),
-                                  "median_sigma": float(np.median([x["sigma"] for x in ee if x["sigma"]] or [np.nan])),
-                                  "rms_z": _rms([x["z"] for x in ee]),
-                                  "within_1cm": int(np.sum(np.abs(v) <= TARGETS["range_bias_control_m"]))}
+                    row[label] = _range_bias_summary(ee)
         table[p] = row
     ratios = [r["rms"]["ratio"] for r in ok]
     strips = {"n": len(ok), "rms_delivered_m": _rms([r["rms"]["delivered"] for r in ok]),
@@ -483,20 +479,22 @@ def control_points(rows):
     if not gcp:
         return None
     planes = {r["seed"]: r for r in rows if r["status"] == "ok" and r["kind"] == "realistic" and r["seed"] in gcp}
-    e = [gcp[s]["estimates"]["range_bias_m"] for s in sorted(gcp)]
-    v = np.array([x["error"] for x in e])
-    out = {"n": len(e), "rms_error": _rms(v), "max_abs_error": float(np.abs(v).max()),
-           "median_sigma": float(np.median([x["sigma"] for x in e if x["sigma"]] or [np.nan])),
-           "rms_z": _rms([x["z"] for x in e]), "within_1cm": int(np.sum(np.abs(v) <= TARGETS["range_bias_control_m"])),
-           "control_used": [gcp[s].get("control_used") for s in sorted(gcp)],
-           "control_points": CONTROL_PLANES}
+    out = dict(_range_bias_summary([gcp[s]["estimates"]["range_bias_m"] for s in sorted(gcp)]),
+               control_used=[gcp[s].get("control_used") for s in sorted(gcp)], control_points=CONTROL_PLANES)
     paired = [s for s in sorted(gcp) if s in planes and "range_bias_m" in planes[s]["estimates"]]
     if paired:
-        out["planes_same_seeds"] = {"n": len(paired), "rms_error": _rms([planes[s]["estimates"]["range_bias_m"]["error"]
-                                                                          for s in paired]),
-                                    "median_sigma": float(np.median([planes[s]["estimates"]["range_bias_m"]["sigma"]
-                                                                     for s in paired]))}
+        out["planes_same_seeds"] = _range_bias_summary([planes[s]["estimates"]["range_bias_m"] for s in paired])
     return out
+
+
+def _range_bias_summary(estimates):
+    """Over the flights' range-bias estimates: count, RMS and largest error, median sigma, RMS
+    error/sigma and how many lie within the 1 cm target."""
+    v = np.array([x["error"] for x in estimates])
+    return {"n": len(estimates), "rms_error": _rms(v), "max_abs_error": float(np.abs(v).max()),
+            "median_sigma": float(np.median([x["sigma"] for x in estimates if x["sigma"]] or [np.nan])),
+            "rms_z": _rms([x["z"] for x in estimates]),
+            "within_1cm": int(np.sum(np.abs(v) <= TARGETS["range_bias_control_m"]))}
 
 
 def _yes(ok):
