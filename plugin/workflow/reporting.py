@@ -174,6 +174,7 @@ def control_checks(cal):
     """The weighted control planes' check after the adjustment (ControlCheck rows), by the
     control's own name."""
     names = {p.plane_id: p.name for p in cal["planes"] if p.control}
+    radii = {p.plane_id: p.control.get("radius_m") for p in cal["planes"] if p.control and p.control.get("point")}
     out = []
     for t in cal["result"].plane_tests:
         c = t.get("control")
@@ -181,7 +182,7 @@ def control_checks(cal):
             out.append(ControlCheck(name=str(names.get(t["plane_id"], t["plane_id"])), slope_deg=t["slope_deg"],
                                     n_points=t["n_used"], n_strips=t["n_strips"], offset_m=c["offset_m"],
                                     offset_sigmas=c["offset_sigmas"], tilt_deg=c["tilt_deg"],
-                                    tilt_sigmas=c["tilt_sigmas"]))
+                                    tilt_sigmas=c["tilt_sigmas"], radius_m=radii.get(t["plane_id"])))
     return out
 
 

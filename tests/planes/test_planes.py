@@ -578,6 +578,15 @@ def test_control_point_errors_are_named(tmp_path):
         read_control_planes(str(ok), FRAME, EPSG_UTM32, fixed=True)
 
 
+def test_control_in_degrees_is_named(scene, tmp_path):
+    """GCPs given as longitude and latitude while the strips are in UTM: none meets the strips,
+    and the refusal says that they look like degrees and what to give instead."""
+    xyz = scene[0]
+    (tmp_path / "gcp.csv").write_text("name,x,y,z\nG1,8.5003,47.4002,412.0\nG2,8.5008,47.4001,413.5\n")
+    with pytest.raises(GeometryError, match=r"look like longitude and latitude in degrees.*strips' CRS is projected"):
+        attach_control(read_control_planes(str(tmp_path / "gcp.csv"), FRAME, EPSG_UTM32), xyz)
+
+
 def test_control_in_another_height_system_is_named(scene, tmp_path):
     """Surveyed heights 47.5 m off the strips' (orthometric against ellipsoidal, the geoid's
     undulation here): no control plane has points near it, and the refusal says that the strips

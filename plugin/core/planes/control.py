@@ -146,6 +146,11 @@ def read_control_planes(path, frame, crs_wkt, fixed=None):
                          footprint=fp, control=ctl, name=str(pid)))
     if not out:
         raise InputError(f"{path}: holds no control planes")
+    surveyed = [np.atleast_2d(e["point"] if "point" in e else e["points"])[:, :2] for e in entries
+                if isinstance(e, dict) and ("point" in e or "points" in e)]
+    if surveyed and not tr.is_geographic and all(np.all(np.abs(xy) <= (180.0, 90.0)) for xy in surveyed):
+        for c in out:                  # said if none of them meets the strips (attach_control)
+            c.control["looks_like_degrees"] = True
     return out
 
 
@@ -339,6 +344,10 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
         q.sigma0 = float(np.sqrt(np.mean(np.concatenate(allr) ** 2)))
         out.append(q)
     hint = _height_system_hint(offsets, p.match_distance_m)
+    if control and not out and all((c.control or {}).get("looks_like_degrees") for c in control):
+        hint = ("the surveyed x, y all lie within +-180, +-90: they look like longitude and latitude in degrees, but "
+                "the strips' CRS is projected; give the control in the strips' CRS (x, y in its units, z "
+                "ellipsoidal heights)")
     if control and not out:
         raise GeometryError("no control plane has points of any strip on it" + (f": {hint}" if hint else "")
                             + ". Each: " + "; ".join(missing)

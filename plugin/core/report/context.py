@@ -171,6 +171,7 @@ class ControlCheck:
     offset_sigmas: float
     tilt_deg: float | None
     tilt_sigmas: float | None
+    radius_m: float | None = None       # a control point's: the strips' points within it were held
 
 
 @dataclass
