@@ -65,6 +65,21 @@ def fixed_reason(reason, mode=None, default=None):
     return reason
 
 
+def control_line(cal):
+    """The weighted control after the adjustment in a line: how many planes and points, their
+    offsets from the strips (cm) and the largest in their own sigmas; "" without control."""
+    checks = [p["control"] for p in (cal.get("adjustment") or {}).get("planes", []) if p.get("control")]
+    if not checks:
+        return ""
+    n_points = sum(bool(c.get("point")) for c in checks)
+    kinds = [f"{n} control {'point' if n == 1 else 'points'}" if pts else f"{n} control {'plane' if n == 1 else 'planes'}"
+             for pts, n in ((False, len(checks) - n_points), (True, n_points)) if n]
+    off = [100.0 * c["offset_m"] for c in checks]
+    worst = max(abs(c["offset_sigmas"]) for c in checks)
+    return (f"{' and '.join(kinds)}: the strips {min(off):+.1f} to {max(off):+.1f} cm from them, "
+            f"at most {worst:.1f} σ")
+
+
 class ResultsPart:
     """Results tab, verdict and result layers."""
 
@@ -139,6 +154,9 @@ class ResultsPart:
         self._summary_parts = [x.replace("<b>", "").replace("</b>", "") for x in parts
                                if not x.endswith(" points")]
         text = ", ".join(parts)
+        control = control_line(cal)
+        if control:
+            text += "<br>" + html.escape(control)
         warnings = result.get("warnings", [])
         if warnings:
             shown = warnings[:MAX_WARNINGS_SHOWN]

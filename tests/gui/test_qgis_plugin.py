@@ -468,6 +468,16 @@ def test_results_table_shows_values_sigmas_and_tests(plugin, tmp_path):
     assert "all parameters determinable" in dock.verdictLabel.text()
     assert dock.openReportButton.isEnabled() and dock.loadPlanesButton.isEnabled()
     assert not dock.loadQcButton.isEnabled()
+    assert "control" not in dock.summaryLabel.text()                 # none given
+    checked = dict(cal, adjustment={"planes": [
+        {"plane_id": 1, "control": None},
+        {"plane_id": 2, "control": {"offset_m": -0.014, "offset_sigmas": -1.4, "point": True}},
+        {"plane_id": 3, "control": {"offset_m": 0.010, "offset_sigmas": 2.2, "point": False}},
+        {"plane_id": 4, "control": {"offset_m": 0.003, "offset_sigmas": 0.3, "point": True}}]})
+    dock.show_results({"out": str(tmp_path), "calibration": checked, "warnings": [],
+                       "outputs": {"report": None, "planes": planes, "qc": [], "corrected": []}})
+    assert ("1 control plane and 2 control points: the strips -1.4 to +1.0 cm from them, at most 2.2 σ"
+            in dock.summaryLabel.text())
     many = [f"plane {k}: excluded <w = 5>" for k in range(7)]
     dock.show_results({"out": str(tmp_path), "calibration": cal, "warnings": many,
                        "outputs": {"report": None, "planes": planes, "qc": [], "corrected": []}})
