@@ -298,25 +298,35 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
     names = list(strip_names) if strip_names else [f"strip {k}" for k in range(len(xyz))]
     xyz = [np.asarray(x, dtype=float) for x in xyz]
     rng = np.random.default_rng(0)
-    out, missing, offsets = [], [], []
+    rings, use_crs = [], []
     for c in control:
         fp_crs = (c.control or {}).get("footprint_crs")
-        use_crs = fp_crs is not None and xy_crs is not None
-        ring = np.asarray(fp_crs if use_crs else c.footprint, dtype=float)
+        crs_ring = fp_crs is not None and xy_crs is not None
+        ring = np.asarray(fp_crs if crs_ring else c.footprint, dtype=float)
         if ring.shape[0] < 3:
             raise InputError(f"control plane {c.name!r} has no footprint: give 'footprint' (polygon in the strip "
                              "CRS) or surveyed 'points', so that StripCal knows which points lie on it")
-        cand, away = _candidates(c, ring, xyz, xy_crs if use_crs else None, p)
-        fits = _fit_strips(cand, xyz, p, rng)
+        ctl = c.control or {}
+        if ctl.get("point") and not ctl.get("radius_given"):     # the widest disc it may grow to
+            ring = _disc(ctl["centroid"], CONTROL_POINT_MAX_RADIUS_M)
+        rings.append(ring)
+        use_crs.append(crs_ring)
+    inside = _inside(rings, use_crs, xyz, xy_crs)
+    out, missing, offsets = [], [], []
+    for c, ring, near_c in zip(control, rings, inside):
         ctl, footprint = c.control or {}, c.footprint
-        if ctl.get("point") and not ctl.get("radius_given"):
+        if ctl.get("point"):
             radius = ctl["radius_m"]
-            while len(fits) < 2 and radius < CONTROL_POINT_MAX_RADIUS_M:   # sparse strips: a wider disc
-                radius = min(1.5 * radius, CONTROL_POINT_MAX_RADIUS_M)
-                ring = _disc(ctl["centroid"], radius)
-                cand, away = _candidates(c, ring, xyz, None, p)
+            cand, away = _candidates(c, _within(near_c, xyz, ctl["centroid"], radius), xyz, p)
+            fits = _fit_strips(cand, xyz, p, rng)
+            while not ctl.get("radius_given") and len(fits) < 2 and radius < CONTROL_POINT_MAX_RADIUS_M:
+                radius = min(1.5 * radius, CONTROL_POINT_MAX_RADIUS_M)      # sparse strips: a wider disc
+                cand, away = _candidates(c, _within(near_c, xyz, ctl["centroid"], radius), xyz, p)
                 fits = _fit_strips(cand, xyz, p, rng)
-            ctl, footprint = dict(ctl, radius_m=radius), ring
+            ctl, footprint = dict(ctl, radius_m=radius), _disc(ctl["centroid"], radius)
+        else:
+            cand, away = _candidates(c, near_c, xyz, p)
+            fits = _fit_strips(cand, xyz, p, rng)
         if not fits:
             away = np.concatenate(away)
             # vertically (a height system's offset is vertical), where the plane is not steep
@@ -358,15 +368,54 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
     return out
 
 
-def _candidates(c, ring, xyz, xy_crs, p):
-    """Per strip the points inside ``ring`` (strip CRS when ``xy_crs`` is given, else frame L)
-    within match_distance_m of control plane ``c``: ({strip: indices}, [distances inside])."""
-    cand, away = {}, []
+#: from this many controls on, a strip's points are searched through their order in x (hundreds
+#: of ground control points on strips of millions of points took minutes box by box)
+SORTED_SEARCH_MIN_CONTROLS = 8
+
+
+def _inside(rings, use_crs, xyz, xy_crs):
+    """Per control its ring's points of every strip ([{strip: indices}]), in the strip CRS's x, y
+    where ``use_crs`` says so, else frame L's. A strip at a time; with many controls its finite
+    points sorted by x once (about 12 bytes a point while that strip is searched), each ring's
+    bounding box then a slice of them; the polygon test only inside the box."""
+    out = [{} for _ in rings]
     for k, x in enumerate(xyz):
-        xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if xy_crs is not None else x[:, :2]
-        inside = np.flatnonzero(np.isfinite(x).all(axis=1) & points_in_polygon(xy, [ring]))
-        dist = x[inside] @ c.normal + c.d
-        cand[k] = inside[np.abs(dist) <= p.match_distance_m]
+        finite = np.isfinite(x).all(axis=1)
+        for crs in sorted(set(use_crs)):
+            mine = [ci for ci in range(len(rings)) if use_crs[ci] == crs]
+            xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if crs else x[:, :2]
+            ok = finite & np.isfinite(xy).all(axis=1)
+            if len(mine) < SORTED_SEARCH_MIN_CONTROLS:
+                for ci in mine:
+                    out[ci][k] = np.flatnonzero(ok & points_in_polygon(xy, [rings[ci]]))
+                continue
+            rows = np.flatnonzero(ok)
+            order = rows[np.argsort(xy[rows, 0])]
+            del rows
+            order = order.astype(np.int32) if x.shape[0] < 2 ** 31 else order
+            xs = xy[order, 0]
+            for ci in mine:
+                lo, hi = rings[ci].min(axis=0), rings[ci].max(axis=0)
+                box = order[np.searchsorted(xs, lo[0], side="left"):np.searchsorted(xs, hi[0], side="right")]
+                box = box[(xy[box, 1] >= lo[1]) & (xy[box, 1] <= hi[1])].astype(np.int64)
+                out[ci][k] = np.sort(box[points_in_polygon(xy[box], [rings[ci]])])
+            del order, xs
+    return out
+
+
+def _within(near, xyz, centre, radius):
+    """Of ``near`` ({strip: indices}), the points within ``radius`` of ``centre`` in x, y (frame L)."""
+    return {k: idx[np.hypot(xyz[k][idx, 0] - centre[0], xyz[k][idx, 1] - centre[1]) <= radius]
+            for k, idx in near.items()}
+
+
+def _candidates(c, near, xyz, p):
+    """Of ``near`` ({strip: indices} inside the control's footprint), the points within
+    match_distance_m of control plane ``c``: ({strip: indices}, [distances of all of near])."""
+    cand, away = {}, []
+    for k, idx in near.items():
+        dist = xyz[k][idx] @ c.normal + c.d
+        cand[k] = idx[np.abs(dist) <= p.match_distance_m]
         away.append(dist)
     return cand, away
 
