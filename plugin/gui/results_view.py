@@ -72,8 +72,8 @@ def control_line(cal):
     if not checks:
         return ""
     n_points = sum(bool(c.get("point")) for c in checks)
-    kinds = [f"{n} control {'point' if n == 1 else 'points'}" if pts else f"{n} control {'plane' if n == 1 else 'planes'}"
-             for pts, n in ((False, len(checks) - n_points), (True, n_points)) if n]
+    kinds = [f"{n} control {word}{'' if n == 1 else 's'}"
+             for n, word in ((len(checks) - n_points, "plane"), (n_points, "point")) if n]
     off = [100.0 * c["offset_m"] for c in checks]
     worst = max(abs(c["offset_sigmas"]) for c in checks)
     return (f"{' and '.join(kinds)}: the strips {min(off):+.1f} to {max(off):+.1f} cm from them, "

@@ -313,7 +313,7 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
         use_crs.append(crs_ring)
     inside = _inside(rings, use_crs, xyz, xy_crs)
     out, missing, offsets = [], [], []
-    for c, ring, near_c in zip(control, rings, inside):
+    for c, near_c in zip(control, inside):
         ctl, footprint = c.control or {}, c.footprint
         if ctl.get("point"):
             radius = ctl["radius_m"]

@@ -71,7 +71,8 @@ def trajectory_section(doc, ctx):
                    _Col("points", 0.11, "right"),
                    _Col("strips", 0.09, "right"), _Col("offset (cm)", 0.13, "right"), _Col("offset / σ", 0.11, "right"),
                    _Col("tilt (deg)", 0.13, "right"), _Col("tilt / σ", 0.11, "right")],
-                  [[c.name if c.radius_m is None else f"{c.name} ({c.radius_m:.1f} m)", f"{c.slope_deg:.1f}", f"{c.n_points:,}", str(c.n_strips), f"{100 * c.offset_m:+.1f}",
+                  [[c.name if c.radius_m is None else f"{c.name} ({c.radius_m:.1f} m)", f"{c.slope_deg:.1f}",
+                    f"{c.n_points:,}", str(c.n_strips), f"{100 * c.offset_m:+.1f}",
                     f"{c.offset_sigmas:+.1f}", "-" if c.tilt_deg is None else f"{c.tilt_deg:.4f}",
                     "-" if c.tilt_sigmas is None else f"{c.tilt_sigmas:.1f}"]
                    for c in ctx.control_checks])
