@@ -561,11 +561,12 @@ def test_control_files_are_read_as_survey_software_writes_them(tmp_path):
         read_control_planes(str(tmp_path / "short.csv"), FRAME, EPSG_UTM32)
 
 
-def test_many_controls_find_the_same_points_through_the_sorted_search(monkeypatch):
-    """From SORTED_SEARCH_MIN_CONTROLS on, a strip's points are searched in their order in x:
-    the same points for every control as the box-by-box search, in either coordinate set,
-    NaN rows (points outside the trajectory) never among them."""
+def test_many_polygons_find_the_same_points_through_the_sorted_search(monkeypatch):
+    """From SORTED_SEARCH_MIN_POLYGONS on, a strip's points are searched in their order in x:
+    the same points for every control as the box-by-box search, in either coordinate set, and
+    for polygons with holes; NaN rows (points outside the trajectory) never among them."""
     from plugin.core.planes import control as ctl_mod
+    from plugin.core.planes import regions
 
     rng = np.random.default_rng(5)
     xyz = [np.column_stack([rng.uniform(0, 500, n), rng.uniform(0, 200, n), rng.normal(0, 0.1, n)])
@@ -575,15 +576,23 @@ def test_many_controls_find_the_same_points_through_the_sorted_search(monkeypatc
     rings = [ctl_mod._disc(rng.uniform([0, 0, 0], [500, 200, 0]), rng.uniform(2, 12)) for _ in range(10)]
     rings += [np.array([[10, 10], [60, 12], [40, 70.0]]) + [400_000.0, 5_000_000.0]]
     use_crs = [False] * 10 + [True]
-    monkeypatch.setattr(ctl_mod, "SORTED_SEARCH_MIN_CONTROLS", 10 ** 6)
+    holed = [np.array([[100, 50], [200, 50], [200, 150], [100, 150.0]]),
+             np.array([[130, 80], [170, 80], [170, 120], [130, 120.0]])]
+    ok = np.isfinite(xyz[1]).all(axis=1)
+    monkeypatch.setattr(regions, "SORTED_SEARCH_MIN_POLYGONS", 10 ** 6)
     boxes = ctl_mod._inside(rings, use_crs, xyz, crs_xy)
-    monkeypatch.setattr(ctl_mod, "SORTED_SEARCH_MIN_CONTROLS", 1)
+    plain = regions.points_in_polygons(xyz[1][:, :2], [holed, [rings[0]]], ok)
+    monkeypatch.setattr(regions, "SORTED_SEARCH_MIN_POLYGONS", 1)
     sorted_ = ctl_mod._inside(rings, use_crs, xyz, crs_xy)
     assert sum(v.size for b in boxes for v in b.values()) > 500
     for a, b in zip(boxes, sorted_):
         assert set(a) == set(b) == {0, 1}
         for k in a:
             assert np.array_equal(a[k], b[k]) and np.isfinite(xyz[k][b[k]]).all()
+    both = regions.points_in_polygons(xyz[1][:, :2], [holed, [rings[0]]], ok)
+    assert all(np.array_equal(u, v) for u, v in zip(plain, both)) and plain[0].size > 1000
+    inner = (np.abs(xyz[1][plain[0], 0] - 150) < 20) & (np.abs(xyz[1][plain[0], 1] - 100) < 20)
+    assert not inner.any()                                           # the hole holds none
 
 
 def test_control_point_errors_are_named(tmp_path):

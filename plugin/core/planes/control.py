@@ -8,7 +8,7 @@ import numpy as np
 from ..errors import GeometryError, InputError
 from ..progress import ensure
 from .model import _PAIRS, Plane, convex_hull, fit_plane, orient, sym_eigvals
-from .regions import _fit_strips, _params, points_in_polygon
+from .regions import _fit_strips, _params, points_in_polygons
 
 # --- control planes ---------------------------------------------------------------------------
 CONTROL_FORMAT = """\
@@ -368,38 +368,18 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
     return out
 
 
-#: from this many controls on, a strip's points are searched through their order in x (hundreds
-#: of ground control points on strips of millions of points took minutes box by box)
-SORTED_SEARCH_MIN_CONTROLS = 8
-
-
 def _inside(rings, use_crs, xyz, xy_crs):
     """Per control its ring's points of every strip ([{strip: indices}]), in the strip CRS's x, y
-    where ``use_crs`` says so, else frame L's. A strip at a time; with many controls its finite
-    points sorted by x once (about 12 bytes a point while that strip is searched), each ring's
-    bounding box then a slice of them; the polygon test only inside the box."""
+    where ``use_crs`` says so, else frame L's (regions.points_in_polygons: a strip at a time)."""
     out = [{} for _ in rings]
     for k, x in enumerate(xyz):
         finite = np.isfinite(x).all(axis=1)
         for crs in sorted(set(use_crs)):
             mine = [ci for ci in range(len(rings)) if use_crs[ci] == crs]
             xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if crs else x[:, :2]
-            ok = finite & np.isfinite(xy).all(axis=1)
-            if len(mine) < SORTED_SEARCH_MIN_CONTROLS:
-                for ci in mine:
-                    out[ci][k] = np.flatnonzero(ok & points_in_polygon(xy, [rings[ci]]))
-                continue
-            rows = np.flatnonzero(ok)
-            order = rows[np.argsort(xy[rows, 0])]
-            del rows
-            order = order.astype(np.int32) if x.shape[0] < 2 ** 31 else order
-            xs = xy[order, 0]
-            for ci in mine:
-                lo, hi = rings[ci].min(axis=0), rings[ci].max(axis=0)
-                box = order[np.searchsorted(xs, lo[0], side="left"):np.searchsorted(xs, hi[0], side="right")]
-                box = box[(xy[box, 1] >= lo[1]) & (xy[box, 1] <= hi[1])].astype(np.int64)
-                out[ci][k] = np.sort(box[points_in_polygon(xy[box], [rings[ci]])])
-            del order, xs
+            for ci, idx in zip(mine, points_in_polygons(xy, [[rings[ci]] for ci in mine],
+                                                        finite & np.isfinite(xy).all(axis=1))):
+                out[ci][k] = idx
     return out
 
 

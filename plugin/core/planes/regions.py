@@ -42,6 +42,34 @@ def points_in_polygon(xy, rings):
     return inside
 
 
+#: from this many polygons on, a strip's points are searched through their order in x (hundreds
+#: of ground control points on strips of millions of points took minutes box by box)
+SORTED_SEARCH_MIN_POLYGONS = 8
+
+
+def points_in_polygons(xy, polygons, ok):
+    """Per polygon (its list of rings) the indices of one strip's points ``xy`` (n, 2) inside it,
+    among those ``ok`` (n,) marks. With many polygons the points are sorted by x once (about
+    12 bytes a point while this runs) and each polygon's bounding box is a slice of them; the
+    polygon test only inside the box. The same indices either way, in increasing order."""
+    xy = np.asarray(xy, dtype=float)
+    if len(polygons) < SORTED_SEARCH_MIN_POLYGONS:
+        return [np.flatnonzero(ok & points_in_polygon(xy, rings)) for rings in polygons]
+    rows = np.flatnonzero(ok)
+    order = rows[np.argsort(xy[rows, 0])]
+    del rows
+    order = order.astype(np.int32) if xy.shape[0] < 2 ** 31 else order
+    xs = xy[order, 0]
+    out = []
+    for rings in polygons:
+        allv = np.vstack(rings)
+        lo, hi = allv.min(axis=0), allv.max(axis=0)
+        box = order[np.searchsorted(xs, lo[0], side="left"):np.searchsorted(xs, hi[0], side="right")]
+        box = box[(xy[box, 1] >= lo[1]) & (xy[box, 1] <= hi[1])].astype(np.int64)
+        out.append(np.sort(box[points_in_polygon(xy[box], rings)]))
+    return out
+
+
 # --- robust fit --------------------------------------------------------------------------------
 def robust_plane_fit(pts, params=None, rng=None, sig2=None):
     """Robust plane through (n, 3) points: RANSAC on up to 3000 of them, then least-squares
@@ -146,13 +174,21 @@ def planes_from_regions(path, xyz, xy_crs, crs_wkt, height_range=None, params=No
     rng = np.random.default_rng(0)
     planes, problems = [], []
     base = os.path.basename(os.fspath(path))
+    touching = []
+    for poly in polys:
+        x0, y0, x1, y1 = poly["bbox"]
+        touching.append([k for k, b in enumerate(boxes)
+                         if b is not None and x0 <= b[2] and x1 >= b[0] and y0 <= b[3] and y1 >= b[1]])
+    inside = [{} for _ in polys]
+    for k in range(len(xyz)):                   # a strip at a time: every polygon's points in it
+        progress.check()
+        mine = [i for i, t in enumerate(touching) if k in t]
+        for i, idx in zip(mine, points_in_polygons(xy_crs[k][:, :2], [polys[i]["rings"] for i in mine], finite[k])):
+            inside[i][k] = idx
     for i, poly in enumerate(polys):
         progress.check()
         progress.update(i / len(polys), f"region {poly['label']}")
-        x0, y0, x1, y1 = poly["bbox"]
-        touching = [k for k, b in enumerate(boxes)
-                    if b is not None and x0 <= b[2] and x1 >= b[0] and y0 <= b[3] and y1 >= b[1]]
-        if not touching:
+        if not touching[i]:
             cover = [b for b in boxes if b is not None]
             ext = ""
             if cover:
@@ -161,12 +197,12 @@ def planes_from_regions(path, xyz, xy_crs, crs_wkt, height_range=None, params=No
             problems.append(f"polygon {poly['label']} lies outside every strip{ext}")
             continue
         cand = {}
-        for k in touching:
-            sel = finite[k] & points_in_polygon(xy_crs[k][:, :2], poly["rings"])
+        for k in touching[i]:
+            idx = inside[i][k]
             if height_range is not None:
-                z = z_crs[k]
-                sel &= (z >= height_range[0]) & (z <= height_range[1])
-            cand[k] = np.flatnonzero(sel)
+                z = z_crs[k][idx]
+                idx = idx[(z >= height_range[0]) & (z <= height_range[1])]
+            cand[k] = idx
         total = sum(v.size for v in cand.values())
         hr = f" between heights {height_range[0]} and {height_range[1]} m" if height_range is not None else ""
         if total == 0:
