@@ -697,3 +697,43 @@ def test_planes_command_writes_the_layer_and_prints_the_check(tmp_path, capsys):
                         "planes": {"min_points": 40}})
     assert res["n_planes"] <= n and res["geometry_check"]["n_planes"] == res["n_planes"]
     json.dumps(res)
+
+
+def test_a_ground_control_point_on_a_real_strip_in_feet(tmp_path):
+    """PDAL's autzen_trim (a real airborne strip, read in place; Oregon Lambert in international
+    feet, heights in feet): a GCP surveyed in the file's own units at the flattest open spot
+    holds the strip's points within 3 m (metres: frame L) on one level plane through it; the
+    same point 1 m higher lies 1 m off, in metres."""
+    from plugin.core.geo.crs import CrsTransformer
+    from plugin.core.io.las import read_strips
+    from plugin.workflow.stages import strips_frame
+    from tests.io.test_corpus import corpus_file
+
+    strip = read_strips([corpus_file("las/autzen_trim.las")])[0]
+    crs = CrsTransformer(strip.crs_wkt)
+    frame = strips_frame([strip], crs)
+    xyz = frame.from_ecef(crs.to_ecef(strip.x, strip.y, strip.z))
+    # the flattest well-filled 20 ft cell of the file: its centre, at the median height there
+    cell = np.floor(np.column_stack([strip.x, strip.y]) / 20.0).astype(np.int64)
+    keys, inv, count = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    spread = np.full(keys.shape[0], np.inf)
+    for c in np.flatnonzero(count >= 40):
+        spread[c] = np.std(strip.z[inv == c])
+    best = int(np.argmin(spread))
+    assert spread[best] < 0.3                                         # feet: a flat spot exists
+    at = (keys[best] + 0.5) * 20.0
+    z = float(np.median(strip.z[inv == best]))
+    rows = [("G1", at[0], at[1], z), ("G1up", at[0], at[1], z + 1.0 / 0.3048)]
+    for name, x, y, h in rows:
+        (tmp_path / f"{name}.csv").write_text(f"Name,Easting (ft),Northing (ft),Elevation (ft)\n{name},{x},{y},{h}\n")
+    got = {}
+    for name, *_ in rows:
+        ctl = read_control_planes(str(tmp_path / f"{name}.csv"), frame, strip.crs_wkt)
+        got[name] = attach_control(ctl, [xyz])[0]
+    g = got["G1"]
+    assert g.strips == [0] and g.members[0].size >= 30 and g.control["radius_m"] == pytest.approx(3.0)
+    assert np.hypot(*(xyz[g.members[0], :2] - g.control["centroid"][:2]).T).max() <= 3.0
+    assert g.normal[2] > np.cos(np.radians(3.0))                    # level ground
+    assert abs(g.stats[0]["offset_m"]) < 0.1 and g.sigma0 < 0.1       # metres
+    assert got["G1up"].stats[0]["offset_m"] == pytest.approx(g.stats[0]["offset_m"] - 1.0, abs=0.01)

@@ -35,8 +35,8 @@ CSV or TXT (surveyed points; any file not starting with { or [): a header line n
 
 #: the strips' points within this distance (horizontally) of a control point are its surface's
 #: unless the file gives its own radius_m (at 4 points a square metre about 110 points a strip);
-#: where fewer than two strips have planes.min_points on it there, the radius grows by half
-#: again up to CONTROL_POINT_MAX_RADIUS_M (sparse strips)
+#: where fewer than two strips (of those that reach it) have planes.min_points on it there, the
+#: radius grows by half again up to CONTROL_POINT_MAX_RADIUS_M (sparse strips)
 CONTROL_POINT_RADIUS_M = 3.0
 CONTROL_POINT_MAX_RADIUS_M = 12.0
 #: the vertices of a control point's disc (its footprint)
@@ -319,7 +319,10 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
             radius = ctl["radius_m"]
             cand, away = _candidates(c, _within(near_c, xyz, ctl["centroid"], radius), xyz, p)
             fits = _fit_strips(cand, xyz, p, rng)
-            while not ctl.get("radius_given") and len(fits) < 2 and radius < CONTROL_POINT_MAX_RADIUS_M:
+            # strips that could hold it at the widest disc: two of them, or the one there is
+            reach = sum(v.size >= p.min_points for v in _candidates(c, near_c, xyz, p)[0].values())
+            grow = not ctl.get("radius_given")
+            while grow and len(fits) < min(2, reach) and radius < CONTROL_POINT_MAX_RADIUS_M:
                 radius = min(1.5 * radius, CONTROL_POINT_MAX_RADIUS_M)      # sparse strips: a wider disc
                 cand, away = _candidates(c, _within(near_c, xyz, ctl["centroid"], radius), xyz, p)
                 fits = _fit_strips(cand, xyz, p, rng)
