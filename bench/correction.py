@@ -33,34 +33,22 @@ from .common import ROOT
 TARGET_RATIO = 0.7
 #: whole-process targets (issue 15): LAS at the larger size, at the smaller, LAZ, workers
 TARGETS = {"las_large": 0.8, "las_small": 0.5, "laz": 0.9, "workers": 1.7}
-#: the laspy read+write floor as its own process: nothing but laspy; with a third argument
-#: "fsync" its output is on the disk at the end, as apply leaves its own (the durable floor: a copy
-#: larger than the page cache's dirty share, or read soon after, pays the disk's time too)
+#: the laspy read+write floor as its own process: nothing but laspy; ``fsync`` or ``-`` first,
+#: then pairs src dst copied one after the other. With "fsync" each output is on the disk at the
+#: end, as apply leaves its own (the durable floor: a copy larger than the page cache's dirty
+#: share, or read soon after, pays the disk's time too); the workers pair's floor copies several
+#: files, in one process or split over two run at once
 FLOOR_SCRIPT = """import copy, os, sys, laspy
-with laspy.open(sys.argv[1]) as r:
-    h = copy.deepcopy(r.header)
-    with open(sys.argv[2], "wb") as fh:
-        with laspy.open(fh, mode="w", header=h, do_compress=r.header.are_points_compressed, closefd=False) as w:
-            for c in r.chunk_iterator(1_000_000):
-                w.write_points(c)
-        if sys.argv[3:] == ["fsync"]:
-            fh.flush()
-            os.fsync(fh.fileno())
-"""
-
-
-#: the same durable copy of several files one after the other (pairs src dst ...): the workers
-#: pair's floor, in one process or split over two run at once
-FLOOR_MANY_SCRIPT = """import copy, os, sys, laspy
-for src, dst in zip(sys.argv[1::2], sys.argv[2::2]):
+for src, dst in zip(sys.argv[2::2], sys.argv[3::2]):
     with laspy.open(src) as r:
         h = copy.deepcopy(r.header)
         with open(dst, "wb") as fh:
             with laspy.open(fh, mode="w", header=h, do_compress=r.header.are_points_compressed, closefd=False) as w:
                 for c in r.chunk_iterator(1_000_000):
                     w.write_points(c)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if sys.argv[1] == "fsync":
+                fh.flush()
+                os.fsync(fh.fileno())
 """
 
 
@@ -74,7 +62,7 @@ def _durable_copies(paths, out_dir, processes):
     shares = [[a for k, p in enumerate(paths) if k % processes == w
                for a in (p, os.path.join(out_dir, os.path.basename(p)))] for w in range(processes)]
     t = time.perf_counter()
-    procs = [subprocess.Popen([sys.executable, "-c", FLOOR_MANY_SCRIPT, *share], cwd=ROOT, env=_env(),
+    procs = [subprocess.Popen([sys.executable, "-c", FLOOR_SCRIPT, "fsync", *share], cwd=ROOT, env=_env(),
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for share in shares]
     errors = [p.communicate()[1] for p in procs]
     wall = time.perf_counter() - t
@@ -256,14 +244,15 @@ def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=No
         files, traj = made[n]
         src = files[fmt.lower()]
         inputs, sbet, cal = _project(work, f"in_{fmt}_{n}", [src], traj)
-        floor = [sys.executable, "-c", FLOOR_SCRIPT, inputs[0], os.path.join(work, f"floor.{fmt.lower()}")]
-        durable = floor + ["fsync"]
+        copy_to = os.path.join(work, f"floor.{fmt.lower()}")
+        floor = [sys.executable, "-c", FLOOR_SCRIPT, "-", inputs[0], copy_to]
+        durable = [sys.executable, "-c", FLOOR_SCRIPT, "fsync", inputs[0], copy_to]
         apply = _apply_args(inputs, sbet, cal, out_dir)
         t = {"floor": [], "durable": [], "apply": []}
         _fresh(lambda: _timed_process(apply, ROOT), out_dir)    # warm-up (bytecode, page cache), untimed
         for _ in range(max(int(repeats), 2)):
-            t["floor"].append(_fresh(lambda: _timed_process(floor, ROOT), floor[-1])[1])
-            t["durable"].append(_fresh(lambda: _timed_process(durable, ROOT), durable[-2])[1])
+            t["floor"].append(_fresh(lambda: _timed_process(floor, ROOT), copy_to)[1])
+            t["durable"].append(_fresh(lambda: _timed_process(durable, ROOT), copy_to)[1])
             t["apply"].append(_fresh(lambda: _timed_process(apply, ROOT), out_dir)[1])
         fw, fc = min(x[0] for x in t["floor"]), min(x[1] for x in t["floor"])
         dw = min(x[0] for x in t["durable"])

@@ -173,16 +173,17 @@ def plane_footprints(cal, inputs):
 def control_checks(cal):
     """The weighted control planes' check after the adjustment (ControlCheck rows), by the
     control's own name."""
-    names = {p.plane_id: p.name for p in cal["planes"] if p.control}
-    radii = {p.plane_id: p.control.get("radius_m") for p in cal["planes"] if p.control and p.control.get("point")}
+    known = {p.plane_id: p for p in cal["planes"] if p.control}
     out = []
     for t in cal["result"].plane_tests:
         c = t.get("control")
         if c:
-            out.append(ControlCheck(name=str(names.get(t["plane_id"], t["plane_id"])), slope_deg=t["slope_deg"],
+            p = known.get(t["plane_id"])
+            radius = p.control.get("radius_m") if p is not None and p.control.get("point") else None
+            out.append(ControlCheck(name=str(p.name if p is not None else t["plane_id"]), slope_deg=t["slope_deg"],
                                     n_points=t["n_used"], n_strips=t["n_strips"], offset_m=c["offset_m"],
                                     offset_sigmas=c["offset_sigmas"], tilt_deg=c["tilt_deg"],
-                                    tilt_sigmas=c["tilt_sigmas"], radius_m=radii.get(t["plane_id"])))
+                                    tilt_sigmas=c["tilt_sigmas"], radius_m=radius))
     return out
 
 

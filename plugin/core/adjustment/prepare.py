@@ -45,11 +45,17 @@ class PlaneSet:
     ctrl_e1: np.ndarray
     ctrl_e2: np.ndarray
     ctrl_point: np.ndarray
-    ctrl_names: list = None     # each control plane's or point's own id (the survey's), else None
+    ctrl_names: list            # each control plane's or point's own id (the survey's), else None
 
     @property
     def n(self):
         return len(self.ids)
+
+    @property
+    def points(self):
+        """Per plane: a weighted control point (its surface's tilt not surveyed: sigma angle
+        infinite, the offset row alone)."""
+        return (self.kind == 1) & ~np.isfinite(self.ctrl_sigma[:, 0])
 
 
 @dataclass
@@ -228,8 +234,7 @@ def _planes(planes, options):
     e1, e2 = plane_basis(normals)
     names = [None if pl.control is None or pl.control.get("id") is None else str(pl.control["id"]) for pl in planes]
     return PlaneSet(normals=normals, d=d, kind=kind, ctrl_sigma=ctrl_sigma, ids=ids, ctrl_e1=e1, ctrl_e2=e2,
-                    ctrl_names=names,
-                    ctrl_point=ctrl_point)
+                    ctrl_point=ctrl_point, ctrl_names=names)
 
 
 def _sigmas(sig):

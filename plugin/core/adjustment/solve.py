@@ -593,10 +593,9 @@ def _boresight_note(D, st, sigmas, loose_sigmas):
 def control_words(D):
     """What the control is called in the notes: "control planes", "control points" (surveyed
     points on flat ground, their surface's tilt not surveyed) or both."""
-    ctrl = D.planes.kind != 0
-    points = ctrl & ~np.isfinite(D.planes.ctrl_sigma[:, 0])
+    points = D.planes.points
     if points.any():
-        return "control points" if points.sum() == ctrl.sum() else "control planes and points"
+        return "control points" if points.sum() == np.count_nonzero(D.planes.kind) else "control planes and points"
     return "control planes"
 
 

@@ -39,9 +39,8 @@ def _dof(D, st, cal, Ts):
     act = st.active
     live = np.bincount(D.plane[act], minlength=D.n_planes) > 0
     ctrl = live & (D.planes.kind == 1)
-    tilted = np.isfinite(D.planes.ctrl_sigma[:, 0])          # a control point: its offset alone
-    n_obs = (int(act.sum()) + sum(D.cal.mode[i] == "prior" for i in cal)
-             + 3 * int(np.sum(ctrl & tilted)) + int(np.sum(ctrl & ~tilted)))
+    points = int(np.sum(ctrl & D.planes.points))               # a control point: its offset alone
+    n_obs = int(act.sum()) + sum(D.cal.mode[i] == "prior" for i in cal) + 3 * int(np.sum(ctrl)) - 2 * points
     mt = D.layout.size
     if D.weighted:
         n_obs += mt
@@ -209,8 +208,8 @@ def _control_check(D, st, j):
     misfit = control_misfit(D, st, j)[0]
     sa, sd = D.planes.ctrl_sigma[j]
     out = {"offset_m": -float(misfit[2]), "offset_sigmas": -float(misfit[2]) / sd, "tilt_deg": None,
-           "tilt_sigmas": None, "at": D.planes.ctrl_point[j].tolist(), "point": not np.isfinite(sa)}
-    if np.isfinite(sa):                 # a control point's surface has no surveyed tilt
+           "tilt_sigmas": None, "at": D.planes.ctrl_point[j].tolist(), "point": bool(D.planes.points[j])}
+    if not out["point"]:                # a control point's surface has no surveyed tilt
         tilt = float(np.hypot(misfit[0], misfit[1]))
         out.update(tilt_deg=float(np.degrees(tilt)), tilt_sigmas=tilt / sa)
     return out
@@ -279,8 +278,7 @@ def _plane_reports(D, st, stats, options, plane_d, sig_angle, sig_d):
             reasons.append("no points left")
         kind = ("tie", "weighted control", "fixed control")[int(D.planes.kind[j])]
         control = _control_check(D, st, j) if D.planes.kind[j] == 1 and cnt_act[j] else None
-        own = (D.planes.ctrl_names or [None] * D.n_planes)[j]
-        own = f" {own!r}" if own else ""
+        own = f" {D.planes.ctrl_names[j]!r}" if D.planes.ctrl_names[j] else ""
         if control and control["point"] and abs(control["offset_sigmas"]) > CONTROL_SIGMAS:
             reasons.append(f"control point{own} off its survey: the strips' surface lies {100 * control['offset_m']:+.1f} cm "
                            f"({control['offset_sigmas']:+.1f} sigma) from it; check the survey (point id, "

@@ -316,16 +316,15 @@ def attach_control(control, xyz, params=None, xy_crs=None, strip_names=None, pro
     for c, near_c in zip(control, inside):
         ctl, footprint = c.control or {}, c.footprint
         if ctl.get("point"):
-            radius = ctl["radius_m"]
-            cand, away = _candidates(c, _within(near_c, xyz, ctl["centroid"], radius), xyz, p)
-            fits = _fit_strips(cand, xyz, p, rng)
-            # strips that could hold it at the widest disc: two of them, or the one there is
-            reach = sum(v.size >= p.min_points for v in _candidates(c, near_c, xyz, p)[0].values())
-            grow = not ctl.get("radius_given")
-            while grow and len(fits) < min(2, reach) and radius < CONTROL_POINT_MAX_RADIUS_M:
-                radius = min(1.5 * radius, CONTROL_POINT_MAX_RADIUS_M)      # sparse strips: a wider disc
+            radius, want = ctl["radius_m"], 0
+            if not ctl.get("radius_given"):     # two strips, or the one that reaches the widest disc
+                want = min(2, sum(v.size >= p.min_points for v in _candidates(c, near_c, xyz, p)[0].values()))
+            while True:
                 cand, away = _candidates(c, _within(near_c, xyz, ctl["centroid"], radius), xyz, p)
                 fits = _fit_strips(cand, xyz, p, rng)
+                if len(fits) >= want or radius >= CONTROL_POINT_MAX_RADIUS_M:
+                    break
+                radius = min(1.5 * radius, CONTROL_POINT_MAX_RADIUS_M)      # sparse strips: a wider disc
             ctl, footprint = dict(ctl, radius_m=radius), _disc(ctl["centroid"], radius)
         else:
             cand, away = _candidates(c, near_c, xyz, p)
@@ -380,8 +379,8 @@ def _inside(rings, use_crs, xyz, xy_crs):
         for crs in sorted(set(use_crs)):
             mine = [ci for ci in range(len(rings)) if use_crs[ci] == crs]
             xy = np.asarray(xy_crs[k], dtype=float)[:, :2] if crs else x[:, :2]
-            for ci, idx in zip(mine, points_in_polygons(xy, [[rings[ci]] for ci in mine],
-                                                        finite & np.isfinite(xy).all(axis=1))):
+            ok = finite & np.isfinite(xy).all(axis=1) if crs else finite    # frame L's: finite with x
+            for ci, idx in zip(mine, points_in_polygons(xy, [[rings[ci]] for ci in mine], ok)):
                 out[ci][k] = idx
     return out
 
