@@ -202,6 +202,14 @@ def test_a_control_point_fixes_the_height_with_its_offset_alone():
     bad = off[problem.planes[13].plane_id]
     assert bad["flagged"] and "control point 'G13' off its survey" in bad["flag_reason"]
     assert bad["control"]["offset_m"] < -0.05 and bad["control"]["tilt_sigmas"] is None
+    # the variance components say what the strips' control points lie on
+    mixed = list(as_plane)
+    mixed[9] = lifted[9]
+    for r, on in ((res_plane, "on control planes"), (res_point, "around control points"),
+                  (adjust(dataclasses.replace(problem, planes=mixed)), "on control planes and around control points")):
+        names = {v.name for v in r.variance_components if v.kind == "points"}
+        control = {n for n in names if "control" in n}
+        assert control and control <= {f"points of {s} {on}" for s in r.strip_names}, names
 
 
 @pytest.mark.parametrize("surveyed", [True, False])

@@ -1,5 +1,5 @@
 """Variance component estimation: a variance factor per observation group (the points of each
-strip on tie planes and on control planes, the trajectory priors of position and attitude, the
+strip on tie planes and on control planes and points, the trajectory priors of position and attitude, the
 offsets of the (plane, strip) groups), by Foerstner's iteration f <- f * (v^T P v)_g / r_g,
 robust to blunders not yet snooped."""
 
@@ -12,7 +12,9 @@ from .normals import prior_precisions
 from .problem import OFFSET_CLASSES, VarianceComponent
 from .trajectory import PRIOR_PARTS
 
-_KIND = ("tie planes", "control planes")
+#: a group's points by what they lie on: tie planes; control planes, control points' surfaces or both
+_ON = {(0, False, True): "on tie planes", (1, True, False): "on control planes",
+       (1, False, True): "around control points", (1, True, True): "on control planes and around control points"}
 _PRIOR_NAMES = tuple(f"trajectory {p} prior" for p in PRIOR_PARTS)
 OFFSET_NAMES = tuple(f"offsets of the strips on {c}" for c in OFFSET_CLASSES)
 #: the groups' offsets keep a factor above this (sigma x 0.1): below it the data see none
@@ -66,12 +68,15 @@ def components(D, st, it, stats, options):
     om = np.bincount(st.vce_group[kept], weights=(p * it.e ** 2)[kept], minlength=len(keys))
     red = np.bincount(st.vce_group[kept], weights=stats.red[kept], minlength=len(keys))
     n = np.bincount(st.vce_group[act], minlength=len(keys))
+    at_points = np.bincount(st.vce_group, weights=D.planes.points[D.plane], minlength=len(keys))
+    everyone = np.bincount(st.vce_group, minlength=len(keys))
     out, f_pts = [], st.point_factor.copy()
     for g, (s, kind) in enumerate(keys):
         ok = red[g] >= options.vce_min_redundancy
         if ok:
             f_pts[g] = float(np.clip(st.point_factor[g] * om[g] / (red[g] * c), *_LIMITS))
-        out.append(VarianceComponent(name=f"points of {D.strip_names[s]} on {_KIND[kind]}", kind="points",
+        on = _ON[kind, bool(kind) and at_points[g] < everyone[g], not kind or at_points[g] > 0]
+        out.append(VarianceComponent(name=f"points of {D.strip_names[s]} {on}", kind="points",
                                      n=int(n[g]), redundancy=float(red[g]), factor=float(st.point_factor[g]),
                                      estimated=bool(ok or st.point_factor[g] != 1.0), strip=int(s)))
     f_pri = st.prior_factor.copy()
