@@ -5,7 +5,7 @@ compression) against correct_strip, on a trajectory as rough as a real 200 Hz SB
 smooth one, for the default method (the local model; its kernel said) and the exact chain.
 Whole process: ``python -m plugin.cli apply`` in a new process (imports, reading the SBET,
 everything) against a new process doing the laspy read+write copy, on the rough trajectory,
-for LAS at two sizes (and ten times the larger one in the full run) and LAZ. Workers: apply of
+for LAS at two sizes (and ten times the larger one in the full run) and LAZ (and ten times it). Workers: apply of
 8 files with ``--workers 2`` against ``--workers 1``. Every pair is timed in turns (best of
 ``repeats`` each; wall and CPU seconds), each run writing a new file. Ratio = floor time /
 correction time.
@@ -232,15 +232,15 @@ def _apply_args(inputs, sbet, cal, out, extra=()):
             "--trajectory", sbet, "--out", out, "--overwrite", *extra]
 
 
-def whole_process(work, sizes, repeats, progress, laz_size=None, worker_files=None):
+def whole_process(work, sizes, repeats, progress, laz_sizes=(), worker_files=None):
     """Rows of whole-process apply against the whole-process floor (and the workers pair)."""
     out_dir = os.path.join(work, "out")
     rows = []
-    cases = [("LAS", n) for n in sizes] + ([("LAZ", laz_size)] if laz_size else [])
+    cases = [("LAS", n) for n in sizes] + [("LAZ", n) for n in laz_sizes]
     made = {}
     for fmt, n in cases:
         if n not in made:
-            made[n] = strips(work, n, rough=True, laz=bool(laz_size) and n == laz_size)
+            made[n] = strips(work, n, rough=True, laz=n in laz_sizes)
         files, traj = made[n]
         src = files[fmt.lower()]
         inputs, sbet, cal = _project(work, f"in_{fmt}_{n}", [src], traj)
@@ -322,7 +322,7 @@ def run(work, n_points, chunk_size=1_000_000, repeats=1, progress=print, whole=N
     files, traj = strips(work, min(n_points, 1_000_000), rough=True, laz=False)
     out["profile_one_thread_s_per_million"] = profile(files["las"], traj, crs)
     if whole:
-        wrows, workers = whole_process(work, whole["sizes"], repeats, progress, whole.get("laz_size"),
+        wrows, workers = whole_process(work, whole["sizes"], repeats, progress, whole.get("laz_sizes", ()),
                                        whole.get("workers"))
         out["whole_process"] = wrows
         out["workers"] = workers

@@ -25,7 +25,7 @@ SIZES = {
               "rss_points": [1_000_000], "rss_apply": False, "demo_preset": "small", "repeats": 1,
               "chunk_size": 1_000_000, "densities": [1, 4, 17], "calibrate_points": [250_000, 1_000_000],
               "calibrate_block": None, "calibrate_flight": {"points": 1_000_000},
-              "correction_whole": {"sizes": [300_000, 1_500_000], "laz_size": 300_000, "workers": (300_000, 8)}},
+              "correction_whole": {"sizes": [300_000, 1_500_000], "laz_sizes": [300_000], "workers": (300_000, 8)}},
     "full": {"correction_points": 3_000_000, "adjust_obs": [10_000, 100_000, 1_000_000],
              "plane_points": [1_000_000], "rss_points": [1_000_000, 10_000_000], "rss_apply": True,
              "demo_preset": "medium", "repeats": 3, "chunk_size": 1_000_000,
@@ -33,8 +33,9 @@ SIZES = {
              "calibrate_block": None,
              # the adjustment issue's flight: 6 strips, 40 kHz, 600-900 m, about 5 M points, <= 60 s
              "calibrate_flight": {"points": 5_000_000},
-             # whole-process apply (issue 15): 1.5 M and 6 M point LAS, 10 x 6 M, LAZ, 8 files on 2 workers
-             "correction_whole": {"sizes": [1_500_000, 6_000_000, 60_000_000], "laz_size": 1_500_000,
+             # whole-process apply (issue 15): 1.5 M and 6 M point LAS, 10 x 6 M, LAZ and 10 x it,
+             # 8 files on 2 workers
+             "correction_whole": {"sizes": [1_500_000, 6_000_000, 60_000_000], "laz_sizes": [1_500_000, 15_000_000],
                                   "workers": (1_500_000, 8)}},
 }
 REQUIREMENTS = os.path.join(ROOT, "bench", "requirements.txt")

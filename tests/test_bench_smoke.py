@@ -139,11 +139,16 @@ def test_density_and_calibrate_memory_rows(results):
 
 def test_the_workers_pair_has_the_disks_floor_beside_it(tmp_path):
     """The 8-file pair (here 2 tiny files) times apply on 1 and 2 workers and laspy's durable
-    copy of the same files by 1 and by 2 processes at once (the floor the disk sets)."""
+    copy of the same files by 1 and by 2 processes at once (the floor the disk sets); a LAZ
+    row beside it (the LAZ sizes are a list: the full run has ten times its LAZ too)."""
     from bench import correction
 
-    rows, w = correction.whole_process(str(tmp_path), [], 1, lambda msg: None, worker_files=(20_000, 2))
-    assert rows == [] and w["files"] == 2 and w["n_points_each"] == 20_000
+    rows, w = correction.whole_process(str(tmp_path), [], 1, lambda msg: None, laz_sizes=[20_000],
+                                       worker_files=(20_000, 2))
+    (laz,) = rows
+    assert laz["format"] == "LAZ" and laz["n_points"] == 20_000
+    assert _positive(laz["apply_wall_s"], laz["floor_wall_s"], laz["durable_floor_wall_s"], laz["ratio"])
+    assert w["files"] == 2 and w["n_points_each"] == 20_000
     assert _positive(w["workers_1_s"], w["workers_2_s"], w["durable_copy_1_s"], w["durable_copy_2_s"])
     assert w["durable_copy_speedup"] == pytest.approx(w["durable_copy_1_s"] / w["durable_copy_2_s"])
     assert not (tmp_path / "durable_copies").exists()
