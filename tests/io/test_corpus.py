@@ -172,3 +172,11 @@ def test_the_compiled_thinned_read_of_every_real_file_is_numpys(row, monkeypatch
         for key in ("x", "y", "z", "gps_time", "scan_angle_deg", "point_source", "index"):
             mine, numpys = getattr(a, key), getattr(b, key)
             assert mine.dtype == numpys.dtype and np.array_equal(mine, numpys), key
+
+
+def test_a_real_point_format_7_file_is_one_scanner_channel():
+    """autzen_trim_7.las (LAS 1.4, point format 7): its points say channel 0, probed at both ends."""
+    from plugin.core.io.las import PROBE_POINTS, _checked
+
+    (info,) = _checked([corpus_file("las/autzen_trim_7.las")], None)[2]
+    assert info.point_format == 7 and info.scanner_channels == {0: 2 * PROBE_POINTS}

@@ -241,3 +241,61 @@ def test_far_from_by_cells_answers_as_every_point_queried():
     assert 0 < far_from(tree, edge[:, 0], edge[:, 1], 1000.0).sum() < edge.shape[0]
     spread = np.array([[0.0, 0.0], [1e12, 1e12]])      # far-flung: every point queried
     assert far_from(tree, spread[:, 0], spread[:, 1], 20_000.0).tolist() == [False, True]
+
+
+# --- scanner channels ---------------------------------------------------------------------------
+def _channels(src, dst, channel):
+    """``src`` as LAS 1.4 point format 6, each point's scanner channel from ``channel`` (an array,
+    or a function of the point count)."""
+    las = laspy.read(src)
+    out = laspy.convert(las, point_format_id=6, file_version="1.4")
+    out.scanner_channel = channel(len(out.points)) if callable(channel) else channel
+    out.write(str(dst), do_compress=str(dst).endswith(".laz"))
+    return str(dst)
+
+
+def test_a_strip_of_two_scanner_channels_is_refused_by_name_with_the_way_to_split_it(tiny, tmp_path, indir, capsys,
+                                                                                     unchanged):
+    """A dual-channel scanner's strip (each channel its own mounting and bore-sight) would be
+    calibrated as one scanner: refused by calibrate, check and apply before any work, naming its
+    channels and how to split it; the channels interleaved or one after the other, LAS or LAZ."""
+    interleaved = _channels(tiny.strips[0], indir / "dual.las", lambda n: np.arange(n) % 2)
+    halves = _channels(tiny.strips[1], indir / "halves.laz", lambda n: (np.arange(n) >= n // 2).astype(np.uint8))
+    cal = calibration_json(tmp_path)
+    for bad, shares in ((interleaved, "channel 0: 50%, channel 1: 50%"), (halves, "channel 0: 50%, channel 1: 50%")):
+        out = tmp_path / "out"
+        code, err, _ = run(capsys, *apply_args(tiny, cal, out, [bad]))
+        assert code == 2 and "Traceback" not in err
+        words_in(err, bad, "2 scanner channels", shares, "one scanner at a time",
+                 f"--filters.range.limits=\"ScannerChannel[0:0]\"")
+        assert_no_output(out, tmp_path)
+        for argv in (calibrate(tiny, out, "--strips", bad, tiny.strips[2]),
+                     ("check", "--quiet", "--config", tiny.config, "--strips", bad, tiny.strips[2])):
+            code, err, _ = run(capsys, *argv)
+            assert code == 2 and "2 scanner channels" in err and "Traceback" not in err, (argv, err)
+            assert_no_output(out, tmp_path)
+    # info describes such a file (every point counted), it does not refuse it
+    n = len(laspy.read(interleaved).points)
+    code, err, text = run(capsys, "info", interleaved)
+    assert code == 0, err
+    words_in(text, f"scanner channels: 0: {(n + 1) // 2:,}, 1: {n // 2:,} (several scanners")
+
+
+def test_a_strip_of_one_scanner_channel_is_read_and_corrected(tiny, tmp_path, indir, capsys, unchanged):
+    """One channel (here channel 1, as a split leaves the second) is one scanner: read, its
+    channel said in the header facts, and corrected; the correction's time probe reads the
+    points the channel probe read."""
+    one = _channels(tiny.strips[0], indir / "ch1.las", lambda n: np.ones(n, np.uint8))
+    (info,) = lasio._checked([one], None)[2]
+    n_probe = info.probe[1]["scanner_channel"].size
+    assert info.scanner_channels == {1: n_probe} and n_probe == 2 * lasio.PROBE_POINTS
+    t = np.asarray(laspy.read(one).gps_time)
+    from plugin.core.correction.engine import time_probe
+    assert list(time_probe(one, info=info)) == [t[:n_probe // 2].min(), t[-n_probe // 2:].max()]
+    out = tmp_path / "out"
+    code, err, _ = run(capsys, *apply_args(tiny, calibration_json(tmp_path), out, [one]))
+    assert code == 0, err
+    corrected = laspy.read(str(out / "corrected" / "ch1.las"))
+    assert np.all(np.asarray(corrected.scanner_channel) == 1) and len(corrected.points) == t.size
+    # point formats before 6 carry no channel
+    assert lasio._checked([tiny.strips[0]], None)[2][0].scanner_channels is None

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..compiled.kernel import choose as choose_kernel
 from ..errors import Cancelled, LasError, OutputError, TrajectoryError
+from ..io.las import PROBE_POINTS, probe_points
 from ..io.staging import finish_partial, partial_path, wrap_os_error
 from ..progress import ensure
 from .exact import exact_ints
@@ -389,43 +390,14 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None
     return finish
 
 
-#: points read at each end of a file to decide its time system before correcting it (the range
-#: of their times is what it takes); of a LAZ file with chunks of one size, from its first chunk
-#: and from the start of its last: a seek to a chunk's start costs nothing, into one it
-#: decompresses the chunk up to there. 65,536 took 12 ms of a LAS file, 48 ms of a 1.5 M point LAZ
-PROBE_POINTS = 4096
-
-
 def time_probe(path, n=PROBE_POINTS, info=None):
-    """The finite GPS times of the first and last ``n`` points of ``path``: what deciding the time
-    system needs, without reading every point first. Of a LAZ file with chunks of one size, the
-    first ``n`` of its first chunk and of its last (that chunk's times stand for the file's end).
-    ``info``: its header (io.las.read_info), for the LAZ decoder it needs."""
-    from ..io.las import laspy_module, laz_chunk_size, open_las
-
-    laspy = laspy_module()
-    try:
-        with open_las(path, info) as reader:
-            total = int(reader.header.point_count)
-            chunk = laz_chunk_size(reader.header) if reader.header.are_points_compressed else None
-            if chunk and total > chunk:
-                n_head, start = min(n, chunk), (total - 1) // chunk * chunk
-                n_tail = min(n_head, total - start)
-            else:
-                n_head, start = min(n, total), max(total - n, n)
-                n_tail = total - start
-            head = np.asarray(reader.read_points(n_head).gps_time, dtype=float)
-            tail = np.empty(0)
-            if n_tail > 0:
-                reader.seek(start)
-                tail = np.asarray(reader.read_points(n_tail).gps_time, dtype=float)
-    except (laspy.errors.LaspyException, OSError, ValueError) as exc:
-        raise LasError(f"{path}: cannot read its first and last points ({exc}); the file is truncated or "
-                       "corrupt") from exc
-    t = np.concatenate([head, tail])
-    t = t[np.isfinite(t)]
+    """The finite GPS times of the first and last ``n`` points of ``path``
+    (:func:`~..io.las.probe_points`): what deciding the time system needs, without reading every
+    point first. ``info``: its header (io.las.read_info), for the LAZ decoder it needs."""
+    probed = probe_points(path, ("gps_time",), n, info)["gps_time"].astype(float)
+    t = probed[np.isfinite(probed)]
     if not t.size:
-        raise LasError(f"{path}: none of its first and last {min(n, total):,} points has a finite GPS time; "
+        raise LasError(f"{path}: none of its first and last {min(n, probed.size):,} points has a finite GPS time; "
                        "re-export the file with the pulses' times")
     return np.array([t.min(), t.max()])
 

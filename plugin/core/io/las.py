@@ -434,6 +434,70 @@ def _info(path, need_crs=True):
     return info
 
 
+#: points read at each end of a file to learn of its points without reading them all (the time
+#: system, the scanner channels). Of a LAZ file with chunks of one size, from its first chunk and
+#: from the start of its last: a seek to a chunk's start costs nothing, into one it decompresses
+#: the chunk up to there. 65,536 took 12 ms of a LAS file, 48 ms of a 1.5 M point LAZ
+PROBE_POINTS = 4096
+
+
+def probe_points(path, fields, n=PROBE_POINTS, info=None):
+    """{field: array} of the first and last ``n`` points of ``path`` (laspy's names), the first
+    then the last; of a LAZ file with chunks of one size the first ``n`` of its first chunk and
+    of its last (that chunk stands for the file's end). ``info``: its header (:func:`read_info`),
+    for the LAZ decoder it needs; what was read is kept there (``info.probe``) for the next probe."""
+    if info is not None and info.probe is not None and info.probe[0] == n and set(fields) <= set(info.probe[1]):
+        return {f: info.probe[1][f] for f in fields}
+    laspy = laspy_module()
+    try:
+        with open_las(path, info) as reader:
+            total = int(reader.header.point_count)
+            chunk = laz_chunk_size(reader.header) if reader.header.are_points_compressed else None
+            if chunk and total > chunk:
+                n_head, start = min(n, chunk), (total - 1) // chunk * chunk
+                n_tail = min(n_head, total - start)
+            else:
+                n_head, start = min(n, total), max(total - n, n)
+                n_tail = total - start
+            head = reader.read_points(n_head)
+            parts = [{f: np.asarray(head[f]) for f in fields}]
+            if n_tail > 0:
+                reader.seek(start)
+                tail = reader.read_points(n_tail)
+                parts.append({f: np.asarray(tail[f]) for f in fields})
+    except (laspy.errors.LaspyException, OSError, ValueError) as exc:
+        raise LasError(f"{path}: cannot read its first and last points ({exc}); the file is truncated or "
+                       "corrupt") from exc
+    got = {f: np.concatenate([p[f] for p in parts]) for f in fields}
+    if info is not None:
+        info.probe = (n, got)
+    return got
+
+
+def _check_channels(info):
+    """Point formats 6-10 name each point's scanner channel: the points per channel among the
+    file's first and last points into ``info.scanner_channels``; a file of several channels
+    refused (each channel of a multi-channel scanner is a scanner of its own, with its own
+    mounting and bore-sight: calibrated as one they would be mixed)."""
+    if info.point_format < 6 or info.point_count == 0:
+        return
+    # the times too: the correction's time probe reads the same points
+    channel = probe_points(info.path, ("scanner_channel", "gps_time"), info=info)["scanner_channel"]
+    ids, counts = np.unique(channel, return_counts=True)
+    info.scanner_channels = {int(i): int(c) for i, c in zip(ids, counts)}
+    if len(ids) > 1:
+        name = os.path.basename(info.path)
+        stem = os.path.splitext(name)[0]
+        shares = ", ".join(f"channel {i}: {c / channel.size:.0%}" for i, c in info.scanner_channels.items())
+        raise LasError(
+            f"{info.path}: its points come from {len(ids)} scanner channels ({shares} of {channel.size:,} "
+            "points at its start and end): StripCal calibrates one scanner at a time, and each channel of a "
+            "multi-channel scanner has its own mounting and bore-sight. Split the file by channel (PDAL: "
+            f"pdal translate {name} {stem}_ch{int(ids[0])}.las range "
+            f"--filters.range.limits=\"ScannerChannel[{int(ids[0])}:{int(ids[0])}]\", and so for each channel) "
+            "and calibrate and correct each channel's strips on their own, with that channel's mounting")
+
+
 def read_info(path):
     """Header facts of a LAS/LAZ file (no points read). LasError/CrsError when unusable."""
     return _info(path)
@@ -457,7 +521,7 @@ def summarize(path, crs=None, progress=None, chunk_size=1_000_000):
     grid = _DensityGrid(info, crs or info.crs_wkt)
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     t_lo, t_hi, a_lo, a_hi = np.inf, -np.inf, np.inf, -np.inf
-    ids = {}
+    ids, channels = {}, {}
     mins, maxs = np.asarray(info.mins, float), np.asarray(info.maxs, float)
     tol = np.maximum(BOUNDS_TOLERANCE * (maxs - mins), BOUNDS_TOLERANCE_STEPS * np.asarray(info.scales, float))
     bounded = bool(np.any(mins != 0) or np.any(maxs != 0))
@@ -488,6 +552,9 @@ def summarize(path, crs=None, progress=None, chunk_size=1_000_000):
                     a_lo, a_hi = min(a_lo, a.min()), max(a_hi, a.max())
                     for key, c in zip(*np.unique(np.asarray(chunk.point_source_id), return_counts=True)):
                         ids[int(key)] = ids.get(int(key), 0) + int(c)
+                    if scaled:
+                        for key, c in zip(*np.unique(np.asarray(chunk.scanner_channel), return_counts=True)):
+                            channels[int(key)] = channels.get(int(key), 0) + int(c)
                     pos += k
                     progress.update(pos / max(info.point_count, 1), f"reading {os.path.basename(info.path)}")
                     progress.check()
@@ -497,7 +564,7 @@ def summarize(path, crs=None, progress=None, chunk_size=1_000_000):
                 raise
             if attempt == "first" and info.compressed and info.laz_backend == "lazrs" and laszip_available():
                 info.laz_backend = "laszip"
-                out, ids, grid = LasSummary(info=info), {}, _DensityGrid(info, crs or info.crs_wkt)
+                out, ids, channels, grid = LasSummary(info=info), {}, {}, _DensityGrid(info, crs or info.crs_wkt)
                 lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
                 t_lo, t_hi, a_lo, a_hi = np.inf, -np.inf, np.inf, -np.inf
                 continue
@@ -509,6 +576,8 @@ def summarize(path, crs=None, progress=None, chunk_size=1_000_000):
         raise LasError(f"{info.path}: truncated: the header claims {info.point_count} points but only {pos} "
                        "could be read")
     out.point_source_ids = dict(sorted(ids.items()))
+    if info.point_format >= 6:
+        out.scanner_channels = dict(sorted(channels.items()))
     if pos:
         out.bounds = tuple(float(v) for v in np.concatenate([lo, hi]))
         out.scan_angle_deg = (float(a_lo), float(a_hi))
@@ -931,6 +1000,8 @@ def _checked(paths, crs):
     for info in infos:
         _usable(info)
     _check_duplicates(paths)
+    for info in infos:
+        _check_channels(info)
     if crs_wkt is None:
         _check_same_crs(infos)
     return paths, crs_wkt, infos

@@ -37,6 +37,10 @@ class LasInfo:
     laz_backend: str = ""
     #: what read the points: "laspy" or "pdal" (empty until they are read)
     reader: str = ""
+    #: point formats 6-10: points per scanner channel among the first and last points (probed)
+    scanner_channels: Optional[dict] = None
+    #: the first and last points' fields as io.las.probe_points read them (n, {field: array})
+    probe: Optional[tuple] = None
 
     @property
     def adjusted_standard_time(self):
@@ -118,6 +122,7 @@ class LasSummary:
     time_system: Optional[str] = None         # "week_seconds" | "adjusted_standard" | None (no time)
     non_finite_times: int = 0
     point_source_ids: dict = field(default_factory=dict)   # id -> count
+    scanner_channels: Optional[dict] = None   # channel -> count (point formats 6-10)
     bounds: Optional[tuple] = None            # (minx, miny, minz, maxx, maxy, maxz) of the points
     scan_angle_deg: Optional[tuple] = None    # (min, max)
     density_per_m2: Optional[float] = None    # points per occupied square metre

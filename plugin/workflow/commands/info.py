@@ -54,6 +54,8 @@ def file_facts(summary, crs=None, vertical=None):
         **units,
         "gps_time": None if t is None else {"min": t[0], "max": t[1], "system": summary.time_system},
         "point_source_ids": {str(k): v for k, v in summary.point_source_ids.items()},
+        "scanner_channels": (None if summary.scanner_channels is None
+                             else {str(k): v for k, v in summary.scanner_channels.items()}),
         "bounds": None if summary.bounds is None else list(summary.bounds),
         "scan_angle_deg": None if summary.scan_angle_deg is None else list(summary.scan_angle_deg),
         "density_per_m2": summary.density_per_m2,
@@ -120,6 +122,10 @@ def summary(result):
             "  GPS time: " + ("none (this point format has no GPS time)" if t is None else
                               f"{t['min']:.3f} .. {t['max']:.3f} s ({t['system']})"),
             f"  point source ids: {id_text or '-'}",
+            *([] if f.get("scanner_channels") is None else
+              ["  scanner channels: " + (", ".join(f"{k}: {v:,}" for k, v in f["scanner_channels"].items()) or "-")
+               + (" (several scanners: calibrate and correct each channel's points on their own)"
+                  if len(f["scanner_channels"]) > 1 else "")]),
             "  bounds: " + ("-" if b is None else f"x {b[0]:.3f} .. {b[3]:.3f}, y {b[1]:.3f} .. {b[4]:.3f}, "
                                                   f"z {b[2]:.3f} .. {b[5]:.3f}"),
             f"  scan angle: {_range(f['scan_angle_deg'], '.1f')} deg",
