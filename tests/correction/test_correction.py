@@ -195,6 +195,40 @@ def test_point_source_subsets_and_per_source_models(tmp_path):
     assert np.abs(d[:, 2] - 0.25).max() < 1.5e-3 and np.abs(d[:, :2]).max() < 1.5e-3
 
 
+@pytest.mark.parametrize("compress", [False, True])
+def test_a_dual_channel_strip_is_corrected_one_channel_at_a_time(tmp_path, compress):
+    """Two scanners in one file (channels 0 and 1 interleaved, each its own bore-sight): each
+    channel's correction changes its points only and copies the other's bytes; the two in turn
+    put every point where the truth is."""
+    rng = np.random.default_rng(12)
+    traj, t, _, _ = flight(rng, n=4000)
+    rho, theta, st = observe(traj, t, rng)
+    channel = (np.arange(t.size) % 2).astype(np.uint8)
+    truth = np.where(channel[:, None] == 0, georef(st, rho, theta, TRUE), georef(st, rho, theta, TRUE2))
+    ext = ".laz" if compress else ".las"
+    src = tmp_path / f"dual{ext}"
+    make_las(src, georef(st, rho, theta, APRIORI), t, rng, version="1.4", fmt=6, compress=compress)
+    las = laspy.read(src)
+    las.scanner_channel = channel
+    las.write(str(src), do_compress=compress)
+    first, both = tmp_path / f"ch0{ext}", tmp_path / f"both{ext}"
+    res = correct_strip(src, first, traj.interpolate, week_seconds, APRIORI, TRUE, CRS, scanner_channel=0)
+    assert res["n_points"] == 4000 and res["n_selected"] == res["n_changed"] == 2000
+    a, b = laspy.read(src), laspy.read(first)
+    other = channel == 1
+    assert np.array_equal(a.points.array[other], b.points.array[other])     # channel 1's records as they were
+    assert np.array_equal(np.asarray(b.scanner_channel), channel)
+    correct_strip(first, both, traj.interpolate, week_seconds, APRIORI, TRUE2, CRS, scanner_channel=1)
+    c = laspy.read(both)
+    assert np.abs(np.column_stack([c.x, c.y, c.z]) - truth).max() <= 1.0e-3 + 1e-5
+    before = laspy.read(first)
+    assert np.array_equal(np.asarray(c.X)[~other], np.asarray(before.X)[~other])
+    make_las(tmp_path / "one.las", truth, t, rng)
+    with pytest.raises(LasError, match="point format 1 names no scanner channel"):
+        correct_strip(tmp_path / "one.las", tmp_path / "x.las", traj.interpolate, week_seconds, APRIORI, TRUE, CRS,
+                      scanner_channel=0)
+
+
 def test_offsets_move_when_the_corrected_coordinates_do_not_fit(tmp_path):
     rng = np.random.default_rng(9)
     traj, t, truth, las_xyz = flight(rng, n=2000)

@@ -142,10 +142,18 @@ def _same_file(a, b):
 
 @dataclass
 class Group:
-    """The points of one source (``key`` a point source id, or None for all) and their change."""
+    """The points of one source (``key`` a point source id, or None for all) and of one scanner
+    channel (``channel``, or None for all) and their change."""
 
     key: object
     change: Change
+    channel: object = None
+
+
+def _scanner_channels(arr):
+    """The scanner channel of each record of a point format 6-10 chunk (bits 4-5 of its
+    classification flags byte)."""
+    return (np.asarray(arr["classification_flags"]) >> 4) & 3
 
 
 @dataclass
@@ -171,15 +179,16 @@ class _Context:
     models: dict        # group key -> LocalModel (the default method), or None (the exact chain)
 
 
-def _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame):
+def _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame, scanner_channel=None):
     """[Group]: which points get which change."""
+    channel = None if scanner_channel is None else int(scanner_channel)
     dicts = [d for d in (sensor_new, sensor_apriori, corrections) if isinstance(d, dict)]
     if point_source_id is not None:
         keys = [int(point_source_id)]
     elif dicts:
         keys = sorted(int(k) for k in dicts[0])
     else:
-        return [Group(None, Change(sensor_apriori, sensor_new, corrections, frame))]
+        return [Group(None, Change(sensor_apriori, sensor_new, corrections, frame), channel)]
     out = []
     for k in keys:
         apri = sensor_apriori.get(k) if isinstance(sensor_apriori, dict) else sensor_apriori
@@ -187,7 +196,7 @@ def _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame):
         corr = corrections.get(k) if isinstance(corrections, dict) else corrections
         if apri is None or new is None:
             raise ValueError(f"point source {k}: no {'a priori' if apri is None else 'new'} sensor model given")
-        out.append(Group(k, Change(apri, new, corr, frame)))
+        out.append(Group(k, Change(apri, new, corr, frame), channel))
     return out
 
 
@@ -322,9 +331,9 @@ def _compiled_block(sel, arr, t, group, model, ctx):
 
 
 def _every_point(groups):
-    """Whether ``groups`` is the one group of all the points (no point source chosen): then the
-    blocks are the chunk's slices in order and hold every point."""
-    return len(groups) == 1 and groups[0].key is None
+    """Whether ``groups`` is the one group of all the points (no point source nor channel
+    chosen): then the blocks are the chunk's slices in order and hold every point."""
+    return len(groups) == 1 and groups[0].key is None and groups[0].channel is None
 
 
 def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None, start=0):
@@ -355,14 +364,18 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None
         for model in ctx.models.values():
             model.prepare(t)
     psid = None if groups[0].key is None else np.asarray(arr["point_source_id"]).astype(np.int64)
+    channel = None if groups[0].channel is None else _scanner_channels(arr)
     n_sel = 0
     jobs = []
     for group in groups:
-        if group.key is None:
+        if group.key is None and group.channel is None:
             n_sel += n
             sels = [slice(a, min(a + BLOCK, n)) for a in range(0, n, BLOCK)]
         else:
-            idx = np.flatnonzero(psid == group.key)
+            mine = (psid == group.key) if group.key is not None else channel == group.channel
+            if group.key is not None and channel is not None:
+                mine &= channel == group.channel
+            idx = np.flatnonzero(mine)
             n_sel += idx.size
             sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
         jobs += [(sel, group) for sel in sels]
@@ -415,7 +428,7 @@ def _keep_extra_bytes_vlr(hout, hin):
 
 def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_apriori, sensor_new, crs, *,
                   point_source_id=None, corrections=None, frame=None, chunk_size=1_000_000, laz=None,
-                  progress=None, threads=None, method="fast", kernel="auto"):
+                  progress=None, threads=None, method="fast", kernel="auto", scanner_channel=None):
     """Write ``out_path``: ``in_path`` re-georeferenced from ``sensor_apriori`` to ``sensor_new``.
 
     interpolate(t_week) -> state with lat, lon, h, pos_ecef (N, 3), roll, pitch, heading and
@@ -426,7 +439,8 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
 
     point_source_id: only that source's points change (the others are copied). sensor_new /
     sensor_apriori may be dicts {psid: SensorModel}: then only the listed sources change, each
-    with its own model. corrections: the strip's trajectory correction for the new
+    with its own model. scanner_channel (point formats 6-10): only that channel's points change
+    (the others are copied: a multi-channel scanner's channels are corrected one at a time). corrections: the strip's trajectory correction for the new
     georeferencing (a :class:`~.geo.trajectory_correction.TrajectoryCorrection`, position in
     frame L of ``frame``, a LocalFrame; without a frame the local east-north-up at the
     aircraft), or a dict {psid: TrajectoryCorrection}. laz: None keeps the input's
@@ -463,7 +477,7 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
         raise ValueError(f"threads must be >= 1, got {threads}")
     if method not in ("fast", "exact"):
         raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
-    groups = _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame)
+    groups = _groups(point_source_id, sensor_apriori, sensor_new, corrections, frame, scanner_channel)
     try:
         reader = laspy.open(in_path)
     except (laspy.errors.LaspyException, OSError, ValueError) as exc:
@@ -477,6 +491,9 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
         if "gps_time" not in header.point_format.dimension_names:
             raise LasError(f"{in_path}: point format {header.point_format.id} has no GPS time; "
                            "the points cannot be matched to the trajectory")
+        if scanner_channel is not None and header.point_format.id < 6:
+            raise LasError(f"{in_path}: point format {header.point_format.id} names no scanner channel (formats "
+                           f"6-10 do): its points cannot be chosen by channel {scanner_channel}")
         out_off, changed = _check_offsets(header, crs)
     for _ in range(2):
         try:
