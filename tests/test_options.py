@@ -89,7 +89,7 @@ def example(o):
         v = next(v for v in reversed(t.values) if v != o.default)
         return [v], v
     if isinstance(t, Integer):
-        v = (t.lo or 0) + 7
+        v = (t.lo or 0) + 7 if t.hi is None else min((t.lo or 0) + 7, t.hi)
         return [str(v)], v
     if isinstance(t, Number):
         base = o.default if o.default is not None else (t.lo or 0.0)

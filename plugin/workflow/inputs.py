@@ -93,7 +93,7 @@ def read_strips(cfg, paths=None, progress=None, points=True, crs=None, thin=None
     paths = cfg["strips"] if paths is None else paths
     if not points:
         return lasio.read_time_ranges(paths, split_by_point_source=cfg["split_by_point_source"],
-                                      crs=crs or cfg["crs"], progress=progress)
+                                      crs=crs or cfg["crs"], progress=progress, scanner_channel=cfg["scanner_channel"])
     grid = None
     if thin:
         from ..core.io.thin import GridThinner
@@ -103,7 +103,7 @@ def read_strips(cfg, paths=None, progress=None, points=True, crs=None, thin=None
             near_others = not cfg["split_by_point_source"] and not cfg["planes"].get("control")
     return lasio.read_strips(paths, split_by_point_source=cfg["split_by_point_source"], crs=crs or cfg["crs"],
                              progress=progress, split_by_time_gap_s=cfg["split_by_time_gap_s"], thin=grid,
-                             near_others=bool(grid) and bool(near_others))
+                             near_others=bool(grid) and bool(near_others), scanner_channel=cfg["scanner_channel"])
 
 
 def file_warnings(strips):

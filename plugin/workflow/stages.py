@@ -422,6 +422,7 @@ class CorrectionJob:
     method: str
     kernel: str
     threads: int = None
+    scanner_channel: int = None     # only that channel's points change (None: every point)
 
 
 _CRS = {}
@@ -447,7 +448,8 @@ def correct_file(job, progress=None):
     interpolate = windows.interpolate
     return correct_strip(job.in_path, job.out_path, interpolate, to_week_seconds, job.apriori, job.new, crs,
                          corrections=job.corrections, frame=job.frame, chunk_size=job.chunk_size, laz=job.laz,
-                         method=job.method, kernel=job.kernel, threads=job.threads, progress=progress)
+                         method=job.method, kernel=job.kernel, threads=job.threads, progress=progress,
+                         scanner_channel=job.scanner_channel)
 
 
 #: what the worker processes of correct_file import once, before they are forked (parallel.prestart)
@@ -541,9 +543,15 @@ def correct_all(cfg, inputs, sensor_estimated_json, st, progress, trajectory_cor
         # are interpolated only where points fall: correct_file)
         traj = inputs.trajectory if span is None else _span_trajectory(inputs.trajectory, *span)
         dst = st.path(os.path.join("corrected", names[path]))
+        channel = cfg["scanner_channel"]
+        others = sorted(set(strip.info.scanner_channels or ()) - {channel}) if channel is not None else []
+        if others:
+            said.append(f"{os.path.basename(path)}: only its scanner channel {channel}'s points were corrected; "
+                        f"those of channel {', '.join(map(str, others))} are as they were (correct them in this "
+                        "output with their own channel's calibration: apply --scanner-channel)")
         jobs.append(CorrectionJob(path, dst, traj, cfg["max_gap_s"], conv, off, inputs.crs.source, apriori, sensor_new,
                                   corrections, frame, out_cfg["chunk_size"], out_cfg["laz"],
-                                  out_cfg["correction_method"], out_cfg["correction_kernel"], threads))
+                                  out_cfg["correction_method"], out_cfg["correction_kernel"], threads, channel))
         notes.append(list(conv.notes))
         file_notes.append(said)
         firsts.append(strip)

@@ -282,7 +282,8 @@ def processing_example(o):
         i = next(i for i in reversed(range(len(t.values))) if t.values[i] is not o.default and t.values[i] != o.default)
         return {names[0]: i}, t.values[i]
     if isinstance(t, Integer):
-        return {names[0]: (t.lo or 0) + 7}, (t.lo or 0) + 7
+        v = (t.lo or 0) + 7 if t.hi is None else min((t.lo or 0) + 7, t.hi)
+        return {names[0]: v}, v
     if isinstance(t, Number):
         v = o.default * 0.5 if o.default else 0.5
         return {names[0]: v}, v

@@ -299,3 +299,47 @@ def test_a_strip_of_one_scanner_channel_is_read_and_corrected(tiny, tmp_path, in
     assert np.all(np.asarray(corrected.scanner_channel) == 1) and len(corrected.points) == t.size
     # point formats before 6 carry no channel
     assert lasio._checked([tiny.strips[0]], None)[2][0].scanner_channels is None
+
+
+def test_each_channel_of_dual_channel_strips_is_calibrated_and_corrected_on_its_own(tiny, tmp_path, indir, capsys,
+                                                                                    unchanged):
+    """The strips of a dual-channel scanner (here the tiny flight's points dealt out to channels
+    0 and 1 in turn) calibrated with --scanner-channel 0 and 1: each run reads its channel's
+    points only and corrects only them, saying the other is as it was; apply of channel 1's
+    calibration (its channel from the calibration) to channel 0's corrected files leaves
+    channel 0 as it was; another channel asked for is refused by name."""
+    import json
+
+    duals = [_channels(s, indir / f"dual_{k}.las", lambda n: (np.arange(n) % 2).astype(np.uint8))
+             for k, s in enumerate(tiny.strips)]
+    outs = {}
+    for ch in (0, 1):
+        outs[ch] = tmp_path / f"cal{ch}"
+        code, err, _ = run(capsys, *calibrate(tiny, outs[ch], "--strips", *duals, "--scanner-channel", ch))
+        assert code == 0, err
+        words_in(err + _, f"only its scanner channel {ch}'s points were corrected", f"channel {1 - ch} are as they were")
+        with open(outs[ch] / "calibration.json", encoding="utf-8") as fh:
+            doc = json.load(fh)
+        assert doc["config"]["scanner_channel"] == ch
+        for strip, dual in zip(doc["inputs"]["strips"], duals):
+            n = len(laspy.read(dual).points)
+            assert strip["n_points"] == (n + 1 - ch) // 2, strip
+    for k, dual in enumerate(duals):
+        a, b = laspy.read(dual), laspy.read(str(outs[0] / "corrected" / os.path.basename(dual)))
+        one = np.asarray(a.scanner_channel) == 1
+        assert np.array_equal(a.points.array[one], b.points.array[one])
+        assert not np.array_equal(np.asarray(a.Z)[~one], np.asarray(b.Z)[~one])
+    firsts = [str(outs[0] / "corrected" / os.path.basename(d)) for d in duals]
+    final = tmp_path / "final"
+    code, err, text = run(capsys, *apply_args(tiny, outs[1] / "calibration.json", final, firsts[:1]))
+    assert code == 0, err
+    words_in(err + text, "the calibration of scanner channel 1")
+    a, b = laspy.read(firsts[0]), laspy.read(str(final / "corrected" / os.path.basename(firsts[0])))
+    zero = np.asarray(a.scanner_channel) == 0
+    assert np.array_equal(a.points.array[zero], b.points.array[zero])
+    assert not np.array_equal(np.asarray(a.Z)[~zero], np.asarray(b.Z)[~zero])
+    again = tmp_path / "again"
+    code, err, _ = run(capsys, *apply_args(tiny, outs[1] / "calibration.json", again, firsts[:1],
+                                           "--scanner-channel", 0))
+    assert code == 2 and "scanner_channel" in err and "calibration of scanner channel 1" in err
+    assert_no_output(again, tmp_path)

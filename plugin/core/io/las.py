@@ -474,28 +474,34 @@ def probe_points(path, fields, n=PROBE_POINTS, info=None):
     return got
 
 
-def _check_channels(info):
+def _check_channels(info, channel=None):
     """Point formats 6-10 name each point's scanner channel: the points per channel among the
     file's first and last points into ``info.scanner_channels``; a file of several channels
-    refused (each channel of a multi-channel scanner is a scanner of its own, with its own
-    mounting and bore-sight: calibrated as one they would be mixed)."""
+    refused unless ``channel`` chooses one (each channel of a multi-channel scanner is a scanner
+    of its own, with its own mounting and bore-sight: calibrated as one they would be mixed)."""
+    if channel is not None and info.point_format < 6:
+        raise LasError(f"{info.path}: point format {info.point_format} names no scanner channel (formats 6-10 "
+                       f"do): its points cannot be chosen by channel {channel}; leave scanner_channel unset")
     if info.point_format < 6 or info.point_count == 0:
         return
     # the times too: the correction's time probe reads the same points
-    channel = probe_points(info.path, ("scanner_channel", "gps_time"), info=info)["scanner_channel"]
-    ids, counts = np.unique(channel, return_counts=True)
+    probed = probe_points(info.path, ("scanner_channel", "gps_time"), info=info)["scanner_channel"]
+    ids, counts = np.unique(probed, return_counts=True)
     info.scanner_channels = {int(i): int(c) for i, c in zip(ids, counts)}
+    if channel is not None:
+        return          # the channel's points are chosen as they are read (none: refused then)
     if len(ids) > 1:
         name = os.path.basename(info.path)
         stem = os.path.splitext(name)[0]
-        shares = ", ".join(f"channel {i}: {c / channel.size:.0%}" for i, c in info.scanner_channels.items())
+        shares = ", ".join(f"channel {i}: {c / probed.size:.0%}" for i, c in info.scanner_channels.items())
         raise LasError(
-            f"{info.path}: its points come from {len(ids)} scanner channels ({shares} of {channel.size:,} "
+            f"{info.path}: its points come from {len(ids)} scanner channels ({shares} of {probed.size:,} "
             "points at its start and end): StripCal calibrates one scanner at a time, and each channel of a "
             "multi-channel scanner has its own mounting and bore-sight. Split the file by channel (PDAL: "
             f"pdal translate {name} {stem}_ch{int(ids[0])}.las range "
             f"--filters.range.limits=\"ScannerChannel[{int(ids[0])}:{int(ids[0])}]\", and so for each channel) "
-            "and calibrate and correct each channel's strips on their own, with that channel's mounting")
+            "and calibrate and correct each channel's strips on their own, with that channel's mounting; or "
+            "choose one channel's points with scanner_channel (--scanner-channel)")
 
 
 def read_info(path):
@@ -664,7 +670,7 @@ def _alloc_for(info):
                        "memory holds; the header is corrupt or the strip must be split") from exc
 
 
-def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None, at=None):
+def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=None, at=None, channel=None):
     """The file's points chunk by chunk: (first point index, dict of the Strip arrays, the rows
     of the chunk they are). With ``thin`` (:class:`~.thin.GridThinner`) only the rows it keeps
     and only the arrays the calibration uses (no intensity, returns or classification),
@@ -672,7 +678,8 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
     xmin, ymin, xmax, ymax) only those in a cell that meets one, and always each chunk's first
     and last point in time (so the strip keeps its time range); ``sources`` (an int64 array of 65536) counts
     every point read per point_source_id. With ``at`` (ascending file indices) only those
-    points, and only their x, y, z."""
+    points, and only their x, y, z. With ``channel`` (point formats 6-10) only that scanner
+    channel's points (then ``rows`` are always given)."""
     n = info.point_count
     pos = 0
     try:
@@ -687,13 +694,23 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                 k = len(chunk)
                 if k == 0:
                     break
-                rows = None
+                rows = picked = None
                 if at is not None:
                     lo, hi = np.searchsorted(at, [pos, pos + k])
                     rows = at[lo:hi] - pos
                     chunk = _take(chunk, rows)
+                elif channel is not None:
+                    picked = np.flatnonzero(np.asarray(chunk.scanner_channel) == channel)
+                    if picked.size == 0:            # none of the channel's points here
+                        pos += k
+                        continue
+                    if picked.size < k:
+                        chunk = _take(chunk, picked)
+                    rows = picked
                 if thin is not None:
                     rows, arrays = _thinned(chunk, thin, scales, offsets, scaled, sources, boxes)
+                    if picked is not None:
+                        rows = picked[rows]
                 else:
                     if sources is not None:
                         _count_sources(sources, np.asarray(chunk.point_source_id))
@@ -908,7 +925,13 @@ def _take(chunk, rows):
     return laspy.ScaleAwarePointRecord(taken, chunk.point_format, chunk.scales, chunk.offsets)
 
 
-def _read_laspy(info, progress, chunk_size):
+def _read_laspy(info, progress, chunk_size, channel=None):
+    if channel is not None:       # the channel's points, their count not known before
+        parts = []
+        for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, channel=channel):
+            arrays["index"] = rows.astype(np.int64) + pos
+            parts.append(arrays)
+        return _joined(parts, info, channel)
     out = _alloc_for(info)
     for pos, arrays, _ in _chunks_laspy(info, progress, chunk_size):
         s = slice(pos, pos + arrays["x"].size)
@@ -918,22 +941,30 @@ def _read_laspy(info, progress, chunk_size):
     return out
 
 
-def _read_thinned(info, progress, chunk_size, thin, boxes=None):
+def _joined(parts, info=None, channel=None):
+    """The chunks' arrays as one (a LasError where a channel's points were asked for and the
+    file holds none)."""
+    if not parts:
+        raise LasError(f"{info.path}: none of its {info.point_count:,} points is of scanner channel {channel}")
+    return {key: np.concatenate([p[key] for p in parts]) if len(parts) > 1 else parts[0][key] for key in parts[0]}
+
+
+def _read_thinned(info, progress, chunk_size, thin, boxes=None, channel=None):
     """Only the points ``thin`` keeps of each chunk (their file indices in "index"; see
-    :func:`_chunks_laspy` for ``boxes``), and the number of points read per point_source_id."""
+    :func:`_chunks_laspy` for ``boxes`` and ``channel``), and the number of points read per
+    point_source_id."""
     parts = []
     sources = np.zeros(1 << 16, np.int64)
-    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources, boxes):
+    for pos, arrays, rows in _chunks_laspy(info, progress, chunk_size, thin, sources, boxes, channel=channel):
         index = rows.astype(np.int64, copy=False)
         index += pos
         arrays["index"] = index
         parts.append(arrays)
     ids = np.flatnonzero(sources)
-    arrays = {key: np.concatenate([p[key] for p in parts]) if len(parts) > 1 else parts[0][key] for key in parts[0]}
-    return arrays, dict(zip(ids.tolist(), sources[ids].tolist()))
+    return _joined(parts, info, channel), dict(zip(ids.tolist(), sources[ids].tolist()))
 
 
-def _read_pdal(info, progress):
+def _read_pdal(info, progress, channel=None):
     try:
         import pdal
     except ImportError as exc:
@@ -963,6 +994,12 @@ def _read_pdal(info, progress):
             out[key][:] = a[dim]
         else:
             out[key][:] = 0
+    out["index"] = np.arange(len(a), dtype=np.int64)
+    if channel is not None:
+        if "ScannerChannel" not in names:
+            raise LasError(f"{info.path}: PDAL gives no ScannerChannel dimension to choose channel {channel} by")
+        keep = np.asarray(a["ScannerChannel"]) == channel
+        out = {key: v[keep] for key, v in out.items()}
     progress.update(1.0, f"read {os.path.basename(info.path)}")
     progress.check()
     return out
@@ -988,8 +1025,9 @@ def _backend(backend):
     return backend
 
 
-def _checked(paths, crs):
-    """The header checks every reader runs before touching points: (paths, crs_wkt, infos)."""
+def _checked(paths, crs, channel=None):
+    """The header checks every reader runs before touching points: (paths, crs_wkt, infos);
+    ``channel``: the scanner channel whose points are read (None: files of one channel)."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     paths = [os.fspath(p) for p in paths]
@@ -1001,7 +1039,7 @@ def _checked(paths, crs):
         _usable(info)
     _check_duplicates(paths)
     for info in infos:
-        _check_channels(info)
+        _check_channels(info, channel)
     if crs_wkt is None:
         _check_same_crs(infos)
     return paths, crs_wkt, infos
@@ -1012,7 +1050,7 @@ NEAR_OTHERS_MARGIN_M = 25.0
 
 
 def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", progress=None,
-                chunk_size=1_000_000, split_by_time_gap_s=None, thin=None, near_others=False):
+                chunk_size=1_000_000, split_by_time_gap_s=None, thin=None, near_others=False, scanner_channel=None):
     """Read LAS/LAZ files into Strips (one per file, per point_source_id, or per flight line).
 
     ``crs`` (EPSG:XXXX / WKT) overrides the files' CRS; without it strips in different
@@ -1029,9 +1067,11 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
     kept points are held, ``Strip.index`` gives their indices in the file and
     ``Strip.extra["points_read"]`` the strip's number of points before thinning. With
     ``near_others`` too, only the points within NEAR_OTHERS_MARGIN_M of another file's header
-    bounding box are kept (where two strips can overlap)."""
+    bounding box are kept (where two strips can overlap). ``scanner_channel`` (point formats
+    6-10): only that channel's points (``Strip.index`` their indices in the file), of files
+    that may hold several; without it a file of several channels is refused."""
     progress = ensure(progress)
-    paths, crs_wkt, infos = _checked(paths, crs)
+    paths, crs_wkt, infos = _checked(paths, crs, scanner_channel)
     if crs_wkt is not None:
         for info in infos:
             if info.crs_wkt and not same_crs(info.crs_wkt, crs_wkt):
@@ -1054,8 +1094,9 @@ def read_strips(paths, split_by_point_source=False, crs=None, backend="auto", pr
                     m = NEAR_OTHERS_MARGIN_M / unit_m
                     boxes = np.array([(o.mins[0] - m, o.mins[1] - m, o.maxs[0] + m, o.maxs[1] + m)
                                       for o in infos if o is not info])
-            arrays, by_source = _read_points(info, sub, chunk_size, use, grid, boxes)
-            read = {"points_read": info.point_count}
+            arrays, by_source = _read_points(info, sub, chunk_size, use, grid, boxes, scanner_channel)
+            read = {"points_read": info.point_count if scanner_channel is None else
+                    sum(by_source.values()) if by_source is not None else int(arrays["x"].size)}
             if by_source is not None:
                 read["points_read_by_source"] = by_source
             keep = _check_points(info, arrays)
@@ -1099,20 +1140,19 @@ def read_points_at(path, index, progress=None, chunk_size=1_000_000):
     return out
 
 
-def _read_points(info, progress, chunk_size, use, thin=None, boxes=None):
+def _read_points(info, progress, chunk_size, use, thin=None, boxes=None, channel=None):
     """(arrays, points read per point_source_id or None) of one file through PDAL or laspy
     (thinned reads always laspy: see :func:`_read_thinned`); a LAZ that lazrs fails to decode
     is read again with laszip when it is installed (a warning says so)."""
     if use == "pdal" and thin is None:
-        arrays = _read_pdal(info, progress)
-        arrays["index"] = np.arange(info.point_count, dtype=np.int64)
+        arrays = _read_pdal(info, progress, channel)
         info.reader = "pdal"
         return arrays, None
 
     def once():
         if thin is not None:
-            return _read_thinned(info, progress, chunk_size, thin, boxes)
-        return _read_laspy(info, progress, chunk_size), None
+            return _read_thinned(info, progress, chunk_size, thin, boxes, channel)
+        return _read_laspy(info, progress, chunk_size, channel), None
 
     try:
         result = once()
@@ -1286,16 +1326,18 @@ def _split_time(strip, gap):
     return out
 
 
-def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000):
+def read_time_ranges(paths, split_by_point_source=False, crs=None, progress=None, chunk_size=1_000_000,
+                     scanner_channel=None):
     """Strips that hold only their header facts and GPS-time range, streamed in chunks.
 
     For the production step (`apply`), which needs each strip's time system and CRS but not
     its points in memory: each Strip's gps_time is [min, max] and its x/y/z/index are empty.
     The same header checks as :func:`read_strips` run first, and the GPS times are checked
     to be finite. ``split_by_point_source`` as in :func:`read_strips` (time gaps do not
-    matter here: every line of a file gets the same sensor model)."""
+    matter here: every line of a file gets the same sensor model). ``scanner_channel``: the
+    channel that is corrected (files of several channels allowed; the ranges are every point's)."""
     progress = ensure(progress)
-    paths, crs_wkt, infos = _checked(paths, crs)
+    paths, crs_wkt, infos = _checked(paths, crs, scanner_channel)
     out = []
     empty = np.empty(0)
     for k, (info, name) in enumerate(zip(infos, unique_names(paths))):

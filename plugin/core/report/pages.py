@@ -83,8 +83,8 @@ def _summary_rows(ctx):
         rows.append(("χ² test of σ0", f"{'passed' if t.passed else 'FAILED'} (α = {t.alpha:g})"))
     rows.append(("Tie planes / tie points / strips", f"{ctx.n_planes} / {ctx.n_points:,} / {ctx.n_strips}"))
     if ctx.qc:
-        rb = np.nanmedian([p.stats_before.get("rms_m", np.nan) for p in ctx.qc]) * 100.0
-        ra = np.nanmedian([p.stats_after.get("rms_m", np.nan) for p in ctx.qc]) * 100.0
+        rb, ra = (_finite_median([getattr(p, f"stats_{when}").get("rms_m", np.nan) for p in ctx.qc]) * 100.0
+                  for when in ("before", "after"))
         rows.append(("Overlap height differences", f"median RMS over {len(ctx.qc)} strip pairs: "
                      f"{_num(rb, 'cm')} cm before, {_num(ra, 'cm')} cm after"))
     n_rejected = ctx.n_rejected if ctx.n_rejected is not None else len(ctx.blunders)
@@ -93,6 +93,14 @@ def _summary_rows(ctx):
         rows.append(("Warnings", f"{len(ctx.warnings)} (see the last section)"))
     rows.extend((str(a), str(b)) for a, b in ctx.summary_extra)
     return rows
+
+
+def _finite_median(values):
+    """The median of the finite values; NaN where there are none (pairs whose overlap held no
+    cell with enough points)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else float("nan")
 
 
 def _title_page(doc, ctx):

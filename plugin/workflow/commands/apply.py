@@ -16,6 +16,7 @@ def run(cfg, progress):
     require(cfg, "calibration", "strips", "trajectory", "out")
     notes = []
     doc = read_calibration(cfg["calibration"], notes)      # validated before any output exists
+    cfg = _channel_of(cfg, doc, notes)
     apriori = doc["sensor_apriori"]
     names = corrected_names(cfg["strips"], cfg)    # two inputs onto one output: refused before any work
     # the strips were georeferenced with the calibration's a priori model unless told otherwise
@@ -38,6 +39,25 @@ def run(cfg, progress):
                       for r in reports]}
 
 
+def _channel_of(cfg, doc, notes):
+    """The set-up with the scanner channel the calibration was made for (calibrate's
+    scanner_channel): its points are the ones corrected; another channel asked for is refused."""
+    made_for = (doc.get("config") or {}).get("scanner_channel")
+    if made_for is None:
+        return cfg
+    if cfg["scanner_channel"] is None:
+        notes.append(f"{cfg['calibration']} is the calibration of scanner channel {made_for}: only that channel's "
+                     "points are corrected")
+        return dict(cfg, scanner_channel=made_for)
+    if cfg["scanner_channel"] != made_for:
+        from ...core.errors import ConfigError
+
+        raise ConfigError("scanner_channel", f"{cfg['scanner_channel']} asked for, but {cfg['calibration']} is the "
+                          f"calibration of scanner channel {made_for}: give that channel's calibration, or "
+                          f"--scanner-channel {made_for}")
+    return cfg
+
+
 def load_headers(cfg, progress):
     """The load stage without reading points (apply streams them once, chunk by chunk): the
     strips' header checks, CRS and trajectory; one header-only Strip per file (no times: each
@@ -50,7 +70,7 @@ def load_headers(cfg, progress):
     from ..inputs import Inputs, file_warnings, strips_crs
 
     progress.update(0.0, "reading the strips' headers")
-    paths, crs_wkt, infos = lasio._checked(cfg["strips"], cfg["crs"])
+    paths, crs_wkt, infos = lasio._checked(cfg["strips"], cfg["crs"], cfg["scanner_channel"])
     empty = np.empty(0)
     strips = [Strip(name=name, path=info.path, x=empty, y=empty, z=empty, gps_time=empty,
                     index=np.empty(0, np.int64), info=info, crs_wkt=crs_wkt or info.crs_wkt)
