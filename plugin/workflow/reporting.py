@@ -53,6 +53,8 @@ def parameter_rows(params, estimate=None):
         name, unit = _unit(key)
         if name == "boresight_roll_effective":          # only roll - scan-angle offset is determined
             name = "effective bore-sight roll (roll - scan-angle offset)"
+        elif (p.get("meaning") or "").startswith("carries part of"):     # a tilted scanner's heading
+            name += " (with part of the scan-angle offset)"
         f = 1e6 if key == "range_scale" else 1.0
         rows.append(ParameterRow(
             name=name.replace("_", " "), unit=unit, apriori=p["apriori"] * f, estimate=p["value"] * f,

@@ -179,6 +179,39 @@ def test_recovers_the_determinable_parameters(flight):
     assert doc["correlation"]["names"] == res.names and len(doc["planes"]) == len(problem.planes)
 
 
+def test_a_tilted_scanner_names_what_its_bore_sight_carries():
+    """A scanner mounted 14 deg forward (a channel of a dual-channel system): the scan-angle
+    offset turns the beam about the scanner's tilted x-axis, a bore-sight rotation about it, so
+    the roll and the heading carry it (cos 14 and -sin 14 of it). Held, they are the effective
+    values and named so, and recovered as such; with the offset free it is held for that reason,
+    not as an unexplained singularity."""
+    from plugin.core.geo.rotations import rpy_matrix
+
+    mounting = np.radians([0.0, 14.0, 0.0])
+    true, apriori = (s.replace(mounting=mounting) for s in (TRUE, SensorModel(lever_arm=TRUE.lever_arm)))
+    problem, _ = simulate(12, n_per_group=50, true=true, apriori=apriori,
+                          params=default_params(scan_angle_bias=ParamSpec("fixed")))
+    ex = rpy_matrix(*mounting)[:, 0]
+    res = adjust(problem)
+    d = res.estimability.degeneracy
+    assert d["exact"] and d["parameters"] == ["boresight_roll", "boresight_heading", "scan_angle_bias"]
+    assert d["determined"] == (f"boresight_roll - {ex[0]:.3f} scan_angle_bias and "
+                               f"boresight_heading + {-ex[2]:.3f} scan_angle_bias") and -ex[2] > 0.2
+    pj = res.parameters_json()
+    assert "boresight_roll_deg" not in pj and d["determined"] in pj[EFFECTIVE_ROLL_KEY]["meaning"]
+    assert "the effective bore-sight roll" in pj[EFFECTIVE_ROLL_KEY]["meaning"]
+    assert "carries part of the held scan-angle offset" in pj["boresight_heading_deg"]["meaning"]
+    assert "meaning" not in pj["boresight_pitch_deg"]
+    from plugin.workflow.reporting import parameter_rows
+    assert "boresight heading (with part of the scan-angle offset)" in {r.name for r in parameter_rows(pj)}
+    for k, name in enumerate(("boresight_roll", "boresight_pitch", "boresight_heading")):
+        effective = true.boresight[k] - ex[k] * true.scan_angle_bias
+        assert abs(res.values[name] - effective) < 4 * res.sigmas[name], (name, res.values[name], effective)
+    free = adjust(_replace(problem, params=default_params()))
+    why = free.estimability.not_determinable["scan_angle_bias"]
+    assert "the bore-sight roll and heading" in why and "singular" not in why
+
+
 def test_prior_on_scan_angle_offset_estimates_both(flight):
     problem, _ = flight
     prior = math.radians(0.004)

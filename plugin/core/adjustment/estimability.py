@@ -77,32 +77,48 @@ def _estimability(D, st, options):
     Ncal = A11 - A12 @ np.linalg.solve(A22, A12.T) if A22.size else A11.copy()
     # 1. the roll / scan-angle offset degree of freedom
     not_det, degeneracy = {}, None
+    # the scan-angle offset turns the beam about the scanner's x-axis, ex in the body frame:
+    # R_s^b R_x(d) = R_ex(d) R_s^b, a bore-sight rotation about ex (its roll, pitch and heading
+    # parts ex to first order): along the body's x-axis the roll alone, tilted also the others
     ex = D.cal.rsb[:, 0]
     sign = 1.0 if ex[0] > 0 else -1.0
-    exact = bool(np.linalg.norm(ex - sign * np.array([1.0, 0, 0])) < 1e-9)
+    along_x = bool(np.linalg.norm(ex - sign * np.array([1.0, 0, 0])) < 1e-9)
     iw, ia = PARAMETERS.index("boresight_roll"), PARAMETERS.index("scan_angle_bias")
+    carried = [(n, float(c)) for n, c in zip(("boresight_roll", "boresight_pitch", "boresight_heading"), ex)
+               if along_x and n == "boresight_roll" or not along_x and abs(c) > 1e-3]
+    exact = (bool(carried) and carried[0][0] == "boresight_roll"
+             and all(D.cal.mode[PARAMETERS.index(n)] != "fixed" for n, _c in carried[1:]))
     if exact:
-        comb = "boresight_roll - scan_angle_bias" if sign > 0 else "boresight_roll + scan_angle_bias"
-        text = ("R_x(omega) r_s(theta) = r_s(theta - omega) for this mounting: the bore-sight roll and the "
-                f"scan-angle offset are one degree of freedom; only {comb} is determined")
         mw, ma = D.cal.mode[iw], D.cal.mode[ia]
+        if along_x:
+            comb = "boresight_roll - scan_angle_bias" if sign > 0 else "boresight_roll + scan_angle_bias"
+            text = ("R_x(omega) r_s(theta) = r_s(theta - omega) for this mounting: the bore-sight roll and the "
+                    f"scan-angle offset are one degree of freedom; only {comb} is determined")
+            who, verb = "the bore-sight roll", "absorbs"
+        else:
+            comb = " and ".join(f"{n} {'-' if c > 0 else '+'} {abs(c):.3f} scan_angle_bias" for n, c in carried)
+            axis = ", ".join(f"{c:+.3f}" for c in ex)
+            text = (f"R_s^b R_x(theta) = R_a(theta) R_s^b with a = ({axis}), the scanner's x-axis in the body frame "
+                    "(the scanner is mounted tilted): the scan-angle offset turns the beam as a bore-sight rotation "
+                    f"about it, one degree of freedom with the bore-sight; only {comb} are determined")
+            who, verb = "the bore-sight " + " and ".join(n.split("_")[1] for n, _c in carried), "absorb"
         if mw == "free" and ma == "free":
-            res = "scan_angle_bias fixed at its a priori value, the bore-sight roll absorbs it"
-            not_det["scan_angle_bias"] = (f"not determinable: one degree of freedom with the bore-sight roll "
+            res = f"scan_angle_bias fixed at its a priori value, {who} {verb} it"
+            not_det["scan_angle_bias"] = (f"not determinable: one degree of freedom with {who} "
                                           f"({text.split(':')[0]}); fixed at its a priori value "
-                                          f"{_fmt('scan_angle_bias', st.x[ia])}, the roll absorbs it")
+                                          f"{_fmt('scan_angle_bias', st.x[ia])}, {who} {verb} it")
         elif mw != "fixed" and ma != "fixed":
             res = "both estimated: their separation rests on the prior, their sigmas reflect it"
         elif ma == "fixed" and mw != "fixed":
             how = "by default" if D.cal.by_default[ia] else "by the user"
-            res = (f"scan_angle_bias is held ({how}): the bore-sight roll absorbs the scan-angle offset and is the "
-                   f"effective roll, {comb}")
+            res = (f"scan_angle_bias is held ({how}): {who} {verb} the scan-angle offset"
+                   + (f" and is the effective roll, {comb}" if along_x else f": effective values, {comb}"))
         elif mw == "fixed" and ma != "fixed":
             how = "by default" if D.cal.by_default[iw] else "by the user"
             res = f"boresight_roll is held ({how}): the scan-angle offset absorbs the roll"
         else:
             res = "both held by the set-up"
-        degeneracy = {"parameters": ["boresight_roll", "scan_angle_bias"], "exact": True,
+        degeneracy = {"parameters": [n for n, _c in carried] + ["scan_angle_bias"], "exact": True,
                       "determined": comb, "message": text, "resolution": res}
         messages.append(f"{text}; {res}")
     # 2. flat terrain

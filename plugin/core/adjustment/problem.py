@@ -342,11 +342,14 @@ class AdjustmentResult:
                 "t": t,
                 "significant": None if fixed else bool(self.tests[name]["significant"]),
             }
+            held = f"the scan-angle offset is held at {self.apriori['scan_angle_bias'] * 180 / math.pi:g} deg"
             if name == "boresight_roll" and self.effective_roll:
                 key = EFFECTIVE_ROLL_KEY
                 entry["meaning"] = (f"the effective bore-sight roll, {self.estimability.degeneracy['determined']}: "
-                                    "only their difference is determined (one degree of freedom); the scan-angle "
-                                    f"offset is held at {self.apriori['scan_angle_bias'] * 180 / math.pi:g} deg")
+                                    "only their difference is determined (one degree of freedom); " + held)
+            elif self.effective_roll and name in self.estimability.degeneracy["parameters"]:
+                entry["meaning"] = (f"carries part of the held scan-angle offset (the scanner is mounted tilted): "
+                                    f"only {self.estimability.degeneracy['determined']} are determined; " + held)
             out[key] = entry
         return out
 
