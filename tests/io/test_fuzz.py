@@ -354,7 +354,7 @@ NUMBER = "number"
 #: the type every key must have after validation (None where it may be null)
 TYPES = {
     "command": str, "strips": list, "split_by_point_source": (bool, "auto"), "trajectory": (str, None),
-    "split_by_time_gap_s": (NUMBER, None), "vertical_crs": (str, None),
+    "split_by_time_gap_s": (NUMBER, None), "scanner_channel": (int, None), "vertical_crs": (str, None),
     "trajectory_format": str, "trajectory_ascii": dict, "time_system": str, "gps_week": (int, None),
     "time_offset_s": NUMBER, "max_gap_s": NUMBER, "crs": (str, None), "lever_arm": list, "mounting_deg": list,
     "boresight_deg": list, "range_bias_m": NUMBER, "scan_angle_bias_deg": NUMBER, "range_scale": NUMBER,
