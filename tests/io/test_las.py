@@ -557,3 +557,38 @@ def test_mapped_records_are_the_files_records_window_by_window(tmp_path, monkeyp
     with open(path, "rb") as fh:
         plain = list(record_chunks(fh, 4099, 1003, dtype.itemsize, 97))
     assert len(calls) == 3 and [g.tobytes() for g in got] == [p.tobytes() for p in plain]
+
+
+def test_a_laz_layer_size_damaged_is_refused_before_lazrs_reserves_it(tmp_path):
+    """LAZ 1.4 (point formats 6-10) chunks begin with their layers' byte sizes, which lazrs
+    reserves before reading them: one damaged to 4 GB took the process's memory (an abort, or
+    the kernel's kill of QGIS). Each chunk's layers must end before the chunk table: a damaged
+    size is refused by name, in a child process held to 2 GB (a regression crashes it, not the
+    suite); an intact file of several chunks and extra bytes (PDAL's corpus has one) reads."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "six.laz"
+    write(path, version="1.4", point_format=6)
+    data = bytearray(path.read_bytes())
+    with laspy.open(path) as r:
+        start, record = int(r.header.offset_to_point_data), int(r.header.point_format.size)
+    first = start + 8 + record + 4            # the first chunk's first layer size
+    struct.pack_into("<I", data, first + 4 * 3, 0xFFFFFFF0)
+    bad = tmp_path / "damaged.laz"
+    bad.write_bytes(bytes(data))
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30)); "
+            "from plugin.core.io.las import read_strips; from plugin.core.errors import LasError\n"
+            "try:\n    read_strips([sys.argv[1]]); print('read')\n"
+            "except LasError as e:\n    print('refused:', e)")
+    out = subprocess.run([sys.executable, "-c", code, str(bad)], capture_output=True, text=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "refused:" in out.stdout and "corrupt LAZ: chunk 1 of" in out.stdout and "damaged.laz" in out.stdout
+    (s,) = read_strips([path])
+    assert s.n == N
+    from tests.io.test_corpus import CORPUS
+
+    corpus = os.path.join(CORPUS, "laz", "las_with_several_extra_byte_bloc.laz")
+    if os.path.exists(corpus):
+        assert sum(x.n for x in read_strips([corpus])) > 0

@@ -381,6 +381,45 @@ def _check_laz(path, header, size):
     if n_chunks > limit or (not variable and count > n_chunks * chunk_size):
         raise LasError(f"{path}: corrupt LAZ: {n_chunks} chunks of {chunk_size} points do not "
                        f"match the {count} points of the header")
+    layers = _layers(raw, n_items)
+    if struct.unpack_from("<H", raw, 0)[0] == 3 and layers:
+        _check_layers(path, start + 8, table, n_chunks, record, layers, None if variable else chunk_size)
+
+
+#: layers per item of LAZ 1.4's layered chunks (point formats 6-10; item type: layers of its size)
+_ITEM_LAYERS = {10: lambda size: 9, 11: lambda size: 1, 12: lambda size: 2, 13: lambda size: 1,
+                14: lambda size: size}
+
+
+def _layers(raw, n_items):
+    """The number of compressed layers of each chunk of a layered LAZ (0: items not known here)."""
+    items = [struct.unpack_from("<HH", raw, 34 + 6 * i) for i in range(n_items)]
+    if not items or any(t not in _ITEM_LAYERS for t, _size in items):
+        return 0
+    return sum(_ITEM_LAYERS[t](size) for t, size in items)
+
+
+def _check_layers(path, first, table, n_chunks, record, layers, chunk_size):
+    """Each layered chunk (its first point raw, its point count and its layers' byte sizes,
+    then the layers) ends before the chunk table: lazrs reserves the sizes it reads there
+    before it reads the layers, and a damaged size (up to 4 GB a layer) would take the
+    process's memory (an out-of-memory abort or kill, not an error)."""
+    at = first
+    with open(path, "rb") as fh:
+        for k in range(n_chunks):
+            fh.seek(at + record)
+            b = fh.read(4 + 4 * layers)
+            if len(b) < 4 + 4 * layers:
+                raise LasError(f"{path}: truncated: LAZ chunk {k + 1} of {n_chunks} starts at byte {at}, past the "
+                               "end of its data")
+            points, *sizes = struct.unpack(f"<I{layers}I", b)
+            end = at + record + len(b) + sum(sizes)
+            if end > table or (chunk_size is not None and points > chunk_size):
+                raise LasError(f"{path}: corrupt LAZ: chunk {k + 1} of {n_chunks} (from byte {at}) claims {points:,} "
+                               f"points in {sum(sizes):,} bytes of layers, past the chunk table at byte {table}"
+                               + (f" or beyond the {chunk_size:,} points of a chunk" if chunk_size is not None else "")
+                               + "; the file is damaged: copy it again")
+            at = end
 
 
 def _info(path, need_crs=True):
@@ -448,7 +487,6 @@ def probe_points(path, fields, n=PROBE_POINTS, info=None):
     for the LAZ decoder it needs; what was read is kept there (``info.probe``) for the next probe."""
     if info is not None and info.probe is not None and info.probe[0] == n and set(fields) <= set(info.probe[1]):
         return {f: info.probe[1][f] for f in fields}
-    laspy = laspy_module()
     try:
         with open_las(path, info) as reader:
             total = int(reader.header.point_count)
@@ -465,9 +503,11 @@ def probe_points(path, fields, n=PROBE_POINTS, info=None):
                 reader.seek(start)
                 tail = reader.read_points(n_tail)
                 parts.append({f: np.asarray(tail[f]) for f in fields})
-    except (laspy.errors.LaspyException, OSError, ValueError) as exc:
-        raise LasError(f"{path}: cannot read its first and last points ({exc}); the file is truncated or "
-                       "corrupt") from exc
+    except BaseException as exc:  # lazrs.LazrsError, pyo3 panics, laspy errors, short reads
+        if _fatal(exc):
+            raise
+        raise LasError(f"{path}: cannot read its first and last points ({type(exc).__name__}: {exc}); the file "
+                       "is truncated or corrupt") from exc
     got = {f: np.concatenate([p[f] for p in parts]) for f in fields}
     if info is not None:
         info.probe = (n, got)
