@@ -6,6 +6,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
+from ..core.adjustment.problem import CARRIES_OFFSET
 from ..core.options import OPTIONS, get
 from ..core.report.context import (
     Blunder,
@@ -53,7 +54,7 @@ def parameter_rows(params, estimate=None):
         name, unit = _unit(key)
         if name == "boresight_roll_effective":          # only roll - scan-angle offset is determined
             name = "effective bore-sight roll (roll - scan-angle offset)"
-        elif (p.get("meaning") or "").startswith("carries part of"):     # a tilted scanner's heading
+        elif (p.get("meaning") or "").startswith(CARRIES_OFFSET):     # a tilted scanner's heading
             name += " (with part of the scan-angle offset)"
         f = 1e6 if key == "range_scale" else 1.0
         rows.append(ParameterRow(

@@ -85,7 +85,7 @@ def _estimability(D, st, options):
     along_x = bool(np.linalg.norm(ex - sign * np.array([1.0, 0, 0])) < 1e-9)
     iw, ia = PARAMETERS.index("boresight_roll"), PARAMETERS.index("scan_angle_bias")
     carried = [(n, float(c)) for n, c in zip(("boresight_roll", "boresight_pitch", "boresight_heading"), ex)
-               if along_x and n == "boresight_roll" or not along_x and abs(c) > 1e-3]
+               if ((n == "boresight_roll") if along_x else abs(c) > 1e-3)]
     exact = (bool(carried) and carried[0][0] == "boresight_roll"
              and all(D.cal.mode[PARAMETERS.index(n)] != "fixed" for n, _c in carried[1:]))
     if exact:

@@ -10,6 +10,9 @@ from ..options import EFFECTIVE_ROLL_KEY
 from ..geo.sensor import SensorModel
 from ..planes.check import FLAT_SLOPE_DEG, SLOPE_CLASSES_DEG
 
+#: the meaning of a tilted scanner's bore-sight pitch or heading that carries part of the held offset
+CARRIES_OFFSET = "carries part of the held scan-angle offset"
+
 #: the eight observations of a point, in the columns of A
 OBSERVATIONS = ("position_n", "position_e", "position_d", "roll", "pitch", "heading", "range", "scan_angle")
 #: rejection reason codes in AdjustmentResult.rejection_reason
@@ -348,7 +351,7 @@ class AdjustmentResult:
                 entry["meaning"] = (f"the effective bore-sight roll, {self.estimability.degeneracy['determined']}: "
                                     "only their difference is determined (one degree of freedom); " + held)
             elif self.effective_roll and name in self.estimability.degeneracy["parameters"]:
-                entry["meaning"] = (f"carries part of the held scan-angle offset (the scanner is mounted tilted): "
+                entry["meaning"] = (f"{CARRIES_OFFSET} (the scanner is mounted tilted): "
                                     f"only {self.estimability.degeneracy['determined']} are determined; " + held)
             out[key] = entry
         return out

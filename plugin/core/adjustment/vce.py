@@ -1,7 +1,7 @@
 """Variance component estimation: a variance factor per observation group (the points of each
-strip on tie planes and on control planes and points, the trajectory priors of position and attitude, the
-offsets of the (plane, strip) groups), by Foerstner's iteration f <- f * (v^T P v)_g / r_g,
-robust to blunders not yet snooped."""
+strip on tie planes and on control planes and points, the trajectory priors of position and
+attitude, the offsets of the (plane, strip) groups), by Foerstner's iteration
+f <- f * (v^T P v)_g / r_g, robust to blunders not yet snooped."""
 
 import math
 

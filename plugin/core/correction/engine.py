@@ -372,9 +372,11 @@ def _correct_chunk(chunk, groups, ctx, pool=None, inline_first=False, times=None
             n_sel += n
             sels = [slice(a, min(a + BLOCK, n)) for a in range(0, n, BLOCK)]
         else:
-            mine = (psid == group.key) if group.key is not None else channel == group.channel
-            if group.key is not None and channel is not None:
-                mine &= channel == group.channel
+            mine = True
+            if group.key is not None:
+                mine = psid == group.key
+            if group.channel is not None:
+                mine = mine & (channel == group.channel)
             idx = np.flatnonzero(mine)
             n_sel += idx.size
             sels = [idx[a:a + BLOCK] for a in range(0, idx.size, BLOCK)]
@@ -440,7 +442,8 @@ def correct_strip(in_path, out_path, interpolate, to_week_seconds, sensor_aprior
     point_source_id: only that source's points change (the others are copied). sensor_new /
     sensor_apriori may be dicts {psid: SensorModel}: then only the listed sources change, each
     with its own model. scanner_channel (point formats 6-10): only that channel's points change
-    (the others are copied: a multi-channel scanner's channels are corrected one at a time). corrections: the strip's trajectory correction for the new
+    (the others are copied: a multi-channel scanner's channels are corrected one at a time).
+    corrections: the strip's trajectory correction for the new
     georeferencing (a :class:`~.geo.trajectory_correction.TrajectoryCorrection`, position in
     frame L of ``frame``, a LocalFrame; without a frame the local east-north-up at the
     aircraft), or a dict {psid: TrajectoryCorrection}. laz: None keeps the input's

@@ -386,17 +386,18 @@ def _check_laz(path, header, size):
         _check_layers(path, start + 8, table, n_chunks, record, layers, None if variable else chunk_size)
 
 
-#: layers per item of LAZ 1.4's layered chunks (point formats 6-10; item type: layers of its size)
-_ITEM_LAYERS = {10: lambda size: 9, 11: lambda size: 1, 12: lambda size: 2, 13: lambda size: 1,
-                14: lambda size: size}
+#: layers of each item of LAZ 1.4's layered chunks (point formats 6-10), by item type: the
+#: point (9), RGB, RGB and NIR, wave packets; extra bytes (type 14) one layer a byte
+_ITEM_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+_EXTRA_BYTES_ITEM = 14
 
 
 def _layers(raw, n_items):
     """The number of compressed layers of each chunk of a layered LAZ (0: items not known here)."""
     items = [struct.unpack_from("<HH", raw, 34 + 6 * i) for i in range(n_items)]
-    if not items or any(t not in _ITEM_LAYERS for t, _size in items):
+    if not items or any(t not in _ITEM_LAYERS and t != _EXTRA_BYTES_ITEM for t, _size in items):
         return 0
-    return sum(_ITEM_LAYERS[t](size) for t, size in items)
+    return sum(size if t == _EXTRA_BYTES_ITEM else _ITEM_LAYERS[t] for t, size in items)
 
 
 def _check_layers(path, first, table, n_chunks, record, layers, chunk_size):
@@ -743,6 +744,8 @@ def _chunks_laspy(info, progress, chunk_size, thin=None, sources=None, boxes=Non
                     picked = np.flatnonzero(np.asarray(chunk.scanner_channel) == channel)
                     if picked.size == 0:            # none of the channel's points here
                         pos += k
+                        progress.update(pos / n, f"reading {os.path.basename(info.path)}: {pos:,} of {n:,} points")
+                        progress.check()
                         continue
                     if picked.size < k:
                         chunk = _take(chunk, picked)
