@@ -251,8 +251,8 @@ OPTIONS = (
            "Scanner channel",
            "the scanner channel whose points are read and corrected (LAS 1.4 point formats 6-10 name it: each channel "
            "of a multi-channel scanner is a scanner of its own); none: every point, files of several channels refused",
-           READ, cli="--scanner-channel", metavar="N", processing="SCANNER_CHANNEL", advanced=True, report=True,
-           none_text="every point (one channel a file)"),
+           READ, cli="--scanner-channel", metavar="N", processing="SCANNER_CHANNEL", advanced=True,
+           dock="channelSpin", dock_check="channelCheck", report=True, none_text="every point (one channel a file)"),
     Option("vertical_crs", Crs(), None, "Datum of the heights",
            "datum of the strips' heights when the files do not say it or say it wrong: a vertical CRS (EPSG:5703 "
            "NAVD88, EPSG:6360 NAVD88 ftUS, EPSG:5773 EGM96...) or 'ellipsoidal'", READ + ("info",) + PRECISION,

@@ -71,8 +71,8 @@ def _read_one(w, o, base):
         shown = _spin_value(w, None if base is None else base * scale)
         value = base if base is not None and shown == base * scale else shown / scale
         return None if o.type.nullable and value == 0 else value
-    if isinstance(w, QSpinBox):
-        return (w.value() or None) if o.type.nullable else w.value()
+    if isinstance(w, QSpinBox):     # nullable: 0 is null, unless a check box says null (then 0 is a value)
+        return (w.value() or None) if o.type.nullable and not o.dock_check else w.value()
     raise TypeError(f"option {o.key}: no binding for a {type(w).__name__}")
 
 

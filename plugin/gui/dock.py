@@ -52,7 +52,7 @@ FORM_CLASS, _ = uic.loadUiType(UI_PATH)
 
 MODES = ("free", "fixed", "prior")
 #: what "Defaults" keeps: the data and the installation of the sensor (config keys)
-KEPT_BY_DEFAULTS = ("strips", "split_by_point_source", "crs", "trajectory", "trajectory_format",
+KEPT_BY_DEFAULTS = ("strips", "split_by_point_source", "scanner_channel", "crs", "trajectory", "trajectory_format",
                     "trajectory_ascii", "time_system", "gps_week", "out", "lever_arm", "mounting_deg")
 
 
@@ -209,6 +209,7 @@ class StripCalDock(StripsPart, StripInfoPart, RegionsPart, RunsPart, ResultsPart
         self.removeStripsButton.clicked.connect(self.remove_selected_strips)
         self.clearStripsButton.clicked.connect(lambda: self.set_strips([]))
         self.crsCheck.toggled.connect(self.crsWidget.setEnabled)
+        self.channelCheck.toggled.connect(self.channelSpin.setEnabled)
         self.heightRangeCheck.toggled.connect(self.zMinSpin.setEnabled)
         self.heightRangeCheck.toggled.connect(self.zMaxSpin.setEnabled)
         self.controlCheck.toggled.connect(self.controlFile.setEnabled)
@@ -248,6 +249,8 @@ class StripCalDock(StripsPart, StripInfoPart, RegionsPart, RunsPart, ResultsPart
         self.splitPsidCheck.toggled.connect(self._inputs_changed)
         self.crsWidget.crsChanged.connect(self._inputs_changed)
         self.crsCheck.toggled.connect(self._inputs_changed)
+        self.channelCheck.toggled.connect(self._inputs_changed)
+        self.channelSpin.valueChanged.connect(self._inputs_changed)
 
     def _tab_changed(self, _index):
         if self.tabs.currentWidget() is self.tabLog:  # the Log tab shows the newest lines

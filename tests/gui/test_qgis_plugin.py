@@ -204,6 +204,15 @@ def test_dock_fills_from_a_saved_setup(plugin, tmp_path):
     dock.save_setup(out)
     assert load_config(out) == got
 
+    # the scanner channel: unticked none, ticked the spin box's channel (0 a channel, not none)
+    assert not dock.channelCheck.isChecked() and not dock.channelSpin.isEnabled() and got["scanner_channel"] is None
+    dock.channelCheck.setChecked(True)
+    assert dock.channelSpin.isEnabled() and dock.channelSpin.value() == 0 and dock.config()["scanner_channel"] == 0
+    dock.set_config(dict(got, scanner_channel=2))
+    assert dock.channelCheck.isChecked() and dock.channelSpin.value() == 2 and dock.config()["scanner_channel"] == 2
+    dock.set_config(got)
+    assert not dock.channelCheck.isChecked() and dock.config()["scanner_channel"] is None
+
 
 def test_prior_without_sigma_is_refused_naming_the_key(plugin):
     dock = plugin.dock
