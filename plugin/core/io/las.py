@@ -542,7 +542,7 @@ def _check_channels(info, channel=None):
             f"pdal translate {name} {stem}_ch{int(ids[0])}.las range "
             f"--filters.range.limits=\"ScannerChannel[{int(ids[0])}:{int(ids[0])}]\", and so for each channel) "
             "and calibrate and correct each channel's strips on their own, with that channel's mounting; or "
-            "choose one channel's points with scanner_channel (--scanner-channel)")
+            "choose one channel with --scanner-channel N (only its points are then read and corrected)")
 
 
 def read_info(path):
