@@ -688,6 +688,9 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, help="realistic flights (default 24; quick 2)")
     p.add_argument("--constant-seeds", type=int,
                    help="flights of each constant-error kind (default 8 + 8: all components, heights only; quick 1 + 0)")
+    p.add_argument("--pulse-rate", type=float, metavar="HZ",
+                   help="the flights' pulse rate (default the preset's 15 kHz: about 1-2 points a square metre; "
+                        "60000 flies the same seeds four times as densely)")
     p.add_argument("--jobs", type=int, default=1, help="flights at once (each calibrate is a process of its own)")
     p.add_argument("--keep", metavar="DIR", help="keep the flights and calibrations in DIR")
     p.add_argument("--out", help="results JSON (the Markdown beside it); default bench/accuracy-results.json "
@@ -701,6 +704,8 @@ def main(argv=None):
         doc["summary"] = summarize(doc["rows"])     # the tables of this version from the rows
         return _write(doc, args.render, args.readme)
     sizes = SIZES["quick" if args.quick else "full"]
+    if args.pulse_rate:
+        sizes = dict(sizes, overrides=dict(sizes["overrides"], pulse_rate_hz=float(args.pulse_rate)))
     t0 = time.perf_counter()
     date, load0, cpu0 = now_iso(), os.getloadavg(), _cpu_seconds()
     if args.keep:
