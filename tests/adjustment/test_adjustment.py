@@ -201,7 +201,7 @@ def test_a_tilted_scanner_names_what_its_bore_sight_carries():
     assert "boresight_roll_deg" not in pj and d["determined"] in pj[EFFECTIVE_ROLL_KEY]["meaning"]
     assert "the effective bore-sight roll" in pj[EFFECTIVE_ROLL_KEY]["meaning"]
     assert "carries part of the held scan-angle offset" in pj["boresight_heading_deg"]["meaning"]
-    assert "meaning" not in pj["boresight_pitch_deg"]
+    assert "meaning" not in pj["boresight_pitch_deg"] and "meaning" not in pj["scan_angle_bias_deg"]
     from plugin.workflow.reporting import parameter_rows
     assert "boresight heading (with part of the scan-angle offset)" in {r.name for r in parameter_rows(pj)}
     for k, name in enumerate(("boresight_roll", "boresight_pitch", "boresight_heading")):

@@ -350,7 +350,8 @@ class AdjustmentResult:
                 key = EFFECTIVE_ROLL_KEY
                 entry["meaning"] = (f"the effective bore-sight roll, {self.estimability.degeneracy['determined']}: "
                                     "only their difference is determined (one degree of freedom); " + held)
-            elif self.effective_roll and name in self.estimability.degeneracy["parameters"]:
+            elif (self.effective_roll and name != "scan_angle_bias"
+                  and name in self.estimability.degeneracy["parameters"]):
                 entry["meaning"] = (f"{CARRIES_OFFSET} (the scanner is mounted tilted): "
                                     f"only {self.estimability.degeneracy['determined']} are determined; " + held)
             out[key] = entry
