@@ -243,6 +243,39 @@ def test_the_compiled_block_pass_writes_the_numpy_bytes(tmp_path):
     assert sha256(outs["numpy"]) == sha256(outs["numba"])
 
 
+def test_the_compiled_block_pass_serves_one_channels_points_with_the_numpy_bytes(tmp_path, monkeypatch):
+    """A channel's points (every other record of a dual-channel file: index blocks, not slices)
+    go through the compiled pass too, gathered and put back: the numpy chain's bytes, and the
+    other channel's records as they were."""
+    pytest.importorskip("numba")
+    import laspy
+
+    src, traj = _dense_case(tmp_path)
+    las = laspy.convert(laspy.read(src), point_format_id=6, file_version="1.4")
+    las.scanner_channel = (np.arange(len(las.points)) % 2).astype(np.uint8)
+    dual = tmp_path / "dual.las"
+    las.write(str(dual))
+    served = []
+    real = L.LocalModel.apply_block
+
+    def counted(self, *args):
+        out = real(self, *args)
+        served.append(out is not None and bool(out[0].any()))
+        return out
+
+    monkeypatch.setattr(L.LocalModel, "apply_block", counted)
+    outs = {}
+    for name in ("numpy", "numba"):
+        outs[name] = tmp_path / f"{name}.las"
+        res = correct_strip(dual, outs[name], traj.interpolate, week_seconds, APRIORI, TRUE, CRS, kernel=name,
+                            scanner_channel=1)
+        assert res["n_selected"] == len(las.points) // 2 and res["n_changed"] > 25000
+    assert any(served)
+    assert sha256(outs["numpy"]) == sha256(outs["numba"])
+    zero = np.asarray(las.scanner_channel) == 0
+    assert np.array_equal(laspy.read(dual).points.array[zero], laspy.read(outs["numba"]).points.array[zero])
+
+
 @pytest.mark.parametrize("attitude", [False, True], ids=["position", "position-and-attitude"])
 def test_the_block_pass_with_a_constant_correction_writes_the_numpy_bytes(tmp_path, monkeypatch, attitude):
     """A one-knot (constant) trajectory correction goes through the block pass too: its node rows

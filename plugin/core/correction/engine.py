@@ -245,9 +245,15 @@ def _correct_block(sel, arr, group, ctx, times=None, start=0):
     if n == 0:
         return empty
     model = None if ctx.models is None else ctx.models[group.key]
-    if model is not None and isinstance(sel, slice):
-        done = _compiled_block(sel, arr, t, group, model, ctx)
+    if model is not None:
+        # a slice: the record's X/Y/Z in place; indices (a point source's or a channel's
+        # points): their X/Y/Z gathered, shifted, and put back
+        views = [arr[ax][sel] for ax in "XYZ"]
+        done = _compiled_block(views, t, group, model, ctx)
         if done is not None:
+            if not isinstance(sel, slice):
+                for ax, v in zip("XYZ", views):
+                    arr[ax][sel] = v
             return done
     order = None
     if not (n < 2 or bool(np.all(t[1:] >= t[:-1]))):
@@ -294,12 +300,11 @@ def _correct_block(sel, arr, group, ctx, times=None, start=0):
     return BlockResult(n_chg, float(sq.sum()), float(np.sqrt(sq.max())), lo, hi)
 
 
-def _compiled_block(sel, arr, t, group, model, ctx):
-    """_correct_block through the compiled whole-block pass (the record's X/Y/Z in place, no
-    sorting), the points it does not serve through the exact chain; None where the pass does not
-    apply."""
+def _compiled_block(views, t, group, model, ctx):
+    """_correct_block through the compiled whole-block pass (the points' X/Y/Z int32 arrays
+    ``views`` shifted in place, no sorting), the points it does not serve through the exact
+    chain; None where the pass does not apply."""
     model.prepare(t)
-    views = [arr[ax][sel] for ax in "XYZ"]
     done = model.apply_block(t, views, ctx.scales, ctx.out_off)
     if done is None:
         return None
