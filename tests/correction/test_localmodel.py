@@ -243,6 +243,20 @@ def test_the_compiled_block_pass_writes_the_numpy_bytes(tmp_path):
     assert sha256(outs["numpy"]) == sha256(outs["numba"])
 
 
+def _count_block_passes(monkeypatch):
+    """A list that receives, per compiled block pass, whether it served any point."""
+    served = []
+    real = L.LocalModel.apply_block
+
+    def counted(self, *args):
+        out = real(self, *args)
+        served.append(out is not None and bool(out[0].any()))
+        return out
+
+    monkeypatch.setattr(L.LocalModel, "apply_block", counted)
+    return served
+
+
 def test_the_compiled_block_pass_serves_one_channels_points_with_the_numpy_bytes(tmp_path, monkeypatch):
     """A channel's points (every other record of a dual-channel file: index blocks, not slices)
     go through the compiled pass too, gathered and put back: the numpy chain's bytes, and the
@@ -255,15 +269,7 @@ def test_the_compiled_block_pass_serves_one_channels_points_with_the_numpy_bytes
     las.scanner_channel = (np.arange(len(las.points)) % 2).astype(np.uint8)
     dual = tmp_path / "dual.las"
     las.write(str(dual))
-    served = []
-    real = L.LocalModel.apply_block
-
-    def counted(self, *args):
-        out = real(self, *args)
-        served.append(out is not None and bool(out[0].any()))
-        return out
-
-    monkeypatch.setattr(L.LocalModel, "apply_block", counted)
+    served = _count_block_passes(monkeypatch)
     outs = {}
     for name in ("numpy", "numba"):
         outs[name] = tmp_path / f"{name}.las"
@@ -285,15 +291,7 @@ def test_the_block_pass_with_a_constant_correction_writes_the_numpy_bytes(tmp_pa
     src, traj = _dense_case(tmp_path)
     att = np.radians([[0.004, -0.003, 0.006]]) if attitude else np.zeros((1, 3))
     corr = TrajectoryCorrection(np.array([1000.75]), np.array([[0.05, -0.03, 0.02]]), att)  # mid-line
-    served = []
-    real = L.LocalModel.apply_block
-
-    def counted(self, *args):
-        out = real(self, *args)
-        served.append(out is not None and bool(out[0].any()))
-        return out
-
-    monkeypatch.setattr(L.LocalModel, "apply_block", counted)
+    served = _count_block_passes(monkeypatch)
     outs = {}
     for name in ("numpy", "numba"):
         outs[name] = tmp_path / f"{name}.las"
