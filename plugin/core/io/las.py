@@ -516,8 +516,8 @@ def probe_points(path, fields, n=PROBE_POINTS, info=None):
 
 
 def _check_channels(info, channel=None):
-    """Point formats 6-10 name each point's scanner channel: the points per channel among the
-    file's first and last points into ``info.scanner_channels``; a file of several channels
+    """Point formats 6-10 name each point's scanner channel: the file's first and last points
+    probed (``info.scanner_channels`` counts them); a file of several channels
     refused unless ``channel`` chooses one (each channel of a multi-channel scanner is a scanner
     of its own, with its own mounting and bore-sight: calibrated as one they would be mixed)."""
     if channel is not None and info.point_format < 6:
@@ -527,20 +527,20 @@ def _check_channels(info, channel=None):
         return
     # the times too: the correction's time probe reads the same points
     probed = probe_points(info.path, ("scanner_channel", "gps_time"), info=info)["scanner_channel"]
-    ids, counts = np.unique(probed, return_counts=True)
-    info.scanner_channels = {int(i): int(c) for i, c in zip(ids, counts)}
+    counts = info.scanner_channels
     if channel is not None:
         return          # the channel's points are chosen as they are read (none: refused then)
-    if len(ids) > 1:
+    if len(counts) > 1:
         name = os.path.basename(info.path)
         stem = os.path.splitext(name)[0]
-        shares = ", ".join(f"channel {i}: {c / probed.size:.0%}" for i, c in info.scanner_channels.items())
+        first = min(counts)
+        shares = ", ".join(f"channel {i}: {c / probed.size:.0%}" for i, c in counts.items())
         raise LasError(
-            f"{info.path}: its points come from {len(ids)} scanner channels ({shares} of {probed.size:,} "
+            f"{info.path}: its points come from {len(counts)} scanner channels ({shares} of {probed.size:,} "
             "points at its start and end): StripCal calibrates one scanner at a time, and each channel of a "
             "multi-channel scanner has its own mounting and bore-sight. Split the file by channel (PDAL: "
-            f"pdal translate {name} {stem}_ch{int(ids[0])}.las range "
-            f"--filters.range.limits=\"ScannerChannel[{int(ids[0])}:{int(ids[0])}]\", and so for each channel) "
+            f"pdal translate {name} {stem}_ch{first}.las range "
+            f"--filters.range.limits=\"ScannerChannel[{first}:{first}]\", and so for each channel) "
             "and calibrate and correct each channel's strips on their own, with that channel's mounting; or "
             "choose one channel with --scanner-channel N (only its points are then read and corrected)")
 

@@ -12,6 +12,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..progress import ensure
+from .texttable import COMMENTS as _COMMENTS
+from .texttable import cells as _cells
+from .texttable import delimiter as _delimiter
+from .texttable import normalise as _normalise
+from .texttable import open_text as _open_text
 
 #: the columns of an observation file (header names, any case); the first three are required
 OBSERVATION_COLUMNS = ("time", "range_m", "scan_angle_deg", "intensity", "target")
@@ -19,7 +24,6 @@ REQUIRED = OBSERVATION_COLUMNS[:3]
 #: a range beyond this is not metres (a file in millimetres, or garbage)
 MAX_RANGE_M = 100_000.0
 _CHUNK_ROWS = 200_000
-_COMMENTS = ("#", "%", "//")
 
 #: per-target result tables: our JSON names and the seed's Table 1 headers (normalised: lower
 #: case, units in brackets and every non-alphanumeric character removed)
@@ -113,44 +117,9 @@ def concat(parts):
 
 
 # --- reading ----------------------------------------------------------------------------------
-def _normalise(name):
-    """Header name -> key: lower case, units in brackets and non-alphanumerics removed."""
-    s = re.sub(r"[\(\[].*?[\)\]]", "", str(name).strip().lower())
-    return re.sub(r"[^0-9a-z]", "", s)
-
-
 def _unit(name):
     m = re.search(r"[\(\[]\s*(.*?)\s*[\)\]]", str(name))
     return m.group(1).lower() if m else None
-
-
-def _open_text(path):
-    if not os.path.isfile(path):
-        raise InputError(f"{path}: no such file")
-    with open(path, "rb") as fh:
-        head = fh.read(4096)
-    if b"\0" in head:
-        raise InputError(f"{path}: not a text file (binary bytes in its first 4 kB); give a CSV file with a "
-                         "header line, or a LAS/LAZ file with the extension .las or .laz")
-    try:
-        head.decode("utf-8")
-        encoding = "utf-8-sig"
-    except UnicodeDecodeError:
-        encoding = "latin-1"
-    return open(path, encoding=encoding, newline="")
-
-
-def _delimiter(line):
-    for d in ("\t", ";", ","):
-        if d in line:
-            return d
-    return None
-
-
-def _cells(line, delimiter):
-    if delimiter is None:
-        return line.split()
-    return [c.strip() for c in next(csv.reader([line], delimiter=delimiter))]
 
 
 def _header(fh, path):

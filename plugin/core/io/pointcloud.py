@@ -37,10 +37,17 @@ class LasInfo:
     laz_backend: str = ""
     #: what read the points: "laspy" or "pdal" (empty until they are read)
     reader: str = ""
-    #: point formats 6-10: points per scanner channel among the first and last points (probed)
-    scanner_channels: Optional[dict] = None
     #: the first and last points' fields as io.las.probe_points read them (n, {field: array})
     probe: Optional[tuple] = None
+
+    @property
+    def scanner_channels(self):
+        """Point formats 6-10: {channel: points} among the probed first and last points (None
+        before they were probed)."""
+        if self.probe is None or "scanner_channel" not in self.probe[1]:
+            return None
+        ids, counts = np.unique(self.probe[1]["scanner_channel"], return_counts=True)
+        return {int(i): int(c) for i, c in zip(ids, counts)}
 
     @property
     def adjusted_standard_time(self):

@@ -6,6 +6,7 @@ import os
 import numpy as np
 
 from ..errors import GeometryError, InputError
+from ..io import texttable
 from ..progress import ensure
 from .model import _PAIRS, Plane, convex_hull, fit_plane, orient, sym_eigvals
 from .regions import _fit_strips, _params, points_in_polygons
@@ -184,46 +185,34 @@ def _disc(q, radius):
     return q[:2] + radius * np.column_stack([np.cos(ang), np.sin(ang)])
 
 
-#: a control CSV's columns under the names survey software writes (case, spaces and a unit in
-#: brackets aside): the first of each found is read
-CSV_COLUMNS = {"id": ("id", "name", "point", "point_id", "pointid", "pt", "label", "gcp"),
+#: a control CSV's columns under the names survey software writes (compared as
+#: io.texttable.normalise leaves them: lower case, no units in brackets, no punctuation): the
+#: first of each found is read
+CSV_COLUMNS = {"id": ("id", "name", "point", "pointid", "pt", "label", "gcp"),
                "x": ("x", "easting", "east", "e"), "y": ("y", "northing", "north", "n"),
-               "z": ("z", "elevation", "elev", "height", "h", "ellipsoidal_height", "alt", "altitude"),
-               "sigma_m": ("sigma_m", "sigma", "accuracy", "std", "stddev"), "radius_m": ("radius_m", "radius")}
-
-
-def _column_key(name):
-    """'Easting (m)' -> 'easting', 'Point ID' -> 'point_id'."""
-    import re
-
-    return re.sub(r"[\s\-]+", "_", re.sub(r"[\(\[].*?[\)\]]", "", name).strip().lower()).strip("_")
+               "z": ("z", "elevation", "elev", "height", "h", "ellipsoidalheight", "alt", "altitude"),
+               "sigma_m": ("sigmam", "sigma", "accuracy", "std", "stddev"), "radius_m": ("radiusm", "radius")}
 
 
 def _text_rows(path):
-    """(header fields, [(line number, fields)]) of a delimited text file: comma, semicolon, tab
-    or spaces, as its header line has them; blank lines and lines starting with # skipped."""
-    import csv
-
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        lines = [(k, ln.rstrip("\r\n")) for k, ln in enumerate(fh, start=1)]
-    lines = [(k, ln) for k, ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    """(header fields, [(line number, fields)]) of a delimited text file (io.texttable: its
+    separator as the header line has it, blank and comment lines skipped); beside semicolons,
+    decimal commas read as points."""
+    with texttable.open_text(path) as fh:
+        lines = [(k, ln.strip()) for k, ln in enumerate(fh, start=1)]
+    lines = [(k, ln) for k, ln in lines if ln and not ln.startswith(texttable.COMMENTS)]
     if not lines:
         return [], []
-    head = lines[0][1]
-    delim = next((d for d in (",", ";", "\t") if d in head), None)
-    if delim is None:
-        split = str.split                                      # spaces
-    else:
-        split = lambda ln: next(csv.reader([ln], delimiter=delim))  # noqa: E731
-    rows = [(k, [f.strip() for f in split(ln)]) for k, ln in lines[1:]]
+    delim = texttable.delimiter(lines[0][1])
+    rows = [(k, texttable.cells(ln, delim)) for k, ln in lines[1:]]
     if delim == ";":                                           # decimal commas beside semicolons
         rows = [(k, [f.replace(",", ".") if "," in f and "." not in f else f for f in r]) for k, r in rows]
-    return [f.strip() for f in split(head)], rows
+    return texttable.cells(lines[0][1], delim), rows
 
 
 def _read_control_csv(path):
     header, rows = _text_rows(path)
-    keys = [_column_key(h) for h in header]
+    keys = [texttable.normalise(h) for h in header]
     col = {}
     for want, names in CSV_COLUMNS.items():
         found = next((keys.index(n) for n in names if n in keys), None)
